@@ -1,0 +1,598 @@
+//! The TOML run configuration. Parsing a string is not I/O: the binary reads the file.
+//!
+//! Unknown keys are errors naming the key and its line; dimensions are checked against each
+//! other here and against the simulator by the coordinator.
+
+use crate::grid::{Aabb, Grid, GridConvention};
+use crate::growth::{Objective, RadiusMode};
+use crate::scenario::{BoundForm, SampleBound};
+use crate::sets::{Polytope, Region, Shape};
+use serde::{Deserialize, Serialize};
+use toml::Spanned;
+
+/// A configuration error with its location.
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[error("{}{message}", line.map(|l| format!("line {l}: ")).unwrap_or_default())]
+pub struct ConfigError {
+    /// 1-based line, when known.
+    pub line: Option<usize>,
+    /// What is wrong (names the key).
+    pub message: String,
+}
+
+/// The whole configuration as written.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Run seed of the sample generator.
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+    /// The system and its simulator.
+    pub system: SystemSection,
+    /// State space X and its grid.
+    pub state: StateSection,
+    /// Input space U and its grid.
+    pub input: InputSection,
+    /// Disturbance set W = [-bound, bound].
+    #[serde(default)]
+    pub disturbance: DisturbanceSection,
+    /// Growth-bound method.
+    #[serde(default)]
+    pub growth: GrowthSection,
+    /// Lipschitz constant: given or estimated.
+    #[serde(default)]
+    pub lipschitz: LipschitzSection,
+    /// Specification.
+    pub spec: SpecSection,
+}
+
+fn default_seed() -> u64 {
+    1
+}
+
+/// `[system]`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SystemSection {
+    /// Simulator key: a built-in model (`dcdc`, `vehicle`, `power3a3m`).
+    pub simulator: String,
+    /// Sampling time τ (defaults to the model's).
+    pub tau: Option<f64>,
+    /// Model options, e.g. `{ discretisation = "exact" }` for power3a3m.
+    #[serde(default)]
+    pub options: toml::Table,
+}
+
+/// `[state]`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct StateSection {
+    /// Lower bound of X.
+    pub lb: Spanned<Vec<f64>>,
+    /// Upper bound of X.
+    pub ub: Spanned<Vec<f64>>,
+    /// Full cell width.
+    pub eta: Spanned<Vec<f64>>,
+    /// Grid convention.
+    #[serde(default)]
+    pub grid: GridConvention,
+}
+
+/// `[input]`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct InputSection {
+    /// Lower bound of U.
+    pub lb: Spanned<Vec<f64>>,
+    /// Upper bound of U.
+    pub ub: Spanned<Vec<f64>>,
+    /// Spacing of the input points (SCOTS convention: multiples of eta inside U).
+    pub eta: Spanned<Vec<f64>>,
+}
+
+/// `[disturbance]`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq, Default)]
+#[serde(deny_unknown_fields)]
+pub struct DisturbanceSection {
+    /// w̄ per disturbance coordinate (W = [-w̄, w̄]); omitted means no disturbance.
+    pub bound: Option<Spanned<Vec<f64>>>,
+}
+
+/// `[growth]`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct GrowthSection {
+    /// `constant` (default) or `affine`.
+    #[serde(default)]
+    pub bound_form: BoundForm,
+    /// `rows` (default), `joint` or `paper-code`.
+    #[serde(default)]
+    pub sample_bound: SampleBound,
+    /// `radius` (default) or `paper`.
+    #[serde(default)]
+    pub objective: Objective,
+    /// `theorem` (default) or `paper`.
+    #[serde(default)]
+    pub radius: RadiusMode,
+    /// ε.
+    #[serde(default = "default_eps")]
+    pub epsilon: f64,
+    /// β.
+    #[serde(default = "default_eps")]
+    pub beta: f64,
+    /// Upper bound θ̄ on θ₂ per coordinate (default: twice the width of X).
+    pub theta_max: Option<Spanned<Vec<f64>>>,
+}
+
+fn default_eps() -> f64 {
+    0.01
+}
+
+impl Default for GrowthSection {
+    fn default() -> Self {
+        GrowthSection {
+            bound_form: BoundForm::default(),
+            sample_bound: SampleBound::default(),
+            objective: Objective::default(),
+            radius: RadiusMode::default(),
+            epsilon: 0.01,
+            beta: 0.01,
+            theta_max: None,
+        }
+    }
+}
+
+/// A Lipschitz constant: one for all inputs or one per input.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(untagged)]
+pub enum LipschitzValue {
+    /// The same constant for every input.
+    One(f64),
+    /// One per input, in input order.
+    PerInput(Vec<f64>),
+}
+
+/// `[lipschitz]`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LipschitzSection {
+    /// Given constant(s); estimated (Algorithm 2) when absent.
+    pub value: Option<Spanned<LipschitzValue>>,
+    /// Batches m.
+    #[serde(default = "default_batches")]
+    pub batches: usize,
+    /// Pairs per batch n.
+    #[serde(default = "default_pairs")]
+    pub pairs_per_batch: usize,
+    /// Pair distance δ (default: 1 % of the smallest positive side of X × W).
+    pub delta: Option<f64>,
+}
+
+fn default_batches() -> usize {
+    1000
+}
+fn default_pairs() -> usize {
+    100
+}
+
+impl Default for LipschitzSection {
+    fn default() -> Self {
+        LipschitzSection {
+            value: None,
+            batches: 1000,
+            pairs_per_batch: 100,
+            delta: None,
+        }
+    }
+}
+
+/// One set member: a box `lo`/`hi`, or half-spaces `h x <= rhs` (`< rhs` when `strict`).
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SetEntry {
+    /// Box lower corner.
+    pub lo: Option<Vec<f64>>,
+    /// Box upper corner.
+    pub hi: Option<Vec<f64>>,
+    /// Half-space normals (rows).
+    pub h: Option<Vec<Vec<f64>>>,
+    /// Half-space offsets.
+    pub rhs: Option<Vec<f64>>,
+    /// Strict inequalities (open set).
+    #[serde(default)]
+    pub strict: bool,
+}
+
+/// The game to solve.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum SpecKind {
+    /// Stay in `safe` forever.
+    Safety,
+    /// Reach `target` while avoiding `avoid`.
+    ReachAvoid,
+    /// Eventually always `target`, never `avoid`.
+    ReachAndStay,
+    /// Visit every set of `targets` infinitely often, never `avoid`.
+    Recurrence,
+}
+
+/// `[spec]`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SpecSection {
+    /// The game.
+    pub kind: SpecKind,
+    /// Initial state (reported: does the controller win from it?).
+    pub initial: Option<Spanned<Vec<f64>>>,
+    /// Target (reach-avoid, reach-and-stay).
+    #[serde(default)]
+    pub target: Vec<Spanned<SetEntry>>,
+    /// Avoid set.
+    #[serde(default)]
+    pub avoid: Vec<Spanned<SetEntry>>,
+    /// Safe set (safety).
+    #[serde(default)]
+    pub safe: Vec<Spanned<SetEntry>>,
+    /// Targets (recurrence): each a list of set members.
+    #[serde(default)]
+    pub targets: Vec<Vec<Spanned<SetEntry>>>,
+}
+
+/// The resolved specification, checked.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Spec {
+    /// The game.
+    pub kind: SpecKind,
+    /// Initial state.
+    pub initial: Option<Vec<f64>>,
+    /// Target region.
+    pub target: Region,
+    /// Avoid region.
+    pub avoid: Region,
+    /// Safe region.
+    pub safe: Region,
+    /// Recurrence targets.
+    pub targets: Vec<Region>,
+}
+
+/// A checked configuration with its grids built.
+#[derive(Clone, Debug)]
+pub struct Resolved {
+    /// The configuration as written.
+    pub config: Config,
+    /// The verbatim text.
+    pub text: String,
+    /// State grid.
+    pub state_grid: Grid,
+    /// Input grid.
+    pub input_grid: Grid,
+    /// w̄ (zeros when no disturbance was given; length from the config or 0).
+    pub w_bar: Vec<f64>,
+    /// The specification.
+    pub spec: Spec,
+    /// θ̄ per coordinate.
+    pub theta_max: Vec<f64>,
+}
+
+fn unknown_field(message: &str) -> Option<&str> {
+    let rest = message.strip_prefix("unknown field `")?;
+    rest.split('`').next()
+}
+
+/// Maps a byte offset to its 1-based line.
+pub fn line_of(text: &str, offset: usize) -> usize {
+    text[..offset.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
+}
+
+fn err_at(text: &str, span: std::ops::Range<usize>, message: impl Into<String>) -> ConfigError {
+    ConfigError {
+        line: Some(line_of(text, span.start)),
+        message: message.into(),
+    }
+}
+
+fn finite(text: &str, key: &str, v: &Spanned<Vec<f64>>) -> Result<(), ConfigError> {
+    if let Some(x) = v.get_ref().iter().find(|x| !x.is_finite()) {
+        return Err(err_at(text, v.span(), format!("`{key}` has a non-finite entry {x}")));
+    }
+    Ok(())
+}
+
+fn region(text: &str, key: &str, entries: &[Spanned<SetEntry>], n: usize) -> Result<Region, ConfigError> {
+    let mut shapes = Vec::new();
+    for e in entries {
+        let at = |m: String| err_at(text, e.span(), format!("`{key}`: {m}"));
+        let s = e.get_ref();
+        match (&s.lo, &s.hi, &s.h, &s.rhs) {
+            (Some(lo), Some(hi), None, None) => {
+                if lo.len() != n || hi.len() != n {
+                    return Err(at(format!(
+                        "a box needs {n} coordinates (the state dimension), got lo {} and hi {}",
+                        lo.len(),
+                        hi.len()
+                    )));
+                }
+                let b = Aabb::new(lo.clone(), hi.clone());
+                b.validate().map_err(at)?;
+                shapes.push(Shape::Box(b));
+            }
+            (None, None, Some(h), Some(rhs)) => {
+                if h.len() != rhs.len() || h.is_empty() {
+                    return Err(at(format!("`h` has {} rows but `rhs` has {} entries", h.len(), rhs.len())));
+                }
+                if let Some(r) = h.iter().find(|r| r.len() != n) {
+                    return Err(at(format!("a row of `h` has {} entries, the state dimension is {n}", r.len())));
+                }
+                if h.iter().flatten().chain(rhs).any(|v| !v.is_finite()) {
+                    return Err(at("half-space data must be finite".into()));
+                }
+                shapes.push(Shape::Polytope(Polytope {
+                    h_mat: h.clone(),
+                    h_vec: rhs.clone(),
+                    strict: s.strict,
+                }));
+            }
+            _ => {
+                return Err(at(
+                    "each entry is either a box (`lo` and `hi`) or half-spaces (`h` and `rhs`)".into(),
+                ))
+            }
+        }
+    }
+    Ok(Region { shapes })
+}
+
+impl Resolved {
+    /// Parses and checks a configuration.
+    pub fn parse(text: &str) -> Result<Resolved, ConfigError> {
+        let config: Config = toml::from_str(text).map_err(|e| {
+            let message = e.message().trim().to_string();
+            let mut line = e.span().map(|s| line_of(text, s.start));
+            // toml points an unknown field at its table: find the key's own line below it
+            if let (Some(l), Some(key)) = (line, unknown_field(&message)) {
+                if let Some(k) = text.lines().enumerate().skip(l - 1).find(|(_, t)| {
+                    t.trim_start().strip_prefix(key).is_some_and(|r| r.trim_start().starts_with('='))
+                }) {
+                    line = Some(k.0 + 1);
+                }
+            }
+            ConfigError { line, message }
+        })?;
+        let st = &config.state;
+        for (k, v) in [("state.lb", &st.lb), ("state.ub", &st.ub), ("state.eta", &st.eta)] {
+            finite(text, k, v)?;
+        }
+        let n = st.lb.get_ref().len();
+        if n == 0 {
+            return Err(err_at(text, st.lb.span(), "`state.lb` is empty"));
+        }
+        for (k, v) in [("state.ub", &st.ub), ("state.eta", &st.eta)] {
+            if v.get_ref().len() != n {
+                return Err(err_at(
+                    text,
+                    v.span(),
+                    format!("`{k}` has {} entries but `state.lb` has {n}", v.get_ref().len()),
+                ));
+            }
+        }
+        let state_grid = Grid::new(st.grid, st.lb.get_ref(), st.ub.get_ref(), st.eta.get_ref())
+            .map_err(|e| err_at(text, st.eta.span(), format!("state grid: {e}")))?;
+        let inp = &config.input;
+        for (k, v) in [("input.lb", &inp.lb), ("input.ub", &inp.ub), ("input.eta", &inp.eta)] {
+            finite(text, k, v)?;
+        }
+        let m = inp.lb.get_ref().len();
+        for (k, v) in [("input.ub", &inp.ub), ("input.eta", &inp.eta)] {
+            if v.get_ref().len() != m {
+                return Err(err_at(
+                    text,
+                    v.span(),
+                    format!("`{k}` has {} entries but `input.lb` has {m}", v.get_ref().len()),
+                ));
+            }
+        }
+        let input_grid = Grid::input_grid(inp.lb.get_ref(), inp.ub.get_ref(), inp.eta.get_ref())
+            .map_err(|e| err_at(text, inp.eta.span(), format!("input grid: {e}")))?;
+        let w_bar = match &config.disturbance.bound {
+            Some(b) => {
+                finite(text, "disturbance.bound", b)?;
+                if let Some(x) = b.get_ref().iter().find(|x| **x < 0.0) {
+                    return Err(err_at(text, b.span(), format!("`disturbance.bound` must be >= 0, got {x}")));
+                }
+                b.get_ref().clone()
+            }
+            None => Vec::new(),
+        };
+        let g = &config.growth;
+        for (k, v) in [("growth.epsilon", g.epsilon), ("growth.beta", g.beta)] {
+            if !(v > 0.0 && v < 1.0) {
+                return Err(ConfigError {
+                    line: None,
+                    message: format!("`{k}` must lie strictly between 0 and 1, got {v}"),
+                });
+            }
+        }
+        let theta_max = match &g.theta_max {
+            Some(t) => {
+                if t.get_ref().len() != n || t.get_ref().iter().any(|v| !(v.is_finite() && *v > 0.0)) {
+                    return Err(err_at(
+                        text,
+                        t.span(),
+                        format!("`growth.theta_max` needs {n} positive finite entries"),
+                    ));
+                }
+                t.get_ref().clone()
+            }
+            None => st.lb.get_ref().iter().zip(st.ub.get_ref()).map(|(l, u)| 2.0 * (u - l)).collect(),
+        };
+        if let Some(v) = &config.lipschitz.value {
+            let bad = match v.get_ref() {
+                LipschitzValue::One(x) => !(x.is_finite() && *x > 0.0),
+                LipschitzValue::PerInput(xs) => {
+                    xs.len() != input_grid.len() || xs.iter().any(|x| !(x.is_finite() && *x > 0.0))
+                }
+            };
+            if bad {
+                return Err(err_at(
+                    text,
+                    v.span(),
+                    format!(
+                        "`lipschitz.value` must be one positive number or {} (one per input)",
+                        input_grid.len()
+                    ),
+                ));
+            }
+        }
+        if config.lipschitz.batches < 3 || config.lipschitz.pairs_per_batch < 1 {
+            return Err(ConfigError {
+                line: None,
+                message: "`lipschitz.batches` must be >= 3 and `lipschitz.pairs_per_batch` >= 1".into(),
+            });
+        }
+        if let Some(d) = config.lipschitz.delta {
+            if !(d.is_finite() && d > 0.0) {
+                return Err(ConfigError {
+                    line: None,
+                    message: format!("`lipschitz.delta` must be positive, got {d}"),
+                });
+            }
+        }
+        let sp = &config.spec;
+        let initial = match &sp.initial {
+            Some(x) => {
+                finite(text, "spec.initial", x)?;
+                if x.get_ref().len() != n {
+                    return Err(err_at(
+                        text,
+                        x.span(),
+                        format!("`spec.initial` has {} entries, the state dimension is {n}", x.get_ref().len()),
+                    ));
+                }
+                Some(x.get_ref().clone())
+            }
+            None => None,
+        };
+        let spec = Spec {
+            kind: sp.kind,
+            initial,
+            target: region(text, "spec.target", &sp.target, n)?,
+            avoid: region(text, "spec.avoid", &sp.avoid, n)?,
+            safe: region(text, "spec.safe", &sp.safe, n)?,
+            targets: sp
+                .targets
+                .iter()
+                .map(|t| region(text, "spec.targets", t, n))
+                .collect::<Result<_, _>>()?,
+        };
+        let need = |ok: bool, msg: &str| {
+            if ok {
+                Ok(())
+            } else {
+                Err(ConfigError {
+                    line: None,
+                    message: msg.to_string(),
+                })
+            }
+        };
+        match spec.kind {
+            SpecKind::Safety => need(!spec.safe.is_empty(), "a safety spec needs `spec.safe`")?,
+            SpecKind::ReachAvoid | SpecKind::ReachAndStay => {
+                need(!spec.target.is_empty(), "this spec needs `spec.target`")?
+            }
+            SpecKind::Recurrence => need(!spec.targets.is_empty(), "a recurrence spec needs `spec.targets`")?,
+        }
+        Ok(Resolved {
+            text: text.to_string(),
+            config,
+            state_grid,
+            input_grid,
+            w_bar,
+            spec,
+            theta_max,
+        })
+    }
+
+    /// State dimension.
+    pub fn n(&self) -> usize {
+        self.state_grid.dim()
+    }
+
+    /// Input points, row-major.
+    pub fn inputs(&self) -> Vec<Vec<f64>> {
+        (0..self.input_grid.len()).map(|u| self.input_grid.center_vec(u)).collect()
+    }
+
+    /// The given Lipschitz constants per input, if any.
+    pub fn given_lipschitz(&self) -> Option<Vec<f64>> {
+        self.config.lipschitz.value.as_ref().map(|v| match v.get_ref() {
+            LipschitzValue::One(x) => vec![*x; self.input_grid.len()],
+            LipschitzValue::PerInput(xs) => xs.clone(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const BASE: &str = r#"
+seed = 3
+[system]
+simulator = "dcdc"
+[state]
+lb = [0.65, 4.95]
+ub = [1.65, 5.95]
+eta = [0.005, 0.005]
+[input]
+lb = [1]
+ub = [2]
+eta = [1]
+[spec]
+kind = "reach-and-stay"
+initial = [0.7, 5.4]
+target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
+"#;
+
+    #[test]
+    fn parses_the_dcdc_example() {
+        let r = Resolved::parse(BASE).unwrap();
+        assert_eq!(r.state_grid.len(), 40_000);
+        assert_eq!(r.input_grid.len(), 2);
+        assert_eq!(r.config.seed, 3);
+        assert!(r.w_bar.is_empty());
+    }
+
+    #[test]
+    fn unknown_keys_name_key_and_line() {
+        let text = BASE.replace("[input]", "[input]\nfoo = 1");
+        let e = Resolved::parse(&text).unwrap_err();
+        assert!(e.message.contains("foo"), "{e:?}");
+        assert_eq!(e.line, Some(10), "{e:?}");
+    }
+
+    #[test]
+    fn inconsistent_dimensions_name_key_and_line() {
+        let text = BASE.replace("eta = [0.005, 0.005]", "eta = [0.005]");
+        let e = Resolved::parse(&text).unwrap_err();
+        assert!(e.message.contains("state.eta"), "{e}");
+        assert_eq!(e.line, Some(8));
+        let text = BASE.replace("initial = [0.7, 5.4]", "initial = [0.7]");
+        let e = Resolved::parse(&text).unwrap_err();
+        assert!(e.message.contains("spec.initial"), "{e}");
+        assert_eq!(e.line, Some(15));
+        let text = BASE.replace("hi = [1.6, 5.9]", "hi = [1.6]");
+        let e = Resolved::parse(&text).unwrap_err();
+        assert!(e.message.contains("spec.target"), "{e}");
+    }
+
+    #[test]
+    fn bad_values_are_errors() {
+        let text = BASE.replace("[spec]", "[growth]\nepsilon = 1.5\n[spec]");
+        assert!(Resolved::parse(&text).unwrap_err().message.contains("epsilon"));
+        let text = BASE.replace("[spec]", "[lipschitz]\nvalue = [1.0]\n[spec]");
+        assert!(Resolved::parse(&text).unwrap_err().message.contains("lipschitz.value"));
+        let text = BASE.replace("[spec]", "[growth]\nobjective = \"fastest\"\n[spec]");
+        assert!(Resolved::parse(&text).is_err());
+    }
+}

@@ -1,0 +1,225 @@
+//! The data-driven growth bound of one (cell, input) pair from its samples (paper §4).
+//!
+//! For each successor coordinate k a separate scenario LP (see [`crate::lp`]):
+//! `theta_1[k,:] . |x_i - x̂| + theta_2[k] >= |x'_i - x'_nom|_k + gamma`. The post radius is
+//! `lambda_k = theta_1[k,:] . r + theta_2[k]` (`radius = "theorem"`), plus gamma once more with
+//! `radius = "paper"` (the paper's Algorithm 1).
+
+use crate::lp::{LpMethod, LpStatus, RowLp};
+use crate::scenario::BoundForm;
+use serde::{Deserialize, Serialize};
+
+/// The LP objective.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Objective {
+    /// c = (r, 1): minimise the post radius itself (default).
+    #[default]
+    Radius,
+    /// c = 1, as in the paper.
+    Paper,
+}
+
+/// How the post radius is formed from the LP's solution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum RadiusMode {
+    /// lambda = theta_1 r + theta_2 (what the theorem needs; default).
+    #[default]
+    Theorem,
+    /// lambda = theta_1 r + theta_2 + gamma (the paper's Algorithm 1).
+    Paper,
+}
+
+/// The status of one (cell, input) pair in the abstraction.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Hash)]
+#[serde(rename_all = "kebab-case")]
+#[repr(u8)]
+pub enum PairStatus {
+    /// A valid post.
+    Valid = 0,
+    /// The post leaves the state space: the input is not allowed in the cell.
+    OutOfDomain = 1,
+    /// An LP of the pair failed numerically.
+    LpFailed = 2,
+    /// The optimal theta_2 reached its upper bound theta_max.
+    ThetaBound = 3,
+    /// A simulated successor was not finite.
+    NonFinite = 4,
+}
+
+impl PairStatus {
+    /// From its byte.
+    pub fn from_u8(v: u8) -> Option<PairStatus> {
+        Some(match v {
+            0 => PairStatus::Valid,
+            1 => PairStatus::OutOfDomain,
+            2 => PairStatus::LpFailed,
+            3 => PairStatus::ThetaBound,
+            4 => PairStatus::NonFinite,
+            _ => return None,
+        })
+    }
+
+    /// Lower-case name, as used in exports.
+    pub fn name(self) -> &'static str {
+        match self {
+            PairStatus::Valid => "valid",
+            PairStatus::OutOfDomain => "out-of-domain",
+            PairStatus::LpFailed => "lp-failed",
+            PairStatus::ThetaBound => "theta-bound",
+            PairStatus::NonFinite => "non-finite",
+        }
+    }
+}
+
+/// Everything the growth bound of a pair needs besides its samples.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GrowthParams {
+    /// Bound form.
+    pub form: BoundForm,
+    /// Objective.
+    pub objective: Objective,
+    /// Radius mode.
+    pub radius_mode: RadiusMode,
+    /// Bias gamma for this input.
+    pub gamma: f64,
+    /// Lipschitz constant (row-sum bound on theta_1) for this input.
+    pub lipschitz: f64,
+    /// Upper bound on theta_2 per coordinate.
+    pub theta_max: Vec<f64>,
+    /// Cell radius r (the post radius is lambda = theta_1 r + theta_2).
+    pub cell_radius: Vec<f64>,
+    /// Radius the objective weighs theta_1 with (the cell radius, or a finer level's).
+    pub weight_radius: Vec<f64>,
+}
+
+/// The growth bound of one pair.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GrowthBound {
+    /// Status (valid unless an LP failed, theta_2 hit its bound or a successor was not finite).
+    pub status: PairStatus,
+    /// Post centre: the nominal successor.
+    pub center: Vec<f64>,
+    /// Post radius lambda per coordinate.
+    pub radius: Vec<f64>,
+    /// theta_1 row-major n x n (empty in the constant form).
+    pub theta1: Vec<f64>,
+    /// theta_2 per coordinate.
+    pub theta2: Vec<f64>,
+    /// Largest slope `||x'_i - x'_nom|| / ||(x_i - x̂, w_i)||` over the samples (infinity norms).
+    pub max_slope: f64,
+    /// How the rows were solved (the slowest method used).
+    pub method: LpMethod,
+    /// Detail for a failed LP.
+    pub detail: Option<String>,
+}
+
+/// Computes the growth bound from `N` samples: `xs`, `ws`, `succ` row-major (`n`, `n_w`, `n`
+/// columns), the cell centre `x_hat` and the nominal successor `nominal`.
+pub fn growth_bound(
+    p: &GrowthParams,
+    x_hat: &[f64],
+    xs: &[f64],
+    ws: &[f64],
+    succ: &[f64],
+    nominal: &[f64],
+) -> GrowthBound {
+    let n = x_hat.len();
+    let ns = if n == 0 { 0 } else { xs.len() / n };
+    let n_w = if ns == 0 { 0 } else { ws.len() / ns };
+    let mut out = GrowthBound {
+        status: PairStatus::Valid,
+        center: nominal.to_vec(),
+        radius: vec![0.0; n],
+        theta1: Vec::new(),
+        theta2: vec![0.0; n],
+        max_slope: 0.0,
+        method: LpMethod::ClosedForm,
+        detail: None,
+    };
+    if nominal.iter().any(|v| !v.is_finite()) || succ.iter().any(|v| !v.is_finite()) {
+        out.status = PairStatus::NonFinite;
+        return out;
+    }
+    // spreads d_i = |x_i - x̂| and the slope check
+    let affine = p.form == BoundForm::Affine;
+    let mut d = if affine { vec![0.0; ns * n] } else { Vec::new() };
+    for i in 0..ns {
+        let mut dn = 0.0f64;
+        for j in 0..n {
+            let v = (xs[i * n + j] - x_hat[j]).abs();
+            dn = dn.max(v);
+            if affine {
+                d[i * n + j] = v;
+            }
+        }
+        for j in 0..n_w {
+            dn = dn.max(ws[i * n_w + j].abs());
+        }
+        let df = (0..n).fold(0.0f64, |s, k| s.max((succ[i * n + k] - nominal[k]).abs()));
+        if dn > 0.0 {
+            out.max_slope = out.max_slope.max(df / dn);
+        }
+    }
+    let c_a: Vec<f64> = match p.objective {
+        Objective::Radius => p.weight_radius.clone(),
+        Objective::Paper => vec![1.0; n],
+    };
+    if affine {
+        out.theta1 = vec![0.0; n * n];
+    }
+    let mut e = vec![0.0; ns];
+    for k in 0..n {
+        for i in 0..ns {
+            e[i] = (succ[i * n + k] - nominal[k]).abs() + p.gamma;
+        }
+        let lp = RowLp {
+            d: &d,
+            e: &e,
+            n_a: if affine { n } else { 0 },
+            c_a: if affine { &c_a } else { &[] },
+            c_b: 1.0,
+            l: p.lipschitz,
+            theta_max: p.theta_max[k],
+        };
+        let sol = lp.solve();
+        out.method = slower(out.method, sol.method);
+        match sol.status {
+            LpStatus::Optimal => {}
+            LpStatus::ThetaBound => {
+                if out.status == PairStatus::Valid {
+                    out.status = PairStatus::ThetaBound;
+                }
+            }
+            LpStatus::Failed(msg) => {
+                out.status = PairStatus::LpFailed;
+                out.detail = Some(format!("row {k}: {msg}"));
+            }
+        }
+        let mut lam = sol.b;
+        for j in 0..sol.a.len() {
+            out.theta1[k * n + j] = sol.a[j];
+            lam += sol.a[j] * p.cell_radius[j];
+        }
+        if p.radius_mode == RadiusMode::Paper {
+            lam += p.gamma;
+        }
+        out.theta2[k] = sol.b;
+        out.radius[k] = lam;
+    }
+    out
+}
+
+fn slower(a: LpMethod, b: LpMethod) -> LpMethod {
+    let rank = |m: LpMethod| match m {
+        LpMethod::ClosedForm => 0,
+        LpMethod::Simplex => 1,
+        LpMethod::Clarabel => 2,
+    };
+    if rank(b) > rank(a) {
+        b
+    } else {
+        a
+    }
+}

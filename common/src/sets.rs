@@ -1,0 +1,171 @@
+//! Sets for specifications: unions of boxes and polytopes `{x : Hx <= h}`, and their sound
+//! classification against grid cells.
+//!
+//! Soundness rules (design.md, "Synthesis"):
+//! - a cell belongs to a *target* (or safe set) only if it lies wholly inside one member of the union;
+//!   (a cell covered only by several members together is left out: conservative);
+//! - a cell is an *obstacle* if it may meet the avoid set: exact for boxes and single half-spaces;
+//!   for a polytope of several rows a cell counts as meeting it when it meets every row's half-space
+//!   (a superset of the exact answer, so still sound).
+
+use crate::grid::{Aabb, Grid};
+use serde::{Deserialize, Serialize};
+
+/// A convex polytope `{x : H x <= h}` (or `< h` when `strict`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Polytope {
+    /// Rows of H.
+    pub h_mat: Vec<Vec<f64>>,
+    /// Right-hand side.
+    pub h_vec: Vec<f64>,
+    /// Whether the inequalities are strict (open set).
+    pub strict: bool,
+}
+
+impl Polytope {
+    fn row_range(row: &[f64], b: &Aabb) -> (f64, f64) {
+        let mut mn = 0.0;
+        let mut mx = 0.0;
+        for (j, &a) in row.iter().enumerate() {
+            if a >= 0.0 {
+                mn += a * b.lo[j];
+                mx += a * b.hi[j];
+            } else {
+                mn += a * b.hi[j];
+                mx += a * b.lo[j];
+            }
+        }
+        (mn, mx)
+    }
+
+    /// Whether the whole box lies inside.
+    pub fn contains_box(&self, b: &Aabb) -> bool {
+        self.h_mat.iter().zip(&self.h_vec).all(|(row, &rhs)| {
+            let (_, mx) = Self::row_range(row, b);
+            if self.strict {
+                mx < rhs
+            } else {
+                mx <= rhs
+            }
+        })
+    }
+
+    /// Whether the box may meet the polytope (exact for one row, a superset otherwise).
+    pub fn may_meet_box(&self, b: &Aabb) -> bool {
+        self.h_mat.iter().zip(&self.h_vec).all(|(row, &rhs)| {
+            let (mn, _) = Self::row_range(row, b);
+            if self.strict {
+                mn < rhs
+            } else {
+                mn <= rhs
+            }
+        })
+    }
+
+    /// Whether a point lies inside.
+    pub fn contains(&self, x: &[f64]) -> bool {
+        self.h_mat.iter().zip(&self.h_vec).all(|(row, &rhs)| {
+            let v: f64 = row.iter().zip(x).map(|(a, b)| a * b).sum();
+            if self.strict {
+                v < rhs
+            } else {
+                v <= rhs
+            }
+        })
+    }
+}
+
+/// One member of a [`Region`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Shape {
+    /// A closed box.
+    Box(Aabb),
+    /// A polytope.
+    Polytope(Polytope),
+}
+
+/// A union of boxes and polytopes. The empty union is the empty set.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+pub struct Region {
+    /// Members of the union.
+    pub shapes: Vec<Shape>,
+}
+
+impl Region {
+    /// Whether the region has no member.
+    pub fn is_empty(&self) -> bool {
+        self.shapes.is_empty()
+    }
+
+    /// Whether the box lies wholly inside one member.
+    pub fn contains_box(&self, b: &Aabb) -> bool {
+        self.shapes.iter().any(|s| match s {
+            Shape::Box(r) => b.inside(r),
+            Shape::Polytope(p) => p.contains_box(b),
+        })
+    }
+
+    /// Whether the box may meet some member (never false when it does meet one).
+    pub fn may_meet_box(&self, b: &Aabb) -> bool {
+        self.shapes.iter().any(|s| match s {
+            Shape::Box(r) => b.meets(r),
+            Shape::Polytope(p) => p.may_meet_box(b),
+        })
+    }
+
+    /// Whether a point lies in the region.
+    pub fn contains(&self, x: &[f64]) -> bool {
+        self.shapes.iter().any(|s| match s {
+            Shape::Box(r) => r.contains(x),
+            Shape::Polytope(p) => p.contains(x),
+        })
+    }
+
+    /// Cells wholly inside the region (target, safe set).
+    pub fn cells_inside(&self, grid: &Grid) -> Vec<bool> {
+        (0..grid.len()).map(|c| self.contains_box(&grid.cell_box(c))).collect()
+    }
+
+    /// Cells that may meet the region (obstacles).
+    pub fn cells_meeting(&self, grid: &Grid) -> Vec<bool> {
+        (0..grid.len()).map(|c| self.may_meet_box(&grid.cell_box(c))).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::GridConvention;
+
+    #[test]
+    fn classification_is_sound() {
+        let g = Grid::new(GridConvention::Tile, &[0.0, 0.0], &[1.0, 1.0], &[0.25, 0.25]).unwrap();
+        let target = Region {
+            shapes: vec![Shape::Box(Aabb::new(vec![0.0, 0.0], vec![0.6, 0.5]))],
+        };
+        let inside = target.cells_inside(&g);
+        // cells [0,.25]x[0,.25], [.25,.5]x[0,.25] and their row above: 4 cells; [.5,.75] sticks out
+        assert_eq!(inside.iter().filter(|&&b| b).count(), 4);
+        let meet = target.cells_meeting(&g);
+        // x-cells 0..=2 meet [0,0.6]; y-cells 0..=2 touch [0,0.5] (0.5 is a face of row 2)
+        assert_eq!(meet.iter().filter(|&&b| b).count(), 9);
+    }
+
+    #[test]
+    fn half_spaces() {
+        // |x0 + x1| < 0.5 as two strict half-spaces
+        let p = Polytope {
+            h_mat: vec![vec![1.0, 1.0], vec![-1.0, -1.0]],
+            h_vec: vec![0.5, 0.5],
+            strict: true,
+        };
+        let b = Aabb::new(vec![0.0, 0.0], vec![0.25, 0.25]);
+        assert!(!p.contains_box(&b)); // max 0.5 is not < 0.5
+        let b = Aabb::new(vec![0.0, 0.0], vec![0.2, 0.2]);
+        assert!(p.contains_box(&b));
+        let far = Aabb::new(vec![1.0, 1.0], vec![2.0, 2.0]);
+        assert!(!p.may_meet_box(&far));
+        assert!(p.contains(&[0.1, 0.1]));
+        assert!(!p.contains(&[0.3, 0.3]));
+    }
+}
