@@ -15,3 +15,4 @@ pub mod lp;
 pub mod rng;
 pub mod scenario;
 pub mod sets;
+pub mod task;

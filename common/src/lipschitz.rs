@@ -100,7 +100,9 @@ pub fn fit_reverse_weibull(gamma: &[f64]) -> WeibullFit {
         kind: FitKind::Degenerate,
         estimate: max,
     };
-    if n < 3 || !(spread > 1e-12 * max.abs().max(1e-300)) {
+    // a point mass at the supremum (e.g. a diagonal map): at least half of the maxima equal it
+    let at_max = gamma.iter().filter(|&&g| max - g <= 1e-9 * max.abs()).count();
+    if n < 3 || !(spread > 1e-12 * max.abs().max(1e-300)) || 2 * at_max >= n {
         return degenerate;
     }
     // distinct values: with ties at the maximum the offset of a above max matters little

@@ -1,0 +1,161 @@
+//! `ddabs-worker`: the solver node's work. Given a task (pairs of a run and the run's sampling
+//! parameters) and a simulator, it draws the samples, asks the simulator, solves the scenario
+//! LPs and returns growth bounds. It holds no run state beyond the task.
+//!
+//! Parallelism uses the caller's rayon pool (`pool.install(...)`); nothing here creates global
+//! state.
+
+#![warn(missing_docs)]
+
+use ddabs_common::growth::growth_bound;
+use ddabs_common::lipschitz::{lipschitz_pair, slope};
+use ddabs_common::task::{PairResult, SamplingParams};
+use ddabs_sim_adapters::{SimError, Simulator};
+use rayon::prelude::*;
+
+/// Errors of a worker task.
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerError {
+    /// The simulator refused a batch.
+    #[error("simulator failed on cell {cell}, input {input}: {source}")]
+    Simulator {
+        /// cell id
+        cell: u32,
+        /// input index
+        input: u32,
+        /// cause
+        source: SimError,
+    },
+    /// A pair id outside the run.
+    #[error("task names cell {cell}, input {input}, outside the run ({n_x} cells, {n_u} inputs)")]
+    OutOfRange {
+        /// cell id
+        cell: u32,
+        /// input index
+        input: u32,
+        /// cells in the run
+        n_x: usize,
+        /// inputs in the run
+        n_u: usize,
+    },
+}
+
+/// Samples, simulates and bounds one pair.
+pub fn solve_pair(params: &SamplingParams, sim: &dyn Simulator, cell: u32, input: u32) -> Result<PairResult, WorkerError> {
+    let (n_x, n_u) = (params.grid.len(), params.inputs.len());
+    if cell as usize >= n_x || input as usize >= n_u {
+        return Err(WorkerError::OutOfRange { cell, input, n_x, n_u });
+    }
+    let n = params.n();
+    let nw = params.n_w();
+    let mut xs = Vec::new();
+    let mut ws = Vec::new();
+    params.samples_of(cell as usize, input as usize, &mut xs, &mut ws);
+    let ns = params.samples as usize;
+    // the nominal sample (x̂, 0) goes last in the same batch
+    let x_hat = params.grid.center_vec(cell as usize);
+    xs.extend_from_slice(&x_hat);
+    ws.extend(std::iter::repeat_n(0.0, nw));
+    let u = &params.inputs[input as usize];
+    let us: Vec<f64> = (0..ns + 1).flat_map(|_| u.iter().copied()).collect();
+    let mut succ = vec![0.0; (ns + 1) * n];
+    sim.simulate(&xs, &us, &ws, &mut succ)
+        .map_err(|source| WorkerError::Simulator { cell, input, source })?;
+    let nominal = succ[ns * n..].to_vec();
+    let bound = growth_bound(
+        &params.growth[input as usize],
+        &x_hat,
+        &xs[..ns * n],
+        &ws[..ns * nw],
+        &succ[..ns * n],
+        &nominal,
+    );
+    Ok(PairResult { cell, input, bound })
+}
+
+/// Solves many pairs in parallel (in the caller's rayon pool); results in the order given.
+pub fn solve_pairs(
+    params: &SamplingParams,
+    sim: &dyn Simulator,
+    pairs: &[(u32, u32)],
+) -> Result<Vec<PairResult>, WorkerError> {
+    pairs
+        .par_iter()
+        .map(|&(c, u)| solve_pair(params, sim, c, u))
+        .collect()
+}
+
+/// A Lipschitz-estimation job for one input (Algorithm 2 over X × W).
+#[derive(Clone, Debug)]
+pub struct LipschitzJob {
+    /// Run seed.
+    pub seed: u64,
+    /// Input index (keys the generator).
+    pub input_index: u64,
+    /// The input point.
+    pub input: Vec<f64>,
+    /// Lower corner of X × W (state coordinates, then disturbance).
+    pub lo: Vec<f64>,
+    /// Upper corner of X × W.
+    pub hi: Vec<f64>,
+    /// State dimension.
+    pub n: usize,
+    /// Batches m.
+    pub batches: usize,
+    /// Pairs per batch.
+    pub pairs_per_batch: usize,
+    /// Pair distance δ.
+    pub delta: f64,
+}
+
+/// Batch maxima Γ_j of the slopes of `job`, batches `from..to`, in batch order.
+pub fn lipschitz_maxima(job: &LipschitzJob, sim: &dyn Simulator, from: usize, to: usize) -> Result<Vec<f64>, SimError> {
+    (from..to)
+        .into_par_iter()
+        .map(|b| {
+            let d = job.lo.len();
+            let n = job.n;
+            let np = job.pairs_per_batch;
+            let mut xs = Vec::with_capacity(2 * np * n);
+            let mut ws = Vec::with_capacity(2 * np * (d - n));
+            let mut pts = Vec::with_capacity(2 * np * d);
+            let (mut p, mut q) = (vec![0.0; d], vec![0.0; d]);
+            for i in 0..np {
+                lipschitz_pair(
+                    job.seed,
+                    job.input_index,
+                    b as u64,
+                    i as u64,
+                    np as u64,
+                    &job.lo,
+                    &job.hi,
+                    job.delta,
+                    &mut p,
+                    &mut q,
+                );
+                for v in [&p, &q] {
+                    xs.extend_from_slice(&v[..n]);
+                    ws.extend_from_slice(&v[n..]);
+                    pts.extend_from_slice(v);
+                }
+            }
+            let us: Vec<f64> = (0..2 * np).flat_map(|_| job.input.iter().copied()).collect();
+            let mut succ = vec![0.0; 2 * np * n];
+            sim.simulate(&xs, &us, &ws, &mut succ)?;
+            let mut mx = 0.0f64;
+            for i in 0..np {
+                let (a, b2) = (2 * i, 2 * i + 1);
+                if let Some(s) = slope(
+                    &pts[a * d..(a + 1) * d],
+                    &pts[b2 * d..(b2 + 1) * d],
+                    &succ[a * n..(a + 1) * n],
+                    &succ[b2 * n..(b2 + 1) * n],
+                ) {
+                    // a non-finite slope poisons the batch: report it as infinite
+                    mx = if s.is_finite() { mx.max(s) } else { f64::INFINITY };
+                }
+            }
+            Ok(mx)
+        })
+        .collect()
+}

@@ -1,0 +1,68 @@
+//! What a worker needs to compute growth bounds: the sampling parameters of a run, and the
+//! deterministic sample points of a (cell, input) pair.
+
+use crate::grid::Grid;
+use crate::growth::{GrowthBound, GrowthParams};
+use crate::rng::{self, Stream};
+use serde::{Deserialize, Serialize};
+
+/// Everything needed to sample and bound any (cell, input) pair of a run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SamplingParams {
+    /// Run seed.
+    pub seed: u64,
+    /// State grid.
+    pub grid: Grid,
+    /// Input points (one vector per input).
+    pub inputs: Vec<Vec<f64>>,
+    /// Disturbance bound w̄ (its length is the disturbance dimension).
+    pub w_bar: Vec<f64>,
+    /// Samples N per pair.
+    pub samples: u64,
+    /// Growth-bound parameters per input (γ and L differ per input).
+    pub growth: Vec<GrowthParams>,
+}
+
+impl SamplingParams {
+    /// State dimension.
+    pub fn n(&self) -> usize {
+        self.grid.dim()
+    }
+
+    /// Disturbance dimension.
+    pub fn n_w(&self) -> usize {
+        self.w_bar.len()
+    }
+
+    /// Fills `xs` (N x n) and `ws` (N x n_w) with the samples of pair (cell, input):
+    /// sample k is `key(seed, Nominal, cell, input, k)`, coordinates 0..n in the cell box,
+    /// n..n+n_w in W = [-w̄, w̄].
+    pub fn samples_of(&self, cell: usize, input: usize, xs: &mut Vec<f64>, ws: &mut Vec<f64>) {
+        let n = self.n();
+        let nw = self.n_w();
+        let b = self.grid.cell_box(cell);
+        let mut lo = b.lo.clone();
+        let mut hi = b.hi.clone();
+        lo.extend(self.w_bar.iter().map(|w| -w));
+        hi.extend(self.w_bar.iter().copied());
+        let mut p = vec![0.0; n + nw];
+        xs.clear();
+        ws.clear();
+        for k in 0..self.samples {
+            rng::point_in_box(rng::key(self.seed, Stream::Nominal, cell as u64, input as u64, k), &lo, &hi, &mut p);
+            xs.extend_from_slice(&p[..n]);
+            ws.extend_from_slice(&p[n..]);
+        }
+    }
+}
+
+/// The growth bound of one pair as a worker returns it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PairResult {
+    /// Cell id.
+    pub cell: u32,
+    /// Input index.
+    pub input: u32,
+    /// The bound.
+    pub bound: GrowthBound,
+}

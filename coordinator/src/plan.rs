@@ -1,0 +1,385 @@
+//! Planning a run: grid sizes, sample counts, Lipschitz constants (given, or estimated by
+//! Algorithm 2 on the workers' code), bias per input, and what the result will be able to claim.
+
+use anyhow::{bail, Context, Result};
+use ddabs_common::config::Resolved;
+use ddabs_common::growth::{GrowthParams, Objective, RadiusMode};
+use ddabs_common::lipschitz::{default_delta, fit_reverse_weibull, WeibullFit};
+use ddabs_common::scenario::{bias_nominal, sample_plan, Bias, BoundForm, InverseKind, SampleBound};
+use ddabs_common::task::SamplingParams;
+use ddabs_sim_adapters::{builtin, Model, SystemInfo};
+use ddabs_worker::{lipschitz_maxima, LipschitzJob};
+use serde::Serialize;
+
+/// Where the Lipschitz constants come from.
+#[derive(Clone, Copy, Debug, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum LipschitzSource {
+    /// Given in the configuration.
+    Given,
+    /// Estimated by Algorithm 2.
+    Estimated,
+}
+
+/// The plan of a run; every key of `ddabs plan --json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct Plan {
+    /// Simulator key.
+    pub simulator: String,
+    /// State dimension.
+    pub n: usize,
+    /// Number of cells.
+    pub n_x: usize,
+    /// Number of inputs.
+    pub n_u: usize,
+    /// Cells per dimension.
+    pub cells_per_dim: Vec<u32>,
+    /// Grid convention.
+    pub grid: String,
+    /// Whether the cells tile X exactly (else the last cell reaches past ub).
+    pub grid_tiles_exactly: bool,
+    /// Cell radius (eta / 2).
+    pub cell_radius: Vec<f64>,
+    /// Input points.
+    pub inputs: Vec<Vec<f64>>,
+    /// Disturbance bound w̄.
+    pub w_bar: Vec<f64>,
+    /// Sampling time.
+    pub tau: f64,
+    /// Run seed.
+    pub seed: u64,
+    /// Bound form.
+    pub bound_form: BoundForm,
+    /// Sample-bound mode.
+    pub sample_bound: SampleBound,
+    /// LP objective.
+    pub objective: Objective,
+    /// Radius mode.
+    pub radius: RadiusMode,
+    /// Decision variables per scenario program.
+    pub q: u32,
+    /// β of each program.
+    pub beta_program: f64,
+    /// N.
+    pub samples_per_pair: u64,
+    /// ε.
+    pub epsilon: f64,
+    /// β.
+    pub beta: f64,
+    /// γ per input.
+    pub gamma: Vec<f64>,
+    /// What the paper's closed form would give per input.
+    pub gamma_closed_form: Vec<f64>,
+    /// Whether the closed form of h⁻¹ held.
+    pub gamma_inverse: InverseKind,
+    /// L per input.
+    pub lipschitz: Vec<f64>,
+    /// Given or estimated.
+    pub lipschitz_source: LipschitzSource,
+    /// The reverse-Weibull fits when estimated.
+    pub lipschitz_fit: Vec<WeibullFit>,
+    /// δ of the estimation.
+    pub lipschitz_delta: Option<f64>,
+    /// θ̄ per coordinate.
+    pub theta_max: Vec<f64>,
+    /// Simulations of the run (samples, nominal successors, Lipschitz pairs).
+    pub simulations: u64,
+    /// Of which for the Lipschitz estimation.
+    pub lipschitz_simulations: u64,
+    /// Expected size in bytes of a full recording of the run's samples.
+    pub recording_bytes: u64,
+    /// The confidence statement in words.
+    pub confidence: String,
+    /// Warnings a user must read.
+    pub warnings: Vec<String>,
+}
+
+/// A plan with what the workers need.
+pub struct Prepared {
+    /// The plan.
+    pub plan: Plan,
+    /// Sampling parameters for the workers.
+    pub params: SamplingParams,
+    /// The model.
+    pub model: Model,
+    /// Seconds spent estimating L.
+    pub lipschitz_seconds: f64,
+}
+
+/// Builds the model and checks the configuration's dimensions against it.
+pub fn model_for(r: &Resolved) -> Result<(Model, SystemInfo, Vec<f64>)> {
+    let sys = &r.config.system;
+    let model = builtin(&sys.simulator, sys.tau, &sys.options).context("[system]")?;
+    let info = model.sim.info();
+    if r.n() != info.state_dim {
+        bail!(
+            "[state] has {} dimensions but simulator `{}` has {} state coordinates",
+            r.n(),
+            info.name,
+            info.state_dim
+        );
+    }
+    if r.input_grid.dim() != info.input_dim {
+        bail!(
+            "[input] has {} dimensions but simulator `{}` takes {} inputs",
+            r.input_grid.dim(),
+            info.name,
+            info.input_dim
+        );
+    }
+    let w_bar = if r.w_bar.is_empty() {
+        vec![0.0; info.dist_dim]
+    } else if r.w_bar.len() == info.dist_dim {
+        r.w_bar.clone()
+    } else {
+        bail!(
+            "`disturbance.bound` has {} entries but simulator `{}` has {} disturbance coordinates",
+            r.w_bar.len(),
+            info.name,
+            info.dist_dim
+        );
+    };
+    Ok((model, info, w_bar))
+}
+
+/// Plans a run, estimating L per input when the configuration does not give it. Runs in the
+/// caller's rayon pool.
+pub fn prepare(r: &Resolved, seed: u64) -> Result<Prepared> {
+    let (model, info, w_bar) = model_for(r)?;
+    let g = &r.config.growth;
+    let n = r.n();
+    let n_x = r.state_grid.len();
+    let n_u = r.input_grid.len();
+    let inputs = r.inputs();
+    let has_dist = w_bar.iter().any(|w| *w > 0.0);
+    let sp = sample_plan(g.sample_bound, g.bound_form, n, has_dist, false, n_x, n_u, g.epsilon, g.beta)?;
+    let mut warnings = Vec::new();
+    if !r.state_grid.tiles_exactly() {
+        warnings.push(format!(
+            "eta does not divide X: the last cell of some dimension reaches past ub (grid extent {:?})",
+            r.state_grid.extent().hi
+        ));
+    }
+    if g.sample_bound == SampleBound::PaperCode {
+        warnings.push(
+            "sample_bound = \"paper-code\" reproduces the authors' sample counts; they are not covered by the \
+             scenario theorem for this abstraction"
+                .into(),
+        );
+    }
+    // Lipschitz constants
+    let started = std::time::Instant::now();
+    let mut lo: Vec<f64> = r.state_grid.lb.clone();
+    let mut hi: Vec<f64> = r.state_grid.ub.clone();
+    lo.extend(w_bar.iter().map(|w| -w));
+    hi.extend(w_bar.iter().copied());
+    let cfg_l = &r.config.lipschitz;
+    let (lipschitz, source, fits, delta, lip_sims) = match r.given_lipschitz() {
+        Some(l) => (l, LipschitzSource::Given, Vec::new(), None, 0u64),
+        None => {
+            let delta = cfg_l.delta.unwrap_or_else(|| default_delta(&r.state_grid.lb, &r.state_grid.ub, &w_bar));
+            let mut ls = Vec::with_capacity(n_u);
+            let mut fits = Vec::with_capacity(n_u);
+            for (ui, u) in inputs.iter().enumerate() {
+                let job = LipschitzJob {
+                    seed,
+                    input_index: ui as u64,
+                    input: u.clone(),
+                    lo: lo.clone(),
+                    hi: hi.clone(),
+                    n,
+                    batches: cfg_l.batches,
+                    pairs_per_batch: cfg_l.pairs_per_batch,
+                    delta,
+                };
+                let maxima = lipschitz_maxima(&job, model.sim.as_ref(), 0, cfg_l.batches)
+                    .with_context(|| format!("Lipschitz estimation for input {ui}"))?;
+                if maxima.iter().any(|m| !m.is_finite()) {
+                    bail!("Lipschitz estimation for input {ui} ({u:?}): the simulator returned non-finite successors");
+                }
+                let fit = fit_reverse_weibull(&maxima);
+                ls.push(fit.estimate);
+                fits.push(fit);
+            }
+            let sims = (n_u * cfg_l.batches * cfg_l.pairs_per_batch * 2) as u64;
+            (ls, LipschitzSource::Estimated, fits, Some(delta), sims)
+        }
+    };
+    let lipschitz_seconds = started.elapsed().as_secs_f64();
+    let radius = r.state_grid.radius();
+    let biases: Vec<Bias> = lipschitz
+        .iter()
+        .map(|&l| bias_nominal(l, g.epsilon, g.bound_form, &radius, &w_bar))
+        .collect();
+    let gamma_inverse = biases.first().map(|b| b.kind).unwrap_or(InverseKind::ClosedForm);
+    if gamma_inverse == InverseKind::Piecewise {
+        warnings.push(format!(
+            "the paper's closed-form bias is not valid here (its eps-ball is wider than a side of cell x W): \
+             it would give gamma = {:?}; the valid gamma is {:?}",
+            biases.iter().map(|b| b.gamma_closed_form).collect::<Vec<_>>(),
+            biases.iter().map(|b| b.gamma).collect::<Vec<_>>()
+        ));
+    }
+    let growth: Vec<GrowthParams> = biases
+        .iter()
+        .zip(&lipschitz)
+        .map(|(b, &l)| GrowthParams {
+            form: g.bound_form,
+            objective: g.objective,
+            radius_mode: g.radius,
+            gamma: b.gamma,
+            lipschitz: l,
+            theta_max: r.theta_max.clone(),
+            cell_radius: radius.clone(),
+            weight_radius: radius.clone(),
+        })
+        .collect();
+    let pairs = (n_x * n_u) as u64;
+    let simulations = pairs * (sp.samples_per_pair + 1) + lip_sims;
+    // recording estimate: per sample its index (4 bytes) and successor (8n); per pair the nominal
+    // successor and a 32-byte header; per Lipschitz pair two successors
+    let recording_bytes = pairs * (sp.samples_per_pair * (4 + 8 * n as u64) + 8 * n as u64 + 32)
+        + lip_sims * 8 * n as u64;
+    let plan = Plan {
+        simulator: info.name.clone(),
+        n,
+        n_x,
+        n_u,
+        cells_per_dim: r.state_grid.n.clone(),
+        grid: format!("{:?}", r.state_grid.convention).to_lowercase(),
+        grid_tiles_exactly: r.state_grid.tiles_exactly(),
+        cell_radius: radius.clone(),
+        inputs: inputs.clone(),
+        w_bar: w_bar.clone(),
+        tau: info.tau,
+        seed,
+        bound_form: g.bound_form,
+        sample_bound: g.sample_bound,
+        objective: g.objective,
+        radius: g.radius,
+        q: sp.q,
+        beta_program: sp.beta_program,
+        samples_per_pair: sp.samples_per_pair,
+        epsilon: g.epsilon,
+        beta: g.beta,
+        gamma: biases.iter().map(|b| b.gamma).collect(),
+        gamma_closed_form: biases.iter().map(|b| b.gamma_closed_form).collect(),
+        gamma_inverse,
+        lipschitz: lipschitz.clone(),
+        lipschitz_source: source,
+        lipschitz_fit: fits,
+        lipschitz_delta: delta,
+        theta_max: r.theta_max.clone(),
+        simulations,
+        lipschitz_simulations: lip_sims,
+        recording_bytes,
+        confidence: String::new(),
+        warnings,
+    };
+    let mut plan = plan;
+    plan.confidence = plan.confidence_text();
+    let params = SamplingParams {
+        seed,
+        grid: r.state_grid.clone(),
+        inputs,
+        w_bar,
+        samples: sp.samples_per_pair,
+        growth,
+    };
+    Ok(Prepared {
+        plan,
+        params,
+        model,
+        lipschitz_seconds,
+    })
+}
+
+impl Plan {
+    /// The confidence statement in words, from the plan's numbers.
+    pub fn confidence_text(&self) -> String {
+        let pairs = (self.n_x * self.n_u) as u64;
+        let text = format!(
+            "With confidence at least {:.6} (1 - beta, beta = {}), every growth bound of the abstraction holds \
+             at every point of its cell and every disturbance in W, so a controller that wins on the abstraction \
+             satisfies the specification at the sampling instants. Each of the {} scenario programs has \
+             confidence 1 - {:.3e} with epsilon = {}, q = {} and N = {} samples; the statement is conditional on \
+             the Lipschitz constants L(u) = {:?} ({}) being true bounds of the system's slopes with respect to \
+             (x, w).",
+            1.0 - self.beta,
+            self.beta,
+            match self.sample_bound {
+                SampleBound::Rows => pairs * self.n as u64,
+                _ => pairs,
+            },
+            self.beta_program,
+            self.epsilon,
+            self.q,
+            self.samples_per_pair,
+            self.lipschitz,
+            match self.lipschitz_source {
+                LipschitzSource::Given => "given in the configuration",
+                LipschitzSource::Estimated => "estimated by extreme-value theory, Algorithm 2",
+            }
+        );
+        if self.sample_bound == SampleBound::PaperCode {
+            format!("NOT COVERED BY THE THEOREM (paper-code sample counts). {text}")
+        } else {
+            text
+        }
+    }
+
+    /// The plan for people.
+    pub fn render(&self) -> String {
+        let mut s = String::new();
+        let mut line = |k: &str, v: String| s.push_str(&format!("{k:<22} {v}\n"));
+        line("simulator", format!("{} (tau = {})", self.simulator, self.tau));
+        line(
+            "state grid",
+            format!(
+                "{} cells {:?} ({}{}), radius {:?}",
+                self.n_x,
+                self.cells_per_dim,
+                self.grid,
+                if self.grid_tiles_exactly { "" } else { ", reaches past ub" },
+                self.cell_radius
+            ),
+        );
+        line("inputs", format!("{} {:?}", self.n_u, self.inputs));
+        line("disturbance w_bar", format!("{:?}", self.w_bar));
+        line("bound form", format!("{:?}", self.bound_form).to_lowercase());
+        line(
+            "sample bound",
+            format!("{:?}: q = {}, beta per program = {:.4e}", self.sample_bound, self.q, self.beta_program),
+        );
+        line("epsilon, beta", format!("{}, {}", self.epsilon, self.beta));
+        line("samples per pair N", self.samples_per_pair.to_string());
+        line(
+            "lipschitz L(u)",
+            format!(
+                "{:?} ({})",
+                self.lipschitz,
+                match self.lipschitz_source {
+                    LipschitzSource::Given => "given",
+                    LipschitzSource::Estimated => "estimated",
+                }
+            ),
+        );
+        for (u, f) in self.lipschitz_fit.iter().enumerate() {
+            line(
+                &format!("  fit input {u}"),
+                format!(
+                    "{:?}: location {:.6}, scale {:.3e}, shape {:.3}, loglik {:.2}, max observed {:.6}",
+                    f.kind, f.location, f.scale, f.shape, f.log_likelihood, f.max_observed
+                ),
+            );
+        }
+        line("gamma(u)", format!("{:?} ({:?})", self.gamma, self.gamma_inverse));
+        line("simulations", self.simulations.to_string());
+        line("recording bytes", self.recording_bytes.to_string());
+        s.push_str(&format!("\n{}\n", self.confidence));
+        for w in &self.warnings {
+            s.push_str(&format!("warning: {w}\n"));
+        }
+        s
+    }
+}

@@ -1,0 +1,342 @@
+//! Running the method in-process: sample and bound every pair, build the abstraction, solve the
+//! game, write the outputs.
+
+use crate::output;
+use crate::plan::{prepare, LipschitzSource, Plan};
+use anyhow::{bail, Context, Result};
+use ddabs_common::abstraction::{post_cells, Abstraction};
+use ddabs_common::config::{Resolved, SpecKind};
+use ddabs_common::games::{self, GameResult};
+use ddabs_common::growth::{PairStatus, RadiusMode};
+use ddabs_common::scenario::bias_nominal;
+use ddabs_common::lp::LpMethod;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::io::IsTerminal;
+use std::path::Path;
+use std::time::Instant;
+
+/// Options of `ddabs run`.
+#[derive(Clone, Debug, Default)]
+pub struct RunOptions {
+    /// Worker threads (default: all cores).
+    pub threads: Option<usize>,
+    /// Seed override.
+    pub seed: Option<u64>,
+}
+
+/// Per-pair growth bounds kept for export: centre and radius, `n` each per pair.
+pub struct Bounds {
+    /// Nominal successors.
+    pub center: Vec<f64>,
+    /// Post radii.
+    pub radius: Vec<f64>,
+}
+
+/// Everything a run produced.
+pub struct RunOutput {
+    /// The plan.
+    pub plan: Plan,
+    /// The abstraction.
+    pub abstraction: Abstraction,
+    /// Growth bounds.
+    pub bounds: Bounds,
+    /// The game's result.
+    pub game: GameResult,
+    /// Cells that count as target (reach-type games), for the `.scs` file.
+    pub target_cells: Vec<bool>,
+    /// The summary.
+    pub summary: Summary,
+}
+
+/// `summary.json`: the plan's keys and the results.
+#[derive(Clone, Debug, Serialize)]
+pub struct Summary {
+    /// The plan.
+    #[serde(flatten)]
+    pub plan: Plan,
+    /// Specification kind.
+    pub spec: SpecKind,
+    /// Winning cells (target cells included for reach-type games).
+    pub winning_cells: usize,
+    /// Winning cells outside the target (SCOTS's count for reach games).
+    pub winning_cells_outside_target: usize,
+    /// Whether the initial state's cell wins (null when no initial state was given).
+    pub initial_state_winning: Option<bool>,
+    /// Pairs with a valid post.
+    pub valid_pairs: usize,
+    /// Pairs per status.
+    pub pair_status: BTreeMap<String, usize>,
+    /// Pairs per LP method.
+    pub lp_methods: BTreeMap<String, usize>,
+    /// Largest slope observed against the nominal successor, per input.
+    pub max_observed_slope: Vec<f64>,
+    /// Per input: whether the sampled slopes raised the estimated L (and gamma).
+    pub lipschitz_raised_by_samples: Vec<bool>,
+    /// Explicit transitions the post boxes stand for.
+    pub transitions: u64,
+    /// Cells classified as target / safe / obstacle.
+    pub cells: BTreeMap<String, usize>,
+    /// Seconds per phase.
+    pub seconds: BTreeMap<String, f64>,
+    /// The result in words.
+    pub result: String,
+}
+
+fn progress(total: u64, what: &str) -> Option<ProgressBar> {
+    if !std::io::stderr().is_terminal() {
+        return None;
+    }
+    let pb = ProgressBar::new(total);
+    pb.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} pairs, {per_sec}, ETA {eta}")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    Some(pb)
+}
+
+/// Runs a configuration in-process and returns its outputs (nothing written).
+pub fn run(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
+    let mut pool = rayon::ThreadPoolBuilder::new();
+    if let Some(t) = opts.threads {
+        pool = pool.num_threads(t);
+    }
+    let pool = pool.build().context("building the thread pool")?;
+    pool.install(|| run_in_pool(r, opts))
+}
+
+fn run_in_pool(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
+    let t0 = Instant::now();
+    let seed = opts.seed.unwrap_or(r.config.seed);
+    let prep = prepare(r, seed)?;
+    let mut seconds = BTreeMap::new();
+    seconds.insert("lipschitz".to_string(), prep.lipschitz_seconds);
+    let plan = prep.plan;
+    let params = prep.params;
+    let sim = prep.model.sim.as_ref();
+    let grid = &r.state_grid;
+    let (n, n_x, n_u) = (grid.dim(), grid.len(), params.inputs.len());
+    tracing::info!(n_x, n_u, samples = params.samples, "sampling and bounding every pair");
+
+    // sampling and LPs, in chunks so that memory stays bounded by the abstraction
+    let t_s = Instant::now();
+    let mut abs = Abstraction::new(grid, n_u);
+    let mut bounds = Bounds {
+        center: vec![0.0; n_x * n_u * n],
+        radius: vec![0.0; n_x * n_u * n],
+    };
+    let mut max_slope = vec![0.0f64; n_u];
+    let mut status = vec![PairStatus::Valid; n_x * n_u];
+    let mut method = vec![LpMethod::ClosedForm; n_x * n_u];
+    let total = (n_x * n_u) as u64;
+    let pb = progress(total, "sampling");
+    let chunk = 2048usize;
+    let mut last_log = Instant::now();
+    let pairs: Vec<(u32, u32)> = (0..n_x as u32).flat_map(|c| (0..n_u as u32).map(move |u| (c, u))).collect();
+    let given = plan.lipschitz_source == LipschitzSource::Given;
+    for (ci, block) in pairs.chunks(chunk).enumerate() {
+        let results = ddabs_worker::solve_pairs(&params, sim, block)?;
+        for res in results {
+            let p = res.cell as usize * n_u + res.input as usize;
+            let b = &res.bound;
+            let u = res.input as usize;
+            max_slope[u] = max_slope[u].max(b.max_slope);
+            if given && b.max_slope > plan.lipschitz[u] * (1.0 + 1e-9) {
+                bail!(
+                    "cell {} (centre {:?}), input {} ({:?}): observed slope {} exceeds the Lipschitz constant {} \
+                     given in the configuration; the guarantee would not hold. Give a larger `lipschitz.value`, or \
+                     leave it out to estimate it.",
+                    res.cell,
+                    grid.center_vec(res.cell as usize),
+                    u,
+                    params.inputs[u],
+                    b.max_slope,
+                    plan.lipschitz[u],
+                );
+            }
+            method[p] = b.method;
+            status[p] = b.status;
+            bounds.center[p * n..(p + 1) * n].copy_from_slice(&b.center);
+            bounds.radius[p * n..(p + 1) * n].copy_from_slice(&b.radius);
+        }
+        let done = ((ci + 1) * chunk).min(pairs.len()) as u64;
+        if let Some(pb) = &pb {
+            pb.set_position(done);
+        } else if last_log.elapsed().as_secs_f64() > 5.0 {
+            last_log = Instant::now();
+            tracing::info!(done, total, "pairs bounded");
+        }
+    }
+    if let Some(pb) = pb {
+        pb.finish_and_clear();
+    }
+    // An estimated L is never left below a slope the data showed: raise it, and with it gamma.
+    let mut plan = plan;
+    let mut params = params;
+    let mut raised = vec![false; n_u];
+    for u in 0..n_u {
+        if !given && max_slope[u] > plan.lipschitz[u] {
+            raised[u] = true;
+            let g = &r.config.growth;
+            let old_gamma = plan.gamma[u];
+            let bias = bias_nominal(max_slope[u], g.epsilon, g.bound_form, &grid.radius(), &params.w_bar);
+            plan.warnings.push(format!(
+                "input {u}: a sampled slope {} exceeded the estimated L {}; L was raised to it and gamma from {} to {}",
+                max_slope[u], plan.lipschitz[u], old_gamma, bias.gamma
+            ));
+            plan.lipschitz[u] = max_slope[u];
+            plan.gamma[u] = bias.gamma;
+            plan.gamma_closed_form[u] = bias.gamma_closed_form;
+            params.growth[u].lipschitz = max_slope[u];
+            params.growth[u].gamma = bias.gamma;
+            let shift = (bias.gamma - old_gamma) * if g.radius == RadiusMode::Paper { 2.0 } else { 1.0 };
+            let mut redo = Vec::new();
+            for c in 0..n_x {
+                let p = c * n_u + u;
+                if method[p] == LpMethod::ClosedForm {
+                    // lambda = max_i e_i + gamma: only gamma moves
+                    for v in &mut bounds.radius[p * n..(p + 1) * n] {
+                        *v += shift;
+                    }
+                } else {
+                    redo.push((c as u32, u as u32));
+                }
+            }
+            for res in ddabs_worker::solve_pairs(&params, sim, &redo)? {
+                let p = res.cell as usize * n_u + res.input as usize;
+                method[p] = res.bound.method;
+                status[p] = res.bound.status;
+                bounds.radius[p * n..(p + 1) * n].copy_from_slice(&res.bound.radius);
+            }
+        }
+    }
+    plan.confidence = plan.confidence_text();
+    let mut methods: BTreeMap<String, usize> = BTreeMap::new();
+    for m in &method {
+        let name = match m {
+            LpMethod::ClosedForm => "closed-form",
+            LpMethod::Simplex => "simplex",
+            LpMethod::Clarabel => "clarabel",
+        };
+        *methods.entry(name.to_string()).or_default() += 1;
+    }
+    // posts
+    let mut lo = vec![0u32; n];
+    let mut hi = vec![0u32; n];
+    for p in 0..n_x * n_u {
+        let st = if status[p] != PairStatus::Valid {
+            status[p]
+        } else if post_cells(grid, &bounds.center[p * n..(p + 1) * n], &bounds.radius[p * n..(p + 1) * n], &mut lo, &mut hi) {
+            PairStatus::Valid
+        } else {
+            PairStatus::OutOfDomain
+        };
+        if st == PairStatus::Valid {
+            abs.set(p, st, &lo, &hi);
+        } else {
+            abs.status[p] = st;
+        }
+    }
+    seconds.insert("sampling".to_string(), t_s.elapsed().as_secs_f64());
+
+    // synthesis
+    let t_g = Instant::now();
+    let spec = &r.spec;
+    let avoid = if spec.avoid.is_empty() {
+        vec![false; n_x]
+    } else {
+        spec.avoid.cells_meeting(grid)
+    };
+    let minus_avoid = |v: Vec<bool>| -> Vec<bool> { v.into_iter().zip(&avoid).map(|(a, b)| a && !b).collect() };
+    let mut cells = BTreeMap::new();
+    cells.insert("obstacle".to_string(), avoid.iter().filter(|&&b| b).count());
+    let (game, target_cells) = match spec.kind {
+        SpecKind::Safety => {
+            let safe = minus_avoid(spec.safe.cells_inside(grid));
+            cells.insert("safe".into(), safe.iter().filter(|&&b| b).count());
+            (games::safety(&abs, &safe), vec![false; n_x])
+        }
+        SpecKind::ReachAvoid => {
+            let t = minus_avoid(spec.target.cells_inside(grid));
+            cells.insert("target".into(), t.iter().filter(|&&b| b).count());
+            (games::reach_avoid(&abs, &t, &avoid), t)
+        }
+        SpecKind::ReachAndStay => {
+            let t = minus_avoid(spec.target.cells_inside(grid));
+            cells.insert("target".into(), t.iter().filter(|&&b| b).count());
+            (games::reach_and_stay(&abs, &t, &avoid), vec![false; n_x])
+        }
+        SpecKind::Recurrence => {
+            let ts: Vec<Vec<bool>> = spec.targets.iter().map(|t| minus_avoid(t.cells_inside(grid))).collect();
+            for (i, t) in ts.iter().enumerate() {
+                cells.insert(format!("target_{i}"), t.iter().filter(|&&b| b).count());
+            }
+            (games::recurrence(&abs, &ts, &avoid), vec![false; n_x])
+        }
+    };
+    seconds.insert("synthesis".to_string(), t_g.elapsed().as_secs_f64());
+    seconds.insert("total".to_string(), t0.elapsed().as_secs_f64());
+
+    let winning_cells = game.winning_cells();
+    let winning_outside = (0..n_x).filter(|&c| game.winning[c] && !target_cells[c]).count();
+    let initial_state_winning = spec
+        .initial
+        .as_ref()
+        .map(|x0| grid.cell_of(x0).map(|c| game.winning[c]).unwrap_or(false));
+    let mut pair_status: BTreeMap<String, usize> = BTreeMap::new();
+    for s in &abs.status {
+        *pair_status.entry(s.name().to_string()).or_default() += 1;
+    }
+    let valid_pairs = abs.valid_pairs();
+    let result = match (winning_cells, initial_state_winning) {
+        (0, _) => "No controller: no cell wins on this abstraction. This is an honest result, not a failure: \
+                   the growth bounds that hold with the stated confidence are too wide for the specification on \
+                   this grid."
+            .to_string(),
+        (w, Some(true)) => format!("A controller wins from {w} cells, the initial state's cell among them."),
+        (w, Some(false)) => format!(
+            "A controller wins from {w} cells, but not from the initial state's cell: no guarantee from there."
+        ),
+        (w, None) => format!("A controller wins from {w} cells."),
+    };
+    let summary = Summary {
+        plan: plan.clone(),
+        spec: spec.kind,
+        winning_cells,
+        winning_cells_outside_target: winning_outside,
+        initial_state_winning,
+        valid_pairs,
+        pair_status,
+        lp_methods: methods,
+        max_observed_slope: max_slope,
+        lipschitz_raised_by_samples: raised,
+        transitions: abs.transitions(),
+        cells,
+        seconds,
+        result,
+    };
+    Ok(RunOutput {
+        plan,
+        abstraction: abs,
+        bounds,
+        game,
+        target_cells,
+        summary,
+    })
+}
+
+/// Writes a run's outputs into `dir`: `summary.json`, `controller.scs`, `abstraction.bin`.
+/// Each file is written to a temporary name and renamed, so a reader never sees half a file.
+pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let summary = serde_json::to_string_pretty(&out.summary)? + "\n";
+    output::write_atomic(&dir.join("summary.json"), summary.as_bytes())?;
+    let scs = output::controller_scs(&r.state_grid, &r.input_grid, &out.game, &out.target_cells);
+    output::write_atomic(&dir.join("controller.scs"), scs.as_bytes())?;
+    let bin = output::abstraction_bin(&out.abstraction)?;
+    output::write_atomic(&dir.join("abstraction.bin"), &bin)?;
+    Ok(())
+}
