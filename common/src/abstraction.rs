@@ -50,7 +50,10 @@ impl Abstraction {
     #[inline]
     pub fn post(&self, p: usize) -> (&[u32], &[u32]) {
         let d = self.dim;
-        (&self.post_lo[p * d..(p + 1) * d], &self.post_hi[p * d..(p + 1) * d])
+        (
+            &self.post_lo[p * d..(p + 1) * d],
+            &self.post_hi[p * d..(p + 1) * d],
+        )
     }
 
     /// Number of cells in the post of pair p.
@@ -69,12 +72,18 @@ impl Abstraction {
 
     /// Number of valid pairs.
     pub fn valid_pairs(&self) -> usize {
-        self.status.iter().filter(|s| **s == PairStatus::Valid).count()
+        self.status
+            .iter()
+            .filter(|s| **s == PairStatus::Valid)
+            .count()
     }
 
     /// Number of explicit transitions the posts stand for (sum of post volumes of valid pairs).
     pub fn transitions(&self) -> u64 {
-        (0..self.status.len()).filter(|&p| self.valid(p)).map(|p| self.post_volume(p)).sum()
+        (0..self.status.len())
+            .filter(|&p| self.valid(p))
+            .map(|p| self.post_volume(p))
+            .sum()
     }
 
     /// Calls `f(cell)` for every cell of the post of pair p.
@@ -105,7 +114,13 @@ impl Abstraction {
 /// the domain:
 /// - `tile` grids: the post must lie inside X = [lb, ub] (closed);
 /// - `scots` grids: SCOTS's rule, out when it reaches `first - eta/2` or `last + eta/2`.
-pub fn post_cells(grid: &Grid, center: &[f64], radius: &[f64], lo: &mut [u32], hi: &mut [u32]) -> bool {
+pub fn post_cells(
+    grid: &Grid,
+    center: &[f64],
+    radius: &[f64],
+    lo: &mut [u32],
+    hi: &mut [u32],
+) -> bool {
     let d = grid.dim();
     let mut plo = vec![0.0; d];
     let mut phi = vec![0.0; d];
@@ -141,9 +156,21 @@ mod tests {
     fn posts_and_domain() {
         let g = Grid::new(GridConvention::Tile, &[0.0, 0.0], &[1.0, 1.0], &[0.1, 0.1]).unwrap();
         let (mut lo, mut hi) = ([0u32; 2], [0u32; 2]);
-        assert!(post_cells(&g, &[0.55, 0.55], &[0.05, 0.01], &mut lo, &mut hi));
+        assert!(post_cells(
+            &g,
+            &[0.55, 0.55],
+            &[0.05, 0.01],
+            &mut lo,
+            &mut hi
+        ));
         assert_eq!((lo, hi), ([4, 5], [6, 5]));
-        assert!(!post_cells(&g, &[0.98, 0.5], &[0.05, 0.01], &mut lo, &mut hi));
+        assert!(!post_cells(
+            &g,
+            &[0.98, 0.5],
+            &[0.05, 0.01],
+            &mut lo,
+            &mut hi
+        ));
         let mut a = Abstraction::new(&g, 2);
         a.set(3, PairStatus::Valid, &[4, 5], &[6, 5]);
         assert_eq!(a.post_volume(3), 3);

@@ -282,7 +282,11 @@ fn unknown_field(message: &str) -> Option<&str> {
 
 /// Maps a byte offset to its 1-based line.
 pub fn line_of(text: &str, offset: usize) -> usize {
-    text[..offset.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
+    text[..offset.min(text.len())]
+        .bytes()
+        .filter(|&b| b == b'\n')
+        .count()
+        + 1
 }
 
 fn err_at(text: &str, span: std::ops::Range<usize>, message: impl Into<String>) -> ConfigError {
@@ -294,12 +298,21 @@ fn err_at(text: &str, span: std::ops::Range<usize>, message: impl Into<String>) 
 
 fn finite(text: &str, key: &str, v: &Spanned<Vec<f64>>) -> Result<(), ConfigError> {
     if let Some(x) = v.get_ref().iter().find(|x| !x.is_finite()) {
-        return Err(err_at(text, v.span(), format!("`{key}` has a non-finite entry {x}")));
+        return Err(err_at(
+            text,
+            v.span(),
+            format!("`{key}` has a non-finite entry {x}"),
+        ));
     }
     Ok(())
 }
 
-fn region(text: &str, key: &str, entries: &[Spanned<SetEntry>], n: usize) -> Result<Region, ConfigError> {
+fn region(
+    text: &str,
+    key: &str,
+    entries: &[Spanned<SetEntry>],
+    n: usize,
+) -> Result<Region, ConfigError> {
     let mut shapes = Vec::new();
     for e in entries {
         let at = |m: String| err_at(text, e.span(), format!("`{key}`: {m}"));
@@ -319,10 +332,17 @@ fn region(text: &str, key: &str, entries: &[Spanned<SetEntry>], n: usize) -> Res
             }
             (None, None, Some(h), Some(rhs)) => {
                 if h.len() != rhs.len() || h.is_empty() {
-                    return Err(at(format!("`h` has {} rows but `rhs` has {} entries", h.len(), rhs.len())));
+                    return Err(at(format!(
+                        "`h` has {} rows but `rhs` has {} entries",
+                        h.len(),
+                        rhs.len()
+                    )));
                 }
                 if let Some(r) = h.iter().find(|r| r.len() != n) {
-                    return Err(at(format!("a row of `h` has {} entries, the state dimension is {n}", r.len())));
+                    return Err(at(format!(
+                        "a row of `h` has {} entries, the state dimension is {n}",
+                        r.len()
+                    )));
                 }
                 if h.iter().flatten().chain(rhs).any(|v| !v.is_finite()) {
                     return Err(at("half-space data must be finite".into()));
@@ -335,7 +355,8 @@ fn region(text: &str, key: &str, entries: &[Spanned<SetEntry>], n: usize) -> Res
             }
             _ => {
                 return Err(at(
-                    "each entry is either a box (`lo` and `hi`) or half-spaces (`h` and `rhs`)".into(),
+                    "each entry is either a box (`lo` and `hi`) or half-spaces (`h` and `rhs`)"
+                        .into(),
                 ))
             }
         }
@@ -352,7 +373,9 @@ impl Resolved {
             // toml points an unknown field at its table: find the key's own line below it
             if let (Some(l), Some(key)) = (line, unknown_field(&message)) {
                 if let Some(k) = text.lines().enumerate().skip(l - 1).find(|(_, t)| {
-                    t.trim_start().strip_prefix(key).is_some_and(|r| r.trim_start().starts_with('='))
+                    t.trim_start()
+                        .strip_prefix(key)
+                        .is_some_and(|r| r.trim_start().starts_with('='))
                 }) {
                     line = Some(k.0 + 1);
                 }
@@ -360,7 +383,11 @@ impl Resolved {
             ConfigError { line, message }
         })?;
         let st = &config.state;
-        for (k, v) in [("state.lb", &st.lb), ("state.ub", &st.ub), ("state.eta", &st.eta)] {
+        for (k, v) in [
+            ("state.lb", &st.lb),
+            ("state.ub", &st.ub),
+            ("state.eta", &st.eta),
+        ] {
             finite(text, k, v)?;
         }
         let n = st.lb.get_ref().len();
@@ -372,14 +399,21 @@ impl Resolved {
                 return Err(err_at(
                     text,
                     v.span(),
-                    format!("`{k}` has {} entries but `state.lb` has {n}", v.get_ref().len()),
+                    format!(
+                        "`{k}` has {} entries but `state.lb` has {n}",
+                        v.get_ref().len()
+                    ),
                 ));
             }
         }
         let state_grid = Grid::new(st.grid, st.lb.get_ref(), st.ub.get_ref(), st.eta.get_ref())
             .map_err(|e| err_at(text, st.eta.span(), format!("state grid: {e}")))?;
         let inp = &config.input;
-        for (k, v) in [("input.lb", &inp.lb), ("input.ub", &inp.ub), ("input.eta", &inp.eta)] {
+        for (k, v) in [
+            ("input.lb", &inp.lb),
+            ("input.ub", &inp.ub),
+            ("input.eta", &inp.eta),
+        ] {
             finite(text, k, v)?;
         }
         let m = inp.lb.get_ref().len();
@@ -388,7 +422,10 @@ impl Resolved {
                 return Err(err_at(
                     text,
                     v.span(),
-                    format!("`{k}` has {} entries but `input.lb` has {m}", v.get_ref().len()),
+                    format!(
+                        "`{k}` has {} entries but `input.lb` has {m}",
+                        v.get_ref().len()
+                    ),
                 ));
             }
         }
@@ -398,7 +435,11 @@ impl Resolved {
             Some(b) => {
                 finite(text, "disturbance.bound", b)?;
                 if let Some(x) = b.get_ref().iter().find(|x| **x < 0.0) {
-                    return Err(err_at(text, b.span(), format!("`disturbance.bound` must be >= 0, got {x}")));
+                    return Err(err_at(
+                        text,
+                        b.span(),
+                        format!("`disturbance.bound` must be >= 0, got {x}"),
+                    ));
                 }
                 b.get_ref().clone()
             }
@@ -415,7 +456,9 @@ impl Resolved {
         }
         let theta_max = match &g.theta_max {
             Some(t) => {
-                if t.get_ref().len() != n || t.get_ref().iter().any(|v| !(v.is_finite() && *v > 0.0)) {
+                if t.get_ref().len() != n
+                    || t.get_ref().iter().any(|v| !(v.is_finite() && *v > 0.0))
+                {
                     return Err(err_at(
                         text,
                         t.span(),
@@ -424,7 +467,13 @@ impl Resolved {
                 }
                 t.get_ref().clone()
             }
-            None => st.lb.get_ref().iter().zip(st.ub.get_ref()).map(|(l, u)| 2.0 * (u - l)).collect(),
+            None => st
+                .lb
+                .get_ref()
+                .iter()
+                .zip(st.ub.get_ref())
+                .map(|(l, u)| 2.0 * (u - l))
+                .collect(),
         };
         if let Some(v) = &config.lipschitz.value {
             let bad = match v.get_ref() {
@@ -447,7 +496,8 @@ impl Resolved {
         if config.lipschitz.batches < 3 || config.lipschitz.pairs_per_batch < 1 {
             return Err(ConfigError {
                 line: None,
-                message: "`lipschitz.batches` must be >= 3 and `lipschitz.pairs_per_batch` >= 1".into(),
+                message: "`lipschitz.batches` must be >= 3 and `lipschitz.pairs_per_batch` >= 1"
+                    .into(),
             });
         }
         if let Some(d) = config.lipschitz.delta {
@@ -466,7 +516,10 @@ impl Resolved {
                     return Err(err_at(
                         text,
                         x.span(),
-                        format!("`spec.initial` has {} entries, the state dimension is {n}", x.get_ref().len()),
+                        format!(
+                            "`spec.initial` has {} entries, the state dimension is {n}",
+                            x.get_ref().len()
+                        ),
                     ));
                 }
                 Some(x.get_ref().clone())
@@ -500,7 +553,10 @@ impl Resolved {
             SpecKind::ReachAvoid | SpecKind::ReachAndStay => {
                 need(!spec.target.is_empty(), "this spec needs `spec.target`")?
             }
-            SpecKind::Recurrence => need(!spec.targets.is_empty(), "a recurrence spec needs `spec.targets`")?,
+            SpecKind::Recurrence => need(
+                !spec.targets.is_empty(),
+                "a recurrence spec needs `spec.targets`",
+            )?,
         }
         Ok(Resolved {
             text: text.to_string(),
@@ -520,15 +576,21 @@ impl Resolved {
 
     /// Input points, row-major.
     pub fn inputs(&self) -> Vec<Vec<f64>> {
-        (0..self.input_grid.len()).map(|u| self.input_grid.center_vec(u)).collect()
+        (0..self.input_grid.len())
+            .map(|u| self.input_grid.center_vec(u))
+            .collect()
     }
 
     /// The given Lipschitz constants per input, if any.
     pub fn given_lipschitz(&self) -> Option<Vec<f64>> {
-        self.config.lipschitz.value.as_ref().map(|v| match v.get_ref() {
-            LipschitzValue::One(x) => vec![*x; self.input_grid.len()],
-            LipschitzValue::PerInput(xs) => xs.clone(),
-        })
+        self.config
+            .lipschitz
+            .value
+            .as_ref()
+            .map(|v| match v.get_ref() {
+                LipschitzValue::One(x) => vec![*x; self.input_grid.len()],
+                LipschitzValue::PerInput(xs) => xs.clone(),
+            })
     }
 }
 
@@ -589,9 +651,15 @@ target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
     #[test]
     fn bad_values_are_errors() {
         let text = BASE.replace("[spec]", "[growth]\nepsilon = 1.5\n[spec]");
-        assert!(Resolved::parse(&text).unwrap_err().message.contains("epsilon"));
+        assert!(Resolved::parse(&text)
+            .unwrap_err()
+            .message
+            .contains("epsilon"));
         let text = BASE.replace("[spec]", "[lipschitz]\nvalue = [1.0]\n[spec]");
-        assert!(Resolved::parse(&text).unwrap_err().message.contains("lipschitz.value"));
+        assert!(Resolved::parse(&text)
+            .unwrap_err()
+            .message
+            .contains("lipschitz.value"));
         let text = BASE.replace("[spec]", "[growth]\nobjective = \"fastest\"\n[spec]");
         assert!(Resolved::parse(&text).is_err());
     }

@@ -42,7 +42,10 @@ impl ReverseIndex {
         let np = abs.n_x * abs.n_u;
         let corner = |p: usize| -> usize {
             let (lo, _) = abs.post(p);
-            lo.iter().zip(&strides).map(|(&i, &s)| i as u64 * s).sum::<u64>() as usize
+            lo.iter()
+                .zip(&strides)
+                .map(|(&i, &s)| i as u64 * s)
+                .sum::<u64>() as usize
         };
         for p in 0..np {
             if abs.valid(p) && keep(p) {
@@ -84,11 +87,20 @@ impl ReverseIndex {
             ci[k] = (rest % self.n[k] as usize) as u32;
             rest /= self.n[k] as usize;
         }
-        let wlo: Vec<u32> = (0..d).map(|k| ci[k].saturating_sub(self.extent[k] - 1)).collect();
+        let wlo: Vec<u32> = (0..d)
+            .map(|k| ci[k].saturating_sub(self.extent[k] - 1))
+            .collect();
         let mut idx = wlo.clone();
         loop {
-            let id: u64 = idx.iter().zip(&self.strides).map(|(&i, &s)| i as u64 * s).sum();
-            let (s, e) = (self.start[id as usize] as usize, self.start[id as usize + 1] as usize);
+            let id: u64 = idx
+                .iter()
+                .zip(&self.strides)
+                .map(|(&i, &s)| i as u64 * s)
+                .sum();
+            let (s, e) = (
+                self.start[id as usize] as usize,
+                self.start[id as usize + 1] as usize,
+            );
             for &p in &self.pairs[s..e] {
                 let (_, hi) = abs.post(p as usize);
                 if hi.iter().zip(&ci).all(|(h, c)| h >= c) {
@@ -145,7 +157,11 @@ impl PrefixCount {
                     idx[k] = (rest % n[k] as usize) as u32;
                     rest /= n[k] as usize;
                 }
-                let t: u64 = idx.iter().zip(&tstrides).map(|(&i, &s)| (i as u64 + 1) * s).sum();
+                let t: u64 = idx
+                    .iter()
+                    .zip(&tstrides)
+                    .map(|(&i, &s)| (i as u64 + 1) * s)
+                    .sum();
                 table[t as usize] = 1;
             }
         }
@@ -229,7 +245,9 @@ impl Controller {
 
     /// Allowed inputs of a cell in a mode.
     pub fn inputs(&self, mode: usize, cell: usize) -> Vec<usize> {
-        (0..self.n_u).filter(|&u| self.is_allowed(mode, cell, u)).collect()
+        (0..self.n_u)
+            .filter(|&u| self.is_allowed(mode, cell, u))
+            .collect()
     }
 }
 
@@ -341,7 +359,12 @@ fn reach_values(abs: &Abstraction, target: &[bool], avoid: &[bool]) -> (Vec<u32>
 /// Largest safe region inside `safe` where the cells in `keep_always` never drop out:
 /// `nu Y. (safe ∩ pre(Y)) ∪ keep_always`. Returns the region and, per pair, whether its post lies
 /// inside it (valid pairs only).
-fn nu_safe(abs: &Abstraction, safe: &[bool], keep_always: &[bool], avoid: &[bool]) -> (Vec<bool>, Vec<bool>) {
+fn nu_safe(
+    abs: &Abstraction,
+    safe: &[bool],
+    keep_always: &[bool],
+    avoid: &[bool],
+) -> (Vec<bool>, Vec<bool>) {
     let n_u = abs.n_u;
     let np = abs.n_x * n_u;
     let mut in_y: Vec<bool> = (0..abs.n_x)
@@ -522,11 +545,19 @@ mod tests {
 
     /// A random abstraction on a small 2-D grid with posts of size 1..3 per dimension.
     fn random_abs(seed: u64, nx: u32, ny: u32, n_u: usize) -> Abstraction {
-        let g = Grid::new(GridConvention::Tile, &[0.0, 0.0], &[nx as f64, ny as f64], &[1.0, 1.0]).unwrap();
+        let g = Grid::new(
+            GridConvention::Tile,
+            &[0.0, 0.0],
+            &[nx as f64, ny as f64],
+            &[1.0, 1.0],
+        )
+        .unwrap();
         let mut a = Abstraction::new(&g, n_u);
         let mut s = seed;
         let mut next = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             (s >> 33) as u32
         };
         for p in 0..a.n_x * n_u {
@@ -534,7 +565,10 @@ mod tests {
                 continue; // out of domain
             }
             let lo = [next() % nx, next() % ny];
-            let hi = [(lo[0] + next() % 2).min(nx - 1), (lo[1] + next() % 3).min(ny - 1)];
+            let hi = [
+                (lo[0] + next() % 2).min(nx - 1),
+                (lo[1] + next() % 3).min(ny - 1),
+            ];
             a.set(p, PairStatus::Valid, &lo, &hi);
         }
         a
@@ -548,7 +582,12 @@ mod tests {
 
     fn bf_pre(a: &Abstraction, z: &[bool], avoid: &[bool]) -> Vec<bool> {
         (0..a.n_x)
-            .map(|c| !avoid[c] && (0..a.n_u).any(|u| a.valid(c * a.n_u + u) && posts(a, c * a.n_u + u).iter().all(|&s| z[s])))
+            .map(|c| {
+                !avoid[c]
+                    && (0..a.n_u).any(|u| {
+                        a.valid(c * a.n_u + u) && posts(a, c * a.n_u + u).iter().all(|&s| z[s])
+                    })
+            })
             .collect()
     }
 
@@ -588,7 +627,9 @@ mod tests {
         let mut s = seed ^ 0x5555;
         (0..n)
             .map(|_| {
-                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
                 (s >> 33) % 100 < density
             })
             .collect()
@@ -628,7 +669,10 @@ mod tests {
             let none = vec![false; n];
             // reach-avoid
             let r = reach_avoid(&a, &t, &av);
-            let bf = bf_mu(|z| and(&or(&and(&t, &not(&av)), &bf_pre(&a, z, &av)), &not(&av)), n);
+            let bf = bf_mu(
+                |z| and(&or(&and(&t, &not(&av)), &bf_pre(&a, z, &av)), &not(&av)),
+                n,
+            );
             assert_eq!(r.winning, bf, "reach-avoid seed {seed}");
             // safety
             let sg = safety(&a, &s);
@@ -637,7 +681,17 @@ mod tests {
             // reach-and-stay with avoid
             let rs = reach_and_stay(&a, &s, &av);
             let bf = bf_mu(
-                |z| bf_nu(|y| and(&or(&and(&s, &bf_pre(&a, y, &av)), &bf_pre(&a, z, &av)), &not(&av)), n),
+                |z| {
+                    bf_nu(
+                        |y| {
+                            and(
+                                &or(&and(&s, &bf_pre(&a, y, &av)), &bf_pre(&a, z, &av)),
+                                &not(&av),
+                            )
+                        },
+                        n,
+                    )
+                },
                 n,
             );
             assert_eq!(rs.winning, bf, "reach-and-stay seed {seed}");
@@ -647,8 +701,14 @@ mod tests {
             let bf = bf_nu(
                 |z| {
                     let pz = bf_pre(&a, z, &av);
-                    let r1 = bf_mu(|y| and(&or(&and(&t, &pz), &bf_pre(&a, y, &av)), &not(&av)), n);
-                    let r2 = bf_mu(|y| and(&or(&and(&t2, &pz), &bf_pre(&a, y, &av)), &not(&av)), n);
+                    let r1 = bf_mu(
+                        |y| and(&or(&and(&t, &pz), &bf_pre(&a, y, &av)), &not(&av)),
+                        n,
+                    );
+                    let r2 = bf_mu(
+                        |y| and(&or(&and(&t2, &pz), &bf_pre(&a, y, &av)), &not(&av)),
+                        n,
+                    );
                     and(&and(&r1, &r2), &not(&av))
                 },
                 n,
@@ -659,7 +719,14 @@ mod tests {
     }
 
     /// Every controlled step stays winning; reach steps lower the value.
-    fn check_controllers(a: &Abstraction, r: &GameResult, sg: &GameResult, rs: &GameResult, s: &[bool], av: &[bool]) {
+    fn check_controllers(
+        a: &Abstraction,
+        r: &GameResult,
+        sg: &GameResult,
+        rs: &GameResult,
+        s: &[bool],
+        av: &[bool],
+    ) {
         for c in 0..a.n_x {
             for u in 0..a.n_u {
                 let p = c * a.n_u + u;
@@ -732,8 +799,18 @@ mod tests {
         let g = Grid::new(GridConvention::Tile, &[0.0], &[4.0], &[1.0]).unwrap();
         let mut a = Abstraction::new(&g, 2);
         for c in 0..4u32 {
-            a.set(c as usize * 2, PairStatus::Valid, &[(c + 1) % 4], &[(c + 1) % 4]);
-            a.set(c as usize * 2 + 1, PairStatus::Valid, &[(c + 3) % 4], &[(c + 3) % 4]);
+            a.set(
+                c as usize * 2,
+                PairStatus::Valid,
+                &[(c + 1) % 4],
+                &[(c + 1) % 4],
+            );
+            a.set(
+                c as usize * 2 + 1,
+                PairStatus::Valid,
+                &[(c + 3) % 4],
+                &[(c + 3) % 4],
+            );
         }
         let t0 = vec![true, false, false, false];
         let t2 = vec![false, false, true, false];
@@ -743,7 +820,14 @@ mod tests {
         assert!(r.controller.advance[0][0]);
         assert!(r.controller.advance[1][2]);
         // obstacle at 1 and 3: cannot move between the targets
-        let r = recurrence(&a, &[vec![true, false, false, false], vec![false, false, true, false]], &[false, true, false, true]);
+        let r = recurrence(
+            &a,
+            &[
+                vec![true, false, false, false],
+                vec![false, false, true, false],
+            ],
+            &[false, true, false, true],
+        );
         assert_eq!(r.winning_cells(), 0);
     }
 }

@@ -45,7 +45,9 @@ impl Aabb {
                 return Err(format!("box bound {i} is not finite"));
             }
             if l > h {
-                return Err(format!("box lower bound {l} exceeds upper bound {h} in dimension {i}"));
+                return Err(format!(
+                    "box lower bound {l} exceeds upper bound {h} in dimension {i}"
+                ));
             }
         }
         Ok(())
@@ -340,7 +342,13 @@ impl Grid {
 
     /// The box of cell indices (inclusive) that the closed box `[lo, hi]` meets, clipped to the
     /// grid; `None` if it meets no cell. Cells are closed, so a box touching a cell's face meets it.
-    pub fn cells_meeting(&self, lo: &[f64], hi: &[f64], out_lo: &mut [u32], out_hi: &mut [u32]) -> bool {
+    pub fn cells_meeting(
+        &self,
+        lo: &[f64],
+        hi: &[f64],
+        out_lo: &mut [u32],
+        out_hi: &mut [u32],
+    ) -> bool {
         for k in 0..self.dim() {
             let e0 = self.edge0(k);
             let tl = (lo[k] - e0) / self.eta[k];
@@ -348,7 +356,7 @@ impl Grid {
             // first cell whose upper face >= lo: index ceil(tl) - 1
             let il = (tl.ceil() - 1.0).max(0.0);
             let ih = th.floor().min(self.n[k] as f64 - 1.0);
-            if !(il <= ih) || th < 0.0 || tl > self.n[k] as f64 {
+            if il > ih || il.is_nan() || ih.is_nan() || th < 0.0 || tl > self.n[k] as f64 {
                 return false;
             }
             out_lo[k] = il as u32;
@@ -388,7 +396,13 @@ mod tests {
 
     #[test]
     fn tile_grid_dcdc() {
-        let g = Grid::new(GridConvention::Tile, &[0.65, 4.95], &[1.65, 5.95], &[0.005, 0.005]).unwrap();
+        let g = Grid::new(
+            GridConvention::Tile,
+            &[0.65, 4.95],
+            &[1.65, 5.95],
+            &[0.005, 0.005],
+        )
+        .unwrap();
         assert_eq!(g.n, vec![200, 200]);
         assert!(g.tiles_exactly());
         let c = g.center_vec(0);
@@ -426,11 +440,23 @@ mod tests {
     #[test]
     fn scots_grids_match_scots_counts() {
         // SCOTS's vehicle: lb (0,0,-3.5) ub (10,10,3.5) eta 0.2 -> 51 x 51 x 35
-        let g = Grid::new(GridConvention::Scots, &[0.0, 0.0, -3.5], &[10.0, 10.0, 3.5], &[0.2, 0.2, 0.2]).unwrap();
+        let g = Grid::new(
+            GridConvention::Scots,
+            &[0.0, 0.0, -3.5],
+            &[10.0, 10.0, 3.5],
+            &[0.2, 0.2, 0.2],
+        )
+        .unwrap();
         assert_eq!(g.n, vec![51, 51, 35]);
         assert_eq!(g.len(), 91035);
         // SCOTS's dcdc safety example: 800 x 799 after rounding
-        let g = Grid::new(GridConvention::Scots, &[1.15, 5.45], &[1.55, 5.85], &[0.0005, 0.0005]).unwrap();
+        let g = Grid::new(
+            GridConvention::Scots,
+            &[1.15, 5.45],
+            &[1.55, 5.85],
+            &[0.0005, 0.0005],
+        )
+        .unwrap();
         assert_eq!(g.n, vec![800, 799]);
         // the power system's 291,249 cells
         let g = Grid::new(

@@ -126,8 +126,8 @@ pub fn growth_bound(
     nominal: &[f64],
 ) -> GrowthBound {
     let n = x_hat.len();
-    let ns = if n == 0 { 0 } else { xs.len() / n };
-    let n_w = if ns == 0 { 0 } else { ws.len() / ns };
+    let ns = xs.len().checked_div(n).unwrap_or(0);
+    let n_w = ws.len().checked_div(ns).unwrap_or(0);
     let mut out = GrowthBound {
         status: PairStatus::Valid,
         center: nominal.to_vec(),
@@ -144,7 +144,11 @@ pub fn growth_bound(
     }
     // spreads d_i = |x_i - x̂| and the slope check
     let affine = p.form == BoundForm::Affine;
-    let mut d = if affine { vec![0.0; ns * n] } else { Vec::new() };
+    let mut d = if affine {
+        vec![0.0; ns * n]
+    } else {
+        Vec::new()
+    };
     for i in 0..ns {
         let mut dn = 0.0f64;
         for j in 0..n {

@@ -101,8 +101,11 @@ pub fn fit_reverse_weibull(gamma: &[f64]) -> WeibullFit {
         estimate: max,
     };
     // a point mass at the supremum (e.g. a diagonal map): at least half of the maxima equal it
-    let at_max = gamma.iter().filter(|&&g| max - g <= 1e-9 * max.abs()).count();
-    if n < 3 || !(spread > 1e-12 * max.abs().max(1e-300)) || 2 * at_max >= n {
+    let at_max = gamma
+        .iter()
+        .filter(|&&g| max - g <= 1e-9 * max.abs())
+        .count();
+    if n < 3 || spread.partial_cmp(&(1e-12 * max.abs().max(1e-300))) != Some(std::cmp::Ordering::Greater) || 2 * at_max >= n {
         return degenerate;
     }
     // distinct values: with ties at the maximum the offset of a above max matters little
@@ -171,9 +174,17 @@ pub fn fit_reverse_weibull(gamma: &[f64]) -> WeibullFit {
     } else {
         FitKind::Interior
     };
-    let estimate = if kind == FitKind::Boundary { max } else { location.max(max) };
+    let estimate = if kind == FitKind::Boundary {
+        max
+    } else {
+        location.max(max)
+    };
     WeibullFit {
-        location: if kind == FitKind::Boundary { max } else { location },
+        location: if kind == FitKind::Boundary {
+            max
+        } else {
+            location
+        },
         scale,
         shape,
         log_likelihood: ll,
@@ -224,7 +235,12 @@ pub fn lipschitz_pair(
     q: &mut [f64],
 ) {
     let idx = batch * pairs_per_batch + i;
-    rng::point_in_box(rng::key(seed, Stream::LipschitzBase, 0, input, idx), lo, hi, p);
+    rng::point_in_box(
+        rng::key(seed, Stream::LipschitzBase, 0, input, idx),
+        lo,
+        hi,
+        p,
+    );
     let k2 = rng::key(seed, Stream::LipschitzOffset, 0, input, idx);
     for j in 0..p.len() {
         if hi[j] <= lo[j] {
@@ -242,11 +258,17 @@ pub fn lipschitz_pair(
 
 /// The slope `||f(p) - f(q)||_inf / ||p - q||_inf`, or `None` when p = q.
 pub fn slope(p: &[f64], q: &[f64], fp: &[f64], fq: &[f64]) -> Option<f64> {
-    let dx = p.iter().zip(q).fold(0.0f64, |s, (a, b)| s.max((a - b).abs()));
+    let dx = p
+        .iter()
+        .zip(q)
+        .fold(0.0f64, |s, (a, b)| s.max((a - b).abs()));
     if dx == 0.0 {
         return None;
     }
-    let df = fp.iter().zip(fq).fold(0.0f64, |s, (a, b)| s.max((a - b).abs()));
+    let df = fp
+        .iter()
+        .zip(fq)
+        .fold(0.0f64, |s, (a, b)| s.max((a - b).abs()));
     Some(df / dx)
 }
 
@@ -261,10 +283,21 @@ mod tests {
 
     #[test]
     fn recovers_known_location() {
-        for (seed, &(a, b, c)) in [(2.0, 0.5, 3.0), (1.028, 0.05, 2.5), (10.0, 0.5, 3.0), (0.5, 0.02, 2.2)].iter().enumerate() {
+        for (seed, &(a, b, c)) in [
+            (2.0, 0.5, 3.0),
+            (1.028, 0.05, 2.5),
+            (10.0, 0.5, 3.0),
+            (0.5, 0.02, 2.2),
+        ]
+        .iter()
+        .enumerate()
+        {
             let data: Vec<f64> = (0..1000u64)
                 .map(|i| {
-                    let u = rng::unit(rng::word(rng::key(seed as u64, Stream::Nominal, 0, 0, i), 0));
+                    let u = rng::unit(rng::word(
+                        rng::key(seed as u64, Stream::Nominal, 0, 0, i),
+                        0,
+                    ));
                     rw_sample(a, b, c, u.max(1e-300))
                 })
                 .collect();
@@ -295,7 +328,14 @@ mod tests {
     fn shape_below_one_is_handled() {
         // c = 0.7: density unbounded at a; the estimate must stay >= max observed
         let data: Vec<f64> = (0..1000u64)
-            .map(|i| rw_sample(1.0, 0.2, 0.7, rng::unit(rng::word(rng::key(9, Stream::Nominal, 0, 0, i), 0)).max(1e-300)))
+            .map(|i| {
+                rw_sample(
+                    1.0,
+                    0.2,
+                    0.7,
+                    rng::unit(rng::word(rng::key(9, Stream::Nominal, 0, 0, i), 0)).max(1e-300),
+                )
+            })
             .collect();
         let fit = fit_reverse_weibull(&data);
         let mx = data.iter().cloned().fold(f64::MIN, f64::max);

@@ -197,7 +197,11 @@ impl<'a> RowLp<'a> {
         let mut grow = vec![0.0; m];
         let mut y = vec![0.0; m];
         let mut dir = vec![0.0; m];
-        let scale = self.e.iter().fold(1e-300f64, |s, v| s.max(v.abs())).max(self.l);
+        let scale = self
+            .e
+            .iter()
+            .fold(1e-300f64, |s, v| s.max(v.abs()))
+            .max(self.l);
         let tol = 1e-12;
         let max_iter = 200 + 20 * m;
         for _ in 0..max_iter {
@@ -368,7 +372,11 @@ fn solve_small(g: &[f64], m: usize, transpose: bool, r: &[f64], out: &mut [f64])
     let mut a = vec![0.0; m * (m + 1)];
     for i in 0..m {
         for j in 0..m {
-            a[i * (m + 1) + j] = if transpose { g[j * m + i] } else { g[i * m + j] };
+            a[i * (m + 1) + j] = if transpose {
+                g[j * m + i]
+            } else {
+                g[i * m + j]
+            };
         }
         a[i * (m + 1) + m] = r[i];
     }
@@ -433,7 +441,8 @@ pub fn vertex_enumeration(lp: &RowLp) -> Option<f64> {
                 v >= h - 1e-10 * (1.0 + h.abs())
             });
             if feasible {
-                let obj: f64 = z[..n].iter().zip(lp.c_a).map(|(a, c)| a * c).sum::<f64>() + lp.c_b * z[n];
+                let obj: f64 =
+                    z[..n].iter().zip(lp.c_a).map(|(a, c)| a * c).sum::<f64>() + lp.c_b * z[n];
                 best = Some(best.map_or(obj, |b: f64| b.min(obj)));
             }
         }
@@ -490,19 +499,37 @@ mod tests {
         let slope: Vec<f64> = (0..n).map(|_| rng.random_range(0.0..1.5)).collect();
         for i in 0..ns {
             let row: Vec<f64> = match kind {
-                1 if i > 0 => d[..n].to_vec(),                     // identical samples
-                2 => vec![0.0; n],                                 // zero spread
-                3 => (0..n).map(|j| if j == 0 { 0.5 } else { rng.random_range(0.0..r[j]) }).collect(), // constant dim
+                1 if i > 0 => d[..n].to_vec(), // identical samples
+                2 => vec![0.0; n],             // zero spread
+                3 => (0..n)
+                    .map(|j| {
+                        if j == 0 {
+                            0.5
+                        } else {
+                            rng.random_range(0.0..r[j])
+                        }
+                    })
+                    .collect(), // constant dim
                 _ => (0..n).map(|j| rng.random_range(0.0..r[j])).collect(),
             };
             let base: f64 = row.iter().zip(&slope).map(|(a, b)| a * b).sum();
-            let ei = if kind == 1 && i > 0 { e[0] } else { base * rng.random_range(0.2..1.0) + rng.random_range(0.0..0.1) };
+            let ei = if kind == 1 && i > 0 {
+                e[0]
+            } else {
+                base * rng.random_range(0.2..1.0) + rng.random_range(0.0..0.1)
+            };
             d.extend(row);
             e.push(ei);
         }
         // weights below the spread so that theta_1 > 0 can pay off
         let c_a = (0..n).map(|j| r[j] * rng.random_range(0.05..0.9)).collect();
-        Inst { d, e, n, c_a, l: rng.random_range(0.3..2.0) }
+        Inst {
+            d,
+            e,
+            n,
+            c_a,
+            l: rng.random_range(0.3..2.0),
+        }
     }
 
     #[test]
@@ -531,7 +558,10 @@ mod tests {
             }
             assert!(s.a.iter().sum::<f64>() <= inst.l + 1e-12);
         }
-        assert!(used_theta1 > 50, "instances should exercise theta_1 > 0 ({used_theta1})");
+        assert!(
+            used_theta1 > 50,
+            "instances should exercise theta_1 > 0 ({used_theta1})"
+        );
     }
 
     #[test]
@@ -562,7 +592,10 @@ mod tests {
             let mut inst = random_inst(&mut rng, n, 5 + t % 5, (t % 4) as u32);
             // radius objective: weights = cell radius >= spread
             for j in 0..n {
-                inst.c_a[j] = (0..inst.e.len()).map(|i| inst.d[i * n + j]).fold(0.0, f64::max) + 0.01 * (t % 2) as f64;
+                inst.c_a[j] = (0..inst.e.len())
+                    .map(|i| inst.d[i * n + j])
+                    .fold(0.0, f64::max)
+                    + 0.01 * (t % 2) as f64;
             }
             let lp = inst.lp();
             assert!(lp.closed_form_applies());
@@ -579,7 +612,15 @@ mod tests {
     fn theta_bound_marks_the_row() {
         let d = [0.1, 0.2];
         let e = [5.0, 6.0];
-        let lp = RowLp { d: &d, e: &e, n_a: 1, c_a: &[1.0], c_b: 1.0, l: 1.0, theta_max: 2.0 };
+        let lp = RowLp {
+            d: &d,
+            e: &e,
+            n_a: 1,
+            c_a: &[1.0],
+            c_b: 1.0,
+            l: 1.0,
+            theta_max: 2.0,
+        };
         assert_eq!(lp.solve().status, LpStatus::ThetaBound);
     }
 

@@ -42,10 +42,16 @@ pub enum ScenarioError {
 /// `N(eps, beta, q) = min{N : sum_{i<q} C(N,i) eps^i (1-eps)^(N-i) <= beta}`.
 pub fn sample_count(eps: f64, beta: f64, q: u32) -> Result<u64, ScenarioError> {
     if !(eps > 0.0 && eps < 1.0) {
-        return Err(ScenarioError::Range { name: "epsilon", value: eps });
+        return Err(ScenarioError::Range {
+            name: "epsilon",
+            value: eps,
+        });
     }
     if !(beta > 0.0 && beta < 1.0) {
-        return Err(ScenarioError::Range { name: "beta", value: beta });
+        return Err(ScenarioError::Range {
+            name: "beta",
+            value: beta,
+        });
     }
     if q == 0 {
         return Err(ScenarioError::ZeroQ);
@@ -253,7 +259,13 @@ pub fn bias_nominal(l: f64, eps: f64, form: BoundForm, cell_radius: &[f64], w_ba
 
 /// gamma for the pairwise growth bound (§5): two independent draws, so D is doubled;
 /// `L_d = 4L` (affine) or `2L` (constant).
-pub fn bias_pairwise(l: f64, eps: f64, form: BoundForm, cell_radius: &[f64], w_bar: &[f64]) -> Bias {
+pub fn bias_pairwise(
+    l: f64,
+    eps: f64,
+    form: BoundForm,
+    cell_radius: &[f64],
+    w_bar: &[f64],
+) -> Bias {
     let l_d = match form {
         BoundForm::Affine => 4.0 * l,
         BoundForm::Constant => 2.0 * l,
@@ -303,7 +315,11 @@ mod tests {
         ] {
             let n = sample_count(eps, beta, q).unwrap();
             assert!(direct_tail(n, eps, q) <= beta, "N={n} violates beta");
-            assert!(direct_tail(n - 1, eps, q) > beta, "N-1={} also suffices", n - 1);
+            assert!(
+                direct_tail(n - 1, eps, q) > beta,
+                "N-1={} also suffices",
+                n - 1
+            );
         }
     }
 
@@ -312,18 +328,48 @@ mod tests {
         assert_eq!(sample_count(0.01, 2.5e-7, 2).unwrap(), 1807);
         assert_eq!(sample_count(0.01, 2.5e-7, 4).unwrap(), 2285);
         // DC-DC as the authors' code plugged it in: 40,000 cells x 1 input
-        let p = sample_plan(SampleBound::PaperCode, BoundForm::Affine, 2, false, false, 40_000, 1, 0.01, 0.01)
-            .unwrap();
+        let p = sample_plan(
+            SampleBound::PaperCode,
+            BoundForm::Affine,
+            2,
+            false,
+            false,
+            40_000,
+            1,
+            0.01,
+            0.01,
+        )
+        .unwrap();
         assert_eq!((p.q, p.samples_per_pair), (2, 1807));
-        let p = sample_plan(SampleBound::PaperCode, BoundForm::Affine, 2, true, false, 40_000, 1, 0.01, 0.01)
-            .unwrap();
+        let p = sample_plan(
+            SampleBound::PaperCode,
+            BoundForm::Affine,
+            2,
+            true,
+            false,
+            40_000,
+            1,
+            0.01,
+            0.01,
+        )
+        .unwrap();
         assert_eq!((p.q, p.samples_per_pair), (4, 2285));
     }
 
     #[test]
     fn constant_rows_count_is_about_ln_over_eps() {
-        let p = sample_plan(SampleBound::Rows, BoundForm::Constant, 2, false, false, 40_000, 2, 0.01, 0.01)
-            .unwrap();
+        let p = sample_plan(
+            SampleBound::Rows,
+            BoundForm::Constant,
+            2,
+            false,
+            false,
+            40_000,
+            2,
+            0.01,
+            0.01,
+        )
+        .unwrap();
         assert_eq!(p.q, 1);
         assert!((p.beta_program - 0.01 / 160_000.0).abs() < 1e-18);
         let approx = (1.0 / p.beta_program).ln() / 0.01;
@@ -369,7 +415,10 @@ mod tests {
         // rho = 0.00075 three times, then 0.2 and 0.3 (design.md)
         let rho = [0.00075, 0.00075, 0.00075, 0.2, 0.3];
         let cf = h_inv_closed_form(0.01, &rho);
-        assert!(cf > 2.0 * 0.00075, "closed form {cf} should leave its range");
+        assert!(
+            cf > 2.0 * 0.00075,
+            "closed form {cf} should leave its range"
+        );
         let (d, kind) = h_inv(0.01, &rho);
         assert_eq!(kind, InverseKind::Piecewise);
         assert!((d - (0.01f64 * 0.4 * 0.6).sqrt()).abs() < 1e-12);
@@ -389,18 +438,29 @@ mod tests {
         for _ in 0..200 {
             let mut rho = vec![];
             for _ in 0..4 {
-                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
                 rho.push(((s >> 11) as f64 / (1u64 << 53) as f64) * 0.5);
             }
             let eps = 0.001 + (s % 1000) as f64 / 1100.0;
             let (d, _) = h_inv(eps, &rho);
-            assert!((d - h_inv_bisect(eps, &rho)).abs() < 1e-9, "rho {rho:?} eps {eps}");
+            assert!(
+                (d - h_inv_bisect(eps, &rho)).abs() < 1e-9,
+                "rho {rho:?} eps {eps}"
+            );
         }
     }
 
     #[test]
     fn pairwise_bias_doubles_the_dimension() {
-        let b = bias_pairwise(1.0, 0.01, BoundForm::Affine, &[0.8, 0.8, 0.8], &[0.0, 0.0, 0.0]);
+        let b = bias_pairwise(
+            1.0,
+            0.01,
+            BoundForm::Affine,
+            &[0.8, 0.8, 0.8],
+            &[0.0, 0.0, 0.0],
+        );
         assert_eq!(b.sample_dim, 6);
         assert_eq!(b.l_d, 4.0);
     }

@@ -123,12 +123,16 @@ impl Region {
 
     /// Cells wholly inside the region (target, safe set).
     pub fn cells_inside(&self, grid: &Grid) -> Vec<bool> {
-        (0..grid.len()).map(|c| self.contains_box(&grid.cell_box(c))).collect()
+        (0..grid.len())
+            .map(|c| self.contains_box(&grid.cell_box(c)))
+            .collect()
     }
 
     /// Cells that may meet the region (obstacles).
     pub fn cells_meeting(&self, grid: &Grid) -> Vec<bool> {
-        (0..grid.len()).map(|c| self.may_meet_box(&grid.cell_box(c))).collect()
+        (0..grid.len())
+            .map(|c| self.may_meet_box(&grid.cell_box(c)))
+            .collect()
     }
 }
 
@@ -139,7 +143,13 @@ mod tests {
 
     #[test]
     fn classification_is_sound() {
-        let g = Grid::new(GridConvention::Tile, &[0.0, 0.0], &[1.0, 1.0], &[0.25, 0.25]).unwrap();
+        let g = Grid::new(
+            GridConvention::Tile,
+            &[0.0, 0.0],
+            &[1.0, 1.0],
+            &[0.25, 0.25],
+        )
+        .unwrap();
         let target = Region {
             shapes: vec![Shape::Box(Aabb::new(vec![0.0, 0.0], vec![0.6, 0.5]))],
         };

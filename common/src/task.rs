@@ -49,7 +49,12 @@ impl SamplingParams {
         xs.clear();
         ws.clear();
         for k in 0..self.samples {
-            rng::point_in_box(rng::key(self.seed, Stream::Nominal, cell as u64, input as u64, k), &lo, &hi, &mut p);
+            rng::point_in_box(
+                rng::key(self.seed, Stream::Nominal, cell as u64, input as u64, k),
+                &lo,
+                &hi,
+                &mut p,
+            );
             xs.extend_from_slice(&p[..n]);
             ws.extend_from_slice(&p[n..]);
         }

@@ -14,7 +14,11 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "ddabs", version, about = "Data-driven abstractions and controllers with stated confidence")]
+#[command(
+    name = "ddabs",
+    version,
+    about = "Data-driven abstractions and controllers with stated confidence"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -66,7 +70,8 @@ enum Command {
 }
 
 fn load(path: &Path) -> Result<Resolved> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     Resolved::parse(&text).with_context(|| format!("in {}", path.display()))
 }
 
@@ -93,7 +98,12 @@ fn dispatch(cli: Cli) -> Result<()> {
             println!("{}", sample_count(epsilon, beta, q)?);
             Ok(())
         }
-        Command::Plan { config, json, threads, seed } => {
+        Command::Plan {
+            config,
+            json,
+            threads,
+            seed,
+        } => {
             let r = load(&config)?;
             let mut pool = rayon::ThreadPoolBuilder::new();
             if let Some(t) = threads {
@@ -108,7 +118,12 @@ fn dispatch(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
-        Command::Run { config, out, threads, seed } => {
+        Command::Run {
+            config,
+            out,
+            threads,
+            seed,
+        } => {
             let r = load(&config)?;
             let res = run(&r, &RunOptions { threads, seed })?;
             write_outputs(&r, &res, &out)?;

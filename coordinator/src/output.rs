@@ -11,17 +11,28 @@ use std::path::Path;
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension("partial");
     std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
     Ok(())
 }
 
 /// C's `%.17g` (what SCOTS's `setprecision(max_digits10)` prints for a double).
 pub fn fmt_g17(v: f64) -> String {
     if v == 0.0 {
-        return if v.is_sign_negative() { "-0".into() } else { "0".into() };
+        return if v.is_sign_negative() {
+            "-0".into()
+        } else {
+            "0".into()
+        };
     }
     if !v.is_finite() {
-        return if v.is_nan() { "nan".into() } else if v > 0.0 { "inf".into() } else { "-inf".into() };
+        return if v.is_nan() {
+            "nan".into()
+        } else if v > 0.0 {
+            "inf".into()
+        } else {
+            "-inf".into()
+        };
     }
     let p = 17i32;
     let e = format!("{:.*e}", (p - 1) as usize, v);
@@ -58,7 +69,9 @@ fn grid_block(s: &mut String, title: &str, dim: usize, eta: &[f64], ll: &[f64], 
 
 fn corners(g: &Grid) -> (Vec<f64>, Vec<f64>) {
     let ll = g.first.clone();
-    let ur = (0..g.dim()).map(|k| g.first[k] + g.eta[k] * (g.n[k] as f64 - 1.0)).collect();
+    let ur = (0..g.dim())
+        .map(|k| g.first[k] + g.eta[k] * (g.n[k] as f64 - 1.0))
+        .collect();
     (ll, ur)
 }
 
@@ -108,7 +121,9 @@ pub const ABSTRACTION_VERSION: u32 = 1;
 /// `abstraction.bin`: magic, u32 version, then the abstraction in bincode 2 with little-endian
 /// fixed-width integers.
 pub fn abstraction_bin(abs: &Abstraction) -> Result<Vec<u8>> {
-    let cfg = bincode::config::standard().with_little_endian().with_fixed_int_encoding();
+    let cfg = bincode::config::standard()
+        .with_little_endian()
+        .with_fixed_int_encoding();
     let mut out = ABSTRACTION_MAGIC.to_vec();
     out.extend_from_slice(&ABSTRACTION_VERSION.to_le_bytes());
     out.extend(bincode::serde::encode_to_vec(abs, cfg).context("encoding the abstraction")?);

@@ -5,7 +5,9 @@ use anyhow::{bail, Context, Result};
 use ddabs_common::config::Resolved;
 use ddabs_common::growth::{GrowthParams, Objective, RadiusMode};
 use ddabs_common::lipschitz::{default_delta, fit_reverse_weibull, WeibullFit};
-use ddabs_common::scenario::{bias_nominal, sample_plan, Bias, BoundForm, InverseKind, SampleBound};
+use ddabs_common::scenario::{
+    bias_nominal, sample_plan, Bias, BoundForm, InverseKind, SampleBound,
+};
 use ddabs_common::task::SamplingParams;
 use ddabs_sim_adapters::{builtin, Model, SystemInfo};
 use ddabs_worker::{lipschitz_maxima, LipschitzJob};
@@ -152,7 +154,17 @@ pub fn prepare(r: &Resolved, seed: u64) -> Result<Prepared> {
     let n_u = r.input_grid.len();
     let inputs = r.inputs();
     let has_dist = w_bar.iter().any(|w| *w > 0.0);
-    let sp = sample_plan(g.sample_bound, g.bound_form, n, has_dist, false, n_x, n_u, g.epsilon, g.beta)?;
+    let sp = sample_plan(
+        g.sample_bound,
+        g.bound_form,
+        n,
+        has_dist,
+        false,
+        n_x,
+        n_u,
+        g.epsilon,
+        g.beta,
+    )?;
     let mut warnings = Vec::new();
     if !r.state_grid.tiles_exactly() {
         warnings.push(format!(
@@ -177,7 +189,9 @@ pub fn prepare(r: &Resolved, seed: u64) -> Result<Prepared> {
     let (lipschitz, source, fits, delta, lip_sims) = match r.given_lipschitz() {
         Some(l) => (l, LipschitzSource::Given, Vec::new(), None, 0u64),
         None => {
-            let delta = cfg_l.delta.unwrap_or_else(|| default_delta(&r.state_grid.lb, &r.state_grid.ub, &w_bar));
+            let delta = cfg_l
+                .delta
+                .unwrap_or_else(|| default_delta(&r.state_grid.lb, &r.state_grid.ub, &w_bar));
             let mut ls = Vec::with_capacity(n_u);
             let mut fits = Vec::with_capacity(n_u);
             for (ui, u) in inputs.iter().enumerate() {
@@ -211,7 +225,10 @@ pub fn prepare(r: &Resolved, seed: u64) -> Result<Prepared> {
         .iter()
         .map(|&l| bias_nominal(l, g.epsilon, g.bound_form, &radius, &w_bar))
         .collect();
-    let gamma_inverse = biases.first().map(|b| b.kind).unwrap_or(InverseKind::ClosedForm);
+    let gamma_inverse = biases
+        .first()
+        .map(|b| b.kind)
+        .unwrap_or(InverseKind::ClosedForm);
     if gamma_inverse == InverseKind::Piecewise {
         warnings.push(format!(
             "the paper's closed-form bias is not valid here (its eps-ball is wider than a side of cell x W): \
@@ -332,7 +349,10 @@ impl Plan {
     pub fn render(&self) -> String {
         let mut s = String::new();
         let mut line = |k: &str, v: String| s.push_str(&format!("{k:<22} {v}\n"));
-        line("simulator", format!("{} (tau = {})", self.simulator, self.tau));
+        line(
+            "simulator",
+            format!("{} (tau = {})", self.simulator, self.tau),
+        );
         line(
             "state grid",
             format!(
@@ -340,16 +360,26 @@ impl Plan {
                 self.n_x,
                 self.cells_per_dim,
                 self.grid,
-                if self.grid_tiles_exactly { "" } else { ", reaches past ub" },
+                if self.grid_tiles_exactly {
+                    ""
+                } else {
+                    ", reaches past ub"
+                },
                 self.cell_radius
             ),
         );
         line("inputs", format!("{} {:?}", self.n_u, self.inputs));
         line("disturbance w_bar", format!("{:?}", self.w_bar));
-        line("bound form", format!("{:?}", self.bound_form).to_lowercase());
+        line(
+            "bound form",
+            format!("{:?}", self.bound_form).to_lowercase(),
+        );
         line(
             "sample bound",
-            format!("{:?}: q = {}, beta per program = {:.4e}", self.sample_bound, self.q, self.beta_program),
+            format!(
+                "{:?}: q = {}, beta per program = {:.4e}",
+                self.sample_bound, self.q, self.beta_program
+            ),
         );
         line("epsilon, beta", format!("{}, {}", self.epsilon, self.beta));
         line("samples per pair N", self.samples_per_pair.to_string());
@@ -373,7 +403,10 @@ impl Plan {
                 ),
             );
         }
-        line("gamma(u)", format!("{:?} ({:?})", self.gamma, self.gamma_inverse));
+        line(
+            "gamma(u)",
+            format!("{:?} ({:?})", self.gamma, self.gamma_inverse),
+        );
         line("simulations", self.simulations.to_string());
         line("recording bytes", self.recording_bytes.to_string());
         s.push_str(&format!("\n{}\n", self.confidence));

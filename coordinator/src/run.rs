@@ -8,8 +8,8 @@ use ddabs_common::abstraction::{post_cells, Abstraction};
 use ddabs_common::config::{Resolved, SpecKind};
 use ddabs_common::games::{self, GameResult};
 use ddabs_common::growth::{PairStatus, RadiusMode};
-use ddabs_common::scenario::bias_nominal;
 use ddabs_common::lp::LpMethod;
+use ddabs_common::scenario::bias_nominal;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -119,7 +119,12 @@ fn run_in_pool(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
     let sim = prep.model.sim.as_ref();
     let grid = &r.state_grid;
     let (n, n_x, n_u) = (grid.dim(), grid.len(), params.inputs.len());
-    tracing::info!(n_x, n_u, samples = params.samples, "sampling and bounding every pair");
+    tracing::info!(
+        n_x,
+        n_u,
+        samples = params.samples,
+        "sampling and bounding every pair"
+    );
 
     // sampling and LPs, in chunks so that memory stays bounded by the abstraction
     let t_s = Instant::now();
@@ -135,7 +140,9 @@ fn run_in_pool(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
     let pb = progress(total, "sampling");
     let chunk = 2048usize;
     let mut last_log = Instant::now();
-    let pairs: Vec<(u32, u32)> = (0..n_x as u32).flat_map(|c| (0..n_u as u32).map(move |u| (c, u))).collect();
+    let pairs: Vec<(u32, u32)> = (0..n_x as u32)
+        .flat_map(|c| (0..n_u as u32).map(move |u| (c, u)))
+        .collect();
     let given = plan.lipschitz_source == LipschitzSource::Given;
     for (ci, block) in pairs.chunks(chunk).enumerate() {
         let results = ddabs_worker::solve_pairs(&params, sim, block)?;
@@ -182,7 +189,13 @@ fn run_in_pool(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
             raised[u] = true;
             let g = &r.config.growth;
             let old_gamma = plan.gamma[u];
-            let bias = bias_nominal(max_slope[u], g.epsilon, g.bound_form, &grid.radius(), &params.w_bar);
+            let bias = bias_nominal(
+                max_slope[u],
+                g.epsilon,
+                g.bound_form,
+                &grid.radius(),
+                &params.w_bar,
+            );
             plan.warnings.push(format!(
                 "input {u}: a sampled slope {} exceeded the estimated L {}; L was raised to it and gamma from {} to {}",
                 max_slope[u], plan.lipschitz[u], old_gamma, bias.gamma
@@ -192,7 +205,12 @@ fn run_in_pool(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
             plan.gamma_closed_form[u] = bias.gamma_closed_form;
             params.growth[u].lipschitz = max_slope[u];
             params.growth[u].gamma = bias.gamma;
-            let shift = (bias.gamma - old_gamma) * if g.radius == RadiusMode::Paper { 2.0 } else { 1.0 };
+            let shift = (bias.gamma - old_gamma)
+                * if g.radius == RadiusMode::Paper {
+                    2.0
+                } else {
+                    1.0
+                };
             let mut redo = Vec::new();
             for c in 0..n_x {
                 let p = c * n_u + u;
@@ -229,7 +247,13 @@ fn run_in_pool(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
     for p in 0..n_x * n_u {
         let st = if status[p] != PairStatus::Valid {
             status[p]
-        } else if post_cells(grid, &bounds.center[p * n..(p + 1) * n], &bounds.radius[p * n..(p + 1) * n], &mut lo, &mut hi) {
+        } else if post_cells(
+            grid,
+            &bounds.center[p * n..(p + 1) * n],
+            &bounds.radius[p * n..(p + 1) * n],
+            &mut lo,
+            &mut hi,
+        ) {
             PairStatus::Valid
         } else {
             PairStatus::OutOfDomain
@@ -250,7 +274,8 @@ fn run_in_pool(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
     } else {
         spec.avoid.cells_meeting(grid)
     };
-    let minus_avoid = |v: Vec<bool>| -> Vec<bool> { v.into_iter().zip(&avoid).map(|(a, b)| a && !b).collect() };
+    let minus_avoid =
+        |v: Vec<bool>| -> Vec<bool> { v.into_iter().zip(&avoid).map(|(a, b)| a && !b).collect() };
     let mut cells = BTreeMap::new();
     cells.insert("obstacle".to_string(), avoid.iter().filter(|&&b| b).count());
     let (game, target_cells) = match spec.kind {
@@ -270,7 +295,11 @@ fn run_in_pool(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
             (games::reach_and_stay(&abs, &t, &avoid), vec![false; n_x])
         }
         SpecKind::Recurrence => {
-            let ts: Vec<Vec<bool>> = spec.targets.iter().map(|t| minus_avoid(t.cells_inside(grid))).collect();
+            let ts: Vec<Vec<bool>> = spec
+                .targets
+                .iter()
+                .map(|t| minus_avoid(t.cells_inside(grid)))
+                .collect();
             for (i, t) in ts.iter().enumerate() {
                 cells.insert(format!("target_{i}"), t.iter().filter(|&&b| b).count());
             }
@@ -281,7 +310,9 @@ fn run_in_pool(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
     seconds.insert("total".to_string(), t0.elapsed().as_secs_f64());
 
     let winning_cells = game.winning_cells();
-    let winning_outside = (0..n_x).filter(|&c| game.winning[c] && !target_cells[c]).count();
+    let winning_outside = (0..n_x)
+        .filter(|&c| game.winning[c] && !target_cells[c])
+        .count();
     let initial_state_winning = spec
         .initial
         .as_ref()

@@ -12,7 +12,10 @@ fn ddabs(args: &[&str]) -> Output {
 }
 
 fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
 }
 
 fn example(name: &str) -> String {
@@ -35,10 +38,26 @@ fn stderr(o: &Output) -> String {
 
 #[test]
 fn samples_prints_n_alone() {
-    let o = ddabs(&["samples", "--q", "2", "--epsilon", "0.01", "--beta", "2.5e-7"]);
+    let o = ddabs(&[
+        "samples",
+        "--q",
+        "2",
+        "--epsilon",
+        "0.01",
+        "--beta",
+        "2.5e-7",
+    ]);
     assert!(o.status.success());
     assert_eq!(stdout(&o), "1807\n");
-    let o = ddabs(&["samples", "--q", "4", "--epsilon", "0.01", "--beta", "2.5e-7"]);
+    let o = ddabs(&[
+        "samples",
+        "--q",
+        "4",
+        "--epsilon",
+        "0.01",
+        "--beta",
+        "2.5e-7",
+    ]);
     assert_eq!(stdout(&o), "2285\n");
     let o = ddabs(&["samples", "--q", "1", "--epsilon", "1.5", "--beta", "0.1"]);
     assert_eq!(o.status.code(), Some(1));
@@ -53,8 +72,20 @@ fn plan_json_has_the_documented_keys() {
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
     for k in [
-        "n_x", "n_u", "bound_form", "sample_bound", "q", "beta_program", "samples_per_pair", "gamma", "lipschitz",
-        "epsilon", "beta", "simulations", "recording_bytes", "confidence",
+        "n_x",
+        "n_u",
+        "bound_form",
+        "sample_bound",
+        "q",
+        "beta_program",
+        "samples_per_pair",
+        "gamma",
+        "lipschitz",
+        "epsilon",
+        "beta",
+        "simulations",
+        "recording_bytes",
+        "confidence",
     ] {
         assert!(v.get(k).is_some(), "missing key {k}");
     }
@@ -86,11 +117,23 @@ fn run_writes_outputs_and_is_deterministic_across_thread_counts() {
     let b = tmp("run-b");
     let sa = run_quick(&a, &["--threads", "1"]);
     let sb = run_quick(&b, &["--threads", "2"]);
-    for k in ["winning_cells", "initial_state_winning", "valid_pairs", "seconds", "simulations", "gamma", "lipschitz"] {
+    for k in [
+        "winning_cells",
+        "initial_state_winning",
+        "valid_pairs",
+        "seconds",
+        "simulations",
+        "gamma",
+        "lipschitz",
+    ] {
         assert!(sa.get(k).is_some(), "summary lacks {k}");
     }
     for f in ["controller.scs", "abstraction.bin"] {
-        assert_eq!(std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap(), "{f} differs");
+        assert_eq!(
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+            "{f} differs"
+        );
     }
     let mut sa2 = sa.clone();
     let mut sb2 = sb.clone();
@@ -101,7 +144,13 @@ fn run_writes_outputs_and_is_deterministic_across_thread_counts() {
     let scs = std::fs::read_to_string(a.join("controller.scs")).unwrap();
     assert!(scs.starts_with("#SCOTS:v0.2\n#TYPE:STATICCONTROLLER\n#SCOTS:STATE_SPACE\n"));
     assert!(scs.contains("#MATRIX:DATA\n#BEGIN:400 2\n"));
-    let rows = scs.split("#BEGIN:400 2\n").nth(1).unwrap().lines().take_while(|l| *l != "#END").count();
+    let rows = scs
+        .split("#BEGIN:400 2\n")
+        .nth(1)
+        .unwrap()
+        .lines()
+        .take_while(|l| *l != "#END")
+        .count();
     assert!(rows as u64 <= sa["winning_cells"].as_u64().unwrap());
     // a different seed gives a different sample set, but the same kind of result
     let c = tmp("run-c");
@@ -120,7 +169,10 @@ fn config_errors_name_key_and_line() {
     assert_eq!(o.status.code(), Some(1));
     let e = stderr(&o);
     let line = bad.lines().position(|l| l.starts_with("step")).unwrap() + 1;
-    assert!(e.contains("step") && e.contains(&format!("line {line}")), "{e}");
+    assert!(
+        e.contains("step") && e.contains(&format!("line {line}")),
+        "{e}"
+    );
     let bad = text.replace("simulator = \"dcdc\"", "simulator = \"vehicle\"");
     std::fs::write(&p, &bad).unwrap();
     let o = ddabs(&["plan", p.to_str().unwrap()]);
@@ -136,9 +188,20 @@ fn a_given_lipschitz_constant_below_the_data_stops_the_run() {
     let bad = text.replace("# value = 1.1", "value = 0.9935");
     let p = d.join("lip.toml");
     std::fs::write(&p, &bad).unwrap();
-    let o = ddabs(&["run", p.to_str().unwrap(), "--out", d.join("out").to_str().unwrap()]);
+    let o = ddabs(&[
+        "run",
+        p.to_str().unwrap(),
+        "--out",
+        d.join("out").to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(1));
     let e = stderr(&o);
-    assert!(e.contains("exceeds the Lipschitz constant 0.9935") && e.contains("input 1"), "{e}");
-    assert!(!d.join("out").join("summary.json").exists(), "no result may be presented");
+    assert!(
+        e.contains("exceeds the Lipschitz constant 0.9935") && e.contains("input 1"),
+        "{e}"
+    );
+    assert!(
+        !d.join("out").join("summary.json").exists(),
+        "no result may be presented"
+    );
 }

@@ -51,11 +51,20 @@ pub trait Simulator: Send + Sync {
 
     /// Successors of a batch: `xs` is `N x n`, `us` `N x m`, `ws` `N x n_w` (row-major), `out`
     /// `N x n`. A successor may be non-finite (the caller treats that as data).
-    fn simulate(&self, xs: &[f64], us: &[f64], ws: &[f64], out: &mut [f64]) -> Result<(), SimError> {
+    fn simulate(
+        &self,
+        xs: &[f64],
+        us: &[f64],
+        ws: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), SimError> {
         let info = self.info();
         let (n, m, nw) = (info.state_dim, info.input_dim, info.dist_dim);
-        if n == 0 || xs.len() % n != 0 {
-            return Err(SimError::Shape(format!("{} state values for dimension {n}", xs.len())));
+        if n == 0 || !xs.len().is_multiple_of(n) {
+            return Err(SimError::Shape(format!(
+                "{} state values for dimension {n}",
+                xs.len()
+            )));
         }
         let k = xs.len() / n;
         if us.len() != k * m || ws.len() != k * nw || out.len() != k * n {
@@ -95,7 +104,13 @@ pub trait Linear {
 
     /// The exact interval hull of the reachable set from the box `center ± r` under any
     /// `w ∈ [-w_bar, w_bar]`: (centre, radius).
-    fn exact_hull(&self, center: &[f64], r: &[f64], u: &[f64], w_bar: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    fn exact_hull(
+        &self,
+        center: &[f64],
+        r: &[f64],
+        u: &[f64],
+        w_bar: &[f64],
+    ) -> (Vec<f64>, Vec<f64>) {
         let (phi, c, g) = self.affine(u);
         let n = center.len();
         let x = DVector::from_column_slice(center);
@@ -124,12 +139,20 @@ pub fn exp_and_integral(a: &DMatrix<f64>, tau: f64) -> (DMatrix<f64>, DMatrix<f6
         m[(i, n + i)] = tau;
     }
     let e = m.exp();
-    (e.view((0, 0), (n, n)).into_owned(), e.view((0, n), (n, n)).into_owned())
+    (
+        e.view((0, 0), (n, n)).into_owned(),
+        e.view((0, n), (n, n)).into_owned(),
+    )
 }
 
 /// Classic RK4 over `steps` equal steps of `ẋ = f(x)`, on a fixed-size state (no allocation).
 #[inline]
-pub fn rk4<const N: usize>(x: &mut [f64; N], tau: f64, steps: usize, f: impl Fn(&[f64; N], &mut [f64; N])) {
+pub fn rk4<const N: usize>(
+    x: &mut [f64; N],
+    tau: f64,
+    steps: usize,
+    f: impl Fn(&[f64; N], &mut [f64; N]),
+) {
     let h = tau / steps as f64;
     let mut k1 = [0.0; N];
     let mut k2 = [0.0; N];
@@ -168,7 +191,9 @@ fn opt_usize(options: &toml::Table, key: &str, default: usize) -> Result<usize, 
     match options.get(key) {
         None => Ok(default),
         Some(toml::Value::Integer(v)) if *v >= 1 => Ok(*v as usize),
-        Some(v) => Err(SimError::Config(format!("option `{key}` must be a positive integer, got {v}"))),
+        Some(v) => Err(SimError::Config(format!(
+            "option `{key}` must be a positive integer, got {v}"
+        ))),
     }
 }
 
@@ -177,7 +202,11 @@ fn check_options(options: &toml::Table, model: &str, allowed: &[&str]) -> Result
         if !allowed.contains(&k.as_str()) {
             return Err(SimError::Config(format!(
                 "unknown option `{k}` for model `{model}` (known: {})",
-                if allowed.is_empty() { "none".to_string() } else { allowed.join(", ") }
+                if allowed.is_empty() {
+                    "none".to_string()
+                } else {
+                    allowed.join(", ")
+                }
             )));
         }
     }
@@ -282,7 +311,9 @@ impl ModelBased for Dcdc {
     /// SCOTS's dcdc: `ṙ = L(u) r + w̄` integrated with the same RK4 as the state.
     fn growth_bound(&self, r: &[f64], u: &[f64], w_bar: &[f64]) -> Vec<f64> {
         let l = jacobian_bound(&self.a[Self::mode(u)]);
-        let wb: Vec<f64> = (0..2).map(|i| w_bar.get(i).copied().unwrap_or(0.0)).collect();
+        let wb: Vec<f64> = (0..2)
+            .map(|i| w_bar.get(i).copied().unwrap_or(0.0))
+            .collect();
         let mut out = arr::<2>(r);
         rk4(&mut out, self.tau, self.steps, |s, d| {
             d[0] = l[(0, 0)] * s[0] + l[(0, 1)] * s[1] + wb[0];
@@ -376,10 +407,16 @@ impl Power3a3m {
         let a = DMatrix::from_row_slice(
             3,
             3,
-            &[2.7563e-4, 0.0, 0.0, 0.0, -0.3951, 0.687, 0.0, -0.6869, -0.016],
+            &[
+                2.7563e-4, 0.0, 0.0, 0.0, -0.3951, 0.687, 0.0, -0.6869, -0.016,
+            ],
         );
         let b = DVector::from_column_slice(&[3.1166e-4, 0.1359, 0.0230]);
-        let e = DMatrix::from_row_slice(3, 2, &[3.3103e-4, 3.1244e-4, 0.1309, 0.1308, 0.0250, 0.0233]);
+        let e = DMatrix::from_row_slice(
+            3,
+            2,
+            &[3.3103e-4, 3.1244e-4, 0.1309, 0.1308, 0.0250, 0.0233],
+        );
         let (phi, gam) = exp_and_integral(&a, tau);
         Power3a3m {
             tau,
@@ -537,7 +574,8 @@ mod tests {
             let mut out = [0.0; 2];
             m.step(&x, &u, &w, &mut out);
             let (phi, c, g) = m.affine(&u);
-            let exact = &phi * DVector::from_column_slice(&x) + c + g * DVector::from_column_slice(&w);
+            let exact =
+                &phi * DVector::from_column_slice(&x) + c + g * DVector::from_column_slice(&w);
             for i in 0..2 {
                 assert!((out[i] - exact[i]).abs() < 1e-8, "{out:?} vs {exact}");
             }
@@ -559,19 +597,33 @@ mod tests {
 
     #[test]
     fn vehicle_drives_straight() {
-        let v = Vehicle { tau: 0.3, steps: 10 };
+        let v = Vehicle {
+            tau: 0.3,
+            steps: 10,
+        };
         let mut out = [0.0; 3];
         v.step(&[1.0, 2.0, 0.0], &[1.0, 0.0], &[0.0; 3], &mut out);
-        assert!((out[0] - 1.3).abs() < 1e-12 && (out[1] - 2.0).abs() < 1e-12 && out[2].abs() < 1e-15);
+        assert!(
+            (out[0] - 1.3).abs() < 1e-12 && (out[1] - 2.0).abs() < 1e-12 && out[2].abs() < 1e-15
+        );
     }
 
     #[test]
     fn batch_shapes_are_checked() {
         let m = builtin("dcdc", None, &toml::Table::new()).unwrap();
         let mut out = vec![0.0; 4];
-        assert!(m.sim.simulate(&[1.0, 5.0, 1.1, 5.1], &[1.0, 2.0], &[0.0; 4], &mut out).is_ok());
-        assert!(m.sim.simulate(&[1.0, 5.0, 1.1], &[1.0], &[0.0; 2], &mut out).is_err());
-        assert!(m.sim.simulate(&[1.0, 5.0], &[1.0, 2.0], &[0.0; 2], &mut out[..2]).is_err());
+        assert!(m
+            .sim
+            .simulate(&[1.0, 5.0, 1.1, 5.1], &[1.0, 2.0], &[0.0; 4], &mut out)
+            .is_ok());
+        assert!(m
+            .sim
+            .simulate(&[1.0, 5.0, 1.1], &[1.0], &[0.0; 2], &mut out)
+            .is_err());
+        assert!(m
+            .sim
+            .simulate(&[1.0, 5.0], &[1.0, 2.0], &[0.0; 2], &mut out[..2])
+            .is_err());
         assert!(builtin("nope", None, &toml::Table::new()).is_err());
         let mut opts = toml::Table::new();
         opts.insert("bogus".into(), toml::Value::Integer(1));

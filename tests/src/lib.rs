@@ -6,7 +6,10 @@ use std::path::PathBuf;
 /// The `ddabs` binary built for this test run (target/<profile>/ddabs).
 pub fn ddabs_bin() -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
-    let dir = exe.parent().and_then(|d| d.parent()).expect("target/<profile>");
+    let dir = exe
+        .parent()
+        .and_then(|d| d.parent())
+        .expect("target/<profile>");
     let bin = dir.join(format!("ddabs{}", std::env::consts::EXE_SUFFIX));
     assert!(
         bin.exists(),

@@ -17,7 +17,10 @@ fn exact_lipschitz(lin: &dyn Linear, u: &[f64], w_bar: &[f64]) -> f64 {
     (0..phi.nrows())
         .map(|i| {
             (0..phi.ncols()).map(|j| phi[(i, j)].abs()).sum::<f64>()
-                + (0..g.ncols()).filter(|&j| w_bar[j] > 0.0).map(|j| g[(i, j)].abs()).sum::<f64>()
+                + (0..g.ncols())
+                    .filter(|&j| w_bar[j] > 0.0)
+                    .map(|j| g[(i, j)].abs())
+                    .sum::<f64>()
         })
         .fold(0.0, f64::max)
 }
@@ -37,7 +40,18 @@ fn check_hulls(
     let (eps, beta) = (0.01, 0.01);
     let n = grid.dim();
     let has_dist = w_bar.iter().any(|w| *w > 0.0);
-    let sp = sample_plan(SampleBound::Rows, form, n, has_dist, false, grid.len(), inputs.len(), eps, beta).unwrap();
+    let sp = sample_plan(
+        SampleBound::Rows,
+        form,
+        n,
+        has_dist,
+        false,
+        grid.len(),
+        inputs.len(),
+        eps,
+        beta,
+    )
+    .unwrap();
     let growth = inputs
         .iter()
         .map(|u| {
@@ -103,7 +117,13 @@ const RK4_TOL: f64 = 1e-8;
 #[test]
 fn dcdc_posts_contain_exact_hulls() {
     let sim = Dcdc::new(0.5, 5);
-    let grid = Grid::new(GridConvention::Tile, &[0.65, 4.95], &[1.65, 5.95], &[0.05, 0.05]).unwrap();
+    let grid = Grid::new(
+        GridConvention::Tile,
+        &[0.65, 4.95],
+        &[1.65, 5.95],
+        &[0.05, 0.05],
+    )
+    .unwrap();
     for form in [BoundForm::Constant, BoundForm::Affine] {
         let (pairs, _, margin) = check_hulls(
             &sim,
@@ -124,7 +144,13 @@ fn dcdc_posts_contain_exact_hulls() {
 #[test]
 fn dcdc_disturbed_posts_contain_exact_hulls() {
     let sim = Dcdc::new(0.5, 5);
-    let grid = Grid::new(GridConvention::Tile, &[0.65, 4.95], &[1.65, 5.95], &[0.1, 0.1]).unwrap();
+    let grid = Grid::new(
+        GridConvention::Tile,
+        &[0.65, 4.95],
+        &[1.65, 5.95],
+        &[0.1, 0.1],
+    )
+    .unwrap();
     check_hulls(
         &sim,
         &sim,
@@ -149,7 +175,10 @@ fn power_posts_contain_exact_hulls() {
     )
     .unwrap();
     // a small disturbance keeps gamma meaningful (the paper's W makes it cover X)
-    for (form, w) in [(BoundForm::Constant, vec![0.002, 0.003]), (BoundForm::Affine, vec![0.0, 0.0])] {
+    for (form, w) in [
+        (BoundForm::Constant, vec![0.002, 0.003]),
+        (BoundForm::Affine, vec![0.0, 0.0]),
+    ] {
         check_hulls(
             &sim,
             &sim,
@@ -183,7 +212,11 @@ fn dcdc_lipschitz_estimate_within_two_percent_of_exact() {
         let maxima = lipschitz_maxima(&job, &sim, 0, 1000).unwrap();
         let fit = fit_reverse_weibull(&maxima);
         let rel = (fit.estimate - exact).abs() / exact;
-        assert!(rel < 0.02, "input {u:?}: estimate {} vs exact {exact} ({fit:?})", fit.estimate);
+        assert!(
+            rel < 0.02,
+            "input {u:?}: estimate {} vs exact {exact} ({fit:?})",
+            fit.estimate
+        );
         assert!(fit.estimate >= fit.max_observed);
     }
 }
@@ -192,7 +225,13 @@ fn dcdc_lipschitz_estimate_within_two_percent_of_exact() {
 #[test]
 fn without_the_bias_posts_miss_the_exact_hull() {
     let sim = Dcdc::new(0.5, 5);
-    let grid = Grid::new(GridConvention::Tile, &[0.65, 4.95], &[1.65, 5.95], &[0.1, 0.1]).unwrap();
+    let grid = Grid::new(
+        GridConvention::Tile,
+        &[0.65, 4.95],
+        &[1.65, 5.95],
+        &[0.1, 0.1],
+    )
+    .unwrap();
     let (_, misses, _) = check_hulls(
         &sim,
         &sim,
@@ -204,5 +243,8 @@ fn without_the_bias_posts_miss_the_exact_hull() {
         RK4_TOL,
         false,
     );
-    assert!(misses > 0, "every post contained the hull even without gamma");
+    assert!(
+        misses > 0,
+        "every post contained the hull even without gamma"
+    );
 }

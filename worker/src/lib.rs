@@ -41,10 +41,20 @@ pub enum WorkerError {
 }
 
 /// Samples, simulates and bounds one pair.
-pub fn solve_pair(params: &SamplingParams, sim: &dyn Simulator, cell: u32, input: u32) -> Result<PairResult, WorkerError> {
+pub fn solve_pair(
+    params: &SamplingParams,
+    sim: &dyn Simulator,
+    cell: u32,
+    input: u32,
+) -> Result<PairResult, WorkerError> {
     let (n_x, n_u) = (params.grid.len(), params.inputs.len());
     if cell as usize >= n_x || input as usize >= n_u {
-        return Err(WorkerError::OutOfRange { cell, input, n_x, n_u });
+        return Err(WorkerError::OutOfRange {
+            cell,
+            input,
+            n_x,
+            n_u,
+        });
     }
     let n = params.n();
     let nw = params.n_w();
@@ -60,7 +70,11 @@ pub fn solve_pair(params: &SamplingParams, sim: &dyn Simulator, cell: u32, input
     let us: Vec<f64> = (0..ns + 1).flat_map(|_| u.iter().copied()).collect();
     let mut succ = vec![0.0; (ns + 1) * n];
     sim.simulate(&xs, &us, &ws, &mut succ)
-        .map_err(|source| WorkerError::Simulator { cell, input, source })?;
+        .map_err(|source| WorkerError::Simulator {
+            cell,
+            input,
+            source,
+        })?;
     let nominal = succ[ns * n..].to_vec();
     let bound = growth_bound(
         &params.growth[input as usize],
@@ -109,7 +123,12 @@ pub struct LipschitzJob {
 }
 
 /// Batch maxima Γ_j of the slopes of `job`, batches `from..to`, in batch order.
-pub fn lipschitz_maxima(job: &LipschitzJob, sim: &dyn Simulator, from: usize, to: usize) -> Result<Vec<f64>, SimError> {
+pub fn lipschitz_maxima(
+    job: &LipschitzJob,
+    sim: &dyn Simulator,
+    from: usize,
+    to: usize,
+) -> Result<Vec<f64>, SimError> {
     (from..to)
         .into_par_iter()
         .map(|b| {
@@ -139,7 +158,9 @@ pub fn lipschitz_maxima(job: &LipschitzJob, sim: &dyn Simulator, from: usize, to
                     pts.extend_from_slice(v);
                 }
             }
-            let us: Vec<f64> = (0..2 * np).flat_map(|_| job.input.iter().copied()).collect();
+            let us: Vec<f64> = (0..2 * np)
+                .flat_map(|_| job.input.iter().copied())
+                .collect();
             let mut succ = vec![0.0; 2 * np * n];
             sim.simulate(&xs, &us, &ws, &mut succ)?;
             let mut mx = 0.0f64;
@@ -152,7 +173,11 @@ pub fn lipschitz_maxima(job: &LipschitzJob, sim: &dyn Simulator, from: usize, to
                     &succ[b2 * n..(b2 + 1) * n],
                 ) {
                     // a non-finite slope poisons the batch: report it as infinite
-                    mx = if s.is_finite() { mx.max(s) } else { f64::INFINITY };
+                    mx = if s.is_finite() {
+                        mx.max(s)
+                    } else {
+                        f64::INFINITY
+                    };
                 }
             }
             Ok(mx)
