@@ -12,6 +12,7 @@ pub mod grid;
 pub mod growth;
 pub mod lipschitz;
 pub mod lp;
+pub mod protocol;
 pub mod rng;
 pub mod scenario;
 pub mod sets;

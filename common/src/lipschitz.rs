@@ -105,7 +105,10 @@ pub fn fit_reverse_weibull(gamma: &[f64]) -> WeibullFit {
         .iter()
         .filter(|&&g| max - g <= 1e-9 * max.abs())
         .count();
-    if n < 3 || spread.partial_cmp(&(1e-12 * max.abs().max(1e-300))) != Some(std::cmp::Ordering::Greater) || 2 * at_max >= n {
+    if n < 3
+        || spread.partial_cmp(&(1e-12 * max.abs().max(1e-300))) != Some(std::cmp::Ordering::Greater)
+        || 2 * at_max >= n
+    {
         return degenerate;
     }
     // distinct values: with ties at the maximum the offset of a above max matters little

@@ -43,7 +43,13 @@ pub fn mix(mut z: u64) -> u64 {
 /// The key of one sample.
 #[inline]
 pub fn key(seed: u64, stream: Stream, cell: u64, input: u64, index: u64) -> u64 {
-    mix(mix(mix(mix(mix(seed) ^ stream as u64) ^ cell) ^ input) ^ index)
+    key_raw(seed, stream as u64, cell, input, index)
+}
+
+/// The key of one sample with the stream given by its number.
+#[inline]
+pub fn key_raw(seed: u64, stream: u64, cell: u64, input: u64, index: u64) -> u64 {
+    mix(mix(mix(mix(mix(seed) ^ stream) ^ cell) ^ input) ^ index)
 }
 
 /// The 64-bit word of coordinate `j` of a key.
@@ -75,6 +81,12 @@ mod tests {
     fn test_vectors() {
         assert_eq!(mix(0), 0xE220_A839_7B1D_CDAF);
         let k = key(42, Stream::Nominal, 7, 1, 0);
+        assert_eq!(k, 0x5713_92CA_9DB5_19A4);
+        assert_eq!(word(k, 0), 0x6A85_13E5_B70A_8A5D);
+        assert_eq!(unit(word(k, 0)), 0.4160931049182556);
+        let mut p = [0.0; 2];
+        point_in_box(k, &[0.0, -1.0], &[1.0, 1.0], &mut p);
+        assert_eq!(p, [0.4160931049182556, -0.2741940348930354]);
         let k2 = key(42, Stream::Nominal, 7, 1, 1);
         assert_ne!(k, k2);
         let u = unit(word(k, 0));

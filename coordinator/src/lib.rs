@@ -3,6 +3,8 @@
 
 #![warn(missing_docs)]
 
+pub mod bus;
+pub mod embedded;
 pub mod output;
 pub mod plan;
 pub mod run;

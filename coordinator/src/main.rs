@@ -2,14 +2,17 @@
 //!
 //! Exit codes: 0 success (a run that ends with "no controller" is a success: the result is
 //! honest), 1 error (bad configuration, simulator failure, a violated Lipschitz bound, I/O),
-//! 2 usage error.
+//! 2 usage error, 130 interrupted (Ctrl-C; nothing is written).
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use ddabs_common::config::Resolved;
 use ddabs_common::scenario::sample_count;
+use ddabs_coordinator::embedded::{run_on_bus, runtime, Embedded};
 use ddabs_coordinator::plan::prepare;
 use ddabs_coordinator::run::{run, write_outputs, RunOptions};
+use ddabs_sim_adapters::bus::BusOptions;
+use ddabs_worker::node::{run_worker, WorkerOptions};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -53,20 +56,98 @@ enum Command {
         seed: Option<u64>,
     },
     /// Run the method: sample, bound, abstract, synthesise; write summary.json, controller.scs,
-    /// abstraction.bin.
+    /// abstraction.bin. Starts the coordinator, K workers and the built-in simulator in one process
+    /// on loopback Zenoh sessions, or joins a deployment with --connect.
     Run {
         /// Run configuration (TOML).
         config: PathBuf,
         /// Output folder.
         #[arg(long, default_value = "out")]
         out: PathBuf,
-        /// Worker threads (default: all cores).
+        /// Workers to start.
+        #[arg(long, default_value_t = 1)]
+        workers: usize,
+        /// Solver threads per worker (default: cores / workers).
         #[arg(long)]
         threads: Option<usize>,
         /// Override the configuration's seed.
         #[arg(long)]
         seed: Option<u64>,
+        /// Serve the built-in simulator as its own node and query it over the bus (by default the
+        /// embedded workers call a built-in simulator in-process, which is faster; external
+        /// simulators are always queried over the bus).
+        #[arg(long)]
+        sim_on_bus: bool,
+        /// No bus at all: everything in this process, directly (for comparison and debugging).
+        #[arg(long, conflicts_with_all = ["connect", "zenoh_config"])]
+        in_process: bool,
+        #[command(flatten)]
+        bus: BusArgs,
     },
+    /// The coordinator role alone: plans, hands out tasks, writes the outputs.
+    Coordinator {
+        /// Run configuration (TOML).
+        config: PathBuf,
+        /// Output folder.
+        #[arg(long, default_value = "out")]
+        out: PathBuf,
+        /// Override the configuration's seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        #[command(flatten)]
+        bus: BusArgs,
+    },
+    /// A solver worker: takes tasks from every coordinator it finds until stopped (Ctrl-C).
+    Worker {
+        /// Solver threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Tasks in flight at once.
+        #[arg(long, default_value_t = 2)]
+        slots: usize,
+        #[command(flatten)]
+        bus: BusArgs,
+    },
+    /// Serve a built-in simulator on the bus until stopped (Ctrl-C).
+    Sim {
+        /// Model: dcdc, vehicle, power3a3m.
+        model: String,
+        /// Simulation threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Sampling time (default: the model's).
+        #[arg(long)]
+        tau: Option<f64>,
+        /// Inject a fault into every reply (tests only): nan, short, old-version.
+        #[arg(long, hide = true)]
+        fault: Option<ddabs_sim_adapters::node::Fault>,
+        #[command(flatten)]
+        bus: BusArgs,
+    },
+}
+
+/// How a role joins the bus.
+#[derive(clap::Args, Clone, Debug, Default)]
+struct BusArgs {
+    /// Endpoint to listen on, e.g. tcp/127.0.0.1:7447 (a listening role runs as a Zenoh router).
+    #[arg(long)]
+    listen: Vec<String>,
+    /// Endpoint to connect to, e.g. tcp/127.0.0.1:7447.
+    #[arg(long)]
+    connect: Vec<String>,
+    /// A Zenoh JSON5 configuration file (routers, TLS, access control).
+    #[arg(long)]
+    zenoh_config: Option<PathBuf>,
+}
+
+impl BusArgs {
+    fn options(&self) -> BusOptions {
+        BusOptions {
+            listen: self.listen.clone(),
+            connect: self.connect.clone(),
+            config_file: self.zenoh_config.clone(),
+        }
+    }
 }
 
 fn load(path: &Path) -> Result<Resolved> {
@@ -78,7 +159,9 @@ fn load(path: &Path) -> Result<Resolved> {
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+                "info,zenoh=warn,zenoh_transport=warn,zenoh_link_tcp=warn".into()
+            }),
         )
         .with_writer(std::io::stderr)
         .init();
@@ -87,7 +170,13 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            ExitCode::from(1)
+            if e.downcast_ref::<ddabs_coordinator::bus::Interrupted>()
+                .is_some()
+            {
+                ExitCode::from(130)
+            } else {
+                ExitCode::from(1)
+            }
         }
     }
 }
@@ -121,25 +210,120 @@ fn dispatch(cli: Cli) -> Result<()> {
         Command::Run {
             config,
             out,
+            workers,
             threads,
             seed,
+            sim_on_bus,
+            in_process,
+            bus,
         } => {
             let r = load(&config)?;
-            let res = run(&r, &RunOptions { threads, seed })?;
-            write_outputs(&r, &res, &out)?;
-            let s = &res.summary;
-            println!("{}", s.result);
-            println!(
-                "winning cells {} of {}, valid pairs {} of {}, {:.2} s; outputs in {}",
-                s.winning_cells,
-                s.plan.n_x,
-                s.valid_pairs,
-                s.plan.n_x * s.plan.n_u,
-                s.seconds.get("total").copied().unwrap_or(0.0),
-                out.display()
-            );
-            println!("{}", s.plan.confidence);
-            Ok(())
+            let opts = RunOptions { threads, seed };
+            let res = if in_process {
+                run(&r, &opts)?
+            } else {
+                let emb = Embedded {
+                    workers,
+                    threads,
+                    local_sim: !sim_on_bus,
+                    start_nodes: true,
+                };
+                run_on_bus(&r, &opts, bus.options(), emb)?
+            };
+            finish_run(&r, &res, &out)
+        }
+        Command::Coordinator {
+            config,
+            out,
+            seed,
+            bus,
+        } => {
+            let r = load(&config)?;
+            if bus.listen.is_empty() && bus.connect.is_empty() && bus.zenoh_config.is_none() {
+                anyhow::bail!("the coordinator needs --listen, --connect or --zenoh-config");
+            }
+            let opts = RunOptions {
+                threads: None,
+                seed,
+            };
+            let emb = Embedded {
+                workers: 0,
+                threads: None,
+                local_sim: false,
+                start_nodes: false,
+            };
+            let res = run_on_bus(&r, &opts, bus.options(), emb)?;
+            finish_run(&r, &res, &out)
+        }
+        Command::Worker {
+            threads,
+            slots,
+            bus,
+        } => {
+            let rt = runtime()?;
+            rt.block_on(async {
+                let session = ddabs_sim_adapters::bus::open(&bus.options()).await?;
+                let threads = threads.unwrap_or_else(|| {
+                    std::thread::available_parallelism()
+                        .map(|n| n.get())
+                        .unwrap_or(1)
+                });
+                let opts = WorkerOptions {
+                    threads,
+                    slots,
+                    local_sim: None,
+                    max_tasks: None,
+                };
+                run_worker(session, opts, async {
+                    let _ = tokio::signal::ctrl_c().await;
+                })
+                .await?;
+                Ok::<(), anyhow::Error>(())
+            })
+        }
+        Command::Sim {
+            model,
+            threads,
+            tau,
+            fault,
+            bus,
+        } => {
+            let m = ddabs_sim_adapters::builtin(&model, tau, &toml::Table::new())?;
+            let rt = runtime()?;
+            rt.block_on(async {
+                let session = ddabs_sim_adapters::bus::open(&bus.options()).await?;
+                let sim: std::sync::Arc<dyn ddabs_sim_adapters::Simulator> =
+                    std::sync::Arc::from(m.sim);
+                ddabs_sim_adapters::node::serve_with_fault(
+                    session,
+                    model,
+                    sim,
+                    threads,
+                    fault,
+                    async {
+                        let _ = tokio::signal::ctrl_c().await;
+                    },
+                )
+                .await?;
+                Ok::<(), anyhow::Error>(())
+            })
         }
     }
+}
+
+fn finish_run(r: &Resolved, res: &ddabs_coordinator::run::RunOutput, out: &Path) -> Result<()> {
+    write_outputs(r, res, out)?;
+    let s = &res.summary;
+    println!("{}", s.result);
+    println!(
+        "winning cells {} of {}, valid pairs {} of {}, {:.2} s; outputs in {}",
+        s.winning_cells,
+        s.plan.n_x,
+        s.valid_pairs,
+        s.plan.n_x * s.plan.n_u,
+        s.seconds.get("total").copied().unwrap_or(0.0),
+        out.display()
+    );
+    println!("{}", s.plan.confidence);
+    Ok(())
 }

@@ -5,11 +5,12 @@ use anyhow::{bail, Context, Result};
 use ddabs_common::config::Resolved;
 use ddabs_common::growth::{GrowthParams, Objective, RadiusMode};
 use ddabs_common::lipschitz::{default_delta, fit_reverse_weibull, WeibullFit};
+use ddabs_common::protocol;
 use ddabs_common::scenario::{
     bias_nominal, sample_plan, Bias, BoundForm, InverseKind, SampleBound,
 };
 use ddabs_common::task::SamplingParams;
-use ddabs_sim_adapters::{builtin, Model, SystemInfo};
+use ddabs_sim_adapters::{builtin, Model, SystemInfo, BUILTIN};
 use ddabs_worker::{lipschitz_maxima, LipschitzJob};
 use serde::Serialize;
 
@@ -102,15 +103,41 @@ pub struct Prepared {
     pub plan: Plan,
     /// Sampling parameters for the workers.
     pub params: SamplingParams,
-    /// The model.
-    pub model: Model,
+    /// The model (built-in simulators only).
+    pub model: Option<Model>,
+    /// Algorithm 2's domain (X × W) and δ, for the workers.
+    pub lipschitz_spec: protocol::LipschitzSpec,
     /// Seconds spent estimating L.
     pub lipschitz_seconds: f64,
 }
 
-/// Builds the model and checks the configuration's dimensions against it.
-pub fn model_for(r: &Resolved) -> Result<(Model, SystemInfo, Vec<f64>)> {
+/// Builds the model (built-in simulators only; `None` for an external simulator that serves the
+/// bus) and checks the configuration's dimensions against it. For an external simulator the
+/// dimensions come from the configuration and its replies are checked against them.
+pub fn model_for(r: &Resolved) -> Result<(Option<Model>, SystemInfo, Vec<f64>)> {
     let sys = &r.config.system;
+    if !BUILTIN.contains(&sys.simulator.as_str()) {
+        if !protocol::keys::valid_chunk(&sys.simulator) {
+            bail!(
+                "[system] simulator {:?} is not a valid model name (letters, digits, - _ .)",
+                sys.simulator
+            );
+        }
+        let Some(tau) = sys.tau else {
+            bail!(
+                "[system] tau is required for the external simulator `{}`",
+                sys.simulator
+            );
+        };
+        let info = SystemInfo {
+            name: sys.simulator.clone(),
+            state_dim: r.n(),
+            input_dim: r.input_grid.dim(),
+            dist_dim: r.w_bar.len(),
+            tau,
+        };
+        return Ok((None, info, r.w_bar.clone()));
+    }
     let model = builtin(&sys.simulator, sys.tau, &sys.options).context("[system]")?;
     let info = model.sim.info();
     if r.n() != info.state_dim {
@@ -141,12 +168,33 @@ pub fn model_for(r: &Resolved) -> Result<(Model, SystemInfo, Vec<f64>)> {
             info.dist_dim
         );
     };
-    Ok((model, info, w_bar))
+    Ok((Some(model), info, w_bar))
 }
 
-/// Plans a run, estimating L per input when the configuration does not give it. Runs in the
-/// caller's rayon pool.
+/// Plans a run with an in-process simulator (built-in models).
 pub fn prepare(r: &Resolved, seed: u64) -> Result<Prepared> {
+    let (model, _, _) = model_for(r)?;
+    let Some(model) = model else {
+        bail!("simulator `{}` is not built in: run it on the bus (`ddabs run` starts a coordinator and waits for it)", r.config.system.simulator);
+    };
+    let sim = model.sim;
+    prepare_with(r, seed, |jobs| {
+        jobs.iter()
+            .map(|job| {
+                lipschitz_maxima(job, sim.as_ref(), 0, job.batches)
+                    .with_context(|| format!("Lipschitz estimation for input {}", job.input_index))
+            })
+            .collect()
+    })
+}
+
+/// Plans a run; `maxima(jobs)` returns the batch maxima of Algorithm 2 for each job (one per
+/// input) when the configuration does not give L.
+pub fn prepare_with(
+    r: &Resolved,
+    seed: u64,
+    mut maxima: impl FnMut(&[LipschitzJob]) -> Result<Vec<Vec<f64>>>,
+) -> Result<Prepared> {
     let (model, info, w_bar) = model_for(r)?;
     let g = &r.config.growth;
     let n = r.n();
@@ -192,10 +240,10 @@ pub fn prepare(r: &Resolved, seed: u64) -> Result<Prepared> {
             let delta = cfg_l
                 .delta
                 .unwrap_or_else(|| default_delta(&r.state_grid.lb, &r.state_grid.ub, &w_bar));
-            let mut ls = Vec::with_capacity(n_u);
-            let mut fits = Vec::with_capacity(n_u);
-            for (ui, u) in inputs.iter().enumerate() {
-                let job = LipschitzJob {
+            let jobs: Vec<LipschitzJob> = inputs
+                .iter()
+                .enumerate()
+                .map(|(ui, u)| LipschitzJob {
                     seed,
                     input_index: ui as u64,
                     input: u.clone(),
@@ -205,13 +253,19 @@ pub fn prepare(r: &Resolved, seed: u64) -> Result<Prepared> {
                     batches: cfg_l.batches,
                     pairs_per_batch: cfg_l.pairs_per_batch,
                     delta,
-                };
-                let maxima = lipschitz_maxima(&job, model.sim.as_ref(), 0, cfg_l.batches)
-                    .with_context(|| format!("Lipschitz estimation for input {ui}"))?;
-                if maxima.iter().any(|m| !m.is_finite()) {
-                    bail!("Lipschitz estimation for input {ui} ({u:?}): the simulator returned non-finite successors");
+                })
+                .collect();
+            let all = maxima(&jobs)?;
+            let mut ls = Vec::with_capacity(n_u);
+            let mut fits = Vec::with_capacity(n_u);
+            for (ui, m) in all.iter().enumerate() {
+                if m.iter().any(|v| !v.is_finite()) {
+                    bail!(
+                        "Lipschitz estimation for input {ui} ({:?}): the simulator returned non-finite successors",
+                        inputs[ui]
+                    );
                 }
-                let fit = fit_reverse_weibull(&maxima);
+                let fit = fit_reverse_weibull(m);
                 ls.push(fit.estimate);
                 fits.push(fit);
             }
@@ -303,10 +357,18 @@ pub fn prepare(r: &Resolved, seed: u64) -> Result<Prepared> {
         samples: sp.samples_per_pair,
         growth,
     };
+    let lipschitz_spec = protocol::LipschitzSpec {
+        lo,
+        hi,
+        batches: cfg_l.batches as u32,
+        pairs_per_batch: cfg_l.pairs_per_batch as u32,
+        delta: delta.unwrap_or(0.0),
+    };
     Ok(Prepared {
         plan,
         params,
         model,
+        lipschitz_spec,
         lipschitz_seconds,
     })
 }

@@ -2,14 +2,17 @@
 //! game, write the outputs.
 
 use crate::output;
-use crate::plan::{prepare, LipschitzSource, Plan};
+use crate::plan::{model_for, prepare_with, LipschitzSource, Plan};
 use anyhow::{bail, Context, Result};
 use ddabs_common::abstraction::{post_cells, Abstraction};
 use ddabs_common::config::{Resolved, SpecKind};
 use ddabs_common::games::{self, GameResult};
 use ddabs_common::growth::{PairStatus, RadiusMode};
 use ddabs_common::lp::LpMethod;
+use ddabs_common::protocol::LipschitzSpec;
 use ddabs_common::scenario::bias_nominal;
+use ddabs_common::task::{PairResult, SamplingParams};
+use ddabs_worker::LipschitzJob;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -80,6 +83,14 @@ pub struct Summary {
     pub cells: BTreeMap<String, usize>,
     /// Seconds per phase.
     pub seconds: BTreeMap<String, f64>,
+    /// Simulations the run made (samples, nominal successors, Lipschitz pairs, re-solves).
+    pub simulations_done: u64,
+    /// Pairs whose simulated successors were not finite (invalid, the sound choice).
+    pub non_finite_pairs: usize,
+    /// Where non-finite successors first appeared.
+    pub non_finite_detail: Option<String>,
+    /// Tasks done per worker (empty for an in-process run).
+    pub workers: BTreeMap<String, u64>,
     /// The result in words.
     pub result: String,
 }
@@ -98,25 +109,122 @@ fn progress(total: u64, what: &str) -> Option<ProgressBar> {
     Some(pb)
 }
 
-/// Runs a configuration in-process and returns its outputs (nothing written).
-pub fn run(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
-    let mut pool = rayon::ThreadPoolBuilder::new();
-    if let Some(t) = opts.threads {
-        pool = pool.num_threads(t);
-    }
-    let pool = pool.build().context("building the thread pool")?;
-    pool.install(|| run_in_pool(r, opts))
+/// Where the sampling work is done.
+pub trait Executor {
+    /// Batch maxima of Algorithm 2 for each job (one per input).
+    fn lipschitz(&mut self, r: &Resolved, jobs: &[LipschitzJob]) -> Result<Vec<Vec<f64>>>;
+    /// Growth bounds of `pairs` under `params` (revision `revision`); every result goes to `sink`
+    /// exactly once, in any order.
+    fn bounds(
+        &mut self,
+        params: &SamplingParams,
+        spec: &LipschitzSpec,
+        model: &str,
+        revision: u32,
+        pairs: &[(u32, u32)],
+        sink: &mut dyn FnMut(PairResult) -> Result<()>,
+    ) -> Result<u64>;
+    /// Tasks done per worker (empty in-process).
+    fn workers(&self) -> BTreeMap<String, u64>;
 }
 
-fn run_in_pool(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
+/// The in-process executor: the built-in simulator called directly, in a local rayon pool.
+pub struct InProcess {
+    sim: Box<dyn ddabs_sim_adapters::Simulator>,
+    pool: rayon::ThreadPool,
+}
+
+impl InProcess {
+    /// For a built-in model.
+    pub fn new(r: &Resolved, threads: Option<usize>) -> Result<InProcess> {
+        let (model, _, _) = model_for(r)?;
+        let Some(model) = model else {
+            bail!(
+                "simulator `{}` is not built in; it can only serve a run on the bus",
+                r.config.system.simulator
+            );
+        };
+        let mut pool = rayon::ThreadPoolBuilder::new();
+        if let Some(t) = threads {
+            pool = pool.num_threads(t);
+        }
+        Ok(InProcess {
+            sim: model.sim,
+            pool: pool.build().context("building the thread pool")?,
+        })
+    }
+}
+
+impl Executor for InProcess {
+    fn lipschitz(&mut self, _r: &Resolved, jobs: &[LipschitzJob]) -> Result<Vec<Vec<f64>>> {
+        let sim = self.sim.as_ref();
+        self.pool.install(|| {
+            jobs.iter()
+                .map(|job| {
+                    ddabs_worker::lipschitz_maxima(job, sim, 0, job.batches).with_context(|| {
+                        format!("Lipschitz estimation for input {}", job.input_index)
+                    })
+                })
+                .collect()
+        })
+    }
+
+    fn bounds(
+        &mut self,
+        params: &SamplingParams,
+        _spec: &LipschitzSpec,
+        _model: &str,
+        _revision: u32,
+        pairs: &[(u32, u32)],
+        sink: &mut dyn FnMut(PairResult) -> Result<()>,
+    ) -> Result<u64> {
+        let pb = progress(pairs.len() as u64, "sampling");
+        let chunk = 2048usize;
+        let mut last_log = Instant::now();
+        let sim = self.sim.as_ref();
+        for (ci, block) in pairs.chunks(chunk).enumerate() {
+            let results = self
+                .pool
+                .install(|| ddabs_worker::solve_pairs(params, sim, block))?;
+            for res in results {
+                sink(res)?;
+            }
+            let done = ((ci + 1) * chunk).min(pairs.len()) as u64;
+            if let Some(pb) = &pb {
+                pb.set_position(done);
+            } else if last_log.elapsed().as_secs_f64() > 5.0 {
+                last_log = Instant::now();
+                tracing::info!(done, total = pairs.len(), "pairs bounded");
+            }
+        }
+        if let Some(pb) = pb {
+            pb.finish_and_clear();
+        }
+        Ok(pairs.len() as u64 * (params.samples + 1))
+    }
+
+    fn workers(&self) -> BTreeMap<String, u64> {
+        BTreeMap::new()
+    }
+}
+
+/// Runs a configuration in-process (built-in simulators) and returns its outputs.
+pub fn run(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
+    let mut exec = InProcess::new(r, opts.threads)?;
+    run_with(r, opts, &mut exec)
+}
+
+/// Runs a configuration with the given executor and returns its outputs (nothing written).
+pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Result<RunOutput> {
     let t0 = Instant::now();
     let seed = opts.seed.unwrap_or(r.config.seed);
-    let prep = prepare(r, seed)?;
+    let prep = prepare_with(r, seed, |jobs| exec.lipschitz(r, jobs))?;
     let mut seconds = BTreeMap::new();
     seconds.insert("lipschitz".to_string(), prep.lipschitz_seconds);
     let plan = prep.plan;
     let params = prep.params;
-    let sim = prep.model.sim.as_ref();
+    let lspec = prep.lipschitz_spec;
+    let model = r.config.system.simulator.clone();
     let grid = &r.state_grid;
     let (n, n_x, n_u) = (grid.dim(), grid.len(), params.inputs.len());
     tracing::info!(
@@ -126,7 +234,7 @@ fn run_in_pool(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
         "sampling and bounding every pair"
     );
 
-    // sampling and LPs, in chunks so that memory stays bounded by the abstraction
+    // sampling and LPs; memory stays bounded by the abstraction
     let t_s = Instant::now();
     let mut abs = Abstraction::new(grid, n_u);
     let mut bounds = Bounds {
@@ -136,50 +244,42 @@ fn run_in_pool(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
     let mut max_slope = vec![0.0f64; n_u];
     let mut status = vec![PairStatus::Valid; n_x * n_u];
     let mut method = vec![LpMethod::ClosedForm; n_x * n_u];
-    let total = (n_x * n_u) as u64;
-    let pb = progress(total, "sampling");
-    let chunk = 2048usize;
-    let mut last_log = Instant::now();
+    let mut nonfinite_detail: Option<String> = None;
     let pairs: Vec<(u32, u32)> = (0..n_x as u32)
         .flat_map(|c| (0..n_u as u32).map(move |u| (c, u)))
         .collect();
     let given = plan.lipschitz_source == LipschitzSource::Given;
-    for (ci, block) in pairs.chunks(chunk).enumerate() {
-        let results = ddabs_worker::solve_pairs(&params, sim, block)?;
-        for res in results {
-            let p = res.cell as usize * n_u + res.input as usize;
-            let b = &res.bound;
-            let u = res.input as usize;
-            max_slope[u] = max_slope[u].max(b.max_slope);
-            if given && b.max_slope > plan.lipschitz[u] * (1.0 + 1e-9) {
-                bail!(
-                    "cell {} (centre {:?}), input {} ({:?}): observed slope {} exceeds the Lipschitz constant {} \
-                     given in the configuration; the guarantee would not hold. Give a larger `lipschitz.value`, or \
-                     leave it out to estimate it.",
-                    res.cell,
-                    grid.center_vec(res.cell as usize),
-                    u,
-                    params.inputs[u],
-                    b.max_slope,
-                    plan.lipschitz[u],
-                );
-            }
-            method[p] = b.method;
-            status[p] = b.status;
-            bounds.center[p * n..(p + 1) * n].copy_from_slice(&b.center);
-            bounds.radius[p * n..(p + 1) * n].copy_from_slice(&b.radius);
+    let mut simulations = plan.lipschitz_simulations;
+    simulations += exec.bounds(&params, &lspec, &model, 1, &pairs, &mut |res: PairResult| {
+        let p = res.cell as usize * n_u + res.input as usize;
+        let b = &res.bound;
+        let u = res.input as usize;
+        if b.center.len() != n || b.radius.len() != n {
+            bail!("a growth bound for cell {}, input {u} has dimension {}, not {n}", res.cell, b.center.len());
         }
-        let done = ((ci + 1) * chunk).min(pairs.len()) as u64;
-        if let Some(pb) = &pb {
-            pb.set_position(done);
-        } else if last_log.elapsed().as_secs_f64() > 5.0 {
-            last_log = Instant::now();
-            tracing::info!(done, total, "pairs bounded");
+        if b.status == PairStatus::NonFinite && nonfinite_detail.is_none() {
+            nonfinite_detail = Some(format!("first at cell {}, input {u}", res.cell));
         }
-    }
-    if let Some(pb) = pb {
-        pb.finish_and_clear();
-    }
+        max_slope[u] = max_slope[u].max(b.max_slope);
+        if given && b.max_slope > plan.lipschitz[u] * (1.0 + 1e-9) {
+            bail!(
+                "cell {} (centre {:?}), input {} ({:?}): observed slope {} exceeds the Lipschitz constant {} \
+                 given in the configuration; the guarantee would not hold. Give a larger `lipschitz.value`, or \
+                 leave it out to estimate it.",
+                res.cell,
+                grid.center_vec(res.cell as usize),
+                u,
+                params.inputs[u],
+                b.max_slope,
+                plan.lipschitz[u],
+            );
+        }
+        method[p] = b.method;
+        status[p] = b.status;
+        bounds.center[p * n..(p + 1) * n].copy_from_slice(&b.center);
+        bounds.radius[p * n..(p + 1) * n].copy_from_slice(&b.radius);
+        Ok(())
+    })?;
     // An estimated L is never left below a slope the data showed: raise it, and with it gamma.
     let mut plan = plan;
     let mut params = params;
@@ -223,11 +323,21 @@ fn run_in_pool(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
                     redo.push((c as u32, u as u32));
                 }
             }
-            for res in ddabs_worker::solve_pairs(&params, sim, &redo)? {
-                let p = res.cell as usize * n_u + res.input as usize;
-                method[p] = res.bound.method;
-                status[p] = res.bound.status;
-                bounds.radius[p * n..(p + 1) * n].copy_from_slice(&res.bound.radius);
+            if !redo.is_empty() {
+                simulations += exec.bounds(
+                    &params,
+                    &lspec,
+                    &model,
+                    2 + u as u32,
+                    &redo,
+                    &mut |res: PairResult| {
+                        let p = res.cell as usize * n_u + res.input as usize;
+                        method[p] = res.bound.method;
+                        status[p] = res.bound.status;
+                        bounds.radius[p * n..(p + 1) * n].copy_from_slice(&res.bound.radius);
+                        Ok(())
+                    },
+                )?;
             }
         }
     }
@@ -344,6 +454,14 @@ fn run_in_pool(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
         lp_methods: methods,
         max_observed_slope: max_slope,
         lipschitz_raised_by_samples: raised,
+        simulations_done: simulations,
+        non_finite_pairs: abs
+            .status
+            .iter()
+            .filter(|s| **s == PairStatus::NonFinite)
+            .count(),
+        non_finite_detail: nonfinite_detail,
+        workers: exec.workers(),
         transitions: abs.transitions(),
         cells,
         seconds,

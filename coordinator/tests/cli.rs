@@ -137,8 +137,10 @@ fn run_writes_outputs_and_is_deterministic_across_thread_counts() {
     }
     let mut sa2 = sa.clone();
     let mut sb2 = sb.clone();
-    sa2.as_object_mut().unwrap().remove("seconds");
-    sb2.as_object_mut().unwrap().remove("seconds");
+    for k in ["seconds", "workers"] {
+        sa2.as_object_mut().unwrap().remove(k);
+        sb2.as_object_mut().unwrap().remove(k);
+    }
     assert_eq!(sa2, sb2);
     // the controller file is SCOTS's StaticController format and lists only winning cells
     let scs = std::fs::read_to_string(a.join("controller.scs")).unwrap();
@@ -204,4 +206,27 @@ fn a_given_lipschitz_constant_below_the_data_stops_the_run() {
         !d.join("out").join("summary.json").exists(),
         "no result may be presented"
     );
+}
+
+#[test]
+fn bus_and_in_process_runs_give_identical_outputs() {
+    let a = tmp("ip");
+    let b = tmp("bus");
+    let c = tmp("bus-sim");
+    run_quick(&a, &["--in-process"]);
+    run_quick(&b, &["--workers", "2"]);
+    run_quick(&c, &["--sim-on-bus"]);
+    for f in ["controller.scs", "abstraction.bin"] {
+        let x = std::fs::read(a.join(f)).unwrap();
+        assert_eq!(
+            x,
+            std::fs::read(b.join(f)).unwrap(),
+            "{f}: bus differs from in-process"
+        );
+        assert_eq!(
+            x,
+            std::fs::read(c.join(f)).unwrap(),
+            "{f}: bus simulator differs from in-process"
+        );
+    }
 }

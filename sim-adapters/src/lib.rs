@@ -15,6 +15,9 @@
 
 #![warn(missing_docs)]
 
+pub mod bus;
+pub mod node;
+
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 

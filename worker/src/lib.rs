@@ -7,6 +7,8 @@
 
 #![warn(missing_docs)]
 
+pub mod node;
+
 use ddabs_common::growth::growth_bound;
 use ddabs_common::lipschitz::{lipschitz_pair, slope};
 use ddabs_common::task::{PairResult, SamplingParams};
@@ -40,13 +42,30 @@ pub enum WorkerError {
     },
 }
 
-/// Samples, simulates and bounds one pair.
+/// Samples, simulates and bounds one pair with an in-process simulator.
 pub fn solve_pair(
     params: &SamplingParams,
     sim: &dyn Simulator,
     cell: u32,
     input: u32,
 ) -> Result<PairResult, WorkerError> {
+    check_pair(params, cell, input)?;
+    let (xs, ws) = pair_points(params, cell, input);
+    let u = &params.inputs[input as usize];
+    let k = xs.len() / params.n();
+    let us: Vec<f64> = (0..k).flat_map(|_| u.iter().copied()).collect();
+    let mut succ = vec![0.0; xs.len()];
+    sim.simulate(&xs, &us, &ws, &mut succ)
+        .map_err(|source| WorkerError::Simulator {
+            cell,
+            input,
+            source,
+        })?;
+    Ok(bound_from_successors(params, cell, input, &xs, &ws, &succ))
+}
+
+/// Checks that a pair belongs to the run.
+pub fn check_pair(params: &SamplingParams, cell: u32, input: u32) -> Result<(), WorkerError> {
     let (n_x, n_u) = (params.grid.len(), params.inputs.len());
     if cell as usize >= n_x || input as usize >= n_u {
         return Err(WorkerError::OutOfRange {
@@ -56,35 +75,43 @@ pub fn solve_pair(
             n_u,
         });
     }
-    let n = params.n();
-    let nw = params.n_w();
+    Ok(())
+}
+
+/// The N sample points of a pair followed by the nominal point (x̂, 0): states and disturbances.
+pub fn pair_points(params: &SamplingParams, cell: u32, input: u32) -> (Vec<f64>, Vec<f64>) {
     let mut xs = Vec::new();
     let mut ws = Vec::new();
     params.samples_of(cell as usize, input as usize, &mut xs, &mut ws);
+    xs.extend_from_slice(&params.grid.center_vec(cell as usize));
+    ws.extend(std::iter::repeat_n(0.0, params.n_w()));
+    (xs, ws)
+}
+
+/// The growth bound of a pair from its points (as [`pair_points`]) and their successors
+/// (the nominal successor last).
+pub fn bound_from_successors(
+    params: &SamplingParams,
+    cell: u32,
+    input: u32,
+    xs: &[f64],
+    ws: &[f64],
+    succ: &[f64],
+) -> PairResult {
+    let n = params.n();
+    let nw = params.n_w();
     let ns = params.samples as usize;
-    // the nominal sample (x̂, 0) goes last in the same batch
-    let x_hat = params.grid.center_vec(cell as usize);
-    xs.extend_from_slice(&x_hat);
-    ws.extend(std::iter::repeat_n(0.0, nw));
-    let u = &params.inputs[input as usize];
-    let us: Vec<f64> = (0..ns + 1).flat_map(|_| u.iter().copied()).collect();
-    let mut succ = vec![0.0; (ns + 1) * n];
-    sim.simulate(&xs, &us, &ws, &mut succ)
-        .map_err(|source| WorkerError::Simulator {
-            cell,
-            input,
-            source,
-        })?;
-    let nominal = succ[ns * n..].to_vec();
+    let x_hat = &xs[ns * n..(ns + 1) * n];
+    let nominal = &succ[ns * n..(ns + 1) * n];
     let bound = growth_bound(
         &params.growth[input as usize],
-        &x_hat,
+        x_hat,
         &xs[..ns * n],
         &ws[..ns * nw],
         &succ[..ns * n],
-        &nominal,
+        nominal,
     );
-    Ok(PairResult { cell, input, bound })
+    PairResult { cell, input, bound }
 }
 
 /// Solves many pairs in parallel (in the caller's rayon pool); results in the order given.
@@ -122,7 +149,8 @@ pub struct LipschitzJob {
     pub delta: f64,
 }
 
-/// Batch maxima Γ_j of the slopes of `job`, batches `from..to`, in batch order.
+/// Batch maxima Γ_j of the slopes of `job`, batches `from..to`, in batch order, with an
+/// in-process simulator.
 pub fn lipschitz_maxima(
     job: &LipschitzJob,
     sim: &dyn Simulator,
@@ -132,55 +160,69 @@ pub fn lipschitz_maxima(
     (from..to)
         .into_par_iter()
         .map(|b| {
-            let d = job.lo.len();
-            let n = job.n;
-            let np = job.pairs_per_batch;
-            let mut xs = Vec::with_capacity(2 * np * n);
-            let mut ws = Vec::with_capacity(2 * np * (d - n));
-            let mut pts = Vec::with_capacity(2 * np * d);
-            let (mut p, mut q) = (vec![0.0; d], vec![0.0; d]);
-            for i in 0..np {
-                lipschitz_pair(
-                    job.seed,
-                    job.input_index,
-                    b as u64,
-                    i as u64,
-                    np as u64,
-                    &job.lo,
-                    &job.hi,
-                    job.delta,
-                    &mut p,
-                    &mut q,
-                );
-                for v in [&p, &q] {
-                    xs.extend_from_slice(&v[..n]);
-                    ws.extend_from_slice(&v[n..]);
-                    pts.extend_from_slice(v);
-                }
-            }
-            let us: Vec<f64> = (0..2 * np)
-                .flat_map(|_| job.input.iter().copied())
-                .collect();
-            let mut succ = vec![0.0; 2 * np * n];
+            let (xs, us, ws, pts) = lipschitz_points(job, b);
+            let mut succ = vec![0.0; xs.len()];
             sim.simulate(&xs, &us, &ws, &mut succ)?;
-            let mut mx = 0.0f64;
-            for i in 0..np {
-                let (a, b2) = (2 * i, 2 * i + 1);
-                if let Some(s) = slope(
-                    &pts[a * d..(a + 1) * d],
-                    &pts[b2 * d..(b2 + 1) * d],
-                    &succ[a * n..(a + 1) * n],
-                    &succ[b2 * n..(b2 + 1) * n],
-                ) {
-                    // a non-finite slope poisons the batch: report it as infinite
-                    mx = if s.is_finite() {
-                        mx.max(s)
-                    } else {
-                        f64::INFINITY
-                    };
-                }
-            }
-            Ok(mx)
+            Ok(lipschitz_batch_max(job, &pts, &succ))
         })
         .collect()
+}
+
+/// The points of batch `b` of a Lipschitz job: `(xs, us, ws, points)`, the two points of pair i
+/// at positions 2i and 2i+1; `points` are the (x, w) concatenations.
+pub fn lipschitz_points(job: &LipschitzJob, b: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
+    let d = job.lo.len();
+    let n = job.n;
+    let np = job.pairs_per_batch;
+    let mut xs = Vec::with_capacity(2 * np * n);
+    let mut ws = Vec::with_capacity(2 * np * (d - n));
+    let mut pts = Vec::with_capacity(2 * np * d);
+    let (mut p, mut q) = (vec![0.0; d], vec![0.0; d]);
+    for i in 0..np {
+        lipschitz_pair(
+            job.seed,
+            job.input_index,
+            b as u64,
+            i as u64,
+            np as u64,
+            &job.lo,
+            &job.hi,
+            job.delta,
+            &mut p,
+            &mut q,
+        );
+        for v in [&p, &q] {
+            xs.extend_from_slice(&v[..n]);
+            ws.extend_from_slice(&v[n..]);
+            pts.extend_from_slice(v);
+        }
+    }
+    let us: Vec<f64> = (0..2 * np)
+        .flat_map(|_| job.input.iter().copied())
+        .collect();
+    (xs, us, ws, pts)
+}
+
+/// The largest slope of a batch from its points and successors; infinite when a successor is
+/// not finite.
+pub fn lipschitz_batch_max(job: &LipschitzJob, pts: &[f64], succ: &[f64]) -> f64 {
+    let d = job.lo.len();
+    let n = job.n;
+    let mut mx = 0.0f64;
+    for i in 0..job.pairs_per_batch {
+        let (a, b2) = (2 * i, 2 * i + 1);
+        if let Some(s) = slope(
+            &pts[a * d..(a + 1) * d],
+            &pts[b2 * d..(b2 + 1) * d],
+            &succ[a * n..(a + 1) * n],
+            &succ[b2 * n..(b2 + 1) * n],
+        ) {
+            mx = if s.is_finite() {
+                mx.max(s)
+            } else {
+                f64::INFINITY
+            };
+        }
+    }
+    mx
 }

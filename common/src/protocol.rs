@@ -1,0 +1,612 @@
+//! The wire protocol: key expressions, messages and their encoding (docs/protocol.md).
+//!
+//! Every payload is `[u32 little-endian protocol version][bincode 2 body]`, the body encoded with
+//! little-endian fixed-width integers (`bincode::config::standard().with_little_endian()
+//! .with_fixed_int_encoding()`), at most [`MAX_MESSAGE`] bytes. The version is checked before
+//! the body is decoded, so a mismatch is reported as such, naming both versions and the side to
+//! upgrade. Every decoded message is then validated ([`Validate`]); nothing from the bus is
+//! trusted before that.
+
+use crate::growth::{GrowthBound, PairStatus};
+use crate::task::{PairResult, SamplingParams};
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+/// The protocol version carried by every message.
+pub const PROTOCOL_VERSION: u32 = 1;
+
+/// Largest payload accepted (bytes).
+pub const MAX_MESSAGE: usize = 64 << 20;
+
+/// Protocol errors.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ProtocolError {
+    /// The peer speaks another protocol version.
+    #[error(
+        "protocol version mismatch: the {peer} speaks version {theirs}, this {us} speaks version {ours}; upgrade the {}",
+        if theirs < ours { peer } else { us }
+    )]
+    Version {
+        /// Our version.
+        ours: u32,
+        /// Theirs.
+        theirs: u32,
+        /// Our role.
+        us: &'static str,
+        /// The sender's role.
+        peer: &'static str,
+    },
+    /// Too short, too long or undecodable.
+    #[error("malformed message from the {peer}: {reason}")]
+    Malformed {
+        /// The sender's role.
+        peer: &'static str,
+        /// What is wrong.
+        reason: String,
+    },
+    /// Decoded, but inconsistent (wrong lengths, dimensions, non-finite numbers where not allowed).
+    #[error("invalid message from the {peer}: {reason}")]
+    Invalid {
+        /// The sender's role.
+        peer: &'static str,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+fn cfg() -> impl bincode::config::Config {
+    bincode::config::standard()
+        .with_little_endian()
+        .with_fixed_int_encoding()
+        .with_limit::<MAX_MESSAGE>()
+}
+
+/// Encodes a message with the version prefix.
+pub fn encode<T: Serialize>(msg: &T) -> Vec<u8> {
+    let mut out = PROTOCOL_VERSION.to_le_bytes().to_vec();
+    out.extend(bincode::serde::encode_to_vec(msg, cfg()).expect("protocol messages always encode"));
+    out
+}
+
+/// Encodes a message with another version prefix (tests of version handling).
+pub fn encode_with_version<T: Serialize>(msg: &T, version: u32) -> Vec<u8> {
+    let mut out = version.to_le_bytes().to_vec();
+    out.extend(bincode::serde::encode_to_vec(msg, cfg()).expect("protocol messages always encode"));
+    out
+}
+
+/// Decodes and validates a message; `us` and `peer` name the roles for error messages.
+pub fn decode<T: DeserializeOwned + Validate>(
+    bytes: &[u8],
+    us: &'static str,
+    peer: &'static str,
+) -> Result<T, ProtocolError> {
+    if bytes.len() < 4 {
+        return Err(ProtocolError::Malformed {
+            peer,
+            reason: format!("{} bytes, shorter than the version prefix", bytes.len()),
+        });
+    }
+    if bytes.len() > MAX_MESSAGE {
+        return Err(ProtocolError::Malformed {
+            peer,
+            reason: format!("{} bytes, above the limit of {MAX_MESSAGE}", bytes.len()),
+        });
+    }
+    let theirs = u32::from_le_bytes([bytes[0], bytes[1], bytes[2], bytes[3]]);
+    if theirs != PROTOCOL_VERSION {
+        return Err(ProtocolError::Version {
+            ours: PROTOCOL_VERSION,
+            theirs,
+            us,
+            peer,
+        });
+    }
+    let (msg, used): (T, usize) =
+        bincode::serde::decode_from_slice(&bytes[4..], cfg()).map_err(|e| {
+            ProtocolError::Malformed {
+                peer,
+                reason: e.to_string(),
+            }
+        })?;
+    if used != bytes.len() - 4 {
+        return Err(ProtocolError::Malformed {
+            peer,
+            reason: format!("{} trailing bytes", bytes.len() - 4 - used),
+        });
+    }
+    msg.validate()
+        .map_err(|reason| ProtocolError::Invalid { peer, reason })?;
+    Ok(msg)
+}
+
+/// Structural validation of a decoded message.
+pub trait Validate {
+    /// `Err(reason)` when the message is inconsistent.
+    fn validate(&self) -> Result<(), String>;
+}
+
+fn finite(name: &str, v: &[f64]) -> Result<(), String> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(i) => Err(format!("{name}[{i}] is not finite")),
+        None => Ok(()),
+    }
+}
+
+/// Key expressions. `run` is the run id; every key of a run carries it.
+pub mod keys {
+    /// Root of every key.
+    pub const ROOT: &str = "ddabs";
+    /// Coordinator's work queryable.
+    pub fn work(run: &str) -> String {
+        format!("{ROOT}/{run}/work")
+    }
+    /// Coordinator's result queryable.
+    pub fn result(run: &str) -> String {
+        format!("{ROOT}/{run}/result")
+    }
+    /// Coordinator's run-parameters queryable.
+    pub fn params(run: &str) -> String {
+        format!("{ROOT}/{run}/params")
+    }
+    /// A simulator's queryable for a run (`run` may be `*`).
+    pub fn sim(run: &str, model: &str, sim: &str) -> String {
+        format!("{ROOT}/{run}/sim/{model}/{sim}")
+    }
+    /// Liveliness token of a coordinator.
+    pub fn live_coordinator(run: &str) -> String {
+        format!("{ROOT}/live/coordinator/{run}")
+    }
+    /// Liveliness token of a worker: `ddabs/live/worker/<id>/<version>/<threads>`.
+    pub fn live_worker(id: &str, threads: usize) -> String {
+        format!(
+            "{ROOT}/live/worker/{id}/{}/{threads}",
+            super::PROTOCOL_VERSION
+        )
+    }
+    /// Liveliness token of a simulator: `ddabs/live/sim/<model>/<id>/<version>`.
+    pub fn live_sim(model: &str, id: &str) -> String {
+        format!("{ROOT}/live/sim/{model}/{id}/{}", super::PROTOCOL_VERSION)
+    }
+    /// Checks that an id or model name is a single safe key chunk.
+    pub fn valid_chunk(s: &str) -> bool {
+        !s.is_empty()
+            && s.len() <= 128
+            && s.bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_' || b == b'.')
+    }
+}
+
+/// Worker -> coordinator (`ddabs/<run>/work`): asking for a task.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct WorkRequest {
+    /// The worker's id (its liveliness token names it).
+    pub worker: String,
+    /// Tasks the worker has in flight.
+    pub in_flight: u32,
+}
+
+impl Validate for WorkRequest {
+    fn validate(&self) -> Result<(), String> {
+        if !keys::valid_chunk(&self.worker) {
+            return Err(format!("bad worker id {:?}", self.worker));
+        }
+        Ok(())
+    }
+}
+
+/// What a task asks for.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum TaskKind {
+    /// Growth bounds of these (cell, input) pairs.
+    Bounds {
+        /// The pairs.
+        pairs: Vec<(u32, u32)>,
+    },
+    /// Batch maxima `from..to` of Algorithm 2 for one input.
+    Lipschitz {
+        /// Input index.
+        input: u32,
+        /// First batch.
+        from: u32,
+        /// One past the last batch.
+        to: u32,
+    },
+}
+
+/// A task.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Task {
+    /// Task id, unique within the run.
+    pub id: u64,
+    /// Revision of the run parameters the task needs.
+    pub revision: u32,
+    /// Lease: after this many milliseconds without a result the task is issued again.
+    pub lease_ms: u64,
+    /// What to do.
+    pub kind: TaskKind,
+}
+
+/// Coordinator -> worker: the reply to a [`WorkRequest`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum WorkReply {
+    /// Do this.
+    Task(Task),
+    /// Nothing to hand out now; ask again after this many milliseconds.
+    Wait(u32),
+    /// The run is over.
+    Done,
+}
+
+impl Validate for WorkReply {
+    fn validate(&self) -> Result<(), String> {
+        if let WorkReply::Task(t) = self {
+            match &t.kind {
+                TaskKind::Bounds { pairs } if pairs.is_empty() || pairs.len() > 1 << 20 => {
+                    return Err(format!("a task with {} pairs", pairs.len()))
+                }
+                TaskKind::Lipschitz { from, to, .. } if from >= to => {
+                    return Err("an empty Lipschitz task".into())
+                }
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Worker -> coordinator (`ddabs/<run>/params`): which revision of the run parameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ParamsRequest {
+    /// The revision a task named.
+    pub revision: u32,
+}
+
+impl Validate for ParamsRequest {
+    fn validate(&self) -> Result<(), String> {
+        Ok(())
+    }
+}
+
+/// Algorithm 2's job description for one run (the parts shared by all inputs).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LipschitzSpec {
+    /// Lower corner of X × W.
+    pub lo: Vec<f64>,
+    /// Upper corner of X × W.
+    pub hi: Vec<f64>,
+    /// Batches m.
+    pub batches: u32,
+    /// Pairs per batch.
+    pub pairs_per_batch: u32,
+    /// δ.
+    pub delta: f64,
+}
+
+/// Coordinator -> worker (`ddabs/<run>/params`): what every task of a run needs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunParams {
+    /// Run id.
+    pub run: String,
+    /// Revision (raised when L, and with it γ, changes).
+    pub revision: u32,
+    /// The simulator model the run needs.
+    pub model: String,
+    /// Sampling parameters (γ and L may be placeholders before the Lipschitz phase ends).
+    pub sampling: SamplingParams,
+    /// Algorithm 2's domain and sizes.
+    pub lipschitz: LipschitzSpec,
+}
+
+impl Validate for RunParams {
+    fn validate(&self) -> Result<(), String> {
+        let s = &self.sampling;
+        let n = s.grid.dim();
+        if n == 0
+            || n > 64
+            || s.grid.n.len() != n
+            || s.grid.eta.len() != n
+            || s.grid.first.len() != n
+        {
+            return Err("inconsistent grid".into());
+        }
+        if s.inputs.is_empty() || s.growth.len() != s.inputs.len() {
+            return Err("inputs and growth parameters disagree".into());
+        }
+        let m = s.inputs[0].len();
+        if s.inputs.iter().any(|u| u.len() != m) {
+            return Err("inputs of different dimensions".into());
+        }
+        for u in &s.inputs {
+            finite("input", u)?;
+        }
+        finite("eta", &s.grid.eta)?;
+        finite("first", &s.grid.first)?;
+        finite("w_bar", &s.w_bar)?;
+        if s.samples == 0 || s.samples > 1 << 32 {
+            return Err(format!("{} samples per pair", s.samples));
+        }
+        for g in &s.growth {
+            if g.cell_radius.len() != n || g.weight_radius.len() != n || g.theta_max.len() != n {
+                return Err("growth parameters of the wrong dimension".into());
+            }
+            finite("gamma", &[g.gamma, g.lipschitz])?;
+        }
+        let d = n + s.w_bar.len();
+        if self.lipschitz.lo.len() != d || self.lipschitz.hi.len() != d {
+            return Err("Lipschitz domain of the wrong dimension".into());
+        }
+        if !keys::valid_chunk(&self.model) {
+            return Err(format!("bad model name {:?}", self.model));
+        }
+        Ok(())
+    }
+}
+
+/// What a worker sends back.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum ResultBody {
+    /// Growth bounds, in the task's pair order.
+    Bounds(Vec<PairResult>),
+    /// Batch maxima, in batch order.
+    Lipschitz(Vec<f64>),
+    /// The task could not be done; `fatal` stops the run.
+    Failed {
+        /// What went wrong (names cell, input and simulator where it can).
+        message: String,
+        /// Whether no retry can help.
+        fatal: bool,
+    },
+}
+
+/// Worker -> coordinator (`ddabs/<run>/result`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TaskResult {
+    /// Task id.
+    pub task: u64,
+    /// Parameter revision used.
+    pub revision: u32,
+    /// Worker id.
+    pub worker: String,
+    /// Simulations the task ran.
+    pub simulations: u64,
+    /// The result.
+    pub body: ResultBody,
+}
+
+impl Validate for TaskResult {
+    fn validate(&self) -> Result<(), String> {
+        if !keys::valid_chunk(&self.worker) {
+            return Err(format!("bad worker id {:?}", self.worker));
+        }
+        if let ResultBody::Bounds(rs) = &self.body {
+            for r in rs {
+                validate_bound(&r.bound)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+fn validate_bound(b: &GrowthBound) -> Result<(), String> {
+    let n = b.center.len();
+    if n == 0
+        || b.radius.len() != n
+        || b.theta2.len() != n
+        || !(b.theta1.is_empty() || b.theta1.len() == n * n)
+    {
+        return Err("growth bound of inconsistent dimensions".into());
+    }
+    if b.status == PairStatus::Valid {
+        finite("center", &b.center)?;
+        finite("radius", &b.radius)?;
+        if b.radius.iter().any(|r| *r < 0.0) {
+            return Err("negative radius".into());
+        }
+    }
+    Ok(())
+}
+
+/// The coordinator's answer to a [`TaskResult`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum ResultAck {
+    /// Stored.
+    Accepted,
+    /// Not needed (late, duplicate, or of an old revision).
+    Ignored(String),
+    /// Refused: the result does not fit its task.
+    Rejected(String),
+}
+
+impl Validate for ResultAck {
+    fn validate(&self) -> Result<(), String> {
+        Ok(())
+    }
+}
+
+/// Sample points a simulator regenerates from their keys (docs/protocol.md, "Sample generator").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct KeyedBlock {
+    /// Generator stream (1 = nominal samples).
+    pub stream: u64,
+    /// Cell id.
+    pub cell: u64,
+    /// Input index.
+    pub input: u64,
+    /// First sample index.
+    pub start: u64,
+    /// Number of samples.
+    pub count: u64,
+    /// Lower corner of the sample space (state coordinates, then disturbance).
+    pub lo: Vec<f64>,
+    /// Upper corner.
+    pub hi: Vec<f64>,
+    /// The input applied.
+    pub u: Vec<f64>,
+    /// Explicit (x, w) points simulated after the keyed ones (e.g. the nominal point).
+    pub extra: Vec<f64>,
+}
+
+/// Worker -> simulator (`ddabs/<run>/sim/<model>/<sim>`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum SimRequest {
+    /// Dimensions and τ.
+    Info,
+    /// Explicit points: `xs` (k × n), `us` (k × m), `ws` (k × n_w).
+    Points {
+        /// States.
+        xs: Vec<f64>,
+        /// Inputs.
+        us: Vec<f64>,
+        /// Disturbances.
+        ws: Vec<f64>,
+    },
+    /// Points the simulator regenerates from their keys.
+    Keyed {
+        /// Run seed.
+        seed: u64,
+        /// State dimension (the first `n` coordinates of each point).
+        n: u32,
+        /// Blocks of samples.
+        blocks: Vec<KeyedBlock>,
+    },
+}
+
+impl Validate for SimRequest {
+    fn validate(&self) -> Result<(), String> {
+        match self {
+            SimRequest::Info => Ok(()),
+            SimRequest::Points { xs, us, ws } => {
+                finite("xs", xs)?;
+                finite("us", us)?;
+                finite("ws", ws)
+            }
+            SimRequest::Keyed { n, blocks, .. } => {
+                let mut total = 0u64;
+                for b in blocks {
+                    let d = b.lo.len();
+                    if d < *n as usize || b.hi.len() != d || b.extra.len() % d.max(1) != 0 {
+                        return Err("keyed block of inconsistent dimensions".into());
+                    }
+                    finite("lo", &b.lo)?;
+                    finite("hi", &b.hi)?;
+                    finite("u", &b.u)?;
+                    finite("extra", &b.extra)?;
+                    total = total.saturating_add(b.count);
+                }
+                if total > 1 << 28 {
+                    return Err(format!("{total} samples in one request"));
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+impl SimRequest {
+    /// Number of points (successors of dimension `n` the reply must carry).
+    pub fn expected_points(&self, n: usize) -> usize {
+        match self {
+            SimRequest::Info => 0,
+            SimRequest::Points { xs, .. } => xs.len() / n.max(1),
+            SimRequest::Keyed { blocks, .. } => blocks
+                .iter()
+                .map(|b| b.count as usize + b.extra.len() / b.lo.len().max(1))
+                .sum(),
+        }
+    }
+}
+
+/// What a simulator offers.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SimInfo {
+    /// Model name.
+    pub model: String,
+    /// State dimension.
+    pub state_dim: u32,
+    /// Input dimension.
+    pub input_dim: u32,
+    /// Disturbance dimension.
+    pub dist_dim: u32,
+    /// τ.
+    pub tau: f64,
+}
+
+/// Simulator -> worker.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum SimReply {
+    /// Dimensions and τ.
+    Info(SimInfo),
+    /// Successors, `n` per point, in request order (may be non-finite: that is data).
+    Successors(Vec<f64>),
+    /// The simulator refused the request.
+    Error(String),
+}
+
+impl Validate for SimReply {
+    fn validate(&self) -> Result<(), String> {
+        if let SimReply::Info(i) = self {
+            if i.state_dim == 0
+                || i.state_dim > 64
+                || i.input_dim > 64
+                || i.dist_dim > 64
+                || !(i.tau > 0.0)
+            {
+                return Err("implausible simulator description".into());
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_and_version_errors() {
+        let m = WorkRequest {
+            worker: "w1".into(),
+            in_flight: 2,
+        };
+        let b = encode(&m);
+        assert_eq!(&b[..4], &PROTOCOL_VERSION.to_le_bytes());
+        let d: WorkRequest = decode(&b, "coordinator", "worker").unwrap();
+        assert_eq!(d, m);
+        let old = encode_with_version(&m, 0);
+        let e = decode::<WorkRequest>(&old, "coordinator", "worker").unwrap_err();
+        assert!(e.to_string().contains("upgrade the worker"), "{e}");
+        let new = encode_with_version(&m, 9);
+        let e = decode::<WorkRequest>(&new, "coordinator", "worker").unwrap_err();
+        assert!(e.to_string().contains("upgrade the coordinator"), "{e}");
+        assert!(decode::<WorkRequest>(&b[..3], "c", "w").is_err());
+        assert!(decode::<WorkRequest>(&b[..b.len() - 1], "c", "w").is_err());
+        let mut extra = b.clone();
+        extra.push(0);
+        assert!(decode::<WorkRequest>(&extra, "c", "w").is_err());
+        let bad = encode(&WorkRequest {
+            worker: "a/b".into(),
+            in_flight: 0,
+        });
+        assert!(matches!(
+            decode::<WorkRequest>(&bad, "c", "w"),
+            Err(ProtocolError::Invalid { .. })
+        ));
+    }
+
+    #[test]
+    fn garbage_never_panics() {
+        let mut s = 1u64;
+        for len in 0..2000usize {
+            let mut bytes = PROTOCOL_VERSION.to_le_bytes().to_vec();
+            for _ in 0..len % 97 {
+                s = crate::rng::mix(s);
+                bytes.push(s as u8);
+            }
+            let _ = decode::<SimReply>(&bytes, "worker", "simulator");
+            let _ = decode::<TaskResult>(&bytes, "coordinator", "worker");
+            let _ = decode::<RunParams>(&bytes, "worker", "coordinator");
+            let _ = decode::<SimRequest>(&bytes, "simulator", "worker");
+        }
+    }
+}

@@ -1,0 +1,194 @@
+//! Running on the bus: the coordinator role, and the embedded default of `ddabs run` that starts
+//! the coordinator, K workers and the built-in simulator in one process, talking over real Zenoh
+//! sessions on loopback.
+
+use crate::bus::{BusCoordinator, BusExecutor, DEFAULT_LEASE};
+use crate::run::{run_with, RunOptions, RunOutput};
+use anyhow::{Context, Result};
+use ddabs_common::config::Resolved;
+use ddabs_common::protocol::keys;
+use ddabs_sim_adapters::bus::{self, BusOptions};
+use ddabs_sim_adapters::BUILTIN;
+use ddabs_worker::node::{run_worker, WorkerOptions};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::watch;
+
+/// What to start next to the coordinator.
+#[derive(Clone, Debug)]
+pub struct Embedded {
+    /// Workers to start (when none is there already).
+    pub workers: usize,
+    /// Solver threads per worker (default: cores / workers).
+    pub threads: Option<usize>,
+    /// Whether workers may call the built-in simulator in-process instead of over the bus.
+    pub local_sim: bool,
+    /// Whether to start anything at all (false for `ddabs coordinator`).
+    pub start_nodes: bool,
+}
+
+/// A tokio runtime for the bus roles.
+pub fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
+fn run_id() -> String {
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default();
+    format!(
+        "run-{:x}-{:x}",
+        std::process::id(),
+        t.as_nanos() & 0xffff_ffff
+    )
+}
+
+async fn live(session: &zenoh::Session, key: &str) -> usize {
+    let Ok(r) = session
+        .liveliness()
+        .get(key)
+        .timeout(Duration::from_secs(1))
+        .await
+    else {
+        return 0;
+    };
+    let mut n = 0;
+    while r.recv_async().await.is_ok() {
+        n += 1;
+    }
+    n
+}
+
+/// Runs a configuration on the bus. With no endpoints, it listens on a free loopback port and
+/// starts everything itself; with `--connect` it joins a deployment and starts only what is not
+/// there.
+pub fn run_on_bus(
+    r: &Resolved,
+    opts: &RunOptions,
+    mut bus_opts: BusOptions,
+    emb: Embedded,
+) -> Result<RunOutput> {
+    let rt = runtime()?;
+    let standalone =
+        bus_opts.listen.is_empty() && bus_opts.connect.is_empty() && bus_opts.config_file.is_none();
+    if standalone {
+        let port = bus::free_loopback_port().context("finding a free loopback port")?;
+        bus_opts.listen = vec![format!("tcp/127.0.0.1:{port}")];
+    }
+    let session = rt.block_on(bus::open(&bus_opts))?;
+    let endpoint: Vec<String> = if !bus_opts.listen.is_empty() {
+        bus_opts.listen.clone()
+    } else {
+        bus_opts.connect.clone()
+    };
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let mut handles = Vec::new();
+    if emb.start_nodes {
+        let model = r.config.system.simulator.clone();
+        let (have_workers, have_sims) = rt.block_on(async {
+            (
+                live(&session, &format!("{}/live/worker/**", keys::ROOT)).await,
+                live(&session, &format!("{}/live/sim/{model}/**", keys::ROOT)).await,
+            )
+        });
+        let node_opts = BusOptions {
+            listen: Vec::new(),
+            connect: endpoint.clone(),
+            config_file: if standalone {
+                None
+            } else {
+                bus_opts.config_file.clone()
+            },
+        };
+        let builtin = BUILTIN.contains(&model.as_str());
+        let model_obj = if builtin {
+            Some(ddabs_sim_adapters::builtin(
+                &model,
+                r.config.system.tau,
+                &r.config.system.options,
+            )?)
+        } else {
+            None
+        };
+        let cores = std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(2);
+        if have_sims == 0 && builtin && !emb.local_sim {
+            let m =
+                ddabs_sim_adapters::builtin(&model, r.config.system.tau, &r.config.system.options)?;
+            let sess = rt.block_on(bus::open(&node_opts))?;
+            let mut stop = stop_rx.clone();
+            let sim: Arc<dyn ddabs_sim_adapters::Simulator> = Arc::from(m.sim);
+            let model = model.clone();
+            let threads = emb.threads.unwrap_or(cores);
+            handles.push(rt.spawn(async move {
+                let _ =
+                    ddabs_sim_adapters::node::serve(sess, model, sim, Some(threads), async move {
+                        let _ = stop.wait_for(|s| *s).await;
+                    })
+                    .await;
+            }));
+        } else if have_sims == 0 && !builtin {
+            tracing::info!(
+                "waiting for a simulator of model `{model}` to connect ({})",
+                endpoint.join(", ")
+            );
+        }
+        if have_workers == 0 {
+            let k = emb.workers.max(1);
+            let threads = emb.threads.unwrap_or((cores / k).max(1));
+            let local = if emb.local_sim {
+                model_obj.map(|m| {
+                    (
+                        model.clone(),
+                        Arc::<dyn ddabs_sim_adapters::Simulator>::from(m.sim),
+                    )
+                })
+            } else {
+                None
+            };
+            for _ in 0..k {
+                let sess = rt.block_on(bus::open(&node_opts))?;
+                let mut stop = stop_rx.clone();
+                let wo = WorkerOptions {
+                    threads,
+                    slots: 2,
+                    local_sim: local.clone(),
+                    max_tasks: None,
+                };
+                handles.push(rt.spawn(async move {
+                    let _ = run_worker(sess, wo, async move {
+                        let _ = stop.wait_for(|s| *s).await;
+                    })
+                    .await;
+                }));
+            }
+        }
+    }
+    let coord = rt.block_on(BusCoordinator::start(session, run_id(), DEFAULT_LEASE))?;
+    tracing::info!(
+        run = coord.run,
+        endpoints = endpoint.join(", "),
+        "coordinator ready"
+    );
+    let mut exec = BusExecutor {
+        coord,
+        rt: &rt,
+        task_pairs: 64,
+        task_batches: 50,
+    };
+    let out = run_with(r, opts, &mut exec);
+    let BusExecutor { coord, .. } = exec;
+    rt.block_on(coord.finish());
+    let _ = stop_tx.send(true);
+    rt.block_on(async {
+        for h in handles {
+            let _ = tokio::time::timeout(Duration::from_secs(5), h).await;
+        }
+    });
+    rt.shutdown_timeout(Duration::from_secs(2));
+    out
+}

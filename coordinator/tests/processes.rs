@@ -1,0 +1,342 @@
+//! Multi-process tests: coordinator, workers and simulators as separate OS processes on loopback.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn bin() -> &'static str {
+    env!("CARGO_BIN_EXE_ddabs")
+}
+
+fn example(name: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .join("examples")
+        .join(name)
+        .display()
+        .to_string()
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("ddabs-proc-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A child process killed when dropped.
+struct Proc(Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn spawn(args: &[&str]) -> Proc {
+    Proc(
+        Command::new(bin())
+            .args(args)
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("starting ddabs"),
+    )
+}
+
+fn wait(p: &mut Proc, limit: Duration) -> Output {
+    let start = Instant::now();
+    while start.elapsed() < limit {
+        if p.0.try_wait().unwrap().is_some() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    if p.0.try_wait().unwrap().is_none() {
+        let _ = p.0.kill();
+    }
+    let child = std::mem::replace(
+        &mut p.0,
+        Command::new("true").spawn().expect("placeholder process"),
+    );
+    child.wait_with_output().unwrap()
+}
+
+fn embedded(cfg: &str, dir: &Path) {
+    let o = Command::new(bin())
+        .args([
+            "run",
+            cfg,
+            "--sim-on-bus",
+            "--workers",
+            "2",
+            "--out",
+            dir.to_str().unwrap(),
+        ])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+fn same_outputs(a: &Path, b: &Path) {
+    for f in ["controller.scs", "abstraction.bin"] {
+        assert_eq!(
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+            "{f} differs"
+        );
+    }
+    let strip = |p: &Path| {
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(p.join("summary.json")).unwrap())
+                .unwrap();
+        let o = v.as_object_mut().unwrap();
+        o.remove("seconds");
+        o.remove("workers");
+        v
+    };
+    assert_eq!(
+        strip(a),
+        strip(b),
+        "summary.json differs beyond seconds and workers"
+    );
+}
+
+fn medium_config(dir: &Path) -> String {
+    // dcdc on a 100 x 100 grid: long enough to kill a worker half-way
+    let text = std::fs::read_to_string(example("dcdc-quick.toml"))
+        .unwrap()
+        .replace("eta = [0.05, 0.05]", "eta = [0.01, 0.01]");
+    let p = dir.join("medium.toml");
+    std::fs::write(&p, text).unwrap();
+    p.display().to_string()
+}
+
+#[test]
+fn separate_processes_match_the_embedded_run() {
+    let d = tmp("sep");
+    let cfg = medium_config(&d);
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let out = d.join("bus");
+    let mut coord = spawn(&[
+        "coordinator",
+        &cfg,
+        "--listen",
+        &ep,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
+    let _w1 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    let _w2 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    let o = wait(&mut coord, Duration::from_secs(120));
+    assert!(
+        o.status.success(),
+        "coordinator: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let emb = d.join("embedded");
+    embedded(&cfg, &emb);
+    same_outputs(&out, &emb);
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(
+        s["workers"].as_object().unwrap().len(),
+        2,
+        "both workers should have worked: {}",
+        s["workers"]
+    );
+}
+
+#[test]
+fn a_worker_killed_half_way_changes_nothing() {
+    let d = tmp("kill");
+    let cfg = medium_config(&d);
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let out = d.join("bus");
+    let mut coord = spawn(&[
+        "coordinator",
+        &cfg,
+        "--listen",
+        &ep,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
+    let mut victim = spawn(&["worker", "--connect", &ep, "--threads", "1", "--slots", "1"]);
+    std::thread::sleep(Duration::from_millis(2500));
+    assert!(
+        coord.0.try_wait().unwrap().is_none(),
+        "the run finished before the worker could be killed"
+    );
+    victim.0.kill().unwrap(); // SIGKILL
+    let _ = victim.0.wait();
+    let _rescuer = spawn(&["worker", "--connect", &ep, "--threads", "2"]);
+    let o = wait(&mut coord, Duration::from_secs(300));
+    assert!(
+        o.status.success(),
+        "coordinator: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let emb = d.join("embedded");
+    embedded(&cfg, &emb);
+    same_outputs(&out, &emb);
+}
+
+fn run_with_sim(tag: &str, sims: &[&[&str]]) -> (Output, PathBuf) {
+    let d = tmp(tag);
+    let cfg = example("dcdc-quick.toml");
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let out = d.join("out");
+    let mut coord = spawn(&[
+        "coordinator",
+        &cfg,
+        "--listen",
+        &ep,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let mut keep = Vec::new();
+    for extra in sims {
+        let mut args = vec!["sim", "dcdc", "--connect", ep.as_str(), "--threads", "1"];
+        args.extend_from_slice(extra);
+        keep.push(spawn(&args));
+    }
+    let _w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    (wait(&mut coord, Duration::from_secs(120)), out)
+}
+
+#[test]
+fn a_simulator_answering_nan_makes_pairs_invalid_not_the_run() {
+    let (o, out) = run_with_sim("nan", &[&["--fault", "nan"]]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert!(
+        s["non_finite_pairs"].as_u64().unwrap() > 0,
+        "{}",
+        s["pair_status"]
+    );
+    assert_eq!(s["pair_status"]["non-finite"], s["non_finite_pairs"]);
+}
+
+#[test]
+fn a_simulator_answering_the_wrong_length_stops_the_run_with_a_clear_error() {
+    let (o, out) = run_with_sim("short", &[&["--fault", "short"]]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("values") && e.contains("expected") && e.contains("input") && e.contains("sim-"),
+        "{e}"
+    );
+    assert!(
+        !out.join("summary.json").exists(),
+        "nothing half-done may be presented as a result"
+    );
+}
+
+#[test]
+fn a_simulator_of_an_old_protocol_version_is_named() {
+    let (o, out) = run_with_sim("old", &[&["--fault", "old-version"]]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("version 0") && e.contains("upgrade the simulator"),
+        "{e}"
+    );
+    assert!(!out.join("summary.json").exists());
+}
+
+#[test]
+fn a_bad_simulator_next_to_a_good_one_is_routed_around() {
+    let (o, out) = run_with_sim("mixed", &[&["--fault", "short"], &[]]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let emb = out.parent().unwrap().join("embedded");
+    embedded(&example("dcdc-quick.toml"), &emb);
+    same_outputs(&out, &emb);
+}
+
+fn python_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .join("sim-adapters")
+        .join("python")
+}
+
+#[test]
+fn the_python_generator_matches_the_test_vectors() {
+    // the same vectors as common/src/rng.rs, from the Python implementation of docs/protocol.md
+    let o = Command::new("python3")
+        .current_dir(python_dir())
+        .args([
+            "-c",
+            "import ddabs_protocol as p\n\
+             k = p.key(42, 1, 7, 1, 0)\n\
+             assert p.mix(0) == 0xE220A8397B1DCDAF\n\
+             assert k == 0x571392CA9DB519A4, hex(k)\n\
+             assert p.word(k, 0) == 0x6A8513E5B70A8A5D\n\
+             assert p.point_in_box(k, [0.0, -1.0], [1.0, 1.0]) == [0.4160931049182556, -0.2741940348930354]\n",
+        ])
+        .output()
+        .expect("python3 is needed for the interoperability tests");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn the_python_simulator_serves_a_run_to_completion() {
+    let d = tmp("python");
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let out = d.join("out");
+    let mut coord = spawn(&[
+        "coordinator",
+        &example("pendulum.toml"),
+        "--listen",
+        &ep,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let py = Command::new("python3")
+        .arg(python_dir().join("pendulum_sim.py"))
+        .args(["--connect", &ep])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect(
+            "python3 with the eclipse-zenoh package (pip install eclipse-zenoh==1.10.2) is needed",
+        );
+    let _py = Proc(py);
+    let _w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    let o = wait(&mut coord, Duration::from_secs(120));
+    assert!(
+        o.status.success(),
+        "coordinator: {} (is the eclipse-zenoh Python package installed?)",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s["simulator"], "pendulum");
+    assert_eq!(s["n_x"], 100);
+    assert_eq!(s["n_u"], 3);
+    let pairs = s["pair_status"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum::<u64>();
+    assert_eq!(pairs, 300);
+    assert!(s["valid_pairs"].as_u64().unwrap() > 0);
+}

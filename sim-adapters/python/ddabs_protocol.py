@@ -1,0 +1,112 @@
+"""ddabs wire protocol for Python: the envelope, the bincode layouts of the simulator messages and
+the project's sample generator, written from docs/protocol.md alone (no Rust code involved)."""
+
+import struct
+
+PROTOCOL_VERSION = 1
+M64 = (1 << 64) - 1
+
+
+def mix(z):
+    """SplitMix64 finaliser of z + 0x9E3779B97F4A7C15."""
+    z = (z + 0x9E3779B97F4A7C15) & M64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & M64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & M64
+    return z ^ (z >> 31)
+
+
+def key(seed, stream, cell, inp, index):
+    return mix(mix(mix(mix(mix(seed) ^ stream) ^ cell) ^ inp) ^ index)
+
+
+def word(k, j):
+    return mix(k ^ (((j + 1) * 0xD1B54A32D192ED03) & M64))
+
+
+def unit(w):
+    return (w >> 11) * (1.0 / (1 << 53))
+
+
+def point_in_box(k, lo, hi):
+    return [lo[j] + unit(word(k, j)) * (hi[j] - lo[j]) for j in range(len(lo))]
+
+
+class Reader:
+    def __init__(self, data):
+        self.data = data
+        self.pos = 0
+
+    def take(self, n):
+        if self.pos + n > len(self.data):
+            raise ValueError("message too short")
+        b = self.data[self.pos:self.pos + n]
+        self.pos += n
+        return b
+
+    def u32(self):
+        return struct.unpack("<I", self.take(4))[0]
+
+    def u64(self):
+        return struct.unpack("<Q", self.take(8))[0]
+
+    def f64s(self):
+        n = self.u64()
+        if n > (len(self.data) - self.pos) // 8:
+            raise ValueError("vector longer than the message")
+        return list(struct.unpack("<%dd" % n, self.take(8 * n)))
+
+
+def f64s(values):
+    return struct.pack("<Q", len(values)) + struct.pack("<%dd" % len(values), *values)
+
+
+def string(s):
+    b = s.encode()
+    return struct.pack("<Q", len(b)) + b
+
+
+def decode_request(payload):
+    """SimRequest: ("info",) | ("points", xs, us, ws) | ("keyed", seed, n, blocks)."""
+    if len(payload) < 4:
+        raise ValueError("shorter than the version prefix")
+    version = struct.unpack("<I", payload[:4])[0]
+    if version != PROTOCOL_VERSION:
+        raise ValueError(
+            "protocol version mismatch: the worker speaks version %d, this simulator speaks version %d; upgrade the %s"
+            % (version, PROTOCOL_VERSION, "worker" if version < PROTOCOL_VERSION else "simulator"))
+    r = Reader(payload[4:])
+    tag = r.u32()
+    if tag == 0:
+        out = ("info",)
+    elif tag == 1:
+        out = ("points", r.f64s(), r.f64s(), r.f64s())
+    elif tag == 2:
+        seed = r.u64()
+        n = r.u32()
+        blocks = []
+        for _ in range(r.u64()):
+            b = dict(stream=r.u64(), cell=r.u64(), input=r.u64(), start=r.u64(), count=r.u64())
+            b["lo"] = r.f64s()
+            b["hi"] = r.f64s()
+            b["u"] = r.f64s()
+            b["extra"] = r.f64s()
+            blocks.append(b)
+        out = ("keyed", seed, n, blocks)
+    else:
+        raise ValueError("unknown request variant %d" % tag)
+    if r.pos != len(r.data):
+        raise ValueError("trailing bytes")
+    return out
+
+
+def encode_info(model, n, m, nw, tau):
+    body = struct.pack("<I", 0) + string(model) + struct.pack("<IIId", n, m, nw, tau)
+    return struct.pack("<I", PROTOCOL_VERSION) + body
+
+
+def encode_successors(values):
+    return struct.pack("<I", PROTOCOL_VERSION) + struct.pack("<I", 1) + f64s(values)
+
+
+def encode_error(message):
+    return struct.pack("<I", PROTOCOL_VERSION) + struct.pack("<I", 2) + string(message)

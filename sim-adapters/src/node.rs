@@ -1,0 +1,214 @@
+//! The simulator node: serves any [`Simulator`] on the bus for every run that asks.
+//!
+//! It announces itself with the liveliness token `ddabs/live/sim/<model>/<id>/<version>` and
+//! answers queries on `ddabs/*/sim/<model>/<id>` ([`SimRequest`] in, [`SimReply`] out). Requests
+//! are decoded and validated before anything is computed; simulation runs on a rayon pool, never
+//! on Zenoh's threads.
+
+use crate::bus::BusError;
+use crate::Simulator;
+use ddabs_common::protocol::{self, keys, KeyedBlock, SimInfo, SimReply, SimRequest};
+use ddabs_common::rng;
+use rayon::prelude::*;
+use std::sync::Arc;
+
+/// Faults a test simulator injects into its replies (for tests of the workers' validation).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Fault {
+    /// Every 7th successor value is NaN (data, not a protocol error).
+    Nan,
+    /// One value too few.
+    Short,
+    /// Replies carry protocol version 0.
+    OldVersion,
+}
+
+impl std::str::FromStr for Fault {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Fault, String> {
+        match s {
+            "nan" => Ok(Fault::Nan),
+            "short" => Ok(Fault::Short),
+            "old-version" => Ok(Fault::OldVersion),
+            _ => Err(format!("unknown fault {s:?} (nan, short, old-version)")),
+        }
+    }
+}
+
+/// Serves `sim` as model `model` until `stop` resolves.
+pub async fn serve(
+    session: zenoh::Session,
+    model: String,
+    sim: Arc<dyn Simulator>,
+    threads: Option<usize>,
+    stop: impl std::future::Future<Output = ()>,
+) -> Result<(), BusError> {
+    serve_with_fault(session, model, sim, threads, None, stop).await
+}
+
+/// [`serve`], optionally injecting a [`Fault`] into every reply.
+pub async fn serve_with_fault(
+    session: zenoh::Session,
+    model: String,
+    sim: Arc<dyn Simulator>,
+    threads: Option<usize>,
+    fault: Option<Fault>,
+    stop: impl std::future::Future<Output = ()>,
+) -> Result<(), BusError> {
+    if !keys::valid_chunk(&model) {
+        return Err(BusError::Config(format!("bad model name {model:?}")));
+    }
+    let pool = Arc::new(build_pool(threads)?);
+    let id = crate::bus::node_id("sim");
+    let queryable = session
+        .declare_queryable(keys::sim("*", &model, &id))
+        .await
+        .map_err(|e| BusError::Zenoh(e.to_string()))?;
+    let _token = session
+        .liveliness()
+        .declare_token(keys::live_sim(&model, &id))
+        .await
+        .map_err(|e| BusError::Zenoh(e.to_string()))?;
+    tracing::info!(model, id, "simulator serving");
+    tokio::pin!(stop);
+    loop {
+        tokio::select! {
+            _ = &mut stop => break,
+            q = queryable.recv_async() => {
+                let Ok(query) = q else { break };
+                let sim = sim.clone();
+                let pool = pool.clone();
+                let model = model.clone();
+                tokio::spawn(async move {
+                    let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                    let mut reply = tokio::task::spawn_blocking(move || pool.install(|| answer(&model, sim.as_ref(), &bytes)))
+                        .await
+                        .unwrap_or_else(|e| SimReply::Error(format!("simulator task failed: {e}")));
+                    let mut version = protocol::PROTOCOL_VERSION;
+                    match (fault, &mut reply) {
+                        (Some(Fault::Nan), SimReply::Successors(v)) => {
+                            for x in v.iter_mut().step_by(7) {
+                                *x = f64::NAN;
+                            }
+                        }
+                        (Some(Fault::Short), SimReply::Successors(v)) => {
+                            v.pop();
+                        }
+                        (Some(Fault::OldVersion), _) => version = 0,
+                        _ => {}
+                    }
+                    let payload = protocol::encode_with_version(&reply, version);
+                    if let Err(e) = query.reply(query.key_expr().clone(), payload).await {
+                        tracing::warn!("reply failed: {e}");
+                    }
+                });
+            }
+        }
+    }
+    tracing::info!(id, "simulator stopped");
+    Ok(())
+}
+
+fn build_pool(threads: Option<usize>) -> Result<rayon::ThreadPool, BusError> {
+    let mut pool = rayon::ThreadPoolBuilder::new();
+    if let Some(t) = threads {
+        pool = pool.num_threads(t);
+    }
+    pool.build().map_err(|e| BusError::Config(e.to_string()))
+}
+
+/// Decodes, validates and answers one request (never panics on remote input).
+pub fn answer(model: &str, sim: &dyn Simulator, bytes: &[u8]) -> SimReply {
+    let req: SimRequest = match protocol::decode(bytes, "simulator", "worker") {
+        Ok(r) => r,
+        Err(e) => return SimReply::Error(e.to_string()),
+    };
+    let info = sim.info();
+    let (n, m, nw) = (info.state_dim, info.input_dim, info.dist_dim);
+    match req {
+        SimRequest::Info => SimReply::Info(SimInfo {
+            model: model.to_string(),
+            state_dim: n as u32,
+            input_dim: m as u32,
+            dist_dim: nw as u32,
+            tau: info.tau,
+        }),
+        SimRequest::Points { xs, us, ws } => {
+            let k = xs.len() / n;
+            if xs.len() != k * n || us.len() != k * m || ws.len() != k * nw {
+                return SimReply::Error(format!(
+                    "points of the wrong dimensions: {} state, {} input, {} disturbance values for n = {n}, m = {m}, n_w = {nw}",
+                    xs.len(),
+                    us.len(),
+                    ws.len()
+                ));
+            }
+            let mut out = vec![0.0; k * n];
+            let chunk = 256;
+            let res: Result<(), String> =
+                out.par_chunks_mut(chunk * n)
+                    .enumerate()
+                    .try_for_each(|(c, o)| {
+                        let a = c * chunk;
+                        let b = a + o.len() / n;
+                        sim.simulate(&xs[a * n..b * n], &us[a * m..b * m], &ws[a * nw..b * nw], o)
+                            .map_err(|e| e.to_string())
+                    });
+            match res {
+                Ok(()) => SimReply::Successors(out),
+                Err(e) => SimReply::Error(e),
+            }
+        }
+        SimRequest::Keyed {
+            seed,
+            n: kn,
+            blocks,
+        } => {
+            if kn as usize != n
+                || blocks
+                    .iter()
+                    .any(|b| b.lo.len() != n + nw || b.u.len() != m)
+            {
+                return SimReply::Error(format!(
+                    "keyed request of the wrong dimensions for this simulator (n = {n}, m = {m}, n_w = {nw})"
+                ));
+            }
+            let parts: Result<Vec<Vec<f64>>, String> = blocks
+                .par_iter()
+                .map(|b| {
+                    let (xs, ws) = keyed_points(seed, b, n);
+                    let k = xs.len() / n;
+                    let us: Vec<f64> = (0..k).flat_map(|_| b.u.iter().copied()).collect();
+                    let mut out = vec![0.0; k * n];
+                    sim.simulate(&xs, &us, &ws, &mut out)
+                        .map_err(|e| e.to_string())?;
+                    Ok(out)
+                })
+                .collect();
+            match parts {
+                Ok(p) => SimReply::Successors(p.concat()),
+                Err(e) => SimReply::Error(e),
+            }
+        }
+    }
+}
+
+/// The points of a keyed block: sample `start + k` is `key(seed, stream, cell, input, start+k)`
+/// mapped into `[lo, hi]`, then the explicit extra points. Returns (states, disturbances).
+pub fn keyed_points(seed: u64, b: &KeyedBlock, n: usize) -> (Vec<f64>, Vec<f64>) {
+    let d = b.lo.len();
+    let mut xs = Vec::with_capacity((b.count as usize + b.extra.len() / d) * n);
+    let mut ws = Vec::with_capacity((b.count as usize + b.extra.len() / d) * (d - n));
+    let mut p = vec![0.0; d];
+    for k in 0..b.count {
+        let key = rng::key_raw(seed, b.stream, b.cell, b.input, b.start + k);
+        rng::point_in_box(key, &b.lo, &b.hi, &mut p);
+        xs.extend_from_slice(&p[..n]);
+        ws.extend_from_slice(&p[n..]);
+    }
+    for e in b.extra.chunks_exact(d) {
+        xs.extend_from_slice(&e[..n]);
+        ws.extend_from_slice(&e[n..]);
+    }
+    (xs, ws)
+}

@@ -1,0 +1,527 @@
+//! The worker node: asks coordinators for tasks, asks simulators for successors, solves the LPs
+//! and sends the results back until each run is done.
+//!
+//! Tokens and keys (docs/protocol.md): the worker announces `ddabs/live/worker/<id>/<v>/<threads>`,
+//! finds runs by the coordinators' tokens `ddabs/live/coordinator/<run>`, asks for work on
+//! `ddabs/<run>/work`, fetches `ddabs/<run>/params`, queries simulators found by their tokens
+//! `ddabs/live/sim/<model>/<id>/<v>` on `ddabs/<run>/sim/<model>/<id>`, and delivers results on
+//! `ddabs/<run>/result` until the coordinator acknowledges them.
+
+use crate::{
+    bound_from_successors, check_pair, lipschitz_batch_max, lipschitz_points, pair_points,
+    LipschitzJob,
+};
+use ddabs_common::protocol::{
+    self, keys, KeyedBlock, ResultAck, ResultBody, RunParams, SimReply, SimRequest, Task, TaskKind,
+    TaskResult, WorkReply, WorkRequest, PROTOCOL_VERSION,
+};
+use ddabs_common::rng::Stream;
+use ddabs_common::task::PairResult;
+use ddabs_sim_adapters::bus::{self, BusError};
+use ddabs_sim_adapters::Simulator;
+use rayon::prelude::*;
+use std::collections::{HashMap, HashSet};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::Mutex;
+
+/// Options of a worker node.
+#[derive(Clone)]
+pub struct WorkerOptions {
+    /// Solver threads.
+    pub threads: usize,
+    /// Tasks in flight at once.
+    pub slots: usize,
+    /// An in-process simulator to use instead of the bus, when its model is the run's.
+    pub local_sim: Option<(String, Arc<dyn Simulator>)>,
+    /// Stop after this many tasks (tests of worker loss); `None` runs on.
+    pub max_tasks: Option<u64>,
+}
+
+struct Shared {
+    session: zenoh::Session,
+    id: String,
+    opts: WorkerOptions,
+    pool: rayon::ThreadPool,
+    params: Mutex<HashMap<String, Arc<RunParams>>>,
+    /// simulators that answered a request wrongly, per run (never asked again in that run)
+    bad_sims: Mutex<HashSet<String>>,
+    done_tasks: std::sync::atomic::AtomicU64,
+}
+
+/// Runs a worker until `stop` resolves (or `max_tasks` are done).
+pub async fn run_worker(
+    session: zenoh::Session,
+    opts: WorkerOptions,
+    stop: impl std::future::Future<Output = ()>,
+) -> Result<(), BusError> {
+    let id = bus::node_id("worker");
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.threads.max(1))
+        .build()
+        .map_err(|e| BusError::Config(e.to_string()))?;
+    let _token = session
+        .liveliness()
+        .declare_token(keys::live_worker(&id, opts.threads))
+        .await
+        .map_err(|e| BusError::Zenoh(e.to_string()))?;
+    tracing::info!(id, threads = opts.threads, "worker ready");
+    let shared = Arc::new(Shared {
+        session: session.clone(),
+        id,
+        opts: opts.clone(),
+        pool,
+        params: Mutex::new(HashMap::new()),
+        bad_sims: Mutex::new(HashSet::new()),
+        done_tasks: std::sync::atomic::AtomicU64::new(0),
+    });
+    let mut slots = Vec::new();
+    for _ in 0..opts.slots.max(1) {
+        let sh = shared.clone();
+        slots.push(tokio::spawn(async move { slot_loop(sh).await }));
+    }
+    tokio::pin!(stop);
+    let all = futures_join(slots);
+    tokio::select! {
+        _ = &mut stop => {},
+        _ = all => {},
+    }
+    tracing::info!(
+        id = shared.id,
+        tasks = shared.done_tasks.load(std::sync::atomic::Ordering::Relaxed),
+        "worker stopped"
+    );
+    Ok(())
+}
+
+async fn futures_join(handles: Vec<tokio::task::JoinHandle<()>>) {
+    for h in handles {
+        let _ = h.await;
+    }
+}
+
+/// Live runs, from the coordinators' liveliness tokens.
+async fn live_runs(session: &zenoh::Session) -> Vec<String> {
+    let prefix = format!("{}/live/coordinator", keys::ROOT);
+    let Ok(replies) = session
+        .liveliness()
+        .get(format!("{prefix}/*"))
+        .timeout(Duration::from_secs(2))
+        .await
+    else {
+        return Vec::new();
+    };
+    let mut runs = Vec::new();
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(s) = r.result() {
+            if let Some(run) = bus::key_chunks(s.key_expr().as_str(), &prefix).first() {
+                if keys::valid_chunk(run) {
+                    runs.push(run.to_string());
+                }
+            }
+        }
+    }
+    runs.sort();
+    runs
+}
+
+async fn slot_loop(sh: Arc<Shared>) {
+    let mut idle = Duration::from_millis(20);
+    loop {
+        if let Some(max) = sh.opts.max_tasks {
+            if sh.done_tasks.load(std::sync::atomic::Ordering::Relaxed) >= max {
+                return;
+            }
+        }
+        let runs = live_runs(&sh.session).await;
+        let mut worked = false;
+        for run in runs {
+            match ask(&sh, &run).await {
+                Some(WorkReply::Task(task)) => {
+                    worked = true;
+                    do_task(&sh, &run, task).await;
+                    sh.done_tasks
+                        .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                }
+                Some(WorkReply::Wait(ms)) => idle = Duration::from_millis(ms.clamp(5, 2000) as u64),
+                Some(WorkReply::Done) | None => {}
+            }
+        }
+        if !worked {
+            tokio::time::sleep(idle).await;
+            idle = (idle * 2).min(Duration::from_millis(500));
+        } else {
+            idle = Duration::from_millis(20);
+        }
+    }
+}
+
+async fn ask(sh: &Shared, run: &str) -> Option<WorkReply> {
+    let req = WorkRequest {
+        worker: sh.id.clone(),
+        in_flight: 0,
+    };
+    match bus::query(
+        &sh.session,
+        &keys::work(run),
+        protocol::encode(&req),
+        Duration::from_secs(10),
+    )
+    .await
+    {
+        Ok(Some(b)) => match protocol::decode::<WorkReply>(&b, "worker", "coordinator") {
+            Ok(r) => Some(r),
+            Err(e) => {
+                tracing::error!(run, "{e}");
+                None
+            }
+        },
+        _ => None,
+    }
+}
+
+async fn params_for(sh: &Shared, run: &str, revision: u32) -> Option<Arc<RunParams>> {
+    {
+        let cache = sh.params.lock().await;
+        if let Some(p) = cache.get(run) {
+            if p.revision == revision {
+                return Some(p.clone());
+            }
+        }
+    }
+    let b = bus::query(
+        &sh.session,
+        &keys::params(run),
+        protocol::encode(&protocol::ParamsRequest { revision }),
+        Duration::from_secs(10),
+    )
+    .await
+    .ok()??;
+    match protocol::decode::<RunParams>(&b, "worker", "coordinator") {
+        Ok(p) if p.revision == revision && p.run == run => {
+            let p = Arc::new(p);
+            sh.params.lock().await.insert(run.to_string(), p.clone());
+            Some(p)
+        }
+        Ok(p) => {
+            tracing::warn!(
+                run,
+                "coordinator sent parameters of revision {} for a task of revision {revision}",
+                p.revision
+            );
+            None
+        }
+        Err(e) => {
+            tracing::error!(run, "{e}");
+            None
+        }
+    }
+}
+
+async fn do_task(sh: &Arc<Shared>, run: &str, task: Task) {
+    let Some(params) = params_for(sh, run, task.revision).await else {
+        return; // the lease runs out and the task goes to another worker
+    };
+    let (body, simulations) = match execute(sh, run, &params, &task).await {
+        Ok(x) => x,
+        Err(message) => (
+            ResultBody::Failed {
+                message,
+                fatal: true,
+            },
+            0,
+        ),
+    };
+    let res = TaskResult {
+        task: task.id,
+        revision: task.revision,
+        worker: sh.id.clone(),
+        simulations,
+        body,
+    };
+    let bytes = protocol::encode(&res);
+    // deliver until acknowledged (or the run is gone)
+    let mut wait = Duration::from_millis(50);
+    for _ in 0..40 {
+        match bus::query(
+            &sh.session,
+            &keys::result(run),
+            bytes.clone(),
+            Duration::from_secs(30),
+        )
+        .await
+        {
+            Ok(Some(b)) => {
+                match protocol::decode::<ResultAck>(&b, "worker", "coordinator") {
+                    Ok(ResultAck::Rejected(why)) => {
+                        tracing::error!(run, task = task.id, "result rejected: {why}")
+                    }
+                    Ok(_) => {}
+                    Err(e) => tracing::error!(run, "{e}"),
+                }
+                return;
+            }
+            _ => {
+                if !live_runs(&sh.session).await.iter().any(|r| r == run) {
+                    return;
+                }
+                tokio::time::sleep(wait).await;
+                wait = (wait * 2).min(Duration::from_secs(2));
+            }
+        }
+    }
+}
+
+/// Successors for a request: from the local simulator, or from a live simulator on the bus (one
+/// that answered wrongly is not asked again; with none alive the worker waits and retries).
+async fn successors(
+    sh: &Shared,
+    run: &str,
+    params: &RunParams,
+    req: SimRequest,
+    what: &str,
+) -> Result<Vec<f64>, String> {
+    let n = params.sampling.n();
+    let expected = req.expected_points(n) * n;
+    if let Some((model, sim)) = &sh.opts.local_sim {
+        if *model == params.model {
+            let sim = sim.clone();
+            let bytes = protocol::encode(&req);
+            let model = model.clone();
+            let reply = tokio::task::spawn_blocking(move || {
+                ddabs_sim_adapters::node::answer(&model, sim.as_ref(), &bytes)
+            })
+            .await
+            .map_err(|e| e.to_string())?;
+            return match reply {
+                SimReply::Successors(v) if v.len() == expected => Ok(v),
+                other => Err(format!("local simulator: unexpected reply {other:?}")),
+            };
+        }
+    }
+    let bytes = protocol::encode(&req);
+    let mut wait = Duration::from_millis(100);
+    let mut errors: Vec<String> = Vec::new();
+    loop {
+        let sims = live_sims(&sh.session, &params.model).await;
+        let bad = sh.bad_sims.lock().await.clone();
+        let usable: Vec<&(String, u32)> = sims
+            .iter()
+            .filter(|(id, _)| !bad.contains(&format!("{run}/{id}")))
+            .collect();
+        if usable.is_empty() {
+            if !sims.is_empty() || !errors.is_empty() {
+                return Err(format!(
+                    "no simulator of model `{}` answered {what} properly: {}",
+                    params.model,
+                    if errors.is_empty() {
+                        "every live simulator failed earlier in this run".to_string()
+                    } else {
+                        errors.join("; ")
+                    }
+                ));
+            }
+            tracing::warn!(
+                model = params.model,
+                "waiting for a simulator of model `{}`",
+                params.model
+            );
+            tokio::time::sleep(wait).await;
+            wait = (wait * 2).min(Duration::from_secs(5));
+            if !live_runs(&sh.session).await.iter().any(|r| r == run) {
+                return Err("the run is gone".into());
+            }
+            continue;
+        }
+        // spread load: start at a simulator chosen by the request's size
+        let start = (expected / n.max(1)) % usable.len();
+        for k in 0..usable.len() {
+            let (id, version) = usable[(start + k) % usable.len()];
+            if *version != PROTOCOL_VERSION {
+                errors.push(format!(
+                    "simulator {id} speaks protocol version {version}, this worker {PROTOCOL_VERSION}; upgrade the {}",
+                    if *version < PROTOCOL_VERSION { "simulator" } else { "worker" }
+                ));
+                sh.bad_sims.lock().await.insert(format!("{run}/{id}"));
+                continue;
+            }
+            let timeout = Duration::from_secs(60 + (expected as u64 / 200_000));
+            match bus::query(
+                &sh.session,
+                &keys::sim(run, &params.model, id),
+                bytes.clone(),
+                timeout,
+            )
+            .await
+            {
+                Ok(Some(b)) => match protocol::decode::<SimReply>(&b, "worker", "simulator") {
+                    Ok(SimReply::Successors(v)) if v.len() == expected => return Ok(v),
+                    Ok(SimReply::Successors(v)) => errors.push(format!(
+                        "simulator {id} returned {} values, {expected} expected",
+                        v.len()
+                    )),
+                    Ok(SimReply::Error(e)) => errors.push(format!("simulator {id} refused: {e}")),
+                    Ok(SimReply::Info(_)) => {
+                        errors.push(format!("simulator {id} answered with its description"))
+                    }
+                    Err(e) => errors.push(format!("simulator {id}: {e}")),
+                },
+                Ok(None) => {
+                    // gone or timed out: not a protocol error; try the others, then wait
+                    tracing::warn!(sim = id, "simulator did not answer");
+                    continue;
+                }
+                Err(e) => {
+                    tracing::warn!(sim = id, "query failed: {e}");
+                    continue;
+                }
+            }
+            tracing::error!(
+                sim = id,
+                "{}",
+                errors.last().map(String::as_str).unwrap_or("")
+            );
+            sh.bad_sims.lock().await.insert(format!("{run}/{id}"));
+        }
+        tokio::time::sleep(wait).await;
+        wait = (wait * 2).min(Duration::from_secs(5));
+    }
+}
+
+async fn live_sims(session: &zenoh::Session, model: &str) -> Vec<(String, u32)> {
+    let prefix = format!("{}/live/sim/{model}", keys::ROOT);
+    let Ok(replies) = session
+        .liveliness()
+        .get(format!("{prefix}/**"))
+        .timeout(Duration::from_secs(2))
+        .await
+    else {
+        return Vec::new();
+    };
+    let mut out = Vec::new();
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(s) = r.result() {
+            let ch = bus::key_chunks(s.key_expr().as_str(), &prefix);
+            if ch.len() == 2 {
+                if let Ok(v) = ch[1].parse::<u32>() {
+                    out.push((ch[0].to_string(), v));
+                }
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+async fn execute(
+    sh: &Arc<Shared>,
+    run: &str,
+    params: &Arc<RunParams>,
+    task: &Task,
+) -> Result<(ResultBody, u64), String> {
+    let s = &params.sampling;
+    match &task.kind {
+        TaskKind::Bounds { pairs } => {
+            for &(c, u) in pairs {
+                check_pair(s, c, u).map_err(|e| e.to_string())?;
+            }
+            let n = s.n();
+            let mut blocks = Vec::with_capacity(pairs.len());
+            for &(c, u) in pairs {
+                let b = s.grid.cell_box(c as usize);
+                let mut lo = b.lo.clone();
+                let mut hi = b.hi.clone();
+                lo.extend(s.w_bar.iter().map(|w| -w));
+                hi.extend(s.w_bar.iter().copied());
+                let mut extra = s.grid.center_vec(c as usize);
+                extra.extend(std::iter::repeat_n(0.0, s.n_w()));
+                blocks.push(KeyedBlock {
+                    stream: Stream::Nominal as u64,
+                    cell: c as u64,
+                    input: u as u64,
+                    start: 0,
+                    count: s.samples,
+                    lo,
+                    hi,
+                    u: s.inputs[u as usize].clone(),
+                    extra,
+                });
+            }
+            let req = SimRequest::Keyed {
+                seed: s.seed,
+                n: n as u32,
+                blocks,
+            };
+            let (c0, u0) = pairs[0];
+            let what = format!(
+                "the samples of cell {c0}, input {u0} (and {} more pairs)",
+                pairs.len() - 1
+            );
+            let succ = successors(sh, run, params, req, &what).await?;
+            let per = (s.samples as usize + 1) * n;
+            let sh2 = sh.clone();
+            let p2 = params.clone();
+            let pairs2 = pairs.clone();
+            let results: Vec<PairResult> = tokio::task::spawn_blocking(move || {
+                let s = &p2.sampling;
+                sh2.pool.install(|| {
+                    pairs2
+                        .par_iter()
+                        .enumerate()
+                        .map(|(i, &(c, u))| {
+                            let (xs, ws) = pair_points(s, c, u);
+                            bound_from_successors(s, c, u, &xs, &ws, &succ[i * per..(i + 1) * per])
+                        })
+                        .collect()
+                })
+            })
+            .await
+            .map_err(|e| e.to_string())?;
+            Ok((
+                ResultBody::Bounds(results),
+                pairs.len() as u64 * (s.samples + 1),
+            ))
+        }
+        TaskKind::Lipschitz { input, from, to } => {
+            if *input as usize >= s.inputs.len() || *to > params.lipschitz.batches {
+                return Err(format!(
+                    "Lipschitz task outside the run: input {input}, batches {from}..{to}"
+                ));
+            }
+            let l = &params.lipschitz;
+            let job = LipschitzJob {
+                seed: s.seed,
+                input_index: *input as u64,
+                input: s.inputs[*input as usize].clone(),
+                lo: l.lo.clone(),
+                hi: l.hi.clone(),
+                n: s.n(),
+                batches: l.batches as usize,
+                pairs_per_batch: l.pairs_per_batch as usize,
+                delta: l.delta,
+            };
+            let mut xs = Vec::new();
+            let mut us = Vec::new();
+            let mut ws = Vec::new();
+            let mut pts = Vec::new();
+            for b in *from..*to {
+                let (x, u, w, p) = lipschitz_points(&job, b as usize);
+                xs.extend(x);
+                us.extend(u);
+                ws.extend(w);
+                pts.push(p);
+            }
+            let sims = (xs.len() / s.n()) as u64;
+            let what = format!("the Lipschitz batches {from}..{to} of input {input}");
+            let succ =
+                successors(sh, run, params, SimRequest::Points { xs, us, ws }, &what).await?;
+            let per = 2 * job.pairs_per_batch * s.n();
+            let maxima = pts
+                .iter()
+                .enumerate()
+                .map(|(i, p)| lipschitz_batch_max(&job, p, &succ[i * per..(i + 1) * per]))
+                .collect();
+            Ok((ResultBody::Lipschitz(maxima), sims))
+        }
+    }
+}
