@@ -550,7 +550,8 @@ impl Validate for SimReply {
                 || i.state_dim > 64
                 || i.input_dim > 64
                 || i.dist_dim > 64
-                || !(i.tau > 0.0)
+                || i.tau.is_nan()
+                || i.tau <= 0.0
             {
                 return Err("implausible simulator description".into());
             }

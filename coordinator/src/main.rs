@@ -13,6 +13,7 @@ use ddabs_coordinator::plan::prepare;
 use ddabs_coordinator::run::{run, write_outputs, RunOptions};
 use ddabs_sim_adapters::bus::BusOptions;
 use ddabs_worker::node::{run_worker, WorkerOptions};
+use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -83,6 +84,19 @@ enum Command {
         in_process: bool,
         #[command(flatten)]
         bus: BusArgs,
+    },
+    /// Write a run's bounds, controller or winning domain for people and other tools.
+    Export {
+        /// A run's output folder (with abstraction.bin).
+        dir: PathBuf,
+        /// What to write.
+        what: ddabs_coordinator::output::ExportWhat,
+        /// Format.
+        #[arg(long, value_enum, default_value = "csv")]
+        format: ddabs_coordinator::output::ExportFormat,
+        /// Output file (default: stdout).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// The coordinator role alone: plans, hands out tasks, writes the outputs.
     Coordinator {
@@ -168,6 +182,10 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match dispatch(cli) {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if broken_pipe(&e) => {
+            // a reader that went away (`ddabs export ... | head`) is not an error
+            ExitCode::SUCCESS
+        }
         Err(e) => {
             eprintln!("error: {e:#}");
             if e.downcast_ref::<ddabs_coordinator::bus::Interrupted>()
@@ -179,6 +197,15 @@ fn main() -> ExitCode {
             }
         }
     }
+}
+
+fn broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+            || c.downcast_ref::<serde_json::Error>()
+                .is_some_and(|j| j.io_error_kind() == Some(std::io::ErrorKind::BrokenPipe))
+    })
 }
 
 fn dispatch(cli: Cli) -> Result<()> {
@@ -231,6 +258,24 @@ fn dispatch(cli: Cli) -> Result<()> {
                 run_on_bus(&r, &opts, bus.options(), emb)?
             };
             finish_run(&r, &res, &out)
+        }
+        Command::Export {
+            dir,
+            what,
+            format,
+            out,
+        } => {
+            let f = ddabs_coordinator::output::read_abstraction(&dir.join("abstraction.bin"))?;
+            let mut w: Box<dyn std::io::Write> = match &out {
+                Some(p) => Box::new(std::io::BufWriter::new(
+                    std::fs::File::create(p)
+                        .with_context(|| format!("creating {}", p.display()))?,
+                )),
+                None => Box::new(std::io::BufWriter::new(std::io::stdout().lock())),
+            };
+            ddabs_coordinator::output::export(&f, what, format, &mut w)?;
+            w.flush()?;
+            Ok(())
         }
         Command::Coordinator {
             config,

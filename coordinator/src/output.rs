@@ -4,6 +4,7 @@ use anyhow::{Context, Result};
 use ddabs_common::abstraction::Abstraction;
 use ddabs_common::games::GameResult;
 use ddabs_common::grid::Grid;
+use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -113,23 +114,201 @@ pub fn controller_scs(state: &Grid, input: &Grid, game: &GameResult, target: &[b
     s
 }
 
-/// Magic and format version of `abstraction.bin`.
+/// Magic of `abstraction.bin`.
 pub const ABSTRACTION_MAGIC: &[u8; 8] = b"DDABSABS";
 /// Format version of `abstraction.bin`.
 pub const ABSTRACTION_VERSION: u32 = 1;
 
-/// `abstraction.bin`: magic, u32 version, then the abstraction in bincode 2 with little-endian
-/// fixed-width integers.
-pub fn abstraction_bin(abs: &Abstraction) -> Result<Vec<u8>> {
-    let cfg = bincode::config::standard()
+/// Everything `abstraction.bin` holds: the grids, the abstraction, the growth bounds and the
+/// synthesised controller, so that `ddabs export` and other tools need nothing else.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AbstractionFile {
+    /// State grid.
+    pub state_grid: Grid,
+    /// Input grid.
+    pub input_grid: Grid,
+    /// Status and post box per pair.
+    pub abstraction: Abstraction,
+    /// Nominal successor per pair (`n` values each).
+    pub center: Vec<f64>,
+    /// Post radius λ per pair.
+    pub radius: Vec<f64>,
+    /// The game's result (winning cells, values, controller).
+    pub game: GameResult,
+    /// Cells counted as target of a reach game.
+    pub target: Vec<bool>,
+}
+
+fn bin_cfg() -> impl bincode::config::Config {
+    bincode::config::standard()
         .with_little_endian()
-        .with_fixed_int_encoding();
+        .with_fixed_int_encoding()
+}
+
+/// `abstraction.bin`: magic, u32 version, then [`AbstractionFile`] in bincode 2 with little-endian
+/// fixed-width integers.
+pub fn abstraction_bin(file: &AbstractionFile) -> Result<Vec<u8>> {
     let mut out = ABSTRACTION_MAGIC.to_vec();
     out.extend_from_slice(&ABSTRACTION_VERSION.to_le_bytes());
-    out.extend(bincode::serde::encode_to_vec(abs, cfg).context("encoding the abstraction")?);
+    out.extend(bincode::serde::encode_to_vec(file, bin_cfg()).context("encoding the abstraction")?);
     Ok(out)
 }
 
+/// Reads `abstraction.bin`.
+pub fn read_abstraction(path: &Path) -> Result<AbstractionFile> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    if bytes.len() < 12 || &bytes[..8] != ABSTRACTION_MAGIC {
+        anyhow::bail!("{} is not a ddabs abstraction file", path.display());
+    }
+    let v = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
+    if v != ABSTRACTION_VERSION {
+        anyhow::bail!(
+            "{}: format version {v}, this ddabs reads version {ABSTRACTION_VERSION}",
+            path.display()
+        );
+    }
+    let (f, _): (AbstractionFile, usize) =
+        bincode::serde::decode_from_slice(&bytes[12..], bin_cfg())
+            .with_context(|| format!("decoding {}", path.display()))?;
+    let pairs = f.abstraction.n_x * f.abstraction.n_u;
+    let n = f.abstraction.dim;
+    if f.center.len() != pairs * n
+        || f.radius.len() != pairs * n
+        || f.game.winning.len() != f.abstraction.n_x
+    {
+        anyhow::bail!("{}: inconsistent sizes", path.display());
+    }
+    Ok(f)
+}
+
+/// What `ddabs export` writes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExportWhat {
+    /// One row per (cell, input): `cell,input,status,x_0..,u_0..,center_0..,radius_0..`.
+    Bounds,
+    /// One row per allowed (cell, input) of the controller: `cell,input,x_0..,u_0..`.
+    Controller,
+    /// One row per winning cell: `cell,value,x_0..`.
+    Winning,
+}
+
+/// Output format of `ddabs export`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExportFormat {
+    /// Comma-separated values with a header line.
+    Csv,
+    /// A JSON array of objects.
+    Json,
+}
+
+/// Writes an export to `w`.
+pub fn export(
+    f: &AbstractionFile,
+    what: ExportWhat,
+    format: ExportFormat,
+    w: &mut dyn std::io::Write,
+) -> Result<()> {
+    let n = f.state_grid.dim();
+    let m = f.input_grid.dim();
+    let n_u = f.abstraction.n_u;
+    let names = |p: &str, k: usize| (0..k).map(|i| format!("{p}_{i}")).collect::<Vec<_>>();
+    let mut header: Vec<String> = Vec::new();
+    let mut rows: Vec<Vec<String>> = Vec::new();
+    let num = |v: f64| format!("{v:?}");
+    match what {
+        ExportWhat::Bounds => {
+            header.extend(["cell", "input", "status"].map(String::from));
+            header.extend(names("x", n));
+            header.extend(names("u", m));
+            header.extend(names("center", n));
+            header.extend(names("radius", n));
+            for c in 0..f.abstraction.n_x {
+                let x = f.state_grid.center_vec(c);
+                for u in 0..n_u {
+                    let p = c * n_u + u;
+                    let mut r = vec![
+                        c.to_string(),
+                        u.to_string(),
+                        f.abstraction.status[p].name().to_string(),
+                    ];
+                    r.extend(x.iter().map(|v| num(*v)));
+                    r.extend(f.input_grid.center_vec(u).iter().map(|v| num(*v)));
+                    r.extend(f.center[p * n..(p + 1) * n].iter().map(|v| num(*v)));
+                    r.extend(f.radius[p * n..(p + 1) * n].iter().map(|v| num(*v)));
+                    rows.push(r);
+                }
+            }
+        }
+        ExportWhat::Controller => {
+            header.extend(["cell", "input"].map(String::from));
+            header.extend(names("x", n));
+            header.extend(names("u", m));
+            for c in 0..f.abstraction.n_x {
+                if !f.game.winning[c] {
+                    continue;
+                }
+                let x = f.state_grid.center_vec(c);
+                for u in f.game.controller.inputs(0, c) {
+                    let mut r = vec![c.to_string(), u.to_string()];
+                    r.extend(x.iter().map(|v| num(*v)));
+                    r.extend(f.input_grid.center_vec(u).iter().map(|v| num(*v)));
+                    rows.push(r);
+                }
+            }
+        }
+        ExportWhat::Winning => {
+            header.extend(["cell", "value"].map(String::from));
+            header.extend(names("x", n));
+            for c in 0..f.abstraction.n_x {
+                if !f.game.winning[c] {
+                    continue;
+                }
+                let value = f
+                    .game
+                    .value
+                    .get(c)
+                    .map(|v| v.to_string())
+                    .unwrap_or_default();
+                let mut r = vec![c.to_string(), value];
+                r.extend(f.state_grid.center_vec(c).iter().map(|v| num(*v)));
+                rows.push(r);
+            }
+        }
+    }
+    match format {
+        ExportFormat::Csv => {
+            writeln!(w, "{}", header.join(","))?;
+            for r in rows {
+                writeln!(w, "{}", r.join(","))?;
+            }
+        }
+        ExportFormat::Json => {
+            let arr: Vec<serde_json::Value> = rows
+                .into_iter()
+                .map(|r| {
+                    let obj: serde_json::Map<String, serde_json::Value> = header
+                        .iter()
+                        .zip(r)
+                        .map(|(k, v)| {
+                            let val = if let Ok(i) = v.parse::<i64>() {
+                                serde_json::Value::from(i)
+                            } else if let Ok(x) = v.parse::<f64>() {
+                                serde_json::Value::from(x)
+                            } else {
+                                serde_json::Value::from(v)
+                            };
+                            (k.clone(), val)
+                        })
+                        .collect();
+                    serde_json::Value::Object(obj)
+                })
+                .collect();
+            serde_json::to_writer_pretty(&mut *w, &arr)?;
+            writeln!(w)?;
+        }
+    }
+    Ok(())
+}
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -485,7 +485,16 @@ pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
     output::write_atomic(&dir.join("summary.json"), summary.as_bytes())?;
     let scs = output::controller_scs(&r.state_grid, &r.input_grid, &out.game, &out.target_cells);
     output::write_atomic(&dir.join("controller.scs"), scs.as_bytes())?;
-    let bin = output::abstraction_bin(&out.abstraction)?;
+    let file = output::AbstractionFile {
+        state_grid: r.state_grid.clone(),
+        input_grid: r.input_grid.clone(),
+        abstraction: out.abstraction.clone(),
+        center: out.bounds.center.clone(),
+        radius: out.bounds.radius.clone(),
+        game: out.game.clone(),
+        target: out.target_cells.clone(),
+    };
+    let bin = output::abstraction_bin(&file)?;
     output::write_atomic(&dir.join("abstraction.bin"), &bin)?;
     Ok(())
 }

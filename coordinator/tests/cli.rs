@@ -230,3 +230,38 @@ fn bus_and_in_process_runs_give_identical_outputs() {
         );
     }
 }
+
+#[test]
+fn export_writes_bounds_controller_and_winning() {
+    let d = tmp("export");
+    let s = run_quick(&d, &[]);
+    let dir = d.display().to_string();
+    let o = ddabs(&["export", &dir, "bounds"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        "cell,input,status,x_0,x_1,u_0,center_0,center_1,radius_0,radius_1"
+    );
+    let rows: Vec<&str> = lines.collect();
+    assert_eq!(rows.len(), 800);
+    let valid = rows
+        .iter()
+        .filter(|r| r.split(',').nth(2) == Some("valid"))
+        .count();
+    assert_eq!(valid as u64, s["valid_pairs"].as_u64().unwrap());
+    let o = ddabs(&["export", &dir, "bounds", "--format", "json"]);
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(v.as_array().unwrap().len(), 800);
+    assert!(v[0]["radius_1"].as_f64().unwrap() > 0.0);
+    let o = ddabs(&["export", &dir, "winning"]);
+    assert_eq!(
+        stdout(&o).lines().count() as u64,
+        1 + s["winning_cells"].as_u64().unwrap()
+    );
+    let o = ddabs(&["export", &dir, "controller", "--format", "json"]);
+    assert!(o.status.success());
+    let o = ddabs(&["export", "/nonexistent", "bounds"]);
+    assert_eq!(o.status.code(), Some(1));
+}

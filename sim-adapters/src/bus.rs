@@ -113,18 +113,17 @@ pub async fn query(
         .timeout(timeout)
         .await
         .map_err(|e| BusError::Zenoh(e.to_string()))?;
-    while let Ok(reply) = replies.recv_async().await {
-        match reply.result() {
-            Ok(sample) => return Ok(Some(sample.payload().to_bytes().into_owned())),
-            Err(e) => {
-                return Err(BusError::Zenoh(format!(
-                    "error reply: {}",
-                    String::from_utf8_lossy(&e.payload().to_bytes())
-                )))
-            }
-        }
+    // the first reply decides (one queryable answers each key)
+    let Ok(reply) = replies.recv_async().await else {
+        return Ok(None);
+    };
+    match reply.result() {
+        Ok(sample) => Ok(Some(sample.payload().to_bytes().into_owned())),
+        Err(e) => Err(BusError::Zenoh(format!(
+            "error reply: {}",
+            String::from_utf8_lossy(&e.payload().to_bytes())
+        ))),
     }
-    Ok(None)
 }
 
 /// The chunks of a liveliness key after its prefix (`ddabs/live/sim/<model>/<id>/<v>` ->
