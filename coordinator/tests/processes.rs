@@ -340,3 +340,54 @@ fn the_python_simulator_serves_a_run_to_completion() {
     assert_eq!(pairs, 300);
     assert!(s["valid_pairs"].as_u64().unwrap() > 0);
 }
+
+#[test]
+fn a_simulator_lost_half_way_is_waited_for_and_the_run_goes_on() {
+    let d = tmp("simloss");
+    let cfg = medium_config(&d);
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let out = d.join("bus");
+    let mut coord = spawn(&["coordinator", &cfg, "--listen", &ep, "--out", out.to_str().unwrap()]);
+    let mut sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
+    let mut w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    std::thread::sleep(Duration::from_millis(2500));
+    assert!(coord.0.try_wait().unwrap().is_none(), "the run finished before the simulator could be killed");
+    sim.0.kill().unwrap();
+    let _ = sim.0.wait();
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(coord.0.try_wait().unwrap().is_none(), "the run must wait for a simulator");
+    let _sim2 = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "2"]);
+    let o = wait(&mut coord, Duration::from_secs(300));
+    assert!(o.status.success(), "coordinator: {}", String::from_utf8_lossy(&o.stderr));
+    let _ = w.0.kill();
+    let wo = wait(&mut w, Duration::from_secs(5));
+    let wlog = String::from_utf8_lossy(&wo.stderr);
+    assert!(wlog.contains("waiting for a simulator"), "the worker should say it waits: {wlog}");
+    let emb = d.join("embedded");
+    embedded(&cfg, &emb);
+    same_outputs(&out, &emb);
+}
+
+#[test]
+fn two_runs_share_one_network_without_mixing() {
+    let d = tmp("tworuns");
+    let quick = example("dcdc-quick.toml");
+    let other = d.join("other.toml");
+    std::fs::write(&other, std::fs::read_to_string(&quick).unwrap().replace("seed = 1", "seed = 5")).unwrap();
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let (oa, ob) = (d.join("a"), d.join("b"));
+    let mut ca = spawn(&["coordinator", &quick, "--listen", &ep, "--out", oa.to_str().unwrap()]);
+    std::thread::sleep(Duration::from_millis(300));
+    let mut cb = spawn(&["coordinator", other.to_str().unwrap(), "--connect", &ep, "--out", ob.to_str().unwrap()]);
+    let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
+    let _w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    let a = wait(&mut ca, Duration::from_secs(120));
+    let b = wait(&mut cb, Duration::from_secs(120));
+    assert!(a.status.success(), "{}", String::from_utf8_lossy(&a.stderr));
+    assert!(b.status.success(), "{}", String::from_utf8_lossy(&b.stderr));
+    let (ea, eb) = (d.join("ea"), d.join("eb"));
+    embedded(&quick, &ea);
+    embedded(other.to_str().unwrap(), &eb);
+    same_outputs(&oa, &ea);
+    same_outputs(&ob, &eb);
+}
