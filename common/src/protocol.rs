@@ -494,7 +494,7 @@ impl Validate for SimRequest {
                     finite("extra", &b.extra)?;
                     total = total.saturating_add(b.count);
                 }
-                if total > 1 << 28 {
+                if total > 1 << 24 {
                     return Err(format!("{total} samples in one request"));
                 }
                 Ok(())

@@ -74,6 +74,25 @@ fn wait(p: &mut Proc, limit: Duration) -> Output {
     child.wait_with_output().unwrap()
 }
 
+fn start_coordinator(cfg: &str, ep: &str, out: &Path) -> Proc {
+    spawn(&[
+        "coordinator",
+        cfg,
+        "--listen",
+        ep,
+        "--out",
+        out.to_str().unwrap(),
+    ])
+}
+
+fn assert_ok(o: &Output, who: &str) {
+    assert!(
+        o.status.success(),
+        "{who}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
 fn embedded(cfg: &str, dir: &Path) {
     let o = Command::new(bin())
         .args([
@@ -131,23 +150,12 @@ fn separate_processes_match_the_embedded_run() {
     let cfg = medium_config(&d);
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let out = d.join("bus");
-    let mut coord = spawn(&[
-        "coordinator",
-        &cfg,
-        "--listen",
-        &ep,
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let mut coord = start_coordinator(&cfg, &ep, &out);
     let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
     let _w1 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
     let _w2 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
     let o = wait(&mut coord, Duration::from_secs(120));
-    assert!(
-        o.status.success(),
-        "coordinator: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    assert_ok(&o, "coordinator");
     let emb = d.join("embedded");
     embedded(&cfg, &emb);
     same_outputs(&out, &emb);
@@ -167,14 +175,7 @@ fn a_worker_killed_half_way_changes_nothing() {
     let cfg = medium_config(&d);
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let out = d.join("bus");
-    let mut coord = spawn(&[
-        "coordinator",
-        &cfg,
-        "--listen",
-        &ep,
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let mut coord = start_coordinator(&cfg, &ep, &out);
     let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
     let mut victim = spawn(&["worker", "--connect", &ep, "--threads", "1", "--slots", "1"]);
     std::thread::sleep(Duration::from_millis(2500));
@@ -186,11 +187,7 @@ fn a_worker_killed_half_way_changes_nothing() {
     let _ = victim.0.wait();
     let _rescuer = spawn(&["worker", "--connect", &ep, "--threads", "2"]);
     let o = wait(&mut coord, Duration::from_secs(300));
-    assert!(
-        o.status.success(),
-        "coordinator: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    assert_ok(&o, "coordinator");
     let emb = d.join("embedded");
     embedded(&cfg, &emb);
     same_outputs(&out, &emb);
@@ -201,14 +198,7 @@ fn run_with_sim(tag: &str, sims: &[&[&str]]) -> (Output, PathBuf) {
     let cfg = example("dcdc-quick.toml");
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let out = d.join("out");
-    let mut coord = spawn(&[
-        "coordinator",
-        &cfg,
-        "--listen",
-        &ep,
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let mut coord = start_coordinator(&cfg, &ep, &out);
     let mut keep = Vec::new();
     for extra in sims {
         let mut args = vec!["sim", "dcdc", "--connect", ep.as_str(), "--threads", "1"];
@@ -301,14 +291,7 @@ fn the_python_simulator_serves_a_run_to_completion() {
     let d = tmp("python");
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let out = d.join("out");
-    let mut coord = spawn(&[
-        "coordinator",
-        &example("pendulum.toml"),
-        "--listen",
-        &ep,
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let mut coord = start_coordinator(&example("pendulum.toml"), &ep, &out);
     let py = Command::new("python3")
         .arg(python_dir().join("pendulum_sim.py"))
         .args(["--connect", &ep])
@@ -347,22 +330,31 @@ fn a_simulator_lost_half_way_is_waited_for_and_the_run_goes_on() {
     let cfg = medium_config(&d);
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let out = d.join("bus");
-    let mut coord = spawn(&["coordinator", &cfg, "--listen", &ep, "--out", out.to_str().unwrap()]);
+    let mut coord = start_coordinator(&cfg, &ep, &out);
     let mut sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
     let mut w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
     std::thread::sleep(Duration::from_millis(2500));
-    assert!(coord.0.try_wait().unwrap().is_none(), "the run finished before the simulator could be killed");
+    assert!(
+        coord.0.try_wait().unwrap().is_none(),
+        "the run finished before the simulator could be killed"
+    );
     sim.0.kill().unwrap();
     let _ = sim.0.wait();
     std::thread::sleep(Duration::from_millis(1500));
-    assert!(coord.0.try_wait().unwrap().is_none(), "the run must wait for a simulator");
+    assert!(
+        coord.0.try_wait().unwrap().is_none(),
+        "the run must wait for a simulator"
+    );
     let _sim2 = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "2"]);
     let o = wait(&mut coord, Duration::from_secs(300));
-    assert!(o.status.success(), "coordinator: {}", String::from_utf8_lossy(&o.stderr));
+    assert_ok(&o, "coordinator");
     let _ = w.0.kill();
     let wo = wait(&mut w, Duration::from_secs(5));
     let wlog = String::from_utf8_lossy(&wo.stderr);
-    assert!(wlog.contains("waiting for a simulator"), "the worker should say it waits: {wlog}");
+    assert!(
+        wlog.contains("waiting for a simulator"),
+        "the worker should say it waits: {wlog}"
+    );
     let emb = d.join("embedded");
     embedded(&cfg, &emb);
     same_outputs(&out, &emb);
@@ -373,12 +365,25 @@ fn two_runs_share_one_network_without_mixing() {
     let d = tmp("tworuns");
     let quick = example("dcdc-quick.toml");
     let other = d.join("other.toml");
-    std::fs::write(&other, std::fs::read_to_string(&quick).unwrap().replace("seed = 1", "seed = 5")).unwrap();
+    std::fs::write(
+        &other,
+        std::fs::read_to_string(&quick)
+            .unwrap()
+            .replace("seed = 1", "seed = 5"),
+    )
+    .unwrap();
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let (oa, ob) = (d.join("a"), d.join("b"));
-    let mut ca = spawn(&["coordinator", &quick, "--listen", &ep, "--out", oa.to_str().unwrap()]);
+    let mut ca = start_coordinator(&quick, &ep, &oa);
     std::thread::sleep(Duration::from_millis(300));
-    let mut cb = spawn(&["coordinator", other.to_str().unwrap(), "--connect", &ep, "--out", ob.to_str().unwrap()]);
+    let mut cb = spawn(&[
+        "coordinator",
+        other.to_str().unwrap(),
+        "--connect",
+        &ep,
+        "--out",
+        ob.to_str().unwrap(),
+    ]);
     let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
     let _w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
     let a = wait(&mut ca, Duration::from_secs(120));
