@@ -296,6 +296,19 @@ pub struct RunParams {
     pub sampling: SamplingParams,
     /// Algorithm 2's domain and sizes.
     pub lipschitz: LipschitzSpec,
+    /// Where and what workers record (`None`: no recording).
+    pub record: Option<RecordSpec>,
+}
+
+/// What workers record and where (docs/recording.md).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RecordSpec {
+    /// The recording folder (on the worker's machine; the coordinator's path).
+    pub dir: String,
+    /// Record the samples (true) or only the growth bounds (false).
+    pub samples: bool,
+    /// zstd chunks (true) or uncompressed chunks (false).
+    pub zstd: bool,
 }
 
 impl Validate for RunParams {
@@ -338,6 +351,11 @@ impl Validate for RunParams {
         }
         if !keys::valid_chunk(&self.model) {
             return Err(format!("bad model name {:?}", self.model));
+        }
+        if let Some(r) = &self.record {
+            if r.dir.is_empty() || r.dir.len() > 4096 || r.dir.contains('\0') {
+                return Err("bad recording folder".into());
+            }
         }
         Ok(())
     }

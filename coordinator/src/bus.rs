@@ -448,6 +448,8 @@ pub struct BusExecutor<'a> {
     pub task_pairs: usize,
     /// Lipschitz batches per task.
     pub task_batches: u32,
+    /// What workers record, and where.
+    pub record: Option<ddabs_common::protocol::RecordSpec>,
 }
 
 impl BusExecutor<'_> {
@@ -458,6 +460,7 @@ impl BusExecutor<'_> {
             model: model.to_string(),
             sampling: sampling.clone(),
             lipschitz: spec.clone(),
+            record: self.record.clone(),
         });
     }
 }

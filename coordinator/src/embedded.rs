@@ -3,7 +3,7 @@
 //! sessions on loopback.
 
 use crate::bus::{BusCoordinator, BusExecutor, DEFAULT_LEASE};
-use crate::run::{run_with, RunOptions, RunOutput};
+use crate::run::{run_with, write_manifest, RunOptions, RunOutput};
 use anyhow::{Context, Result};
 use ddabs_common::config::Resolved;
 use ddabs_common::protocol::keys;
@@ -179,7 +179,10 @@ pub fn run_on_bus(
         rt: &rt,
         task_pairs: 64,
         task_batches: 50,
+        record: opts.record.clone(),
     };
+    let run = exec.coord.run.clone();
+    write_manifest(r, opts, &run, None)?;
     let out = run_with(r, opts, &mut exec);
     let BusExecutor { coord, .. } = exec;
     rt.block_on(coord.finish());
@@ -190,5 +193,7 @@ pub fn run_on_bus(
         }
     });
     rt.shutdown_timeout(Duration::from_secs(2));
-    out
+    let out = out?;
+    write_manifest(r, opts, &run, Some(&out))?;
+    Ok(out)
 }

@@ -7,4 +7,5 @@ pub mod bus;
 pub mod embedded;
 pub mod output;
 pub mod plan;
+pub mod replay;
 pub mod run;

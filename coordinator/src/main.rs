@@ -10,10 +10,19 @@ use ddabs_common::config::Resolved;
 use ddabs_common::scenario::sample_count;
 use ddabs_coordinator::embedded::{run_on_bus, runtime, Embedded};
 use ddabs_coordinator::plan::prepare;
-use ddabs_coordinator::run::{run, write_outputs, RunOptions};
+use ddabs_coordinator::run::{record_spec, run, write_outputs, RecordMode, RunOptions};
 use ddabs_sim_adapters::bus::BusOptions;
 use ddabs_worker::node::{run_worker, WorkerOptions};
 use std::io::Write as _;
+
+/// MCAP chunk compression.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum Compression {
+    /// Uncompressed chunks.
+    None,
+    /// zstd chunks.
+    Zstd,
+}
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -79,11 +88,40 @@ enum Command {
         /// simulators are always queried over the bus).
         #[arg(long)]
         sim_on_bus: bool,
+        /// What to record in DIR/recording: every sample, only the growth bounds, or nothing.
+        #[arg(long, value_enum, default_value = "samples")]
+        record: RecordMode,
+        /// MCAP chunk compression: none (default; random doubles barely compress) or zstd.
+        #[arg(long, value_enum, default_value = "none")]
+        compression: Compression,
         /// No bus at all: everything in this process, directly (for comparison and debugging).
         #[arg(long, conflicts_with_all = ["connect", "zenoh_config"])]
         in_process: bool,
         #[command(flatten)]
         bus: BusArgs,
+    },
+    /// Rebuild the abstraction and the controller from a recording, with no simulator and no bus.
+    Replay {
+        /// The recording folder (DIR/recording).
+        recording: PathBuf,
+        /// Output folder.
+        #[arg(long, default_value = "out-replay")]
+        out: PathBuf,
+        /// Change a setting: objective, radius, lipschitz, epsilon, beta, bound_form, sample_bound,
+        /// or any dotted key (growth.theta_max=[...]). Changes that need other samples are refused.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+        /// A TOML file whose [spec] replaces the recorded specification.
+        #[arg(long)]
+        spec: Option<PathBuf>,
+        /// Threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
+    /// Inspect recordings.
+    Recording {
+        #[command(subcommand)]
+        command: RecordingCommand,
     },
     /// Write a run's bounds, controller or winning domain for people and other tools.
     Export {
@@ -108,6 +146,12 @@ enum Command {
         /// Override the configuration's seed.
         #[arg(long)]
         seed: Option<u64>,
+        /// What to record in DIR/recording.
+        #[arg(long, value_enum, default_value = "samples")]
+        record: RecordMode,
+        /// MCAP chunk compression: none (default) or zstd.
+        #[arg(long, value_enum, default_value = "none")]
+        compression: Compression,
         #[command(flatten)]
         bus: BusArgs,
     },
@@ -137,6 +181,19 @@ enum Command {
         fault: Option<ddabs_sim_adapters::node::Fault>,
         #[command(flatten)]
         bus: BusArgs,
+    },
+}
+
+#[derive(Subcommand)]
+enum RecordingCommand {
+    /// Files, channels and message counts, samples, tasks, time range, size, and whether the
+    /// recording can be replayed.
+    Info {
+        /// A recording folder or one of its MCAP files.
+        path: PathBuf,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -242,10 +299,16 @@ fn dispatch(cli: Cli) -> Result<()> {
             seed,
             sim_on_bus,
             in_process,
+            record,
+            compression,
             bus,
         } => {
             let r = load(&config)?;
-            let opts = RunOptions { threads, seed };
+            let opts = RunOptions {
+                threads,
+                seed,
+                record: record_spec(record, &out, compression == Compression::Zstd)?,
+            };
             let res = if in_process {
                 run(&r, &opts)?
             } else {
@@ -258,6 +321,36 @@ fn dispatch(cli: Cli) -> Result<()> {
                 run_on_bus(&r, &opts, bus.options(), emb)?
             };
             finish_run(&r, &res, &out)
+        }
+        Command::Replay {
+            recording,
+            out,
+            sets,
+            spec,
+            threads,
+        } => {
+            let m = ddabs_recordings::Manifest::read(&recording)?;
+            let text = ddabs_coordinator::replay::modified_config(&m, &sets, spec.as_deref())?;
+            let r = Resolved::parse(&text).context("the replayed configuration")?;
+            let opts = RunOptions {
+                threads,
+                seed: Some(m.seed),
+                record: None,
+            };
+            let mut exec = ddabs_coordinator::replay::ReplayExecutor::new(&recording, threads)?;
+            let res = ddabs_coordinator::run::run_with(&r, &opts, &mut exec)?;
+            finish_run(&r, &res, &out)
+        }
+        Command::Recording {
+            command: RecordingCommand::Info { path, json },
+        } => {
+            let info = ddabs_coordinator::replay::info(&path)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&info)?);
+            } else {
+                print!("{}", info.render());
+            }
+            Ok(())
         }
         Command::Export {
             dir,
@@ -281,6 +374,8 @@ fn dispatch(cli: Cli) -> Result<()> {
             config,
             out,
             seed,
+            record,
+            compression,
             bus,
         } => {
             let r = load(&config)?;
@@ -290,6 +385,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             let opts = RunOptions {
                 threads: None,
                 seed,
+                record: record_spec(record, &out, compression == Compression::Zstd)?,
             };
             let emb = Embedded {
                 workers: 0,

@@ -10,6 +10,7 @@ use ddabs_common::games::{self, GameResult};
 use ddabs_common::growth::{PairStatus, RadiusMode};
 use ddabs_common::lp::LpMethod;
 use ddabs_common::protocol::LipschitzSpec;
+use ddabs_common::protocol::RecordSpec;
 use ddabs_common::scenario::bias_nominal;
 use ddabs_common::task::{PairResult, SamplingParams};
 use ddabs_worker::LipschitzJob;
@@ -27,6 +28,46 @@ pub struct RunOptions {
     pub threads: Option<usize>,
     /// Seed override.
     pub seed: Option<u64>,
+    /// What to record, and where.
+    pub record: Option<RecordSpec>,
+}
+
+/// What `--record` keeps.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Default)]
+pub enum RecordMode {
+    /// Nothing.
+    None,
+    /// Growth bounds and task summaries only.
+    Bounds,
+    /// Every sample (default).
+    #[default]
+    Samples,
+}
+
+/// The recording spec for an output folder (`DIR/recording`), or `None`.
+pub fn record_spec(mode: RecordMode, out: &Path, zstd: bool) -> Result<Option<RecordSpec>> {
+    if mode == RecordMode::None {
+        return Ok(None);
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let dir = std::fs::canonicalize(out)
+        .with_context(|| format!("resolving {}", out.display()))?
+        .join("recording");
+    Ok(Some(RecordSpec {
+        dir: dir.display().to_string(),
+        samples: mode == RecordMode::Samples,
+        zstd,
+    }))
+}
+
+/// Free bytes on the file system holding `path` (`None` where unknown).
+pub fn free_bytes(path: &Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(path.as_os_str().as_bytes()).ok()?;
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: `c` is a valid NUL-terminated path and `st` a properly sized out-parameter.
+    let rc = unsafe { libc::statvfs(c.as_ptr(), &mut st) };
+    (rc == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
 }
 
 /// Per-pair growth bounds kept for export: centre and radius, `n` each per pair.
@@ -132,11 +173,17 @@ pub trait Executor {
 pub struct InProcess {
     sim: Box<dyn ddabs_sim_adapters::Simulator>,
     pool: rayon::ThreadPool,
+    recorder: Option<ddabs_recordings::Writer>,
+    task: u64,
 }
 
 impl InProcess {
     /// For a built-in model.
-    pub fn new(r: &Resolved, threads: Option<usize>) -> Result<InProcess> {
+    pub fn new(
+        r: &Resolved,
+        threads: Option<usize>,
+        record: Option<RecordSpec>,
+    ) -> Result<InProcess> {
         let (model, _, _) = model_for(r)?;
         let Some(model) = model else {
             bail!(
@@ -148,25 +195,82 @@ impl InProcess {
         if let Some(t) = threads {
             pool = pool.num_threads(t);
         }
+        let recorder = match &record {
+            Some(spec) => Some(ddabs_recordings::Writer::create(
+                Path::new(&spec.dir),
+                "inprocess",
+                spec.samples,
+                if spec.zstd {
+                    ddabs_recordings::Compression::Zstd
+                } else {
+                    ddabs_recordings::Compression::None
+                },
+            )?),
+            None => None,
+        };
         Ok(InProcess {
             sim: model.sim,
             pool: pool.build().context("building the thread pool")?,
+            recorder,
+            task: 0,
         })
+    }
+
+    /// Finishes the recording file, if any.
+    pub fn finish(self) -> Result<()> {
+        if let Some(w) = self.recorder {
+            w.finish()?;
+        }
+        Ok(())
     }
 }
 
 impl Executor for InProcess {
     fn lipschitz(&mut self, _r: &Resolved, jobs: &[LipschitzJob]) -> Result<Vec<Vec<f64>>> {
+        use rayon::prelude::*;
         let sim = self.sim.as_ref();
-        self.pool.install(|| {
-            jobs.iter()
-                .map(|job| {
-                    ddabs_worker::lipschitz_maxima(job, sim, 0, job.batches).with_context(|| {
-                        format!("Lipschitz estimation for input {}", job.input_index)
-                    })
+        let mut out = Vec::with_capacity(jobs.len());
+        for job in jobs {
+            // batch maxima and, for the recording, the successors of every batch
+            let per: Vec<(f64, Vec<f64>)> = self
+                .pool
+                .install(|| {
+                    (0..job.batches)
+                        .into_par_iter()
+                        .map(|b| {
+                            let (xs, us, ws, pts) = ddabs_worker::lipschitz_points(job, b);
+                            let mut succ = vec![0.0; xs.len()];
+                            sim.simulate(&xs, &us, &ws, &mut succ)?;
+                            Ok((ddabs_worker::lipschitz_batch_max(job, &pts, &succ), succ))
+                        })
+                        .collect::<Result<Vec<_>, ddabs_sim_adapters::SimError>>()
                 })
-                .collect()
-        })
+                .with_context(|| format!("Lipschitz estimation for input {}", job.input_index))?;
+            if let Some(w) = &mut self.recorder {
+                self.task += 1;
+                for (b, (_, succ)) in per.iter().enumerate() {
+                    w.lipschitz_block(&ddabs_recordings::LipschitzBlock {
+                        input: job.input_index as u32,
+                        batch: b as u32,
+                        task: self.task,
+                        pairs: job.pairs_per_batch as u32,
+                        n: job.n as u16,
+                        successors: succ.clone(),
+                    })?;
+                }
+                w.task_done(&ddabs_recordings::TaskRecord {
+                    task: self.task,
+                    revision: 0,
+                    worker: "inprocess".into(),
+                    kind: "lipschitz".into(),
+                    pairs: Vec::new(),
+                    batches: Some((job.input_index as u32, 0, job.batches as u32)),
+                    simulations: (job.batches * job.pairs_per_batch * 2) as u64,
+                })?;
+            }
+            out.push(per.into_iter().map(|(m, _)| m).collect());
+        }
+        Ok(out)
     }
 
     fn bounds(
@@ -174,7 +278,7 @@ impl Executor for InProcess {
         params: &SamplingParams,
         _spec: &LipschitzSpec,
         _model: &str,
-        _revision: u32,
+        revision: u32,
         pairs: &[(u32, u32)],
         sink: &mut dyn FnMut(PairResult) -> Result<()>,
     ) -> Result<u64> {
@@ -183,11 +287,36 @@ impl Executor for InProcess {
         let mut last_log = Instant::now();
         let sim = self.sim.as_ref();
         for (ci, block) in pairs.chunks(chunk).enumerate() {
-            let results = self
-                .pool
-                .install(|| ddabs_worker::solve_pairs(params, sim, block))?;
-            for res in results {
-                sink(res)?;
+            if let Some(w) = &mut self.recorder {
+                // the recording needs the successors: simulate and bound task by task
+                for t in block.chunks(64) {
+                    self.task += 1;
+                    let (succ, results) = self
+                        .pool
+                        .install(|| ddabs_worker::solve_pairs_with_successors(params, sim, t))?;
+                    ddabs_worker::node::record_bounds(
+                        w, self.task, revision, params, t, &succ, &results,
+                    )?;
+                    w.task_done(&ddabs_recordings::TaskRecord {
+                        task: self.task,
+                        revision,
+                        worker: "inprocess".into(),
+                        kind: "bounds".into(),
+                        pairs: t.to_vec(),
+                        batches: None,
+                        simulations: t.len() as u64 * (params.samples + 1),
+                    })?;
+                    for res in results {
+                        sink(res)?;
+                    }
+                }
+            } else {
+                let results = self
+                    .pool
+                    .install(|| ddabs_worker::solve_pairs(params, sim, block))?;
+                for res in results {
+                    sink(res)?;
+                }
             }
             let done = ((ci + 1) * chunk).min(pairs.len()) as u64;
             if let Some(pb) = &pb {
@@ -210,8 +339,57 @@ impl Executor for InProcess {
 
 /// Runs a configuration in-process (built-in simulators) and returns its outputs.
 pub fn run(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
-    let mut exec = InProcess::new(r, opts.threads)?;
-    run_with(r, opts, &mut exec)
+    let mut exec = InProcess::new(r, opts.threads, opts.record.clone())?;
+    write_manifest(r, opts, "inprocess", None)?;
+    let out = run_with(r, opts, &mut exec);
+    exec.finish()?;
+    let out = out?;
+    write_manifest(r, opts, "inprocess", Some(&out))?;
+    Ok(out)
+}
+
+/// Writes the recording's `manifest.json` (nothing when not recording): before the run with
+/// `out = None` (`complete: false`), after it with the run's plan and the files found.
+pub fn write_manifest(
+    r: &Resolved,
+    opts: &RunOptions,
+    run: &str,
+    out: Option<&RunOutput>,
+) -> Result<()> {
+    let Some(spec) = &opts.record else {
+        return Ok(());
+    };
+    let dir = Path::new(&spec.dir);
+    let files = if dir.exists() {
+        ddabs_recordings::files(dir)?
+            .iter()
+            .filter_map(|p| p.file_name().map(|f| f.to_string_lossy().into_owned()))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let m = ddabs_recordings::Manifest {
+        format: "ddabs-recording".into(),
+        version: ddabs_recordings::RECORDING_VERSION,
+        run: run.to_string(),
+        config: r.text.clone(),
+        seed: opts.seed.unwrap_or(r.config.seed),
+        record: if spec.samples {
+            "samples".into()
+        } else {
+            "bounds".into()
+        },
+        protocol: ddabs_common::protocol::PROTOCOL_VERSION,
+        software: format!("ddabs {}", env!("CARGO_PKG_VERSION")),
+        plan: out
+            .map(|o| serde_json::to_value(&o.plan))
+            .transpose()?
+            .unwrap_or(serde_json::Value::Null),
+        files,
+        complete: out.is_some(),
+    };
+    m.write(dir)?;
+    Ok(())
 }
 
 /// Runs a configuration with the given executor and returns its outputs (nothing written).
@@ -225,6 +403,25 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
     let params = prep.params;
     let lspec = prep.lipschitz_spec;
     let model = r.config.system.simulator.clone();
+    if let Some(spec) = &opts.record {
+        let dir = Path::new(&spec.dir);
+        let need = if spec.samples {
+            plan.recording_bytes
+        } else {
+            (r.state_grid.len() * r.input_grid.len()) as u64 * 400
+        };
+        if let Some(free) = free_bytes(dir.parent().unwrap_or(dir)) {
+            if need > free {
+                bail!(
+                    "the recording needs about {need} bytes ({:.2} GB) but {} has {free} bytes ({:.2} GB) free; \
+                     free space, record elsewhere (--out), or use --record bounds or --record none",
+                    need as f64 / 1e9,
+                    dir.display(),
+                    free as f64 / 1e9
+                );
+            }
+        }
+    }
     let grid = &r.state_grid;
     let (n, n_x, n_u) = (grid.dim(), grid.len(), params.inputs.len());
     tracing::info!(

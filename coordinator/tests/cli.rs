@@ -265,3 +265,199 @@ fn export_writes_bounds_controller_and_winning() {
     let o = ddabs(&["export", "/nonexistent", "bounds"]);
     assert_eq!(o.status.code(), Some(1));
 }
+
+fn same_files(a: &Path, b: &Path) {
+    for f in ["controller.scs", "abstraction.bin"] {
+        assert_eq!(
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+            "{f} differs"
+        );
+    }
+}
+
+#[test]
+fn a_recorded_run_replays_to_identical_outputs() {
+    let d = tmp("replay");
+    run_quick(&d, &[]);
+    let rec = d.join("recording");
+    assert!(rec.join("manifest.json").exists());
+    let out = tmp("replay-out");
+    let o = ddabs(&[
+        "replay",
+        rec.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    same_files(&d, &out);
+    let o = ddabs(&["recording", "info", rec.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let info: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(info["replayable"], true);
+    // 400 cells x 2 inputs x (N + 1) plus 2 x 1000 x 100 Lipschitz pairs' points
+    assert_eq!(info["samples"], 400 * 2 * (1193 + 1) + 2 * 1000 * 100 * 2);
+    assert!(
+        info["bytes_per_sample"].as_f64().unwrap() < 2.0 * 8.0 * 1.2,
+        "{}",
+        info["bytes_per_sample"]
+    );
+}
+
+#[test]
+fn a_replay_with_another_objective_equals_a_fresh_run_with_it() {
+    let d = tmp("obj");
+    run_quick(&d, &["--in-process"]);
+    let replayed = tmp("obj-replay");
+    let o = ddabs(&[
+        "replay",
+        d.join("recording").to_str().unwrap(),
+        "--out",
+        replayed.to_str().unwrap(),
+        "--set",
+        "objective=paper",
+        "--set",
+        "radius=paper",
+        "--set",
+        "epsilon=0.02",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = std::fs::read_to_string(example("dcdc-quick.toml"))
+        .unwrap()
+        .replace("objective = \"radius\"", "objective = \"paper\"")
+        .replace("radius = \"theorem\"", "radius = \"paper\"")
+        .replace("epsilon = 0.01", "epsilon = 0.02");
+    let cfg = d.join("paper.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let fresh = tmp("obj-fresh");
+    let o = ddabs(&[
+        "run",
+        cfg.to_str().unwrap(),
+        "--out",
+        fresh.to_str().unwrap(),
+        "--record",
+        "none",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!fresh.join("recording").exists());
+    same_files(&replayed, &fresh);
+}
+
+#[test]
+fn replays_that_need_other_samples_are_refused() {
+    let d = tmp("refuse");
+    run_quick(&d, &[]);
+    let rec = d.join("recording").display().to_string();
+    let o = ddabs(&[
+        "replay",
+        &rec,
+        "--out",
+        tmp("refuse-a").to_str().unwrap(),
+        "--set",
+        "epsilon=0.005",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("samples per pair"), "{}", stderr(&o));
+    let o = ddabs(&[
+        "replay",
+        &rec,
+        "--out",
+        tmp("refuse-b").to_str().unwrap(),
+        "--set",
+        "state.eta=[0.025, 0.05]",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("samples"), "{}", stderr(&o));
+    // a bounds-only recording cannot be replayed
+    let b = tmp("bounds-only");
+    run_quick(&b, &["--record", "bounds"]);
+    let o = ddabs(&[
+        "replay",
+        b.join("recording").to_str().unwrap(),
+        "--out",
+        tmp("refuse-c").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("--record bounds") || stderr(&o).contains("Lipschitz"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn damaged_recordings_give_clear_errors_and_no_panic() {
+    let d = tmp("damage");
+    run_quick(&d, &["--in-process"]);
+    let rec = d.join("recording");
+    let file = rec.join("inprocess.mcap");
+    let bytes = std::fs::read(&file).unwrap();
+    // truncated: info still reports what is readable; replay says what is missing
+    let cut = tmp("cut");
+    std::fs::copy(rec.join("manifest.json"), cut.join("manifest.json")).unwrap();
+    std::fs::write(cut.join("inprocess.mcap"), &bytes[..bytes.len() / 2]).unwrap();
+    let o = ddabs(&["recording", "info", cut.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("NOT closed properly") && stdout(&o).contains("replayable: no"),
+        "{}",
+        stdout(&o)
+    );
+    let o = ddabs(&[
+        "replay",
+        cut.to_str().unwrap(),
+        "--out",
+        tmp("cut-out").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("lacks"), "{}", stderr(&o));
+    // a flipped bit in the data section: the chunk checksum catches it
+    let flip = tmp("flip");
+    std::fs::copy(rec.join("manifest.json"), flip.join("manifest.json")).unwrap();
+    let mut b2 = bytes.clone();
+    let at = b2.len() / 3;
+    b2[at] ^= 0x10;
+    std::fs::write(flip.join("inprocess.mcap"), &b2).unwrap();
+    let o = ddabs(&["recording", "info", flip.to_str().unwrap()]);
+    assert!(
+        o.status.code() == Some(0) || o.status.code() == Some(1),
+        "no panic"
+    );
+    let text = stdout(&o) + &stderr(&o);
+    assert!(text.contains("damaged") || text.contains("error"), "{text}");
+    let o = ddabs(&[
+        "replay",
+        flip.to_str().unwrap(),
+        "--out",
+        tmp("flip-out").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+}
+
+#[test]
+fn the_official_python_mcap_reader_counts_every_sample() {
+    let d = tmp("pymcap");
+    let s = run_quick(&d, &[]);
+    let rec = d.join("recording");
+    let script = r#"
+import glob, struct, sys
+from mcap.reader import make_reader
+total = 0
+for path in sorted(glob.glob(sys.argv[1] + "/*.mcap")):
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if channel.topic == "/ddabs/samples":
+                total += struct.unpack_from("<I", message.data, 32)[0] + 1
+            elif channel.topic == "/ddabs/lipschitz":
+                total += 2 * struct.unpack_from("<I", message.data, 16)[0]
+print(total)
+"#;
+    let o = Command::new("python3")
+        .args(["-c", script, rec.to_str().unwrap()])
+        .output()
+        .expect("python3 with the mcap package (pip install mcap) is needed");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let n = s["samples_per_pair"].as_u64().unwrap();
+    let expected = 400 * 2 * (n + 1) + 2 * 1000 * 100 * 2;
+    assert_eq!(stdout(&o).trim(), expected.to_string());
+}

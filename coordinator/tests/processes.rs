@@ -191,6 +191,37 @@ fn a_worker_killed_half_way_changes_nothing() {
     let emb = d.join("embedded");
     embedded(&cfg, &emb);
     same_outputs(&out, &emb);
+    // the killed worker's file is cut short; what it completed still counts, once
+    let rep = d.join("replay");
+    let o = Command::new(bin())
+        .args([
+            "replay",
+            out.join("recording").to_str().unwrap(),
+            "--out",
+            rep.to_str().unwrap(),
+        ])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert_ok(&o, "replay");
+    for f in ["controller.scs", "abstraction.bin"] {
+        assert_eq!(
+            std::fs::read(out.join(f)).unwrap(),
+            std::fs::read(rep.join(f)).unwrap(),
+            "replayed {f} differs"
+        );
+    }
+    let files = std::fs::read_dir(out.join("recording"))
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .path()
+                .extension()
+                .is_some_and(|x| x == "mcap")
+        })
+        .count();
+    assert_eq!(files, 2, "one recording file per worker");
 }
 
 fn run_with_sim(tag: &str, sims: &[&[&str]]) -> (Output, PathBuf) {

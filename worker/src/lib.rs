@@ -126,6 +126,41 @@ pub fn solve_pairs(
         .collect()
 }
 
+/// Like [`solve_pairs`], also returning the successors of every pair (its points as
+/// [`pair_points`], concatenated in pair order).
+pub fn solve_pairs_with_successors(
+    params: &SamplingParams,
+    sim: &dyn Simulator,
+    pairs: &[(u32, u32)],
+) -> Result<(Vec<f64>, Vec<PairResult>), WorkerError> {
+    let parts: Vec<(Vec<f64>, PairResult)> = pairs
+        .par_iter()
+        .map(|&(cell, input)| {
+            check_pair(params, cell, input)?;
+            let (xs, ws) = pair_points(params, cell, input);
+            let u = &params.inputs[input as usize];
+            let k = xs.len() / params.n();
+            let us: Vec<f64> = (0..k).flat_map(|_| u.iter().copied()).collect();
+            let mut succ = vec![0.0; xs.len()];
+            sim.simulate(&xs, &us, &ws, &mut succ)
+                .map_err(|source| WorkerError::Simulator {
+                    cell,
+                    input,
+                    source,
+                })?;
+            let r = bound_from_successors(params, cell, input, &xs, &ws, &succ);
+            Ok((succ, r))
+        })
+        .collect::<Result<_, WorkerError>>()?;
+    let mut all = Vec::new();
+    let mut results = Vec::with_capacity(parts.len());
+    for (s, r) in parts {
+        all.extend(s);
+        results.push(r);
+    }
+    Ok((all, results))
+}
+
 /// A Lipschitz-estimation job for one input (Algorithm 2 over X × W).
 #[derive(Clone, Debug)]
 pub struct LipschitzJob {

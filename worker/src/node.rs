@@ -47,6 +47,64 @@ struct Shared {
     /// simulators that answered a request wrongly, per run (never asked again in that run)
     bad_sims: Mutex<HashSet<String>>,
     done_tasks: std::sync::atomic::AtomicU64,
+    /// one recording file per run, written by this worker
+    recorders: std::sync::Mutex<HashMap<String, ddabs_recordings::Writer>>,
+}
+
+impl Shared {
+    /// Runs `f` on this worker's recording file of `run` (created on first use).
+    fn record(
+        &self,
+        run: &str,
+        spec: &protocol::RecordSpec,
+        f: impl FnOnce(&mut ddabs_recordings::Writer) -> Result<(), ddabs_recordings::RecordingError>,
+    ) -> Result<(), String> {
+        let mut g = self.recorders.lock().unwrap_or_else(|p| p.into_inner());
+        if !g.contains_key(run) {
+            let compression = if spec.zstd {
+                ddabs_recordings::Compression::Zstd
+            } else {
+                ddabs_recordings::Compression::None
+            };
+            let w = ddabs_recordings::Writer::create(
+                std::path::Path::new(&spec.dir),
+                &self.id,
+                spec.samples,
+                compression,
+            )
+            .map_err(|e| format!("recording: {e}"))?;
+            g.insert(run.to_string(), w);
+        }
+        f(g.get_mut(run).expect("just inserted")).map_err(|e| format!("recording: {e}"))
+    }
+
+    /// Finishes the recording file of `run`, if any.
+    fn finish_recording(&self, run: &str) {
+        let w = self
+            .recorders
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .remove(run);
+        if let Some(w) = w {
+            match w.finish() {
+                Ok(p) => tracing::info!(run, file = %p.display(), "recording finished"),
+                Err(e) => tracing::error!(run, "{e}"),
+            }
+        }
+    }
+
+    fn finish_all_recordings(&self) {
+        let runs: Vec<String> = self
+            .recorders
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .keys()
+            .cloned()
+            .collect();
+        for r in runs {
+            self.finish_recording(&r);
+        }
+    }
 }
 
 /// Runs a worker until `stop` resolves (or `max_tasks` are done).
@@ -74,6 +132,7 @@ pub async fn run_worker(
         params: Mutex::new(HashMap::new()),
         bad_sims: Mutex::new(HashSet::new()),
         done_tasks: std::sync::atomic::AtomicU64::new(0),
+        recorders: std::sync::Mutex::new(HashMap::new()),
     });
     let mut slots = Vec::new();
     for _ in 0..opts.slots.max(1) {
@@ -86,6 +145,7 @@ pub async fn run_worker(
         _ = &mut stop => {},
         _ = all => {},
     }
+    shared.finish_all_recordings();
     tracing::info!(
         id = shared.id,
         tasks = shared.done_tasks.load(std::sync::atomic::Ordering::Relaxed),
@@ -144,7 +204,8 @@ async fn slot_loop(sh: Arc<Shared>) {
                         .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 }
                 Some(WorkReply::Wait(ms)) => idle = Duration::from_millis(ms.clamp(5, 2000) as u64),
-                Some(WorkReply::Done) | None => {}
+                Some(WorkReply::Done) => sh.finish_recording(&run),
+                None => {}
             }
         }
         if !worked {
@@ -462,21 +523,47 @@ async fn execute(
             let sh2 = sh.clone();
             let p2 = params.clone();
             let pairs2 = pairs.clone();
-            let results: Vec<PairResult> = tokio::task::spawn_blocking(move || {
-                let s = &p2.sampling;
-                sh2.pool.install(|| {
-                    pairs2
-                        .par_iter()
-                        .enumerate()
-                        .map(|(i, &(c, u))| {
-                            let (xs, ws) = pair_points(s, c, u);
-                            bound_from_successors(s, c, u, &xs, &ws, &succ[i * per..(i + 1) * per])
-                        })
-                        .collect()
+            let run2 = run.to_string();
+            let (task_id, revision) = (task.id, task.revision);
+            let results: Vec<PairResult> =
+                tokio::task::spawn_blocking(move || -> Result<Vec<PairResult>, String> {
+                    let s = &p2.sampling;
+                    let results: Vec<PairResult> = sh2.pool.install(|| {
+                        pairs2
+                            .par_iter()
+                            .enumerate()
+                            .map(|(i, &(c, u))| {
+                                let (xs, ws) = pair_points(s, c, u);
+                                bound_from_successors(
+                                    s,
+                                    c,
+                                    u,
+                                    &xs,
+                                    &ws,
+                                    &succ[i * per..(i + 1) * per],
+                                )
+                            })
+                            .collect()
+                    });
+                    if let Some(spec) = &p2.record {
+                        // recorded before the result is sent: an acknowledged task is a recorded one
+                        sh2.record(&run2, spec, |w| {
+                            record_bounds(w, task_id, revision, s, &pairs2, &succ, &results)?;
+                            w.task_done(&ddabs_recordings::TaskRecord {
+                                task: task_id,
+                                revision,
+                                worker: sh2.id.clone(),
+                                kind: "bounds".into(),
+                                pairs: pairs2.clone(),
+                                batches: None,
+                                simulations: pairs2.len() as u64 * (s.samples + 1),
+                            })
+                        })?;
+                    }
+                    Ok(results)
                 })
-            })
-            .await
-            .map_err(|e| e.to_string())?;
+                .await
+                .map_err(|e| e.to_string())??;
             Ok((
                 ResultBody::Bounds(results),
                 pairs.len() as u64 * (s.samples + 1),
@@ -521,7 +608,72 @@ async fn execute(
                 .enumerate()
                 .map(|(i, p)| lipschitz_batch_max(&job, p, &succ[i * per..(i + 1) * per]))
                 .collect();
+            if let Some(spec) = &params.record {
+                sh.record(run, spec, |w| {
+                    for (i, b) in (*from..*to).enumerate() {
+                        w.lipschitz_block(&ddabs_recordings::LipschitzBlock {
+                            input: *input,
+                            batch: b,
+                            task: task.id,
+                            pairs: job.pairs_per_batch as u32,
+                            n: s.n() as u16,
+                            successors: succ[i * per..(i + 1) * per].to_vec(),
+                        })?;
+                    }
+                    w.task_done(&ddabs_recordings::TaskRecord {
+                        task: task.id,
+                        revision: task.revision,
+                        worker: sh.id.clone(),
+                        kind: "lipschitz".into(),
+                        pairs: Vec::new(),
+                        batches: Some((*input, *from, *to)),
+                        simulations: sims,
+                    })
+                })?;
+            }
             Ok((ResultBody::Lipschitz(maxima), sims))
         }
     }
+}
+
+/// Writes a bounds task's samples and growth bounds to a recording.
+pub fn record_bounds(
+    w: &mut ddabs_recordings::Writer,
+    task: u64,
+    revision: u32,
+    s: &ddabs_common::task::SamplingParams,
+    pairs: &[(u32, u32)],
+    succ: &[f64],
+    results: &[PairResult],
+) -> Result<(), ddabs_recordings::RecordingError> {
+    let n = s.n();
+    let per = (s.samples as usize + 1) * n;
+    for (i, (&(c, u), r)) in pairs.iter().zip(results).enumerate() {
+        w.sample_block(&ddabs_recordings::SampleBlock {
+            cell: c,
+            input: u,
+            stream: Stream::Nominal as u32,
+            task,
+            revision,
+            start: 0,
+            count: s.samples as u32,
+            n: n as u16,
+            n_w: s.n_w() as u16,
+            successors: succ[i * per..(i + 1) * per].to_vec(),
+        })?;
+        let b = &r.bound;
+        w.bound(&ddabs_recordings::BoundRecord {
+            task,
+            revision,
+            cell: c,
+            input: u,
+            status: b.status.name().to_string(),
+            center: b.center.clone(),
+            radius: b.radius.clone(),
+            theta2: b.theta2.clone(),
+            theta1: b.theta1.clone(),
+            max_slope: b.max_slope,
+        })?;
+    }
+    Ok(())
 }

@@ -1,0 +1,463 @@
+//! Replay: a recording as the sample source. The [`ReplayExecutor`] answers the run's Lipschitz
+//! and bounds phases from recorded successors (the points regenerated from their keys), so a
+//! replay runs exactly the pipeline of a live run and, with the recorded configuration, gives
+//! byte-identical outputs. Only samples of completed tasks are used, each pair once.
+
+use crate::run::Executor;
+use anyhow::{bail, Context, Result};
+use ddabs_common::config::Resolved;
+use ddabs_common::protocol::LipschitzSpec;
+use ddabs_common::task::{PairResult, SamplingParams};
+use ddabs_recordings::{read_file, FileReport, Manifest, Record, SampleBlock};
+use ddabs_worker::LipschitzJob;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+/// Replays a recording folder.
+pub struct ReplayExecutor {
+    files: Vec<PathBuf>,
+    pool: rayon::ThreadPool,
+}
+
+impl ReplayExecutor {
+    /// For a recording folder.
+    pub fn new(dir: &Path, threads: Option<usize>) -> Result<ReplayExecutor> {
+        let files = ddabs_recordings::files(dir)?;
+        if files.is_empty() {
+            bail!("{} holds no MCAP files", dir.display());
+        }
+        let mut pool = rayon::ThreadPoolBuilder::new();
+        if let Some(t) = threads {
+            pool = pool.num_threads(t);
+        }
+        Ok(ReplayExecutor {
+            files,
+            pool: pool.build()?,
+        })
+    }
+
+    /// Calls `f(task_kind, blocks)` for every completed task in every file, with the records that
+    /// preceded its completion message in the same file.
+    fn completed(&self, mut f: impl FnMut(&str, Vec<Record>) -> Result<()>) -> Result<()> {
+        for path in &self.files {
+            let mut pending: HashMap<u64, Vec<Record>> = HashMap::new();
+            let mut err = None;
+            let rep = read_file(path, |rec| {
+                if err.is_some() {
+                    return;
+                }
+                match rec {
+                    Record::Samples(ref b) => pending.entry(b.task).or_default().push(rec),
+                    Record::Lipschitz(ref b) => pending.entry(b.task).or_default().push(rec),
+                    Record::Task(t) => {
+                        let recs = pending.remove(&t.task).unwrap_or_default();
+                        if let Err(e) = f(&t.kind, recs) {
+                            err = Some(e);
+                        }
+                    }
+                    _ => {}
+                }
+            })?;
+            if let Some(e) = err {
+                return Err(e);
+            }
+            if let Some(e) = rep.error {
+                tracing::warn!(file = %path.display(), "read up to a damaged or truncated part: {e}");
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Executor for ReplayExecutor {
+    fn lipschitz(&mut self, _r: &Resolved, jobs: &[LipschitzJob]) -> Result<Vec<Vec<f64>>> {
+        let mut succ: Vec<Vec<Option<Vec<f64>>>> =
+            jobs.iter().map(|j| vec![None; j.batches]).collect();
+        self.completed(|kind, recs| {
+            if kind != "lipschitz" {
+                return Ok(());
+            }
+            for r in recs {
+                if let Record::Lipschitz(b) = r {
+                    let (u, k) = (b.input as usize, b.batch as usize);
+                    let Some(j) = jobs.get(u) else { bail!("the recording has Lipschitz batches of input {u}, the run has {} inputs", jobs.len()) };
+                    if k < j.batches && b.pairs as usize == j.pairs_per_batch && succ[u][k].is_none() {
+                        succ[u][k] = Some(b.successors);
+                    } else if b.pairs as usize != j.pairs_per_batch {
+                        bail!(
+                            "the recording's Lipschitz batches have {} pairs, the configuration asks for {}",
+                            b.pairs,
+                            j.pairs_per_batch
+                        );
+                    }
+                }
+            }
+            Ok(())
+        })?;
+        let mut out = Vec::with_capacity(jobs.len());
+        for (u, j) in jobs.iter().enumerate() {
+            if let Some(k) = succ[u].iter().position(|s| s.is_none()) {
+                bail!(
+                    "the recording lacks Lipschitz batch {k} of input {u} (it has {} of {}); give `lipschitz.value` \
+                     (e.g. --set lipschitz=...) or replay a complete recording",
+                    succ[u].iter().filter(|s| s.is_some()).count(),
+                    j.batches
+                );
+            }
+            let maxima: Vec<f64> = self.pool.install(|| {
+                succ[u]
+                    .par_iter()
+                    .enumerate()
+                    .map(|(k, s)| {
+                        let (_, _, _, pts) = ddabs_worker::lipschitz_points(j, k);
+                        ddabs_worker::lipschitz_batch_max(
+                            j,
+                            &pts,
+                            s.as_ref().expect("checked above"),
+                        )
+                    })
+                    .collect()
+            });
+            out.push(maxima);
+        }
+        Ok(out)
+    }
+
+    fn bounds(
+        &mut self,
+        params: &SamplingParams,
+        _spec: &LipschitzSpec,
+        _model: &str,
+        _revision: u32,
+        pairs: &[(u32, u32)],
+        sink: &mut dyn FnMut(PairResult) -> Result<()>,
+    ) -> Result<u64> {
+        let n_x = params.grid.len();
+        let n_u = params.inputs.len();
+        let n = params.n();
+        let mut wanted = vec![false; n_x * n_u];
+        for &(c, u) in pairs {
+            wanted[c as usize * n_u + u as usize] = true;
+        }
+        let mut done = vec![false; n_x * n_u];
+        let mut found_samples = false;
+        let pool = &self.pool;
+        self.completed(|kind, recs| {
+            if kind != "bounds" {
+                return Ok(());
+            }
+            let mut blocks: Vec<SampleBlock> = Vec::new();
+            for r in recs {
+                if let Record::Samples(b) = r {
+                    found_samples = true;
+                    let (c, u) = (b.cell as usize, b.input as usize);
+                    if c >= n_x || u >= n_u || b.n as usize != n {
+                        bail!(
+                            "the recording has samples of cell {c}, input {u} (dimension {}), outside this run's grid \
+                             ({n_x} cells, {n_u} inputs, dimension {n}): the grid was changed",
+                            b.n
+                        );
+                    }
+                    let p = c * n_u + u;
+                    if !wanted[p] || done[p] {
+                        continue;
+                    }
+                    if (b.count as u64) < params.samples || b.start != 0 {
+                        bail!(
+                            "this replay needs {} samples per pair, the recording has {} (cell {c}, input {u}): \
+                             a change of epsilon, beta, bound form or sample bound that asks for more samples \
+                             needs a new run",
+                            params.samples,
+                            b.count
+                        );
+                    }
+                    // fewer samples: the first N of the recorded ones are exactly those a fresh run
+                    // with that N would draw (same keys); the nominal successor comes last
+                    let mut b = b;
+                    if b.count as u64 > params.samples {
+                        let keep = params.samples as usize * n;
+                        let nominal = b.successors[b.successors.len() - n..].to_vec();
+                        b.successors.truncate(keep);
+                        b.successors.extend(nominal);
+                        b.count = params.samples as u32;
+                    }
+                    done[p] = true;
+                    blocks.push(b);
+                }
+            }
+            let results: Vec<PairResult> = pool.install(|| {
+                blocks
+                    .par_iter()
+                    .map(|b| {
+                        let (xs, ws) = ddabs_worker::pair_points(params, b.cell, b.input);
+                        ddabs_worker::bound_from_successors(params, b.cell, b.input, &xs, &ws, &b.successors)
+                    })
+                    .collect()
+            });
+            for r in results {
+                sink(r)?;
+            }
+            Ok(())
+        })?;
+        if !found_samples {
+            bail!("the recording holds no samples (it was made with --record bounds): replay needs --record samples");
+        }
+        if let Some(p) = (0..wanted.len()).find(|&p| wanted[p] && !done[p]) {
+            let missing = (0..wanted.len()).filter(|&p| wanted[p] && !done[p]).count();
+            bail!(
+                "the recording lacks the samples of cell {}, input {} ({missing} pairs missing): it is incomplete, \
+                 or the grid or inputs were changed",
+                p / n_u,
+                p % n_u
+            );
+        }
+        Ok(pairs.len() as u64 * (params.samples + 1))
+    }
+
+    fn workers(&self) -> BTreeMap<String, u64> {
+        BTreeMap::new()
+    }
+}
+
+/// The recorded configuration with `--set key=value` changes and a `--spec` file applied.
+pub fn modified_config(
+    manifest: &Manifest,
+    sets: &[String],
+    spec: Option<&Path>,
+) -> Result<String> {
+    if sets.is_empty() && spec.is_none() {
+        return Ok(manifest.config.clone());
+    }
+    let mut t: toml::Table =
+        toml::from_str(&manifest.config).context("the recorded configuration")?;
+    for s in sets {
+        let Some((k, v)) = s.split_once('=') else {
+            bail!("--set {s:?}: expected KEY=VALUE")
+        };
+        let path: Vec<&str> = match k.trim() {
+            "objective" | "radius" | "bound_form" | "sample_bound" | "epsilon" | "beta" => {
+                vec!["growth", k.trim()]
+            }
+            "lipschitz" => vec!["lipschitz", "value"],
+            "seed" => {
+                bail!("--set seed: the seed decides the samples; a replay keeps the recorded one")
+            }
+            other => other.split('.').collect(),
+        };
+        // a TOML value (number, array, quoted string, boolean), else a bare string
+        let v = v.trim();
+        let mut value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {v}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(v.to_string()));
+        if let (Some(&"value"), toml::Value::Integer(i)) = (path.last(), &value) {
+            value = toml::Value::Float(*i as f64); // a Lipschitz constant is a number
+        }
+        let mut cur = &mut t;
+        for part in &path[..path.len() - 1] {
+            cur = cur
+                .entry(part.to_string())
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+                .as_table_mut()
+                .with_context(|| format!("--set {k}: `{part}` is not a table"))?;
+        }
+        cur.insert(path[path.len() - 1].to_string(), value);
+    }
+    if let Some(p) = spec {
+        let text =
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        let st: toml::Table =
+            toml::from_str(&text).with_context(|| format!("in {}", p.display()))?;
+        let section = match st.get("spec") {
+            Some(toml::Value::Table(s)) => s.clone(),
+            _ => st,
+        };
+        t.insert("spec".into(), toml::Value::Table(section));
+    }
+    Ok(toml::to_string(&t)?)
+}
+
+/// What `ddabs recording info` reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct Info {
+    /// The manifest, if the folder has one.
+    pub manifest: Option<serde_json::Value>,
+    /// Per file.
+    pub files: Vec<FileReport>,
+    /// Samples (successors) recorded in completed tasks.
+    pub samples: u64,
+    /// Completed tasks.
+    pub tasks_complete: u64,
+    /// Sample blocks whose task never completed (a killed worker's last task).
+    pub blocks_incomplete: u64,
+    /// Distinct pairs with recorded samples.
+    pub pairs_recorded: u64,
+    /// Bytes on disk.
+    pub bytes: u64,
+    /// Raw f64 payload of the successors.
+    pub payload_bytes: u64,
+    /// Bytes on disk per recorded sample.
+    pub bytes_per_sample: f64,
+    /// payload / bytes on disk.
+    pub compression_ratio: f64,
+    /// Whether every pair of the run has samples (a replay needs that).
+    pub replayable: bool,
+    /// Why not, when not.
+    pub reason: Option<String>,
+}
+
+/// Inspects a recording folder or one MCAP file.
+pub fn info(path: &Path) -> Result<Info> {
+    let (dir, files) = if path.is_dir() {
+        (Some(path.to_path_buf()), ddabs_recordings::files(path)?)
+    } else {
+        (None, vec![path.to_path_buf()])
+    };
+    let manifest = dir.as_ref().and_then(|d| Manifest::read(d).ok());
+    let mut reports = Vec::new();
+    let (mut samples, mut tasks, mut incomplete, mut payload) = (0u64, 0u64, 0u64, 0u64);
+    let mut pairs = std::collections::HashSet::new();
+    for f in &files {
+        let mut pending: HashMap<u64, Vec<(u32, u32, u64)>> = HashMap::new();
+        let rep = read_file(f, |rec| match rec {
+            Record::Samples(b) => {
+                pending
+                    .entry(b.task)
+                    .or_default()
+                    .push((b.cell, b.input, b.count as u64 + 1))
+            }
+            Record::Lipschitz(b) => {
+                pending
+                    .entry(b.task)
+                    .or_default()
+                    .push((u32::MAX, b.input, 2 * b.pairs as u64))
+            }
+            Record::Task(t) => {
+                tasks += 1;
+                for (c, u, k) in pending.remove(&t.task).unwrap_or_default() {
+                    samples += k;
+                    if c != u32::MAX {
+                        pairs.insert((c, u));
+                    }
+                }
+            }
+            _ => {}
+        })
+        .with_context(|| format!("reading {}", f.display()))?;
+        incomplete += pending.values().map(|v| v.len() as u64).sum::<u64>();
+        reports.push(rep);
+    }
+    let n = manifest
+        .as_ref()
+        .and_then(|m| m.plan.get("n").and_then(|v| v.as_u64()))
+        .unwrap_or(1);
+    payload += samples * 8 * n;
+    let bytes: u64 = reports.iter().map(|r| r.bytes).sum();
+    let expected = manifest.as_ref().and_then(|m| {
+        let p = &m.plan;
+        Some(p.get("n_x")?.as_u64()? * p.get("n_u")?.as_u64()?)
+    });
+    let (replayable, reason) = match (&manifest, expected) {
+        (None, _) => (
+            false,
+            Some("no manifest.json (inspect a recording folder, not a single file)".to_string()),
+        ),
+        (Some(m), _) if m.record != "samples" => (
+            false,
+            Some("recorded with --record bounds: no samples".into()),
+        ),
+        (Some(m), _) if !m.complete => (false, Some("the run did not complete".into())),
+        (Some(_), Some(e)) if (pairs.len() as u64) < e => (
+            false,
+            Some(format!("samples of {} of {e} pairs", pairs.len())),
+        ),
+        (Some(_), None) => (false, Some("the manifest has no plan".into())),
+        _ => (true, None),
+    };
+    Ok(Info {
+        manifest: manifest.map(|m| serde_json::to_value(&m).unwrap_or_default()),
+        files: reports,
+        samples,
+        tasks_complete: tasks,
+        blocks_incomplete: incomplete,
+        pairs_recorded: pairs.len() as u64,
+        bytes,
+        payload_bytes: payload,
+        bytes_per_sample: if samples > 0 {
+            bytes as f64 / samples as f64
+        } else {
+            0.0
+        },
+        compression_ratio: if bytes > 0 {
+            payload as f64 / bytes as f64
+        } else {
+            0.0
+        },
+        replayable,
+        reason,
+    })
+}
+
+impl Info {
+    /// For people.
+    pub fn render(&self) -> String {
+        let mut s = String::new();
+        if let Some(m) = &self.manifest {
+            s.push_str(&format!(
+                "run {} (seed {}, record {}, protocol {}, {}), complete: {}\n",
+                m["run"].as_str().unwrap_or("?"),
+                m["seed"],
+                m["record"].as_str().unwrap_or("?"),
+                m["protocol"],
+                m["software"].as_str().unwrap_or("?"),
+                m["complete"]
+            ));
+            let p = &m["plan"];
+            if !p.is_null() {
+                s.push_str(&format!(
+                    "config: simulator {}, {} cells x {} inputs, N = {}, epsilon {}, beta {}, gamma {}, L {}\n",
+                    p["simulator"], p["n_x"], p["n_u"], p["samples_per_pair"], p["epsilon"], p["beta"], p["gamma"], p["lipschitz"]
+                ));
+            }
+        }
+        for f in &self.files {
+            s.push_str(&format!(
+                "file {} ({} bytes){}\n",
+                f.path.display(),
+                f.bytes,
+                if f.complete {
+                    ""
+                } else {
+                    ", NOT closed properly"
+                }
+            ));
+            for (t, c) in &f.messages {
+                s.push_str(&format!("  {t:<18} {c} messages\n"));
+            }
+            if let Some((a, b)) = f.time_range {
+                s.push_str(&format!(
+                    "  time range         {:.3} s\n",
+                    (b - a) as f64 / 1e9
+                ));
+            }
+            if let Some(e) = &f.error {
+                s.push_str(&format!("  damaged: {e}\n"));
+            }
+        }
+        s.push_str(&format!(
+            "samples {} in {} completed tasks ({} blocks of unfinished tasks ignored), {} pairs\n",
+            self.samples, self.tasks_complete, self.blocks_incomplete, self.pairs_recorded
+        ));
+        s.push_str(&format!(
+            "{} bytes on disk, {:.2} bytes per sample, payload/disk {:.3}\n",
+            self.bytes, self.bytes_per_sample, self.compression_ratio
+        ));
+        match &self.reason {
+            None => s.push_str("replayable: yes\n"),
+            Some(r) => s.push_str(&format!("replayable: no ({r})\n")),
+        }
+        s
+    }
+}
