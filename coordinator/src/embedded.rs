@@ -25,6 +25,43 @@ pub struct Embedded {
     pub local_sim: bool,
     /// Whether to start anything at all (false for `ddabs coordinator`).
     pub start_nodes: bool,
+    /// Take the samples from this recording instead of a simulator.
+    pub samples_from: Option<std::path::PathBuf>,
+}
+
+/// Checks that a recording was made with the same sampling setup as `r` (system, grids,
+/// disturbance, seed, Lipschitz estimation), so that its successors belong to this run's points.
+pub fn check_recording_matches(r: &Resolved, seed: u64, dir: &std::path::Path) -> Result<()> {
+    let m = ddabs_recordings::Manifest::read(dir)?;
+    let rec = Resolved::parse(&m.config).context("the recording's configuration")?;
+    let mut diffs = Vec::new();
+    if m.seed != seed {
+        diffs.push(format!("seed {} (recording) vs {seed}", m.seed));
+    }
+    if rec.config.system != r.config.system {
+        diffs.push("[system]".to_string());
+    }
+    if rec.state_grid != r.state_grid {
+        diffs.push("the state grid".to_string());
+    }
+    if rec.input_grid != r.input_grid {
+        diffs.push("the input grid".to_string());
+    }
+    if rec.w_bar != r.w_bar {
+        diffs.push("[disturbance]".to_string());
+    }
+    let (a, b) = (&rec.config.lipschitz, &r.config.lipschitz);
+    if r.given_lipschitz().is_none() && (a.batches != b.batches || a.pairs_per_batch != b.pairs_per_batch || a.delta != b.delta) {
+        diffs.push("the Lipschitz estimation settings".to_string());
+    }
+    if !diffs.is_empty() {
+        anyhow::bail!(
+            "{} was recorded with another {}: its samples are not this run's points",
+            dir.display(),
+            diffs.join(", ")
+        );
+    }
+    Ok(())
 }
 
 /// A tokio runtime for the bus roles.
@@ -86,6 +123,14 @@ pub fn run_on_bus(
     };
     let (stop_tx, stop_rx) = watch::channel(false);
     let mut handles = Vec::new();
+    let recorded = match &emb.samples_from {
+        Some(dir) => {
+            check_recording_matches(r, opts.seed.unwrap_or(r.config.seed), dir)?;
+            tracing::info!(recording = %dir.display(), "loading recorded samples");
+            Some(Arc::new(ddabs_worker::node::RecordedSamples::load(dir)?))
+        }
+        None => None,
+    };
     if emb.start_nodes {
         let model = r.config.system.simulator.clone();
         let (have_workers, have_sims) = rt.block_on(async {
@@ -116,7 +161,9 @@ pub fn run_on_bus(
         let cores = std::thread::available_parallelism()
             .map(|n| n.get())
             .unwrap_or(2);
-        if have_sims == 0 && builtin && !emb.local_sim {
+        if recorded.is_some() {
+            tracing::info!("samples come from the recording; no simulator is started");
+        } else if have_sims == 0 && builtin && !emb.local_sim {
             let m =
                 ddabs_sim_adapters::builtin(&model, r.config.system.tau, &r.config.system.options)?;
             let sess = rt.block_on(bus::open(&node_opts))?;
@@ -137,7 +184,7 @@ pub fn run_on_bus(
                 endpoint.join(", ")
             );
         }
-        if have_workers == 0 {
+        if have_workers == 0 || recorded.is_some() {
             let k = emb.workers.max(1);
             let threads = emb.threads.unwrap_or((cores / k).max(1));
             let local = if emb.local_sim {
@@ -158,6 +205,7 @@ pub fn run_on_bus(
                     slots: 2,
                     local_sim: local.clone(),
                     max_tasks: None,
+                    samples_from: recorded.clone(),
                 };
                 handles.push(rt.spawn(async move {
                     let _ = run_worker(sess, wo, async move {

@@ -94,6 +94,10 @@ enum Command {
         /// MCAP chunk compression: none (default; random doubles barely compress) or zstd.
         #[arg(long, value_enum, default_value = "none")]
         compression: Compression,
+        /// Take every sample from a recording (DIR/recording) instead of a simulator: the whole
+        /// distributed path, offline. The recording must be of the same system, grids and seed.
+        #[arg(long, conflicts_with = "in_process")]
+        samples_from: Option<PathBuf>,
         /// No bus at all: everything in this process, directly (for comparison and debugging).
         #[arg(long, conflicts_with_all = ["connect", "zenoh_config"])]
         in_process: bool,
@@ -301,6 +305,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             in_process,
             record,
             compression,
+            samples_from,
             bus,
         } => {
             let r = load(&config)?;
@@ -317,6 +322,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                     threads,
                     local_sim: !sim_on_bus,
                     start_nodes: true,
+                    samples_from,
                 };
                 run_on_bus(&r, &opts, bus.options(), emb)?
             };
@@ -392,6 +398,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 threads: None,
                 local_sim: false,
                 start_nodes: false,
+                samples_from: None,
             };
             let res = run_on_bus(&r, &opts, bus.options(), emb)?;
             finish_run(&r, &res, &out)
@@ -414,6 +421,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                     slots,
                     local_sim: None,
                     max_tasks: None,
+                    samples_from: None,
                 };
                 run_worker(session, opts, async {
                     let _ = tokio::signal::ctrl_c().await;

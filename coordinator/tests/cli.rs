@@ -461,3 +461,27 @@ print(total)
     let expected = 400 * 2 * (n + 1) + 2 * 1000 * 100 * 2;
     assert_eq!(stdout(&o).trim(), expected.to_string());
 }
+
+#[test]
+fn a_run_can_take_its_samples_from_a_recording() {
+    let d = tmp("samples-from");
+    run_quick(&d, &[]);
+    let rec = d.join("recording").display().to_string();
+    let out = tmp("samples-from-out");
+    let o = ddabs(&[
+        "run",
+        &example("dcdc-quick.toml"),
+        "--samples-from",
+        &rec,
+        "--workers",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    same_files(&d, &out);
+    // a recording of other points is refused
+    let o = ddabs(&["run", &example("dcdc-quick.toml"), "--seed", "9", "--samples-from", &rec, "--out", tmp("sf-bad").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("seed"), "{}", stderr(&o));
+}

@@ -36,6 +36,75 @@ pub struct WorkerOptions {
     pub local_sim: Option<(String, Arc<dyn Simulator>)>,
     /// Stop after this many tasks (tests of worker loss); `None` runs on.
     pub max_tasks: Option<u64>,
+    /// Take successors from a recording instead of any simulator.
+    pub samples_from: Option<Arc<RecordedSamples>>,
+}
+
+/// Recorded successors, as a sample source (`ddabs run --samples-from DIR/recording`): the
+/// successors of every pair and of every Lipschitz batch of completed tasks.
+#[derive(Default)]
+pub struct RecordedSamples {
+    pairs: HashMap<(u32, u32), (u32, Vec<f64>)>,
+    batches: HashMap<(u32, u32), Vec<f64>>,
+}
+
+impl RecordedSamples {
+    /// Reads a recording folder (only completed tasks, each pair and batch once).
+    pub fn load(dir: &std::path::Path) -> Result<RecordedSamples, ddabs_recordings::RecordingError> {
+        let mut out = RecordedSamples::default();
+        for f in ddabs_recordings::files(dir)? {
+            let mut pending: HashMap<u64, Vec<ddabs_recordings::Record>> = HashMap::new();
+            ddabs_recordings::read_file(&f, |rec| match rec {
+                ddabs_recordings::Record::Samples(ref b) => pending.entry(b.task).or_default().push(rec),
+                ddabs_recordings::Record::Lipschitz(ref b) => pending.entry(b.task).or_default().push(rec),
+                ddabs_recordings::Record::Task(t) => {
+                    for r in pending.remove(&t.task).unwrap_or_default() {
+                        match r {
+                            ddabs_recordings::Record::Samples(b) => {
+                                out.pairs.entry((b.cell, b.input)).or_insert((b.count, b.successors));
+                            }
+                            ddabs_recordings::Record::Lipschitz(b) => {
+                                out.batches.entry((b.input, b.batch)).or_insert(b.successors);
+                            }
+                            _ => {}
+                        }
+                    }
+                }
+                _ => {}
+            })?;
+        }
+        Ok(out)
+    }
+
+    /// Successors for a request, or what the recording lacks.
+    fn answer(&self, task: &TaskKind, samples: u64, n: usize) -> Result<Vec<f64>, String> {
+        let mut out = Vec::new();
+        match task {
+            TaskKind::Bounds { pairs } => {
+                for &(c, u) in pairs {
+                    let Some((count, succ)) = self.pairs.get(&(c, u)) else {
+                        return Err(format!("the recording lacks the samples of cell {c}, input {u}"));
+                    };
+                    if (*count as u64) < samples {
+                        return Err(format!(
+                            "the recording has {count} samples of cell {c}, input {u}; this run needs {samples}"
+                        ));
+                    }
+                    out.extend_from_slice(&succ[..samples as usize * n]);
+                    out.extend_from_slice(&succ[succ.len() - n..]);
+                }
+            }
+            TaskKind::Lipschitz { input, from, to } => {
+                for b in *from..*to {
+                    let Some(s) = self.batches.get(&(*input, b)) else {
+                        return Err(format!("the recording lacks Lipschitz batch {b} of input {input}"));
+                    };
+                    out.extend_from_slice(s);
+                }
+            }
+        }
+        Ok(out)
+    }
 }
 
 struct Shared {
@@ -341,9 +410,17 @@ async fn successors(
     params: &RunParams,
     req: SimRequest,
     what: &str,
+    task: &TaskKind,
 ) -> Result<Vec<f64>, String> {
     let n = params.sampling.n();
     let expected = req.expected_points(n) * n;
+    if let Some(rec) = &sh.opts.samples_from {
+        let v = rec.answer(task, params.sampling.samples, n)?;
+        if v.len() != expected {
+            return Err(format!("the recording holds {} values for {what}, {expected} expected", v.len()));
+        }
+        return Ok(v);
+    }
     if let Some((model, sim)) = &sh.opts.local_sim {
         if *model == params.model {
             let sim = sim.clone();
@@ -518,7 +595,7 @@ async fn execute(
                 "the samples of cell {c0}, input {u0} (and {} more pairs)",
                 pairs.len() - 1
             );
-            let succ = successors(sh, run, params, req, &what).await?;
+            let succ = successors(sh, run, params, req, &what, &task.kind).await?;
             let per = (s.samples as usize + 1) * n;
             let sh2 = sh.clone();
             let p2 = params.clone();
@@ -601,7 +678,7 @@ async fn execute(
             let sims = (xs.len() / s.n()) as u64;
             let what = format!("the Lipschitz batches {from}..{to} of input {input}");
             let succ =
-                successors(sh, run, params, SimRequest::Points { xs, us, ws }, &what).await?;
+                successors(sh, run, params, SimRequest::Points { xs, us, ws }, &what, &task.kind).await?;
             let per = 2 * job.pairs_per_batch * s.n();
             let maxima = pts
                 .iter()
