@@ -51,7 +51,9 @@ pub fn check_recording_matches(r: &Resolved, seed: u64, dir: &std::path::Path) -
         diffs.push("[disturbance]".to_string());
     }
     let (a, b) = (&rec.config.lipschitz, &r.config.lipschitz);
-    if r.given_lipschitz().is_none() && (a.batches != b.batches || a.pairs_per_batch != b.pairs_per_batch || a.delta != b.delta) {
+    if r.given_lipschitz().is_none()
+        && (a.batches != b.batches || a.pairs_per_batch != b.pairs_per_batch || a.delta != b.delta)
+    {
         diffs.push("the Lipschitz estimation settings".to_string());
     }
     if !diffs.is_empty() {

@@ -53,6 +53,30 @@ pub fn record_spec(mode: RecordMode, out: &Path, zstd: bool) -> Result<Option<Re
     let dir = std::fs::canonicalize(out)
         .with_context(|| format!("resolving {}", out.display()))?
         .join("recording");
+    // an earlier run's recording is kept, never mixed with this run's files or deleted
+    if dir.exists()
+        && std::fs::read_dir(&dir)
+            .map(|mut d| d.next().is_some())
+            .unwrap_or(false)
+    {
+        let stamp = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        let mut kept = dir.with_file_name(format!("recording.previous-{stamp}"));
+        let mut k = 1;
+        while kept.exists() {
+            kept = dir.with_file_name(format!("recording.previous-{stamp}-{k}"));
+            k += 1;
+        }
+        std::fs::rename(&dir, &kept)
+            .with_context(|| format!("moving the earlier recording {} aside", dir.display()))?;
+        tracing::warn!(
+            "{} held an earlier recording; it is kept as {}",
+            dir.display(),
+            kept.display()
+        );
+    }
     Ok(Some(RecordSpec {
         dir: dir.display().to_string(),
         samples: mode == RecordMode::Samples,

@@ -481,7 +481,52 @@ fn a_run_can_take_its_samples_from_a_recording() {
     assert!(o.status.success(), "{}", stderr(&o));
     same_files(&d, &out);
     // a recording of other points is refused
-    let o = ddabs(&["run", &example("dcdc-quick.toml"), "--seed", "9", "--samples-from", &rec, "--out", tmp("sf-bad").to_str().unwrap()]);
+    let o = ddabs(&[
+        "run",
+        &example("dcdc-quick.toml"),
+        "--seed",
+        "9",
+        "--samples-from",
+        &rec,
+        "--out",
+        tmp("sf-bad").to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("seed"), "{}", stderr(&o));
+}
+
+#[test]
+fn a_second_run_into_the_same_folder_keeps_the_first_recording_aside() {
+    let d = tmp("twice");
+    run_quick(&d, &[]);
+    run_quick(&d, &[]);
+    let kept = std::fs::read_dir(&d)
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .file_name()
+                .to_string_lossy()
+                .starts_with("recording.previous-")
+        })
+        .count();
+    assert_eq!(kept, 1);
+    let o = ddabs(&[
+        "recording",
+        "info",
+        d.join("recording").to_str().unwrap(),
+        "--json",
+    ]);
+    let info: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(
+        info["tasks_complete"].as_u64().unwrap() as usize,
+        info["files"][0]["messages"]["/ddabs/task"]
+            .as_u64()
+            .unwrap() as usize
+    );
+    assert_eq!(
+        info["files"].as_array().unwrap().len(),
+        1,
+        "no files of the first run mixed in"
+    );
 }

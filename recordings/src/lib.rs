@@ -290,6 +290,7 @@ pub struct Writer {
     run: u16,
     seq: u32,
     with_samples: bool,
+    scratch: Vec<u8>,
 }
 
 fn mcap_err(path: &Path, e: impl std::fmt::Display) -> RecordingError {
@@ -411,6 +412,7 @@ u16 reserved, f64[2*pairs*n] successors (docs/recording.md)";
             run,
             seq: 0,
             with_samples,
+            scratch: Vec::new(),
         })
     }
 
@@ -437,6 +439,33 @@ u16 reserved, f64[2*pairs*n] successors (docs/recording.md)";
             self.put(self.samples, &b.encode())?;
         }
         Ok(())
+    }
+
+    /// Writes a pair's samples from a borrowed slice of successors (no intermediate copy);
+    /// `header` is a [`SampleBlock`] whose `successors` are ignored.
+    pub fn sample_block_from(
+        &mut self,
+        header: &SampleBlock,
+        successors: &[f64],
+    ) -> Result<(), RecordingError> {
+        if !self.with_samples {
+            return Ok(());
+        }
+        let mut buf = std::mem::take(&mut self.scratch);
+        buf.clear();
+        buf.reserve(SAMPLE_HEADER + 8 * successors.len());
+        let h = SampleBlock {
+            successors: Vec::new(),
+            ..header.clone()
+        };
+        let enc = h.encode();
+        buf.extend_from_slice(&enc[..SAMPLE_HEADER]);
+        for v in successors {
+            buf.extend_from_slice(&v.to_le_bytes());
+        }
+        let r = self.put(self.samples, &buf);
+        self.scratch = buf;
+        r
     }
 
     /// Writes a Lipschitz batch (skipped when recording bounds only).

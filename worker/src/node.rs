@@ -50,21 +50,31 @@ pub struct RecordedSamples {
 
 impl RecordedSamples {
     /// Reads a recording folder (only completed tasks, each pair and batch once).
-    pub fn load(dir: &std::path::Path) -> Result<RecordedSamples, ddabs_recordings::RecordingError> {
+    pub fn load(
+        dir: &std::path::Path,
+    ) -> Result<RecordedSamples, ddabs_recordings::RecordingError> {
         let mut out = RecordedSamples::default();
         for f in ddabs_recordings::files(dir)? {
             let mut pending: HashMap<u64, Vec<ddabs_recordings::Record>> = HashMap::new();
             ddabs_recordings::read_file(&f, |rec| match rec {
-                ddabs_recordings::Record::Samples(ref b) => pending.entry(b.task).or_default().push(rec),
-                ddabs_recordings::Record::Lipschitz(ref b) => pending.entry(b.task).or_default().push(rec),
+                ddabs_recordings::Record::Samples(ref b) => {
+                    pending.entry(b.task).or_default().push(rec)
+                }
+                ddabs_recordings::Record::Lipschitz(ref b) => {
+                    pending.entry(b.task).or_default().push(rec)
+                }
                 ddabs_recordings::Record::Task(t) => {
                     for r in pending.remove(&t.task).unwrap_or_default() {
                         match r {
                             ddabs_recordings::Record::Samples(b) => {
-                                out.pairs.entry((b.cell, b.input)).or_insert((b.count, b.successors));
+                                out.pairs
+                                    .entry((b.cell, b.input))
+                                    .or_insert((b.count, b.successors));
                             }
                             ddabs_recordings::Record::Lipschitz(b) => {
-                                out.batches.entry((b.input, b.batch)).or_insert(b.successors);
+                                out.batches
+                                    .entry((b.input, b.batch))
+                                    .or_insert(b.successors);
                             }
                             _ => {}
                         }
@@ -83,7 +93,9 @@ impl RecordedSamples {
             TaskKind::Bounds { pairs } => {
                 for &(c, u) in pairs {
                     let Some((count, succ)) = self.pairs.get(&(c, u)) else {
-                        return Err(format!("the recording lacks the samples of cell {c}, input {u}"));
+                        return Err(format!(
+                            "the recording lacks the samples of cell {c}, input {u}"
+                        ));
                     };
                     if (*count as u64) < samples {
                         return Err(format!(
@@ -97,7 +109,9 @@ impl RecordedSamples {
             TaskKind::Lipschitz { input, from, to } => {
                 for b in *from..*to {
                     let Some(s) = self.batches.get(&(*input, b)) else {
-                        return Err(format!("the recording lacks Lipschitz batch {b} of input {input}"));
+                        return Err(format!(
+                            "the recording lacks Lipschitz batch {b} of input {input}"
+                        ));
                     };
                     out.extend_from_slice(s);
                 }
@@ -417,7 +431,10 @@ async fn successors(
     if let Some(rec) = &sh.opts.samples_from {
         let v = rec.answer(task, params.sampling.samples, n)?;
         if v.len() != expected {
-            return Err(format!("the recording holds {} values for {what}, {expected} expected", v.len()));
+            return Err(format!(
+                "the recording holds {} values for {what}, {expected} expected",
+                v.len()
+            ));
         }
         return Ok(v);
     }
@@ -677,8 +694,15 @@ async fn execute(
             }
             let sims = (xs.len() / s.n()) as u64;
             let what = format!("the Lipschitz batches {from}..{to} of input {input}");
-            let succ =
-                successors(sh, run, params, SimRequest::Points { xs, us, ws }, &what, &task.kind).await?;
+            let succ = successors(
+                sh,
+                run,
+                params,
+                SimRequest::Points { xs, us, ws },
+                &what,
+                &task.kind,
+            )
+            .await?;
             let per = 2 * job.pairs_per_batch * s.n();
             let maxima = pts
                 .iter()
@@ -726,18 +750,21 @@ pub fn record_bounds(
     let n = s.n();
     let per = (s.samples as usize + 1) * n;
     for (i, (&(c, u), r)) in pairs.iter().zip(results).enumerate() {
-        w.sample_block(&ddabs_recordings::SampleBlock {
-            cell: c,
-            input: u,
-            stream: Stream::Nominal as u32,
-            task,
-            revision,
-            start: 0,
-            count: s.samples as u32,
-            n: n as u16,
-            n_w: s.n_w() as u16,
-            successors: succ[i * per..(i + 1) * per].to_vec(),
-        })?;
+        w.sample_block_from(
+            &ddabs_recordings::SampleBlock {
+                cell: c,
+                input: u,
+                stream: Stream::Nominal as u32,
+                task,
+                revision,
+                start: 0,
+                count: s.samples as u32,
+                n: n as u16,
+                n_w: s.n_w() as u16,
+                successors: Vec::new(),
+            },
+            &succ[i * per..(i + 1) * per],
+        )?;
         let b = &r.bound;
         w.bound(&ddabs_recordings::BoundRecord {
             task,
