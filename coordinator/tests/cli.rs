@@ -530,3 +530,29 @@ fn a_second_run_into_the_same_folder_keeps_the_first_recording_aside() {
         "no files of the first run mixed in"
     );
 }
+
+#[test]
+fn a_replay_can_solve_another_specification() {
+    let d = tmp("spec");
+    run_quick(&d, &["--in-process"]);
+    let spec = d.join("safety.toml");
+    std::fs::write(&spec, "[spec]\nkind = \"safety\"\ninitial = [1.0, 5.5]\nsafe = [{ lo = [0.65, 4.95], hi = [1.65, 5.95] }]\n").unwrap();
+    let out = tmp("spec-out");
+    let o = ddabs(&[
+        "replay",
+        d.join("recording").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--spec",
+        spec.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s["spec"], "safety");
+    assert_eq!(s["cells"]["safe"], 400);
+    // the abstraction is the recorded one; only the game changed
+    let a = std::fs::read_to_string(d.join("summary.json")).unwrap();
+    let a: serde_json::Value = serde_json::from_str(&a).unwrap();
+    assert_eq!(a["valid_pairs"], s["valid_pairs"]);
+}

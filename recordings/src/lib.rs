@@ -633,8 +633,12 @@ pub fn read_file(path: &Path, mut f: impl FnMut(Record)) -> Result<FileReport, R
         let m = match m {
             Ok(m) => m,
             Err(e) => {
+                let at = match first_damage(&buf) {
+                    Some((off, why)) => format!("at byte {off}: {why}"),
+                    None => "offset unknown".to_string(),
+                };
                 rep.error = Some(format!(
-                    "{e} (after {} messages)",
+                    "{e}; {at} (after {} messages)",
                     rep.messages.values().sum::<u64>()
                 ));
                 rep.complete = false;
@@ -668,6 +672,67 @@ pub fn read_file(path: &Path, mut f: impl FnMut(Record)) -> Result<FileReport, R
         f(rec);
     }
     Ok(rep)
+}
+
+/// Where a file's structure first breaks: walks the top-level MCAP records (opcode, u64 length,
+/// content) from the start and checks every chunk's CRC; returns the byte offset of the first
+/// record that is cut short or whose chunk does not match its checksum, with what is wrong.
+pub fn first_damage(buf: &[u8]) -> Option<(u64, String)> {
+    if buf.len() < 8 || &buf[..8] != mcap::MAGIC {
+        return Some((0, "no MCAP magic at the start".into()));
+    }
+    let mut pos = 8usize;
+    while pos < buf.len() {
+        if buf.len() == pos + 8 && &buf[pos..] == mcap::MAGIC {
+            return None; // the end magic
+        }
+        if pos + 9 > buf.len() {
+            return Some((pos as u64, "a record header is cut short".into()));
+        }
+        let op = buf[pos];
+        let len = u64::from_le_bytes(buf[pos + 1..pos + 9].try_into().expect("8 bytes")) as usize;
+        let Some(end) = (pos + 9).checked_add(len).filter(|e| *e <= buf.len()) else {
+            return Some((pos as u64, format!("a record of {len} bytes is cut short")));
+        };
+        if op == 0x06 {
+            if let Some(why) = chunk_damage(&buf[pos + 9..end]) {
+                return Some((pos as u64, why));
+            }
+        }
+        pos = end;
+    }
+    Some((pos as u64, "the file ends without its end magic".into()))
+}
+
+fn chunk_damage(c: &[u8]) -> Option<String> {
+    // message_start_time u64, message_end_time u64, uncompressed_size u64, uncompressed_crc u32,
+    // compression (u32 length + bytes), records (u64 length + bytes)
+    let rd = |o: usize, n: usize| c.get(o..o + n);
+    let size = u64::from_le_bytes(rd(16, 8)?.try_into().ok()?) as usize;
+    let crc = u32::from_le_bytes(rd(24, 4)?.try_into().ok()?);
+    let clen = u32::from_le_bytes(rd(28, 4)?.try_into().ok()?) as usize;
+    let comp = std::str::from_utf8(rd(32, clen)?).ok()?;
+    let o = 32 + clen;
+    let rlen = u64::from_le_bytes(rd(o, 8)?.try_into().ok()?) as usize;
+    let data = rd(o + 8, rlen)?;
+    let plain: std::borrow::Cow<[u8]> = match comp {
+        "" => data.into(),
+        "zstd" => match zstd::decode_all(data) {
+            Ok(v) => v.into(),
+            Err(e) => return Some(format!("a zstd chunk does not decompress: {e}")),
+        },
+        _ => return None,
+    };
+    if plain.len() != size {
+        return Some(format!(
+            "a chunk holds {} bytes, its header says {size}",
+            plain.len()
+        ));
+    }
+    if crc != 0 && crc32fast::hash(&plain) != crc {
+        return Some("a chunk does not match its CRC (the file is damaged)".into());
+    }
+    None
 }
 
 /// The MCAP files of a recording folder, sorted by name.
@@ -772,5 +837,19 @@ mod tests {
         .unwrap();
         assert!(!rep.complete);
         assert!((1..3).contains(&tasks), "{tasks} tasks");
+        assert!(
+            rep.error.as_deref().unwrap_or("").contains("at byte"),
+            "{:?}",
+            rep.error
+        );
+        assert!(first_damage(&bytes).is_none());
+        // a flipped bit inside a chunk is found by its CRC, at that chunk's offset
+        let mut flipped = bytes.clone();
+        flipped[bytes.len() / 3] ^= 0x04;
+        let (off, why) = first_damage(&flipped).expect("damage found");
+        assert!(
+            off < bytes.len() as u64 / 3 && why.contains("CRC"),
+            "{off} {why}"
+        );
     }
 }
