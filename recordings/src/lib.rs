@@ -312,11 +312,24 @@ impl Writer {
             path: dir.to_path_buf(),
             source,
         })?;
-        let path = dir.join(format!("{name}.mcap"));
-        let file = std::fs::File::create(&path).map_err(|source| RecordingError::Io {
-            path: path.clone(),
-            source,
-        })?;
+        // never overwrite: a file of that name (an earlier writer) keeps its data
+        let mut k = 0;
+        let (path, file) = loop {
+            let path = if k == 0 {
+                dir.join(format!("{name}.mcap"))
+            } else {
+                dir.join(format!("{name}-{k}.mcap"))
+            };
+            match std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&path)
+            {
+                Ok(f) => break (path, f),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists && k < 10_000 => k += 1,
+                Err(source) => return Err(RecordingError::Io { path, source }),
+            }
+        };
         let opts = mcap::WriteOptions::new()
             .compression(match compression {
                 Compression::Zstd => Some(mcap::Compression::Zstd),

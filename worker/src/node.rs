@@ -277,6 +277,18 @@ async fn slot_loop(sh: Arc<Shared>) {
             }
         }
         let runs = live_runs(&sh.session).await;
+        // a run whose coordinator is gone is over: close its recording file properly
+        let ended: Vec<String> = sh
+            .recorders
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .keys()
+            .filter(|r| !runs.contains(r))
+            .cloned()
+            .collect();
+        for r in ended {
+            sh.finish_recording(&r);
+        }
         let mut worked = false;
         for run in runs {
             match ask(&sh, &run).await {
