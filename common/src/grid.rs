@@ -287,24 +287,46 @@ impl Grid {
         v
     }
 
-    /// The closed box of cell `id`.
+    /// The closed box of cell `id`. For `tile` grids the faces are `lb + k·eta` (so that cells
+    /// share faces exactly and the grid's outer faces are `lb` and, when eta divides the range,
+    /// `ub`, without a rounding error of the centre ± eta/2); for `scots` grids they are
+    /// `first + (k ∓ 1/2)·eta`.
     pub fn cell_box(&self, id: usize) -> Aabb {
-        let c = self.center_vec(id);
-        let lo = c.iter().zip(&self.eta).map(|(c, e)| c - 0.5 * e).collect();
-        let hi = c.iter().zip(&self.eta).map(|(c, e)| c + 0.5 * e).collect();
+        let d = self.dim();
+        let mut lo = vec![0.0; d];
+        let mut hi = vec![0.0; d];
+        let mut rest = id;
+        for k in 0..d {
+            let c = self.n[k] as usize;
+            let i = (rest % c) as f64;
+            rest /= c;
+            match self.convention {
+                GridConvention::Tile => {
+                    lo[k] = self.lb[k] + i * self.eta[k];
+                    hi[k] = self.lb[k] + (i + 1.0) * self.eta[k];
+                }
+                GridConvention::Scots => {
+                    lo[k] = self.first[k] + (i - 0.5) * self.eta[k];
+                    hi[k] = self.first[k] + (i + 0.5) * self.eta[k];
+                }
+            }
+        }
         Aabb { lo, hi }
     }
 
     /// Lower edge of the first cell in dimension `k`.
     pub fn edge0(&self, k: usize) -> f64 {
-        self.first[k] - 0.5 * self.eta[k]
+        match self.convention {
+            GridConvention::Tile => self.lb[k],
+            GridConvention::Scots => self.first[k] - 0.5 * self.eta[k],
+        }
     }
 
     /// The box covered by all cells together.
     pub fn extent(&self) -> Aabb {
         let lo = (0..self.dim()).map(|k| self.edge0(k)).collect();
         let hi = (0..self.dim())
-            .map(|k| self.first[k] + (self.n[k] as f64 - 0.5) * self.eta[k])
+            .map(|k| self.edge0(k) + self.n[k] as f64 * self.eta[k])
             .collect();
         Aabb { lo, hi }
     }
@@ -413,6 +435,24 @@ mod tests {
         g.index(id, &mut idx);
         assert_eq!(idx, [3, 7]);
         assert_eq!(g.cell_of(&g.center_vec(id)), Some(id));
+    }
+
+    #[test]
+    fn tile_cells_end_exactly_at_ub() {
+        // regression: centre + eta/2 of the last cell was 1.6500000000000001 > ub = 1.65, so a
+        // set equal to X lost its last row of cells
+        let g = Grid::new(
+            GridConvention::Tile,
+            &[0.65, 4.95],
+            &[1.65, 5.95],
+            &[0.05, 0.05],
+        )
+        .unwrap();
+        let last = g.cell_box(g.len() - 1);
+        assert_eq!(last.hi, vec![1.65, 5.95]);
+        assert_eq!(g.cell_box(0).lo, vec![0.65, 4.95]);
+        // neighbours share faces exactly
+        assert_eq!(g.cell_box(0).hi[0], g.cell_box(1).lo[0]);
     }
 
     #[test]

@@ -8,11 +8,11 @@ use anyhow::{bail, Context, Result};
 use ddabs_common::config::Resolved;
 use ddabs_common::protocol::LipschitzSpec;
 use ddabs_common::task::{PairResult, SamplingParams};
-use ddabs_recordings::{read_file, FileReport, Manifest, Record, SampleBlock};
+use ddabs_recordings::{FileReport, Manifest, Record, SampleBlock};
 use ddabs_worker::LipschitzJob;
 use rayon::prelude::*;
 use serde::Serialize;
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// Replays a recording folder.
@@ -42,27 +42,9 @@ impl ReplayExecutor {
     /// preceded its completion message in the same file.
     fn completed(&self, mut f: impl FnMut(&str, Vec<Record>) -> Result<()>) -> Result<()> {
         for path in &self.files {
-            let mut pending: HashMap<u64, Vec<Record>> = HashMap::new();
-            let mut err = None;
-            let rep = read_file(path, |rec| {
-                if err.is_some() {
-                    return;
-                }
-                match rec {
-                    Record::Samples(ref b) => pending.entry(b.task).or_default().push(rec),
-                    Record::Lipschitz(ref b) => pending.entry(b.task).or_default().push(rec),
-                    Record::Task(t) => {
-                        let recs = pending.remove(&t.task).unwrap_or_default();
-                        if let Err(e) = f(&t.kind, recs) {
-                            err = Some(e);
-                        }
-                    }
-                    _ => {}
-                }
+            let (rep, _) = ddabs_recordings::read_completed(path, |t, recs| {
+                f(&t.kind, recs).map_err(|e| format!("{e:#}"))
             })?;
-            if let Some(e) = err {
-                return Err(e);
-            }
             if let Some(e) = rep.error {
                 tracing::warn!(file = %path.display(), "read up to a damaged or truncated part: {e}");
             }
@@ -320,33 +302,22 @@ pub fn info(path: &Path) -> Result<Info> {
     let (mut samples, mut tasks, mut incomplete, mut payload) = (0u64, 0u64, 0u64, 0u64);
     let mut pairs = std::collections::HashSet::new();
     for f in &files {
-        let mut pending: HashMap<u64, Vec<(u32, u32, u64)>> = HashMap::new();
-        let rep = read_file(f, |rec| match rec {
-            Record::Samples(b) => {
-                pending
-                    .entry(b.task)
-                    .or_default()
-                    .push((b.cell, b.input, b.count as u64 + 1))
-            }
-            Record::Lipschitz(b) => {
-                pending
-                    .entry(b.task)
-                    .or_default()
-                    .push((u32::MAX, b.input, 2 * b.pairs as u64))
-            }
-            Record::Task(t) => {
-                tasks += 1;
-                for (c, u, k) in pending.remove(&t.task).unwrap_or_default() {
-                    samples += k;
-                    if c != u32::MAX {
-                        pairs.insert((c, u));
+        let (rep, unfinished) = ddabs_recordings::read_completed(f, |_, recs| {
+            tasks += 1;
+            for r in recs {
+                match r {
+                    Record::Samples(b) => {
+                        samples += b.count as u64 + 1;
+                        pairs.insert((b.cell, b.input));
                     }
+                    Record::Lipschitz(b) => samples += 2 * b.pairs as u64,
+                    _ => {}
                 }
             }
-            _ => {}
+            Ok(())
         })
         .with_context(|| format!("reading {}", f.display()))?;
-        incomplete += pending.values().map(|v| v.len() as u64).sum::<u64>();
+        incomplete += unfinished;
         reports.push(rep);
     }
     let n = manifest

@@ -687,6 +687,41 @@ pub fn read_file(path: &Path, mut f: impl FnMut(Record)) -> Result<FileReport, R
     Ok(rep)
 }
 
+/// Reads a file and calls `f(task, records)` for every completed task with the sample and
+/// Lipschitz blocks that preceded its task message in the file; blocks of unfinished tasks are
+/// dropped (their number is returned with the report).
+pub fn read_completed(
+    path: &Path,
+    mut f: impl FnMut(&TaskRecord, Vec<Record>) -> Result<(), String>,
+) -> Result<(FileReport, u64), RecordingError> {
+    let mut pending: std::collections::HashMap<u64, Vec<Record>> = std::collections::HashMap::new();
+    let mut err: Option<String> = None;
+    let rep = read_file(path, |rec| {
+        if err.is_some() {
+            return;
+        }
+        match rec {
+            Record::Samples(ref b) => pending.entry(b.task).or_default().push(rec),
+            Record::Lipschitz(ref b) => pending.entry(b.task).or_default().push(rec),
+            Record::Task(t) => {
+                let recs = pending.remove(&t.task).unwrap_or_default();
+                if let Err(e) = f(&t, recs) {
+                    err = Some(e);
+                }
+            }
+            _ => {}
+        }
+    })?;
+    if let Some(message) = err {
+        return Err(RecordingError::Format {
+            path: path.to_path_buf(),
+            message,
+        });
+    }
+    let unfinished = pending.values().map(|v| v.len() as u64).sum();
+    Ok((rep, unfinished))
+}
+
 /// Where a file's structure first breaks: walks the top-level MCAP records (opcode, u64 length,
 /// content) from the start and checks every chunk's CRC; returns the byte offset of the first
 /// record that is cut short or whose chunk does not match its checksum, with what is wrong.

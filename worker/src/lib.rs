@@ -49,6 +49,16 @@ pub fn solve_pair(
     cell: u32,
     input: u32,
 ) -> Result<PairResult, WorkerError> {
+    solve_pair_with_successors(params, sim, cell, input).map(|(_, r)| r)
+}
+
+/// [`solve_pair`], also returning the successors of the pair's points (as [`pair_points`]).
+pub fn solve_pair_with_successors(
+    params: &SamplingParams,
+    sim: &dyn Simulator,
+    cell: u32,
+    input: u32,
+) -> Result<(Vec<f64>, PairResult), WorkerError> {
     check_pair(params, cell, input)?;
     let (xs, ws) = pair_points(params, cell, input);
     let u = &params.inputs[input as usize];
@@ -61,7 +71,8 @@ pub fn solve_pair(
             input,
             source,
         })?;
-    Ok(bound_from_successors(params, cell, input, &xs, &ws, &succ))
+    let r = bound_from_successors(params, cell, input, &xs, &ws, &succ);
+    Ok((succ, r))
 }
 
 /// Checks that a pair belongs to the run.
@@ -135,22 +146,7 @@ pub fn solve_pairs_with_successors(
 ) -> Result<(Vec<f64>, Vec<PairResult>), WorkerError> {
     let parts: Vec<(Vec<f64>, PairResult)> = pairs
         .par_iter()
-        .map(|&(cell, input)| {
-            check_pair(params, cell, input)?;
-            let (xs, ws) = pair_points(params, cell, input);
-            let u = &params.inputs[input as usize];
-            let k = xs.len() / params.n();
-            let us: Vec<f64> = (0..k).flat_map(|_| u.iter().copied()).collect();
-            let mut succ = vec![0.0; xs.len()];
-            sim.simulate(&xs, &us, &ws, &mut succ)
-                .map_err(|source| WorkerError::Simulator {
-                    cell,
-                    input,
-                    source,
-                })?;
-            let r = bound_from_successors(params, cell, input, &xs, &ws, &succ);
-            Ok((succ, r))
-        })
+        .map(|&(cell, input)| solve_pair_with_successors(params, sim, cell, input))
         .collect::<Result<_, WorkerError>>()?;
     let mut all = Vec::new();
     let mut results = Vec::with_capacity(parts.len());

@@ -55,32 +55,23 @@ impl RecordedSamples {
     ) -> Result<RecordedSamples, ddabs_recordings::RecordingError> {
         let mut out = RecordedSamples::default();
         for f in ddabs_recordings::files(dir)? {
-            let mut pending: HashMap<u64, Vec<ddabs_recordings::Record>> = HashMap::new();
-            ddabs_recordings::read_file(&f, |rec| match rec {
-                ddabs_recordings::Record::Samples(ref b) => {
-                    pending.entry(b.task).or_default().push(rec)
-                }
-                ddabs_recordings::Record::Lipschitz(ref b) => {
-                    pending.entry(b.task).or_default().push(rec)
-                }
-                ddabs_recordings::Record::Task(t) => {
-                    for r in pending.remove(&t.task).unwrap_or_default() {
-                        match r {
-                            ddabs_recordings::Record::Samples(b) => {
-                                out.pairs
-                                    .entry((b.cell, b.input))
-                                    .or_insert((b.count, b.successors));
-                            }
-                            ddabs_recordings::Record::Lipschitz(b) => {
-                                out.batches
-                                    .entry((b.input, b.batch))
-                                    .or_insert(b.successors);
-                            }
-                            _ => {}
+            ddabs_recordings::read_completed(&f, |_, recs| {
+                for r in recs {
+                    match r {
+                        ddabs_recordings::Record::Samples(b) => {
+                            out.pairs
+                                .entry((b.cell, b.input))
+                                .or_insert((b.count, b.successors));
                         }
+                        ddabs_recordings::Record::Lipschitz(b) => {
+                            out.batches
+                                .entry((b.input, b.batch))
+                                .or_insert(b.successors);
+                        }
+                        _ => {}
                     }
                 }
-                _ => {}
+                Ok(())
             })?;
         }
         Ok(out)
