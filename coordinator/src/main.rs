@@ -98,6 +98,9 @@ enum Command {
         /// distributed path, offline. The recording must be of the same system, grids and seed.
         #[arg(long, conflicts_with = "in_process")]
         samples_from: Option<PathBuf>,
+        /// Sample even when the plan says no controller can come out.
+        #[arg(long)]
+        force: bool,
         /// No bus at all: everything in this process, directly (for comparison and debugging).
         #[arg(long, conflicts_with_all = ["connect", "zenoh_config"])]
         in_process: bool,
@@ -121,6 +124,10 @@ enum Command {
         /// Threads (default: all cores).
         #[arg(long)]
         threads: Option<usize>,
+        /// Bound the pairs even when the plan says no controller can come out (as the recorded
+        /// run did if it was forced).
+        #[arg(long)]
+        force: bool,
     },
     /// Inspect recordings.
     Recording {
@@ -156,6 +163,9 @@ enum Command {
         /// MCAP chunk compression: none (default) or zstd.
         #[arg(long, value_enum, default_value = "none")]
         compression: Compression,
+        /// Sample even when the plan says no controller can come out.
+        #[arg(long)]
+        force: bool,
         #[command(flatten)]
         bus: BusArgs,
     },
@@ -306,6 +316,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             record,
             compression,
             samples_from,
+            force,
             bus,
         } => {
             let r = load(&config)?;
@@ -313,6 +324,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 threads,
                 seed,
                 record: record_spec(record, &out, compression == Compression::Zstd)?,
+                force,
             };
             let res = if in_process {
                 run(&r, &opts)?
@@ -334,6 +346,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             sets,
             spec,
             threads,
+            force,
         } => {
             let m = ddabs_recordings::Manifest::read(&recording)?;
             let text = ddabs_coordinator::replay::modified_config(&m, &sets, spec.as_deref())?;
@@ -342,6 +355,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 threads,
                 seed: Some(m.seed),
                 record: None,
+                force,
             };
             let mut exec = ddabs_coordinator::replay::ReplayExecutor::new(&recording, threads)?;
             let res = ddabs_coordinator::run::run_with(&r, &opts, &mut exec)?;
@@ -382,6 +396,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             seed,
             record,
             compression,
+            force,
             bus,
         } => {
             let r = load(&config)?;
@@ -392,6 +407,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 threads: None,
                 seed,
                 record: record_spec(record, &out, compression == Compression::Zstd)?,
+                force,
             };
             let emb = Embedded {
                 workers: 0,

@@ -95,6 +95,157 @@ pub struct Plan {
     pub confidence: String,
     /// Warnings a user must read.
     pub warnings: Vec<String>,
+    /// Per input: what the bias does to the posts before any sample is drawn.
+    pub diagnostics: Vec<InputDiagnostic>,
+    /// Whether a controller can come out at all, and why not.
+    pub verdict: Verdict,
+}
+
+/// What the bias alone does to one input's posts.
+#[derive(Clone, Debug, Serialize)]
+pub struct InputDiagnostic {
+    /// Input index.
+    pub input: usize,
+    /// γ of the input.
+    pub gamma: f64,
+    /// Smallest possible post radius per coordinate (γ, or 2γ with `radius = "paper"`).
+    pub min_post_radius: f64,
+    /// That radius against the cell radius, per coordinate.
+    pub min_radius_over_cell_radius: Vec<f64>,
+    /// The smallest post width (2 × radius) against the width of the domain, per coordinate.
+    pub min_width_over_domain: Vec<f64>,
+    /// The smallest post width in cells, per coordinate (a lower bound on the typical width).
+    pub min_post_cells: Vec<u64>,
+    /// Whether every post of this input must leave the domain.
+    pub every_post_leaves: bool,
+}
+
+/// Whether a controller can come out (`plan --json` key `verdict`).
+#[derive(Clone, Debug, Serialize)]
+pub struct Verdict {
+    /// False when no (cell, input) pair can be valid, so no controller can come out.
+    pub possible: bool,
+    /// In words.
+    pub reason: String,
+    /// The sample-space sides that set the bias (the widest ones).
+    pub dominant: Vec<String>,
+    /// What would help.
+    pub suggestions: Vec<String>,
+}
+
+/// Share of the domain's width above which the plan warns that posts are too wide to be useful.
+pub const WIDE_POST_SHARE: f64 = 0.5;
+
+/// The bias's consequences per input, and the verdict.
+#[allow(clippy::too_many_arguments)]
+fn diagnose(
+    grid: &ddabs_common::grid::Grid,
+    w_bar: &[f64],
+    biases: &[Bias],
+    radius_mode: RadiusMode,
+    epsilon: f64,
+    beta_program: f64,
+    q: u32,
+    warnings: &mut Vec<String>,
+) -> (Vec<InputDiagnostic>, Verdict) {
+    let n = grid.dim();
+    let r = grid.radius();
+    // the domain a post must stay in: X for tile grids, SCOTS's extent for scots grids
+    let width: Vec<f64> = (0..n)
+        .map(|k| match grid.convention {
+            ddabs_common::grid::GridConvention::Tile => grid.ub[k] - grid.lb[k],
+            ddabs_common::grid::GridConvention::Scots => grid.n[k] as f64 * grid.eta[k],
+        })
+        .collect();
+    let mut diags = Vec::new();
+    for (u, b) in biases.iter().enumerate() {
+        let lam = b.gamma
+            * if radius_mode == RadiusMode::Paper {
+                2.0
+            } else {
+                1.0
+            };
+        let over_w: Vec<f64> = (0..n).map(|k| 2.0 * lam / width[k]).collect();
+        let every = over_w.iter().any(|v| *v > 1.0);
+        if !every {
+            if let Some(k) = (0..n).find(|&k| over_w[k] > WIDE_POST_SHARE) {
+                warnings.push(format!(
+                    "input {u}: the bias alone makes every post at least {:.0} % as wide as the domain in coordinate {k}; \
+                     a useful controller is unlikely",
+                    100.0 * over_w[k]
+                ));
+            }
+        }
+        diags.push(InputDiagnostic {
+            input: u,
+            gamma: b.gamma,
+            min_post_radius: lam,
+            min_radius_over_cell_radius: (0..n).map(|k| lam / r[k]).collect(),
+            min_width_over_domain: over_w,
+            min_post_cells: (0..n)
+                .map(|k| ((2.0 * lam / grid.eta[k]).ceil() as u64).max(1))
+                .collect(),
+            every_post_leaves: every,
+        });
+    }
+    let possible = diags.iter().any(|d| !d.every_post_leaves);
+    // the bias is set by the sides wider than the eps-ball (the piecewise inverse's wide sides)
+    let delta = biases.first().map(|b| b.h_inv).unwrap_or(0.0);
+    let mut dominant = Vec::new();
+    for (k, rk) in r.iter().enumerate() {
+        if 2.0 * rk > delta {
+            dominant.push(format!("x_{k} (cell half-width {rk})"));
+        }
+    }
+    for (j, w) in w_bar.iter().enumerate() {
+        if *w > 0.0 && 2.0 * w > delta {
+            dominant.push(format!("w_{j} (disturbance half-width {w})"));
+        }
+    }
+    let mut suggestions = Vec::new();
+    if w_bar.iter().any(|w| *w > 0.0) {
+        suggestions.push(
+            "a smaller disturbance set W (the bias grows with the widest sides of cell x W)"
+                .to_string(),
+        );
+    }
+    let eps2 = epsilon / 10.0;
+    if let Ok(n2) = ddabs_common::scenario::sample_count(eps2, beta_program, q) {
+        suggestions.push(format!(
+            "a smaller epsilon: epsilon = {eps2} needs N = {n2} samples per pair and divides h^-1 by up to {:.1}",
+            10f64.powf(1.0 / biases.first().map(|b| b.sample_dim.max(1)).unwrap_or(1) as f64)
+        ));
+    }
+    suggestions.push(
+        "a sound covering guarantee that does not depend on epsilon (design.md; not yet available in this version)"
+            .to_string(),
+    );
+    let reason = if possible {
+        "some pairs can have posts inside the domain; whether a controller wins depends on the samples".to_string()
+    } else {
+        let k = (0..n)
+            .max_by(|&a, &b| {
+                diags[0].min_width_over_domain[a].total_cmp(&diags[0].min_width_over_domain[b])
+            })
+            .unwrap_or(0);
+        format!(
+            "no controller can come out: for every input the bias gamma (smallest {:.4}) alone makes every post wider \
+             than the domain ({:.1} times its width in coordinate {k}), so every (cell, input) pair leaves the state \
+             space and is invalid; the bias is dominated by {}",
+            diags.iter().map(|d| d.gamma).fold(f64::INFINITY, f64::min),
+            diags[0].min_width_over_domain[k],
+            if dominant.is_empty() { "the sample space as a whole".to_string() } else { dominant.join(", ") }
+        )
+    };
+    (
+        diags,
+        Verdict {
+            possible,
+            reason,
+            dominant,
+            suggestions,
+        },
+    )
 }
 
 /// A plan with what the workers need.
@@ -214,7 +365,9 @@ pub fn prepare_with(
         g.beta,
     )?;
     let mut warnings = Vec::new();
-    if !r.state_grid.tiles_exactly() {
+    if r.state_grid.convention == ddabs_common::grid::GridConvention::Tile
+        && !r.state_grid.tiles_exactly()
+    {
         warnings.push(format!(
             "eta does not divide X: the last cell of some dimension reaches past ub (grid extent {:?})",
             r.state_grid.extent().hi
@@ -305,6 +458,16 @@ pub fn prepare_with(
             weight_radius: radius.clone(),
         })
         .collect();
+    let (diagnostics, verdict) = diagnose(
+        &r.state_grid,
+        &w_bar,
+        &biases,
+        g.radius,
+        g.epsilon,
+        sp.beta_program,
+        sp.q,
+        &mut warnings,
+    );
     let pairs = (n_x * n_u) as u64;
     let simulations = pairs * (sp.samples_per_pair + 1) + lip_sims;
     // recording estimate: per sample its index (4 bytes) and successor (8n); per pair the nominal
@@ -346,6 +509,8 @@ pub fn prepare_with(
         recording_bytes,
         confidence: String::new(),
         warnings,
+        diagnostics,
+        verdict,
     };
     let mut plan = plan;
     plan.confidence = plan.confidence_text();
@@ -471,6 +636,36 @@ impl Plan {
         );
         line("simulations", self.simulations.to_string());
         line("recording bytes", self.recording_bytes.to_string());
+        for d in &self.diagnostics {
+            line(
+                &format!("  input {}", d.input),
+                format!(
+                    "post radius >= {:.3e} = {:.2} x cell radius, >= {:.1} % of the domain, >= {:?} cells wide{}",
+                    d.min_post_radius,
+                    d.min_radius_over_cell_radius.iter().cloned().fold(0.0, f64::max),
+                    100.0 * d.min_width_over_domain.iter().cloned().fold(0.0, f64::max),
+                    d.min_post_cells,
+                    if d.every_post_leaves { " (every post leaves the domain)" } else { "" }
+                ),
+            );
+        }
+        line(
+            "verdict",
+            format!(
+                "{}: {}",
+                if self.verdict.possible {
+                    "possible"
+                } else {
+                    "NO CONTROLLER"
+                },
+                self.verdict.reason
+            ),
+        );
+        if !self.verdict.possible {
+            for sg in &self.verdict.suggestions {
+                line("  would help", sg.clone());
+            }
+        }
         s.push_str(&format!("\n{}\n", self.confidence));
         for w in &self.warnings {
             s.push_str(&format!("warning: {w}\n"));

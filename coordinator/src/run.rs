@@ -30,6 +30,8 @@ pub struct RunOptions {
     pub seed: Option<u64>,
     /// What to record, and where.
     pub record: Option<RecordSpec>,
+    /// Sample even when the plan's verdict says no controller can come out.
+    pub force: bool,
 }
 
 /// What `--record` keeps.
@@ -427,7 +429,8 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
     let params = prep.params;
     let lspec = prep.lipschitz_spec;
     let model = r.config.system.simulator.clone();
-    if let Some(spec) = &opts.record {
+    let skip = !plan.verdict.possible && !opts.force;
+    if let (Some(spec), false) = (&opts.record, skip) {
         let dir = Path::new(&spec.dir);
         let need = if spec.samples {
             plan.recording_bytes
@@ -471,7 +474,28 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         .collect();
     let given = plan.lipschitz_source == LipschitzSource::Given;
     let mut simulations = plan.lipschitz_simulations;
-    simulations += exec.bounds(&params, &lspec, &model, 1, &pairs, &mut |res: PairResult| {
+    if skip {
+        // every post provably leaves the domain: every pair is out of domain, no sample needed
+        tracing::warn!(
+            "{}; nothing is sampled (--force samples anyway)",
+            plan.verdict.reason
+        );
+        for u in 0..n_u {
+            let lam = plan.diagnostics[u].min_post_radius;
+            for c in 0..n_x {
+                let p = c * n_u + u;
+                status[p] = PairStatus::OutOfDomain;
+                bounds.center[p * n..(p + 1) * n]
+                    .iter_mut()
+                    .for_each(|v| *v = f64::NAN);
+                bounds.radius[p * n..(p + 1) * n]
+                    .iter_mut()
+                    .for_each(|v| *v = lam);
+            }
+        }
+    }
+    if !skip {
+        simulations += exec.bounds(&params, &lspec, &model, 1, &pairs, &mut |res: PairResult| {
         let p = res.cell as usize * n_u + res.input as usize;
         let b = &res.bound;
         let u = res.input as usize;
@@ -501,6 +525,7 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         bounds.radius[p * n..(p + 1) * n].copy_from_slice(&b.radius);
         Ok(())
     })?;
+    }
     // An estimated L is never left below a slope the data showed: raise it, and with it gamma.
     let mut plan = plan;
     let mut params = params;
@@ -654,6 +679,10 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
     }
     let valid_pairs = abs.valid_pairs();
     let result = match (winning_cells, initial_state_winning) {
+        _ if skip => format!(
+            "No controller can come out, so nothing was sampled (--force samples anyway): {}.",
+            plan.verdict.reason
+        ),
         (0, _) => "No controller: no cell wins on this abstraction. This is an honest result, not a failure: \
                    the growth bounds that hold with the stated confidence are too wide for the specification on \
                    this grid."

@@ -556,3 +556,48 @@ fn a_replay_can_solve_another_specification() {
     let a: serde_json::Value = serde_json::from_str(&a).unwrap();
     assert_eq!(a["valid_pairs"], s["valid_pairs"]);
 }
+
+#[test]
+fn the_power_system_plan_says_no_controller_can_come_out_and_why() {
+    let o = ddabs(&["plan", &example("power3a3m-quick.toml"), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(v["verdict"]["possible"], false);
+    let reason = v["verdict"]["reason"].as_str().unwrap();
+    assert!(
+        reason.contains("no controller") && reason.contains("w_1"),
+        "{reason}"
+    );
+    assert!(
+        v["gamma"][0].as_f64().unwrap() > 0.04,
+        "the valid gamma is wider than X"
+    );
+    assert!(v["gamma_closed_form"][0].as_f64().unwrap() < v["gamma"][0].as_f64().unwrap());
+    assert_eq!(v["gamma_inverse"], "piecewise");
+    // the run stops before sampling and says so, honestly, with exit 0
+    let d = tmp("power-verdict");
+    let o = ddabs(&[
+        "run",
+        &example("power3a3m-quick.toml"),
+        "--out",
+        d.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("No controller can come out"),
+        "{}",
+        stdout(&o)
+    );
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s["winning_cells"], 0);
+    assert_eq!(s["valid_pairs"], 0);
+    assert_eq!(
+        s["simulations_done"], s["lipschitz_simulations"],
+        "only the Lipschitz estimation was simulated"
+    );
+    // the DC-DC plan is possible
+    let o = ddabs(&["plan", &example("dcdc-quick.toml"), "--json"]);
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(v["verdict"]["possible"], true);
+}
