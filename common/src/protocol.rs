@@ -335,6 +335,17 @@ impl Validate for RunParams {
         }
         finite("eta", &s.grid.eta)?;
         finite("first", &s.grid.first)?;
+        finite("lb", &s.grid.lb)?;
+        finite("ub", &s.grid.ub)?;
+        if s.grid.lb.len() != n || s.grid.ub.len() != n || s.grid.nn.len() != n {
+            return Err("inconsistent grid bounds".into());
+        }
+        if s.grid.n.iter().any(|&c| c == 0) || s.grid.eta.iter().any(|&e| e <= 0.0) {
+            return Err("a grid dimension without cells".into());
+        }
+        if s.grid.n.iter().map(|&c| c as u128).product::<u128>() > u32::MAX as u128 {
+            return Err("a grid with more cells than a 32-bit id can name".into());
+        }
         finite("w_bar", &s.w_bar)?;
         if s.samples == 0 || s.samples > 1 << 32 {
             return Err(format!("{} samples per pair", s.samples));
