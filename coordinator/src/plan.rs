@@ -470,10 +470,13 @@ pub fn prepare_with(
     );
     let pairs = (n_x * n_u) as u64;
     let simulations = pairs * (sp.samples_per_pair + 1) + lip_sims;
-    // recording estimate: per sample its index (4 bytes) and successor (8n); per pair the nominal
-    // successor and a 32-byte header; per Lipschitz pair two successors
-    let recording_bytes = pairs * (sp.samples_per_pair * (4 + 8 * n as u64) + 8 * n as u64 + 32)
-        + lip_sims * 8 * n as u64;
+    // recording estimate (docs/recording.md): per pair a sample block (36-byte header, the N
+    // successors and the nominal one) and its growth bound as JSON (about 150 + 50n bytes), each with
+    // 31 bytes of MCAP message header; per Lipschitz point its successor; plus task messages
+    let recording_bytes = pairs
+        * (36 + 31 + 8 * n as u64 * (sp.samples_per_pair + 1) + 31 + 150 + 50 * n as u64)
+        + lip_sims * 8 * n as u64
+        + pairs / 64 * 600;
     let plan = Plan {
         simulator: info.name.clone(),
         n,
