@@ -69,9 +69,9 @@ pub enum LpMethod {
 /// A row LP's solution.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RowSolution {
-    /// theta_1[k,:] (empty in the constant form).
+    /// `theta_1[k,:]` (empty in the constant form).
     pub a: Vec<f64>,
-    /// theta_2[k].
+    /// `theta_2[k]`.
     pub b: f64,
     /// Optimal objective.
     pub objective: f64,

@@ -118,7 +118,7 @@ enum Command {
         /// or any dotted key (growth.theta_max=[...]). Changes that need other samples are refused.
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
-        /// A TOML file whose [spec] replaces the recorded specification.
+        /// A TOML file whose `[spec]` replaces the recorded specification.
         #[arg(long)]
         spec: Option<PathBuf>,
         /// Threads (default: all cores).
