@@ -122,6 +122,14 @@ pub struct GrowthSection {
     pub beta: f64,
     /// Upper bound θ̄ on θ₂ per coordinate (default: twice the width of X).
     pub theta_max: Option<Spanned<Vec<f64>>>,
+    /// Test hook for `ddabs falsify`: scales every post radius. Below 1 it voids the guarantee
+    /// (every output says so); 1 (default) is the method.
+    #[serde(default = "one")]
+    pub radius_scale: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 fn default_eps() -> f64 {
@@ -138,6 +146,7 @@ impl Default for GrowthSection {
             epsilon: 0.01,
             beta: 0.01,
             theta_max: None,
+            radius_scale: 1.0,
         }
     }
 }
@@ -453,6 +462,15 @@ impl Resolved {
                     message: format!("`{k}` must lie strictly between 0 and 1, got {v}"),
                 });
             }
+        }
+        if !(g.radius_scale.is_finite() && g.radius_scale > 0.0) {
+            return Err(ConfigError {
+                line: None,
+                message: format!(
+                    "`growth.radius_scale` must be positive, got {}",
+                    g.radius_scale
+                ),
+            });
         }
         let theta_max = match &g.theta_max {
             Some(t) => {

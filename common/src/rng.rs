@@ -29,6 +29,10 @@ pub enum Stream {
     LipschitzBase = 4,
     /// Lipschitz estimation: offsets.
     LipschitzOffset = 5,
+    /// Fresh validation samples (`ddabs falsify`), never seen by an LP.
+    Validation = 7,
+    /// Closed-loop falsification: initial states, disturbances, input choices.
+    Falsify = 8,
 }
 
 /// The SplitMix64 finaliser.

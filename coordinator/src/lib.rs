@@ -5,6 +5,7 @@
 
 pub mod bus;
 pub mod embedded;
+pub mod falsify;
 pub mod output;
 pub mod plan;
 pub mod replay;

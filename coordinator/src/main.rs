@@ -2,7 +2,8 @@
 //!
 //! Exit codes: 0 success (a run that ends with "no controller" is a success: the result is
 //! honest), 1 error (bad configuration, simulator failure, a violated Lipschitz bound, I/O),
-//! 2 usage error, 130 interrupted (Ctrl-C; nothing is written).
+//! 2 usage error, 3 `ddabs falsify` found a broken promise, 130 interrupted (Ctrl-C; nothing is
+//! written).
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
@@ -128,6 +129,28 @@ enum Command {
         /// run did if it was forced).
         #[arg(long)]
         force: bool,
+    },
+    /// Check a run's guarantee empirically: closed loops through the simulator from random states
+    /// of the winning domain under random and extreme disturbances, and (scenario runs) fresh
+    /// samples against the growth bounds without their bias. Exit code 3 when anything broke.
+    Falsify {
+        /// A run's output folder.
+        dir: PathBuf,
+        /// Closed-loop trials.
+        #[arg(long, default_value_t = 1000)]
+        trials: u64,
+        /// Steps per trial at most.
+        #[arg(long, default_value_t = 200)]
+        steps: u64,
+        /// Fresh samples per checked pair (0: skip that check).
+        #[arg(long, default_value_t = 1000)]
+        fresh: u64,
+        /// Seed of the trials (independent of the run's).
+        #[arg(long, default_value_t = 2)]
+        seed: u64,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
     },
     /// Inspect recordings.
     Recording {
@@ -263,12 +286,26 @@ fn main() -> ExitCode {
                 .is_some()
             {
                 ExitCode::from(130)
+            } else if e.downcast_ref::<Findings>().is_some() {
+                ExitCode::from(3)
             } else {
                 ExitCode::from(1)
             }
         }
     }
 }
+
+/// `ddabs falsify` found broken promises (exit code 3).
+#[derive(Debug)]
+struct Findings(String);
+
+impl std::fmt::Display for Findings {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "falsification found: {}", self.0)
+    }
+}
+
+impl std::error::Error for Findings {}
 
 fn broken_pipe(e: &anyhow::Error) -> bool {
     e.chain().any(|c| {
@@ -360,6 +397,29 @@ fn dispatch(cli: Cli) -> Result<()> {
             let mut exec = ddabs_coordinator::replay::ReplayExecutor::new(&recording, threads)?;
             let res = ddabs_coordinator::run::run_with(&r, &opts, &mut exec)?;
             finish_run(&r, &res, &out)
+        }
+        Command::Falsify {
+            dir,
+            trials,
+            steps,
+            fresh,
+            seed,
+            json,
+        } => {
+            let rep = ddabs_coordinator::falsify::falsify(&dir, trials, steps, fresh, seed)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rep)?);
+            } else {
+                print!("{}", rep.render());
+            }
+            if !rep.violations.is_empty() || rep.rows_refuting > 0 {
+                return Err(anyhow::Error::new(Findings(format!(
+                    "{} closed-loop violations, {} bound rows refuted by fresh samples",
+                    rep.violations.len(),
+                    rep.rows_refuting
+                ))));
+            }
+            Ok(())
         }
         Command::Recording {
             command: RecordingCommand::Info { path, json },

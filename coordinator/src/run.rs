@@ -588,6 +588,24 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         }
     }
     plan.confidence = plan.confidence_text();
+    let scale = r.config.growth.radius_scale;
+    if scale != 1.0 {
+        for v in &mut bounds.radius {
+            *v *= scale;
+        }
+        let w = format!(
+            "growth.radius_scale = {scale}: every post radius was scaled; {}",
+            if scale < 1.0 {
+                "THE GUARANTEE DOES NOT HOLD (a test hook for ddabs falsify)"
+            } else {
+                "posts are wider than the method's"
+            }
+        );
+        if scale < 1.0 {
+            plan.confidence = format!("NOT VALID: {w}. {}", plan.confidence);
+        }
+        plan.warnings.push(w);
+    }
     let mut methods: BTreeMap<String, usize> = BTreeMap::new();
     for m in &method {
         let name = match m {
@@ -731,6 +749,8 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
 /// Each file is written to a temporary name and renamed, so a reader never sees half a file.
 pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    // the configuration as run, so that `ddabs falsify` can rebuild the simulator
+    output::write_atomic(&dir.join("config.toml"), r.text.as_bytes())?;
     let summary = serde_json::to_string_pretty(&out.summary)? + "\n";
     output::write_atomic(&dir.join("summary.json"), summary.as_bytes())?;
     let scs = output::controller_scs(&r.state_grid, &r.input_grid, &out.game, &out.target_cells);

@@ -601,3 +601,73 @@ fn the_power_system_plan_says_no_controller_can_come_out_and_why() {
     let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert_eq!(v["verdict"]["possible"], true);
 }
+
+#[test]
+fn falsify_finds_nothing_on_dcdc_and_the_planted_violation_on_a_shrunk_post() {
+    let good = tmp("falsify-good");
+    let o = ddabs(&[
+        "run",
+        &example("dcdc.toml"),
+        "--in-process",
+        "--record",
+        "none",
+        "--out",
+        good.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = ddabs(&[
+        "falsify",
+        good.to_str().unwrap(),
+        "--trials",
+        "300",
+        "--fresh",
+        "500",
+        "--json",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}{}", stdout(&o), stderr(&o));
+    let rep: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(rep["violations"].as_array().unwrap().len(), 0);
+    assert!(rep["steps"].as_u64().unwrap() > 1000);
+    assert!(rep["pairs_checked"].as_u64().unwrap() > 100);
+    assert_eq!(rep["rows_refuting"], 0);
+    assert!(
+        rep["mean_violation_share"].as_f64().unwrap() < 0.01,
+        "{}",
+        rep["mean_violation_share"]
+    );
+
+    let d = tmp("falsify-bad");
+    let text = std::fs::read_to_string(example("dcdc.toml"))
+        .unwrap()
+        .replace("\nbeta = 0.01\n", "\nbeta = 0.01\nradius_scale = 0.5\n");
+    let cfg = d.join("shrunk.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let out = d.join("out");
+    let o = ddabs(&[
+        "run",
+        cfg.to_str().unwrap(),
+        "--in-process",
+        "--record",
+        "none",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert!(s["confidence"].as_str().unwrap().starts_with("NOT VALID"));
+    let o = ddabs(&[
+        "falsify",
+        out.to_str().unwrap(),
+        "--trials",
+        "300",
+        "--fresh",
+        "200",
+    ]);
+    assert_eq!(o.status.code(), Some(3), "{}{}", stdout(&o), stderr(&o));
+    assert!(
+        stdout(&o).contains("VIOLATION") && stdout(&o).contains("outside the promised post"),
+        "{}",
+        stdout(&o)
+    );
+}

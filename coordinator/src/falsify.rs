@@ -1,0 +1,371 @@
+//! `ddabs falsify`: checking a run's guarantee empirically, through the simulator.
+//!
+//! - Closed loops: from random states of the winning domain, under random or extreme piecewise-
+//!   constant disturbances, the controller's inputs are applied; every step must land in the post
+//!   the abstraction promised for (cell, input) and stay in the winning domain (reach games stop
+//!   on the target). Every breach is reported with state, step and input.
+//! - Scenario runs: fresh samples per (cell, input), drawn from a stream no LP saw, count how often
+//!   the growth bound without its bias γ is violated; the scenario theorem promises a share below
+//!   ε per program (with confidence 1 - β).
+
+use crate::output::AbstractionFile;
+use anyhow::{bail, Context, Result};
+use ddabs_common::config::{Resolved, SpecKind};
+use ddabs_common::growth::{PairStatus, RadiusMode};
+use ddabs_common::rng::{self, Stream};
+use ddabs_sim_adapters::Simulator;
+use rayon::prelude::*;
+use serde::Serialize;
+
+/// One broken promise.
+#[derive(Clone, Debug, Serialize)]
+pub struct Violation {
+    /// Trial.
+    pub trial: u64,
+    /// Step within the trial.
+    pub step: u64,
+    /// State before the step.
+    pub state: Vec<f64>,
+    /// Its cell.
+    pub cell: Option<usize>,
+    /// Input index applied.
+    pub input: Option<usize>,
+    /// What went wrong.
+    pub what: String,
+}
+
+/// The report of `ddabs falsify`.
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    /// Closed-loop trials.
+    pub trials: u64,
+    /// Steps simulated.
+    pub steps: u64,
+    /// Trials that reached the target (reach games).
+    pub reached: u64,
+    /// Broken promises.
+    pub violations: Vec<Violation>,
+    /// Pairs checked with fresh samples (scenario runs).
+    pub pairs_checked: u64,
+    /// Fresh samples per checked pair.
+    pub fresh_samples: u64,
+    /// Largest share of fresh samples violating a row's bound without γ, over pairs and rows.
+    pub max_violation_share: f64,
+    /// Mean share.
+    pub mean_violation_share: f64,
+    /// Rows (pair, coordinate) whose share exceeded ε (expected now and then: the theorem bounds
+    /// the probability, not the share of a finite sample).
+    pub rows_above_epsilon: u64,
+    /// Rows whose share exceeds ε significantly: a one-sided binomial test against ε at level
+    /// 0.01 / rows checked (Bonferroni). Any such row refutes the bound.
+    pub rows_refuting: u64,
+    /// ε of the run.
+    pub epsilon: f64,
+}
+
+fn unit(seed: u64, a: u64, b: u64, c: u64, j: u64) -> f64 {
+    rng::unit(rng::word(rng::key(seed, Stream::Falsify, a, b, c), j))
+}
+
+/// Runs the checks on a run folder.
+pub fn falsify(
+    dir: &std::path::Path,
+    trials: u64,
+    steps: u64,
+    fresh: u64,
+    seed: u64,
+) -> Result<Report> {
+    let text = std::fs::read_to_string(dir.join("config.toml")).with_context(|| {
+        format!(
+            "reading {} (written by ddabs run)",
+            dir.join("config.toml").display()
+        )
+    })?;
+    let r = Resolved::parse(&text).context("the run's configuration")?;
+    let f = crate::output::read_abstraction(&dir.join("abstraction.bin"))?;
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("summary.json")).context("reading summary.json")?,
+    )?;
+    let (model, _, w_bar) = crate::plan::model_for(&r)?;
+    let Some(model) = model else {
+        bail!(
+            "falsify needs a built-in simulator; `{}` is not one",
+            r.config.system.simulator
+        )
+    };
+    let sim = model.sim.as_ref();
+    let mut rep = closed_loops(&r, &f, sim, &w_bar, trials, steps, seed)?;
+    // fresh-sample check of the scenario bounds
+    let gammas: Vec<f64> = summary["gamma"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|v| v.as_f64()).collect())
+        .unwrap_or_default();
+    let mult = if r.config.growth.radius == RadiusMode::Paper {
+        2.0
+    } else {
+        1.0
+    };
+    rep.epsilon = r.config.growth.epsilon;
+    if gammas.len() == f.input_grid.len() && fresh > 0 {
+        fresh_check(&f, sim, &w_bar, &gammas, mult, fresh, seed, &mut rep)?;
+    }
+    Ok(rep)
+}
+
+fn closed_loops(
+    r: &Resolved,
+    f: &AbstractionFile,
+    sim: &dyn Simulator,
+    w_bar: &[f64],
+    trials: u64,
+    steps: u64,
+    seed: u64,
+) -> Result<Report> {
+    let g = &f.state_grid;
+    let n = g.dim();
+    let n_u = f.abstraction.n_u;
+    let reach = matches!(r.spec.kind, SpecKind::ReachAvoid);
+    let start_cells: Vec<usize> = (0..g.len())
+        .filter(|&c| f.game.winning[c] && !f.target[c])
+        .collect();
+    let mut rep = Report {
+        trials: 0,
+        steps: 0,
+        reached: 0,
+        violations: Vec::new(),
+        pairs_checked: 0,
+        fresh_samples: 0,
+        max_violation_share: 0.0,
+        mean_violation_share: 0.0,
+        rows_above_epsilon: 0,
+        rows_refuting: 0,
+        epsilon: 0.0,
+    };
+    if start_cells.is_empty() || f.game.controller.allowed.len() != 1 {
+        return Ok(rep); // nothing claimed (or a recurrence controller with memory: not checked here)
+    }
+    let results: Vec<(u64, bool, Vec<Violation>)> = (0..trials)
+        .into_par_iter()
+        .map(|t| {
+            let c0 = start_cells[(unit(seed, t, 0, 0, 0) * start_cells.len() as f64) as usize % start_cells.len()];
+            let b = g.cell_box(c0);
+            let mut x: Vec<f64> = (0..n).map(|k| b.lo[k] + unit(seed, t, 1, 0, k as u64) * (b.hi[k] - b.lo[k])).collect();
+            let extreme = t % 2 == 1;
+            let mut viol = Vec::new();
+            let mut done_steps = 0;
+            for s in 0..steps {
+                let Some(c) = g.cell_of(&x) else {
+                    viol.push(Violation { trial: t, step: s, state: x.clone(), cell: None, input: None, what: "left the state space".into() });
+                    break;
+                };
+                if reach && f.target[c] {
+                    return (done_steps, true, viol);
+                }
+                if !f.game.winning[c] {
+                    viol.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: None, what: "left the winning domain".into() });
+                    break;
+                }
+                let ins = f.game.controller.inputs(0, c);
+                if ins.is_empty() {
+                    break; // e.g. a target cell of reach-and-stay with nothing to do
+                }
+                let u = ins[(unit(seed, t, 2, s, 0) * ins.len() as f64) as usize % ins.len()];
+                let w: Vec<f64> = (0..w_bar.len())
+                    .map(|j| {
+                        let v = unit(seed, t, 3, s, j as u64);
+                        if extreme { if v < 0.5 { -w_bar[j] } else { w_bar[j] } } else { (2.0 * v - 1.0) * w_bar[j] }
+                    })
+                    .collect();
+                let mut y = vec![0.0; n];
+                if let Err(e) = sim.simulate(&x, &f.input_grid.center_vec(u), &w, &mut y) {
+                    viol.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: Some(u), what: format!("simulator: {e}") });
+                    break;
+                }
+                done_steps += 1;
+                let p = c * n_u + u;
+                let inside = (0..n).all(|k| {
+                    let (cc, rr) = (f.center[p * n + k], f.radius[p * n + k]);
+                    y[k] >= cc - rr && y[k] <= cc + rr
+                });
+                if !inside {
+                    viol.push(Violation {
+                        trial: t,
+                        step: s,
+                        state: x.clone(),
+                        cell: Some(c),
+                        input: Some(u),
+                        what: format!("the successor {y:?} lies outside the promised post (centre {:?}, radius {:?})",
+                            &f.center[p * n..(p + 1) * n], &f.radius[p * n..(p + 1) * n]),
+                    });
+                    break;
+                }
+                x = y;
+            }
+            (done_steps, false, viol)
+        })
+        .collect();
+    for (s, reached, v) in results {
+        rep.trials += 1;
+        rep.steps += s;
+        rep.reached += reached as u64;
+        rep.violations.extend(v);
+    }
+    Ok(rep)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn fresh_check(
+    f: &AbstractionFile,
+    sim: &dyn Simulator,
+    w_bar: &[f64],
+    gammas: &[f64],
+    mult: f64,
+    fresh: u64,
+    seed: u64,
+    rep: &mut Report,
+) -> Result<()> {
+    let g = &f.state_grid;
+    let n = g.dim();
+    let n_u = f.abstraction.n_u;
+    let pairs: Vec<usize> = (0..f.abstraction.status.len())
+        .filter(|&p| f.abstraction.status[p] == PairStatus::Valid)
+        .collect();
+    // at most 2,000 pairs, spread evenly
+    let step = pairs.len().div_ceil(2000).max(1);
+    let chosen: Vec<usize> = pairs.iter().step_by(step).copied().collect();
+    let shares: Vec<Vec<f64>> = chosen
+        .par_iter()
+        .map(|&p| {
+            let (c, u) = (p / n_u, p % n_u);
+            let b = g.cell_box(c);
+            let mut lo = b.lo.clone();
+            let mut hi = b.hi.clone();
+            lo.extend(w_bar.iter().map(|w| -w));
+            hi.extend(w_bar.iter().copied());
+            let mut xs = Vec::new();
+            let mut ws = Vec::new();
+            let mut pt = vec![0.0; lo.len()];
+            for i in 0..fresh {
+                rng::point_in_box(
+                    rng::key(seed, Stream::Validation, c as u64, u as u64, i),
+                    &lo,
+                    &hi,
+                    &mut pt,
+                );
+                xs.extend_from_slice(&pt[..n]);
+                ws.extend_from_slice(&pt[n..]);
+            }
+            let uvec = f.input_grid.center_vec(u);
+            let us: Vec<f64> = (0..fresh).flat_map(|_| uvec.iter().copied()).collect();
+            let mut ys = vec![0.0; xs.len()];
+            if sim.simulate(&xs, &us, &ws, &mut ys).is_err() {
+                return vec![1.0; n];
+            }
+            (0..n)
+                .map(|k| {
+                    let bound = f.radius[p * n + k] - mult * gammas[u];
+                    let cc = f.center[p * n + k];
+                    let bad = (0..fresh as usize)
+                        .filter(|&i| (ys[i * n + k] - cc).abs() > bound)
+                        .count();
+                    bad as f64 / fresh as f64
+                })
+                .collect()
+        })
+        .collect();
+    let all: Vec<f64> = shares.iter().flatten().copied().collect();
+    rep.pairs_checked = chosen.len() as u64;
+    rep.fresh_samples = fresh;
+    rep.max_violation_share = all.iter().copied().fold(0.0, f64::max);
+    rep.mean_violation_share = if all.is_empty() {
+        0.0
+    } else {
+        all.iter().sum::<f64>() / all.len() as f64
+    };
+    rep.rows_above_epsilon = all.iter().filter(|s| **s > rep.epsilon).count() as u64;
+    let level = (0.01 / all.len().max(1) as f64).ln();
+    rep.rows_refuting = all
+        .iter()
+        .filter(|s| {
+            let k = (**s * fresh as f64).round() as u64;
+            **s > rep.epsilon && log_upper_tail(fresh, rep.epsilon, k) < level
+        })
+        .count() as u64;
+    Ok(())
+}
+
+/// ln P(X >= k) for X ~ Binomial(m, p), in log space.
+pub fn log_upper_tail(m: u64, p: f64, k: u64) -> f64 {
+    if k == 0 {
+        return 0.0;
+    }
+    let (lp, lq) = (p.ln(), (-p).ln_1p());
+    // ln C(m, i) incrementally from i = 0
+    let mut lc = 0.0f64;
+    let mut terms = Vec::new();
+    for i in 0..=m {
+        if i > 0 {
+            lc += ((m - i + 1) as f64).ln() - (i as f64).ln();
+        }
+        if i >= k {
+            terms.push(lc + i as f64 * lp + (m - i) as f64 * lq);
+        }
+    }
+    let mx = terms.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    mx + terms.iter().map(|t| (t - mx).exp()).sum::<f64>().ln()
+}
+
+impl Report {
+    /// For people.
+    pub fn render(&self) -> String {
+        let mut s = format!(
+            "closed loops: {} trials, {} steps, {} reached the target (reach-avoid), {} violations\n",
+            self.trials,
+            self.steps,
+            self.reached,
+            self.violations.len()
+        );
+        for v in self.violations.iter().take(20) {
+            s.push_str(&format!(
+                "  VIOLATION trial {} step {}: state {:?}, cell {:?}, input {:?}: {}\n",
+                v.trial, v.step, v.state, v.cell, v.input, v.what
+            ));
+        }
+        if self.pairs_checked > 0 {
+            s.push_str(&format!(
+                "fresh samples: {} pairs x {} samples; share violating the bound without gamma: max {:.4}, mean {:.5}, \
+                 rows above epsilon = {}: {} (significantly above, refuting the bound: {})\n",
+                self.pairs_checked,
+                self.fresh_samples,
+                self.max_violation_share,
+                self.mean_violation_share,
+                self.epsilon,
+                self.rows_above_epsilon,
+                self.rows_refuting
+            ));
+        }
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::log_upper_tail;
+
+    #[test]
+    fn binomial_tail_against_direct_sums() {
+        let (m, p) = (50u64, 0.1f64);
+        for k in [0u64, 1, 5, 10, 20] {
+            let direct: f64 = (k..=m)
+                .map(|i| {
+                    let c: f64 = (0..i).map(|j| (m - j) as f64 / (j + 1) as f64).product();
+                    c * p.powi(i as i32) * (1.0 - p).powi((m - i) as i32)
+                })
+                .sum();
+            assert!(
+                (log_upper_tail(m, p, k).exp() - direct).abs() < 1e-12 * direct.max(1e-300) + 1e-15,
+                "k {k}"
+            );
+        }
+    }
+}
