@@ -340,7 +340,7 @@ impl Validate for RunParams {
         if s.grid.lb.len() != n || s.grid.ub.len() != n || s.grid.nn.len() != n {
             return Err("inconsistent grid bounds".into());
         }
-        if s.grid.n.iter().any(|&c| c == 0) || s.grid.eta.iter().any(|&e| e <= 0.0) {
+        if s.grid.n.contains(&0) || s.grid.eta.iter().any(|&e| e <= 0.0) {
             return Err("a grid dimension without cells".into());
         }
         if s.grid.n.iter().map(|&c| c as u128).product::<u128>() > u32::MAX as u128 {
