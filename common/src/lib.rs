@@ -7,6 +7,7 @@
 
 pub mod abstraction;
 pub mod config;
+pub mod cover;
 pub mod games;
 pub mod grid;
 pub mod growth;

@@ -29,6 +29,8 @@ pub enum Stream {
     LipschitzBase = 4,
     /// Lipschitz estimation: offsets.
     LipschitzOffset = 5,
+    /// Coordinate-wise Lipschitz estimation (the covering guarantee's M).
+    CoordinateSlope = 6,
     /// Fresh validation samples (`ddabs falsify`), never seen by an LP.
     Validation = 7,
     /// Closed-loop falsification: initial states, disturbances, input choices.

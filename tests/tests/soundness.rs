@@ -248,3 +248,98 @@ fn without_the_bias_posts_miss_the_exact_hull() {
         "every post contained the hull even without gamma"
     );
 }
+
+/// The covering guarantee on the power system (exactly discretised, so affine): with the exact
+/// coordinate-wise matrix M = |[Φ ΓE]| the covered post equals the exact interval hull, for any
+/// grid, over a whole coarse grid of cells and the paper's full disturbance set.
+#[test]
+fn power_cover_posts_equal_exact_hulls_with_exact_m() {
+    use ddabs_common::cover::{cover_radius, padding, CoverGrid};
+    let sim = Power3a3m::new(0.4, Discretisation::Exact);
+    let grid = Grid::new(
+        GridConvention::Scots,
+        &[-0.02, -0.05, -0.12],
+        &[0.02, 0.05, 0.12],
+        &[0.01, 0.02, 0.04],
+    )
+    .unwrap();
+    let w_bar = [0.2, 0.3];
+    for u in [[0.0], [0.25], [0.5]] {
+        let (phi, _, g) = sim.affine(&u);
+        let mut m = Vec::with_capacity(15);
+        for k in 0..3 {
+            for j in 0..3 {
+                m.push(phi[(k, j)].abs());
+            }
+            for j in 0..2 {
+                m.push(g[(k, j)].abs());
+            }
+        }
+        for counts in [vec![1, 1, 1, 1, 1], vec![2, 3, 1, 4, 2]] {
+            for cell in 0..grid.len() {
+                let b = grid.cell_box(cell);
+                let mut lo = b.lo.clone();
+                let mut hi = b.hi.clone();
+                lo.extend(w_bar.iter().map(|w| -w));
+                hi.extend(w_bar.iter().copied());
+                let rho: Vec<f64> = lo.iter().zip(&hi).map(|(l, h)| 0.5 * (h - l)).collect();
+                let cg = CoverGrid::new(counts.clone(), &rho);
+                let pts = cg.samples(&lo, &hi);
+                let k = pts.len() / 5;
+                let xs: Vec<f64> = pts.chunks_exact(5).flat_map(|p| p[..3].to_vec()).collect();
+                let ws: Vec<f64> = pts.chunks_exact(5).flat_map(|p| p[3..].to_vec()).collect();
+                let us = vec![u[0]; k];
+                let mut succ = vec![0.0; 3 * k];
+                sim.simulate(&xs, &us, &ws, &mut succ).unwrap();
+                let centre = grid.center_vec(cell);
+                let mut nominal = [0.0; 3];
+                sim.simulate(&centre, &u, &[0.0, 0.0], &mut nominal)
+                    .unwrap();
+                let lam = cover_radius(&succ, &nominal, &padding(&m, 3, &cg.half_spacing));
+                let (_, er) = sim.exact_hull(&centre, &grid.radius(), &u, &w_bar);
+                for c in 0..3 {
+                    assert!(
+                        (lam[c] - er[c]).abs() <= 1e-12 + 1e-9 * er[c],
+                        "cell {cell} u {u:?} {counts:?}: {lam:?} vs {er:?}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// The coordinate-wise Lipschitz matrix M of the covering guarantee, estimated as Algorithm 2
+/// does L (batch maxima, reverse-Weibull fit per entry), against the exact |Φ| of dcdc's modes.
+#[test]
+fn dcdc_coordinate_lipschitz_matrix_matches_the_exact_one() {
+    use ddabs_worker::coordinate_slope_maxima;
+    let sim = Dcdc::new(0.5, 5);
+    for u in [vec![1.0], vec![2.0]] {
+        let job = LipschitzJob {
+            seed: 3,
+            input_index: u[0] as u64,
+            input: u.clone(),
+            lo: vec![0.65, 4.95, 0.0, 0.0],
+            hi: vec![1.65, 5.95, 0.0, 0.0],
+            n: 2,
+            batches: 200,
+            pairs_per_batch: 50,
+            delta: 0.01,
+        };
+        let maxima = coordinate_slope_maxima(&job, &sim, 0, 200).unwrap();
+        let (phi, _, _) = sim.affine(&u);
+        for k in 0..2 {
+            for j in 0..2 {
+                let col: Vec<f64> = maxima.iter().map(|m| m[k * 4 + j]).collect();
+                let est = fit_reverse_weibull(&col).estimate;
+                let exact = phi[(k, j)].abs();
+                assert!(
+                    (est - exact).abs() <= 1e-5, // the simulator is RK4, the oracle exact
+                    "input {u:?} M[{k}][{j}]: estimate {est} vs exact {exact}"
+                );
+            }
+            // zero-width disturbance columns stay zero
+            assert_eq!(maxima[0][k * 4 + 2], 0.0);
+        }
+    }
+}

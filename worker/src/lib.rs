@@ -257,3 +257,81 @@ pub fn lipschitz_batch_max(job: &LipschitzJob, pts: &[f64], succ: &[f64]) -> f64
     }
     mx
 }
+
+/// Batch maxima of single-coordinate slopes for the covering guarantee's matrix M, batches
+/// `from..to` of `job` (its `delta` is relative: the offset in coordinate j is uniform in
+/// `±delta·side_j`). Returns, per batch, `n × D` maxima (row k: successor coordinate, column j:
+/// state then disturbance coordinate; zero-width columns stay 0).
+pub fn coordinate_slope_maxima(
+    job: &LipschitzJob,
+    sim: &dyn Simulator,
+    from: usize,
+    to: usize,
+) -> Result<Vec<Vec<f64>>, SimError> {
+    use ddabs_common::rng::{key, point_in_box, unit, word, Stream};
+    let d = job.lo.len();
+    let n = job.n;
+    (from..to)
+        .into_par_iter()
+        .map(|b| {
+            let np = job.pairs_per_batch;
+            let mut xs = Vec::with_capacity(np * (d + 1) * n);
+            let mut ws = Vec::with_capacity(np * (d + 1) * (d - n));
+            let mut base = vec![0.0; d];
+            let mut gaps = vec![0.0; np * d];
+            for i in 0..np {
+                let k0 = key(
+                    job.seed,
+                    Stream::CoordinateSlope,
+                    0,
+                    job.input_index,
+                    (b * np + i) as u64,
+                );
+                point_in_box(k0, &job.lo, &job.hi, &mut base);
+                for pt in 0..=d {
+                    let mut q = base.clone();
+                    if pt > 0 {
+                        let j = pt - 1;
+                        let side = job.hi[j] - job.lo[j];
+                        if side > 0.0 {
+                            let off =
+                                (2.0 * unit(word(k0, (d + j) as u64)) - 1.0) * job.delta * side;
+                            let mut v = base[j] + off;
+                            if v > job.hi[j] || v < job.lo[j] {
+                                v = base[j] - off;
+                            }
+                            q[j] = v.clamp(job.lo[j], job.hi[j]);
+                            gaps[i * d + j] = (q[j] - base[j]).abs();
+                        }
+                    }
+                    xs.extend_from_slice(&q[..n]);
+                    ws.extend_from_slice(&q[n..]);
+                }
+            }
+            let us: Vec<f64> = (0..np * (d + 1))
+                .flat_map(|_| job.input.iter().copied())
+                .collect();
+            let mut succ = vec![0.0; xs.len()];
+            sim.simulate(&xs, &us, &ws, &mut succ)?;
+            let mut mx = vec![0.0f64; n * d];
+            for i in 0..np {
+                let b0 = i * (d + 1);
+                for j in 0..d {
+                    let gap = gaps[i * d + j];
+                    if gap <= 0.0 {
+                        continue;
+                    }
+                    for k in 0..n {
+                        let s = (succ[(b0 + 1 + j) * n + k] - succ[b0 * n + k]).abs() / gap;
+                        mx[k * d + j] = if s.is_finite() {
+                            mx[k * d + j].max(s)
+                        } else {
+                            f64::INFINITY
+                        };
+                    }
+                }
+            }
+            Ok(mx)
+        })
+        .collect()
+}
