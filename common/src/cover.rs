@@ -3,9 +3,9 @@
 //! `Σ_j M_kj c_j` that hold at every point of the cell, conditional on M, with no β.
 //!
 //! With `|φ_k(d) - φ_k(d')| ≤ Σ_j M_kj |d_j - d'_j|` on `D = cell × W` and every point of D within
-//! `c_j` (coordinate-wise) of a grid sample, `|φ_k(d) - φ_k(x̂, 0)| ≤ max_i |φ_k(d_i) - φ_k(x̂, 0)|
-//! + Σ_j M_kj c_j` for every `d ∈ D`. With the radius objective θ₁ = 0 is optimal, so the post
-//! radius is exactly that.
+//! `c_j` (coordinate-wise) of a grid sample, for every `d ∈ D`:
+//! `|φ_k(d) - φ_k(x̂, 0)| ≤ max_i |φ_k(d_i) - φ_k(x̂, 0)| + Σ_j M_kj c_j`.
+//! With the radius objective θ₁ = 0 is optimal, so the post radius is exactly that.
 
 use serde::{Deserialize, Serialize};
 
