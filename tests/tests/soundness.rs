@@ -111,6 +111,21 @@ fn check_hulls(
     (results.len(), misses, worst_margin)
 }
 
+/// Algorithm 2's job over dcdc's X (no disturbance) for input `u`.
+fn dcdc_job(seed: u64, u: &[f64], batches: usize, pairs_per_batch: usize) -> LipschitzJob {
+    LipschitzJob {
+        seed,
+        input_index: u[0] as u64,
+        input: u.to_vec(),
+        lo: vec![0.65, 4.95, 0.0, 0.0],
+        hi: vec![1.65, 5.95, 0.0, 0.0],
+        n: 2,
+        batches,
+        pairs_per_batch,
+        delta: 0.01,
+    }
+}
+
 // The simulator integrates with RK4; the oracle is the exact solution. They differ by ~1e-9.
 const RK4_TOL: f64 = 1e-8;
 
@@ -198,17 +213,7 @@ fn dcdc_lipschitz_estimate_within_two_percent_of_exact() {
     let sim = Dcdc::new(0.5, 5);
     for u in [vec![1.0], vec![2.0]] {
         let exact = exact_lipschitz(&sim, &u, &[0.0, 0.0]);
-        let job = LipschitzJob {
-            seed: 1,
-            input_index: u[0] as u64,
-            input: u.clone(),
-            lo: vec![0.65, 4.95, 0.0, 0.0],
-            hi: vec![1.65, 5.95, 0.0, 0.0],
-            n: 2,
-            batches: 1000,
-            pairs_per_batch: 100,
-            delta: 0.01,
-        };
+        let job = dcdc_job(1, &u, 1000, 100);
         let maxima = lipschitz_maxima(&job, &sim, 0, 1000).unwrap();
         let fit = fit_reverse_weibull(&maxima);
         let rel = (fit.estimate - exact).abs() / exact;
@@ -315,17 +320,7 @@ fn dcdc_coordinate_lipschitz_matrix_matches_the_exact_one() {
     use ddabs_worker::coordinate_slope_maxima;
     let sim = Dcdc::new(0.5, 5);
     for u in [vec![1.0], vec![2.0]] {
-        let job = LipschitzJob {
-            seed: 3,
-            input_index: u[0] as u64,
-            input: u.clone(),
-            lo: vec![0.65, 4.95, 0.0, 0.0],
-            hi: vec![1.65, 5.95, 0.0, 0.0],
-            n: 2,
-            batches: 200,
-            pairs_per_batch: 50,
-            delta: 0.01,
-        };
+        let job = dcdc_job(3, &u, 200, 50);
         let maxima = coordinate_slope_maxima(&job, &sim, 0, 200).unwrap();
         let (phi, _, _) = sim.affine(&u);
         for k in 0..2 {
