@@ -356,6 +356,34 @@ mod tests {
         assert_eq!((p.q, p.samples_per_pair), (4, 2285));
     }
 
+    /// The paper's whole N column, from the grid sizes the authors' code plugged in: DC-DC
+    /// 40,000 × 1 (without and with disturbance), the vehicle's §5 pairwise bound 90,000 × 16
+    /// (without and with disturbance), the power system 289,440 × 20 (fixed grid, and §5).
+    #[test]
+    fn paper_code_mode_reproduces_the_papers_n_column() {
+        let n = |dim, dist, pairwise, n_x, n_u| {
+            sample_plan(
+                SampleBound::PaperCode,
+                BoundForm::Affine,
+                dim,
+                dist,
+                pairwise,
+                n_x,
+                n_u,
+                0.01,
+                0.01,
+            )
+            .unwrap()
+            .samples_per_pair
+        };
+        assert_eq!(n(2, false, false, 40_000, 1), 1807);
+        assert_eq!(n(2, true, false, 40_000, 1), 2285);
+        assert_eq!(n(3, false, true, 90_000, 16), 3127);
+        assert_eq!(n(3, true, true, 90_000, 16), 4277);
+        assert_eq!(n(3, true, false, 289_440, 20), 3290);
+        assert_eq!(n(3, true, true, 289_440, 20), 4460);
+    }
+
     #[test]
     fn constant_rows_count_is_about_ln_over_eps() {
         let p = sample_plan(
