@@ -144,6 +144,9 @@ pub struct Summary {
     pub max_observed_slope: Vec<f64>,
     /// Per input: whether the sampled slopes raised the estimated L (and gamma).
     pub lipschitz_raised_by_samples: Vec<bool>,
+    /// Per input: the median width of the valid posts in cells, per coordinate (empty when the
+    /// input has no valid pair).
+    pub post_cells_median: Vec<Vec<u32>>,
     /// Explicit transitions the post boxes stand for.
     pub transitions: u64,
     /// Cells classified as target / safe / obstacle.
@@ -730,6 +733,25 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
             .count(),
         non_finite_detail: nonfinite_detail,
         workers: exec.workers(),
+        post_cells_median: (0..n_u)
+            .map(|u| {
+                (0..n)
+                    .map(|k| {
+                        let mut w: Vec<u32> = (0..n_x)
+                            .map(|c| c * n_u + u)
+                            .filter(|&p| abs.valid(p))
+                            .map(|p| {
+                                let (lo, hi) = abs.post(p);
+                                hi[k] - lo[k] + 1
+                            })
+                            .collect();
+                        w.sort_unstable();
+                        w.get(w.len() / 2).copied()
+                    })
+                    .collect::<Option<Vec<u32>>>()
+                    .unwrap_or_default()
+            })
+            .collect(),
         transitions: abs.transitions(),
         cells,
         seconds,
