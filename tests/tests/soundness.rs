@@ -111,6 +111,17 @@ fn check_hulls(
     (results.len(), misses, worst_margin)
 }
 
+/// dcdc's X = [0.65,1.65] x [4.95,5.95] with square cells of width `eta`.
+fn dcdc_grid(eta: f64) -> Grid {
+    Grid::new(
+        GridConvention::Tile,
+        &[0.65, 4.95],
+        &[1.65, 5.95],
+        &[eta, eta],
+    )
+    .unwrap()
+}
+
 /// Algorithm 2's job over dcdc's X (no disturbance) for input `u`.
 fn dcdc_job(seed: u64, u: &[f64], batches: usize, pairs_per_batch: usize) -> LipschitzJob {
     LipschitzJob {
@@ -132,13 +143,7 @@ const RK4_TOL: f64 = 1e-8;
 #[test]
 fn dcdc_posts_contain_exact_hulls() {
     let sim = Dcdc::new(0.5, 5);
-    let grid = Grid::new(
-        GridConvention::Tile,
-        &[0.65, 4.95],
-        &[1.65, 5.95],
-        &[0.05, 0.05],
-    )
-    .unwrap();
+    let grid = dcdc_grid(0.05);
     for form in [BoundForm::Constant, BoundForm::Affine] {
         let (pairs, _, margin) = check_hulls(
             &sim,
@@ -159,13 +164,7 @@ fn dcdc_posts_contain_exact_hulls() {
 #[test]
 fn dcdc_disturbed_posts_contain_exact_hulls() {
     let sim = Dcdc::new(0.5, 5);
-    let grid = Grid::new(
-        GridConvention::Tile,
-        &[0.65, 4.95],
-        &[1.65, 5.95],
-        &[0.1, 0.1],
-    )
-    .unwrap();
+    let grid = dcdc_grid(0.1);
     check_hulls(
         &sim,
         &sim,
@@ -230,13 +229,7 @@ fn dcdc_lipschitz_estimate_within_two_percent_of_exact() {
 #[test]
 fn without_the_bias_posts_miss_the_exact_hull() {
     let sim = Dcdc::new(0.5, 5);
-    let grid = Grid::new(
-        GridConvention::Tile,
-        &[0.65, 4.95],
-        &[1.65, 5.95],
-        &[0.1, 0.1],
-    )
-    .unwrap();
+    let grid = dcdc_grid(0.1);
     let (_, misses, _) = check_hulls(
         &sim,
         &sim,
