@@ -42,6 +42,9 @@ pub struct Config {
     /// Lipschitz constant: given or estimated.
     #[serde(default)]
     pub lipschitz: LipschitzSection,
+    /// The covering guarantee's grid and Lipschitz matrix (with `growth.guarantee = "cover"`).
+    #[serde(default)]
+    pub cover: CoverSection,
     /// Specification.
     pub spec: SpecSection,
 }
@@ -98,10 +101,24 @@ pub struct DisturbanceSection {
     pub bound: Option<Spanned<Vec<f64>>>,
 }
 
+/// Which guarantee the growth bounds carry.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Guarantee {
+    /// The paper's scenario guarantee: confidence 1 - β, conditional on L (default).
+    #[default]
+    Scenario,
+    /// The covering guarantee: every point of every cell, no β, conditional on M (design.md).
+    Cover,
+}
+
 /// `[growth]`.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct GrowthSection {
+    /// `scenario` (default) or `cover`.
+    #[serde(default)]
+    pub guarantee: Guarantee,
     /// `constant` (default) or `affine`.
     #[serde(default)]
     pub bound_form: BoundForm,
@@ -139,6 +156,7 @@ fn default_eps() -> f64 {
 impl Default for GrowthSection {
     fn default() -> Self {
         GrowthSection {
+            guarantee: Guarantee::default(),
             bound_form: BoundForm::default(),
             sample_bound: SampleBound::default(),
             objective: Objective::default(),
@@ -191,6 +209,70 @@ impl Default for LipschitzSection {
             batches: 1000,
             pairs_per_batch: 100,
             delta: None,
+        }
+    }
+}
+
+/// A coordinate-wise Lipschitz matrix M: one for all inputs or one per input; each `n` rows
+/// (successor coordinates) of `n + n_w` columns (state, then disturbance coordinates).
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(untagged)]
+pub enum MatrixValue {
+    /// The same matrix for every input.
+    One(Vec<Vec<f64>>),
+    /// One per input, in input order.
+    PerInput(Vec<Vec<Vec<f64>>>),
+}
+
+/// `[cover]`: the covering guarantee's sample grid and Lipschitz matrix M.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CoverSection {
+    /// Target padding as a fraction of the cell radius, per coordinate: the grid gets points
+    /// until every `Σ_j M_kj c_j ≤ pad_ratio · r_k` (or `max_points` is reached).
+    #[serde(default = "default_pad_ratio")]
+    pub pad_ratio: f64,
+    /// Largest number of grid points per pair.
+    #[serde(default = "default_max_points")]
+    pub max_points: u64,
+    /// The grid given outright: points per coordinate of `cell × W` (overrides `pad_ratio`).
+    pub counts: Option<Spanned<Vec<u32>>>,
+    /// M given outright; estimated by extreme-value theory when absent.
+    pub m: Option<Spanned<MatrixValue>>,
+    /// Batches of the estimation of M.
+    #[serde(default = "default_cover_batches")]
+    pub batches: usize,
+    /// Base points per batch (each with one neighbour per coordinate).
+    #[serde(default = "default_pairs")]
+    pub pairs_per_batch: usize,
+    /// Offset of the neighbour in coordinate j, as a fraction of the side of X × W in j.
+    #[serde(default = "default_cover_delta")]
+    pub delta: f64,
+}
+
+fn default_pad_ratio() -> f64 {
+    0.25
+}
+fn default_max_points() -> u64 {
+    4096
+}
+fn default_cover_batches() -> usize {
+    200
+}
+fn default_cover_delta() -> f64 {
+    0.01
+}
+
+impl Default for CoverSection {
+    fn default() -> Self {
+        CoverSection {
+            pad_ratio: default_pad_ratio(),
+            max_points: default_max_points(),
+            counts: None,
+            m: None,
+            batches: default_cover_batches(),
+            pairs_per_batch: default_pairs(),
+            delta: default_cover_delta(),
         }
     }
 }
@@ -526,6 +608,62 @@ impl Resolved {
                 });
             }
         }
+        let cv = &config.cover;
+        if !(cv.pad_ratio.is_finite() && cv.pad_ratio > 0.0) {
+            return Err(ConfigError {
+                line: None,
+                message: format!("`cover.pad_ratio` must be positive, got {}", cv.pad_ratio),
+            });
+        }
+        if cv.max_points == 0 || cv.max_points > 1 << 24 {
+            return Err(ConfigError {
+                line: None,
+                message: format!(
+                    "`cover.max_points` must lie in 1..={}, got {}",
+                    1u64 << 24,
+                    cv.max_points
+                ),
+            });
+        }
+        if let Some(c) = &cv.counts {
+            let pts = c.get_ref().iter().map(|&v| v as u128).product::<u128>();
+            if c.get_ref().contains(&0) || pts > 1 << 24 {
+                return Err(err_at(
+                    text,
+                    c.span(),
+                    "`cover.counts` needs at least one point per coordinate and at most 2^24 points in all",
+                ));
+            }
+        }
+        if let Some(m) = &cv.m {
+            let rows: Vec<&Vec<f64>> = match m.get_ref() {
+                MatrixValue::One(r) => r.iter().collect(),
+                MatrixValue::PerInput(ms) => ms.iter().flatten().collect(),
+            };
+            if rows
+                .iter()
+                .any(|r| r.iter().any(|v| !(v.is_finite() && *v >= 0.0)))
+            {
+                return Err(err_at(
+                    text,
+                    m.span(),
+                    "`cover.m` entries must be finite and >= 0",
+                ));
+            }
+        }
+        if cv.batches < 3 || cv.pairs_per_batch < 1 || !(cv.delta > 0.0 && cv.delta <= 0.5) {
+            return Err(ConfigError {
+                line: None,
+                message: "`cover.batches` must be >= 3, `cover.pairs_per_batch` >= 1 and `cover.delta` in (0, 0.5]"
+                    .into(),
+            });
+        }
+        if config.growth.guarantee != Guarantee::Cover && (cv.counts.is_some() || cv.m.is_some()) {
+            return Err(ConfigError {
+                line: cv.counts.as_ref().map(|c| line_of(text, c.span().start)),
+                message: "`[cover]` is set but `growth.guarantee` is not \"cover\"".into(),
+            });
+        }
         let sp = &config.spec;
         let initial = match &sp.initial {
             Some(x) => {
@@ -597,6 +735,14 @@ impl Resolved {
         (0..self.input_grid.len())
             .map(|u| self.input_grid.center_vec(u))
             .collect()
+    }
+
+    /// The given covering matrices M per input (`n` rows each), if any.
+    pub fn given_m(&self) -> Option<Vec<Vec<Vec<f64>>>> {
+        self.config.cover.m.as_ref().map(|v| match v.get_ref() {
+            MatrixValue::One(m) => vec![m.clone(); self.input_grid.len()],
+            MatrixValue::PerInput(ms) => ms.clone(),
+        })
     }
 
     /// The given Lipschitz constants per input, if any.

@@ -9,6 +9,10 @@
 
 use serde::{Deserialize, Serialize};
 
+/// The `stream` a recording's sample block carries when its points are the run's cover grid
+/// (regenerated from the grid, not from generator keys).
+pub const GRID_STREAM: u32 = 0;
+
 /// A product grid over a box of half-widths ρ: `counts[j]` points per coordinate at the centres
 /// of equal sub-intervals, so that every point is within `half_spacing[j] = ρ_j / counts[j]` of a
 /// sample in coordinate j. Zero-width coordinates get one point and no spacing.
@@ -170,6 +174,93 @@ pub fn neighbour_slopes(grid: &CoverGrid, pts: &[f64], succ: &[f64], n: usize) -
     out
 }
 
+/// Relative slack of the neighbour check for floating-point rounding: a difference
+/// `|φ_k(q) - φ_k(p)|` refutes M only when it exceeds `M_kj |q_j - p_j|` by more than
+/// `ROUNDING · (|φ_k(p)| + |φ_k(q)|)` (a few units in the last place of the successors).
+pub const ROUNDING: f64 = 1e-12;
+
+/// The neighbour check of M: among all pairs of grid samples that differ in one coordinate j
+/// only, the one whose difference quotient exceeds `M_kj` by most (relative to M), or `None`.
+/// `pts` is `P × D` and `succ` `P × n` in the order of [`CoverGrid::samples`]; `m` is `n × D`.
+/// A non-finite successor is not checked here (the pair is invalid anyway).
+pub fn refute(
+    grid: &CoverGrid,
+    pts: &[f64],
+    succ: &[f64],
+    n: usize,
+    m: &[f64],
+) -> Option<crate::growth::MRefutation> {
+    let d = grid.counts.len();
+    let total = grid.points() as usize;
+    let mut worst: Option<(f64, usize, usize, usize, usize, f64)> = None;
+    let mut stride = 1usize;
+    for j in 0..d {
+        let g = grid.counts[j].max(1) as usize;
+        if g > 1 {
+            for p in 0..total {
+                if (p / stride) % g + 1 >= g {
+                    continue;
+                }
+                let q = p + stride;
+                let dx = (pts[q * d + j] - pts[p * d + j]).abs();
+                if dx <= 0.0 {
+                    continue;
+                }
+                for k in 0..n {
+                    let (a, b) = (succ[p * n + k], succ[q * n + k]);
+                    if !(a.is_finite() && b.is_finite()) {
+                        continue;
+                    }
+                    let diff = (b - a).abs();
+                    let allowed = m[k * d + j] * dx + ROUNDING * (a.abs() + b.abs());
+                    if diff > allowed {
+                        let excess = diff / allowed.max(f64::MIN_POSITIVE);
+                        if worst.is_none_or(|w| excess > w.0) {
+                            worst = Some((excess, k, j, p, q, diff / dx));
+                        }
+                    }
+                }
+            }
+        }
+        stride *= g;
+    }
+    worst.map(|(_, k, j, p, q, slope)| crate::growth::MRefutation {
+        k: k as u16,
+        j: j as u16,
+        slope,
+        m: m[k * d + j],
+        points: [
+            pts[p * d..(p + 1) * d].to_vec(),
+            pts[q * d..(q + 1) * d].to_vec(),
+        ],
+    })
+}
+
+/// The part of M that more grid points can buy padding back from: entries whose estimated
+/// slopes were the same in every batch (`max - min ≤ 1e-9 · max` over the batch maxima) belong to
+/// coordinates in which the map is affine, where the covered radius equals the exact hull for any
+/// grid, so they are set to 0 for choosing the grid. `batch_maxima` holds `B` rows of `n × D`.
+pub fn grid_weights(m: &[f64], batch_maxima: &[f64]) -> Vec<f64> {
+    let w = m.len();
+    if w == 0 || batch_maxima.len() < w {
+        return m.to_vec();
+    }
+    (0..w)
+        .map(|e| {
+            let (mut lo, mut hi) = (f64::INFINITY, 0.0f64);
+            for row in batch_maxima.chunks_exact(w) {
+                lo = lo.min(row[e]);
+                hi = hi.max(row[e]);
+            }
+            if hi - lo <= 1e-9 * hi {
+                0.0
+            } else {
+                m[e]
+            }
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -230,6 +321,20 @@ mod tests {
             "slope {} must refute M = {m_claimed}",
             s[0]
         );
+        let r = refute(&g, &pts, &succ, 1, &[m_claimed, 0.0]).expect("refuted");
+        assert_eq!((r.k, r.j), (0, 0));
+        assert!((r.slope - 2.0).abs() < 1e-12 && r.m == m_claimed);
+        assert!((r.points[1][0] - r.points[0][0]).abs() > 0.0);
+        // the true M (and anything above it) is not refuted, rounding included
+        assert!(refute(&g, &pts, &succ, 1, &[2.0, 0.0]).is_none());
+    }
+
+    #[test]
+    fn constant_slopes_buy_nothing_from_more_points() {
+        let m = [1.0, 2.0];
+        // entry 0 constant over batches (affine), entry 1 varies
+        let maxima = [1.0, 1.5, 1.0, 2.0, 1.0, 1.8];
+        assert_eq!(grid_weights(&m, &maxima), vec![0.0, 2.0]);
     }
 
     #[test]

@@ -3,7 +3,8 @@
 //! For each successor coordinate k a separate scenario LP (see [`crate::lp`]):
 //! `theta_1[k,:] . |x_i - x̂| + theta_2[k] >= |x'_i - x'_nom|_k + gamma`. The post radius is
 //! `lambda_k = theta_1[k,:] . r + theta_2[k]` (`radius = "theorem"`), plus gamma once more with
-//! `radius = "paper"` (the paper's Algorithm 1).
+//! `radius = "paper"` (the paper's Algorithm 1). Under the covering guarantee the spreads are
+//! reduced by the grid's half-spacing and gamma is replaced by the padding (see [`CoverTerms`]).
 
 use crate::lp::{LpMethod, LpStatus, RowLp};
 use crate::scenario::BoundForm;
@@ -92,6 +93,35 @@ pub struct GrowthParams {
     pub cell_radius: Vec<f64>,
     /// Radius the objective weighs theta_1 with (the cell radius, or a finer level's).
     pub weight_radius: Vec<f64>,
+    /// The covering guarantee's terms (`None`: the scenario guarantee).
+    pub cover: Option<CoverTerms>,
+}
+
+/// The covering guarantee's terms of one input (design.md, "A sound covering guarantee"): the
+/// rows become `theta_1[k,:] . max(|x_i - x̂| - c_x, 0) + theta_2[k] >= |x'_i - x'_nom|_k + pad_k`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CoverTerms {
+    /// c_x: the grid's half-spacing in the state coordinates.
+    pub shrink: Vec<f64>,
+    /// pad_k = Σ_j M_kj c_j per successor coordinate.
+    pub padding: Vec<f64>,
+    /// M, `n × D` row-major (rows: successor coordinates; columns: state, then disturbance).
+    pub m: Vec<f64>,
+}
+
+/// A slope between neighbouring grid samples above M: the data refutes M (the run must stop).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MRefutation {
+    /// Successor coordinate k.
+    pub k: u16,
+    /// Sample-space coordinate j (state coordinates first, then disturbance).
+    pub j: u16,
+    /// The observed difference quotient.
+    pub slope: f64,
+    /// `M_kj`.
+    pub m: f64,
+    /// The two samples (state then disturbance coordinates).
+    pub points: [Vec<f64>; 2],
 }
 
 /// The growth bound of one pair.
@@ -113,6 +143,8 @@ pub struct GrowthBound {
     pub method: LpMethod,
     /// Detail for a failed LP.
     pub detail: Option<String>,
+    /// Covering guarantee: the worst slope between neighbouring samples that exceeded M.
+    pub m_refuted: Option<MRefutation>,
 }
 
 /// Computes the growth bound from `N` samples: `xs`, `ws`, `succ` row-major (`n`, `n_w`, `n`
@@ -137,13 +169,16 @@ pub fn growth_bound(
         max_slope: 0.0,
         method: LpMethod::ClosedForm,
         detail: None,
+        m_refuted: None,
     };
     if nominal.iter().any(|v| !v.is_finite()) || succ.iter().any(|v| !v.is_finite()) {
         out.status = PairStatus::NonFinite;
         return out;
     }
-    // spreads d_i = |x_i - x̂| and the slope check
+    // spreads d_i = |x_i - x̂| (less the grid's half-spacing under the covering guarantee) and the
+    // slope check
     let affine = p.form == BoundForm::Affine;
+    let shrink = p.cover.as_ref().map(|c| c.shrink.as_slice());
     let mut d = if affine {
         vec![0.0; ns * n]
     } else {
@@ -155,7 +190,10 @@ pub fn growth_bound(
             let v = (xs[i * n + j] - x_hat[j]).abs();
             dn = dn.max(v);
             if affine {
-                d[i * n + j] = v;
+                d[i * n + j] = match shrink {
+                    Some(c) => (v - c[j]).max(0.0),
+                    None => v,
+                };
             }
         }
         for j in 0..n_w {
@@ -175,8 +213,12 @@ pub fn growth_bound(
     }
     let mut e = vec![0.0; ns];
     for k in 0..n {
+        let bias = match &p.cover {
+            Some(c) => c.padding[k],
+            None => p.gamma,
+        };
         for i in 0..ns {
-            e[i] = (succ[i * n + k] - nominal[k]).abs() + p.gamma;
+            e[i] = (succ[i * n + k] - nominal[k]).abs() + bias;
         }
         let lp = RowLp {
             d: &d,
@@ -206,7 +248,7 @@ pub fn growth_bound(
             out.theta1[k * n + j] = sol.a[j];
             lam += sol.a[j] * p.cell_radius[j];
         }
-        if p.radius_mode == RadiusMode::Paper {
+        if p.radius_mode == RadiusMode::Paper && p.cover.is_none() {
             lam += p.gamma;
         }
         out.theta2[k] = sol.b;

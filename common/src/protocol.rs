@@ -13,7 +13,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 /// The protocol version carried by every message.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Largest payload accepted (bytes).
 pub const MAX_MESSAGE: usize = 64 << 20;
@@ -281,6 +281,8 @@ pub struct LipschitzSpec {
     pub pairs_per_batch: u32,
     /// δ.
     pub delta: f64,
+    /// Single-coordinate slopes (the covering guarantee's M) instead of Algorithm 2's pairs.
+    pub coordinate: bool,
 }
 
 /// Coordinator -> worker (`ddabs/<run>/params`): what every task of a run needs.
@@ -350,13 +352,34 @@ impl Validate for RunParams {
         if s.samples == 0 || s.samples > 1 << 32 {
             return Err(format!("{} samples per pair", s.samples));
         }
+        let d = n + s.w_bar.len();
+        if let Some(c) = &s.cover {
+            if c.counts.len() != d || c.half_spacing.len() != d {
+                return Err("cover grid of the wrong dimension".into());
+            }
+            if c.counts.contains(&0) || c.points() != s.samples {
+                return Err("cover grid and samples per pair disagree".into());
+            }
+            finite("cover half-spacing", &c.half_spacing)?;
+        }
         for g in &s.growth {
             if g.cell_radius.len() != n || g.weight_radius.len() != n || g.theta_max.len() != n {
                 return Err("growth parameters of the wrong dimension".into());
             }
             finite("gamma", &[g.gamma, g.lipschitz])?;
+            match (&g.cover, &s.cover) {
+                (None, None) => {}
+                (Some(t), Some(_)) => {
+                    if t.shrink.len() != n || t.padding.len() != n || t.m.len() != n * d {
+                        return Err("cover terms of the wrong dimension".into());
+                    }
+                    finite("cover terms", &t.shrink)?;
+                    finite("cover terms", &t.padding)?;
+                    finite("cover terms", &t.m)?;
+                }
+                _ => return Err("cover grid and cover terms disagree".into()),
+            }
         }
-        let d = n + s.w_bar.len();
         if self.lipschitz.lo.len() != d || self.lipschitz.hi.len() != d {
             return Err("Lipschitz domain of the wrong dimension".into());
         }

@@ -1,6 +1,7 @@
 //! What a worker needs to compute growth bounds: the sampling parameters of a run, and the
 //! deterministic sample points of a (cell, input) pair.
 
+use crate::cover::CoverGrid;
 use crate::grid::Grid;
 use crate::growth::{GrowthBound, GrowthParams};
 use crate::rng::{self, Stream};
@@ -21,6 +22,9 @@ pub struct SamplingParams {
     pub samples: u64,
     /// Growth-bound parameters per input (γ and L differ per input).
     pub growth: Vec<GrowthParams>,
+    /// The covering guarantee's sample grid over `cell × W` (then `samples` is its number of
+    /// points); `None`: random samples, the scenario guarantee.
+    pub cover: Option<CoverGrid>,
 }
 
 impl SamplingParams {
@@ -36,18 +40,26 @@ impl SamplingParams {
 
     /// Fills `xs` (N x n) and `ws` (N x n_w) with the samples of pair (cell, input):
     /// sample k is `key(seed, Nominal, cell, input, k)`, coordinates 0..n in the cell box,
-    /// n..n+n_w in W = [-w̄, w̄].
+    /// n..n+n_w in W = [-w̄, w̄]. Under the covering guarantee the samples are the points of the
+    /// cover grid over `cell × W` instead ([`CoverGrid::samples`]).
     pub fn samples_of(&self, cell: usize, input: usize, xs: &mut Vec<f64>, ws: &mut Vec<f64>) {
         let n = self.n();
         let nw = self.n_w();
         let b = self.grid.cell_box(cell);
         let mut lo = b.lo.clone();
         let mut hi = b.hi.clone();
-        lo.extend(self.w_bar.iter().map(|w| -w));
+        lo.extend(self.w_bar.iter().map(|w| 0.0 - w));
         hi.extend(self.w_bar.iter().copied());
-        let mut p = vec![0.0; n + nw];
         xs.clear();
         ws.clear();
+        if let Some(g) = &self.cover {
+            for p in g.samples(&lo, &hi).chunks_exact(n + nw) {
+                xs.extend_from_slice(&p[..n]);
+                ws.extend_from_slice(&p[n..]);
+            }
+            return;
+        }
+        let mut p = vec![0.0; n + nw];
         for k in 0..self.samples {
             rng::point_in_box(
                 rng::key(self.seed, Stream::Nominal, cell as u64, input as u64, k),

@@ -27,6 +27,7 @@ pub const DEFAULT_LEASE: Duration = Duration::from_secs(120);
 #[derive(Default)]
 struct Phase {
     revision: u32,
+    batch_width: usize,
     tasks: Vec<TaskKind>,
     done: Vec<bool>,
     pending: VecDeque<usize>,
@@ -231,11 +232,13 @@ impl BusCoordinator {
     }
 
     /// Runs one phase: every task is done by some worker; `sink` gets each accepted result once.
-    /// `units(task)` counts what the progress bar shows (pairs, batches).
+    /// `units(task)` counts what the progress bar shows (pairs, batches); a Lipschitz result
+    /// carries `batch_width` maxima per batch.
     pub async fn run_phase(
         &mut self,
         what: &str,
         revision: u32,
+        batch_width: usize,
         tasks: Vec<TaskKind>,
         units: impl Fn(&TaskKind) -> u64,
         mut sink: impl FnMut(usize, ResultBody) -> Result<()>,
@@ -246,6 +249,7 @@ impl BusCoordinator {
             let mut g = lock(&self.state);
             g.phase = Some(Phase {
                 revision,
+                batch_width,
                 done: vec![false; tasks.len()],
                 pending: (0..tasks.len()).collect(),
                 leased: HashMap::new(),
@@ -418,7 +422,7 @@ fn accept(
                     .all(|(r, &(c, u))| r.cell == c && r.input == u)
         }
         (TaskKind::Lipschitz { from, to, .. }, ResultBody::Lipschitz(m)) => {
-            m.len() == (*to - *from) as usize
+            m.len() == (*to - *from) as usize * p.batch_width
         }
         (_, ResultBody::Failed { .. }) => true,
         _ => false,
@@ -482,6 +486,7 @@ impl Executor for BusExecutor<'_> {
             theta_max: r.theta_max.clone(),
             cell_radius: r.state_grid.radius(),
             weight_radius: r.state_grid.radius(),
+            cover: None,
         };
         let sampling = SamplingParams {
             seed: j0.seed,
@@ -490,6 +495,7 @@ impl Executor for BusExecutor<'_> {
             w_bar,
             samples: 1,
             growth: vec![placeholder; jobs.len()],
+            cover: None,
         };
         let spec = LipschitzSpec {
             lo: j0.lo.clone(),
@@ -497,6 +503,7 @@ impl Executor for BusExecutor<'_> {
             batches: j0.batches as u32,
             pairs_per_batch: j0.pairs_per_batch as u32,
             delta: j0.delta,
+            coordinate: j0.coordinate,
         };
         self.publish(0, &r.config.system.simulator, &sampling, &spec);
         let mut tasks = Vec::new();
@@ -512,25 +519,30 @@ impl Executor for BusExecutor<'_> {
                 b = e;
             }
         }
-        let mut out: Vec<Vec<f64>> = jobs.iter().map(|j| vec![f64::NAN; j.batches]).collect();
+        let width = j0.width();
+        let mut out: Vec<Vec<f64>> = jobs
+            .iter()
+            .map(|j| vec![f64::NAN; j.batches * width])
+            .collect();
         let t2 = tasks.clone();
         let units = |t: &TaskKind| match t {
             TaskKind::Lipschitz { from, to, .. } => (*to - *from) as u64,
             TaskKind::Bounds { pairs } => pairs.len() as u64,
         };
         let coord = &mut self.coord;
-        self.rt
-            .block_on(coord.run_phase("lipschitz", 0, tasks, units, |i, body| {
+        self.rt.block_on(
+            coord.run_phase("lipschitz", 0, width, tasks, units, |i, body| {
                 let (TaskKind::Lipschitz { input, from, .. }, ResultBody::Lipschitz(m)) =
                     (&t2[i], body)
                 else {
                     bail!("task {i}: a result of the wrong kind");
                 };
                 for (k, v) in m.into_iter().enumerate() {
-                    out[*input as usize][*from as usize + k] = v;
+                    out[*input as usize][*from as usize * width + k] = v;
                 }
                 Ok(())
-            }))?;
+            }),
+        )?;
         Ok(out)
     }
 
@@ -554,7 +566,7 @@ impl Executor for BusExecutor<'_> {
         };
         let coord = &mut self.coord;
         self.rt.block_on(
-            coord.run_phase("sampling", revision, tasks, units, |_, body| {
+            coord.run_phase("sampling", revision, 1, tasks, units, |_, body| {
                 let ResultBody::Bounds(rs) = body else {
                     bail!("a result of the wrong kind")
                 };

@@ -56,6 +56,12 @@ pub fn check_recording_matches(r: &Resolved, seed: u64, dir: &std::path::Path) -
     {
         diffs.push("the Lipschitz estimation settings".to_string());
     }
+    let (ga, gb) = (rec.config.growth.guarantee, r.config.growth.guarantee);
+    if ga != gb {
+        diffs.push(format!("guarantee ({ga:?} vs {gb:?})"));
+    } else if gb == ddabs_common::config::Guarantee::Cover && rec.config.cover != r.config.cover {
+        diffs.push("[cover] (it decides the sample grid)".to_string());
+    }
     if !diffs.is_empty() {
         anyhow::bail!(
             "{} was recorded with another {}: its samples are not this run's points",

@@ -2,8 +2,9 @@
 //! Algorithm 2 on the workers' code), bias per input, and what the result will be able to claim.
 
 use anyhow::{bail, Context, Result};
-use ddabs_common::config::Resolved;
-use ddabs_common::growth::{GrowthParams, Objective, RadiusMode};
+use ddabs_common::config::{Guarantee, Resolved};
+use ddabs_common::cover::{choose_grid, grid_weights, padding, CoverGrid};
+use ddabs_common::growth::{CoverTerms, GrowthParams, Objective, RadiusMode};
 use ddabs_common::lipschitz::{default_delta, fit_reverse_weibull, WeibullFit};
 use ddabs_common::protocol;
 use ddabs_common::scenario::{
@@ -51,6 +52,10 @@ pub struct Plan {
     pub tau: f64,
     /// Run seed.
     pub seed: u64,
+    /// `scenario` (the paper's, confidence 1 - β given L) or `cover` (every point, given M).
+    pub guarantee: Guarantee,
+    /// The covering guarantee's grid, M and padding (`null` under the scenario guarantee).
+    pub cover: Option<CoverPlan>,
     /// Bound form.
     pub bound_form: BoundForm,
     /// Sample-bound mode.
@@ -101,15 +106,55 @@ pub struct Plan {
     pub verdict: Verdict,
 }
 
+/// The covering guarantee's plan (`plan --json` key `cover`).
+#[derive(Clone, Debug, Serialize)]
+pub struct CoverPlan {
+    /// Grid points per coordinate of `cell × W` (state coordinates, then disturbance).
+    pub counts: Vec<u32>,
+    /// `c_j`: every point of `cell × W` lies within `c_j` of a grid point in coordinate j.
+    pub half_spacing: Vec<f64>,
+    /// Grid points per pair (the nominal point comes on top).
+    pub points_per_pair: u64,
+    /// `given` in `[cover] counts`, or `chosen` from `pad_ratio` and `max_points`.
+    pub grid_source: String,
+    /// Target padding against the cell radius.
+    pub pad_ratio: f64,
+    /// Cap on the grid points per pair.
+    pub max_points: u64,
+    /// M per input: `n` rows (successor coordinates) of `D` columns.
+    pub m: Vec<Vec<Vec<f64>>>,
+    /// Given or estimated.
+    pub m_source: LipschitzSource,
+    /// Per input, the largest single-coordinate slope observed by the estimation (`n × D`; empty
+    /// when M was given).
+    pub m_max_observed: Vec<Vec<Vec<f64>>>,
+    /// Neighbour offset of the estimation, as a fraction of each side of the domain.
+    pub m_delta: Option<f64>,
+    /// Per input, the entries of M in whose coordinate the map showed a constant slope (affine
+    /// there): more grid points in that coordinate do not narrow the posts, so none are spent.
+    pub affine_entries: Vec<Vec<(usize, usize)>>,
+    /// Padding `Σ_j M_kj c_j` per input and successor coordinate.
+    pub padding: Vec<Vec<f64>>,
+    /// Padding against the cell radius, per input and coordinate.
+    pub padding_over_cell_radius: Vec<Vec<f64>>,
+    /// Domain (grid extent × W) on which M must hold.
+    pub domain_lo: Vec<f64>,
+    /// Upper corner of that domain.
+    pub domain_hi: Vec<f64>,
+}
+
 /// What the bias alone does to one input's posts.
 #[derive(Clone, Debug, Serialize)]
 pub struct InputDiagnostic {
     /// Input index.
     pub input: usize,
-    /// γ of the input.
+    /// γ of the input (0 under the covering guarantee).
     pub gamma: f64,
-    /// Smallest possible post radius per coordinate (γ, or 2γ with `radius = "paper"`).
+    /// Smallest possible post radius, the largest over the coordinates (γ, or 2γ with
+    /// `radius = "paper"`; the padding under the covering guarantee).
     pub min_post_radius: f64,
+    /// Smallest possible post radius per coordinate.
+    pub min_post_radius_per_coordinate: Vec<f64>,
     /// That radius against the cell radius, per coordinate.
     pub min_radius_over_cell_radius: Vec<f64>,
     /// The smallest post width (2 × radius) against the width of the domain, per coordinate.
@@ -136,13 +181,15 @@ pub struct Verdict {
 /// Share of the domain's width above which the plan warns that posts are too wide to be useful.
 pub const WIDE_POST_SHARE: f64 = 0.5;
 
-/// The bias's consequences per input, and the verdict.
+/// The bias's (or the padding's) consequences per input, and the verdict. `lams[u][k]` is the
+/// smallest post radius input u can have in coordinate k.
 #[allow(clippy::too_many_arguments)]
 fn diagnose(
     grid: &ddabs_common::grid::Grid,
     w_bar: &[f64],
     biases: &[Bias],
-    radius_mode: RadiusMode,
+    lams: &[Vec<f64>],
+    cover: Option<&CoverPlan>,
     epsilon: f64,
     beta_program: f64,
     q: u32,
@@ -157,20 +204,19 @@ fn diagnose(
             ddabs_common::grid::GridConvention::Scots => grid.n[k] as f64 * grid.eta[k],
         })
         .collect();
+    let what = if cover.is_some() {
+        "the padding"
+    } else {
+        "the bias"
+    };
     let mut diags = Vec::new();
-    for (u, b) in biases.iter().enumerate() {
-        let lam = b.gamma
-            * if radius_mode == RadiusMode::Paper {
-                2.0
-            } else {
-                1.0
-            };
-        let over_w: Vec<f64> = (0..n).map(|k| 2.0 * lam / width[k]).collect();
+    for (u, lam) in lams.iter().enumerate() {
+        let over_w: Vec<f64> = (0..n).map(|k| 2.0 * lam[k] / width[k]).collect();
         let every = over_w.iter().any(|v| *v > 1.0);
         if !every {
             if let Some(k) = (0..n).find(|&k| over_w[k] > WIDE_POST_SHARE) {
                 warnings.push(format!(
-                    "input {u}: the bias alone makes every post at least {:.0} % as wide as the domain in coordinate {k}; \
+                    "input {u}: {what} alone makes every post at least {:.0} % as wide as the domain in coordinate {k}; \
                      a useful controller is unlikely",
                     100.0 * over_w[k]
                 ));
@@ -178,48 +224,86 @@ fn diagnose(
         }
         diags.push(InputDiagnostic {
             input: u,
-            gamma: b.gamma,
-            min_post_radius: lam,
-            min_radius_over_cell_radius: (0..n).map(|k| lam / r[k]).collect(),
+            gamma: biases.get(u).map(|b| b.gamma).unwrap_or(0.0),
+            min_post_radius: lam.iter().cloned().fold(0.0, f64::max),
+            min_post_radius_per_coordinate: lam.clone(),
+            min_radius_over_cell_radius: (0..n).map(|k| lam[k] / r[k]).collect(),
             min_width_over_domain: over_w,
             min_post_cells: (0..n)
-                .map(|k| ((2.0 * lam / grid.eta[k]).ceil() as u64).max(1))
+                .map(|k| ((2.0 * lam[k] / grid.eta[k]).ceil() as u64).max(1))
                 .collect(),
             every_post_leaves: every,
         });
     }
     let possible = diags.iter().any(|d| !d.every_post_leaves);
-    // the bias is set by the sides wider than the eps-ball (the piecewise inverse's wide sides)
-    let delta = biases.first().map(|b| b.h_inv).unwrap_or(0.0);
     let mut dominant = Vec::new();
-    for (k, rk) in r.iter().enumerate() {
-        if 2.0 * rk > delta {
-            dominant.push(format!("x_{k} (cell half-width {rk})"));
-        }
-    }
-    for (j, w) in w_bar.iter().enumerate() {
-        if *w > 0.0 && 2.0 * w > delta {
-            dominant.push(format!("w_{j} (disturbance half-width {w})"));
-        }
-    }
     let mut suggestions = Vec::new();
-    if w_bar.iter().any(|w| *w > 0.0) {
+    if let Some(c) = cover {
+        // the padding is set by the columns j with the largest M_kj c_j
+        let d = c.counts.len();
+        let mut contrib = vec![0.0f64; d];
+        for m in &c.m {
+            for row in m {
+                for j in 0..d {
+                    contrib[j] = contrib[j].max(row[j] * c.half_spacing[j]);
+                }
+            }
+        }
+        let top = contrib.iter().cloned().fold(0.0, f64::max);
+        for (j, v) in contrib.iter().enumerate() {
+            if *v > 0.0 && *v >= 0.25 * top {
+                let name = if j < n {
+                    format!("x_{j}")
+                } else {
+                    format!("w_{}", j - n)
+                };
+                dominant.push(format!(
+                    "{name} (padding up to {v:.3e} with {} grid points)",
+                    c.counts[j]
+                ));
+            }
+        }
+        suggestions.push(format!(
+            "more grid points in the dominant coordinates (lower `cover.pad_ratio`, raise `cover.max_points` = {}, \
+             or give `cover.counts`); padding in coordinates where the map is affine does not shrink with more points",
+            c.max_points
+        ));
+        if w_bar.iter().any(|w| *w > 0.0) {
+            suggestions.push("a smaller disturbance set W".to_string());
+        }
+        suggestions.push("a finer state grid (smaller cells, smaller padding)".to_string());
+    } else {
+        // the bias is set by the sides wider than the eps-ball (the piecewise inverse's wide sides)
+        let delta = biases.first().map(|b| b.h_inv).unwrap_or(0.0);
+        for (k, rk) in r.iter().enumerate() {
+            if 2.0 * rk > delta {
+                dominant.push(format!("x_{k} (cell half-width {rk})"));
+            }
+        }
+        for (j, w) in w_bar.iter().enumerate() {
+            if *w > 0.0 && 2.0 * w > delta {
+                dominant.push(format!("w_{j} (disturbance half-width {w})"));
+            }
+        }
+        if w_bar.iter().any(|w| *w > 0.0) {
+            suggestions.push(
+                "a smaller disturbance set W (the bias grows with the widest sides of cell x W)"
+                    .to_string(),
+            );
+        }
+        let eps2 = epsilon / 10.0;
+        if let Ok(n2) = ddabs_common::scenario::sample_count(eps2, beta_program, q) {
+            suggestions.push(format!(
+                "a smaller epsilon: epsilon = {eps2} needs N = {n2} samples per pair and divides h^-1 by up to {:.1}",
+                10f64.powf(1.0 / biases.first().map(|b| b.sample_dim.max(1)).unwrap_or(1) as f64)
+            ));
+        }
         suggestions.push(
-            "a smaller disturbance set W (the bias grows with the widest sides of cell x W)"
+            "the covering guarantee (`growth.guarantee = \"cover\"`): sound at every point of every cell, no epsilon, \
+             no beta, conditional on a coordinate-wise Lipschitz matrix M (docs/method.md)"
                 .to_string(),
         );
     }
-    let eps2 = epsilon / 10.0;
-    if let Ok(n2) = ddabs_common::scenario::sample_count(eps2, beta_program, q) {
-        suggestions.push(format!(
-            "a smaller epsilon: epsilon = {eps2} needs N = {n2} samples per pair and divides h^-1 by up to {:.1}",
-            10f64.powf(1.0 / biases.first().map(|b| b.sample_dim.max(1)).unwrap_or(1) as f64)
-        ));
-    }
-    suggestions.push(
-        "a sound covering guarantee that does not depend on epsilon (design.md; not yet available in this version)"
-            .to_string(),
-    );
     let reason = if possible {
         "some pairs can have posts inside the domain; whether a controller wins depends on the samples".to_string()
     } else {
@@ -228,14 +312,27 @@ fn diagnose(
                 diags[0].min_width_over_domain[a].total_cmp(&diags[0].min_width_over_domain[b])
             })
             .unwrap_or(0);
-        format!(
-            "no controller can come out: for every input the bias gamma (smallest {:.4}) alone makes every post wider \
-             than the domain ({:.1} times its width in coordinate {k}), so every (cell, input) pair leaves the state \
-             space and is invalid; the bias is dominated by {}",
-            diags.iter().map(|d| d.gamma).fold(f64::INFINITY, f64::min),
-            diags[0].min_width_over_domain[k],
-            if dominant.is_empty() { "the sample space as a whole".to_string() } else { dominant.join(", ") }
-        )
+        let dom = if dominant.is_empty() {
+            "the sample space as a whole".to_string()
+        } else {
+            dominant.join(", ")
+        };
+        if cover.is_some() {
+            format!(
+                "no controller can come out: for every input the covering padding alone makes every post wider \
+                 than the domain ({:.1} times its width in coordinate {k}), so every (cell, input) pair leaves the \
+                 state space and is invalid; the padding is dominated by {dom}",
+                diags[0].min_width_over_domain[k],
+            )
+        } else {
+            format!(
+                "no controller can come out: for every input the bias gamma (smallest {:.4}) alone makes every post wider \
+                 than the domain ({:.1} times its width in coordinate {k}), so every (cell, input) pair leaves the state \
+                 space and is invalid; the bias is dominated by {dom}",
+                diags.iter().map(|d| d.gamma).fold(f64::INFINITY, f64::min),
+                diags[0].min_width_over_domain[k],
+            )
+        }
     };
     (
         diags,
@@ -380,58 +477,118 @@ pub fn prepare_with(
                 .into(),
         );
     }
-    // Lipschitz constants
+    let cover_mode = g.guarantee == Guarantee::Cover;
+    // Lipschitz constants (scenario) or the covering matrices M (cover)
     let started = std::time::Instant::now();
     let mut lo: Vec<f64> = r.state_grid.lb.clone();
     let mut hi: Vec<f64> = r.state_grid.ub.clone();
-    lo.extend(w_bar.iter().map(|w| -w));
+    if cover_mode {
+        // M must hold on every cell x W, also where a tile cell reaches past X
+        let ext = r.state_grid.extent();
+        lo = ext.lo.clone();
+        hi = ext.hi.clone();
+    }
+    lo.extend(w_bar.iter().map(|w| 0.0 - w));
     hi.extend(w_bar.iter().copied());
+    let radius = r.state_grid.radius();
     let cfg_l = &r.config.lipschitz;
-    let (lipschitz, source, fits, delta, lip_sims) = match r.given_lipschitz() {
-        Some(l) => (l, LipschitzSource::Given, Vec::new(), None, 0u64),
-        None => {
-            let delta = cfg_l
-                .delta
-                .unwrap_or_else(|| default_delta(&r.state_grid.lb, &r.state_grid.ub, &w_bar));
-            let jobs: Vec<LipschitzJob> = inputs
-                .iter()
-                .enumerate()
-                .map(|(ui, u)| LipschitzJob {
-                    seed,
-                    input_index: ui as u64,
-                    input: u.clone(),
-                    lo: lo.clone(),
-                    hi: hi.clone(),
-                    n,
-                    batches: cfg_l.batches,
-                    pairs_per_batch: cfg_l.pairs_per_batch,
-                    delta,
+    let (lipschitz, source, fits, delta, lip_sims, cover_plan, lspec) = if cover_mode {
+        let (cp, lip_sims, lspec) = plan_cover(r, seed, &inputs, &w_bar, &lo, &hi, &mut maxima)?;
+        // theta_1's row-sum bound: the infinity-norm constant M implies
+        let ls: Vec<f64> =
+            cp.m.iter()
+                .map(|m| {
+                    m.iter()
+                        .map(|row| row.iter().sum::<f64>())
+                        .fold(0.0, f64::max)
+                        .max(1e-12)
                 })
                 .collect();
-            let all = maxima(&jobs)?;
-            let mut ls = Vec::with_capacity(n_u);
-            let mut fits = Vec::with_capacity(n_u);
-            for (ui, m) in all.iter().enumerate() {
-                if m.iter().any(|v| !v.is_finite()) {
-                    bail!(
-                        "Lipschitz estimation for input {ui} ({:?}): the simulator returned non-finite successors",
-                        inputs[ui]
-                    );
+        let source = cp.m_source;
+        let delta = cp.m_delta;
+        (ls, source, Vec::new(), delta, lip_sims, Some(cp), lspec)
+    } else {
+        match r.given_lipschitz() {
+            Some(l) => (
+                l,
+                LipschitzSource::Given,
+                Vec::new(),
+                None,
+                0u64,
+                None,
+                protocol::LipschitzSpec {
+                    lo: lo.clone(),
+                    hi: hi.clone(),
+                    batches: cfg_l.batches as u32,
+                    pairs_per_batch: cfg_l.pairs_per_batch as u32,
+                    delta: 0.0,
+                    coordinate: false,
+                },
+            ),
+            None => {
+                let delta = cfg_l
+                    .delta
+                    .unwrap_or_else(|| default_delta(&r.state_grid.lb, &r.state_grid.ub, &w_bar));
+                let jobs: Vec<LipschitzJob> = inputs
+                    .iter()
+                    .enumerate()
+                    .map(|(ui, u)| LipschitzJob {
+                        seed,
+                        input_index: ui as u64,
+                        input: u.clone(),
+                        lo: lo.clone(),
+                        hi: hi.clone(),
+                        n,
+                        batches: cfg_l.batches,
+                        pairs_per_batch: cfg_l.pairs_per_batch,
+                        delta,
+                        coordinate: false,
+                    })
+                    .collect();
+                let all = maxima(&jobs)?;
+                let mut ls = Vec::with_capacity(n_u);
+                let mut fits = Vec::with_capacity(n_u);
+                for (ui, m) in all.iter().enumerate() {
+                    if m.iter().any(|v| !v.is_finite()) {
+                        bail!(
+                            "Lipschitz estimation for input {ui} ({:?}): the simulator returned non-finite successors",
+                            inputs[ui]
+                        );
+                    }
+                    let fit = fit_reverse_weibull(m);
+                    ls.push(fit.estimate);
+                    fits.push(fit);
                 }
-                let fit = fit_reverse_weibull(m);
-                ls.push(fit.estimate);
-                fits.push(fit);
+                let sims = jobs.iter().map(|j| j.simulations()).sum();
+                let spec = protocol::LipschitzSpec {
+                    lo: lo.clone(),
+                    hi: hi.clone(),
+                    batches: cfg_l.batches as u32,
+                    pairs_per_batch: cfg_l.pairs_per_batch as u32,
+                    delta,
+                    coordinate: false,
+                };
+                (
+                    ls,
+                    LipschitzSource::Estimated,
+                    fits,
+                    Some(delta),
+                    sims,
+                    None,
+                    spec,
+                )
             }
-            let sims = (n_u * cfg_l.batches * cfg_l.pairs_per_batch * 2) as u64;
-            (ls, LipschitzSource::Estimated, fits, Some(delta), sims)
         }
     };
     let lipschitz_seconds = started.elapsed().as_secs_f64();
-    let radius = r.state_grid.radius();
-    let biases: Vec<Bias> = lipschitz
-        .iter()
-        .map(|&l| bias_nominal(l, g.epsilon, g.bound_form, &radius, &w_bar))
-        .collect();
+    let biases: Vec<Bias> = if cover_mode {
+        Vec::new()
+    } else {
+        lipschitz
+            .iter()
+            .map(|&l| bias_nominal(l, g.epsilon, g.bound_form, &radius, &w_bar))
+            .collect()
+    };
     let gamma_inverse = biases
         .first()
         .map(|b| b.kind)
@@ -444,37 +601,62 @@ pub fn prepare_with(
             biases.iter().map(|b| b.gamma).collect::<Vec<_>>()
         ));
     }
-    let growth: Vec<GrowthParams> = biases
-        .iter()
-        .zip(&lipschitz)
-        .map(|(b, &l)| GrowthParams {
+    let growth: Vec<GrowthParams> = (0..n_u)
+        .map(|u| GrowthParams {
             form: g.bound_form,
             objective: g.objective,
             radius_mode: g.radius,
-            gamma: b.gamma,
-            lipschitz: l,
+            gamma: biases.get(u).map(|b| b.gamma).unwrap_or(0.0),
+            lipschitz: lipschitz[u],
             theta_max: r.theta_max.clone(),
             cell_radius: radius.clone(),
             weight_radius: radius.clone(),
+            cover: cover_plan.as_ref().map(|c| CoverTerms {
+                shrink: c.half_spacing[..n].to_vec(),
+                padding: c.padding[u].clone(),
+                m: c.m[u].concat(),
+            }),
         })
         .collect();
+    let lams: Vec<Vec<f64>> = match &cover_plan {
+        Some(c) => c.padding.clone(),
+        None => biases
+            .iter()
+            .map(|b| {
+                vec![
+                    b.gamma
+                        * if g.radius == RadiusMode::Paper {
+                            2.0
+                        } else {
+                            1.0
+                        };
+                    n
+                ]
+            })
+            .collect(),
+    };
     let (diagnostics, verdict) = diagnose(
         &r.state_grid,
         &w_bar,
         &biases,
-        g.radius,
+        &lams,
+        cover_plan.as_ref(),
         g.epsilon,
         sp.beta_program,
         sp.q,
         &mut warnings,
     );
+    let samples_per_pair = match &cover_plan {
+        Some(c) => c.points_per_pair,
+        None => sp.samples_per_pair,
+    };
     let pairs = (n_x * n_u) as u64;
-    let simulations = pairs * (sp.samples_per_pair + 1) + lip_sims;
+    let simulations = pairs * (samples_per_pair + 1) + lip_sims;
     // recording estimate (docs/recording.md): per pair a sample block (36-byte header, the N
     // successors and the nominal one) and its growth bound as JSON (about 150 + 50n bytes), each with
     // 31 bytes of MCAP message header; per Lipschitz point its successor; plus task messages
     let recording_bytes = pairs
-        * (36 + 31 + 8 * n as u64 * (sp.samples_per_pair + 1) + 31 + 150 + 50 * n as u64)
+        * (36 + 31 + 8 * n as u64 * (samples_per_pair + 1) + 31 + 150 + 50 * n as u64)
         + lip_sims * 8 * n as u64
         + pairs / 64 * 600;
     let plan = Plan {
@@ -490,17 +672,23 @@ pub fn prepare_with(
         w_bar: w_bar.clone(),
         tau: info.tau,
         seed,
+        guarantee: g.guarantee,
+        cover: cover_plan.clone(),
         bound_form: g.bound_form,
         sample_bound: g.sample_bound,
         objective: g.objective,
         radius: g.radius,
-        q: sp.q,
-        beta_program: sp.beta_program,
-        samples_per_pair: sp.samples_per_pair,
+        q: if cover_mode { 0 } else { sp.q },
+        beta_program: if cover_mode { 0.0 } else { sp.beta_program },
+        samples_per_pair,
         epsilon: g.epsilon,
         beta: g.beta,
-        gamma: biases.iter().map(|b| b.gamma).collect(),
-        gamma_closed_form: biases.iter().map(|b| b.gamma_closed_form).collect(),
+        gamma: (0..n_u)
+            .map(|u| biases.get(u).map(|b| b.gamma).unwrap_or(0.0))
+            .collect(),
+        gamma_closed_form: (0..n_u)
+            .map(|u| biases.get(u).map(|b| b.gamma_closed_form).unwrap_or(0.0))
+            .collect(),
         gamma_inverse,
         lipschitz: lipschitz.clone(),
         lipschitz_source: source,
@@ -517,33 +705,225 @@ pub fn prepare_with(
     };
     let mut plan = plan;
     plan.confidence = plan.confidence_text();
+    let cover_grid = cover_plan
+        .as_ref()
+        .map(|c| CoverGrid::new(c.counts.clone(), &half_widths(&radius, &w_bar)));
     let params = SamplingParams {
         seed,
         grid: r.state_grid.clone(),
         inputs,
         w_bar,
-        samples: sp.samples_per_pair,
+        samples: samples_per_pair,
         growth,
-    };
-    let lipschitz_spec = protocol::LipschitzSpec {
-        lo,
-        hi,
-        batches: cfg_l.batches as u32,
-        pairs_per_batch: cfg_l.pairs_per_batch as u32,
-        delta: delta.unwrap_or(0.0),
+        cover: cover_grid,
     };
     Ok(Prepared {
         plan,
         params,
         model,
-        lipschitz_spec,
+        lipschitz_spec: lspec,
         lipschitz_seconds,
     })
+}
+
+/// Half-widths of `cell × W`.
+fn half_widths(cell_radius: &[f64], w_bar: &[f64]) -> Vec<f64> {
+    cell_radius.iter().chain(w_bar).copied().collect()
+}
+
+/// The covering guarantee's plan: M (given, or estimated from single-coordinate slopes), the grid
+/// (given, or chosen from the padding it buys), and the padding per input. Returns the plan, the
+/// simulations of the estimation and the estimation's spec for the workers.
+#[allow(clippy::too_many_arguments)]
+fn plan_cover(
+    r: &Resolved,
+    seed: u64,
+    inputs: &[Vec<f64>],
+    w_bar: &[f64],
+    lo: &[f64],
+    hi: &[f64],
+    maxima: &mut impl FnMut(&[LipschitzJob]) -> Result<Vec<Vec<f64>>>,
+) -> Result<(CoverPlan, u64, protocol::LipschitzSpec)> {
+    let cv = &r.config.cover;
+    let n = r.n();
+    let d = n + w_bar.len();
+    let n_u = inputs.len();
+    let radius = r.state_grid.radius();
+    let rho = half_widths(&radius, w_bar);
+    let spec = protocol::LipschitzSpec {
+        lo: lo.to_vec(),
+        hi: hi.to_vec(),
+        batches: cv.batches as u32,
+        pairs_per_batch: cv.pairs_per_batch as u32,
+        delta: cv.delta,
+        coordinate: true,
+    };
+    let mut affine_entries: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n_u];
+    let (m, source, observed, weights, sims) = match r.given_m() {
+        Some(ms) => {
+            if ms.len() != n_u {
+                bail!(
+                    "`cover.m` gives {} matrices, the run has {n_u} inputs",
+                    ms.len()
+                );
+            }
+            for (u, m) in ms.iter().enumerate() {
+                if m.len() != n || m.iter().any(|row| row.len() != d) {
+                    bail!(
+                        "`cover.m` (input {u}) must have {n} rows (successor coordinates) of {d} columns \
+                         (the {n} state coordinates, then the {} disturbance coordinates)",
+                        d - n
+                    );
+                }
+            }
+            let w: Vec<f64> = ms
+                .iter()
+                .map(|m| m.concat())
+                .fold(vec![0.0; n * d], |a, m| {
+                    a.iter().zip(&m).map(|(x, y)| x.max(*y)).collect()
+                });
+            (ms, LipschitzSource::Given, Vec::new(), w, 0u64)
+        }
+        None => {
+            let jobs: Vec<LipschitzJob> = inputs
+                .iter()
+                .enumerate()
+                .map(|(ui, u)| LipschitzJob {
+                    seed,
+                    input_index: ui as u64,
+                    input: u.clone(),
+                    lo: lo.to_vec(),
+                    hi: hi.to_vec(),
+                    n,
+                    batches: cv.batches,
+                    pairs_per_batch: cv.pairs_per_batch,
+                    delta: cv.delta,
+                    coordinate: true,
+                })
+                .collect();
+            let all = maxima(&jobs)?;
+            let mut ms = Vec::with_capacity(n_u);
+            let mut observed = Vec::with_capacity(n_u);
+            let mut weights = vec![0.0f64; n * d];
+            for (ui, mx) in all.iter().enumerate() {
+                if mx.len() != cv.batches * n * d {
+                    bail!(
+                        "the estimation of M for input {ui} returned {} maxima, {} expected",
+                        mx.len(),
+                        cv.batches * n * d
+                    );
+                }
+                if mx.iter().any(|v| !v.is_finite()) {
+                    bail!(
+                        "estimating M for input {ui} ({:?}): the simulator returned non-finite successors",
+                        inputs[ui]
+                    );
+                }
+                let mut m = vec![0.0f64; n * d];
+                let mut obs = vec![0.0f64; n * d];
+                for e in 0..n * d {
+                    let col: Vec<f64> = mx.chunks_exact(n * d).map(|b| b[e]).collect();
+                    let fit = fit_reverse_weibull(&col);
+                    // a relative margin of 1e-9 covers floating-point rounding of the slopes
+                    m[e] = fit.estimate * (1.0 + 1e-9);
+                    obs[e] = fit.max_observed;
+                }
+                let w = grid_weights(&m, mx);
+                for e in 0..n * d {
+                    weights[e] = weights[e].max(w[e]);
+                    if m[e] > 0.0 && w[e] == 0.0 {
+                        affine_entries[ui].push((e / d, e % d));
+                    }
+                }
+                ms.push(m.chunks(d).map(|row| row.to_vec()).collect::<Vec<_>>());
+                observed.push(obs.chunks(d).map(|row| row.to_vec()).collect::<Vec<_>>());
+            }
+            let sims = jobs.iter().map(|j| j.simulations()).sum();
+            (ms, LipschitzSource::Estimated, observed, weights, sims)
+        }
+    };
+    let (grid, grid_source) = match &cv.counts {
+        Some(c) => {
+            let c = c.get_ref();
+            if c.len() != d {
+                bail!(
+                    "`cover.counts` has {} entries; the sample space cell x W has {d} coordinates ({n} state, {} disturbance)",
+                    c.len(),
+                    d - n
+                );
+            }
+            if let Some(j) = (0..d).find(|&j| rho[j] == 0.0 && c[j] != 1) {
+                bail!("`cover.counts`: coordinate {j} has zero width, so it takes exactly 1 point");
+            }
+            (CoverGrid::new(c.clone(), &rho), "given")
+        }
+        None => (
+            choose_grid(&weights, n, &rho, &radius, cv.pad_ratio, cv.max_points),
+            "chosen",
+        ),
+    };
+    let pads: Vec<Vec<f64>> = m
+        .iter()
+        .map(|mu| padding(&mu.concat(), n, &grid.half_spacing))
+        .collect();
+    let cp = CoverPlan {
+        counts: grid.counts.clone(),
+        half_spacing: grid.half_spacing.clone(),
+        points_per_pair: grid.points(),
+        grid_source: grid_source.into(),
+        pad_ratio: cv.pad_ratio,
+        max_points: cv.max_points,
+        padding_over_cell_radius: pads
+            .iter()
+            .map(|p| p.iter().zip(&radius).map(|(a, b)| a / b).collect())
+            .collect(),
+        padding: pads,
+        m,
+        m_source: source,
+        m_max_observed: observed,
+        m_delta: (source == LipschitzSource::Estimated).then_some(cv.delta),
+        affine_entries,
+        domain_lo: lo.to_vec(),
+        domain_hi: hi.to_vec(),
+    };
+    Ok((cp, sims, spec))
+}
+
+/// `[a, b, ...]` in scientific notation with 4 decimals.
+fn sci(v: &[f64]) -> String {
+    format!(
+        "[{}]",
+        v.iter()
+            .map(|x| format!("{x:.4e}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    )
 }
 
 impl Plan {
     /// The confidence statement in words, from the plan's numbers.
     pub fn confidence_text(&self) -> String {
+        if let Some(c) = &self.cover {
+            return format!(
+                "Covering guarantee: every growth bound of the abstraction holds at every point of its cell and every \
+                 disturbance in W, with no probability involved (no epsilon, no beta: they do not apply), so a \
+                 controller that wins on the abstraction satisfies the specification at the sampling instants. Each \
+                 bound comes from a product grid of {} points per pair ({:?} per coordinate of cell x W, half-spacing \
+                 {:?}) padded by sum_j M_kj c_j; the statement is conditional on the coordinate-wise Lipschitz \
+                 matrices M(u) ({}) bounding the system's one-coordinate difference quotients on {:?}..{:?}. Every \
+                 pair of neighbouring grid samples was checked against M (a check that can refute M, never confirm \
+                 it).",
+                c.points_per_pair,
+                c.counts,
+                c.half_spacing,
+                match c.m_source {
+                    LipschitzSource::Given => "given in the configuration",
+                    LipschitzSource::Estimated => "estimated by extreme-value theory on single-coordinate slopes",
+                },
+                c.domain_lo,
+                c.domain_hi,
+            );
+        }
         let pairs = (self.n_x * self.n_u) as u64;
         let text = format!(
             "With confidence at least {:.6} (1 - beta, beta = {}), every growth bound of the abstraction holds \
@@ -604,14 +984,85 @@ impl Plan {
             "bound form",
             format!("{:?}", self.bound_form).to_lowercase(),
         );
-        line(
-            "sample bound",
-            format!(
-                "{:?}: q = {}, beta per program = {:.4e}",
-                self.sample_bound, self.q, self.beta_program
-            ),
-        );
-        line("epsilon, beta", format!("{}, {}", self.epsilon, self.beta));
+        if self.cover.is_none() {
+            line(
+                "sample bound",
+                format!(
+                    "{:?}: q = {}, beta per program = {:.4e}",
+                    self.sample_bound, self.q, self.beta_program
+                ),
+            );
+        }
+        if let Some(c) = &self.cover {
+            line(
+                "guarantee",
+                "cover (every point of every cell, conditional on M; no epsilon, no beta)".into(),
+            );
+            line(
+                "cover grid",
+                format!(
+                    "{:?} points per coordinate of cell x W ({}), {} per pair, half-spacing {:?}",
+                    c.counts, c.grid_source, c.points_per_pair, c.half_spacing
+                ),
+            );
+            line(
+                "  target",
+                format!(
+                    "padding <= {} x cell radius, at most {} points",
+                    c.pad_ratio, c.max_points
+                ),
+            );
+            line(
+                "matrix M(u)",
+                format!(
+                    "{} on {:?}..{:?}{}",
+                    match c.m_source {
+                        LipschitzSource::Given => "given".to_string(),
+                        LipschitzSource::Estimated => format!(
+                            "estimated (neighbour offset {} of each side)",
+                            c.m_delta.unwrap_or(0.0)
+                        ),
+                    },
+                    c.domain_lo,
+                    c.domain_hi,
+                    if self.n_u > 4 {
+                        ", inputs 0 and last shown"
+                    } else {
+                        ""
+                    }
+                ),
+            );
+            for (u, m) in c.m.iter().enumerate() {
+                if self.n_u > 4 && u != 0 && u + 1 != self.n_u {
+                    continue;
+                }
+                line(
+                    &format!("  M input {u}"),
+                    format!(
+                        "[{}]",
+                        m.iter().map(|row| sci(row)).collect::<Vec<_>>().join(", ")
+                    ),
+                );
+                line(
+                    &format!("  padding input {u}"),
+                    format!(
+                        "{} = {:.3?} x cell radius{}",
+                        sci(&c.padding[u]),
+                        c.padding_over_cell_radius[u],
+                        if c.affine_entries[u].is_empty() {
+                            String::new()
+                        } else {
+                            format!(
+                                "; affine in entries (k, j) {:?}: more points buy nothing there",
+                                c.affine_entries[u]
+                            )
+                        }
+                    ),
+                );
+            }
+        } else {
+            line("epsilon, beta", format!("{}, {}", self.epsilon, self.beta));
+        }
         line("samples per pair N", self.samples_per_pair.to_string());
         line(
             "lipschitz L(u)",
@@ -633,10 +1084,12 @@ impl Plan {
                 ),
             );
         }
-        line(
-            "gamma(u)",
-            format!("{:?} ({:?})", self.gamma, self.gamma_inverse),
-        );
+        if self.cover.is_none() {
+            line(
+                "gamma(u)",
+                format!("{:?} ({:?})", self.gamma, self.gamma_inverse),
+            );
+        }
         line("simulations", self.simulations.to_string());
         line("recording bytes", self.recording_bytes.to_string());
         for d in &self.diagnostics {

@@ -19,6 +19,8 @@ use std::path::{Path, PathBuf};
 pub struct ReplayExecutor {
     files: Vec<PathBuf>,
     pool: rayon::ThreadPool,
+    /// The cover grid the recording was made with (from its manifest), if any.
+    recorded_cover: Option<Vec<u32>>,
 }
 
 impl ReplayExecutor {
@@ -32,9 +34,16 @@ impl ReplayExecutor {
         if let Some(t) = threads {
             pool = pool.num_threads(t);
         }
+        let recorded_cover = Manifest::read(dir).ok().and_then(|m| {
+            let c = m.plan.get("cover")?.get("counts")?.as_array()?.clone();
+            c.iter()
+                .map(|v| v.as_u64().map(|x| x as u32))
+                .collect::<Option<Vec<u32>>>()
+        });
         Ok(ReplayExecutor {
             files,
             pool: pool.build()?,
+            recorded_cover,
         })
     }
 
@@ -65,6 +74,14 @@ impl Executor for ReplayExecutor {
                 if let Record::Lipschitz(b) = r {
                     let (u, k) = (b.input as usize, b.batch as usize);
                     let Some(j) = jobs.get(u) else { bail!("the recording has Lipschitz batches of input {u}, the run has {} inputs", jobs.len()) };
+                    if b.points_per_pair as usize != j.points_per_group() {
+                        bail!(
+                            "the recording's slope estimation is of another kind ({} points per pair, this run needs {}): \
+                             a change of `growth.guarantee` needs a new run, or give the constants (`lipschitz.value`, `cover.m`)",
+                            b.points_per_pair,
+                            j.points_per_group()
+                        );
+                    }
                     if k < j.batches && b.pairs as usize == j.pairs_per_batch && succ[u][k].is_none() {
                         succ[u][k] = Some(b.successors);
                     } else if b.pairs as usize != j.pairs_per_batch {
@@ -88,21 +105,17 @@ impl Executor for ReplayExecutor {
                     j.batches
                 );
             }
-            let maxima: Vec<f64> = self.pool.install(|| {
+            let maxima: Vec<Vec<f64>> = self.pool.install(|| {
                 succ[u]
                     .par_iter()
                     .enumerate()
                     .map(|(k, s)| {
                         let (_, _, _, pts) = ddabs_worker::lipschitz_points(j, k);
-                        ddabs_worker::lipschitz_batch_max(
-                            j,
-                            &pts,
-                            s.as_ref().expect("checked above"),
-                        )
+                        ddabs_worker::batch_maxima(j, &pts, s.as_ref().expect("checked above"))
                     })
                     .collect()
             });
-            out.push(maxima);
+            out.push(maxima.concat());
         }
         Ok(out)
     }
@@ -125,6 +138,21 @@ impl Executor for ReplayExecutor {
         }
         let mut done = vec![false; n_x * n_u];
         let mut found_samples = false;
+        if let Some(c) = &params.cover {
+            match &self.recorded_cover {
+                Some(rc) if *rc == c.counts => {}
+                Some(rc) => bail!(
+                    "the recording's cover grid has {rc:?} points per coordinate, this replay's has {:?}: \
+                     a changed cover grid (pad_ratio, max_points, counts or M) needs a new run",
+                    c.counts
+                ),
+                None => bail!(
+                    "the recording's manifest does not name a cover grid (not a cover run, or not finished): \
+                     its samples cannot be checked against this replay's grid"
+                ),
+            }
+        }
+        let grid_stream = ddabs_common::cover::GRID_STREAM;
         let pool = &self.pool;
         self.completed(|kind, recs| {
             if kind != "bounds" {
@@ -145,6 +173,21 @@ impl Executor for ReplayExecutor {
                     let p = c * n_u + u;
                     if !wanted[p] || done[p] {
                         continue;
+                    }
+                    if (b.stream == grid_stream) != params.cover.is_some() {
+                        bail!(
+                            "the recording holds {} samples, this replay needs {} ones: a change of `growth.guarantee` \
+                             needs a new run",
+                            if b.stream == grid_stream { "cover-grid" } else { "random" },
+                            if params.cover.is_some() { "cover-grid" } else { "random" },
+                        );
+                    }
+                    if params.cover.is_some() && b.count as u64 != params.samples {
+                        bail!(
+                            "the recording has {} cover-grid samples per pair, this replay needs {}",
+                            b.count,
+                            params.samples
+                        );
                     }
                     if (b.count as u64) < params.samples || b.start != 0 {
                         bail!(
@@ -310,7 +353,7 @@ pub fn info(path: &Path) -> Result<Info> {
                         samples += b.count as u64 + 1;
                         pairs.insert((b.cell, b.input));
                     }
-                    Record::Lipschitz(b) => samples += 2 * b.pairs as u64,
+                    Record::Lipschitz(b) => samples += b.points_per_pair as u64 * b.pairs as u64,
                     _ => {}
                 }
             }

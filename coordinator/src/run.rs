@@ -261,7 +261,7 @@ impl Executor for InProcess {
         let mut out = Vec::with_capacity(jobs.len());
         for job in jobs {
             // batch maxima and, for the recording, the successors of every batch
-            let per: Vec<(f64, Vec<f64>)> = self
+            let per: Vec<(Vec<f64>, Vec<f64>)> = self
                 .pool
                 .install(|| {
                     (0..job.batches)
@@ -270,7 +270,7 @@ impl Executor for InProcess {
                             let (xs, us, ws, pts) = ddabs_worker::lipschitz_points(job, b);
                             let mut succ = vec![0.0; xs.len()];
                             sim.simulate(&xs, &us, &ws, &mut succ)?;
-                            Ok((ddabs_worker::lipschitz_batch_max(job, &pts, &succ), succ))
+                            Ok((ddabs_worker::batch_maxima(job, &pts, &succ), succ))
                         })
                         .collect::<Result<Vec<_>, ddabs_sim_adapters::SimError>>()
                 })
@@ -284,6 +284,7 @@ impl Executor for InProcess {
                         task: self.task,
                         pairs: job.pairs_per_batch as u32,
                         n: job.n as u16,
+                        points_per_pair: job.points_per_group() as u16,
                         successors: succ.clone(),
                     })?;
                 }
@@ -294,10 +295,10 @@ impl Executor for InProcess {
                     kind: "lipschitz".into(),
                     pairs: Vec::new(),
                     batches: Some((job.input_index as u32, 0, job.batches as u32)),
-                    simulations: (job.batches * job.pairs_per_batch * 2) as u64,
+                    simulations: job.simulations(),
                 })?;
             }
-            out.push(per.into_iter().map(|(m, _)| m).collect());
+            out.push(per.into_iter().flat_map(|(m, _)| m).collect());
         }
         Ok(out)
     }
@@ -476,6 +477,7 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         .flat_map(|c| (0..n_u as u32).map(move |u| (c, u)))
         .collect();
     let given = plan.lipschitz_source == LipschitzSource::Given;
+    let cover_mode = params.cover.is_some();
     let mut simulations = plan.lipschitz_simulations;
     if skip {
         // every post provably leaves the domain: every pair is out of domain, no sample needed
@@ -509,7 +511,31 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
             nonfinite_detail = Some(format!("first at cell {}, input {u}", res.cell));
         }
         max_slope[u] = max_slope[u].max(b.max_slope);
-        if given && b.max_slope > plan.lipschitz[u] * (1.0 + 1e-9) {
+        if let Some(m) = &b.m_refuted {
+            let name = |j: usize| if j < n { format!("x_{j}") } else { format!("w_{}", j - n) };
+            bail!(
+                "cell {} (centre {:?}), input {} ({:?}): neighbouring grid samples {:?} and {:?} show a slope {} of \
+                 successor coordinate x_{} with respect to {} above M = {}; the covering guarantee would not hold. {}",
+                res.cell,
+                grid.center_vec(res.cell as usize),
+                u,
+                params.inputs[u],
+                m.points[0],
+                m.points[1],
+                m.slope,
+                m.k,
+                name(m.j as usize),
+                m.m,
+                if plan.cover.as_ref().is_some_and(|c| c.m_source == LipschitzSource::Given) {
+                    "M was given in the configuration: give a larger `cover.m`"
+                } else {
+                    "M was estimated: estimate it with more batches or a smaller `cover.delta`, or give `cover.m`"
+                },
+            );
+        }
+        if cover_mode {
+            // L plays no part in the covering guarantee
+        } else if given && b.max_slope > plan.lipschitz[u] * (1.0 + 1e-9) {
             bail!(
                 "cell {} (centre {:?}), input {} ({:?}): observed slope {} exceeds the Lipschitz constant {} \
                  given in the configuration; the guarantee would not hold. Give a larger `lipschitz.value`, or \
@@ -534,7 +560,7 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
     let mut params = params;
     let mut raised = vec![false; n_u];
     for u in 0..n_u {
-        if !given && max_slope[u] > plan.lipschitz[u] {
+        if !given && !cover_mode && max_slope[u] > plan.lipschitz[u] {
             raised[u] = true;
             let g = &r.config.growth;
             let old_gamma = plan.gamma[u];
@@ -705,7 +731,7 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
             plan.verdict.reason
         ),
         (0, _) => "No controller: no cell wins on this abstraction. This is an honest result, not a failure: \
-                   the growth bounds that hold with the stated confidence are too wide for the specification on \
+                   the growth bounds that hold under the stated guarantee are too wide for the specification on \
                    this grid."
             .to_string(),
         (w, Some(true)) => format!("A controller wins from {w} cells, the initial state's cell among them."),

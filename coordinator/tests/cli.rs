@@ -671,3 +671,132 @@ fn falsify_finds_nothing_on_dcdc_and_the_planted_violation_on_a_shrunk_post() {
         stdout(&o)
     );
 }
+
+fn run_cover_quick(dir: &Path, extra: &[&str]) -> serde_json::Value {
+    let cfg = example("dcdc-cover-quick.toml");
+    let d = dir.display().to_string();
+    let mut args = vec!["run", cfg.as_str(), "--out", d.as_str()];
+    args.extend_from_slice(extra);
+    let o = ddabs(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn the_cover_plan_shows_grid_padding_and_simulations() {
+    let o = ddabs(&["plan", &example("dcdc-cover.toml"), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(v["guarantee"], "cover");
+    let c = &v["cover"];
+    // dcdc is linear: one point per coordinate, the padding is the whole exact hull radius
+    assert_eq!(c["counts"], serde_json::json!([1, 1, 1, 1]));
+    assert_eq!(c["points_per_pair"], 1);
+    assert_eq!(v["samples_per_pair"], 1);
+    assert_eq!(c["padding"].as_array().unwrap().len(), 2);
+    assert!(!c["affine_entries"][0].as_array().unwrap().is_empty());
+    assert_eq!(v["verdict"]["possible"], true);
+    // 40,000 cells x 2 inputs x (1 + nominal) plus the estimation of M
+    let sims = v["simulations"].as_u64().unwrap();
+    assert_eq!(
+        sims,
+        40_000 * 2 * 2 + v["lipschitz_simulations"].as_u64().unwrap()
+    );
+    assert!(v["confidence"].as_str().unwrap().contains("no beta"));
+    let o = ddabs(&["plan", &example("dcdc-cover.toml")]);
+    let t = stdout(&o);
+    assert!(
+        t.contains("cover grid") && t.contains("padding input 1"),
+        "{t}"
+    );
+}
+
+#[test]
+fn cover_runs_agree_across_executors_and_replay() {
+    let a = tmp("cover-ip");
+    let b = tmp("cover-bus");
+    let c = tmp("cover-bus-sim");
+    let sa = run_cover_quick(&a, &["--in-process"]);
+    run_cover_quick(&b, &["--workers", "2"]);
+    let sc = run_cover_quick(&c, &["--sim-on-bus"]);
+    assert_eq!(sa["guarantee"], "cover");
+    assert_eq!(sa["samples_per_pair"], 6);
+    same_files(&a, &b);
+    same_files(&a, &c);
+    // the recording holds every simulated point: grid samples, nominal points, the estimation of M
+    let rec = c.join("recording");
+    let o = ddabs(&["recording", "info", rec.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let info: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(info["samples"], sc["simulations_done"]);
+    assert_eq!(info["replayable"], true);
+    let out = tmp("cover-replay");
+    let o = ddabs(&[
+        "replay",
+        rec.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    same_files(&a, &out);
+    // another grid is other points: refused, with the reason
+    let o = ddabs(&[
+        "replay",
+        rec.to_str().unwrap(),
+        "--set",
+        "cover.counts=[3, 3, 1, 1]",
+        "--out",
+        tmp("cover-replay-bad").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("cover grid"), "{}", stderr(&o));
+    // and so is the scenario guarantee on cover samples
+    let o = ddabs(&[
+        "replay",
+        rec.to_str().unwrap(),
+        "--set",
+        "growth.guarantee=\"scenario\"",
+        "--set",
+        "lipschitz=1.1",
+        "--out",
+        tmp("cover-replay-bad2").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+}
+
+#[test]
+fn a_given_m_below_the_data_is_caught_by_the_neighbour_check() {
+    let d = tmp("cover-m");
+    let text = std::fs::read_to_string(example("dcdc-cover-quick.toml")).unwrap();
+    // dcdc's diagonal slopes are about 0.99: claim 0.9
+    let bad = text.replace(
+        "# m = [[1.0, 0.05, 0.0, 0.0], [0.05, 1.0, 0.0, 0.0]]",
+        "m = [[0.9, 0.05, 0.0, 0.0], [0.05, 0.9, 0.0, 0.0]]\n#",
+    );
+    assert_ne!(bad, text);
+    let p = d.join("m.toml");
+    std::fs::write(&p, &bad).unwrap();
+    let o = ddabs(&[
+        "run",
+        p.to_str().unwrap(),
+        "--in-process",
+        "--out",
+        d.join("out").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(
+        e.contains("above M = 0.9") && e.contains("input 0") && e.contains("with respect to x_"),
+        "{e}"
+    );
+    assert!(!d.join("out").join("summary.json").exists());
+    // a matrix of the wrong shape is a clear error before any sampling
+    let bad = text.replace(
+        "# m = [[1.0, 0.05, 0.0, 0.0], [0.05, 1.0, 0.0, 0.0]]",
+        "m = [[1.0, 0.02], [0.1, 1.0]]\n#",
+    );
+    std::fs::write(&p, &bad).unwrap();
+    let o = ddabs(&["plan", p.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("4 columns"), "{}", stderr(&o));
+}

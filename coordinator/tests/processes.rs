@@ -33,8 +33,17 @@ fn free_port() -> u16 {
         .port()
 }
 
-/// A child process killed when dropped.
-struct Proc(Child);
+/// A child process killed when dropped, with its stdout and stderr in files (a pipe nobody reads
+/// until the end could fill up and block the process).
+struct Proc(Child, PathBuf);
+
+/// These tests start many processes each; on a small machine running them all at once starves
+/// the processes of CPU until their Zenoh sessions time out. They take turns instead.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|p| p.into_inner())
+}
 
 impl Drop for Proc {
     fn drop(&mut self) {
@@ -44,15 +53,23 @@ impl Drop for Proc {
 }
 
 fn spawn(args: &[&str]) -> Proc {
+    static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let logs = std::env::temp_dir().join(format!("ddabs-proc-logs-{}", std::process::id()));
+    std::fs::create_dir_all(&logs).unwrap();
+    let base = logs.join(format!("{k}"));
+    let out = std::fs::File::create(base.with_extension("out")).unwrap();
+    let err = std::fs::File::create(base.with_extension("err")).unwrap();
     Proc(
         Command::new(bin())
             .args(args)
             .env("RUST_LOG", "warn")
             .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
+            .stdout(out)
+            .stderr(err)
             .spawn()
             .expect("starting ddabs"),
+        base,
     )
 }
 
@@ -67,11 +84,12 @@ fn wait(p: &mut Proc, limit: Duration) -> Output {
     if p.0.try_wait().unwrap().is_none() {
         let _ = p.0.kill();
     }
-    let child = std::mem::replace(
-        &mut p.0,
-        Command::new("true").spawn().expect("placeholder process"),
-    );
-    child.wait_with_output().unwrap()
+    let status = p.0.wait().unwrap();
+    Output {
+        status,
+        stdout: std::fs::read(p.1.with_extension("out")).unwrap_or_default(),
+        stderr: std::fs::read(p.1.with_extension("err")).unwrap_or_default(),
+    }
 }
 
 fn start_coordinator(cfg: &str, ep: &str, out: &Path) -> Proc {
@@ -146,6 +164,7 @@ fn medium_config(dir: &Path) -> String {
 
 #[test]
 fn separate_processes_match_the_embedded_run() {
+    let _turn = serial();
     let d = tmp("sep");
     let cfg = medium_config(&d);
     let ep = format!("tcp/127.0.0.1:{}", free_port());
@@ -171,6 +190,7 @@ fn separate_processes_match_the_embedded_run() {
 
 #[test]
 fn a_worker_killed_half_way_changes_nothing() {
+    let _turn = serial();
     let d = tmp("kill");
     let cfg = medium_config(&d);
     let ep = format!("tcp/127.0.0.1:{}", free_port());
@@ -242,6 +262,7 @@ fn run_with_sim(tag: &str, sims: &[&[&str]]) -> (Output, PathBuf) {
 
 #[test]
 fn a_simulator_answering_nan_makes_pairs_invalid_not_the_run() {
+    let _turn = serial();
     let (o, out) = run_with_sim("nan", &[&["--fault", "nan"]]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let s: serde_json::Value =
@@ -256,6 +277,7 @@ fn a_simulator_answering_nan_makes_pairs_invalid_not_the_run() {
 
 #[test]
 fn a_simulator_answering_the_wrong_length_stops_the_run_with_a_clear_error() {
+    let _turn = serial();
     let (o, out) = run_with_sim("short", &[&["--fault", "short"]]);
     assert_eq!(o.status.code(), Some(1));
     let e = String::from_utf8_lossy(&o.stderr);
@@ -271,6 +293,7 @@ fn a_simulator_answering_the_wrong_length_stops_the_run_with_a_clear_error() {
 
 #[test]
 fn a_simulator_of_an_old_protocol_version_is_named() {
+    let _turn = serial();
     let (o, out) = run_with_sim("old", &[&["--fault", "old-version"]]);
     assert_eq!(o.status.code(), Some(1));
     let e = String::from_utf8_lossy(&o.stderr);
@@ -283,6 +306,7 @@ fn a_simulator_of_an_old_protocol_version_is_named() {
 
 #[test]
 fn a_bad_simulator_next_to_a_good_one_is_routed_around() {
+    let _turn = serial();
     let (o, out) = run_with_sim("mixed", &[&["--fault", "short"], &[]]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let emb = out.parent().unwrap().join("embedded");
@@ -300,6 +324,7 @@ fn python_dir() -> PathBuf {
 
 #[test]
 fn the_python_generator_matches_the_test_vectors() {
+    let _turn = serial();
     // the same vectors as common/src/rng.rs, from the Python implementation of docs/protocol.md
     let o = Command::new("python3")
         .current_dir(python_dir())
@@ -319,6 +344,7 @@ fn the_python_generator_matches_the_test_vectors() {
 
 #[test]
 fn the_python_simulator_serves_a_run_to_completion() {
+    let _turn = serial();
     let d = tmp("python");
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let out = d.join("out");
@@ -327,12 +353,12 @@ fn the_python_simulator_serves_a_run_to_completion() {
         .arg(python_dir().join("pendulum_sim.py"))
         .args(["--connect", &ep])
         .stdout(Stdio::null())
-        .stderr(Stdio::piped())
+        .stderr(Stdio::null())
         .spawn()
         .expect(
             "python3 with the eclipse-zenoh package (pip install eclipse-zenoh==1.10.2) is needed",
         );
-    let _py = Proc(py);
+    let _py = Proc(py, d.join("python"));
     let _w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
     let o = wait(&mut coord, Duration::from_secs(120));
     assert!(
@@ -357,6 +383,7 @@ fn the_python_simulator_serves_a_run_to_completion() {
 
 #[test]
 fn a_simulator_lost_half_way_is_waited_for_and_the_run_goes_on() {
+    let _turn = serial();
     let d = tmp("simloss");
     let cfg = medium_config(&d);
     let ep = format!("tcp/127.0.0.1:{}", free_port());
@@ -393,6 +420,7 @@ fn a_simulator_lost_half_way_is_waited_for_and_the_run_goes_on() {
 
 #[test]
 fn two_runs_share_one_network_without_mixing() {
+    let _turn = serial();
     let d = tmp("tworuns");
     let quick = example("dcdc-quick.toml");
     let other = d.join("other.toml");

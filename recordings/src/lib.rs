@@ -143,7 +143,9 @@ fn f64s(d: &[u8]) -> Vec<f64> {
         .collect()
 }
 
-/// One Lipschitz batch: successors of its `2 * pairs` regenerated points.
+/// One Lipschitz batch: successors of its `points_per_pair * pairs` regenerated points
+/// (Algorithm 2: 2 per pair; the covering guarantee's coordinate slopes: a base point and one
+/// neighbour per sample-space coordinate, `D + 1`).
 #[derive(Clone, Debug, PartialEq)]
 pub struct LipschitzBlock {
     /// Input index.
@@ -156,7 +158,11 @@ pub struct LipschitzBlock {
     pub pairs: u32,
     /// State dimension.
     pub n: u16,
-    /// Successors, `2 * pairs * n` values (pair i's points at 2i and 2i+1).
+    /// Points per pair (2 for Algorithm 2, `D + 1` for coordinate slopes); stored in the
+    /// header's former reserved field, where 0 (older files) means 2.
+    pub points_per_pair: u16,
+    /// Successors, `points_per_pair * pairs * n` values (pair i's points from
+    /// `points_per_pair * i`).
     pub successors: Vec<f64>,
 }
 
@@ -171,7 +177,7 @@ impl LipschitzBlock {
         b.extend_from_slice(&self.task.to_le_bytes());
         b.extend_from_slice(&self.pairs.to_le_bytes());
         b.extend_from_slice(&self.n.to_le_bytes());
-        b.extend_from_slice(&0u16.to_le_bytes());
+        b.extend_from_slice(&self.points_per_pair.to_le_bytes());
         for v in &self.successors {
             b.extend_from_slice(&v.to_le_bytes());
         }
@@ -186,7 +192,11 @@ impl LipschitzBlock {
         let u32_at = |o: usize| u32::from_le_bytes(d[o..o + 4].try_into().expect("4 bytes"));
         let pairs = u32_at(16);
         let n = u16::from_le_bytes([d[20], d[21]]);
-        let values = 2 * pairs as usize * n as usize;
+        let points_per_pair = match u16::from_le_bytes([d[22], d[23]]) {
+            0 => 2,
+            p => p,
+        };
+        let values = points_per_pair as usize * pairs as usize * n as usize;
         if d.len() != LIP_HEADER + 8 * values {
             return Err(format!(
                 "Lipschitz block of {} bytes for {pairs} pairs of dimension {n}",
@@ -199,6 +209,7 @@ impl LipschitzBlock {
             task: u64::from_le_bytes(d[8..16].try_into().expect("8 bytes")),
             pairs,
             n,
+            points_per_pair,
             successors: f64s(&d[LIP_HEADER..]),
         })
     }
@@ -350,7 +361,7 @@ successor (docs/recording.md)";
             .add_schema("ddabs.SampleBlock", "x-ddabs-layout", layout)
             .map_err(e)?;
         let lip_layout = b"ddabs Lipschitz block v1, little-endian: u32 input, u32 batch, u64 task, u32 pairs, u16 n, \
-u16 reserved, f64[2*pairs*n] successors (docs/recording.md)";
+u16 points_per_pair (0 = 2), f64[points_per_pair*pairs*n] successors (docs/recording.md)";
         let s_lip = inner
             .add_schema("ddabs.LipschitzBlock", "x-ddabs-layout", lip_layout)
             .map_err(e)?;
@@ -824,6 +835,7 @@ mod tests {
             batch: 4,
             task: 1,
             pairs: 1,
+            points_per_pair: 2,
             n: 2,
             successors: vec![1.0, 2.0, 3.0, 4.0],
         };

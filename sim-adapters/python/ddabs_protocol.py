@@ -3,7 +3,7 @@ the project's sample generator, written from docs/protocol.md alone (no Rust cod
 
 import struct
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 M64 = (1 << 64) - 1
 
 

@@ -66,6 +66,7 @@ fn check_hulls(
                 theta_max: vec![1e3; n],
                 cell_radius: grid.radius(),
                 weight_radius: grid.radius(),
+                cover: None,
             }
         })
         .collect();
@@ -76,6 +77,7 @@ fn check_hulls(
         w_bar: w_bar.clone(),
         samples: sp.samples_per_pair,
         growth,
+        cover: None,
     };
     let pairs: Vec<(u32, u32)> = (0..grid.len() as u32)
         .flat_map(|c| (0..inputs.len() as u32).map(move |u| (c, u)))
@@ -134,6 +136,7 @@ fn dcdc_job(seed: u64, u: &[f64], batches: usize, pairs_per_batch: usize) -> Lip
         batches,
         pairs_per_batch,
         delta: 0.01,
+        coordinate: false,
     }
 }
 
@@ -310,11 +313,14 @@ fn power_cover_posts_equal_exact_hulls_with_exact_m() {
 /// does L (batch maxima, reverse-Weibull fit per entry), against the exact |Φ| of dcdc's modes.
 #[test]
 fn dcdc_coordinate_lipschitz_matrix_matches_the_exact_one() {
-    use ddabs_worker::coordinate_slope_maxima;
     let sim = Dcdc::new(0.5, 5);
     for u in [vec![1.0], vec![2.0]] {
-        let job = dcdc_job(3, &u, 200, 50);
-        let maxima = coordinate_slope_maxima(&job, &sim, 0, 200).unwrap();
+        let job = LipschitzJob {
+            coordinate: true,
+            ..dcdc_job(3, &u, 200, 50)
+        };
+        let flat = lipschitz_maxima(&job, &sim, 0, 200).unwrap();
+        let maxima: Vec<&[f64]> = flat.chunks_exact(8).collect();
         let (phi, _, _) = sim.affine(&u);
         for k in 0..2 {
             for j in 0..2 {
@@ -328,6 +334,334 @@ fn dcdc_coordinate_lipschitz_matrix_matches_the_exact_one() {
             }
             // zero-width disturbance columns stay zero
             assert_eq!(maxima[0][k * 4 + 2], 0.0);
+        }
+    }
+}
+
+/// The sampling parameters `ddabs plan` gives a configuration (the covering guarantee's grid and
+/// M chosen or estimated exactly as a run does).
+fn planned(text: &str) -> (Box<dyn Simulator>, SamplingParams) {
+    let r = ddabs_common::config::Resolved::parse(text).unwrap();
+    let prep = ddabs_coordinator::plan::prepare(&r, r.config.seed).unwrap();
+    (prep.model.expect("a built-in model").sim, prep.params)
+}
+
+/// All pairs of a run.
+fn all_pairs(params: &SamplingParams) -> Vec<(u32, u32)> {
+    let n_u = params.inputs.len() as u32;
+    (0..params.grid.len() as u32)
+        .flat_map(|c| (0..n_u).map(move |u| (c, u)))
+        .collect()
+}
+
+/// Every post of `params` contains the exact interval hull of its cell's reachable set; returns
+/// the largest excess of a post radius over the hull radius, relative to the hull radius.
+fn cover_posts_contain_hulls(
+    sim: &dyn Simulator,
+    lin: &dyn Linear,
+    params: &SamplingParams,
+    tol: f64,
+) -> f64 {
+    let grid = &params.grid;
+    let n = grid.dim();
+    let mut worst = 0.0f64;
+    for res in solve_pairs(params, sim, &all_pairs(params)).unwrap() {
+        let u = &params.inputs[res.input as usize];
+        let centre = grid.center_vec(res.cell as usize);
+        let (ec, er) = lin.exact_hull(&centre, &grid.radius(), u, &params.w_bar);
+        let b = &res.bound;
+        assert!(b.m_refuted.is_none(), "M refuted: {:?}", b.m_refuted);
+        for k in 0..n {
+            let (lo, hi) = (b.center[k] - b.radius[k], b.center[k] + b.radius[k]);
+            assert!(
+                lo <= ec[k] - er[k] + tol && hi >= ec[k] + er[k] - tol,
+                "cell {} input {u:?} coordinate {k}: post [{lo}, {hi}] misses exact hull [{}, {}]",
+                res.cell,
+                ec[k] - er[k],
+                ec[k] + er[k]
+            );
+            worst = worst.max((b.radius[k] - er[k]) / er[k].max(1e-300));
+        }
+    }
+    worst
+}
+
+const DCDC_COVER: &str = r#"
+seed = 5
+[system]
+simulator = "dcdc"
+[state]
+lb = [0.65, 4.95]
+ub = [1.65, 5.95]
+eta = [0.1, 0.1]
+[input]
+lb = [1]
+ub = [2]
+eta = [1]
+[growth]
+guarantee = "cover"
+[cover]
+batches = 100
+pairs_per_batch = 50
+[spec]
+kind = "reach-and-stay"
+target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
+"#;
+
+/// The covering guarantee end to end on dcdc (plan: M estimated, grid chosen; worker: grid
+/// samples, padded bound), with and without a disturbance and in both bound forms: every post
+/// contains the exact hull (matrix exponential), and, the system being linear, is no wider than
+/// it by more than the estimate's error.
+#[test]
+fn dcdc_cover_posts_contain_exact_hulls() {
+    let sim = Dcdc::new(0.5, 5);
+    for extra in [
+        "",
+        "bound_form = \"affine\"\n",
+        "[disturbance]\nbound = [0.01, 0.0]\n",
+    ] {
+        let text = if extra.starts_with('[') {
+            DCDC_COVER.replace("[spec]", &format!("{extra}[spec]"))
+        } else {
+            DCDC_COVER.replace(
+                "guarantee = \"cover\"\n",
+                &format!("guarantee = \"cover\"\n{extra}"),
+            )
+        };
+        let (_, params) = planned(&text);
+        assert!(params.cover.is_some());
+        let worst = cover_posts_contain_hulls(&sim, &sim, &params, RK4_TOL);
+        assert!(
+            worst < 1e-3,
+            "{extra:?}: posts wider than the hull by {worst}"
+        );
+    }
+}
+
+/// The covering guarantee end to end on the power system (exact discretisation, the paper's full
+/// W): posts contain and, M being estimated from exactly constant slopes, equal the exact hulls.
+#[test]
+fn power_cover_pipeline_posts_equal_exact_hulls() {
+    let text = r#"
+seed = 2
+[system]
+simulator = "power3a3m"
+options = { discretisation = "exact" }
+[state]
+lb = [-0.02, -0.05, -0.12]
+ub = [0.02, 0.05, 0.12]
+eta = [0.01, 0.02, 0.04]
+grid = "scots"
+[input]
+lb = [0]
+ub = [0.5]
+eta = [0.25]
+[disturbance]
+bound = [0.2, 0.3]
+[growth]
+guarantee = "cover"
+[cover]
+batches = 60
+pairs_per_batch = 20
+[spec]
+kind = "reach-avoid"
+target = [{ h = [[1.0, 0.0, 0.0]], rhs = [0.008] }]
+"#;
+    let (_, params) = planned(text);
+    let g = params.cover.as_ref().unwrap();
+    assert_eq!(
+        g.points(),
+        1,
+        "an affine system gets one grid point: more buy nothing ({:?})",
+        g.counts
+    );
+    let sim = Power3a3m::new(0.4, Discretisation::Exact);
+    let worst = cover_posts_contain_hulls(&sim, &sim, &params, 1e-12);
+    assert!(worst < 1e-6, "posts wider than the exact hull by {worst}");
+}
+
+/// On the nonlinear vehicle: every successor of a dense set of test points per cell (a 6×6×6
+/// lattice plus random points, disturbances at the corners of W too) lies in its post.
+#[test]
+fn vehicle_cover_posts_contain_dense_successors() {
+    use ddabs_common::rng::{key, point_in_box, Stream};
+    let text = r#"
+seed = 4
+[system]
+simulator = "vehicle"
+[state]
+lb = [0.0, 0.0, -3.5]
+ub = [10.0, 10.0, 3.5]
+eta = [0.2, 0.2, 0.2]
+[input]
+lb = [-1, -1]
+ub = [1, 1]
+eta = [1, 1]
+[disturbance]
+bound = [0.01, 0.0, 0.0]
+[growth]
+guarantee = "cover"
+[cover]
+pad_ratio = 0.3
+batches = 60
+pairs_per_batch = 50
+[spec]
+kind = "reach-avoid"
+target = [{ lo = [9.0, 0.0, -3.5], hi = [9.6, 0.6, 3.5] }]
+"#;
+    let (sim, params) = planned(text);
+    let sim = sim.as_ref();
+    let g = params.cover.as_ref().unwrap();
+    assert!(
+        g.points() > 1,
+        "a nonlinear system needs a grid: {:?}",
+        g.counts
+    );
+    let grid = &params.grid;
+    let n_u = params.inputs.len();
+    // cells spread over the map, every input
+    let cells: Vec<u32> = (0..40).map(|i| (i * 7919 % grid.len()) as u32).collect();
+    let pairs: Vec<(u32, u32)> = cells
+        .iter()
+        .flat_map(|&c| (0..n_u as u32).map(move |u| (c, u)))
+        .collect();
+    // control: the same posts without the padding must miss some successor, or the test could
+    // not fail
+    let mut bare = params.clone();
+    for gp in &mut bare.growth {
+        if let Some(t) = &mut gp.cover {
+            t.padding.iter_mut().for_each(|p| *p = 0.0);
+        }
+    }
+    let results = solve_pairs(&params, sim, &pairs).unwrap();
+    let bare_results = solve_pairs(&bare, sim, &pairs).unwrap();
+    let mut checked = 0usize;
+    let mut bare_misses = 0usize;
+    for (res, bare_res) in results.iter().zip(&bare_results) {
+        let b = &res.bound;
+        assert!(b.m_refuted.is_none(), "M refuted: {:?}", b.m_refuted);
+        let cb = grid.cell_box(res.cell as usize);
+        let u = &params.inputs[res.input as usize];
+        let (mut xs, mut ws) = (Vec::new(), Vec::new());
+        let steps = 6;
+        for a in 0..steps {
+            for bb in 0..steps {
+                for c in 0..steps {
+                    let idx = [a, bb, c];
+                    for j in 0..3 {
+                        let t = idx[j] as f64 / (steps - 1) as f64;
+                        xs.push(cb.lo[j] + t * (cb.hi[j] - cb.lo[j]));
+                    }
+                    let sgn = if (a + bb + c) % 2 == 0 { 1.0 } else { -1.0 };
+                    ws.extend([sgn * params.w_bar[0], 0.0, 0.0]);
+                }
+            }
+        }
+        let mut lo = cb.lo.clone();
+        let mut hi = cb.hi.clone();
+        lo.extend(params.w_bar.iter().map(|w| -w));
+        hi.extend(params.w_bar.iter().copied());
+        let mut p = vec![0.0; 6];
+        for i in 0..200 {
+            point_in_box(
+                key(99, Stream::Validation, res.cell as u64, res.input as u64, i),
+                &lo,
+                &hi,
+                &mut p,
+            );
+            xs.extend_from_slice(&p[..3]);
+            ws.extend_from_slice(&p[3..]);
+        }
+        let k = xs.len() / 3;
+        let us: Vec<f64> = (0..k).flat_map(|_| u.iter().copied()).collect();
+        let mut succ = vec![0.0; xs.len()];
+        sim.simulate(&xs, &us, &ws, &mut succ).unwrap();
+        for (i, s) in succ.chunks_exact(3).enumerate() {
+            let bb = &bare_res.bound;
+            if (0..3).any(|j| (s[j] - bb.center[j]).abs() > bb.radius[j]) {
+                bare_misses += 1;
+            }
+            for j in 0..3 {
+                assert!(
+                    (s[j] - b.center[j]).abs() <= b.radius[j] * (1.0 + 1e-12),
+                    "cell {} input {u:?}: successor {s:?} of test point {i} leaves the post {:?} ± {:?}",
+                    res.cell,
+                    b.center,
+                    b.radius
+                );
+            }
+            checked += 1;
+        }
+    }
+    assert!(checked > 100_000, "{checked}");
+    assert!(
+        bare_misses > 0,
+        "without the padding no successor left its post"
+    );
+    eprintln!(
+        "grid {:?}: {checked} successors inside their posts; {bare_misses} outside without the padding",
+        g.counts
+    );
+}
+
+/// For an affine map with exact M the covered post equals the exact hull whatever the grid,
+/// through the whole bound (LP rows with shrunk spreads and padding, both bound forms).
+#[test]
+fn cover_bound_with_exact_m_equals_the_exact_hull_for_any_grid() {
+    use ddabs_common::cover::{padding, CoverGrid};
+    use ddabs_common::growth::CoverTerms;
+    let sim = Dcdc::new(0.5, 5);
+    let grid = dcdc_grid(0.1);
+    let w_bar = vec![0.0, 0.0];
+    for form in [BoundForm::Constant, BoundForm::Affine] {
+        for counts in [vec![1, 1, 1, 1], vec![2, 1, 1, 1], vec![3, 4, 1, 1]] {
+            let rho: Vec<f64> = grid.radius().into_iter().chain([0.0, 0.0]).collect();
+            let cg = CoverGrid::new(counts.clone(), &rho);
+            let inputs = vec![vec![1.0], vec![2.0]];
+            let growth = inputs
+                .iter()
+                .map(|u| {
+                    let (phi, _, gm) = sim.affine(u);
+                    let mut m = Vec::new();
+                    for k in 0..2 {
+                        for j in 0..2 {
+                            m.push(phi[(k, j)].abs() * (1.0 + 1e-9));
+                        }
+                        for j in 0..2 {
+                            m.push(gm[(k, j)].abs());
+                        }
+                    }
+                    GrowthParams {
+                        form,
+                        objective: Objective::Radius,
+                        radius_mode: RadiusMode::Theorem,
+                        gamma: 0.0,
+                        lipschitz: 2.0,
+                        theta_max: vec![10.0; 2],
+                        cell_radius: grid.radius(),
+                        weight_radius: grid.radius(),
+                        cover: Some(CoverTerms {
+                            shrink: cg.half_spacing[..2].to_vec(),
+                            padding: padding(&m, 2, &cg.half_spacing),
+                            m,
+                        }),
+                    }
+                })
+                .collect();
+            let params = SamplingParams {
+                seed: 1,
+                grid: grid.clone(),
+                inputs,
+                w_bar: w_bar.clone(),
+                samples: cg.points(),
+                growth,
+                cover: Some(cg),
+            };
+            let worst = cover_posts_contain_hulls(&sim, &sim, &params, RK4_TOL);
+            assert!(
+                worst < 1e-6,
+                "{form:?} {counts:?}: wider than the hull by {worst}"
+            );
         }
     }
 }

@@ -114,14 +114,29 @@ pub fn bound_from_successors(
     let ns = params.samples as usize;
     let x_hat = &xs[ns * n..(ns + 1) * n];
     let nominal = &succ[ns * n..(ns + 1) * n];
-    let bound = growth_bound(
-        &params.growth[input as usize],
+    let g = &params.growth[input as usize];
+    let mut bound = growth_bound(
+        g,
         x_hat,
         &xs[..ns * n],
         &ws[..ns * nw],
         &succ[..ns * n],
         nominal,
     );
+    if let (Some(grid), Some(terms)) = (&params.cover, &g.cover) {
+        // the data's check of M: every pair of neighbouring grid samples
+        let d = n + nw;
+        let pts: Vec<f64> = (0..ns)
+            .flat_map(|i| {
+                xs[i * n..(i + 1) * n]
+                    .iter()
+                    .chain(&ws[i * nw..(i + 1) * nw])
+                    .copied()
+            })
+            .collect();
+        debug_assert_eq!(pts.len(), ns * d);
+        bound.m_refuted = ddabs_common::cover::refute(grid, &pts, &succ[..ns * n], n, &terms.m);
+    }
     PairResult { cell, input, bound }
 }
 
@@ -176,32 +191,81 @@ pub struct LipschitzJob {
     pub batches: usize,
     /// Pairs per batch.
     pub pairs_per_batch: usize,
-    /// Pair distance δ.
+    /// Pair distance δ (for `coordinate` jobs: the neighbour's offset as a fraction of each side).
     pub delta: f64,
+    /// Single-coordinate slopes for the covering guarantee's M (each batch gives `n × D`
+    /// maxima) instead of Algorithm 2's pairs (one maximum per batch).
+    pub coordinate: bool,
 }
 
-/// Batch maxima Γ_j of the slopes of `job`, batches `from..to`, in batch order, with an
-/// in-process simulator.
+impl LipschitzJob {
+    /// Sample-space dimension D (state, then disturbance).
+    pub fn dim(&self) -> usize {
+        self.lo.len()
+    }
+
+    /// Maxima per batch: 1 for Algorithm 2, `n × D` for coordinate slopes.
+    pub fn width(&self) -> usize {
+        if self.coordinate {
+            self.n * self.dim()
+        } else {
+            1
+        }
+    }
+
+    /// Points simulated per base point: 2 for a pair, `D + 1` for a base point and its
+    /// neighbours.
+    pub fn points_per_group(&self) -> usize {
+        if self.coordinate {
+            self.dim() + 1
+        } else {
+            2
+        }
+    }
+
+    /// Simulations of the whole job.
+    pub fn simulations(&self) -> u64 {
+        (self.batches * self.pairs_per_batch * self.points_per_group()) as u64
+    }
+}
+
+/// Batch maxima of `job`, batches `from..to`, in batch order and flattened ([`LipschitzJob::width`]
+/// values per batch), with an in-process simulator.
 pub fn lipschitz_maxima(
     job: &LipschitzJob,
     sim: &dyn Simulator,
     from: usize,
     to: usize,
 ) -> Result<Vec<f64>, SimError> {
-    (from..to)
+    let per: Vec<Vec<f64>> = (from..to)
         .into_par_iter()
         .map(|b| {
             let (xs, us, ws, pts) = lipschitz_points(job, b);
             let mut succ = vec![0.0; xs.len()];
             sim.simulate(&xs, &us, &ws, &mut succ)?;
-            Ok(lipschitz_batch_max(job, &pts, &succ))
+            Ok(batch_maxima(job, &pts, &succ))
         })
-        .collect()
+        .collect::<Result<_, SimError>>()?;
+    Ok(per.concat())
 }
 
-/// The points of batch `b` of a Lipschitz job: `(xs, us, ws, points)`, the two points of pair i
-/// at positions 2i and 2i+1; `points` are the (x, w) concatenations.
+/// The maxima of one batch from its points and successors: Algorithm 2's largest slope, or the
+/// `n × D` largest single-coordinate slopes of a `coordinate` job.
+pub fn batch_maxima(job: &LipschitzJob, pts: &[f64], succ: &[f64]) -> Vec<f64> {
+    if job.coordinate {
+        coordinate_batch_max(job, pts, succ)
+    } else {
+        vec![lipschitz_batch_max(job, pts, succ)]
+    }
+}
+
+/// The points of batch `b` of a Lipschitz job: `(xs, us, ws, points)`; `points` are the (x, w)
+/// concatenations. Algorithm 2: the two points of pair i at positions 2i and 2i+1. Coordinate
+/// jobs: base point i at `i (D + 1)`, followed by its neighbour in each coordinate.
 pub fn lipschitz_points(job: &LipschitzJob, b: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
+    if job.coordinate {
+        return coordinate_points(job, b);
+    }
     let d = job.lo.len();
     let n = job.n;
     let np = job.pairs_per_batch;
@@ -258,80 +322,78 @@ pub fn lipschitz_batch_max(job: &LipschitzJob, pts: &[f64], succ: &[f64]) -> f64
     mx
 }
 
-/// Batch maxima of single-coordinate slopes for the covering guarantee's matrix M, batches
-/// `from..to` of `job` (its `delta` is relative: the offset in coordinate j is uniform in
-/// `±delta·side_j`). Returns, per batch, `n × D` maxima (row k: successor coordinate, column j:
-/// state then disturbance coordinate; zero-width columns stay 0).
-pub fn coordinate_slope_maxima(
-    job: &LipschitzJob,
-    sim: &dyn Simulator,
-    from: usize,
-    to: usize,
-) -> Result<Vec<Vec<f64>>, SimError> {
+/// The points of batch `b` of a coordinate job: per base point (uniform in `lo..hi`, keyed by
+/// stream `CoordinateSlope`), the point itself and one neighbour per coordinate j that differs in
+/// j only, by an offset of magnitude uniform in `[delta/2, delta]·side_j` and random sign
+/// (reflected to stay inside the box).
+fn coordinate_points(job: &LipschitzJob, b: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
     use ddabs_common::rng::{key, point_in_box, unit, word, Stream};
-    let d = job.lo.len();
+    let d = job.dim();
     let n = job.n;
-    (from..to)
-        .into_par_iter()
-        .map(|b| {
-            let np = job.pairs_per_batch;
-            let mut xs = Vec::with_capacity(np * (d + 1) * n);
-            let mut ws = Vec::with_capacity(np * (d + 1) * (d - n));
-            let mut base = vec![0.0; d];
-            let mut gaps = vec![0.0; np * d];
-            for i in 0..np {
-                let k0 = key(
-                    job.seed,
-                    Stream::CoordinateSlope,
-                    0,
-                    job.input_index,
-                    (b * np + i) as u64,
-                );
-                point_in_box(k0, &job.lo, &job.hi, &mut base);
-                for pt in 0..=d {
-                    let mut q = base.clone();
-                    if pt > 0 {
-                        let j = pt - 1;
-                        let side = job.hi[j] - job.lo[j];
-                        if side > 0.0 {
-                            let off =
-                                (2.0 * unit(word(k0, (d + j) as u64)) - 1.0) * job.delta * side;
-                            let mut v = base[j] + off;
-                            if v > job.hi[j] || v < job.lo[j] {
-                                v = base[j] - off;
-                            }
-                            q[j] = v.clamp(job.lo[j], job.hi[j]);
-                            gaps[i * d + j] = (q[j] - base[j]).abs();
-                        }
+    let np = job.pairs_per_batch;
+    let mut xs = Vec::with_capacity(np * (d + 1) * n);
+    let mut ws = Vec::with_capacity(np * (d + 1) * (d - n));
+    let mut pts = Vec::with_capacity(np * (d + 1) * d);
+    let mut base = vec![0.0; d];
+    for i in 0..np {
+        let k0 = key(
+            job.seed,
+            Stream::CoordinateSlope,
+            0,
+            job.input_index,
+            (b * np + i) as u64,
+        );
+        point_in_box(k0, &job.lo, &job.hi, &mut base);
+        for pt in 0..=d {
+            let mut q = base.clone();
+            if pt > 0 {
+                let j = pt - 1;
+                let side = job.hi[j] - job.lo[j];
+                if side > 0.0 {
+                    // magnitude in [delta/2, delta]·side: tiny offsets would turn rounding into slope
+                    let t = 2.0 * unit(word(k0, (d + j) as u64)) - 1.0;
+                    let off = t.signum() * (0.5 + 0.5 * t.abs()) * job.delta * side;
+                    let mut v = base[j] + off;
+                    if v > job.hi[j] || v < job.lo[j] {
+                        v = base[j] - off;
                     }
-                    xs.extend_from_slice(&q[..n]);
-                    ws.extend_from_slice(&q[n..]);
+                    q[j] = v.clamp(job.lo[j], job.hi[j]);
                 }
             }
-            let us: Vec<f64> = (0..np * (d + 1))
-                .flat_map(|_| job.input.iter().copied())
-                .collect();
-            let mut succ = vec![0.0; xs.len()];
-            sim.simulate(&xs, &us, &ws, &mut succ)?;
-            let mut mx = vec![0.0f64; n * d];
-            for i in 0..np {
-                let b0 = i * (d + 1);
-                for j in 0..d {
-                    let gap = gaps[i * d + j];
-                    if gap <= 0.0 {
-                        continue;
-                    }
-                    for k in 0..n {
-                        let s = (succ[(b0 + 1 + j) * n + k] - succ[b0 * n + k]).abs() / gap;
-                        mx[k * d + j] = if s.is_finite() {
-                            mx[k * d + j].max(s)
-                        } else {
-                            f64::INFINITY
-                        };
-                    }
-                }
+            xs.extend_from_slice(&q[..n]);
+            ws.extend_from_slice(&q[n..]);
+            pts.extend_from_slice(&q);
+        }
+    }
+    let us: Vec<f64> = (0..np * (d + 1))
+        .flat_map(|_| job.input.iter().copied())
+        .collect();
+    (xs, us, ws, pts)
+}
+
+/// The `n × D` largest single-coordinate slopes of a coordinate batch (row k: successor
+/// coordinate, column j: state then disturbance coordinate; zero-width columns stay 0; a
+/// non-finite successor makes its entries infinite).
+pub fn coordinate_batch_max(job: &LipschitzJob, pts: &[f64], succ: &[f64]) -> Vec<f64> {
+    let d = job.dim();
+    let n = job.n;
+    let mut mx = vec![0.0f64; n * d];
+    for i in 0..job.pairs_per_batch {
+        let b0 = i * (d + 1);
+        for j in 0..d {
+            let gap = (pts[(b0 + 1 + j) * d + j] - pts[b0 * d + j]).abs();
+            if gap <= 0.0 {
+                continue;
             }
-            Ok(mx)
-        })
-        .collect()
+            for k in 0..n {
+                let s = (succ[(b0 + 1 + j) * n + k] - succ[b0 * n + k]).abs() / gap;
+                mx[k * d + j] = if s.is_finite() {
+                    mx[k * d + j].max(s)
+                } else {
+                    f64::INFINITY
+                };
+            }
+        }
+    }
+    mx
 }

@@ -8,8 +8,7 @@
 //! `ddabs/<run>/result` until the coordinator acknowledges them.
 
 use crate::{
-    bound_from_successors, check_pair, lipschitz_batch_max, lipschitz_points, pair_points,
-    LipschitzJob,
+    batch_maxima, bound_from_successors, check_pair, lipschitz_points, pair_points, LipschitzJob,
 };
 use ddabs_common::protocol::{
     self, keys, KeyedBlock, ResultAck, ResultBody, RunParams, SimReply, SimRequest, Task, TaskKind,
@@ -584,31 +583,46 @@ async fn execute(
                 check_pair(s, c, u).map_err(|e| e.to_string())?;
             }
             let n = s.n();
-            let mut blocks = Vec::with_capacity(pairs.len());
-            for &(c, u) in pairs {
-                let b = s.grid.cell_box(c as usize);
-                let mut lo = b.lo.clone();
-                let mut hi = b.hi.clone();
-                lo.extend(s.w_bar.iter().map(|w| -w));
-                hi.extend(s.w_bar.iter().copied());
-                let mut extra = s.grid.center_vec(c as usize);
-                extra.extend(std::iter::repeat_n(0.0, s.n_w()));
-                blocks.push(KeyedBlock {
-                    stream: Stream::Nominal as u64,
-                    cell: c as u64,
-                    input: u as u64,
-                    start: 0,
-                    count: s.samples,
-                    lo,
-                    hi,
-                    u: s.inputs[u as usize].clone(),
-                    extra,
-                });
-            }
-            let req = SimRequest::Keyed {
-                seed: s.seed,
-                n: n as u32,
-                blocks,
+            let req = if s.cover.is_some() {
+                // cover-grid points are not keyed: send them explicitly
+                let (mut xs, mut us, mut ws) = (Vec::new(), Vec::new(), Vec::new());
+                for &(c, u) in pairs {
+                    let (x, w) = pair_points(s, c, u);
+                    let k = x.len() / n;
+                    for _ in 0..k {
+                        us.extend_from_slice(&s.inputs[u as usize]);
+                    }
+                    xs.extend(x);
+                    ws.extend(w);
+                }
+                SimRequest::Points { xs, us, ws }
+            } else {
+                let mut blocks = Vec::with_capacity(pairs.len());
+                for &(c, u) in pairs {
+                    let b = s.grid.cell_box(c as usize);
+                    let mut lo = b.lo.clone();
+                    let mut hi = b.hi.clone();
+                    lo.extend(s.w_bar.iter().map(|w| -w));
+                    hi.extend(s.w_bar.iter().copied());
+                    let mut extra = s.grid.center_vec(c as usize);
+                    extra.extend(std::iter::repeat_n(0.0, s.n_w()));
+                    blocks.push(KeyedBlock {
+                        stream: Stream::Nominal as u64,
+                        cell: c as u64,
+                        input: u as u64,
+                        start: 0,
+                        count: s.samples,
+                        lo,
+                        hi,
+                        u: s.inputs[u as usize].clone(),
+                        extra,
+                    });
+                }
+                SimRequest::Keyed {
+                    seed: s.seed,
+                    n: n as u32,
+                    blocks,
+                }
             };
             let (c0, u0) = pairs[0];
             let what = format!(
@@ -683,6 +697,7 @@ async fn execute(
                 batches: l.batches as usize,
                 pairs_per_batch: l.pairs_per_batch as usize,
                 delta: l.delta,
+                coordinate: l.coordinate,
             };
             let mut xs = Vec::new();
             let mut us = Vec::new();
@@ -706,11 +721,11 @@ async fn execute(
                 &task.kind,
             )
             .await?;
-            let per = 2 * job.pairs_per_batch * s.n();
+            let per = job.points_per_group() * job.pairs_per_batch * s.n();
             let maxima = pts
                 .iter()
                 .enumerate()
-                .map(|(i, p)| lipschitz_batch_max(&job, p, &succ[i * per..(i + 1) * per]))
+                .flat_map(|(i, p)| batch_maxima(&job, p, &succ[i * per..(i + 1) * per]))
                 .collect();
             if let Some(spec) = &params.record {
                 sh.record(run, spec, |w| {
@@ -721,6 +736,7 @@ async fn execute(
                             task: task.id,
                             pairs: job.pairs_per_batch as u32,
                             n: s.n() as u16,
+                            points_per_pair: job.points_per_group() as u16,
                             successors: succ[i * per..(i + 1) * per].to_vec(),
                         })?;
                     }
@@ -757,7 +773,11 @@ pub fn record_bounds(
             &ddabs_recordings::SampleBlock {
                 cell: c,
                 input: u,
-                stream: Stream::Nominal as u32,
+                stream: if s.cover.is_some() {
+                    ddabs_common::cover::GRID_STREAM
+                } else {
+                    Stream::Nominal as u32
+                },
                 task,
                 revision,
                 start: 0,
