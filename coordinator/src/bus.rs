@@ -442,13 +442,22 @@ fn accept(
     ResultAck::Accepted
 }
 
+/// Pairs per bounds task: `task_pairs` at 2000 samples per pair and more for cheaper pairs
+/// (about `task_pairs × 2000` simulations per task), between `task_pairs` and 4096.
+pub fn task_size(task_pairs: usize, samples: u64) -> usize {
+    let sims = task_pairs.max(1) as u64 * 2000;
+    ((sims / (samples + 1)) as usize).clamp(task_pairs.max(1), 4096)
+}
+
 /// The executor that hands the work to workers on the bus.
 pub struct BusExecutor<'a> {
     /// The coordinator's presence on the bus.
     pub coord: BusCoordinator,
     /// The runtime the bus lives on.
     pub rt: &'a tokio::runtime::Runtime,
-    /// Pairs per task.
+    /// Pairs per task for the scenario's thousands of samples per pair; with fewer samples per
+    /// pair a task takes more pairs (about `task_pairs × 2000` simulations per task, at most
+    /// 4096 pairs), so that the bus round trips do not dominate cheap pairs.
     pub task_pairs: usize,
     /// Lipschitz batches per task.
     pub task_batches: u32,
@@ -556,8 +565,9 @@ impl Executor for BusExecutor<'_> {
         sink: &mut dyn FnMut(PairResult) -> Result<()>,
     ) -> Result<u64> {
         self.publish(revision, model, params, spec);
+        let per_task = task_size(self.task_pairs, params.samples);
         let tasks: Vec<TaskKind> = pairs
-            .chunks(self.task_pairs.max(1))
+            .chunks(per_task)
             .map(|c| TaskKind::Bounds { pairs: c.to_vec() })
             .collect();
         let units = |t: &TaskKind| match t {

@@ -910,9 +910,7 @@ impl Plan {
                  controller that wins on the abstraction satisfies the specification at the sampling instants. Each \
                  bound comes from a product grid of {} points per pair ({:?} per coordinate of cell x W, half-spacing \
                  {:?}) padded by sum_j M_kj c_j; the statement is conditional on the coordinate-wise Lipschitz \
-                 matrices M(u) ({}) bounding the system's one-coordinate difference quotients on {:?}..{:?}. Every \
-                 pair of neighbouring grid samples was checked against M (a check that can refute M, never confirm \
-                 it).",
+                 matrices M(u) ({}) bounding the system's one-coordinate difference quotients on {:?}..{:?}. {}",
                 c.points_per_pair,
                 c.counts,
                 c.half_spacing,
@@ -922,6 +920,13 @@ impl Plan {
                 },
                 c.domain_lo,
                 c.domain_hi,
+                if c.points_per_pair > 1 {
+                    "Every pair of neighbouring grid samples is checked against M (a check that can refute M, never \
+                     confirm it)."
+                } else {
+                    "With one grid point per pair there are no neighbouring samples to check M against: it rests on \
+                     the estimation (or the configuration) alone."
+                }
             );
         }
         let pairs = (self.n_x * self.n_u) as u64;
