@@ -45,6 +45,8 @@ pub struct Config {
     /// The covering guarantee's grid and Lipschitz matrix (with `growth.guarantee = "cover"`).
     #[serde(default)]
     pub cover: CoverSection,
+    /// Abstraction refinement (paper §5): levels of halving cells, from `[state] eta`.
+    pub refinement: Option<RefinementSection>,
     /// Specification.
     pub spec: SpecSection,
 }
@@ -275,6 +277,23 @@ impl Default for CoverSection {
             delta: default_cover_delta(),
         }
     }
+}
+
+/// `[refinement]`: the paper's §5. Level 0 is the grid of `[state]` (its eta is the starting
+/// eta); each level halves every cell (factor 2); the run stops at the first level whose
+/// controller wins from the initial state, or after `max_levels`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RefinementSection {
+    /// Number of levels (1 = the starting grid only).
+    pub max_levels: u32,
+    /// Refinement factor per level; only 2 is supported.
+    #[serde(default = "two")]
+    pub factor: u32,
+}
+
+fn two() -> u32 {
+    2
 }
 
 /// One set member: a box `lo`/`hi`, or half-spaces `h x <= rhs` (`< rhs` when `strict`).
@@ -663,6 +682,42 @@ impl Resolved {
                 line: cv.counts.as_ref().map(|c| line_of(text, c.span().start)),
                 message: "`[cover]` is set but `growth.guarantee` is not \"cover\"".into(),
             });
+        }
+        if let Some(rf) = &config.refinement {
+            if rf.factor != 2 {
+                return Err(ConfigError {
+                    line: None,
+                    message: format!(
+                        "`refinement.factor` must be 2 (cells halve per level), got {}",
+                        rf.factor
+                    ),
+                });
+            }
+            if !(1..=12).contains(&rf.max_levels) {
+                return Err(ConfigError {
+                    line: None,
+                    message: format!(
+                        "`refinement.max_levels` must lie in 1..=12, got {}",
+                        rf.max_levels
+                    ),
+                });
+            }
+            if st.grid != GridConvention::Tile {
+                return Err(ConfigError {
+                    line: None,
+                    message: "`[refinement]` needs `state.grid = \"tile\"` (levels nest by halving tile cells)".into(),
+                });
+            }
+            let mut g = state_grid.clone();
+            for _ in 1..rf.max_levels {
+                g = g.refined().ok_or_else(|| ConfigError {
+                    line: None,
+                    message: format!(
+                        "`refinement.max_levels` = {}: the finest grid would have more cells than a 32-bit id can name",
+                        rf.max_levels
+                    ),
+                })?;
+            }
         }
         let sp = &config.spec;
         let initial = match &sp.initial {

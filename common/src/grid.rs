@@ -251,6 +251,49 @@ impl Grid {
         self.eta.iter().map(|e| 0.5 * e).collect()
     }
 
+    /// The next refinement level of a `tile` grid: every cell split into 2ⁿ children of half the
+    /// width (same lb and ub; a grid whose last cell reached past ub keeps reaching exactly as
+    /// far). Faces stay exact: `lb + 2k·(eta/2) = lb + k·eta` in floating point.
+    pub fn refined(&self) -> Option<Grid> {
+        if self.convention != GridConvention::Tile {
+            return None;
+        }
+        let eta: Vec<f64> = self.eta.iter().map(|e| 0.5 * e).collect();
+        let n: Vec<u32> = self
+            .n
+            .iter()
+            .map(|&c| c.checked_mul(2))
+            .collect::<Option<_>>()?;
+        let mut nn = Vec::with_capacity(n.len());
+        let mut total: u128 = 1;
+        for &c in &n {
+            nn.push(total as u64);
+            total *= c as u128;
+        }
+        if total > u32::MAX as u128 {
+            return None;
+        }
+        Some(Grid {
+            convention: GridConvention::Tile,
+            lb: self.lb.clone(),
+            ub: self.ub.clone(),
+            first: self.lb.iter().zip(&eta).map(|(l, e)| l + 0.5 * e).collect(),
+            eta,
+            n,
+            nn,
+        })
+    }
+
+    /// The cell of `coarse` (the grid this one refines) that holds cell `id` of this grid.
+    pub fn parent(&self, coarse: &Grid, id: usize) -> usize {
+        let mut idx = vec![0u32; self.dim()];
+        self.index(id, &mut idx);
+        for v in &mut idx {
+            *v /= 2;
+        }
+        coarse.id(&idx)
+    }
+
     /// Multi-index of a cell id (dimension 0 fastest).
     pub fn index(&self, id: usize, out: &mut [u32]) {
         let mut rest = id;
@@ -410,6 +453,31 @@ pub fn scots_points(lb: f64, ub: f64, eta: f64) -> (f64, i64) {
     let count = su * no_u - sl * no_l + 1;
     let first = sl as f64 * no_l as f64 * eta;
     (first, count)
+}
+
+#[cfg(test)]
+mod refine_tests {
+    use super::*;
+
+    #[test]
+    fn refined_cells_nest_exactly_in_their_parents() {
+        let g = Grid::new(GridConvention::Tile, &[0.0, -1.0], &[1.0, 0.3], &[0.3, 0.7]).unwrap();
+        let f = g.refined().unwrap();
+        assert_eq!(f.n, vec![2 * g.n[0], 2 * g.n[1]]);
+        assert_eq!(f.extent(), g.extent());
+        let mut children = vec![0usize; g.len()];
+        for c in 0..f.len() {
+            let p = f.parent(&g, c);
+            children[p] += 1;
+            let (cb, pb) = (f.cell_box(c), g.cell_box(p));
+            for k in 0..2 {
+                assert!(cb.lo[k] >= pb.lo[k] && cb.hi[k] <= pb.hi[k], "{c} in {p}");
+            }
+        }
+        assert!(children.iter().all(|&k| k == 4));
+        let s = Grid::new(GridConvention::Scots, &[0.0], &[1.0], &[0.1]).unwrap();
+        assert!(s.refined().is_none());
+    }
 }
 
 #[cfg(test)]

@@ -349,8 +349,11 @@ impl Validate for RunParams {
             return Err("a grid with more cells than a 32-bit id can name".into());
         }
         finite("w_bar", &s.w_bar)?;
-        if s.samples == 0 || s.samples > 1 << 32 {
+        if s.samples > 1 << 32 || (s.pairwise && !s.samples.is_multiple_of(2)) {
             return Err(format!("{} samples per pair", s.samples));
+        }
+        if s.pairwise && s.cover.is_some() {
+            return Err("a pairwise cover bound is not defined".into());
         }
         let d = n + s.w_bar.len();
         if let Some(c) = &s.cover {

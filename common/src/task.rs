@@ -25,6 +25,9 @@ pub struct SamplingParams {
     /// The covering guarantee's sample grid over `cell × W` (then `samples` is its number of
     /// points); `None`: random samples, the scenario guarantee.
     pub cover: Option<CoverGrid>,
+    /// The pairwise growth bound of refinement (§5): the samples are `samples / 2` independent
+    /// pairs, all first draws (stream 2) and then all second draws (stream 3).
+    pub pairwise: bool,
 }
 
 impl SamplingParams {
@@ -60,15 +63,25 @@ impl SamplingParams {
             return;
         }
         let mut p = vec![0.0; n + nw];
-        for k in 0..self.samples {
-            rng::point_in_box(
-                rng::key(self.seed, Stream::Nominal, cell as u64, input as u64, k),
-                &lo,
-                &hi,
-                &mut p,
-            );
-            xs.extend_from_slice(&p[..n]);
-            ws.extend_from_slice(&p[n..]);
+        let draws: &[(Stream, u64)] = if self.pairwise {
+            &[
+                (Stream::PairFirst, self.samples / 2),
+                (Stream::PairSecond, self.samples / 2),
+            ]
+        } else {
+            &[(Stream::Nominal, self.samples)]
+        };
+        for &(stream, count) in draws {
+            for k in 0..count {
+                rng::point_in_box(
+                    rng::key(self.seed, stream, cell as u64, input as u64, k),
+                    &lo,
+                    &hi,
+                    &mut p,
+                );
+                xs.extend_from_slice(&p[..n]);
+                ws.extend_from_slice(&p[n..]);
+            }
         }
     }
 }

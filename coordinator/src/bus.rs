@@ -505,6 +505,7 @@ impl Executor for BusExecutor<'_> {
             samples: 1,
             growth: vec![placeholder; jobs.len()],
             cover: None,
+            pairwise: false,
         };
         let spec = LipschitzSpec {
             lo: j0.lo.clone(),

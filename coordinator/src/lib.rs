@@ -8,5 +8,6 @@ pub mod embedded;
 pub mod falsify;
 pub mod output;
 pub mod plan;
+pub mod refine;
 pub mod replay;
 pub mod run;

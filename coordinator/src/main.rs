@@ -540,12 +540,31 @@ fn finish_run(r: &Resolved, res: &ddabs_coordinator::run::RunOutput, out: &Path)
     write_outputs(r, res, out)?;
     let s = &res.summary;
     println!("{}", s.result);
+    if let Some(levels) = &s.levels {
+        for l in levels {
+            println!(
+                "level {}: eta {:?}, {} cells, {} valid pairs, {} winning{}, {:.2} s; {}",
+                l.level,
+                l.eta,
+                l.cells,
+                l.valid_pairs,
+                l.winning_cells,
+                if l.initial_state_winning == Some(true) {
+                    ", initial state winning"
+                } else {
+                    ""
+                },
+                l.seconds,
+                l.bounds
+            );
+        }
+    }
     println!(
         "winning cells {} of {}, valid pairs {} of {}, {:.2} s; outputs in {}",
         s.winning_cells,
-        s.plan.n_x,
+        res.grid.len(),
         s.valid_pairs,
-        s.plan.n_x * s.plan.n_u,
+        res.grid.len() * s.plan.n_u,
         s.seconds.get("total").copied().unwrap_or(0.0),
         out.display()
     );

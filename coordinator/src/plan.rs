@@ -56,6 +56,8 @@ pub struct Plan {
     pub guarantee: Guarantee,
     /// The covering guarantee's grid, M and padding (`null` under the scenario guarantee).
     pub cover: Option<CoverPlan>,
+    /// The refinement levels (`null` without `[refinement]`).
+    pub refinement: Option<RefinementPlan>,
     /// Bound form.
     pub bound_form: BoundForm,
     /// Sample-bound mode.
@@ -104,6 +106,34 @@ pub struct Plan {
     pub diagnostics: Vec<InputDiagnostic>,
     /// Whether a controller can come out at all, and why not.
     pub verdict: Verdict,
+}
+
+/// The refinement's plan (`plan --json` key `refinement`).
+#[derive(Clone, Debug, Serialize)]
+pub struct RefinementPlan {
+    /// Levels at most.
+    pub max_levels: u32,
+    /// Cells halve per level.
+    pub factor: u32,
+    /// How finer levels get their growth bounds.
+    pub bound: String,
+    /// The radius the LP objective weighs theta_1 with (the finest level's, pairwise).
+    pub objective_radius: Vec<f64>,
+    /// Per level: eta and cells.
+    pub levels: Vec<LevelPlan>,
+}
+
+/// One refinement level.
+#[derive(Clone, Debug, Serialize)]
+pub struct LevelPlan {
+    /// Level (0 = the starting grid).
+    pub level: u32,
+    /// Cell width.
+    pub eta: Vec<f64>,
+    /// Cells.
+    pub cells: usize,
+    /// Cells per dimension.
+    pub cells_per_dim: Vec<u32>,
 }
 
 /// The covering guarantee's plan (`plan --json` key `cover`).
@@ -450,12 +480,31 @@ pub fn prepare_with(
     let n_u = r.input_grid.len();
     let inputs = r.inputs();
     let has_dist = w_bar.iter().any(|w| *w > 0.0);
+    let levels = r
+        .config
+        .refinement
+        .as_ref()
+        .map(|x| x.max_levels)
+        .unwrap_or(1);
+    let refining = r.config.refinement.is_some();
+    // the paper's refinement reuses a pairwise bound of the coarse cells at every level; under
+    // the covering guarantee every level is re-solved where it is not yet winning
+    let pairwise = refining && g.guarantee == Guarantee::Scenario;
+    let mut level_grids = vec![r.state_grid.clone()];
+    for _ in 1..levels {
+        let next = level_grids
+            .last()
+            .and_then(|g| g.refined())
+            .context("refinement: the grid cannot be refined")?;
+        level_grids.push(next);
+    }
+    let finest_radius = level_grids.last().map(|g| g.radius()).unwrap_or_default();
     let sp = sample_plan(
         g.sample_bound,
         g.bound_form,
         n,
         has_dist,
-        false,
+        pairwise,
         n_x,
         n_u,
         g.epsilon,
@@ -556,7 +605,9 @@ pub fn prepare_with(
                         );
                     }
                     let fit = fit_reverse_weibull(m);
-                    ls.push(fit.estimate);
+                    // a relative margin of 1e-9 covers floating-point rounding of the slopes (a
+                    // linear system's slopes tie with the estimate up to rounding)
+                    ls.push(fit.estimate * (1.0 + 1e-9));
                     fits.push(fit);
                 }
                 let sims = jobs.iter().map(|j| j.simulations()).sum();
@@ -586,7 +637,19 @@ pub fn prepare_with(
     } else {
         lipschitz
             .iter()
-            .map(|&l| bias_nominal(l, g.epsilon, g.bound_form, &radius, &w_bar))
+            .map(|&l| {
+                if pairwise {
+                    ddabs_common::scenario::bias_pairwise(
+                        l,
+                        g.epsilon,
+                        g.bound_form,
+                        &radius,
+                        &w_bar,
+                    )
+                } else {
+                    bias_nominal(l, g.epsilon, g.bound_form, &radius, &w_bar)
+                }
+            })
             .collect()
     };
     let gamma_inverse = biases
@@ -610,7 +673,11 @@ pub fn prepare_with(
             lipschitz: lipschitz[u],
             theta_max: r.theta_max.clone(),
             cell_radius: radius.clone(),
-            weight_radius: radius.clone(),
+            weight_radius: if pairwise {
+                finest_radius.clone()
+            } else {
+                radius.clone()
+            },
             cover: cover_plan.as_ref().map(|c| CoverTerms {
                 shrink: c.half_spacing[..n].to_vec(),
                 padding: c.padding[u].clone(),
@@ -648,10 +715,52 @@ pub fn prepare_with(
     );
     let samples_per_pair = match &cover_plan {
         Some(c) => c.points_per_pair,
+        None if pairwise => 2 * sp.samples_per_pair,
         None => sp.samples_per_pair,
     };
     let pairs = (n_x * n_u) as u64;
-    let simulations = pairs * (samples_per_pair + 1) + lip_sims;
+    // finer levels: one nominal successor per pair (pairwise), at most a re-solve of every pair
+    // (cover)
+    let finer: u64 = level_grids[1..]
+        .iter()
+        .map(|lg| (lg.len() * n_u) as u64 * if pairwise { 1 } else { samples_per_pair + 1 })
+        .sum();
+    let simulations = pairs * (samples_per_pair + 1) + lip_sims + finer;
+    let refinement = refining.then(|| RefinementPlan {
+        max_levels: levels,
+        factor: 2,
+        bound: if pairwise {
+            "pairwise: 2N samples per coarse pair once; every finer cell gets theta_1 r + theta_2 around its own \
+             nominal successor"
+                .into()
+        } else {
+            "cover: each level re-solves (nominal cover bound) every pair of the cells not yet winning; cells \
+             inside the previous level's winning domain keep their parent's post"
+                .into()
+        },
+        objective_radius: if pairwise {
+            finest_radius.clone()
+        } else {
+            radius.clone()
+        },
+        levels: level_grids
+            .iter()
+            .enumerate()
+            .map(|(l, lg)| LevelPlan {
+                level: l as u32,
+                eta: lg.eta.clone(),
+                cells: lg.len(),
+                cells_per_dim: lg.n.clone(),
+            })
+            .collect(),
+    });
+    if pairwise {
+        warnings.push(format!(
+            "refinement reuses the pairwise bound: two draws may differ by the whole disturbance range, so theta_2 \
+             is at least the spread of the successors over cell x W (gamma_e = {:?})",
+            biases.iter().map(|b| b.gamma).collect::<Vec<_>>()
+        ));
+    }
     // recording estimate (docs/recording.md): per pair a sample block (36-byte header, the N
     // successors and the nominal one) and its growth bound as JSON (about 150 + 50n bytes), each with
     // 31 bytes of MCAP message header; per Lipschitz point its successor; plus task messages
@@ -674,6 +783,7 @@ pub fn prepare_with(
         seed,
         guarantee: g.guarantee,
         cover: cover_plan.clone(),
+        refinement,
         bound_form: g.bound_form,
         sample_bound: g.sample_bound,
         objective: g.objective,
@@ -716,6 +826,7 @@ pub fn prepare_with(
         samples: samples_per_pair,
         growth,
         cover: cover_grid,
+        pairwise,
     };
     Ok(Prepared {
         plan,
@@ -1069,6 +1180,21 @@ impl Plan {
             line("epsilon, beta", format!("{}, {}", self.epsilon, self.beta));
         }
         line("samples per pair N", self.samples_per_pair.to_string());
+        if let Some(rf) = &self.refinement {
+            line(
+                "refinement",
+                format!(
+                    "up to {} levels, cells halve per level; {}",
+                    rf.max_levels, rf.bound
+                ),
+            );
+            for l in &rf.levels {
+                line(
+                    &format!("  level {}", l.level),
+                    format!("eta {:?}, {} cells {:?}", l.eta, l.cells, l.cells_per_dim),
+                );
+            }
+        }
         line(
             "lipschitz L(u)",
             format!(

@@ -125,7 +125,7 @@ impl Executor for ReplayExecutor {
         params: &SamplingParams,
         _spec: &LipschitzSpec,
         _model: &str,
-        _revision: u32,
+        revision: u32,
         pairs: &[(u32, u32)],
         sink: &mut dyn FnMut(PairResult) -> Result<()>,
     ) -> Result<u64> {
@@ -161,6 +161,10 @@ impl Executor for ReplayExecutor {
             let mut blocks: Vec<SampleBlock> = Vec::new();
             for r in recs {
                 if let Record::Samples(b) = r {
+                    // refinement levels are revisions 1000·level: a level's samples only
+                    if b.revision / 1000 != revision / 1000 {
+                        continue;
+                    }
                     found_samples = true;
                     let (c, u) = (b.cell as usize, b.input as usize);
                     if c >= n_x || u >= n_u || b.n as usize != n {
@@ -182,9 +186,9 @@ impl Executor for ReplayExecutor {
                             if params.cover.is_some() { "cover-grid" } else { "random" },
                         );
                     }
-                    if params.cover.is_some() && b.count as u64 != params.samples {
+                    if (params.cover.is_some() || params.pairwise) && b.count as u64 != params.samples {
                         bail!(
-                            "the recording has {} cover-grid samples per pair, this replay needs {}",
+                            "the recording has {} cover-grid or pairwise samples per pair, this replay needs {}",
                             b.count,
                             params.samples
                         );

@@ -3,6 +3,7 @@
 
 use crate::output;
 use crate::plan::{model_for, prepare_with, LipschitzSource, Plan};
+use crate::refine;
 use anyhow::{bail, Context, Result};
 use ddabs_common::abstraction::{post_cells, Abstraction};
 use ddabs_common::config::{Resolved, SpecKind};
@@ -118,6 +119,8 @@ pub struct RunOutput {
     pub target_cells: Vec<bool>,
     /// The summary.
     pub summary: Summary,
+    /// The grid of the abstraction (the last level's, with refinement).
+    pub grid: ddabs_common::grid::Grid,
 }
 
 /// `summary.json`: the plan's keys and the results.
@@ -161,6 +164,11 @@ pub struct Summary {
     pub non_finite_detail: Option<String>,
     /// Tasks done per worker (empty for an in-process run).
     pub workers: BTreeMap<String, u64>,
+    /// Refinement: one entry per level run (`null` without `[refinement]`).
+    pub levels: Option<Vec<refine::LevelSummary>>,
+    /// The first level whose controller wins from the initial state (`null`: none, or no
+    /// refinement).
+    pub winning_level: Option<u32>,
     /// The result in words.
     pub result: String,
 }
@@ -464,7 +472,6 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
 
     // sampling and LPs; memory stays bounded by the abstraction
     let t_s = Instant::now();
-    let mut abs = Abstraction::new(grid, n_u);
     let mut bounds = Bounds {
         center: vec![0.0; n_x * n_u * n],
         radius: vec![0.0; n_x * n_u * n],
@@ -478,6 +485,12 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         .collect();
     let given = plan.lipschitz_source == LipschitzSource::Given;
     let cover_mode = params.cover.is_some();
+    // the pairwise bound's theta per pair, reused by finer refinement levels
+    let mut theta: Vec<(PairStatus, Vec<f64>, Vec<f64>)> = if params.pairwise {
+        vec![(PairStatus::LpFailed, Vec::new(), Vec::new()); n_x * n_u]
+    } else {
+        Vec::new()
+    };
     let mut simulations = plan.lipschitz_simulations;
     if skip {
         // every post provably leaves the domain: every pair is out of domain, no sample needed
@@ -552,6 +565,9 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         status[p] = b.status;
         bounds.center[p * n..(p + 1) * n].copy_from_slice(&b.center);
         bounds.radius[p * n..(p + 1) * n].copy_from_slice(&b.radius);
+        if params.pairwise {
+            theta[p] = (b.status, b.theta1.clone(), b.theta2.clone());
+        }
         Ok(())
     })?;
     }
@@ -564,13 +580,23 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
             raised[u] = true;
             let g = &r.config.growth;
             let old_gamma = plan.gamma[u];
-            let bias = bias_nominal(
-                max_slope[u],
-                g.epsilon,
-                g.bound_form,
-                &grid.radius(),
-                &params.w_bar,
-            );
+            let bias = if params.pairwise {
+                ddabs_common::scenario::bias_pairwise(
+                    max_slope[u],
+                    g.epsilon,
+                    g.bound_form,
+                    &grid.radius(),
+                    &params.w_bar,
+                )
+            } else {
+                bias_nominal(
+                    max_slope[u],
+                    g.epsilon,
+                    g.bound_form,
+                    &grid.radius(),
+                    &params.w_bar,
+                )
+            };
             plan.warnings.push(format!(
                 "input {u}: a sampled slope {} exceeded the estimated L {}; L was raised to it and gamma from {} to {}",
                 max_slope[u], plan.lipschitz[u], old_gamma, bias.gamma
@@ -594,6 +620,11 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
                     for v in &mut bounds.radius[p * n..(p + 1) * n] {
                         *v += shift;
                     }
+                    if params.pairwise {
+                        for v in &mut theta[p].2 {
+                            *v += bias.gamma - old_gamma;
+                        }
+                    }
                 } else {
                     redo.push((c as u32, u as u32));
                 }
@@ -610,6 +641,10 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
                         method[p] = res.bound.method;
                         status[p] = res.bound.status;
                         bounds.radius[p * n..(p + 1) * n].copy_from_slice(&res.bound.radius);
+                        if params.pairwise {
+                            let b = &res.bound;
+                            theta[p] = (b.status, b.theta1.clone(), b.theta2.clone());
+                        }
                         Ok(())
                     },
                 )?;
@@ -644,72 +679,73 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         };
         *methods.entry(name.to_string()).or_default() += 1;
     }
-    // posts
-    let mut lo = vec![0u32; n];
-    let mut hi = vec![0u32; n];
-    for p in 0..n_x * n_u {
-        let st = if status[p] != PairStatus::Valid {
-            status[p]
-        } else if post_cells(
-            grid,
-            &bounds.center[p * n..(p + 1) * n],
-            &bounds.radius[p * n..(p + 1) * n],
-            &mut lo,
-            &mut hi,
-        ) {
-            PairStatus::Valid
-        } else {
-            PairStatus::OutOfDomain
-        };
-        if st == PairStatus::Valid {
-            abs.set(p, st, &lo, &hi);
-        } else {
-            abs.status[p] = st;
-        }
-    }
+    let abs = build_abstraction(grid, n_u, &status, &bounds);
     seconds.insert("sampling".to_string(), t_s.elapsed().as_secs_f64());
-
-    // synthesis
     let t_g = Instant::now();
     let spec = &r.spec;
-    let avoid = if spec.avoid.is_empty() {
-        vec![false; n_x]
-    } else {
-        spec.avoid.cells_meeting(grid)
-    };
-    let minus_avoid =
-        |v: Vec<bool>| -> Vec<bool> { v.into_iter().zip(&avoid).map(|(a, b)| a && !b).collect() };
-    let mut cells = BTreeMap::new();
-    cells.insert("obstacle".to_string(), avoid.iter().filter(|&&b| b).count());
-    let (game, target_cells) = match spec.kind {
-        SpecKind::Safety => {
-            let safe = minus_avoid(spec.safe.cells_inside(grid));
-            cells.insert("safe".into(), safe.iter().filter(|&&b| b).count());
-            (games::safety(&abs, &safe), vec![false; n_x])
-        }
-        SpecKind::ReachAvoid => {
-            let t = minus_avoid(spec.target.cells_inside(grid));
-            cells.insert("target".into(), t.iter().filter(|&&b| b).count());
-            (games::reach_avoid(&abs, &t, &avoid), t)
-        }
-        SpecKind::ReachAndStay => {
-            let t = minus_avoid(spec.target.cells_inside(grid));
-            cells.insert("target".into(), t.iter().filter(|&&b| b).count());
-            (games::reach_and_stay(&abs, &t, &avoid), vec![false; n_x])
-        }
-        SpecKind::Recurrence => {
-            let ts: Vec<Vec<bool>> = spec
-                .targets
-                .iter()
-                .map(|t| minus_avoid(t.cells_inside(grid)))
-                .collect();
-            for (i, t) in ts.iter().enumerate() {
-                cells.insert(format!("target_{i}"), t.iter().filter(|&&b| b).count());
-            }
-            (games::recurrence(&abs, &ts, &avoid), vec![false; n_x])
-        }
-    };
+    let (game, target_cells, cells) = solve_game(r, grid, &abs);
     seconds.insert("synthesis".to_string(), t_g.elapsed().as_secs_f64());
+    let level0 = refine::Level {
+        grid: grid.clone(),
+        status,
+        bounds,
+        abs,
+        game,
+        target_cells,
+        cells,
+    };
+    let (level, levels, winning_level) = match &r.config.refinement {
+        None => (level0, None, None),
+        Some(rf) => {
+            let s0 = refine::summarize(
+                r,
+                0,
+                &level0,
+                0,
+                (n_x * n_u) as u64,
+                if params.pairwise {
+                    "solved the pairwise bound (2N samples per pair) on the starting grid"
+                } else {
+                    "solved the cover bound of every pair on the starting grid"
+                },
+                simulations,
+                t0.elapsed().as_secs_f64(),
+            );
+            let start = refine::Start {
+                params: &params,
+                lspec: &lspec,
+                model: &model,
+                theta: &theta,
+                radius_scale: scale,
+            };
+            let t_r = Instant::now();
+            let (last, mut more, sims) = if skip {
+                (level0, Vec::new(), 0)
+            } else {
+                refine::finer_levels(r, exec, &start, level0, rf.max_levels)?
+            };
+            simulations += sims;
+            seconds.insert("refinement".to_string(), t_r.elapsed().as_secs_f64());
+            let mut all = vec![s0];
+            all.append(&mut more);
+            let won = all
+                .iter()
+                .find(|l| l.initial_state_winning == Some(true))
+                .map(|l| l.level);
+            (last, Some(all), won)
+        }
+    };
+    let refine::Level {
+        grid: final_grid,
+        abs,
+        bounds,
+        game,
+        target_cells,
+        cells,
+        ..
+    } = level;
+    let grid = &final_grid;
+    let n_x = grid.len();
     seconds.insert("total".to_string(), t0.elapsed().as_secs_f64());
 
     let winning_cells = game.winning_cells();
@@ -781,6 +817,8 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         transitions: abs.transitions(),
         cells,
         seconds,
+        levels,
+        winning_level,
         result,
     };
     Ok(RunOutput {
@@ -790,7 +828,93 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         game,
         target_cells,
         summary,
+        grid: final_grid.clone(),
     })
+}
+
+/// The abstraction of `grid` from per-pair statuses and growth bounds: valid pairs get the cells
+/// their post box meets; a post that leaves the domain makes the pair out of domain.
+pub fn build_abstraction(
+    grid: &ddabs_common::grid::Grid,
+    n_u: usize,
+    status: &[PairStatus],
+    bounds: &Bounds,
+) -> Abstraction {
+    let n = grid.dim();
+    let n_x = grid.len();
+    let mut abs = Abstraction::new(grid, n_u);
+    let mut lo = vec![0u32; n];
+    let mut hi = vec![0u32; n];
+    for p in 0..n_x * n_u {
+        let st = if status[p] != PairStatus::Valid {
+            status[p]
+        } else if post_cells(
+            grid,
+            &bounds.center[p * n..(p + 1) * n],
+            &bounds.radius[p * n..(p + 1) * n],
+            &mut lo,
+            &mut hi,
+        ) {
+            PairStatus::Valid
+        } else {
+            PairStatus::OutOfDomain
+        };
+        if st == PairStatus::Valid {
+            abs.set(p, st, &lo, &hi);
+        } else {
+            abs.status[p] = st;
+        }
+    }
+    abs
+}
+
+/// Classifies the specification's sets on `grid` and solves the game on `abs`: the result, the
+/// target cells (reach-avoid) and the cell counts per class.
+pub fn solve_game(
+    r: &Resolved,
+    grid: &ddabs_common::grid::Grid,
+    abs: &Abstraction,
+) -> (GameResult, Vec<bool>, BTreeMap<String, usize>) {
+    let n_x = grid.len();
+    let spec = &r.spec;
+    let avoid = if spec.avoid.is_empty() {
+        vec![false; n_x]
+    } else {
+        spec.avoid.cells_meeting(grid)
+    };
+    let minus_avoid =
+        |v: Vec<bool>| -> Vec<bool> { v.into_iter().zip(&avoid).map(|(a, b)| a && !b).collect() };
+    let mut cells = BTreeMap::new();
+    cells.insert("obstacle".to_string(), avoid.iter().filter(|&&b| b).count());
+    let (game, target_cells) = match spec.kind {
+        SpecKind::Safety => {
+            let safe = minus_avoid(spec.safe.cells_inside(grid));
+            cells.insert("safe".into(), safe.iter().filter(|&&b| b).count());
+            (games::safety(abs, &safe), vec![false; n_x])
+        }
+        SpecKind::ReachAvoid => {
+            let t = minus_avoid(spec.target.cells_inside(grid));
+            cells.insert("target".into(), t.iter().filter(|&&b| b).count());
+            (games::reach_avoid(abs, &t, &avoid), t)
+        }
+        SpecKind::ReachAndStay => {
+            let t = minus_avoid(spec.target.cells_inside(grid));
+            cells.insert("target".into(), t.iter().filter(|&&b| b).count());
+            (games::reach_and_stay(abs, &t, &avoid), vec![false; n_x])
+        }
+        SpecKind::Recurrence => {
+            let ts: Vec<Vec<bool>> = spec
+                .targets
+                .iter()
+                .map(|t| minus_avoid(t.cells_inside(grid)))
+                .collect();
+            for (i, t) in ts.iter().enumerate() {
+                cells.insert(format!("target_{i}"), t.iter().filter(|&&b| b).count());
+            }
+            (games::recurrence(abs, &ts, &avoid), vec![false; n_x])
+        }
+    };
+    (game, target_cells, cells)
 }
 
 /// Writes a run's outputs into `dir`: `summary.json`, `controller.scs`, `abstraction.bin`.
@@ -801,10 +925,10 @@ pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
     output::write_atomic(&dir.join("config.toml"), r.text.as_bytes())?;
     let summary = serde_json::to_string_pretty(&out.summary)? + "\n";
     output::write_atomic(&dir.join("summary.json"), summary.as_bytes())?;
-    let scs = output::controller_scs(&r.state_grid, &r.input_grid, &out.game, &out.target_cells);
+    let scs = output::controller_scs(&out.grid, &r.input_grid, &out.game, &out.target_cells);
     output::write_atomic(&dir.join("controller.scs"), scs.as_bytes())?;
     let file = output::AbstractionFile {
-        state_grid: r.state_grid.clone(),
+        state_grid: out.grid.clone(),
         input_grid: r.input_grid.clone(),
         abstraction: out.abstraction.clone(),
         center: out.bounds.center.clone(),

@@ -824,3 +824,78 @@ fn a_given_m_below_the_data_is_caught_by_the_neighbour_check() {
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("4 columns"), "{}", stderr(&o));
 }
+
+const REFINE_COVER: &str = r#"
+seed = 1
+[system]
+simulator = "dcdc"
+[state]
+lb = [0.65, 4.95]
+ub = [1.65, 5.95]
+eta = [0.04, 0.04]
+[input]
+lb = [1]
+ub = [2]
+eta = [1]
+[growth]
+guarantee = "cover"
+[cover]
+counts = [2, 2, 1, 1]
+batches = 50
+[refinement]
+max_levels = 4
+[spec]
+kind = "reach-and-stay"
+initial = [0.7, 5.4]
+target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
+"#;
+
+#[test]
+fn a_refinement_run_stops_at_the_winning_level_and_replays() {
+    let d = tmp("refine");
+    let cfg = d.join("refine.toml");
+    std::fs::write(&cfg, REFINE_COVER).unwrap();
+    let cfg = cfg.display().to_string();
+    let (a, b) = (d.join("ip"), d.join("bus"));
+    let o = ddabs(&["run", &cfg, "--in-process", "--out", a.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("level 2:"), "{}", stdout(&o));
+    let o = ddabs(&["run", &cfg, "--sim-on-bus", "--out", b.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    same_files(&a, &b);
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(a.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s["winning_level"], 2);
+    let levels = s["levels"].as_array().unwrap();
+    assert_eq!(levels.len(), 3, "stops at the first winning level");
+    assert_eq!(levels[2]["cells"], 10_000);
+    assert_eq!(levels[2]["initial_state_winning"], true);
+    for k in [
+        "eta",
+        "valid_pairs",
+        "winning_cells",
+        "seconds",
+        "pairs_reused",
+        "pairs_solved",
+        "bounds",
+    ] {
+        assert!(levels[0].get(k).is_some(), "{k}");
+    }
+    assert_eq!(s["refinement"]["levels"].as_array().unwrap().len(), 4);
+    // the controller is on the winning level's grid
+    let scs = std::fs::read_to_string(a.join("controller.scs")).unwrap();
+    assert!(
+        scs.contains("0.01"),
+        "the finest eta in the controller's grid"
+    );
+    // a recording of every level replays to the same outputs
+    let out = d.join("replay");
+    let o = ddabs(&[
+        "replay",
+        b.join("recording").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    same_files(&a, &out);
+}

@@ -78,6 +78,7 @@ fn check_hulls(
         samples: sp.samples_per_pair,
         growth,
         cover: None,
+        pairwise: false,
     };
     let pairs: Vec<(u32, u32)> = (0..grid.len() as u32)
         .flat_map(|c| (0..inputs.len() as u32).map(move |u| (c, u)))
@@ -656,6 +657,7 @@ fn cover_bound_with_exact_m_equals_the_exact_hull_for_any_grid() {
                 samples: cg.points(),
                 growth,
                 cover: Some(cg),
+                pairwise: false,
             };
             let worst = cover_posts_contain_hulls(&sim, &sim, &params, RK4_TOL);
             assert!(
@@ -664,4 +666,105 @@ fn cover_bound_with_exact_m_equals_the_exact_hull_for_any_grid() {
             );
         }
     }
+}
+
+/// A whole refinement run in-process; returns the finest level's grid, statuses and bounds.
+fn refined_run(text: &str) -> ddabs_coordinator::run::RunOutput {
+    let r = ddabs_common::config::Resolved::parse(text).unwrap();
+    ddabs_coordinator::run::run(&r, &ddabs_coordinator::run::RunOptions::default()).unwrap()
+}
+
+/// Every valid post of the last level of a refinement run contains the exact hull.
+fn refined_posts_contain_hulls(out: &ddabs_coordinator::run::RunOutput, lin: &dyn Linear) -> usize {
+    let grid = &out.grid;
+    let n = grid.dim();
+    let n_u = out.plan.n_u;
+    let mut checked = 0;
+    for c in 0..grid.len() {
+        for u in 0..n_u {
+            let p = c * n_u + u;
+            if out.abstraction.status[p] != ddabs_common::growth::PairStatus::Valid {
+                continue;
+            }
+            let centre = grid.center_vec(c);
+            let (ec, er) = lin.exact_hull(
+                &centre,
+                &grid.radius(),
+                &out.plan.inputs[u],
+                &out.plan.w_bar,
+            );
+            for k in 0..n {
+                let (cc, rr) = (out.bounds.center[p * n + k], out.bounds.radius[p * n + k]);
+                assert!(
+                    cc - rr <= ec[k] - er[k] + RK4_TOL && cc + rr >= ec[k] + er[k] - RK4_TOL,
+                    "level grid {:?}, cell {c}, input {u}, coordinate {k}: post [{}, {}] misses the exact hull [{}, {}]",
+                    grid.eta,
+                    cc - rr,
+                    cc + rr,
+                    ec[k] - er[k],
+                    ec[k] + er[k]
+                );
+            }
+            checked += 1;
+        }
+    }
+    checked
+}
+
+const DCDC_REFINE: &str = r#"
+seed = 3
+[system]
+simulator = "dcdc"
+[state]
+lb = [0.65, 4.95]
+ub = [1.65, 5.95]
+eta = [0.2, 0.2]
+[input]
+lb = [1]
+ub = [2]
+eta = [1]
+[growth]
+bound_form = "affine"
+[lipschitz]
+batches = 100
+[refinement]
+max_levels = 3
+[spec]
+kind = "reach-and-stay"
+target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
+"#;
+
+/// Refinement with the paper's pairwise bound (2N samples per coarse pair, θ reused with finer
+/// radii around each fine cell's own nominal successor): the finest level's posts contain the
+/// exact hulls of their cells.
+#[test]
+fn refinement_reusing_the_pairwise_bound_contains_exact_hulls() {
+    let out = refined_run(DCDC_REFINE);
+    let levels = out.summary.levels.as_ref().unwrap();
+    assert_eq!(levels.len(), 3, "no initial state: every level runs");
+    assert_eq!(out.grid.n, vec![20, 20]);
+    assert!(levels[2].pairs_reused == 800 && levels[2].pairs_solved == 0);
+    let checked = refined_posts_contain_hulls(&out, &Dcdc::new(0.5, 5));
+    assert!(checked > 0, "no valid pair to check");
+}
+
+/// Refinement under the covering guarantee (re-solved where not yet winning, parent posts kept
+/// inside the winning domain): the finest level's posts contain the exact hulls.
+#[test]
+fn refinement_under_the_covering_guarantee_contains_exact_hulls() {
+    let text = DCDC_REFINE
+        .replace("bound_form = \"affine\"", "guarantee = \"cover\"")
+        .replace("max_levels = 3", "max_levels = 7");
+    let out = refined_run(&text);
+    let levels = out.summary.levels.as_ref().unwrap();
+    assert_eq!(levels.len(), 7);
+    assert!(
+        levels[6].winning_cells >= levels[5].winning_cells * 4,
+        "{levels:?}"
+    );
+    // cells winning at a level keep their parent's post at the next one
+    let kept: u64 = levels[1..].iter().map(|l| l.pairs_reused).sum();
+    assert!(kept > 0, "{levels:?}");
+    let checked = refined_posts_contain_hulls(&out, &Dcdc::new(0.5, 5));
+    assert!(checked > 1000, "{checked}");
 }

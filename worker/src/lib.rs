@@ -115,6 +115,42 @@ pub fn bound_from_successors(
     let x_hat = &xs[ns * n..(ns + 1) * n];
     let nominal = &succ[ns * n..(ns + 1) * n];
     let g = &params.growth[input as usize];
+    if ns == 0 {
+        // nominal successor only (a finer refinement level): the radius comes from elsewhere
+        let finite = nominal.iter().all(|v| v.is_finite());
+        let bound = ddabs_common::growth::GrowthBound {
+            status: if finite {
+                ddabs_common::growth::PairStatus::Valid
+            } else {
+                ddabs_common::growth::PairStatus::NonFinite
+            },
+            center: nominal.to_vec(),
+            radius: vec![0.0; n],
+            theta1: Vec::new(),
+            theta2: vec![0.0; n],
+            max_slope: 0.0,
+            method: ddabs_common::lp::LpMethod::ClosedForm,
+            detail: None,
+            m_refuted: None,
+        };
+        return PairResult { cell, input, bound };
+    }
+    if params.pairwise {
+        // rows over the pairs (d_a, d_b): spreads |x_a - x_b| against |x'_a - x'_b|, i.e. the
+        // nominal form with x̂ = 0 and nominal = 0 applied to the differences
+        let np = ns / 2;
+        let dx: Vec<f64> = (0..np * n).map(|i| xs[i] - xs[np * n + i]).collect();
+        let dw: Vec<f64> = (0..np * nw).map(|i| ws[i] - ws[np * nw + i]).collect();
+        let ds: Vec<f64> = (0..np * n).map(|i| succ[i] - succ[np * n + i]).collect();
+        let zero = vec![0.0; n];
+        let mut bound = growth_bound(g, &zero, &dx, &dw, &ds, &zero);
+        if nominal.iter().all(|v| v.is_finite()) {
+            bound.center = nominal.to_vec();
+        } else {
+            bound.status = ddabs_common::growth::PairStatus::NonFinite;
+        }
+        return PairResult { cell, input, bound };
+    }
     let mut bound = growth_bound(
         g,
         x_hat,

@@ -43,7 +43,8 @@ pub struct WorkerOptions {
 /// successors of every pair and of every Lipschitz batch of completed tasks.
 #[derive(Default)]
 pub struct RecordedSamples {
-    pairs: HashMap<(u32, u32), (u32, Vec<f64>)>,
+    /// Per (refinement level, cell, input): sample count and successors.
+    pairs: HashMap<(u32, u32, u32), (u32, Vec<f64>)>,
     batches: HashMap<(u32, u32), Vec<f64>>,
 }
 
@@ -59,7 +60,7 @@ impl RecordedSamples {
                     match r {
                         ddabs_recordings::Record::Samples(b) => {
                             out.pairs
-                                .entry((b.cell, b.input))
+                                .entry((b.revision / 1000, b.cell, b.input))
                                 .or_insert((b.count, b.successors));
                         }
                         ddabs_recordings::Record::Lipschitz(b) => {
@@ -77,17 +78,25 @@ impl RecordedSamples {
     }
 
     /// Successors for a request, or what the recording lacks.
-    fn answer(&self, task: &TaskKind, samples: u64, n: usize) -> Result<Vec<f64>, String> {
+    fn answer(
+        &self,
+        task: &TaskKind,
+        revision: u32,
+        samples: u64,
+        pairwise: bool,
+        n: usize,
+    ) -> Result<Vec<f64>, String> {
+        let level = revision / 1000;
         let mut out = Vec::new();
         match task {
             TaskKind::Bounds { pairs } => {
                 for &(c, u) in pairs {
-                    let Some((count, succ)) = self.pairs.get(&(c, u)) else {
+                    let Some((count, succ)) = self.pairs.get(&(level, c, u)) else {
                         return Err(format!(
                             "the recording lacks the samples of cell {c}, input {u}"
                         ));
                     };
-                    if (*count as u64) < samples {
+                    if (*count as u64) < samples || (pairwise && *count as u64 != samples) {
                         return Err(format!(
                             "the recording has {count} samples of cell {c}, input {u}; this run needs {samples}"
                         ));
@@ -431,7 +440,13 @@ async fn successors(
     let n = params.sampling.n();
     let expected = req.expected_points(n) * n;
     if let Some(rec) = &sh.opts.samples_from {
-        let v = rec.answer(task, params.sampling.samples, n)?;
+        let v = rec.answer(
+            task,
+            params.revision,
+            params.sampling.samples,
+            params.sampling.pairwise,
+            n,
+        )?;
         if v.len() != expected {
             return Err(format!(
                 "the recording holds {} values for {what}, {expected} expected",
@@ -606,12 +621,30 @@ async fn execute(
                     hi.extend(s.w_bar.iter().copied());
                     let mut extra = s.grid.center_vec(c as usize);
                     extra.extend(std::iter::repeat_n(0.0, s.n_w()));
+                    if s.pairwise {
+                        // all first draws, then all second draws and the nominal point
+                        blocks.push(KeyedBlock {
+                            stream: Stream::PairFirst as u64,
+                            cell: c as u64,
+                            input: u as u64,
+                            start: 0,
+                            count: s.samples / 2,
+                            lo: lo.clone(),
+                            hi: hi.clone(),
+                            u: s.inputs[u as usize].clone(),
+                            extra: Vec::new(),
+                        });
+                    }
                     blocks.push(KeyedBlock {
-                        stream: Stream::Nominal as u64,
+                        stream: if s.pairwise {
+                            Stream::PairSecond as u64
+                        } else {
+                            Stream::Nominal as u64
+                        },
                         cell: c as u64,
                         input: u as u64,
                         start: 0,
-                        count: s.samples,
+                        count: if s.pairwise { s.samples / 2 } else { s.samples },
                         lo,
                         hi,
                         u: s.inputs[u as usize].clone(),
@@ -775,6 +808,8 @@ pub fn record_bounds(
                 input: u,
                 stream: if s.cover.is_some() {
                     ddabs_common::cover::GRID_STREAM
+                } else if s.pairwise {
+                    Stream::PairFirst as u32
                 } else {
                     Stream::Nominal as u32
                 },

@@ -1,0 +1,341 @@
+//! Abstraction refinement (paper §5): levels of halving cells after the starting grid.
+//!
+//! - Scenario guarantee: the starting level's pairs carry the pairwise bound (θ₁, θ₂ from 2N
+//!   samples); every finer cell gets the radius `θ₁ r_fine + θ₂` of its parent pair around one
+//!   simulated successor of its own centre (w = 0). No new LP.
+//! - Covering guarantee: the pairs of cells not yet winning are re-solved with the nominal cover
+//!   bound on the finer grid (padding halves with the cells); cells inside the previous level's
+//!   winning domain keep their parent's post box, which contains their reachable set (sound) and
+//!   keeps them winning.
+//!
+//! The run stops at the first level whose controller wins from the initial state.
+
+use crate::run::{build_abstraction, solve_game, Bounds, Executor};
+use anyhow::{bail, Result};
+use ddabs_common::abstraction::Abstraction;
+use ddabs_common::config::Resolved;
+use ddabs_common::cover::{padding, CoverGrid};
+use ddabs_common::games::GameResult;
+use ddabs_common::grid::Grid;
+use ddabs_common::growth::{PairStatus, RadiusMode};
+use ddabs_common::protocol::LipschitzSpec;
+use ddabs_common::task::{PairResult, SamplingParams};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+/// One level of a refinement run, as `summary.json` lists it.
+#[derive(Clone, Debug, Serialize)]
+pub struct LevelSummary {
+    /// Level (0 = the starting grid).
+    pub level: u32,
+    /// Cell width.
+    pub eta: Vec<f64>,
+    /// Cells.
+    pub cells: usize,
+    /// Pairs with a valid post.
+    pub valid_pairs: usize,
+    /// Winning cells (target cells included for reach-type games).
+    pub winning_cells: usize,
+    /// Whether the initial state's cell wins.
+    pub initial_state_winning: Option<bool>,
+    /// Pairs whose growth bound came from a coarser level without new samples.
+    pub pairs_reused: u64,
+    /// Pairs solved on this level (sampled and bounded).
+    pub pairs_solved: u64,
+    /// What was reused and what was solved, in words.
+    pub bounds: String,
+    /// Simulations of this level.
+    pub simulations: u64,
+    /// Seconds this level took.
+    pub seconds: f64,
+}
+
+/// A level's abstraction and game.
+pub struct Level {
+    /// The grid.
+    pub grid: Grid,
+    /// Per-pair status as bounded (before the domain check).
+    pub status: Vec<PairStatus>,
+    /// Growth bounds.
+    pub bounds: Bounds,
+    /// The abstraction.
+    pub abs: Abstraction,
+    /// The game's result.
+    pub game: GameResult,
+    /// Target cells (reach-avoid).
+    pub target_cells: Vec<bool>,
+    /// Cells per class.
+    pub cells: BTreeMap<String, usize>,
+}
+
+/// Whether the initial state's cell wins on `level`.
+pub fn initial_wins(r: &Resolved, level: &Level) -> Option<bool> {
+    r.spec.initial.as_ref().map(|x0| {
+        level
+            .grid
+            .cell_of(x0)
+            .map(|c| level.game.winning[c])
+            .unwrap_or(false)
+    })
+}
+
+/// The summary entry of a level.
+#[allow(clippy::too_many_arguments)]
+pub fn summarize(
+    r: &Resolved,
+    l: u32,
+    level: &Level,
+    reused: u64,
+    solved: u64,
+    bounds: &str,
+    simulations: u64,
+    seconds: f64,
+) -> LevelSummary {
+    LevelSummary {
+        level: l,
+        eta: level.grid.eta.clone(),
+        cells: level.grid.len(),
+        valid_pairs: level.abs.valid_pairs(),
+        winning_cells: level.game.winning_cells(),
+        initial_state_winning: initial_wins(r, level),
+        pairs_reused: reused,
+        pairs_solved: solved,
+        bounds: bounds.to_string(),
+        simulations,
+        seconds,
+    }
+}
+
+/// Everything the finer levels need from the starting one.
+pub struct Start<'a> {
+    /// The run's (level-0) sampling parameters.
+    pub params: &'a SamplingParams,
+    /// The estimation's spec (for the executor).
+    pub lspec: &'a LipschitzSpec,
+    /// The model name.
+    pub model: &'a str,
+    /// Status, θ₁ (row-major n × n, empty in the constant form) and θ₂ per level-0 pair
+    /// (pairwise).
+    pub theta: &'a [(PairStatus, Vec<f64>, Vec<f64>)],
+    /// Scale applied to every post radius (the `radius_scale` test hook).
+    pub radius_scale: f64,
+}
+
+/// Runs the finer levels after `first`, until the initial state wins or `max_levels` is reached.
+/// Returns the last level, one summary per finer level and the simulations made.
+pub fn finer_levels(
+    r: &Resolved,
+    exec: &mut dyn Executor,
+    start: &Start,
+    first: Level,
+    max_levels: u32,
+) -> Result<(Level, Vec<LevelSummary>, u64)> {
+    let params = start.params;
+    let n = params.n();
+    let n_u = params.inputs.len();
+    let mut cur = first;
+    let mut out = Vec::new();
+    let mut simulations = 0u64;
+    let coarse0 = cur.grid.clone();
+    for l in 1..max_levels {
+        if initial_wins(r, &cur).unwrap_or(false) {
+            break;
+        }
+        let t = Instant::now();
+        let Some(fine) = cur.grid.refined() else {
+            bail!("refinement level {l}: the grid cannot be refined further");
+        };
+        let n_x = fine.len();
+        let r_fine = fine.radius();
+        let mut status = vec![PairStatus::Valid; n_x * n_u];
+        let mut bounds = Bounds {
+            center: vec![0.0; n_x * n_u * n],
+            radius: vec![0.0; n_x * n_u * n],
+        };
+        let revision = 1000 * l;
+        let (reused, solved, sims, words);
+        if params.pairwise {
+            // one nominal successor per fine pair; theta of the level-0 ancestor
+            let mut p = params.clone();
+            p.grid = fine.clone();
+            p.samples = 0;
+            p.pairwise = false;
+            let pairs: Vec<(u32, u32)> = (0..n_x as u32)
+                .flat_map(|c| (0..n_u as u32).map(move |u| (c, u)))
+                .collect();
+            let level0: Vec<usize> = (0..n_x).map(|c| ancestor(&fine, &coarse0, c)).collect();
+            sims = exec.bounds(
+                &p,
+                start.lspec,
+                start.model,
+                revision,
+                &pairs,
+                &mut |res: PairResult| {
+                    let c = res.cell as usize;
+                    let u = res.input as usize;
+                    let q = c * n_u + u;
+                    let parent = level0[c] * n_u + u;
+                    let b = &res.bound;
+                    if b.center.len() != n {
+                        bail!(
+                            "a nominal successor of dimension {}, not {n}",
+                            b.center.len()
+                        );
+                    }
+                    let (st0, th1, th2) = &start.theta[parent];
+                    bounds.center[q * n..(q + 1) * n].copy_from_slice(&b.center);
+                    for k in 0..n {
+                        let mut lam = th2[k];
+                        if !th1.is_empty() {
+                            for j in 0..n {
+                                lam += th1[k * n + j] * r_fine[j];
+                            }
+                        }
+                        if params.growth[u].radius_mode == RadiusMode::Paper {
+                            lam += params.growth[u].gamma;
+                        }
+                        bounds.radius[q * n + k] = lam * start.radius_scale;
+                    }
+                    // an invalid ancestor bound (LP failed, θ₂ at its bound, non-finite) stays invalid
+                    status[q] = if b.status != PairStatus::Valid {
+                        b.status
+                    } else {
+                        *st0
+                    };
+                    Ok(())
+                },
+            )?;
+            reused = (n_x * n_u) as u64;
+            solved = 0;
+            words = format!(
+                "reused the level-0 pairwise bound (theta_1 r + theta_2 with r = {r_fine:?}) around one nominal \
+                 successor per pair"
+            );
+        } else {
+            // covering guarantee: re-solve the pairs of cells not yet winning
+            let Some(cg) = &params.cover else {
+                bail!("refinement needs the pairwise bound or the covering guarantee");
+            };
+            let rho: Vec<f64> = r_fine.iter().chain(&params.w_bar).copied().collect();
+            let grid_f = CoverGrid::new(cg.counts.clone(), &rho);
+            let mut p = params.clone();
+            p.grid = fine.clone();
+            for g in &mut p.growth {
+                g.cell_radius = r_fine.clone();
+                g.weight_radius = r_fine.clone();
+                if let Some(t) = &mut g.cover {
+                    t.shrink = grid_f.half_spacing[..n].to_vec();
+                    t.padding = padding(&t.m, n, &grid_f.half_spacing);
+                }
+            }
+            p.cover = Some(grid_f);
+            let mut redo = Vec::new();
+            let mut kept = 0u64;
+            for c in 0..n_x {
+                let pc = fine.parent(&cur.grid, c);
+                for u in 0..n_u {
+                    let q = c * n_u + u;
+                    if cur.game.winning[pc] {
+                        let pq = pc * n_u + u;
+                        status[q] = cur.status[pq];
+                        bounds.center[q * n..(q + 1) * n]
+                            .copy_from_slice(&cur.bounds.center[pq * n..(pq + 1) * n]);
+                        bounds.radius[q * n..(q + 1) * n]
+                            .copy_from_slice(&cur.bounds.radius[pq * n..(pq + 1) * n]);
+                        kept += 1;
+                    } else {
+                        redo.push((c as u32, u as u32));
+                    }
+                }
+            }
+            let d = n + params.n_w();
+            sims = exec.bounds(
+                &p,
+                start.lspec,
+                start.model,
+                revision,
+                &redo,
+                &mut |res: PairResult| {
+                    let q = res.cell as usize * n_u + res.input as usize;
+                    let b = &res.bound;
+                    if b.center.len() != n || b.radius.len() != n {
+                        bail!("a growth bound of dimension {}, not {n}", b.center.len());
+                    }
+                    if let Some(m) = &b.m_refuted {
+                        bail!(
+                            "refinement level {l}, cell {} (centre {:?}), input {}: neighbouring grid samples {:?} and \
+                             {:?} show a slope {} of x_{} with respect to coordinate {} of {d} above M = {}; the \
+                             covering guarantee would not hold",
+                            res.cell,
+                            fine.center_vec(res.cell as usize),
+                            res.input,
+                            m.points[0],
+                            m.points[1],
+                            m.slope,
+                            m.k,
+                            m.j,
+                            m.m
+                        );
+                    }
+                    status[q] = b.status;
+                    bounds.center[q * n..(q + 1) * n].copy_from_slice(&b.center);
+                    for k in 0..n {
+                        bounds.radius[q * n + k] = b.radius[k] * start.radius_scale;
+                    }
+                    Ok(())
+                },
+            )?;
+            reused = kept;
+            solved = redo.len() as u64;
+            words = format!(
+                "re-solved the cover bound of the {solved} pairs of cells not yet winning (padding for cells of radius \
+                 {r_fine:?}); the {kept} pairs of cells inside the previous winning domain kept their parent's post"
+            );
+        }
+        let abs = build_abstraction(&fine, n_u, &status, &bounds);
+        let (game, target_cells, cells) = solve_game(r, &fine, &abs);
+        let level = Level {
+            grid: fine,
+            status,
+            bounds,
+            abs,
+            game,
+            target_cells,
+            cells,
+        };
+        simulations += sims;
+        let s = summarize(
+            r,
+            l,
+            &level,
+            reused,
+            solved,
+            &words,
+            sims,
+            t.elapsed().as_secs_f64(),
+        );
+        tracing::info!(
+            level = l,
+            cells = s.cells,
+            winning = s.winning_cells,
+            initial = ?s.initial_state_winning,
+            "refinement level done"
+        );
+        out.push(s);
+        cur = level;
+    }
+    Ok((cur, out, simulations))
+}
+
+/// The level-0 cell holding cell `c` of a finer grid `fine`.
+fn ancestor(fine: &Grid, coarse0: &Grid, c: usize) -> usize {
+    let d = fine.dim();
+    let mut idx = vec![0u32; d];
+    fine.index(c, &mut idx);
+    for k in 0..d {
+        let f = fine.n[k] / coarse0.n[k];
+        idx[k] /= f.max(1);
+    }
+    coarse0.id(&idx)
+}
