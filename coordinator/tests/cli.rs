@@ -614,7 +614,9 @@ fn the_power_system_plan_says_no_controller_can_come_out_and_why() {
     );
     let s: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(d.join("summary.json")).unwrap()).unwrap();
-    assert_eq!(s["winning_cells"], 0);
+    // target cells count as winning (the specification already holds there); nothing else wins
+    assert_eq!(s["winning_cells_outside_target"], 0);
+    assert_eq!(s["winning_cells"], s["cells"]["target"]);
     assert_eq!(s["valid_pairs"], 0);
     assert_eq!(
         s["simulations_done"], s["lipschitz_simulations"],
