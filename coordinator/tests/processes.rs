@@ -268,7 +268,7 @@ fn a_worker_killed_half_way_changes_nothing() {
     assert_eq!(files, 2, "one recording file per worker");
 }
 
-fn run_with_sim(tag: &str, sims: &[&[&str]]) -> (Output, PathBuf) {
+fn run_with_sim(tag: &str, sims: &[&[&str]]) -> (Output, PathBuf, Tmp) {
     let d = tmp(tag);
     let cfg = example("dcdc-quick.toml");
     let ep = format!("tcp/127.0.0.1:{}", free_port());
@@ -281,13 +281,13 @@ fn run_with_sim(tag: &str, sims: &[&[&str]]) -> (Output, PathBuf) {
         keep.push(spawn(&args));
     }
     let _w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
-    (wait(&mut coord, Duration::from_secs(120)), out)
+    (wait(&mut coord, Duration::from_secs(120)), out, d)
 }
 
 #[test]
 fn a_simulator_answering_nan_makes_pairs_invalid_not_the_run() {
     let _turn = serial();
-    let (o, out) = run_with_sim("nan", &[&["--fault", "nan"]]);
+    let (o, out, _dir) = run_with_sim("nan", &[&["--fault", "nan"]]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let s: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
@@ -302,7 +302,7 @@ fn a_simulator_answering_nan_makes_pairs_invalid_not_the_run() {
 #[test]
 fn a_simulator_answering_the_wrong_length_stops_the_run_with_a_clear_error() {
     let _turn = serial();
-    let (o, out) = run_with_sim("short", &[&["--fault", "short"]]);
+    let (o, out, _dir) = run_with_sim("short", &[&["--fault", "short"]]);
     assert_eq!(o.status.code(), Some(1));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(
@@ -318,7 +318,7 @@ fn a_simulator_answering_the_wrong_length_stops_the_run_with_a_clear_error() {
 #[test]
 fn a_simulator_of_an_old_protocol_version_is_named() {
     let _turn = serial();
-    let (o, out) = run_with_sim("old", &[&["--fault", "old-version"]]);
+    let (o, out, _dir) = run_with_sim("old", &[&["--fault", "old-version"]]);
     assert_eq!(o.status.code(), Some(1));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(
@@ -331,7 +331,7 @@ fn a_simulator_of_an_old_protocol_version_is_named() {
 #[test]
 fn a_bad_simulator_next_to_a_good_one_is_routed_around() {
     let _turn = serial();
-    let (o, out) = run_with_sim("mixed", &[&["--fault", "short"], &[]]);
+    let (o, out, _dir) = run_with_sim("mixed", &[&["--fault", "short"], &[]]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let emb = out.parent().unwrap().join("embedded");
     embedded(&example("dcdc-quick.toml"), &emb);
