@@ -901,3 +901,24 @@ fn a_refinement_run_stops_at_the_winning_level_and_replays() {
     assert!(o.status.success(), "{}", stderr(&o));
     same_files(&a, &out);
 }
+
+#[test]
+fn the_disturbed_dcdc_wins_under_the_covering_guarantee() {
+    let d = tmp("dcdc-cover-disturbed");
+    let o = ddabs(&[
+        "run",
+        &example("dcdc-cover-disturbed.toml"),
+        "--in-process",
+        "--record",
+        "none",
+        "--out",
+        d.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s["guarantee"], "cover");
+    assert_eq!(s["w_bar"], serde_json::json!([0.01, 0.0]));
+    assert_eq!(s["initial_state_winning"], true);
+    assert!(s["winning_cells"].as_u64().unwrap() > 30_000);
+}
