@@ -19,7 +19,7 @@ use ddabs_common::task::PairResult;
 use ddabs_sim_adapters::bus::{self, BusError};
 use ddabs_sim_adapters::Simulator;
 use rayon::prelude::*;
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::Mutex;
@@ -127,7 +127,7 @@ struct Shared {
     pool: rayon::ThreadPool,
     params: Mutex<HashMap<String, Arc<RunParams>>>,
     /// simulators that answered a request wrongly, per run (never asked again in that run)
-    bad_sims: Mutex<HashSet<String>>,
+    bad_sims: Mutex<HashMap<String, String>>,
     done_tasks: std::sync::atomic::AtomicU64,
     /// one recording file per run, written by this worker
     recorders: std::sync::Mutex<HashMap<String, ddabs_recordings::Writer>>,
@@ -212,7 +212,7 @@ pub async fn run_worker(
         opts: opts.clone(),
         pool,
         params: Mutex::new(HashMap::new()),
-        bad_sims: Mutex::new(HashSet::new()),
+        bad_sims: Mutex::new(HashMap::new()),
         done_tasks: std::sync::atomic::AtomicU64::new(0),
         recorders: std::sync::Mutex::new(HashMap::new()),
     });
@@ -479,7 +479,7 @@ async fn successors(
         let bad = sh.bad_sims.lock().await.clone();
         let usable: Vec<&(String, u32)> = sims
             .iter()
-            .filter(|(id, _)| !bad.contains(&format!("{run}/{id}")))
+            .filter(|(id, _)| !bad.contains_key(&format!("{run}/{id}")))
             .collect();
         if usable.is_empty() {
             if !sims.is_empty() || !errors.is_empty() {
@@ -487,7 +487,16 @@ async fn successors(
                     "no simulator of model `{}` answered {what} properly: {}",
                     params.model,
                     if errors.is_empty() {
-                        "every live simulator failed earlier in this run".to_string()
+                        // name why each was set aside, as the task that found out did
+                        let mut why: Vec<String> = sims
+                            .iter()
+                            .filter_map(|(id, _)| bad.get(&format!("{run}/{id}")).cloned())
+                            .collect();
+                        why.sort();
+                        format!(
+                            "every live simulator failed earlier in this run ({})",
+                            why.join("; ")
+                        )
                     } else {
                         errors.join("; ")
                     }
@@ -514,7 +523,10 @@ async fn successors(
                     "simulator {id} speaks protocol version {version}, this worker {PROTOCOL_VERSION}; upgrade the {}",
                     if *version < PROTOCOL_VERSION { "simulator" } else { "worker" }
                 ));
-                sh.bad_sims.lock().await.insert(format!("{run}/{id}"));
+                sh.bad_sims.lock().await.insert(
+                    format!("{run}/{id}"),
+                    errors.last().cloned().unwrap_or_default(),
+                );
                 continue;
             }
             let timeout = Duration::from_secs(60 + (expected as u64 / 200_000));
@@ -553,7 +565,10 @@ async fn successors(
                 "{}",
                 errors.last().map(String::as_str).unwrap_or("")
             );
-            sh.bad_sims.lock().await.insert(format!("{run}/{id}"));
+            sh.bad_sims.lock().await.insert(
+                format!("{run}/{id}"),
+                errors.last().cloned().unwrap_or_default(),
+            );
         }
         tokio::time::sleep(wait).await;
         wait = (wait * 2).min(Duration::from_secs(5));
