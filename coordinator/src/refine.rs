@@ -10,7 +10,7 @@
 //!
 //! The run stops at the first level whose controller wins from the initial state.
 
-use crate::run::{build_abstraction, solve_game, Bounds, Executor};
+use crate::run::{build_abstraction, m_refuted_message, solve_game, Bounds, Executor};
 use anyhow::{bail, Result};
 use ddabs_common::abstraction::Abstraction;
 use ddabs_common::config::Resolved;
@@ -120,6 +120,8 @@ pub struct Start<'a> {
     pub theta: &'a [(PairStatus, Vec<f64>, Vec<f64>)],
     /// Scale applied to every post radius (the `radius_scale` test hook).
     pub radius_scale: f64,
+    /// The covering guarantee's plan (for error messages).
+    pub cover: Option<&'a crate::plan::CoverPlan>,
 }
 
 /// Runs the finer levels after `first`, until the initial state wins or `max_levels` is reached.
@@ -249,7 +251,6 @@ pub fn finer_levels(
                     }
                 }
             }
-            let d = n + params.n_w();
             sims = exec.bounds(
                 &p,
                 start.lspec,
@@ -264,18 +265,15 @@ pub fn finer_levels(
                     }
                     if let Some(m) = &b.m_refuted {
                         bail!(
-                            "refinement level {l}, cell {} (centre {:?}), input {}: neighbouring grid samples {:?} and \
-                             {:?} show a slope {} of x_{} with respect to coordinate {} of {d} above M = {}; the \
-                             covering guarantee would not hold",
-                            res.cell,
-                            fine.center_vec(res.cell as usize),
-                            res.input,
-                            m.points[0],
-                            m.points[1],
-                            m.slope,
-                            m.k,
-                            m.j,
-                            m.m
+                            "refinement level {l}: {}",
+                            m_refuted_message(
+                                &fine,
+                                &p,
+                                res.cell,
+                                res.input as usize,
+                                m,
+                                start.cover
+                            )
                         );
                     }
                     status[q] = b.status;

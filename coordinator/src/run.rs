@@ -525,25 +525,9 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         }
         max_slope[u] = max_slope[u].max(b.max_slope);
         if let Some(m) = &b.m_refuted {
-            let name = |j: usize| if j < n { format!("x_{j}") } else { format!("w_{}", j - n) };
             bail!(
-                "cell {} (centre {:?}), input {} ({:?}): neighbouring grid samples {:?} and {:?} show a slope {} of \
-                 successor coordinate x_{} with respect to {} above M = {}; the covering guarantee would not hold. {}",
-                res.cell,
-                grid.center_vec(res.cell as usize),
-                u,
-                params.inputs[u],
-                m.points[0],
-                m.points[1],
-                m.slope,
-                m.k,
-                name(m.j as usize),
-                m.m,
-                if plan.cover.as_ref().is_some_and(|c| c.m_source == LipschitzSource::Given) {
-                    "M was given in the configuration: give a larger `cover.m`"
-                } else {
-                    "M was estimated: estimate it with more batches or a smaller `cover.delta`, or give `cover.m`"
-                },
+                "{}",
+                m_refuted_message(grid, &params, res.cell, u, m, plan.cover.as_ref())
             );
         }
         if cover_mode {
@@ -717,6 +701,7 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
                 model: &model,
                 theta: &theta,
                 radius_scale: scale,
+                cover: plan.cover.as_ref(),
             };
             let t_r = Instant::now();
             let (last, mut more, sims) = if skip {
@@ -830,6 +815,43 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         summary,
         grid: final_grid.clone(),
     })
+}
+
+/// The error of a run whose matrix M the neighbour check refuted, with everything a user needs
+/// to act on it.
+pub fn m_refuted_message(
+    grid: &ddabs_common::grid::Grid,
+    params: &SamplingParams,
+    cell: u32,
+    input: usize,
+    m: &ddabs_common::growth::MRefutation,
+    cover: Option<&crate::plan::CoverPlan>,
+) -> String {
+    let n = grid.dim();
+    let j = m.j as usize;
+    let wrt = if j < n {
+        format!("x_{j}")
+    } else {
+        format!("w_{}", j - n)
+    };
+    format!(
+        "cell {cell} (centre {:?}, eta {:?}), input {input} ({:?}): neighbouring grid samples {:?} and {:?} show a \
+         slope {} of successor coordinate x_{} with respect to {wrt} above M = {}; the covering guarantee would not \
+         hold. {}",
+        grid.center_vec(cell as usize),
+        grid.eta,
+        params.inputs[input],
+        m.points[0],
+        m.points[1],
+        m.slope,
+        m.k,
+        m.m,
+        if cover.is_some_and(|c| c.m_source == LipschitzSource::Given) {
+            "M was given in the configuration: give a larger `cover.m`"
+        } else {
+            "M was estimated: estimate it with more batches or a smaller `cover.delta`, or give `cover.m`"
+        },
+    )
 }
 
 /// The abstraction of `grid` from per-pair statuses and growth bounds: valid pairs get the cells

@@ -1,5 +1,7 @@
 //! The `ddabs` binary as a user runs it.
 
+mod common;
+use common::Tmp;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -22,35 +24,8 @@ fn example(name: &str) -> String {
     root().join("examples").join(name).display().to_string()
 }
 
-/// A scratch folder, removed when the test passes (kept after a failure, to look at).
-struct Tmp(PathBuf);
-
-impl std::ops::Deref for Tmp {
-    type Target = Path;
-    fn deref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl AsRef<Path> for Tmp {
-    fn as_ref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl Drop for Tmp {
-    fn drop(&mut self) {
-        if !std::thread::panicking() {
-            let _ = std::fs::remove_dir_all(&self.0);
-        }
-    }
-}
-
 fn tmp(name: &str) -> Tmp {
-    let d = std::env::temp_dir().join(format!("ddabs-cli-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    Tmp(d)
+    common::scratch("cli", name)
 }
 
 fn stdout(o: &Output) -> String {
@@ -132,7 +107,7 @@ fn run_quick(dir: &Path, extra: &[&str]) -> serde_json::Value {
     args.extend_from_slice(extra);
     let o = ddabs(&args);
     assert!(o.status.success(), "{}", stderr(&o));
-    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
+    common::summary(dir)
 }
 
 #[test]
@@ -571,8 +546,7 @@ fn a_replay_can_solve_another_specification() {
         spec.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value = common::summary(&out);
     assert_eq!(s["spec"], "safety");
     assert_eq!(s["cells"]["safe"], 400);
     // the abstraction is the recorded one; only the game changed
@@ -612,8 +586,7 @@ fn the_power_system_plan_says_no_controller_can_come_out_and_why() {
         "{}",
         stdout(&o)
     );
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(d.join("summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value = common::summary(&d);
     // target cells count as winning (the specification already holds there); nothing else wins
     assert_eq!(s["winning_cells_outside_target"], 0);
     assert_eq!(s["winning_cells"], s["cells"]["target"]);
@@ -679,8 +652,7 @@ fn falsify_finds_nothing_on_dcdc_and_the_planted_violation_on_a_shrunk_post() {
         out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value = common::summary(&out);
     assert!(s["confidence"].as_str().unwrap().starts_with("NOT VALID"));
     let o = ddabs(&[
         "falsify",
@@ -705,7 +677,7 @@ fn run_cover_quick(dir: &Path, extra: &[&str]) -> serde_json::Value {
     args.extend_from_slice(extra);
     let o = ddabs(&args);
     assert!(o.status.success(), "{}", stderr(&o));
-    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
+    common::summary(dir)
 }
 
 #[test]
@@ -865,8 +837,7 @@ fn a_refinement_run_stops_at_the_winning_level_and_replays() {
     let o = ddabs(&["run", &cfg, "--sim-on-bus", "--out", b.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
     same_files(&a, &b);
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(a.join("summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value = common::summary(&a);
     assert_eq!(s["winning_level"], 2);
     let levels = s["levels"].as_array().unwrap();
     assert_eq!(levels.len(), 3, "stops at the first winning level");
@@ -915,8 +886,7 @@ fn the_disturbed_dcdc_wins_under_the_covering_guarantee() {
         d.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(d.join("summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value = common::summary(&d);
     assert_eq!(s["guarantee"], "cover");
     assert_eq!(s["w_bar"], serde_json::json!([0.01, 0.0]));
     assert_eq!(s["initial_state_winning"], true);

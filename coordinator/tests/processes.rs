@@ -1,5 +1,7 @@
 //! Multi-process tests: coordinator, workers and simulators as separate OS processes on loopback.
 
+mod common;
+use common::Tmp;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
@@ -18,35 +20,8 @@ fn example(name: &str) -> String {
         .to_string()
 }
 
-/// A scratch folder, removed when the test passes (kept after a failure, to look at).
-struct Tmp(PathBuf);
-
-impl std::ops::Deref for Tmp {
-    type Target = Path;
-    fn deref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl AsRef<Path> for Tmp {
-    fn as_ref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl Drop for Tmp {
-    fn drop(&mut self) {
-        if !std::thread::panicking() {
-            let _ = std::fs::remove_dir_all(&self.0);
-        }
-    }
-}
-
 fn tmp(name: &str) -> Tmp {
-    let d = std::env::temp_dir().join(format!("ddabs-proc-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    Tmp(d)
+    common::scratch("proc", name)
 }
 
 fn free_port() -> u16 {
@@ -161,9 +136,7 @@ fn same_outputs(a: &Path, b: &Path) {
         );
     }
     let strip = |p: &Path| {
-        let mut v: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(p.join("summary.json")).unwrap())
-                .unwrap();
+        let mut v: serde_json::Value = common::summary(p);
         let o = v.as_object_mut().unwrap();
         o.remove("seconds");
         o.remove("workers");
@@ -202,8 +175,7 @@ fn separate_processes_match_the_embedded_run() {
     let emb = d.join("embedded");
     embedded(&cfg, &emb);
     same_outputs(&out, &emb);
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value = common::summary(&out);
     assert_eq!(
         s["workers"].as_object().unwrap().len(),
         2,
@@ -289,8 +261,7 @@ fn a_simulator_answering_nan_makes_pairs_invalid_not_the_run() {
     let _turn = serial();
     let (o, out, _dir) = run_with_sim("nan", &[&["--fault", "nan"]]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value = common::summary(&out);
     assert!(
         s["non_finite_pairs"].as_u64().unwrap() > 0,
         "{}",
@@ -390,8 +361,7 @@ fn the_python_simulator_serves_a_run_to_completion() {
         "coordinator: {} (is the eclipse-zenoh Python package installed?)",
         String::from_utf8_lossy(&o.stderr)
     );
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value = common::summary(&out);
     assert_eq!(s["simulator"], "pendulum");
     assert_eq!(s["n_x"], 100);
     assert_eq!(s["n_u"], 3);

@@ -387,27 +387,32 @@ fn cover_posts_contain_hulls(
     worst
 }
 
-const DCDC_COVER: &str = r#"
-seed = 5
+/// A dcdc configuration: X of the core example with square cells of width `eta`, inputs
+/// {1, 2}, reach-and-stay, and the sections `extra` (growth, cover, refinement, ...).
+fn dcdc_config(seed: u64, eta: f64, extra: &str) -> String {
+    format!(
+        r#"
+seed = {seed}
 [system]
 simulator = "dcdc"
 [state]
 lb = [0.65, 4.95]
 ub = [1.65, 5.95]
-eta = [0.1, 0.1]
+eta = [{eta}, {eta}]
 [input]
 lb = [1]
 ub = [2]
 eta = [1]
-[growth]
-guarantee = "cover"
-[cover]
-batches = 100
-pairs_per_batch = 50
+{extra}
 [spec]
 kind = "reach-and-stay"
-target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
-"#;
+target = [{{ lo = [1.1, 5.4], hi = [1.6, 5.9] }}]
+"#
+    )
+}
+
+const DCDC_COVER: &str =
+    "[growth]\nguarantee = \"cover\"\n[cover]\nbatches = 100\npairs_per_batch = 50\n";
 
 /// The covering guarantee end to end on dcdc (plan: M estimated, grid chosen; worker: grid
 /// samples, padded bound), with and without a disturbance and in both bound forms: every post
@@ -421,14 +426,15 @@ fn dcdc_cover_posts_contain_exact_hulls() {
         "bound_form = \"affine\"\n",
         "[disturbance]\nbound = [0.01, 0.0]\n",
     ] {
-        let text = if extra.starts_with('[') {
-            DCDC_COVER.replace("[spec]", &format!("{extra}[spec]"))
+        let sections = if extra.starts_with('[') {
+            format!("{DCDC_COVER}{extra}")
         } else {
             DCDC_COVER.replace(
                 "guarantee = \"cover\"\n",
                 &format!("guarantee = \"cover\"\n{extra}"),
             )
         };
+        let text = dcdc_config(5, 0.1, &sections);
         let (_, params) = planned(&text);
         assert!(params.cover.is_some());
         let worst = cover_posts_contain_hulls(&sim, &sim, &params, RK4_TOL);
@@ -711,35 +717,15 @@ fn refined_posts_contain_hulls(out: &ddabs_coordinator::run::RunOutput, lin: &dy
     checked
 }
 
-const DCDC_REFINE: &str = r#"
-seed = 3
-[system]
-simulator = "dcdc"
-[state]
-lb = [0.65, 4.95]
-ub = [1.65, 5.95]
-eta = [0.2, 0.2]
-[input]
-lb = [1]
-ub = [2]
-eta = [1]
-[growth]
-bound_form = "affine"
-[lipschitz]
-batches = 100
-[refinement]
-max_levels = 3
-[spec]
-kind = "reach-and-stay"
-target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
-"#;
+const DCDC_REFINE: &str =
+    "[growth]\nbound_form = \"affine\"\n[lipschitz]\nbatches = 100\n[refinement]\nmax_levels = 3\n";
 
 /// Refinement with the paper's pairwise bound (2N samples per coarse pair, θ reused with finer
 /// radii around each fine cell's own nominal successor): the finest level's posts contain the
 /// exact hulls of their cells.
 #[test]
 fn refinement_reusing_the_pairwise_bound_contains_exact_hulls() {
-    let out = refined_run(DCDC_REFINE);
+    let out = refined_run(&dcdc_config(3, 0.2, DCDC_REFINE));
     let levels = out.summary.levels.as_ref().unwrap();
     assert_eq!(levels.len(), 3, "no initial state: every level runs");
     assert_eq!(out.grid.n, vec![20, 20]);
@@ -752,9 +738,10 @@ fn refinement_reusing_the_pairwise_bound_contains_exact_hulls() {
 /// inside the winning domain): the finest level's posts contain the exact hulls.
 #[test]
 fn refinement_under_the_covering_guarantee_contains_exact_hulls() {
-    let text = DCDC_REFINE
+    let sections = DCDC_REFINE
         .replace("bound_form = \"affine\"", "guarantee = \"cover\"")
         .replace("max_levels = 3", "max_levels = 7");
+    let text = dcdc_config(3, 0.2, &sections);
     let out = refined_run(&text);
     let levels = out.summary.levels.as_ref().unwrap();
     assert_eq!(levels.len(), 7);
