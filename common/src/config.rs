@@ -114,10 +114,42 @@ pub enum Guarantee {
     Cover,
 }
 
+/// Where the growth bounds come from (the paper's Table 5 compares them).
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum GrowthBoundKind {
+    /// The data-driven bound of §4 from samples (default; under `guarantee` scenario or cover).
+    #[default]
+    Scenario,
+    /// The pairwise bound of §5 on a fixed grid: 2N samples per pair, θ₁ r + θ₂ about the nominal.
+    Pairwise,
+    /// SCOTS's model-based bound from the model's Jacobian bound (built-in models only).
+    Model,
+    /// The interval hull of the true reachable set (linear built-in models only).
+    Exact,
+    /// Xue et al.'s PAC bound: N ≥ (2/ε)(ln(1/β) + q) samples, no bias.
+    Pac,
+    /// θ₁ = L, no LP: the post radius is L·max(r, w̄) about the nominal successor.
+    Lipschitz,
+}
+
+impl GrowthBoundKind {
+    /// Whether the bound needs no samples beyond the nominal successor.
+    pub fn sample_free(self) -> bool {
+        matches!(
+            self,
+            GrowthBoundKind::Model | GrowthBoundKind::Exact | GrowthBoundKind::Lipschitz
+        )
+    }
+}
+
 /// `[growth]`.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct GrowthSection {
+    /// `scenario` (default), `pairwise`, `model`, `exact`, `pac` or `lipschitz`.
+    #[serde(default)]
+    pub growth_bound: GrowthBoundKind,
     /// `scenario` (default) or `cover`.
     #[serde(default)]
     pub guarantee: Guarantee,
@@ -158,6 +190,7 @@ fn default_eps() -> f64 {
 impl Default for GrowthSection {
     fn default() -> Self {
         GrowthSection {
+            growth_bound: GrowthBoundKind::default(),
             guarantee: Guarantee::default(),
             bound_form: BoundForm::default(),
             sample_bound: SampleBound::default(),
@@ -347,6 +380,10 @@ pub struct SpecSection {
     /// Targets (recurrence): each a list of set members.
     #[serde(default)]
     pub targets: Vec<Vec<Spanned<SetEntry>>>,
+    /// Widens every avoid member by this much in every coordinate (∞-norm) before cells are
+    /// classified: more cells become obstacles, never fewer (SCOTS's examples use 1e-10).
+    #[serde(default)]
+    pub avoid_margin: f64,
 }
 
 /// The resolved specification, checked.
@@ -472,6 +509,34 @@ fn region(
         }
     }
     Ok(Region { shapes })
+}
+
+/// `region` widened by `margin` in the infinity norm: boxes grow by `margin` per side, half-spaces
+/// `h x <= rhs` move out by `margin · Σ_j |h_j|`.
+fn widened(mut region: Region, margin: f64) -> Result<Region, ConfigError> {
+    if !(margin.is_finite() && margin >= 0.0) {
+        return Err(ConfigError {
+            line: None,
+            message: format!("`spec.avoid_margin` must be finite and >= 0, got {margin}"),
+        });
+    }
+    if margin == 0.0 {
+        return Ok(region);
+    }
+    for s in &mut region.shapes {
+        match s {
+            Shape::Box(b) => {
+                b.lo.iter_mut().for_each(|v| *v -= margin);
+                b.hi.iter_mut().for_each(|v| *v += margin);
+            }
+            Shape::Polytope(p) => {
+                for (row, rhs) in p.h_mat.iter().zip(p.h_vec.iter_mut()) {
+                    *rhs += margin * row.iter().map(|v| v.abs()).sum::<f64>();
+                }
+            }
+        }
+    }
+    Ok(region)
 }
 
 impl Resolved {
@@ -683,6 +748,29 @@ impl Resolved {
                 message: "`[cover]` is set but `growth.guarantee` is not \"cover\"".into(),
             });
         }
+        if config.growth.growth_bound != GrowthBoundKind::Scenario
+            && config.growth.guarantee == Guarantee::Cover
+        {
+            return Err(ConfigError {
+                line: None,
+                message: format!(
+                    "`growth.growth_bound = {:?}` is its own method; `growth.guarantee = \"cover\"` goes with the \
+                     default `scenario` bound",
+                    config.growth.growth_bound
+                ),
+            });
+        }
+        if config.refinement.is_some()
+            && !matches!(
+                config.growth.growth_bound,
+                GrowthBoundKind::Scenario | GrowthBoundKind::Pairwise
+            )
+        {
+            return Err(ConfigError {
+                line: None,
+                message: "`[refinement]` goes with the scenario (pairwise) or cover bounds".into(),
+            });
+        }
         if let Some(rf) = &config.refinement {
             if rf.factor != 2 {
                 return Err(ConfigError {
@@ -741,7 +829,7 @@ impl Resolved {
             kind: sp.kind,
             initial,
             target: region(text, "spec.target", &sp.target, n)?,
-            avoid: region(text, "spec.avoid", &sp.avoid, n)?,
+            avoid: widened(region(text, "spec.avoid", &sp.avoid, n)?, sp.avoid_margin)?,
             safe: region(text, "spec.safe", &sp.safe, n)?,
             targets: sp
                 .targets

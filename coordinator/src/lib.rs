@@ -4,6 +4,7 @@
 #![warn(missing_docs)]
 
 pub mod bus;
+pub mod compare;
 pub mod embedded;
 pub mod falsify;
 pub mod output;

@@ -170,6 +170,16 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Compare the winning domains of runs on the same grid, pairwise (the paper's Table 5): cells
+    /// in both, in one only, shares, and a few states one controller claims and another does not.
+    Compare {
+        /// Two or more run output folders.
+        #[arg(required = true, num_args = 2..)]
+        dirs: Vec<PathBuf>,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// The coordinator role alone: plans, hands out tasks, writes the outputs.
     Coordinator {
         /// Run configuration (TOML).
@@ -429,6 +439,15 @@ fn dispatch(cli: Cli) -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&info)?);
             } else {
                 print!("{}", info.render());
+            }
+            Ok(())
+        }
+        Command::Compare { dirs, json } => {
+            let c = ddabs_coordinator::compare::compare(&dirs)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&c)?);
+            } else {
+                print!("{}", c.render());
             }
             Ok(())
         }

@@ -2,7 +2,7 @@
 //! Algorithm 2 on the workers' code), bias per input, and what the result will be able to claim.
 
 use anyhow::{bail, Context, Result};
-use ddabs_common::config::{Guarantee, Resolved};
+use ddabs_common::config::{GrowthBoundKind, Guarantee, Resolved};
 use ddabs_common::cover::{choose_grid, grid_weights, padding, CoverGrid};
 use ddabs_common::growth::{CoverTerms, GrowthParams, Objective, RadiusMode};
 use ddabs_common::lipschitz::{default_delta, fit_reverse_weibull, WeibullFit};
@@ -23,6 +23,8 @@ pub enum LipschitzSource {
     Given,
     /// Estimated by Algorithm 2.
     Estimated,
+    /// The growth bound does not use one (`model`, `exact`).
+    NotUsed,
 }
 
 /// The plan of a run; every key of `ddabs plan --json`.
@@ -54,6 +56,9 @@ pub struct Plan {
     pub seed: u64,
     /// `scenario` (the paper's, confidence 1 - β given L) or `cover` (every point, given M).
     pub guarantee: Guarantee,
+    /// Where the growth bounds come from: `scenario`, `pairwise`, `model`, `exact`, `pac`,
+    /// `lipschitz`.
+    pub growth_bound: GrowthBoundKind,
     /// The covering guarantee's grid, M and padding (`null` under the scenario guarantee).
     pub cover: Option<CoverPlan>,
     /// The refinement levels (`null` without `[refinement]`).
@@ -106,6 +111,11 @@ pub struct Plan {
     pub diagnostics: Vec<InputDiagnostic>,
     /// Whether a controller can come out at all, and why not.
     pub verdict: Verdict,
+}
+
+/// Xue et al.'s PAC sample count `N ≥ (2/ε)(ln(1/β) + q)`.
+pub fn pac_samples(eps: f64, beta: f64, q: u32) -> u64 {
+    ((2.0 / eps) * ((1.0 / beta).ln() + q as f64)).ceil() as u64
 }
 
 /// The refinement's plan (`plan --json` key `refinement`).
@@ -489,7 +499,23 @@ pub fn prepare_with(
     let refining = r.config.refinement.is_some();
     // the paper's refinement reuses a pairwise bound of the coarse cells at every level; under
     // the covering guarantee every level is re-solved where it is not yet winning
-    let pairwise = refining && g.guarantee == Guarantee::Scenario;
+    let gb = g.growth_bound;
+    let pairwise =
+        (refining && g.guarantee == Guarantee::Scenario) || gb == GrowthBoundKind::Pairwise;
+    // the baselines that need the model itself
+    if matches!(gb, GrowthBoundKind::Model | GrowthBoundKind::Exact) {
+        match &model {
+            None => bail!(
+                "`growth_bound = {gb:?}` needs a built-in model; `{}` is an external simulator",
+                r.config.system.simulator
+            ),
+            Some(m) if gb == GrowthBoundKind::Exact && m.linear.is_none() => bail!(
+                "`growth_bound = \"exact\"` needs a linear model (dcdc, power3a3m); `{}` is not linear",
+                r.config.system.simulator
+            ),
+            _ => {}
+        }
+    }
     let mut level_grids = vec![r.state_grid.clone()];
     for _ in 1..levels {
         let next = level_grids
@@ -558,6 +584,22 @@ pub fn prepare_with(
         (ls, source, Vec::new(), delta, lip_sims, Some(cp), lspec)
     } else {
         match r.given_lipschitz() {
+            _ if matches!(gb, GrowthBoundKind::Model | GrowthBoundKind::Exact) => (
+                vec![0.0; n_u],
+                LipschitzSource::NotUsed,
+                Vec::new(),
+                None,
+                0u64,
+                None,
+                protocol::LipschitzSpec {
+                    lo: lo.clone(),
+                    hi: hi.clone(),
+                    batches: cfg_l.batches as u32,
+                    pairs_per_batch: cfg_l.pairs_per_batch as u32,
+                    delta: 0.0,
+                    coordinate: false,
+                },
+            ),
             Some(l) => (
                 l,
                 LipschitzSource::Given,
@@ -632,7 +674,8 @@ pub fn prepare_with(
         }
     };
     let lipschitz_seconds = started.elapsed().as_secs_f64();
-    let biases: Vec<Bias> = if cover_mode {
+    let biases: Vec<Bias> = if cover_mode || gb.sample_free() || gb == GrowthBoundKind::Pac {
+        // no bias: the covering guarantee pads instead; the baselines have none
         Vec::new()
     } else {
         lipschitz
@@ -687,6 +730,11 @@ pub fn prepare_with(
         .collect();
     let lams: Vec<Vec<f64>> = match &cover_plan {
         Some(c) => c.padding.clone(),
+        None if gb == GrowthBoundKind::Lipschitz => lipschitz
+            .iter()
+            .map(|&l| vec![l * radius.iter().chain(&w_bar).cloned().fold(0.0, f64::max); n])
+            .collect(),
+        None if biases.is_empty() => vec![vec![0.0; n]; n_u],
         None => biases
             .iter()
             .map(|b| {
@@ -715,6 +763,8 @@ pub fn prepare_with(
     );
     let samples_per_pair = match &cover_plan {
         Some(c) => c.points_per_pair,
+        None if gb.sample_free() => 0,
+        None if gb == GrowthBoundKind::Pac => pac_samples(g.epsilon, sp.beta_program, sp.q),
         None if pairwise => 2 * sp.samples_per_pair,
         None => sp.samples_per_pair,
     };
@@ -782,6 +832,7 @@ pub fn prepare_with(
         tau: info.tau,
         seed,
         guarantee: g.guarantee,
+        growth_bound: gb,
         cover: cover_plan.clone(),
         refinement,
         bound_form: g.bound_form,
@@ -1027,7 +1078,9 @@ impl Plan {
                 c.half_spacing,
                 match c.m_source {
                     LipschitzSource::Given => "given in the configuration",
-                    LipschitzSource::Estimated => "estimated by extreme-value theory on single-coordinate slopes",
+                    LipschitzSource::Estimated | LipschitzSource::NotUsed => {
+                        "estimated by extreme-value theory on single-coordinate slopes"
+                    }
                 },
                 c.domain_lo,
                 c.domain_hi,
@@ -1039,6 +1092,43 @@ impl Plan {
                      the estimation (or the configuration) alone."
                 }
             );
+        }
+        match self.growth_bound {
+            GrowthBoundKind::Model => {
+                return "Model-based baseline (growth_bound = \"model\", SCOTS v0.2's growth bound from the model's \
+                        Jacobian bound): every post contains the model's reachable set at the sampling instants, \
+                        given the model; no data, no confidence parameters."
+                    .to_string()
+            }
+            GrowthBoundKind::Exact => {
+                return "Exact baseline (growth_bound = \"exact\"): every post is the interval hull of the linear \
+                        model's true reachable set (matrix exponential), the tightest box post there is; no data, no \
+                        confidence parameters. Every sound abstraction's winning domain on this grid lies inside this \
+                        one's."
+                    .to_string()
+            }
+            GrowthBoundKind::Lipschitz => {
+                return format!(
+                    "Lipschitz baseline (growth_bound = \"lipschitz\", theta_1 = L, no LP): every post has radius \
+                     L(u) max(r, w_bar) about the nominal successor, which holds at every point of every cell \
+                     conditional on L(u) = {:?} ({}) bounding the slopes with respect to (x, w).",
+                    self.lipschitz,
+                    match self.lipschitz_source {
+                        LipschitzSource::Given => "given in the configuration",
+                        _ => "estimated by extreme-value theory, Algorithm 2",
+                    }
+                )
+            }
+            GrowthBoundKind::Pac => {
+                return format!(
+                    "PAC baseline (growth_bound = \"pac\", Xue et al.): N = {} samples per pair from \
+                     N >= (2/epsilon)(ln(1/beta) + q) with epsilon = {}, beta per program {:.3e}, q = {}, and no bias: \
+                     with confidence 1 - beta each bound holds for all but a share epsilon of cell x W. NOT a bound at \
+                     every point: a controller built on it is not guaranteed at every state.",
+                    self.samples_per_pair, self.epsilon, self.beta_program, self.q
+                )
+            }
+            GrowthBoundKind::Scenario | GrowthBoundKind::Pairwise => {}
         }
         let pairs = (self.n_x * self.n_u) as u64;
         let text = format!(
@@ -1062,6 +1152,7 @@ impl Plan {
             match self.lipschitz_source {
                 LipschitzSource::Given => "given in the configuration",
                 LipschitzSource::Estimated => "estimated by extreme-value theory, Algorithm 2",
+                LipschitzSource::NotUsed => "not used",
             }
         );
         if self.sample_bound == SampleBound::PaperCode {
@@ -1134,7 +1225,7 @@ impl Plan {
                     "{} on {:?}..{:?}{}",
                     match c.m_source {
                         LipschitzSource::Given => "given".to_string(),
-                        LipschitzSource::Estimated => format!(
+                        LipschitzSource::Estimated | LipschitzSource::NotUsed => format!(
                             "estimated (neighbour offset {} of each side)",
                             c.m_delta.unwrap_or(0.0)
                         ),
@@ -1203,6 +1294,7 @@ impl Plan {
                 match self.lipschitz_source {
                     LipschitzSource::Given => "given",
                     LipschitzSource::Estimated => "estimated",
+                    LipschitzSource::NotUsed => "not used",
                 }
             ),
         );

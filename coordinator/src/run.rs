@@ -512,7 +512,55 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
             }
         }
     }
-    if !skip {
+    let baseline = plan.growth_bound.sample_free();
+    if baseline && !skip {
+        // model, exact and Lipschitz posts need the model (or one nominal successor), no samples
+        let (m, _, _) = model_for(r)?;
+        let m = m.context("this growth bound needs a built-in model")?;
+        let kind = plan.growth_bound;
+        let radius0 = grid.radius();
+        let w_bar = params.w_bar.clone();
+        let results: Vec<(Vec<f64>, Vec<f64>)> = {
+            use rayon::prelude::*;
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(opts.threads.unwrap_or(0))
+                .build()
+                .context("building the thread pool")?;
+            pool.install(|| {
+                (0..n_x * n_u)
+                    .into_par_iter()
+                    .map(|p| {
+                        let (c, u) = (p / n_u, p % n_u);
+                        let x = grid.center_vec(c);
+                        let inp = &params.inputs[u];
+                        baseline_post(
+                            kind,
+                            &m,
+                            &x,
+                            &radius0,
+                            inp,
+                            &w_bar,
+                            &grid.eta,
+                            plan.lipschitz[u],
+                        )
+                    })
+                    .collect()
+            })
+        };
+        for (p, (c, rad)) in results.into_iter().enumerate() {
+            status[p] = if c.iter().chain(&rad).all(|v| v.is_finite()) {
+                PairStatus::Valid
+            } else {
+                PairStatus::NonFinite
+            };
+            bounds.center[p * n..(p + 1) * n].copy_from_slice(&c);
+            bounds.radius[p * n..(p + 1) * n].copy_from_slice(&rad);
+        }
+        if kind != ddabs_common::config::GrowthBoundKind::Exact {
+            simulations += (n_x * n_u) as u64;
+        }
+    }
+    if !skip && !baseline {
         simulations += exec.bounds(&params, &lspec, &model, 1, &pairs, &mut |res: PairResult| {
         let p = res.cell as usize * n_u + res.input as usize;
         let b = &res.bound;
@@ -815,6 +863,50 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         summary,
         grid: final_grid.clone(),
     })
+}
+
+/// The post of a sample-free baseline for the cell centred at `x` with radius `r` under input
+/// `u`: `(centre, radius)`.
+/// - `model`: SCOTS v0.2's: the radius starts at `r + eta·1e-10`, goes through the model's growth
+///   bound, and the post is `x' ± (r' + eta·1e-10)` about the nominal successor `x'`;
+/// - `exact`: the interval hull of the linear model's reachable set;
+/// - `lipschitz`: `x' ± L·max(r, w̄)`.
+#[allow(clippy::too_many_arguments)]
+pub fn baseline_post(
+    kind: ddabs_common::config::GrowthBoundKind,
+    m: &ddabs_sim_adapters::Model,
+    x: &[f64],
+    r: &[f64],
+    u: &[f64],
+    w_bar: &[f64],
+    eta: &[f64],
+    l: f64,
+) -> (Vec<f64>, Vec<f64>) {
+    use ddabs_common::config::GrowthBoundKind as K;
+    let n = x.len();
+    if kind == K::Exact {
+        let lin = m.linear.as_ref().expect("checked by the plan");
+        return lin.exact_hull(x, r, u, w_bar);
+    }
+    let mut xs = vec![0.0; n];
+    m.sim.step(x, u, &vec![0.0; w_bar.len()], &mut xs);
+    let rad = match kind {
+        K::Model => {
+            let z: Vec<f64> = eta.iter().map(|e| e * 1e-10).collect();
+            let r0: Vec<f64> = r.iter().zip(&z).map(|(a, b)| a + b).collect();
+            m.model_based
+                .growth_bound(&r0, u, w_bar)
+                .iter()
+                .zip(&z)
+                .map(|(a, b)| a + b)
+                .collect()
+        }
+        _ => {
+            let spread = r.iter().chain(w_bar).cloned().fold(0.0, f64::max);
+            vec![l * spread; n]
+        }
+    };
+    (xs, rad)
 }
 
 /// The error of a run whose matrix M the neighbour check refuted, with everything a user needs

@@ -892,3 +892,81 @@ fn the_disturbed_dcdc_wins_under_the_covering_guarantee() {
     assert_eq!(s["initial_state_winning"], true);
     assert!(s["winning_cells"].as_u64().unwrap() > 30_000);
 }
+
+#[test]
+fn scots_parity_vehicle_and_dcdc_give_scots_counts_exactly() {
+    let d = tmp("parity");
+    let (v, c) = (d.join("vehicle"), d.join("dcdc"));
+    for (cfg, out) in [
+        ("vehicle-scots-model.toml", &v),
+        ("dcdc-scots-model.toml", &c),
+    ] {
+        let o = ddabs(&[
+            "run",
+            &example(cfg),
+            "--in-process",
+            "--record",
+            "none",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{cfg}: {}", stderr(&o));
+    }
+    let s = common::summary(&v);
+    assert_eq!(s["cells_per_dim"], serde_json::json!([51, 51, 35]));
+    assert_eq!(s["n_u"], 49);
+    assert_eq!(s["cells"]["obstacle"], 25_690);
+    assert_eq!(s["cells"]["target"], 140);
+    // SCOTS v0.2 does not count the target cells as winning
+    assert_eq!(s["winning_cells_outside_target"], 48_018);
+    let s = common::summary(&c);
+    assert_eq!(s["cells_per_dim"], serde_json::json!([800, 799]));
+    assert_eq!(s["winning_cells"], 593_089);
+    assert!(s["confidence"]
+        .as_str()
+        .unwrap()
+        .contains("Model-based baseline"));
+}
+
+#[test]
+fn data_driven_winning_domains_lie_inside_the_exact_one() {
+    let d = tmp("exact");
+    let run = |cfg: &str, name: &str| {
+        let out = d.join(name);
+        let o = ddabs(&[
+            "run",
+            cfg,
+            "--in-process",
+            "--record",
+            "none",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{name}: {}", stderr(&o));
+        out
+    };
+    let exact = run(&example("dcdc-exact.toml"), "exact");
+    let cover = run(&example("dcdc-cover.toml"), "cover");
+    let o = ddabs(&[
+        "compare",
+        exact.to_str().unwrap(),
+        cover.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let c: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(c["runs"][0]["method"], "exact");
+    assert_eq!(c["runs"][1]["method"], "cover");
+    assert!(c["runs"][1]["winning_cells"].as_u64().unwrap() > 30_000);
+    assert_eq!(
+        c["pairs"][0]["only_b"], 0,
+        "cover claims a cell the exact abstraction does not"
+    );
+    let o = ddabs(&["compare", exact.to_str().unwrap(), cover.to_str().unwrap()]);
+    assert!(stdout(&o).contains("A ∩ B"), "{}", stdout(&o));
+    // runs on other grids are not compared
+    let quick = run(&example("dcdc-cover-quick.toml"), "quick");
+    let o = ddabs(&["compare", exact.to_str().unwrap(), quick.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("different grids"), "{}", stderr(&o));
+}
