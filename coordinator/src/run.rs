@@ -6,7 +6,7 @@ use crate::plan::{model_for, prepare_with, LipschitzSource, Plan};
 use crate::refine;
 use anyhow::{bail, Context, Result};
 use ddabs_common::abstraction::{post_cells, Abstraction};
-use ddabs_common::config::{Resolved, SpecKind};
+use ddabs_common::config::{GrowthBoundKind, Resolved, SpecKind};
 use ddabs_common::games::{self, GameResult};
 use ddabs_common::growth::{PairStatus, RadiusMode};
 use ddabs_common::lp::LpMethod;
@@ -608,7 +608,12 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
     let mut params = params;
     let mut raised = vec![false; n_u];
     for u in 0..n_u {
-        if !given && !cover_mode && max_slope[u] > plan.lipschitz[u] {
+        // only the scenario and pairwise bounds carry a bias that depends on L
+        let biased = matches!(
+            plan.growth_bound,
+            GrowthBoundKind::Scenario | GrowthBoundKind::Pairwise
+        );
+        if biased && !given && !cover_mode && max_slope[u] > plan.lipschitz[u] {
             raised[u] = true;
             let g = &r.config.growth;
             let old_gamma = plan.gamma[u];
