@@ -12,3 +12,4 @@ pub mod plan;
 pub mod refine;
 pub mod replay;
 pub mod run;
+pub mod simulate;

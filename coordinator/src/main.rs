@@ -180,6 +180,39 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Run a run's controller in closed loop against the built-in simulator from a state; write the
+    /// trace as CSV and say whether (and when) the specification was met. Exit code 3 when not.
+    Simulate {
+        /// A run's output folder.
+        dir: PathBuf,
+        /// Initial state, comma-separated (e.g. 0,1.2,0).
+        #[arg(
+            long,
+            value_delimiter = ',',
+            allow_negative_numbers = true,
+            required = true
+        )]
+        from: Vec<f64>,
+        /// Steps (sampling instants) at most.
+        #[arg(long, default_value_t = 100)]
+        steps: u64,
+        /// Disturbance: zero, max (w = w̄ throughout) or random (uniform in W each step).
+        #[arg(long, value_enum, default_value = "zero")]
+        disturbance: ddabs_coordinator::simulate::Disturbance,
+        /// Seed of a random disturbance.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Inside the target keep the last input applied (this one before any), the paper's
+        /// power-system protocol; comma-separated.
+        #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+        hold_input: Option<Vec<f64>>,
+        /// The CSV trace.
+        #[arg(long)]
+        out: PathBuf,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// The coordinator role alone: plans, hands out tasks, writes the outputs.
     Coordinator {
         /// Run configuration (TOML).
@@ -439,6 +472,49 @@ fn dispatch(cli: Cli) -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&info)?);
             } else {
                 print!("{}", info.render());
+            }
+            Ok(())
+        }
+        Command::Simulate {
+            dir,
+            from,
+            steps,
+            disturbance,
+            seed,
+            hold_input,
+            out,
+            json,
+        } => {
+            let o = ddabs_coordinator::simulate::simulate(
+                &dir,
+                &from,
+                steps,
+                disturbance,
+                seed,
+                hold_input.as_deref(),
+                &out,
+            )?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&o)?);
+            } else {
+                println!(
+                    "{}: {} ({} steps of tau = {}; trace in {})",
+                    if o.met {
+                        "specification met"
+                    } else {
+                        "specification NOT met"
+                    },
+                    o.verdict,
+                    o.steps,
+                    o.tau,
+                    out.display()
+                );
+            }
+            if !o.met {
+                return Err(anyhow::Error::new(Findings(format!(
+                    "the closed loop did not meet the specification: {}",
+                    o.verdict
+                ))));
             }
             Ok(())
         }

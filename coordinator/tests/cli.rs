@@ -970,3 +970,59 @@ fn data_driven_winning_domains_lie_inside_the_exact_one() {
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("different grids"), "{}", stderr(&o));
 }
+
+#[test]
+fn a_closed_loop_of_the_disturbed_dcdc_reaches_and_stays() {
+    let d = tmp("simulate");
+    let run = d.join("run");
+    let o = ddabs(&[
+        "run",
+        &example("dcdc-cover-disturbed.toml"),
+        "--in-process",
+        "--record",
+        "none",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for dist in ["zero", "max", "random"] {
+        let csv = d.join(format!("{dist}.csv"));
+        let o = ddabs(&[
+            "simulate",
+            run.to_str().unwrap(),
+            "--from",
+            "0.7,5.4",
+            "--steps",
+            "150",
+            "--disturbance",
+            dist,
+            "--out",
+            csv.to_str().unwrap(),
+            "--json",
+        ]);
+        assert!(o.status.success(), "{dist}: {}{}", stdout(&o), stderr(&o));
+        let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+        assert_eq!(v["met"], true, "{v}");
+        assert!(v["reached_at"].as_u64().unwrap() > 0);
+        assert!(v["left_winning_at"].is_null(), "{v}");
+        let text = std::fs::read_to_string(&csv).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), 152, "header and 151 states");
+        assert!(lines[0].starts_with("step,t,x_0,x_1,u_0,w_0,w_1,cell,winning,in_target,in_avoid"));
+        if dist == "max" {
+            assert!(lines[5].contains(",0.01,0,"), "w = w_bar: {}", lines[5]);
+        }
+    }
+    // a state the controller does not claim: the loop says so, exit code 3
+    let o = ddabs(&[
+        "simulate",
+        run.to_str().unwrap(),
+        "--from",
+        "1.64,4.96",
+        "--steps",
+        "20",
+        "--out",
+        d.join("bad.csv").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(3), "{}{}", stdout(&o), stderr(&o));
+}

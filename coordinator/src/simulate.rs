@@ -1,0 +1,211 @@
+//! `ddabs simulate`: one closed loop of a run's controller against the built-in simulator, at the
+//! sampling instants, with a CSV trace and whether (and when) the specification was met.
+//!
+//! Each step: the state's cell; in the winning domain the controller's first listed input (reach
+//! controllers list only progress-making inputs, so any listed one may be applied); with
+//! `--hold-input U`, inside the target (where a reach controller has nothing to say) the last
+//! input applied is kept (U before any), the paper's power-system protocol.
+
+use crate::output::read_abstraction;
+use anyhow::{bail, Context, Result};
+use ddabs_common::config::{Resolved, SpecKind};
+use ddabs_common::rng::{self, Stream};
+use serde::Serialize;
+use std::io::Write;
+use std::path::Path;
+
+/// The disturbance of a closed loop.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Disturbance {
+    /// w = 0.
+    Zero,
+    /// w = w̄ throughout (the upper corner of W).
+    Max,
+    /// Uniform in W, drawn anew each step.
+    Random,
+}
+
+/// What a closed loop did.
+#[derive(Clone, Debug, Serialize)]
+pub struct Outcome {
+    /// Steps simulated.
+    pub steps: u64,
+    /// Sampling time.
+    pub tau: f64,
+    /// Whether the specification was met over the trace.
+    pub met: bool,
+    /// In words.
+    pub verdict: String,
+    /// First step at which the state lay in the target (reach-type specifications).
+    pub reached_at: Option<u64>,
+    /// First step at which the state lay in the avoid set.
+    pub avoided_failed_at: Option<u64>,
+    /// First step at which the state was outside the controller's winning domain (and not in
+    /// the target).
+    pub left_winning_at: Option<u64>,
+    /// Whether the state was in the target at the last step.
+    pub ends_in_target: bool,
+}
+
+/// Runs the closed loop of the run in `dir` from `x0`; writes the trace to `out` (CSV:
+/// `step,t,x_..,u_..,w_..,cell,winning,in_target,in_avoid`).
+#[allow(clippy::too_many_arguments)]
+pub fn simulate(
+    dir: &Path,
+    x0: &[f64],
+    steps: u64,
+    disturbance: Disturbance,
+    seed: u64,
+    hold_input: Option<&[f64]>,
+    out: &Path,
+) -> Result<Outcome> {
+    let text = std::fs::read_to_string(dir.join("config.toml"))
+        .with_context(|| format!("reading {}", dir.join("config.toml").display()))?;
+    let r = Resolved::parse(&text).context("the run's configuration")?;
+    let f = read_abstraction(&dir.join("abstraction.bin"))?;
+    let (model, info, w_bar) = crate::plan::model_for(&r)?;
+    let Some(model) = model else {
+        bail!(
+            "simulate needs a built-in simulator; `{}` is not one",
+            r.config.system.simulator
+        )
+    };
+    let g = &f.state_grid;
+    let n = g.dim();
+    if x0.len() != n {
+        bail!("--from has {} coordinates, the state has {n}", x0.len());
+    }
+    if let Some(u) = hold_input {
+        if u.len() != f.input_grid.dim() {
+            bail!(
+                "--hold-input has {} coordinates, the input has {}",
+                u.len(),
+                f.input_grid.dim()
+            );
+        }
+    }
+    if f.game.controller.allowed.len() != 1 {
+        bail!("a recurrence controller has memory; simulate runs memoryless controllers only");
+    }
+    let spec = &r.spec;
+    let target_set = match spec.kind {
+        SpecKind::Safety => &spec.safe,
+        _ => &spec.target,
+    };
+    let mut w_file = std::io::BufWriter::new(
+        std::fs::File::create(out).with_context(|| format!("creating {}", out.display()))?,
+    );
+    let mut head = vec!["step".to_string(), "t".to_string()];
+    head.extend((0..n).map(|k| format!("x_{k}")));
+    head.extend((0..f.input_grid.dim()).map(|k| format!("u_{k}")));
+    head.extend((0..w_bar.len()).map(|k| format!("w_{k}")));
+    head.extend(["cell", "winning", "in_target", "in_avoid"].map(String::from));
+    writeln!(w_file, "{}", head.join(","))?;
+    let mut x = x0.to_vec();
+    let mut last_u: Option<Vec<f64>> = hold_input.map(|u| u.to_vec());
+    let mut o = Outcome {
+        steps: 0,
+        tau: info.tau,
+        met: false,
+        verdict: String::new(),
+        reached_at: None,
+        avoided_failed_at: None,
+        left_winning_at: None,
+        ends_in_target: false,
+    };
+    let mut stuck = None;
+    for s in 0..=steps {
+        let cell = g.cell_of(&x);
+        let in_t = target_set.contains(&x);
+        let in_a = !spec.avoid.is_empty() && spec.avoid.contains(&x);
+        let winning = cell.map(|c| f.game.winning[c]).unwrap_or(false);
+        if in_t && o.reached_at.is_none() {
+            o.reached_at = Some(s);
+        }
+        if in_a && o.avoided_failed_at.is_none() {
+            o.avoided_failed_at = Some(s);
+        }
+        if !winning && !in_t && o.left_winning_at.is_none() {
+            o.left_winning_at = Some(s);
+        }
+        o.ends_in_target = in_t;
+        // the input: the controller's where it has one; inside the target with --hold-input the
+        // last one applied
+        let listed = cell
+            .map(|c| f.game.controller.inputs(0, c))
+            .unwrap_or_default();
+        let u: Option<Vec<f64>> = match (listed.first(), in_t, &last_u) {
+            (_, true, Some(h)) if hold_input.is_some() => Some(h.clone()),
+            (Some(&ui), _, _) => Some(f.input_grid.center_vec(ui)),
+            (None, _, Some(h)) if hold_input.is_some() => Some(h.clone()),
+            _ => None,
+        };
+        let w: Vec<f64> = (0..w_bar.len())
+            .map(|j| match disturbance {
+                Disturbance::Zero => 0.0,
+                Disturbance::Max => w_bar[j],
+                Disturbance::Random => {
+                    let v = rng::unit(rng::word(
+                        rng::key(seed, Stream::Falsify, 1 << 40, s, 0),
+                        j as u64,
+                    ));
+                    (2.0 * v - 1.0) * w_bar[j]
+                }
+            })
+            .collect();
+        let mut row = vec![s.to_string(), format!("{}", s as f64 * info.tau)];
+        row.extend(x.iter().map(|v| format!("{v}")));
+        match &u {
+            Some(u) => row.extend(u.iter().map(|v| format!("{v}"))),
+            None => row.extend((0..f.input_grid.dim()).map(|_| String::new())),
+        }
+        row.extend(w.iter().map(|v| format!("{v}")));
+        row.push(cell.map(|c| c.to_string()).unwrap_or_default());
+        row.extend([winning, in_t, in_a].map(|b| (b as u8).to_string()));
+        writeln!(w_file, "{}", row.join(","))?;
+        o.steps = s;
+        if s == steps {
+            break;
+        }
+        let Some(u) = u else {
+            if !(in_t && spec.kind == SpecKind::ReachAvoid) {
+                stuck = Some(s);
+            }
+            break; // reach-avoid met (no input needed), or no controller here
+        };
+        let mut y = vec![0.0; n];
+        model.sim.simulate(&x, &u, &w, &mut y)?;
+        last_u = Some(u);
+        x = y;
+    }
+    w_file.flush()?;
+    let t = |s: u64| s as f64 * info.tau;
+    (o.met, o.verdict) = match spec.kind {
+        SpecKind::ReachAvoid => match (o.reached_at, o.avoided_failed_at) {
+            (Some(k), None) => (true, format!("reached the target at step {k} (t = {}), never entered the avoid set", t(k))),
+            (Some(k), Some(a)) if a > k => (true, format!("reached the target at step {k} (t = {}); entered the avoid set later, at step {a}, after the specification was met", t(k))),
+            (_, Some(a)) => (false, format!("entered the avoid set at step {a} (t = {})", t(a))),
+            (None, None) => (false, format!("did not reach the target in {} steps", o.steps)),
+        },
+        SpecKind::ReachAndStay => match (o.reached_at, o.avoided_failed_at, o.ends_in_target) {
+            (_, Some(a), _) => (false, format!("entered the avoid set at step {a}")),
+            (Some(k), None, true) => (true, format!("reached the target at step {k} (t = {}) and is in it at the end", t(k))),
+            (Some(k), None, false) => (false, format!("reached the target at step {k} but is outside it at the end")),
+            (None, None, _) => (false, format!("did not reach the target in {} steps", o.steps)),
+        },
+        SpecKind::Safety => match o.left_winning_at {
+            None if o.avoided_failed_at.is_none() => (true, format!("stayed safe for {} steps", o.steps)),
+            _ => (false, "left the safe set".to_string()),
+        },
+        SpecKind::Recurrence => (false, "not checked for recurrence".into()),
+    };
+    if let Some(s) = stuck {
+        o.met = false;
+        o.verdict = format!(
+            "{}; the controller had no input at step {s} (state outside its winning domain)",
+            o.verdict
+        );
+    }
+    Ok(o)
+}
