@@ -103,6 +103,18 @@ pub struct DisturbanceSection {
     pub bound: Option<Spanned<Vec<f64>>>,
 }
 
+/// Which bias γ a scenario run uses.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum BiasMode {
+    /// The valid bias: the exact inverse of h (default).
+    #[default]
+    Valid,
+    /// The authors' closed form, used even outside its range (then NOT a valid bound; every
+    /// output says so), to reproduce the paper's numbers.
+    PaperCode,
+}
+
 /// Which guarantee the growth bounds carry.
 #[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -150,6 +162,9 @@ pub struct GrowthSection {
     /// `scenario` (default), `pairwise`, `model`, `exact`, `pac` or `lipschitz`.
     #[serde(default)]
     pub growth_bound: GrowthBoundKind,
+    /// `valid` (default) or `paper-code`.
+    #[serde(default)]
+    pub bias: BiasMode,
     /// `scenario` (default) or `cover`.
     #[serde(default)]
     pub guarantee: Guarantee,
@@ -191,6 +206,7 @@ impl Default for GrowthSection {
     fn default() -> Self {
         GrowthSection {
             growth_bound: GrowthBoundKind::default(),
+            bias: BiasMode::default(),
             guarantee: Guarantee::default(),
             bound_form: BoundForm::default(),
             sample_bound: SampleBound::default(),

@@ -2,7 +2,7 @@
 //! Algorithm 2 on the workers' code), bias per input, and what the result will be able to claim.
 
 use anyhow::{bail, Context, Result};
-use ddabs_common::config::{GrowthBoundKind, Guarantee, Resolved};
+use ddabs_common::config::{BiasMode, GrowthBoundKind, Guarantee, Resolved};
 use ddabs_common::cover::{choose_grid, grid_weights, padding, CoverGrid};
 use ddabs_common::growth::{CoverTerms, GrowthParams, Objective, RadiusMode};
 use ddabs_common::lipschitz::{default_delta, fit_reverse_weibull, WeibullFit};
@@ -59,6 +59,8 @@ pub struct Plan {
     /// Where the growth bounds come from: `scenario`, `pairwise`, `model`, `exact`, `pac`,
     /// `lipschitz`.
     pub growth_bound: GrowthBoundKind,
+    /// `valid` or `paper-code` (the authors' closed form even where it is not valid).
+    pub bias: BiasMode,
     /// The covering guarantee's grid, M and padding (`null` under the scenario guarantee).
     pub cover: Option<CoverPlan>,
     /// The refinement levels (`null` without `[refinement]`).
@@ -111,6 +113,26 @@ pub struct Plan {
     pub diagnostics: Vec<InputDiagnostic>,
     /// Whether a controller can come out at all, and why not.
     pub verdict: Verdict,
+}
+
+/// The bias γ of a scenario run for Lipschitz constant `l`: nominal or pairwise, the valid one or
+/// (`bias = "paper-code"`) the authors' closed form even outside its range.
+pub fn bias_for(
+    g: &ddabs_common::config::GrowthSection,
+    pairwise: bool,
+    l: f64,
+    radius: &[f64],
+    w_bar: &[f64],
+) -> Bias {
+    let mut b = if pairwise {
+        ddabs_common::scenario::bias_pairwise(l, g.epsilon, g.bound_form, radius, w_bar)
+    } else {
+        bias_nominal(l, g.epsilon, g.bound_form, radius, w_bar)
+    };
+    if g.bias == BiasMode::PaperCode {
+        b.gamma = b.gamma_closed_form;
+    }
+    b
 }
 
 /// Xue et al.'s PAC sample count `N ≥ (2/ε)(ln(1/β) + q)`.
@@ -680,26 +702,21 @@ pub fn prepare_with(
     } else {
         lipschitz
             .iter()
-            .map(|&l| {
-                if pairwise {
-                    ddabs_common::scenario::bias_pairwise(
-                        l,
-                        g.epsilon,
-                        g.bound_form,
-                        &radius,
-                        &w_bar,
-                    )
-                } else {
-                    bias_nominal(l, g.epsilon, g.bound_form, &radius, &w_bar)
-                }
-            })
+            .map(|&l| bias_for(g, pairwise, l, &radius, &w_bar))
             .collect()
     };
     let gamma_inverse = biases
         .first()
         .map(|b| b.kind)
         .unwrap_or(InverseKind::ClosedForm);
-    if gamma_inverse == InverseKind::Piecewise {
+    if gamma_inverse == InverseKind::Piecewise && g.bias == BiasMode::PaperCode {
+        warnings.push(format!(
+            "bias = \"paper-code\": the authors' closed-form bias gamma = {:?} is used outside its range (its eps-ball \
+             is wider than a side of cell x W); THE BOUND IS NOT VALID HERE — the valid gamma would be larger. This \
+             run only reproduces the paper's numbers",
+            biases.iter().map(|b| b.gamma).collect::<Vec<_>>()
+        ));
+    } else if gamma_inverse == InverseKind::Piecewise {
         warnings.push(format!(
             "the paper's closed-form bias is not valid here (its eps-ball is wider than a side of cell x W): \
              it would give gamma = {:?}; the valid gamma is {:?}",
@@ -833,6 +850,7 @@ pub fn prepare_with(
         seed,
         guarantee: g.guarantee,
         growth_bound: gb,
+        bias: g.bias,
         cover: cover_plan.clone(),
         refinement,
         bound_form: g.bound_form,
@@ -1155,8 +1173,16 @@ impl Plan {
                 LipschitzSource::NotUsed => "not used",
             }
         );
-        if self.sample_bound == SampleBound::PaperCode {
+        let text = if self.sample_bound == SampleBound::PaperCode {
             format!("NOT COVERED BY THE THEOREM (paper-code sample counts). {text}")
+        } else {
+            text
+        };
+        if self.bias == BiasMode::PaperCode && self.gamma_inverse == InverseKind::Piecewise {
+            format!(
+                "NOT VALID: bias = \"paper-code\" uses the authors' closed-form gamma outside its range, so the growth \
+                 bounds do not hold with the confidence stated below; this run reproduces the paper's numbers only. {text}"
+            )
         } else {
             text
         }

@@ -80,6 +80,22 @@ pub fn initial_wins(r: &Resolved, level: &Level) -> Option<bool> {
     })
 }
 
+/// Whether a level ends the refinement: its controller wins from the initial state, and, when
+/// that state lies in the target already, it wins from some cell outside the target too
+/// (otherwise the "win" is only the specification holding at time 0).
+pub fn won(r: &Resolved, level: &Level) -> bool {
+    if !initial_wins(r, level).unwrap_or(false) {
+        return false;
+    }
+    let in_target = r
+        .spec
+        .initial
+        .as_ref()
+        .and_then(|x0| level.grid.cell_of(x0))
+        .is_some_and(|c| level.target_cells[c]);
+    !in_target || (0..level.grid.len()).any(|c| level.game.winning[c] && !level.target_cells[c])
+}
+
 /// The summary entry of a level.
 #[allow(clippy::too_many_arguments)]
 pub fn summarize(
@@ -141,7 +157,7 @@ pub fn finer_levels(
     let mut simulations = 0u64;
     let coarse0 = cur.grid.clone();
     for l in 1..max_levels {
-        if initial_wins(r, &cur).unwrap_or(false) {
+        if won(r, &cur) {
             break;
         }
         let t = Instant::now();

@@ -12,7 +12,6 @@ use ddabs_common::growth::{PairStatus, RadiusMode};
 use ddabs_common::lp::LpMethod;
 use ddabs_common::protocol::LipschitzSpec;
 use ddabs_common::protocol::RecordSpec;
-use ddabs_common::scenario::bias_nominal;
 use ddabs_common::task::{PairResult, SamplingParams};
 use ddabs_worker::LipschitzJob;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -617,23 +616,13 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
             raised[u] = true;
             let g = &r.config.growth;
             let old_gamma = plan.gamma[u];
-            let bias = if params.pairwise {
-                ddabs_common::scenario::bias_pairwise(
-                    max_slope[u],
-                    g.epsilon,
-                    g.bound_form,
-                    &grid.radius(),
-                    &params.w_bar,
-                )
-            } else {
-                bias_nominal(
-                    max_slope[u],
-                    g.epsilon,
-                    g.bound_form,
-                    &grid.radius(),
-                    &params.w_bar,
-                )
-            };
+            let bias = crate::plan::bias_for(
+                g,
+                params.pairwise,
+                max_slope[u],
+                &grid.radius(),
+                &params.w_bar,
+            );
             plan.warnings.push(format!(
                 "input {u}: a sampled slope {} exceeded the estimated L {}; L was raised to it and gamma from {} to {}",
                 max_slope[u], plan.lipschitz[u], old_gamma, bias.gamma
@@ -766,10 +755,9 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
             seconds.insert("refinement".to_string(), t_r.elapsed().as_secs_f64());
             let mut all = vec![s0];
             all.append(&mut more);
-            let won = all
-                .iter()
-                .find(|l| l.initial_state_winning == Some(true))
-                .map(|l| l.level);
+            let won = refine::won(r, &last)
+                .then(|| all.last().map(|l| l.level))
+                .flatten();
             (last, Some(all), won)
         }
     };
@@ -799,6 +787,11 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         *pair_status.entry(s.name().to_string()).or_default() += 1;
     }
     let valid_pairs = abs.valid_pairs();
+    let initial_in_target = spec
+        .initial
+        .as_ref()
+        .and_then(|x0| grid.cell_of(x0))
+        .is_some_and(|c| target_cells[c]);
     let result = match (winning_cells, initial_state_winning) {
         _ if skip => format!(
             "No controller can come out, so nothing was sampled (--force samples anyway): {}.",
@@ -808,6 +801,14 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
                    the growth bounds that hold under the stated guarantee are too wide for the specification on \
                    this grid."
             .to_string(),
+        (w, Some(true)) if initial_in_target && winning_outside == 0 => format!(
+            "No controller outside the target: only the {w} target cells win (the specification already holds \
+             there), the initial state's among them."
+        ),
+        (w, Some(true)) if initial_in_target => format!(
+            "A controller wins from {w} cells ({winning_outside} outside the target); the initial state lies in the \
+             target already."
+        ),
         (w, Some(true)) => format!("A controller wins from {w} cells, the initial state's cell among them."),
         (w, Some(false)) => format!(
             "A controller wins from {w} cells, but not from the initial state's cell: no guarantee from there."

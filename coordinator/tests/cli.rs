@@ -1026,3 +1026,32 @@ fn a_closed_loop_of_the_disturbed_dcdc_reaches_and_stays() {
     ]);
     assert_eq!(o.status.code(), Some(3), "{}{}", stdout(&o), stderr(&o));
 }
+
+#[test]
+fn every_quick_example_runs_end_to_end() {
+    let d = tmp("quick");
+    let mut names: Vec<String> = std::fs::read_dir(root().join("examples"))
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|n| n.ends_with("-quick.toml"))
+        .collect();
+    names.sort();
+    assert!(names.len() >= 15, "{names:?}");
+    for name in &names {
+        let out = d.join(name.trim_end_matches(".toml"));
+        let o = ddabs(&[
+            "run",
+            &example(name),
+            "--in-process",
+            "--record",
+            "none",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{name}: {}", stderr(&o));
+        let s = common::summary(&out);
+        assert!(!s["confidence"].as_str().unwrap().is_empty(), "{name}");
+        assert!(!s["result"].as_str().unwrap().is_empty(), "{name}");
+        assert!(out.join("controller.scs").exists(), "{name}");
+    }
+}
