@@ -9,6 +9,7 @@ pub mod embedded;
 pub mod falsify;
 pub mod output;
 pub mod plan;
+pub mod plot;
 pub mod refine;
 pub mod replay;
 pub mod run;

@@ -170,6 +170,21 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Draw a run's winning domain, target and obstacles (projected on two state coordinates) and
+    /// closed-loop trajectories; for the power system also the frequency over time.
+    Plot {
+        /// A run's output folder.
+        dir: PathBuf,
+        /// Trajectories written by `ddabs simulate` (repeatable).
+        #[arg(long)]
+        trajectory: Vec<PathBuf>,
+        /// The two state coordinates to draw.
+        #[arg(long, value_delimiter = ',', default_value = "0,1")]
+        dims: Vec<usize>,
+        /// The figure: FILE.svg (with labels) or FILE.png (without text).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Compare the winning domains of runs on the same grid, pairwise (the paper's Table 5): cells
     /// in both, in one only, shares, and a few states one controller claims and another does not.
     Compare {
@@ -516,6 +531,19 @@ fn dispatch(cli: Cli) -> Result<()> {
                     o.verdict
                 ))));
             }
+            Ok(())
+        }
+        Command::Plot {
+            dir,
+            trajectory,
+            dims,
+            out,
+        } => {
+            if dims.len() != 2 {
+                anyhow::bail!("--dims takes two coordinates, e.g. 0,1");
+            }
+            ddabs_coordinator::plot::plot(&dir, &trajectory, (dims[0], dims[1]), &out)?;
+            println!("wrote {}", out.display());
             Ok(())
         }
         Command::Compare { dirs, json } => {

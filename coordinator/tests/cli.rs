@@ -1013,6 +1013,35 @@ fn a_closed_loop_of_the_disturbed_dcdc_reaches_and_stays() {
             assert!(lines[5].contains(",0.01,0,"), "w = w_bar: {}", lines[5]);
         }
     }
+    // the pictures: SVG with labels, PNG without text
+    for ext in ["svg", "png"] {
+        let fig = d.join(format!("fig.{ext}"));
+        let o = ddabs(&[
+            "plot",
+            run.to_str().unwrap(),
+            "--trajectory",
+            d.join("max.csv").to_str().unwrap(),
+            "--out",
+            fig.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{ext}: {}", stderr(&o));
+        let bytes = std::fs::read(&fig).unwrap();
+        if ext == "svg" {
+            let t = String::from_utf8_lossy(&bytes);
+            assert!(t.contains("<svg") && t.contains("<polyline") && t.contains("winning (blue)"));
+        } else {
+            assert_eq!(&bytes[1..4], b"PNG");
+        }
+    }
+    let o = ddabs(&[
+        "plot",
+        run.to_str().unwrap(),
+        "--dims",
+        "0,5",
+        "--out",
+        d.join("x.svg").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
     // a state the controller does not claim: the loop says so, exit code 3
     let o = ddabs(&[
         "simulate",
