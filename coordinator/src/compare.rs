@@ -167,20 +167,52 @@ impl Comparison {
                 r.method, r.winning_cells, r.dir
             ));
         }
-        s.push_str(&format!(
-            "\n{:<9} {:>12} {:>9} {:>9} {:>12} {:>12}\n",
-            "A vs B", "A ∩ B", "% of A", "% of B", "A \\ B", "B \\ A"
-        ));
-        for p in &self.pairs {
+        // the paper's Table 5: per row R and column C, |R ∩ C| and |R \ C|, then as shares of |R|
+        let k = self.runs.len();
+        let cell = |i: usize, j: usize| -> (usize, usize) {
+            if i == j {
+                return (self.runs[i].winning_cells, 0);
+            }
+            let p = self
+                .pairs
+                .iter()
+                .find(|p| (p.a, p.b) == (i.min(j), i.max(j)))
+                .expect("every pair is compared");
+            if i == p.a {
+                (p.both, p.only_a)
+            } else {
+                (p.both, p.only_b)
+            }
+        };
+        s.push_str(&format!("\n{:<14}", "winning domain"));
+        for j in 0..k {
             s.push_str(&format!(
-                "{:<9} {:>12} {:>8.2}% {:>8.2}% {:>12} {:>12}\n",
-                format!("[{}] [{}]", p.a, p.b),
-                p.both,
-                p.both_of_a,
-                p.both_of_b,
-                p.only_a,
-                p.only_b
+                " | {:^25}",
+                format!("[{j}] {}", self.runs[j].method)
             ));
+        }
+        s.push_str(&format!("\n{:<14}", ""));
+        for _ in 0..k {
+            s.push_str(&format!(" | {:>12} {:>12}", "∩", "row \\ col"));
+        }
+        s.push('\n');
+        for i in 0..k {
+            let total = self.runs[i].winning_cells;
+            s.push_str(&format!("{:<14}", format!("[{i}] {}", self.runs[i].method)));
+            for j in 0..k {
+                let (b, o) = cell(i, j);
+                s.push_str(&format!(" | {b:>12} {o:>12}"));
+            }
+            s.push_str(&format!("\n{:<14}", "  %"));
+            for j in 0..k {
+                let (b, o) = cell(i, j);
+                s.push_str(&format!(
+                    " | {:>11.2}% {:>11.2}%",
+                    pct(b, total),
+                    pct(o, total)
+                ));
+            }
+            s.push('\n');
         }
         for p in &self.pairs {
             for (who, not, ex) in [

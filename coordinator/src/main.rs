@@ -353,13 +353,14 @@ fn main() -> ExitCode {
     }
 }
 
-/// `ddabs falsify` found broken promises (exit code 3).
+/// `ddabs falsify` found broken promises, or `ddabs simulate`'s closed loop missed the
+/// specification (exit code 3).
 #[derive(Debug)]
 struct Findings(String);
 
 impl std::fmt::Display for Findings {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "falsification found: {}", self.0)
+        write!(f, "{}", self.0)
     }
 }
 
@@ -472,7 +473,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             }
             if !rep.violations.is_empty() || rep.rows_refuting > 0 {
                 return Err(anyhow::Error::new(Findings(format!(
-                    "{} closed-loop violations, {} bound rows refuted by fresh samples",
+                    "falsification found {} closed-loop violations, {} bound rows refuted by fresh samples",
                     rep.violations.len(),
                     rep.rows_refuting
                 ))));

@@ -1,8 +1,9 @@
 //! `ddabs simulate`: one closed loop of a run's controller against the built-in simulator, at the
 //! sampling instants, with a CSV trace and whether (and when) the specification was met.
 //!
-//! Each step: the state's cell; in the winning domain the controller's first listed input (reach
-//! controllers list only progress-making inputs, so any listed one may be applied); with
+//! Each step: the state's cell; in the winning domain the listed input whose post promises the
+//! quickest progress (reach controllers list only progress-making inputs, so any listed one may
+//! be applied; this one takes the fewest steps the abstraction promises); with
 //! `--hold-input U`, inside the target (where a reach controller has nothing to say) the last
 //! input applied is kept (U before any), the paper's power-system protocol.
 
@@ -46,6 +47,39 @@ pub struct Outcome {
     pub left_winning_at: Option<u64>,
     /// Whether the state was in the target at the last step.
     pub ends_in_target: bool,
+}
+
+/// Among the inputs `listed` for cell `c`, the one whose post's worst value (steps to the target)
+/// is smallest, for reach-type games (the quickest promised progress); the first listed one
+/// otherwise.
+fn fastest(f: &crate::output::AbstractionFile, c: usize, listed: &[usize]) -> Option<usize> {
+    let first = *listed.first()?;
+    if f.game.value.is_empty() {
+        return Some(first);
+    }
+    let g = &f.state_grid;
+    let n_u = f.abstraction.n_u;
+    let worst = |u: usize| -> u32 {
+        let (lo, hi) = f.abstraction.post(c * n_u + u);
+        let mut idx = lo.to_vec();
+        let mut w = 0u32;
+        loop {
+            w = w.max(f.game.value[g.id(&idx)]);
+            let mut k = 0;
+            loop {
+                if k == idx.len() {
+                    return w;
+                }
+                if idx[k] < hi[k] {
+                    idx[k] += 1;
+                    break;
+                }
+                idx[k] = lo[k];
+                k += 1;
+            }
+        }
+    };
+    listed.iter().copied().min_by_key(|&u| (worst(u), u))
 }
 
 /// Runs the closed loop of the run in `dir` from `x0`; writes the trace to `out` (CSV:
@@ -135,7 +169,8 @@ pub fn simulate(
         let listed = cell
             .map(|c| f.game.controller.inputs(0, c))
             .unwrap_or_default();
-        let u: Option<Vec<f64>> = match (listed.first(), in_t, &last_u) {
+        let best = cell.and_then(|c| fastest(&f, c, &listed));
+        let u: Option<Vec<f64>> = match (best.as_ref(), in_t, &last_u) {
             (_, true, Some(h)) if hold_input.is_some() => Some(h.clone()),
             (Some(&ui), _, _) => Some(f.input_grid.center_vec(ui)),
             (None, _, Some(h)) if hold_input.is_some() => Some(h.clone()),

@@ -963,7 +963,7 @@ fn data_driven_winning_domains_lie_inside_the_exact_one() {
         "cover claims a cell the exact abstraction does not"
     );
     let o = ddabs(&["compare", exact.to_str().unwrap(), cover.to_str().unwrap()]);
-    assert!(stdout(&o).contains("A ∩ B"), "{}", stdout(&o));
+    assert!(stdout(&o).contains("row \\ col"), "{}", stdout(&o));
     // runs on other grids are not compared
     let quick = run(&example("dcdc-cover-quick.toml"), "quick");
     let o = ddabs(&["compare", exact.to_str().unwrap(), quick.to_str().unwrap()]);
