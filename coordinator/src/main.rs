@@ -227,6 +227,10 @@ enum Command {
         /// Print JSON.
         #[arg(long)]
         json: bool,
+        /// Simulate through a simulator on the bus (`--connect ENDPOINT`) instead of the built-in
+        /// model.
+        #[command(flatten)]
+        bus: BusArgs,
     },
     /// The coordinator role alone: plans, hands out tasks, writes the outputs.
     Coordinator {
@@ -500,7 +504,11 @@ fn dispatch(cli: Cli) -> Result<()> {
             hold_input,
             out,
             json,
+            bus,
         } => {
+            let opts = bus.options();
+            let on_bus =
+                !opts.connect.is_empty() || !opts.listen.is_empty() || opts.config_file.is_some();
             let o = ddabs_coordinator::simulate::simulate(
                 &dir,
                 &from,
@@ -509,6 +517,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 seed,
                 hold_input.as_deref(),
                 &out,
+                on_bus.then_some(&opts),
             )?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&o)?);

@@ -93,17 +93,25 @@ pub fn simulate(
     seed: u64,
     hold_input: Option<&[f64]>,
     out: &Path,
+    bus: Option<&ddabs_sim_adapters::bus::BusOptions>,
 ) -> Result<Outcome> {
     let text = std::fs::read_to_string(dir.join("config.toml"))
         .with_context(|| format!("reading {}", dir.join("config.toml").display()))?;
     let r = Resolved::parse(&text).context("the run's configuration")?;
     let f = read_abstraction(&dir.join("abstraction.bin"))?;
     let (model, info, w_bar) = crate::plan::model_for(&r)?;
-    let Some(model) = model else {
-        bail!(
-            "simulate needs a built-in simulator; `{}` is not one",
+    let sim: Box<dyn ddabs_sim_adapters::Simulator> = match (bus, model) {
+        (Some(opts), _) => Box::new(BusSimulator::connect(
+            opts,
+            &r.config.system.simulator,
+            info.clone(),
+            std::time::Duration::from_secs(30),
+        )?),
+        (None, Some(m)) => m.sim,
+        (None, None) => bail!(
+            "`{}` is not a built-in simulator: serve it on the bus and give --connect",
             r.config.system.simulator
-        )
+        ),
     };
     let g = &f.state_grid;
     let n = g.dim();
@@ -209,8 +217,11 @@ pub fn simulate(
             }
             break; // reach-avoid met (no input needed), or no controller here
         };
-        let mut y = vec![0.0; n];
-        model.sim.simulate(&x, &u, &w, &mut y)?;
+        let mut y = vec![0.0f64; n];
+        sim.simulate(&x, &u, &w, &mut y)?;
+        if y.iter().any(|v| !v.is_finite()) {
+            bail!("step {s}: the simulator returned a non-finite successor {y:?} of {x:?}");
+        }
         last_u = Some(u);
         x = y;
     }
@@ -243,4 +254,135 @@ pub fn simulate(
         );
     }
     Ok(o)
+}
+
+/// A simulator on the bus as a [`ddabs_sim_adapters::Simulator`]: every batch is one `Points`
+/// query to a live simulator of the model (`ddabs simulate --connect`). Replies are validated
+/// (version, length); a failing simulator is an error naming it.
+pub struct BusSimulator {
+    rt: tokio::runtime::Runtime,
+    session: zenoh::Session,
+    model: String,
+    id: String,
+    info: ddabs_sim_adapters::SystemInfo,
+}
+
+impl BusSimulator {
+    /// Joins the bus and picks a live simulator of `model` (waiting up to `wait`).
+    pub fn connect(
+        opts: &ddabs_sim_adapters::bus::BusOptions,
+        model: &str,
+        info: ddabs_sim_adapters::SystemInfo,
+        wait: std::time::Duration,
+    ) -> Result<BusSimulator> {
+        use ddabs_common::protocol::keys;
+        let rt = crate::embedded::runtime()?;
+        let session = rt
+            .block_on(ddabs_sim_adapters::bus::open(opts))
+            .context("joining the bus")?;
+        let prefix = format!("{}/live/sim/{model}", keys::ROOT);
+        let start = std::time::Instant::now();
+        let id = loop {
+            let found = rt.block_on(async {
+                let mut ids = Vec::new();
+                if let Ok(replies) = session
+                    .liveliness()
+                    .get(format!("{prefix}/**"))
+                    .timeout(std::time::Duration::from_secs(2))
+                    .await
+                {
+                    while let Ok(r) = replies.recv_async().await {
+                        if let Ok(s) = r.result() {
+                            let rest = s.key_expr().as_str().strip_prefix(&prefix).unwrap_or("");
+                            let ch: Vec<&str> = rest.trim_start_matches('/').split('/').collect();
+                            if ch.len() == 2
+                                && ch[1] == ddabs_common::protocol::PROTOCOL_VERSION.to_string()
+                            {
+                                ids.push(ch[0].to_string());
+                            }
+                        }
+                    }
+                }
+                ids.sort();
+                ids.into_iter().next()
+            });
+            if let Some(id) = found {
+                break id;
+            }
+            if start.elapsed() > wait {
+                bail!(
+                    "no simulator of model `{model}` speaking protocol version {} is on the bus",
+                    ddabs_common::protocol::PROTOCOL_VERSION
+                );
+            }
+            std::thread::sleep(std::time::Duration::from_millis(200));
+        };
+        Ok(BusSimulator {
+            rt,
+            session,
+            model: model.to_string(),
+            id,
+            info,
+        })
+    }
+}
+
+impl ddabs_sim_adapters::Simulator for BusSimulator {
+    fn info(&self) -> ddabs_sim_adapters::SystemInfo {
+        self.info.clone()
+    }
+
+    fn step(&self, x: &[f64], u: &[f64], w: &[f64], out: &mut [f64]) {
+        if self.simulate(x, u, w, out).is_err() {
+            out.iter_mut().for_each(|v| *v = f64::NAN);
+        }
+    }
+
+    fn simulate(
+        &self,
+        xs: &[f64],
+        us: &[f64],
+        ws: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), ddabs_sim_adapters::SimError> {
+        use ddabs_common::protocol::{self, keys, SimReply, SimRequest};
+        use ddabs_sim_adapters::SimError;
+        let req = SimRequest::Points {
+            xs: xs.to_vec(),
+            us: us.to_vec(),
+            ws: ws.to_vec(),
+        };
+        let key = keys::sim("simulate", &self.model, &self.id);
+        let reply = self
+            .rt
+            .block_on(ddabs_sim_adapters::bus::query(
+                &self.session,
+                &key,
+                protocol::encode(&req),
+                std::time::Duration::from_secs(60),
+            ))
+            .map_err(|e| SimError::Config(format!("simulator {}: {e}", self.id)))?
+            .ok_or_else(|| SimError::Config(format!("simulator {} did not answer", self.id)))?;
+        match protocol::decode::<SimReply>(&reply, "ddabs simulate", "simulator") {
+            Ok(SimReply::Successors(v)) if v.len() == out.len() => {
+                out.copy_from_slice(&v);
+                Ok(())
+            }
+            Ok(SimReply::Successors(v)) => Err(SimError::Shape(format!(
+                "simulator {} returned {} values, {} expected",
+                self.id,
+                v.len(),
+                out.len()
+            ))),
+            Ok(SimReply::Error(e)) => Err(SimError::Config(format!(
+                "simulator {} refused: {e}",
+                self.id
+            ))),
+            Ok(other) => Err(SimError::Config(format!(
+                "simulator {} answered {other:?}",
+                self.id
+            ))),
+            Err(e) => Err(SimError::Config(format!("simulator {}: {e}", self.id))),
+        }
+    }
 }

@@ -449,3 +449,60 @@ fn two_runs_share_one_network_without_mixing() {
     same_outputs(&oa, &ea);
     same_outputs(&ob, &eb);
 }
+
+#[test]
+fn a_closed_loop_through_a_simulator_on_the_bus_equals_the_built_in_one() {
+    let _turn = serial();
+    let d = tmp("simulate-bus");
+    let run = d.join("run");
+    let o = Command::new(bin())
+        .args([
+            "run",
+            &example("dcdc-cover-disturbed.toml"),
+            "--in-process",
+            "--record",
+            "none",
+            "--out",
+            run.to_str().unwrap(),
+        ])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let _sim = spawn(&["sim", "dcdc", "--listen", &ep, "--threads", "1"]);
+    let (a, b) = (d.join("local.csv"), d.join("bus.csv"));
+    let args = |out: &Path| -> Vec<String> {
+        [
+            "simulate",
+            run.to_str().unwrap(),
+            "--from",
+            "0.7,5.4",
+            "--steps",
+            "60",
+            "--disturbance",
+            "random",
+            "--out",
+            out.to_str().unwrap(),
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    };
+    let o = Command::new(bin()).args(args(&a)).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut bus_args = args(&b);
+    bus_args.extend(["--connect".to_string(), ep.clone()]);
+    let o = Command::new(bin()).args(&bus_args).output().unwrap();
+    assert!(
+        o.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert_eq!(
+        std::fs::read_to_string(&a).unwrap(),
+        std::fs::read_to_string(&b).unwrap(),
+        "the bus simulator's trace differs from the built-in one's"
+    );
+}
