@@ -604,16 +604,7 @@ fn the_power_system_plan_says_no_controller_can_come_out_and_why() {
 #[test]
 fn falsify_finds_nothing_on_dcdc_and_the_planted_violation_on_a_shrunk_post() {
     let good = tmp("falsify-good");
-    let o = ddabs(&[
-        "run",
-        &example("dcdc.toml"),
-        "--in-process",
-        "--record",
-        "none",
-        "--out",
-        good.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    run_in_process(&example("dcdc.toml"), &good);
     let o = ddabs(&[
         "falsify",
         good.to_str().unwrap(),
@@ -642,16 +633,7 @@ fn falsify_finds_nothing_on_dcdc_and_the_planted_violation_on_a_shrunk_post() {
     let cfg = d.join("shrunk.toml");
     std::fs::write(&cfg, text).unwrap();
     let out = d.join("out");
-    let o = ddabs(&[
-        "run",
-        cfg.to_str().unwrap(),
-        "--in-process",
-        "--record",
-        "none",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    run_in_process(cfg.to_str().unwrap(), &out);
     let s: serde_json::Value = common::summary(&out);
     assert!(s["confidence"].as_str().unwrap().starts_with("NOT VALID"));
     let o = ddabs(&[
@@ -668,6 +650,20 @@ fn falsify_finds_nothing_on_dcdc_and_the_planted_violation_on_a_shrunk_post() {
         "{}",
         stdout(&o)
     );
+}
+
+/// `ddabs run CONFIG --in-process --record none --out DIR`, which must succeed.
+fn run_in_process(config: &str, out: &Path) {
+    let o = ddabs(&[
+        "run",
+        config,
+        "--in-process",
+        "--record",
+        "none",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{config}: {}", stderr(&o));
 }
 
 fn run_cover_quick(dir: &Path, extra: &[&str]) -> serde_json::Value {
@@ -876,16 +872,7 @@ fn a_refinement_run_stops_at_the_winning_level_and_replays() {
 #[test]
 fn the_disturbed_dcdc_wins_under_the_covering_guarantee() {
     let d = tmp("dcdc-cover-disturbed");
-    let o = ddabs(&[
-        "run",
-        &example("dcdc-cover-disturbed.toml"),
-        "--in-process",
-        "--record",
-        "none",
-        "--out",
-        d.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    run_in_process(&example("dcdc-cover-disturbed.toml"), &d);
     let s: serde_json::Value = common::summary(&d);
     assert_eq!(s["guarantee"], "cover");
     assert_eq!(s["w_bar"], serde_json::json!([0.01, 0.0]));
@@ -901,16 +888,7 @@ fn scots_parity_vehicle_and_dcdc_give_scots_counts_exactly() {
         ("vehicle-scots-model.toml", &v),
         ("dcdc-scots-model.toml", &c),
     ] {
-        let o = ddabs(&[
-            "run",
-            &example(cfg),
-            "--in-process",
-            "--record",
-            "none",
-            "--out",
-            out.to_str().unwrap(),
-        ]);
-        assert!(o.status.success(), "{cfg}: {}", stderr(&o));
+        run_in_process(&example(cfg), out);
     }
     let s = common::summary(&v);
     assert_eq!(s["cells_per_dim"], serde_json::json!([51, 51, 35]));
@@ -933,16 +911,7 @@ fn data_driven_winning_domains_lie_inside_the_exact_one() {
     let d = tmp("exact");
     let run = |cfg: &str, name: &str| {
         let out = d.join(name);
-        let o = ddabs(&[
-            "run",
-            cfg,
-            "--in-process",
-            "--record",
-            "none",
-            "--out",
-            out.to_str().unwrap(),
-        ]);
-        assert!(o.status.success(), "{name}: {}", stderr(&o));
+        run_in_process(cfg, &out);
         out
     };
     let exact = run(&example("dcdc-exact.toml"), "exact");
@@ -975,16 +944,7 @@ fn data_driven_winning_domains_lie_inside_the_exact_one() {
 fn a_closed_loop_of_the_disturbed_dcdc_reaches_and_stays() {
     let d = tmp("simulate");
     let run = d.join("run");
-    let o = ddabs(&[
-        "run",
-        &example("dcdc-cover-disturbed.toml"),
-        "--in-process",
-        "--record",
-        "none",
-        "--out",
-        run.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    run_in_process(&example("dcdc-cover-disturbed.toml"), &run);
     for dist in ["zero", "max", "random"] {
         let csv = d.join(format!("{dist}.csv"));
         let o = ddabs(&[
@@ -1068,16 +1028,7 @@ fn every_quick_example_runs_end_to_end() {
     assert!(names.len() >= 15, "{names:?}");
     for name in &names {
         let out = d.join(name.trim_end_matches(".toml"));
-        let o = ddabs(&[
-            "run",
-            &example(name),
-            "--in-process",
-            "--record",
-            "none",
-            "--out",
-            out.to_str().unwrap(),
-        ]);
-        assert!(o.status.success(), "{name}: {}", stderr(&o));
+        run_in_process(&example(name), &out);
         let s = common::summary(&out);
         assert!(!s["confidence"].as_str().unwrap().is_empty(), "{name}");
         assert!(!s["result"].as_str().unwrap().is_empty(), "{name}");
