@@ -47,6 +47,9 @@ pub enum PairStatus {
     ThetaBound = 3,
     /// A simulated successor was not finite.
     NonFinite = 4,
+    /// No post was computed: before sampling, the plan proved that no post of the pair could serve
+    /// the specification (the pair is invalid, the input not allowed in the cell).
+    NotSampled = 5,
 }
 
 impl PairStatus {
@@ -58,6 +61,7 @@ impl PairStatus {
             2 => PairStatus::LpFailed,
             3 => PairStatus::ThetaBound,
             4 => PairStatus::NonFinite,
+            5 => PairStatus::NotSampled,
             _ => return None,
         })
     }
@@ -70,6 +74,7 @@ impl PairStatus {
             PairStatus::LpFailed => "lp-failed",
             PairStatus::ThetaBound => "theta-bound",
             PairStatus::NonFinite => "non-finite",
+            PairStatus::NotSampled => "not-sampled",
         }
     }
 }

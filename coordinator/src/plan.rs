@@ -225,6 +225,10 @@ pub struct InputDiagnostic {
     pub min_post_cells: Vec<u64>,
     /// Whether every post of this input must leave the domain.
     pub every_post_leaves: bool,
+    /// Reach-type games: whether a post of this input can lie inside the target at all (`false`:
+    /// every post is wider than the target's bounding box in some coordinate); `null` for other
+    /// games.
+    pub post_fits_target: Option<bool>,
 }
 
 /// Whether a controller can come out (`plan --json` key `verdict`).
@@ -243,6 +247,50 @@ pub struct Verdict {
 /// Share of the domain's width above which the plan warns that posts are too wide to be useful.
 pub const WIDE_POST_SHARE: f64 = 0.5;
 
+/// Reach-avoid and reach-and-stay: per coordinate, the width of the target's bounding box within
+/// the grid's extent (a half-space member counts as the whole extent). Every target cell lies in
+/// that box, so a post wider than it in some coordinate cannot lie inside the target's cells.
+/// `None` for other games and for an empty target.
+pub fn target_widths(
+    spec: &ddabs_common::config::Spec,
+    grid: &ddabs_common::grid::Grid,
+) -> Option<Vec<f64>> {
+    use ddabs_common::config::SpecKind;
+    use ddabs_common::sets::Shape;
+    if !matches!(spec.kind, SpecKind::ReachAvoid | SpecKind::ReachAndStay) || spec.target.is_empty()
+    {
+        return None;
+    }
+    let ext = grid.extent();
+    let n = grid.dim();
+    let mut lo = vec![f64::INFINITY; n];
+    let mut hi = vec![f64::NEG_INFINITY; n];
+    for shape in &spec.target.shapes {
+        let (slo, shi) = match shape {
+            Shape::Box(b) => (b.lo.clone(), b.hi.clone()),
+            Shape::Polytope(_) => (ext.lo.clone(), ext.hi.clone()),
+        };
+        if (0..n).any(|k| slo[k].max(ext.lo[k]) > shi[k].min(ext.hi[k])) {
+            continue; // outside the grid: holds no cell
+        }
+        for k in 0..n {
+            lo[k] = lo[k].min(slo[k].max(ext.lo[k]));
+            hi[k] = hi[k].max(shi[k].min(ext.hi[k]));
+        }
+    }
+    Some(
+        (0..n)
+            .map(|k| if hi[k] >= lo[k] { hi[k] - lo[k] } else { 0.0 })
+            .collect(),
+    )
+}
+
+/// Whether a post of radius `lam` can lie inside a target of bounding widths `widths` (rounding
+/// slack of 1e-9 of the grid's extent): a post wider in some coordinate cannot.
+pub fn post_can_fit(lam: &[f64], widths: &[f64], extent: &[f64]) -> bool {
+    (0..lam.len()).all(|k| 2.0 * lam[k] <= widths[k] + 1e-9 * extent[k])
+}
+
 /// The bias's (or the padding's) consequences per input, and the verdict. `lams[u][k]` is the
 /// smallest post radius input u can have in coordinate k.
 #[allow(clippy::too_many_arguments)]
@@ -252,6 +300,7 @@ fn diagnose(
     biases: &[Bias],
     lams: &[Vec<f64>],
     cover: Option<&CoverPlan>,
+    target: Option<&[f64]>,
     epsilon: f64,
     beta_program: f64,
     q: u32,
@@ -295,9 +344,11 @@ fn diagnose(
                 .map(|k| ((2.0 * lam[k] / grid.eta[k]).ceil() as u64).max(1))
                 .collect(),
             every_post_leaves: every,
+            post_fits_target: target.map(|t| post_can_fit(lam, t, &width)),
         });
     }
-    let possible = diags.iter().any(|d| !d.every_post_leaves);
+    let fits = |d: &InputDiagnostic| d.post_fits_target != Some(false);
+    let possible = diags.iter().any(|d| !d.every_post_leaves && fits(d));
     let mut dominant = Vec::new();
     let mut suggestions = Vec::new();
     if let Some(c) = cover {
@@ -379,7 +430,35 @@ fn diagnose(
         } else {
             dominant.join(", ")
         };
-        if cover.is_some() {
+        let leaves = diags.iter().all(|d| d.every_post_leaves);
+        if !leaves {
+            // some posts stay in the domain, but none fits inside the target
+            let t = target.unwrap_or(&[]);
+            let d = diags
+                .iter()
+                .find(|d| !d.every_post_leaves)
+                .unwrap_or(&diags[0]);
+            let k = (0..n)
+                .max_by(|&a, &b| {
+                    (d.min_post_radius_per_coordinate[a]
+                        / t.get(a).copied().unwrap_or(1.0).max(1e-300))
+                    .total_cmp(
+                        &(d.min_post_radius_per_coordinate[b]
+                            / t.get(b).copied().unwrap_or(1.0).max(1e-300)),
+                    )
+                })
+                .unwrap_or(0);
+            format!(
+                "no controller can come out from outside the target: for every input {what} alone makes every post \
+                 wider than the target's bounding box in some coordinate (input {}: at least {:.4} wide in coordinate \
+                 {k} against the target's {:.4}), so no post lies inside the target, no cell outside it can reach it in \
+                 one step and hence in any number of steps; the posts' width is dominated by {}",
+                d.input,
+                2.0 * d.min_post_radius_per_coordinate[k],
+                t.get(k).copied().unwrap_or(0.0),
+                if dominant.is_empty() { "the sample space as a whole".to_string() } else { dominant.join(", ") },
+            )
+        } else if cover.is_some() {
             format!(
                 "no controller can come out: for every input the covering padding alone makes every post wider \
                  than the domain ({:.1} times its width in coordinate {k}), so every (cell, input) pair leaves the \
@@ -752,6 +831,22 @@ pub fn prepare_with(
             .map(|&l| vec![l * radius.iter().chain(&w_bar).cloned().fold(0.0, f64::max); n])
             .collect(),
         None if biases.is_empty() => vec![vec![0.0; n]; n_u],
+        // the affine pairwise bound's rows bind only at sampled pair distances, so θ₁ may take up
+        // what θ₂ leaves and a post θ₁ r + θ₂ has no lower bound before the LPs: the run decides
+        // after the starting level's bounds instead (refine::hopeless)
+        None if pairwise && g.bound_form == BoundForm::Affine => biases
+            .iter()
+            .map(|b| {
+                vec![
+                    if g.radius == RadiusMode::Paper {
+                        b.gamma
+                    } else {
+                        0.0
+                    };
+                    n
+                ]
+            })
+            .collect(),
         None => biases
             .iter()
             .map(|b| {
@@ -767,17 +862,30 @@ pub fn prepare_with(
             })
             .collect(),
     };
-    let (diagnostics, verdict) = diagnose(
+    let (diagnostics, mut verdict) = diagnose(
         &r.state_grid,
         &w_bar,
         &biases,
         &lams,
         cover_plan.as_ref(),
+        target_widths(&r.spec, level_grids.last().unwrap_or(&r.state_grid)).as_deref(),
         g.epsilon,
         sp.beta_program,
         sp.q,
         &mut warnings,
     );
+    if pairwise && g.bound_form == BoundForm::Affine && cover_plan.is_none() && verdict.possible {
+        verdict.reason = if refining {
+            "not decided before sampling: the affine pairwise bound's posts theta_1 r + theta_2 have no lower bound \
+             before its LPs (theta_1 may take up what theta_2 leaves); after the starting level's bounds the run \
+             checks every finer level's posts and stops there when none can serve the specification"
+                .to_string()
+        } else {
+            "not decided before sampling: the affine pairwise bound's posts theta_1 r + theta_2 have no lower bound \
+             before its LPs (theta_1 may take up what theta_2 leaves)"
+                .to_string()
+        };
+    }
     let samples_per_pair = match &cover_plan {
         Some(c) => c.points_per_pair,
         None if gb.sample_free() => 0,
@@ -823,8 +931,8 @@ pub fn prepare_with(
     });
     if pairwise {
         warnings.push(format!(
-            "refinement reuses the pairwise bound: two draws may differ by the whole disturbance range, so theta_2 \
-             is at least the spread of the successors over cell x W (gamma_e = {:?})",
+            "refinement reuses the pairwise bound: two draws may differ by the whole disturbance range, so a valid \
+             theta_2 is at least the spread of the successors over cell x W (gamma_e = {:?})",
             biases.iter().map(|b| b.gamma).collect::<Vec<_>>()
         ));
     }

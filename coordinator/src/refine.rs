@@ -140,6 +140,96 @@ pub struct Start<'a> {
     pub cover: Option<&'a crate::plan::CoverPlan>,
 }
 
+/// Pairwise refinement, after the starting level's bounds: why no finer level down to
+/// `max_levels` can win from a cell outside the target, or `None` when one might.
+///
+/// Every finer post of a level-0 pair has radius `θ₁ r_l + θ₂` (known now, before any nominal
+/// successor is simulated). A pair is hopeless when, on every finer level, its bound is invalid,
+/// its post is wider than the grid's extent (it leaves the domain) or, for reach-type games, wider
+/// than the target's bounding box in some coordinate (it cannot lie inside the target). When every
+/// pair is hopeless, no post of any finer level lies inside the target, so no cell outside the
+/// target reaches it in one step, hence in any number of steps (reach-avoid: the winning domain is
+/// the target; reach-and-stay: the invariant part needs posts inside the target too).
+pub fn hopeless(r: &Resolved, start: &Start, coarse0: &Grid, max_levels: u32) -> Option<String> {
+    let params = start.params;
+    if !params.pairwise || max_levels < 2 {
+        return None;
+    }
+    let n = params.n();
+    let n_u = params.inputs.len();
+    let mut grids = Vec::new();
+    let mut g = coarse0.clone();
+    for _ in 1..max_levels {
+        g = g.refined()?;
+        grids.push(g.clone());
+    }
+    let finest = grids.last()?;
+    let ext = finest.extent();
+    let width: Vec<f64> = (0..n).map(|k| ext.hi[k] - ext.lo[k]).collect();
+    let target = crate::plan::target_widths(&r.spec, finest);
+    let (mut invalid, mut leaves, mut nofit) = (0u64, 0u64, 0u64);
+    let mut smallest = vec![f64::INFINITY; n];
+    let mut lam = vec![0.0; n];
+    for (p, (st, th1, th2)) in start.theta.iter().enumerate() {
+        if *st != PairStatus::Valid {
+            invalid += 1;
+            continue;
+        }
+        let u = p % n_u;
+        let mut left = false;
+        let mut unfit = false;
+        for (l, lg) in grids.iter().enumerate() {
+            let rl = lg.radius();
+            for k in 0..n {
+                let mut v = th2[k];
+                if !th1.is_empty() {
+                    for j in 0..n {
+                        v += th1[k * n + j] * rl[j];
+                    }
+                }
+                if params.growth[u].radius_mode == RadiusMode::Paper {
+                    v += params.growth[u].gamma;
+                }
+                lam[k] = v * start.radius_scale;
+            }
+            if l + 1 == grids.len() {
+                for k in 0..n {
+                    smallest[k] = smallest[k].min(2.0 * lam[k]);
+                }
+            }
+            let out = (0..n).any(|k| 2.0 * lam[k] > width[k] * (1.0 + 1e-9));
+            let fits = target
+                .as_ref()
+                .is_none_or(|t| crate::plan::post_can_fit(&lam, t, &width));
+            if !out && fits {
+                return None;
+            }
+            // counted by what holds on the finest level
+            left = out;
+            unfit = !fits;
+        }
+        if left {
+            leaves += 1;
+        } else if unfit {
+            nofit += 1;
+        }
+    }
+    let total = start.theta.len() as u64;
+    let against = match &target {
+        Some(t) => format!(" against the target's bounding box {t:.4?}"),
+        None => String::new(),
+    };
+    Some(format!(
+        "after the starting level's pairwise bounds, every finer post \
+         theta_1 r + theta_2 of the {total} pairs, on each of the levels down to eta {:?}, is wider than the domain \
+         ({leaves} pairs), wider than the target's bounding box in some coordinate ({nofit} pairs), or has an \
+         invalid bound ({invalid} pairs); the narrowest post of the finest level is {smallest:.4?} wide per \
+         coordinate{against}. So no post lies inside the target and no cell outside it can reach it; the finer \
+         levels were not run (--force runs them)",
+        finest.eta
+    ))
+}
+
 /// Runs the finer levels after `first`, until the initial state wins or `max_levels` is reached.
 /// Returns the last level, one summary per finer level and the simulations made.
 pub fn finer_levels(

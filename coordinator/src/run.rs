@@ -168,6 +168,9 @@ pub struct Summary {
     /// The first level whose controller wins from the initial state (`null`: none, or no
     /// refinement).
     pub winning_level: Option<u32>,
+    /// Refinement: why the finer levels were not run (`null` when they were, or without
+    /// refinement).
+    pub refinement_verdict: Option<String>,
     /// The result in words.
     pub result: String,
 }
@@ -492,16 +495,22 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
     };
     let mut simulations = plan.lipschitz_simulations;
     if skip {
-        // every post provably leaves the domain: every pair is out of domain, no sample needed
+        // every post provably leaves the domain (out of domain), or none can lie inside the
+        // target (not sampled): no sample needed
         tracing::warn!(
             "{}; nothing is sampled (--force samples anyway)",
             plan.verdict.reason
         );
         for u in 0..n_u {
             let lam = plan.diagnostics[u].min_post_radius;
+            let st = if plan.diagnostics[u].every_post_leaves {
+                PairStatus::OutOfDomain
+            } else {
+                PairStatus::NotSampled
+            };
             for c in 0..n_x {
                 let p = c * n_u + u;
-                status[p] = PairStatus::OutOfDomain;
+                status[p] = st;
                 bounds.center[p * n..(p + 1) * n]
                     .iter_mut()
                     .for_each(|v| *v = f64::NAN);
@@ -720,6 +729,7 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         target_cells,
         cells,
     };
+    let mut hopeless: Option<String> = None;
     let (level, levels, winning_level) = match &r.config.refinement {
         None => (level0, None, None),
         Some(rf) => {
@@ -746,7 +756,15 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
                 cover: plan.cover.as_ref(),
             };
             let t_r = Instant::now();
-            let (last, mut more, sims) = if skip {
+            hopeless = if params.pairwise && !skip && !opts.force {
+                refine::hopeless(r, &start, grid, rf.max_levels)
+            } else {
+                None
+            };
+            if let Some(why) = &hopeless {
+                tracing::warn!("refinement stops: {why}");
+            }
+            let (last, mut more, sims) = if skip || hopeless.is_some() {
                 (level0, Vec::new(), 0)
             } else {
                 refine::finer_levels(r, exec, &start, level0, rf.max_levels)?
@@ -796,6 +814,10 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         _ if skip => format!(
             "No controller can come out, so nothing was sampled (--force samples anyway): {}.",
             plan.verdict.reason
+        ),
+        _ if hopeless.is_some() => format!(
+            "No controller from outside the target at any refinement level: {}.",
+            hopeless.as_deref().unwrap_or_default()
         ),
         (0, _) => "No controller: no cell wins on this abstraction. This is an honest result, not a failure: \
                    the growth bounds that hold under the stated guarantee are too wide for the specification on \
@@ -858,6 +880,7 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         seconds,
         levels,
         winning_level,
+        refinement_verdict: hopeless.clone(),
         result,
     };
     Ok(RunOutput {

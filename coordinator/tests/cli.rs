@@ -1035,3 +1035,113 @@ fn every_quick_example_runs_end_to_end() {
         assert!(out.join("controller.scs").exists(), "{name}");
     }
 }
+
+#[test]
+fn a_target_narrower_than_every_post_gives_the_plans_verdict_and_a_forced_run_agrees() {
+    // dcdc-disturbed-quick with w̄ = 0.1 (gamma 0.0255 > the cell radius 0.025) and a target one
+    // cell wide: every post is at least 0.0509 wide, so none lies inside the target
+    let text = std::fs::read_to_string(example("dcdc-disturbed-quick.toml"))
+        .unwrap()
+        .replace("bound = [0.01, 0.0]", "bound = [0.1, 0.0]")
+        .replace("kind = \"reach-and-stay\"", "kind = \"reach-avoid\"")
+        .replace(
+            "target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]",
+            "target = [{ lo = [1.1, 5.4], hi = [1.15, 5.45] }]",
+        );
+    assert!(text.contains("hi = [1.15, 5.45]") && text.contains("[0.1, 0.0]"));
+    let d = tmp("narrow-target");
+    let cfg = d.join("narrow.toml");
+    std::fs::write(&cfg, &text).unwrap();
+    let cfg = cfg.to_str().unwrap();
+    let o = ddabs(&["plan", cfg, "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(v["verdict"]["possible"], false, "{}", v["verdict"]);
+    let reason = v["verdict"]["reason"].as_str().unwrap();
+    assert!(reason.contains("target's bounding box"), "{reason}");
+    for dg in v["diagnostics"].as_array().unwrap() {
+        assert_eq!(dg["post_fits_target"], false);
+        assert_eq!(dg["every_post_leaves"], false);
+    }
+    // the run samples nothing and says so
+    let out = d.join("run");
+    run_in_process(cfg, &out);
+    let s = common::summary(&out);
+    assert!(
+        s["result"]
+            .as_str()
+            .unwrap()
+            .starts_with("No controller can come out"),
+        "{}",
+        s["result"]
+    );
+    assert_eq!(s["pair_status"]["not-sampled"], 800);
+    assert_eq!(s["winning_cells_outside_target"], 0);
+    assert_eq!(s["winning_cells"], 1, "the one target cell");
+    // forced: the sampled posts agree with the verdict (none lies inside the target)
+    let forced = d.join("forced");
+    let o = ddabs(&[
+        "run",
+        cfg,
+        "--in-process",
+        "--force",
+        "--record",
+        "none",
+        "--out",
+        forced.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let f = common::summary(&forced);
+    assert!(
+        f["valid_pairs"].as_u64().unwrap() > 0,
+        "posts stay in the domain"
+    );
+    assert_eq!(f["winning_cells_outside_target"], 0);
+    assert_eq!(f["pair_status"].get("not-sampled"), None);
+}
+
+#[test]
+fn the_vehicles_refinement_stops_after_the_starting_level_and_a_forced_run_agrees() {
+    let d = tmp("vehicle-refinement-verdict");
+    let cfg = example("vehicle-quick.toml");
+    // the plan cannot decide before the LPs (the affine pairwise bound has no a-priori floor)
+    let o = ddabs(&["plan", &cfg, "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(v["verdict"]["possible"], true);
+    assert!(v["verdict"]["reason"]
+        .as_str()
+        .unwrap()
+        .contains("not decided before sampling"));
+    let out = d.join("run");
+    run_in_process(&cfg, &out);
+    let s = common::summary(&out);
+    let why = s["refinement_verdict"]
+        .as_str()
+        .expect("a refinement verdict");
+    assert!(why.contains("target's bounding box"), "{why}");
+    assert_eq!(s["levels"].as_array().unwrap().len(), 1, "only level 0 ran");
+    assert!(s["result"]
+        .as_str()
+        .unwrap()
+        .starts_with("No controller from outside the target at any refinement level"));
+    assert_eq!(s["winning_cells_outside_target"], 0);
+    // forced through every level: no cell outside the target wins on any of them
+    let forced = d.join("forced");
+    let o = ddabs(&[
+        "run",
+        &cfg,
+        "--in-process",
+        "--force",
+        "--record",
+        "none",
+        "--out",
+        forced.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let f = common::summary(&forced);
+    assert_eq!(f["refinement_verdict"], serde_json::Value::Null);
+    let levels = f["levels"].as_array().unwrap();
+    assert_eq!(levels.len(), 3);
+    assert_eq!(f["winning_cells_outside_target"], 0);
+}

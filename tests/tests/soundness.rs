@@ -676,8 +676,17 @@ fn cover_bound_with_exact_m_equals_the_exact_hull_for_any_grid() {
 
 /// A whole refinement run in-process; returns the finest level's grid, statuses and bounds.
 fn refined_run(text: &str) -> ddabs_coordinator::run::RunOutput {
+    refined_run_with(text, false)
+}
+
+/// `force`: run every level even when the starting level shows that none can win.
+fn refined_run_with(text: &str, force: bool) -> ddabs_coordinator::run::RunOutput {
     let r = ddabs_common::config::Resolved::parse(text).unwrap();
-    ddabs_coordinator::run::run(&r, &ddabs_coordinator::run::RunOptions::default()).unwrap()
+    let opts = ddabs_coordinator::run::RunOptions {
+        force,
+        ..Default::default()
+    };
+    ddabs_coordinator::run::run(&r, &opts).unwrap()
 }
 
 /// Every valid post of the last level of a refinement run contains the exact hull.
@@ -725,9 +734,22 @@ const DCDC_REFINE: &str =
 /// exact hulls of their cells.
 #[test]
 fn refinement_reusing_the_pairwise_bound_contains_exact_hulls() {
-    let out = refined_run(&dcdc_config(3, 0.2, DCDC_REFINE));
+    // after level 0 every finer post is known to be wider than the target (0.5): the run stops
+    let text = dcdc_config(3, 0.2, DCDC_REFINE);
+    let first = refined_run(&text);
+    let why = first
+        .summary
+        .refinement_verdict
+        .as_deref()
+        .expect("a verdict");
+    assert!(why.contains("target's bounding box"), "{why}");
+    assert_eq!(first.summary.levels.as_ref().unwrap().len(), 1);
+    // forced through every level: the verdict holds (reach-and-stay: not even the target's cells
+    // can stay), and the posts contain the exact hulls
+    let out = refined_run_with(&text, true);
     let levels = out.summary.levels.as_ref().unwrap();
     assert_eq!(levels.len(), 3, "no initial state: every level runs");
+    assert!(levels.iter().all(|l| l.winning_cells == 0), "{levels:?}");
     assert_eq!(out.grid.n, vec![20, 20]);
     assert!(levels[2].pairs_reused == 800 && levels[2].pairs_solved == 0);
     let checked = refined_posts_contain_hulls(&out, &Dcdc::new(0.5, 5));
