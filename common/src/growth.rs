@@ -189,6 +189,9 @@ pub fn growth_bound(
     } else {
         Vec::new()
     };
+    // per coordinate the largest |x'_i - x'_nom|: the constant form's only data (max_i (e_i + bias)
+    // is (max_i e_i) + bias exactly, rounding being monotone)
+    let mut spread = vec![0.0f64; n];
     for i in 0..ns {
         let mut dn = 0.0f64;
         for j in 0..n {
@@ -204,7 +207,12 @@ pub fn growth_bound(
         for j in 0..n_w {
             dn = dn.max(ws[i * n_w + j].abs());
         }
-        let df = (0..n).fold(0.0f64, |s, k| s.max((succ[i * n + k] - nominal[k]).abs()));
+        let mut df = 0.0f64;
+        for k in 0..n {
+            let v = (succ[i * n + k] - nominal[k]).abs();
+            df = df.max(v);
+            spread[k] = spread[k].max(v);
+        }
         if dn > 0.0 {
             out.max_slope = out.max_slope.max(df / dn);
         }
@@ -216,14 +224,18 @@ pub fn growth_bound(
     if affine {
         out.theta1 = vec![0.0; n * n];
     }
-    let mut e = vec![0.0; ns];
+    let mut e = vec![0.0; if affine { ns } else { ns.min(1) }];
     for k in 0..n {
         let bias = match &p.cover {
             Some(c) => c.padding[k],
             None => p.gamma,
         };
-        for i in 0..ns {
-            e[i] = (succ[i * n + k] - nominal[k]).abs() + bias;
+        if affine {
+            for i in 0..ns {
+                e[i] = (succ[i * n + k] - nominal[k]).abs() + bias;
+            }
+        } else if ns > 0 {
+            e[0] = spread[k] + bias;
         }
         let lp = RowLp {
             d: &d,

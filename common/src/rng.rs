@@ -52,6 +52,19 @@ pub fn key(seed: u64, stream: Stream, cell: u64, input: u64, index: u64) -> u64 
     key_raw(seed, stream as u64, cell, input, index)
 }
 
+/// The part of [`key`] that does not depend on the sample index:
+/// `key(seed, stream, cell, input, i) == key_at(prefix(seed, stream, cell, input), i)`.
+#[inline]
+pub fn prefix(seed: u64, stream: Stream, cell: u64, input: u64) -> u64 {
+    mix(mix(mix(mix(seed) ^ stream as u64) ^ cell) ^ input)
+}
+
+/// The key of sample `index` from its [`prefix`].
+#[inline]
+pub fn key_at(prefix: u64, index: u64) -> u64 {
+    mix(prefix ^ index)
+}
+
 /// The key of one sample with the stream given by its number.
 #[inline]
 pub fn key_raw(seed: u64, stream: u64, cell: u64, input: u64, index: u64) -> u64 {
@@ -70,11 +83,17 @@ pub fn unit(w: u64) -> f64 {
     (w >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
+/// Coordinate `j` of the point of `key` in the box: `lo + unit(word(key, j)) * (hi - lo)`.
+#[inline]
+pub fn coordinate(key: u64, j: usize, lo: f64, hi: f64) -> f64 {
+    lo + unit(word(key, j as u64)) * (hi - lo)
+}
+
 /// Fills `out[j] = lo[j] + unit(word(key, j)) * (hi[j] - lo[j])`.
 #[inline]
 pub fn point_in_box(key: u64, lo: &[f64], hi: &[f64], out: &mut [f64]) {
     for j in 0..out.len() {
-        out[j] = lo[j] + unit(word(key, j as u64)) * (hi[j] - lo[j]);
+        out[j] = coordinate(key, j, lo[j], hi[j]);
     }
 }
 
@@ -94,6 +113,12 @@ mod tests {
         point_in_box(k, &[0.0, -1.0], &[1.0, 1.0], &mut p);
         assert_eq!(p, [0.4160931049182556, -0.2741940348930354]);
         let k2 = key(42, Stream::Nominal, 7, 1, 1);
+        for i in [0, 1, 17, u64::MAX] {
+            assert_eq!(
+                key_at(prefix(42, Stream::PairSecond, 7, 1), i),
+                key(42, Stream::PairSecond, 7, 1, i)
+            );
+        }
         assert_ne!(k, k2);
         let u = unit(word(k, 0));
         assert!((0.0..1.0).contains(&u));

@@ -62,7 +62,6 @@ impl SamplingParams {
             }
             return;
         }
-        let mut p = vec![0.0; n + nw];
         let draws: &[(Stream, u64)] = if self.pairwise {
             &[
                 (Stream::PairFirst, self.samples / 2),
@@ -71,16 +70,25 @@ impl SamplingParams {
         } else {
             &[(Stream::Nominal, self.samples)]
         };
+        let total = draws.iter().map(|d| d.1 as usize).sum::<usize>();
+        // room for the nominal point a caller may append
+        xs.reserve((total + 1) * n);
+        ws.reserve((total + 1) * nw);
+        xs.resize(total * n, 0.0);
+        ws.resize(total * nw, 0.0);
+        let mut i = 0;
         for &(stream, count) in draws {
+            let pre = rng::prefix(self.seed, stream, cell as u64, input as u64);
             for k in 0..count {
-                rng::point_in_box(
-                    rng::key(self.seed, stream, cell as u64, input as u64, k),
-                    &lo,
-                    &hi,
-                    &mut p,
-                );
-                xs.extend_from_slice(&p[..n]);
-                ws.extend_from_slice(&p[n..]);
+                // rng::point_in_box of (x, w), written in place
+                let key = rng::key_at(pre, k);
+                for (j, v) in xs[i * n..(i + 1) * n].iter_mut().enumerate() {
+                    *v = rng::coordinate(key, j, lo[j], hi[j]);
+                }
+                for (j, v) in ws[i * nw..(i + 1) * nw].iter_mut().enumerate() {
+                    *v = rng::coordinate(key, n + j, lo[n + j], hi[n + j]);
+                }
+                i += 1;
             }
         }
     }

@@ -399,6 +399,11 @@ pub struct Power3a3m {
     e: DMatrix<f64>,
     phi: DMatrix<f64>,
     gam: DMatrix<f64>,
+    // the same matrices as plain arrays for the hot step (row-major)
+    phi_a: [[f64; 3]; 3],
+    gam_a: [[f64; 3]; 3],
+    b_a: [f64; 3],
+    e_a: [[f64; 2]; 3],
 }
 
 impl Power3a3m {
@@ -421,9 +426,14 @@ impl Power3a3m {
             &[3.3103e-4, 3.1244e-4, 0.1309, 0.1308, 0.0250, 0.0233],
         );
         let (phi, gam) = exp_and_integral(&a, tau);
+        let rows3 = |m: &DMatrix<f64>| std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]));
         Power3a3m {
             tau,
             disc,
+            phi_a: rows3(&phi),
+            gam_a: rows3(&gam),
+            b_a: std::array::from_fn(|i| b[i]),
+            e_a: std::array::from_fn(|i| [e[(i, 0)], e[(i, 1)]]),
             a,
             b,
             e,
@@ -450,16 +460,17 @@ impl Simulator for Power3a3m {
     }
 
     fn step(&self, x: &[f64], u: &[f64], w: &[f64], out: &mut [f64]) {
+        let (x, w, out) = (&x[..3], &w[..2], &mut out[..3]);
         let mut v = [0.0; 3];
         for i in 0..3 {
-            v[i] = -self.b[i] * u[0] + self.e[(i, 0)] * w[0] + self.e[(i, 1)] * w[1];
+            v[i] = -self.b_a[i] * u[0] + self.e_a[i][0] * w[0] + self.e_a[i][1] * w[1];
         }
         match self.disc {
             Discretisation::Exact => {
                 for i in 0..3 {
                     let mut s = 0.0;
                     for j in 0..3 {
-                        s += self.phi[(i, j)] * x[j] + self.gam[(i, j)] * v[j];
+                        s += self.phi_a[i][j] * x[j] + self.gam_a[i][j] * v[j];
                     }
                     out[i] = s;
                 }

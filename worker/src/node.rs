@@ -8,7 +8,8 @@
 //! `ddabs/<run>/result` until the coordinator acknowledges them.
 
 use crate::{
-    batch_maxima, bound_from_successors, check_pair, lipschitz_points, pair_points, LipschitzJob,
+    batch_maxima, bound_from_successors, check_pair, lipschitz_points, pair_points, solve_pairs,
+    solve_pairs_with_successors, LipschitzJob,
 };
 use ddabs_common::protocol::{
     self, keys, KeyedBlock, ResultAck, ResultBody, RunParams, SimReply, SimRequest, Task, TaskKind,
@@ -612,6 +613,48 @@ async fn execute(
             for &(c, u) in pairs {
                 check_pair(s, c, u).map_err(|e| e.to_string())?;
             }
+            let local = match (&sh.opts.samples_from, &sh.opts.local_sim) {
+                (None, Some((model, sim))) if *model == params.model => Some(sim.clone()),
+                _ => None,
+            };
+            if let Some(sim) = local {
+                // the built-in simulator in this process: draw, simulate and bound each pair in
+                // one pass on the pool, as an in-process run does (no request to encode, points
+                // drawn once)
+                let sh2 = sh.clone();
+                let p2 = params.clone();
+                let pairs2 = pairs.clone();
+                let run2 = run.to_string();
+                let (task_id, revision) = (task.id, task.revision);
+                let results =
+                    tokio::task::spawn_blocking(move || -> Result<Vec<PairResult>, String> {
+                        let s = &p2.sampling;
+                        let (succ, results) = sh2
+                            .pool
+                            .install(|| {
+                                if p2.record.is_some() {
+                                    solve_pairs_with_successors(s, sim.as_ref(), &pairs2)
+                                } else {
+                                    solve_pairs(s, sim.as_ref(), &pairs2).map(|r| (Vec::new(), r))
+                                }
+                            })
+                            .map_err(|e| e.to_string())?;
+                        if let Some(spec) = &p2.record {
+                            sh2.record(&run2, spec, |w| {
+                                record_task(
+                                    w, task_id, revision, &sh2.id, s, &pairs2, &succ, &results,
+                                )
+                            })?;
+                        }
+                        Ok(results)
+                    })
+                    .await
+                    .map_err(|e| e.to_string())??;
+                return Ok((
+                    ResultBody::Bounds(results),
+                    pairs.len() as u64 * (s.samples + 1),
+                ));
+            }
             let n = s.n();
             let req = if s.cover.is_some() {
                 // cover-grid points are not keyed: send them explicitly
@@ -707,16 +750,7 @@ async fn execute(
                     if let Some(spec) = &p2.record {
                         // recorded before the result is sent: an acknowledged task is a recorded one
                         sh2.record(&run2, spec, |w| {
-                            record_bounds(w, task_id, revision, s, &pairs2, &succ, &results)?;
-                            w.task_done(&ddabs_recordings::TaskRecord {
-                                task: task_id,
-                                revision,
-                                worker: sh2.id.clone(),
-                                kind: "bounds".into(),
-                                pairs: pairs2.clone(),
-                                batches: None,
-                                simulations: pairs2.len() as u64 * (s.samples + 1),
-                            })
+                            record_task(w, task_id, revision, &sh2.id, s, &pairs2, &succ, &results)
                         })?;
                     }
                     Ok(results)
@@ -747,34 +781,67 @@ async fn execute(
                 delta: l.delta,
                 coordinate: l.coordinate,
             };
-            let mut xs = Vec::new();
-            let mut us = Vec::new();
-            let mut ws = Vec::new();
-            let mut pts = Vec::new();
-            for b in *from..*to {
-                let (x, u, w, p) = lipschitz_points(&job, b as usize);
-                xs.extend(x);
-                us.extend(u);
-                ws.extend(w);
-                pts.push(p);
-            }
-            let sims = (xs.len() / s.n()) as u64;
-            let what = format!("the Lipschitz batches {from}..{to} of input {input}");
-            let succ = successors(
-                sh,
-                run,
-                params,
-                SimRequest::Points { xs, us, ws },
-                &what,
-                &task.kind,
-            )
-            .await?;
             let per = job.points_per_group() * job.pairs_per_batch * s.n();
-            let maxima = pts
-                .iter()
-                .enumerate()
-                .flat_map(|(i, p)| batch_maxima(&job, p, &succ[i * per..(i + 1) * per]))
-                .collect();
+            let sims = (*to - *from) as u64 * (per / s.n()) as u64;
+            let local = match (&sh.opts.samples_from, &sh.opts.local_sim) {
+                (None, Some((model, sim))) if *model == params.model => Some(sim.clone()),
+                _ => None,
+            };
+            let (maxima, succ): (Vec<f64>, Vec<f64>) = if let Some(sim) = local {
+                // the built-in simulator in this process: every batch drawn, simulated and
+                // reduced on the pool (successors kept only to be recorded)
+                let keep = params.record.is_some();
+                let sh2 = sh.clone();
+                let job2 = job.clone();
+                let (from, to) = (*from as usize, *to as usize);
+                let parts = tokio::task::spawn_blocking(move || {
+                    sh2.pool.install(|| {
+                        (from..to)
+                            .into_par_iter()
+                            .map(|b| {
+                                let (xs, us, ws, pts) = lipschitz_points(&job2, b);
+                                let mut succ = vec![0.0; xs.len()];
+                                sim.simulate(&xs, &us, &ws, &mut succ)?;
+                                let m = batch_maxima(&job2, &pts, &succ);
+                                Ok((m, if keep { succ } else { Vec::new() }))
+                            })
+                            .collect::<Result<Vec<_>, ddabs_sim_adapters::SimError>>()
+                    })
+                })
+                .await
+                .map_err(|e| e.to_string())?
+                .map_err(|e| format!("the local simulator: {e}"))?;
+                let (m, v): (Vec<Vec<f64>>, Vec<Vec<f64>>) = parts.into_iter().unzip();
+                (m.concat(), v.concat())
+            } else {
+                let mut xs = Vec::new();
+                let mut us = Vec::new();
+                let mut ws = Vec::new();
+                let mut pts = Vec::new();
+                for b in *from..*to {
+                    let (x, u, w, p) = lipschitz_points(&job, b as usize);
+                    xs.extend(x);
+                    us.extend(u);
+                    ws.extend(w);
+                    pts.push(p);
+                }
+                let what = format!("the Lipschitz batches {from}..{to} of input {input}");
+                let succ = successors(
+                    sh,
+                    run,
+                    params,
+                    SimRequest::Points { xs, us, ws },
+                    &what,
+                    &task.kind,
+                )
+                .await?;
+                let maxima = pts
+                    .iter()
+                    .enumerate()
+                    .flat_map(|(i, p)| batch_maxima(&job, p, &succ[i * per..(i + 1) * per]))
+                    .collect();
+                (maxima, succ)
+            };
             if let Some(spec) = &params.record {
                 sh.record(run, spec, |w| {
                     for (i, b) in (*from..*to).enumerate() {
@@ -802,6 +869,30 @@ async fn execute(
             Ok((ResultBody::Lipschitz(maxima), sims))
         }
     }
+}
+
+/// Records a bounds task (its sample blocks and bounds, then that it is done).
+#[allow(clippy::too_many_arguments)]
+fn record_task(
+    w: &mut ddabs_recordings::Writer,
+    task: u64,
+    revision: u32,
+    worker: &str,
+    s: &ddabs_common::task::SamplingParams,
+    pairs: &[(u32, u32)],
+    succ: &[f64],
+    results: &[PairResult],
+) -> Result<(), ddabs_recordings::RecordingError> {
+    record_bounds(w, task, revision, s, pairs, succ, results)?;
+    w.task_done(&ddabs_recordings::TaskRecord {
+        task,
+        revision,
+        worker: worker.to_string(),
+        kind: "bounds".into(),
+        pairs: pairs.to_vec(),
+        batches: None,
+        simulations: pairs.len() as u64 * (s.samples + 1),
+    })
 }
 
 /// Writes a bounds task's samples and growth bounds to a recording.
