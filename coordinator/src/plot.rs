@@ -1,7 +1,8 @@
 //! `ddabs plot`: the winning domain, target and obstacles of a run (projected on two state
 //! coordinates), with closed-loop trajectories from `ddabs simulate`, as in the paper's figures;
 //! for the power system also the frequency `60·(1 + y)` over time with the 59.1 Hz limit and the
-//! 59.52–60.48 Hz band. SVG has labels; PNG has none (no font is assumed on the machine).
+//! 59.52–60.48 Hz band. Both formats carry their labels in DejaVu Sans, which is compiled into
+//! the binary (the `dejavu` crate), so a picture does not depend on the machine's fonts.
 
 use crate::output::read_abstraction;
 use anyhow::{bail, Context, Result};
@@ -64,6 +65,19 @@ pub fn read_trajectory(path: &Path) -> Result<Trajectory> {
     Ok(tr)
 }
 
+/// Registers the embedded DejaVu Sans as plotters' `sans-serif` (once per process).
+fn register_font() -> Result<()> {
+    static DONE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let ok = *DONE.get_or_init(|| {
+        plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular())
+            .is_ok()
+    });
+    if !ok {
+        bail!("the embedded DejaVu Sans font could not be read");
+    }
+    Ok(())
+}
+
 /// Draws the plot of the run in `dir` into `out` (`.svg` or `.png`).
 pub fn plot(
     dir: &Path,
@@ -103,15 +117,16 @@ pub fn plot(
         .and_then(|e| e.to_str())
         .unwrap_or("")
         .to_ascii_lowercase();
+    register_font()?;
     match ext.as_str() {
         "svg" => {
             let root = SVGBackend::new(out, size).into_drawing_area();
-            draw(&root, &r, &f, &trs, dims, power, true)?;
+            draw(&root, &r, &f, &trs, dims, power)?;
             root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
         }
         "png" => {
             let root = BitMapBackend::new(out, size).into_drawing_area();
-            draw(&root, &r, &f, &trs, dims, power, false)?;
+            draw(&root, &r, &f, &trs, dims, power)?;
             root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
         }
         _ => bail!("--out {}: give a .svg or .png file", out.display()),
@@ -127,7 +142,6 @@ fn draw<DB: DrawingBackend>(
     trs: &[Trajectory],
     (a, b): (usize, usize),
     power: bool,
-    labels: bool,
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
@@ -181,34 +195,30 @@ where
     }
     let mut cb = ChartBuilder::on(&top);
     cb.margin(12);
-    if labels {
-        cb.caption(
-            format!(
-                "{}: winning (blue), target or safe set (green), obstacles (grey){}",
-                r.config.system.simulator,
-                if trs.is_empty() {
-                    ""
-                } else {
-                    ", trajectories (red)"
-                }
-            ),
-            ("sans-serif", 18),
-        )
-        .x_label_area_size(35)
-        .y_label_area_size(50);
-    }
+    cb.caption(
+        format!(
+            "{}: winning (blue), target or safe set (green), obstacles (grey){}",
+            r.config.system.simulator,
+            if trs.is_empty() {
+                ""
+            } else {
+                ", trajectories (red)"
+            }
+        ),
+        ("sans-serif", 18),
+    )
+    .x_label_area_size(35)
+    .y_label_area_size(50);
     let mut chart = cb
         .build_cartesian_2d(ext.lo[a]..ext.hi[a], ext.lo[b]..ext.hi[b])
         .map_err(e)?;
-    if labels {
-        chart
-            .configure_mesh()
-            .disable_mesh()
-            .x_desc(format!("x_{a}"))
-            .y_desc(format!("x_{b}"))
-            .draw()
-            .map_err(e)?;
-    }
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_desc(format!("x_{a}"))
+        .y_desc(format!("x_{b}"))
+        .draw()
+        .map_err(e)?;
     let blue = RGBColor(120, 160, 230);
     let green = RGBColor(60, 170, 80);
     let grey = RGBColor(90, 90, 90);
@@ -264,22 +274,18 @@ where
             .fold(1.0, f64::max);
         let mut cb = ChartBuilder::on(&area);
         cb.margin(12);
-        if labels {
-            cb.caption(
-                "frequency 60 (1 + y) in Hz; limit 59.1 Hz, band 59.52-60.48 Hz",
-                ("sans-serif", 16),
-            )
-            .x_label_area_size(35)
-            .y_label_area_size(50);
-        }
+        cb.caption(
+            "frequency 60 (1 + y) in Hz; limit 59.1 Hz, band 59.52-60.48 Hz",
+            ("sans-serif", 16),
+        )
+        .x_label_area_size(35)
+        .y_label_area_size(50);
         let mut ch = cb.build_cartesian_2d(0.0..t_max, 58.9..60.7).map_err(e)?;
-        if labels {
-            ch.configure_mesh()
-                .x_desc("t (s)")
-                .y_desc("Hz")
-                .draw()
-                .map_err(e)?;
-        }
+        ch.configure_mesh()
+            .x_desc("t (s)")
+            .y_desc("Hz")
+            .draw()
+            .map_err(e)?;
         ch.draw_series(std::iter::once(Rectangle::new(
             [(0.0, 59.52), (t_max, 60.48)],
             RGBColor(200, 235, 200).filled(),

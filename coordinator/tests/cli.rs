@@ -973,7 +973,7 @@ fn a_closed_loop_of_the_disturbed_dcdc_reaches_and_stays() {
             assert!(lines[5].contains(",0.01,0,"), "w = w_bar: {}", lines[5]);
         }
     }
-    // the pictures: SVG with labels, PNG without text
+    // the pictures, both with their labels
     for ext in ["svg", "png"] {
         let fig = d.join(format!("fig.{ext}"));
         let o = ddabs(&[
@@ -991,6 +991,17 @@ fn a_closed_loop_of_the_disturbed_dcdc_reaches_and_stays() {
             assert!(t.contains("<svg") && t.contains("<polyline") && t.contains("winning (blue)"));
         } else {
             assert_eq!(&bytes[1..4], b"PNG");
+            // the caption's glyphs: near-black pixels in the band above the chart, where only
+            // text is drawn (cells are blue, green or grey (90), trajectories red)
+            let img = image::load_from_memory(&bytes).unwrap().to_rgb8();
+            let dark = (0..img.width())
+                .flat_map(|x| (0..36).map(move |y| (x, y)))
+                .filter(|&(x, y)| img.get_pixel(x, y).0.iter().all(|c| *c < 60))
+                .count();
+            assert!(
+                dark > 200,
+                "only {dark} dark pixels in the caption band: no text?"
+            );
         }
     }
     let o = ddabs(&[
