@@ -247,6 +247,60 @@ pub struct Verdict {
 /// Share of the domain's width above which the plan warns that posts are too wide to be useful.
 pub const WIDE_POST_SHARE: f64 = 0.5;
 
+/// Most sample pairs [`pairwise_floor`] looks at before sampling.
+pub const PAIRWISE_FLOOR_BUDGET: u64 = 400_000_000;
+
+/// The affine pairwise bound's floor per input, from the points the run will draw (the seed's, no
+/// simulation): for each pair (cell, input), `s = min_i max_j (|x_a,i - x_b,i|_j - r_j)⁺` over its
+/// N sample pairs at the radius `r` (the finest level's). Each LP row gives `θ₂[k] ≥ γₑ + |Δ_i|_k -
+/// θ₁[k,:]·|x_a,i - x_b,i| ≥ γₑ - θ₁[k,:]·|x_a,i - x_b,i|`; with `θ₁ ≥ 0` and row sums at most L
+/// (both constraints of the LP), every post `θ₁ r + θ₂` is at least `γₑ - L s` wide in each
+/// coordinate (plus γₑ with `radius = "paper"`). Coarser levels have
+/// larger radii, smaller s and so at least this floor. Returns the smallest floor over the cells,
+/// per input; `None` when there are more than [`PAIRWISE_FLOOR_BUDGET`] sample pairs.
+pub fn pairwise_floor(params: &SamplingParams, r: &[f64]) -> Option<Vec<f64>> {
+    use rayon::prelude::*;
+    let n = params.n();
+    let n_x = params.grid.len();
+    let n_u = params.inputs.len();
+    let np = (params.samples / 2) as usize;
+    if (n_x * n_u) as u64 * np as u64 > PAIRWISE_FLOOR_BUDGET {
+        return None;
+    }
+    let per_pair: Vec<f64> = (0..n_x * n_u)
+        .into_par_iter()
+        .map(|p| {
+            let (c, u) = (p / n_u, p % n_u);
+            let (mut xs, mut ws) = (Vec::new(), Vec::new());
+            params.samples_of(c, u, &mut xs, &mut ws);
+            let mut s = f64::INFINITY;
+            for i in 0..np {
+                let mut m = 0.0f64;
+                for j in 0..n {
+                    let d = (xs[i * n + j] - xs[(np + i) * n + j]).abs();
+                    m = m.max(d - r[j]);
+                }
+                s = s.min(m);
+            }
+            let g = &params.growth[u];
+            let mut lam = (g.gamma - g.lipschitz * s.max(0.0)).max(0.0);
+            if g.radius_mode == RadiusMode::Paper {
+                lam += g.gamma;
+            }
+            lam
+        })
+        .collect();
+    Some(
+        (0..n_u)
+            .map(|u| {
+                (0..n_x)
+                    .map(|c| per_pair[c * n_u + u])
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .collect(),
+    )
+}
+
 /// Reach-avoid and reach-and-stay: per coordinate, the width of the target's bounding box within
 /// the grid's extent (a half-space member counts as the whole extent). Every target cell lies in
 /// that box, so a post wider than it in some coordinate cannot lie inside the target's cells.
@@ -831,22 +885,42 @@ pub fn prepare_with(
             .map(|&l| vec![l * radius.iter().chain(&w_bar).cloned().fold(0.0, f64::max); n])
             .collect(),
         None if biases.is_empty() => vec![vec![0.0; n]; n_u],
-        // the affine pairwise bound's rows bind only at sampled pair distances, so θ₁ may take up
-        // what θ₂ leaves and a post θ₁ r + θ₂ has no lower bound before the LPs: the run decides
-        // after the starting level's bounds instead (refine::hopeless)
-        None if pairwise && g.bound_form == BoundForm::Affine => biases
-            .iter()
-            .map(|b| {
-                vec![
-                    if g.radius == RadiusMode::Paper {
-                        b.gamma
-                    } else {
-                        0.0
-                    };
-                    n
-                ]
-            })
-            .collect(),
+        // the affine pairwise bound's rows bind only at the sampled pair distances: its floor
+        // comes from the seed's points (no simulation), or is 0 when that is too much work
+        None if pairwise && g.bound_form == BoundForm::Affine => {
+            let probe = SamplingParams {
+                seed,
+                grid: r.state_grid.clone(),
+                inputs: inputs.clone(),
+                w_bar: w_bar.clone(),
+                samples: 2 * sp.samples_per_pair,
+                growth: growth.clone(),
+                cover: None,
+                pairwise: true,
+            };
+            match pairwise_floor(&probe, &finest_radius) {
+                Some(floor) => floor.into_iter().map(|f| vec![f; n]).collect(),
+                None => {
+                    warnings.push(format!(
+                        "the affine pairwise bound's floor was not computed before sampling (more than {PAIRWISE_FLOOR_BUDGET} \
+                         sample pairs to look at); the run decides after the starting level"
+                    ));
+                    biases
+                        .iter()
+                        .map(|b| {
+                            vec![
+                                if g.radius == RadiusMode::Paper {
+                                    b.gamma
+                                } else {
+                                    0.0
+                                };
+                                n
+                            ]
+                        })
+                        .collect()
+                }
+            }
+        }
         None => biases
             .iter()
             .map(|b| {
@@ -862,6 +936,11 @@ pub fn prepare_with(
             })
             .collect(),
     };
+    // every post is scaled by the `radius_scale` test hook, its floor with it
+    let lams: Vec<Vec<f64>> = lams
+        .into_iter()
+        .map(|l| l.into_iter().map(|v| v * g.radius_scale).collect())
+        .collect();
     let (diagnostics, mut verdict) = diagnose(
         &r.state_grid,
         &w_bar,
@@ -874,16 +953,19 @@ pub fn prepare_with(
         sp.q,
         &mut warnings,
     );
-    if pairwise && g.bound_form == BoundForm::Affine && cover_plan.is_none() && verdict.possible {
-        verdict.reason = if refining {
-            "not decided before sampling: the affine pairwise bound's posts theta_1 r + theta_2 have no lower bound \
-             before its LPs (theta_1 may take up what theta_2 leaves); after the starting level's bounds the run \
-             checks every finer level's posts and stops there when none can serve the specification"
-                .to_string()
+    if pairwise && g.bound_form == BoundForm::Affine && cover_plan.is_none() {
+        let how = "the affine pairwise bound's posts theta_1 r + theta_2 are at least gamma_e - L s, s the smallest \
+                   excess over the finest cell radius of a pair's sampled distances |x_a - x_b| (the seed's points, \
+                   known before any simulation; theta_1 >= 0 with row sums <= L, theta_2 >= gamma_e - theta_1 |x_a - x_b|)";
+        verdict.reason = if verdict.possible && refining {
+            format!(
+                "not decided before sampling: {how}, and some pairs' floors fit; after the starting level's bounds the \
+                 run checks every finer level's posts and stops there when none can serve the specification"
+            )
+        } else if verdict.possible {
+            format!("not decided before sampling: {how}, and some pairs' floors fit")
         } else {
-            "not decided before sampling: the affine pairwise bound's posts theta_1 r + theta_2 have no lower bound \
-             before its LPs (theta_1 may take up what theta_2 leaves)"
-                .to_string()
+            format!("{} (the floor: {how})", verdict.reason)
         };
     }
     let samples_per_pair = match &cover_plan {

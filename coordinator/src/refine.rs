@@ -443,3 +443,89 @@ fn ancestor(fine: &Grid, coarse0: &Grid, c: usize) -> usize {
     }
     coarse0.id(&idx)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const DCDC: &str = r#"
+seed = 3
+[system]
+simulator = "dcdc"
+[state]
+lb = [0.65, 4.95]
+ub = [1.65, 5.95]
+eta = [0.2, 0.2]
+[input]
+lb = [1]
+ub = [2]
+eta = [1]
+[growth]
+bound_form = "affine"
+[lipschitz]
+batches = 100
+[refinement]
+max_levels = 3
+[spec]
+kind = "reach-avoid"
+target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
+"#;
+
+    /// `hopeless` against posts of known width: the grid's extent is 1.0 wide, the target 0.5.
+    #[test]
+    fn hopeless_knows_which_posts_can_serve() {
+        let r = Resolved::parse(DCDC).unwrap();
+        let prep = crate::plan::prepare(&r, 3).unwrap();
+        assert!(prep.params.pairwise);
+        let n_pairs = r.state_grid.len() * prep.params.inputs.len();
+        let check = |st: PairStatus, th1: f64, th2: f64| {
+            let theta = vec![(st, vec![th1; 4], vec![th2; 2]); n_pairs];
+            let start = Start {
+                params: &prep.params,
+                lspec: &prep.lipschitz_spec,
+                model: "dcdc",
+                theta: &theta,
+                radius_scale: 1.0,
+                cover: None,
+            };
+            hopeless(&r, &start, &r.state_grid, 3)
+        };
+        // a post 0.02 wide fits the target: not hopeless
+        assert!(check(PairStatus::Valid, 0.0, 0.01).is_none());
+        // 0.6 wide: stays in the domain but never fits the target
+        let why = check(PairStatus::Valid, 0.0, 0.3).expect("hopeless");
+        assert!(
+            why.contains(&format!(
+                "target's bounding box in some coordinate ({n_pairs} pairs)"
+            )),
+            "{why}"
+        );
+        // 1.2 wide: leaves the domain
+        let why = check(PairStatus::Valid, 0.0, 0.6).expect("hopeless");
+        assert!(
+            why.contains(&format!("wider than the domain ({n_pairs} pairs)")),
+            "{why}"
+        );
+        // theta_1 counts with the finest radius 0.025: 0.1 + 2 * 2 * 0.025 = 0.2 (0.4 wide, fits),
+        // 0.16 + 0.1 = 0.26 (0.52 wide, does not; the coarser levels are wider still)
+        assert!(check(PairStatus::Valid, 2.0, 0.1).is_none());
+        assert!(check(PairStatus::Valid, 2.0, 0.16).is_some());
+        // invalid bounds never serve
+        let why = check(PairStatus::LpFailed, 0.0, 0.01).expect("hopeless");
+        assert!(
+            why.contains(&format!("invalid bound ({n_pairs} pairs)")),
+            "{why}"
+        );
+        // a single level has nothing finer to decide
+        let theta = vec![(PairStatus::Valid, vec![0.0; 4], vec![0.6; 2]); n_pairs];
+        let start = Start {
+            params: &prep.params,
+            lspec: &prep.lipschitz_spec,
+            model: "dcdc",
+            theta: &theta,
+            radius_scale: 1.0,
+            cover: None,
+        };
+        assert!(hopeless(&r, &start, &r.state_grid, 1).is_none());
+    }
+}

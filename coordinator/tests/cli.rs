@@ -1112,32 +1112,27 @@ fn a_target_narrower_than_every_post_gives_the_plans_verdict_and_a_forced_run_ag
 }
 
 #[test]
-fn the_vehicles_refinement_stops_after_the_starting_level_and_a_forced_run_agrees() {
+fn the_vehicles_refinement_plan_says_no_controller_and_a_forced_run_agrees() {
     let d = tmp("vehicle-refinement-verdict");
     let cfg = example("vehicle-quick.toml");
-    // the plan cannot decide before the LPs (the affine pairwise bound has no a-priori floor)
+    // the affine pairwise bound's floor from the seed's points: every post leaves the domain
     let o = ddabs(&["plan", &cfg, "--json"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
-    assert_eq!(v["verdict"]["possible"], true);
-    assert!(v["verdict"]["reason"]
-        .as_str()
-        .unwrap()
-        .contains("not decided before sampling"));
+    assert_eq!(v["verdict"]["possible"], false, "{}", v["verdict"]);
+    let reason = v["verdict"]["reason"].as_str().unwrap();
+    assert!(reason.contains("gamma_e - L s"), "{reason}");
     let out = d.join("run");
     run_in_process(&cfg, &out);
     let s = common::summary(&out);
-    let why = s["refinement_verdict"]
-        .as_str()
-        .expect("a refinement verdict");
-    assert!(why.contains("target's bounding box"), "{why}");
-    assert_eq!(s["levels"].as_array().unwrap().len(), 1, "only level 0 ran");
     assert!(s["result"]
         .as_str()
         .unwrap()
-        .starts_with("No controller from outside the target at any refinement level"));
-    assert_eq!(s["winning_cells_outside_target"], 0);
-    // forced through every level: no cell outside the target wins on any of them
+        .starts_with("No controller can come out"));
+    assert_eq!(s["simulations_done"], s["lipschitz_simulations"]);
+    assert_eq!(s["levels"].as_array().unwrap().len(), 1);
+    // forced through every level: the floor holds (no post is narrower than the plan said) and no
+    // cell outside the target wins on any level
     let forced = d.join("forced");
     let o = ddabs(&[
         "run",

@@ -734,22 +734,39 @@ const DCDC_REFINE: &str =
 /// exact hulls of their cells.
 #[test]
 fn refinement_reusing_the_pairwise_bound_contains_exact_hulls() {
-    // after level 0 every finer post is known to be wider than the target (0.5): the run stops
+    // the plan's floor of the affine pairwise posts (from the seed's points) is wider than the
+    // target (0.5): nothing is sampled
     let text = dcdc_config(3, 0.2, DCDC_REFINE);
     let first = refined_run(&text);
-    let why = first
-        .summary
-        .refinement_verdict
-        .as_deref()
-        .expect("a verdict");
-    assert!(why.contains("target's bounding box"), "{why}");
-    assert_eq!(first.summary.levels.as_ref().unwrap().len(), 1);
+    assert!(!first.plan.verdict.possible);
+    assert_eq!(
+        first.summary.simulations_done,
+        first.plan.lipschitz_simulations
+    );
     // forced through every level: the verdict holds (reach-and-stay: not even the target's cells
-    // can stay), and the posts contain the exact hulls
+    // can stay), every post is at least the floor, and the posts contain the exact hulls
     let out = refined_run_with(&text, true);
     let levels = out.summary.levels.as_ref().unwrap();
     assert_eq!(levels.len(), 3, "no initial state: every level runs");
     assert!(levels.iter().all(|l| l.winning_cells == 0), "{levels:?}");
+    let n = out.grid.dim();
+    let mut above = 0;
+    for p in 0..out.grid.len() * out.plan.n_u {
+        if out.abstraction.status[p] != ddabs_common::growth::PairStatus::Valid {
+            continue;
+        }
+        let floor = &out.plan.diagnostics[p % out.plan.n_u].min_post_radius_per_coordinate;
+        for k in 0..n {
+            assert!(
+                out.bounds.radius[p * n + k] >= floor[k],
+                "pair {p}, coordinate {k}: post radius {} below the plan's floor {}",
+                out.bounds.radius[p * n + k],
+                floor[k]
+            );
+        }
+        above += 1;
+    }
+    assert!(above > 0);
     assert_eq!(out.grid.n, vec![20, 20]);
     assert!(levels[2].pairs_reused == 800 && levels[2].pairs_solved == 0);
     let checked = refined_posts_contain_hulls(&out, &Dcdc::new(0.5, 5));
