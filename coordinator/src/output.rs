@@ -145,6 +145,26 @@ fn bin_cfg() -> impl bincode::config::Config {
         .with_fixed_int_encoding()
 }
 
+/// [`AbstractionFile`] borrowed from a run's outputs: it encodes to the same bytes (a slice and a
+/// `Vec` are both a length and the elements), without copying gigabytes first.
+#[derive(Serialize)]
+pub struct AbstractionRef<'a> {
+    /// State grid.
+    pub state_grid: &'a Grid,
+    /// Input grid.
+    pub input_grid: &'a Grid,
+    /// Status and post box per pair.
+    pub abstraction: &'a Abstraction,
+    /// Nominal successor per pair.
+    pub center: &'a [f64],
+    /// Post radius per pair.
+    pub radius: &'a [f64],
+    /// The game's result.
+    pub game: &'a GameResult,
+    /// Cells counted as target of a reach game.
+    pub target: &'a [bool],
+}
+
 /// `abstraction.bin`: magic, u32 version, then [`AbstractionFile`] in bincode 2 with little-endian
 /// fixed-width integers.
 pub fn abstraction_bin(file: &AbstractionFile) -> Result<Vec<u8>> {
@@ -152,6 +172,26 @@ pub fn abstraction_bin(file: &AbstractionFile) -> Result<Vec<u8>> {
     out.extend_from_slice(&ABSTRACTION_VERSION.to_le_bytes());
     out.extend(bincode::serde::encode_to_vec(file, bin_cfg()).context("encoding the abstraction")?);
     Ok(out)
+}
+
+/// Writes `abstraction.bin` (the bytes of [`abstraction_bin`]) to `path`, streamed through a
+/// temporary file and a rename.
+pub fn write_abstraction(path: &Path, file: &AbstractionRef) -> Result<()> {
+    use std::io::Write as _;
+    let tmp = path.with_extension("partial");
+    let f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    let mut w = std::io::BufWriter::with_capacity(1 << 22, f);
+    w.write_all(ABSTRACTION_MAGIC)
+        .and_then(|_| w.write_all(&ABSTRACTION_VERSION.to_le_bytes()))
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    bincode::serde::encode_into_std_write(file, &mut w, bin_cfg())
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    w.into_inner()
+        .map_err(|e| e.into_error())
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    Ok(())
 }
 
 /// Reads `abstraction.bin`.

@@ -1070,16 +1070,15 @@ pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
     output::write_atomic(&dir.join("summary.json"), summary.as_bytes())?;
     let scs = output::controller_scs(&out.grid, &r.input_grid, &out.game, &out.target_cells);
     output::write_atomic(&dir.join("controller.scs"), scs.as_bytes())?;
-    let file = output::AbstractionFile {
-        state_grid: out.grid.clone(),
-        input_grid: r.input_grid.clone(),
-        abstraction: out.abstraction.clone(),
-        center: out.bounds.center.clone(),
-        radius: out.bounds.radius.clone(),
-        game: out.game.clone(),
-        target: out.target_cells.clone(),
+    let file = output::AbstractionRef {
+        state_grid: &out.grid,
+        input_grid: &r.input_grid,
+        abstraction: &out.abstraction,
+        center: &out.bounds.center,
+        radius: &out.bounds.radius,
+        game: &out.game,
+        target: &out.target_cells,
     };
-    let bin = output::abstraction_bin(&file)?;
-    output::write_atomic(&dir.join("abstraction.bin"), &bin)?;
+    output::write_abstraction(&dir.join("abstraction.bin"), &file)?;
     Ok(())
 }

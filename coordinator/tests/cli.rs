@@ -1151,3 +1151,22 @@ fn the_vehicles_refinement_plan_says_no_controller_and_a_forced_run_agrees() {
     assert_eq!(levels.len(), 3);
     assert_eq!(f["winning_cells_outside_target"], 0);
 }
+
+#[test]
+fn abstraction_bin_is_streamed_in_its_documented_encoding() {
+    // the run streams abstraction.bin from borrowed parts; decoding it and encoding the decoded
+    // file the documented way gives the same bytes
+    let d = tmp("abstraction-bytes");
+    let out = d.join("run");
+    run_in_process(&example("dcdc-quick.toml"), &out);
+    let path = out.join("abstraction.bin");
+    let bytes = std::fs::read(&path).unwrap();
+    let file = ddabs_coordinator::output::read_abstraction(&path).unwrap();
+    let again = ddabs_coordinator::output::abstraction_bin(&file).unwrap();
+    assert_eq!(again.len(), bytes.len());
+    assert!(
+        again == bytes,
+        "the streamed file differs from the documented encoding"
+    );
+    assert!(!out.join("abstraction.partial").exists());
+}
