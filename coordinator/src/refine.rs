@@ -180,18 +180,7 @@ pub fn hopeless(r: &Resolved, start: &Start, coarse0: &Grid, max_levels: u32) ->
         let mut unfit = false;
         for (l, lg) in grids.iter().enumerate() {
             let rl = lg.radius();
-            for k in 0..n {
-                let mut v = th2[k];
-                if !th1.is_empty() {
-                    for j in 0..n {
-                        v += th1[k * n + j] * rl[j];
-                    }
-                }
-                if params.growth[u].radius_mode == RadiusMode::Paper {
-                    v += params.growth[u].gamma;
-                }
-                lam[k] = v * start.radius_scale;
-            }
+            fine_radius(params, u, th1, th2, &rl, start.radius_scale, &mut lam);
             if l + 1 == grids.len() {
                 for k in 0..n {
                     smallest[k] = smallest[k].min(2.0 * lam[k]);
@@ -293,18 +282,15 @@ pub fn finer_levels(
                     }
                     let (st0, th1, th2) = &start.theta[parent];
                     bounds.center[q * n..(q + 1) * n].copy_from_slice(&b.center);
-                    for k in 0..n {
-                        let mut lam = th2[k];
-                        if !th1.is_empty() {
-                            for j in 0..n {
-                                lam += th1[k * n + j] * r_fine[j];
-                            }
-                        }
-                        if params.growth[u].radius_mode == RadiusMode::Paper {
-                            lam += params.growth[u].gamma;
-                        }
-                        bounds.radius[q * n + k] = lam * start.radius_scale;
-                    }
+                    fine_radius(
+                        params,
+                        u,
+                        th1,
+                        th2,
+                        &r_fine,
+                        start.radius_scale,
+                        &mut bounds.radius[q * n..(q + 1) * n],
+                    );
                     // an invalid ancestor bound (LP failed, θ₂ at its bound, non-finite) stays invalid
                     status[q] = if b.status != PairStatus::Valid {
                         b.status
@@ -432,6 +418,32 @@ pub fn finer_levels(
     Ok((cur, out, simulations))
 }
 
+/// The post radius a level-0 pair's pairwise bound gives a cell of radius `r`:
+/// `θ₁ r + θ₂` (plus γ with `radius = "paper"`), times `scale`, into `out`.
+fn fine_radius(
+    params: &SamplingParams,
+    u: usize,
+    th1: &[f64],
+    th2: &[f64],
+    r: &[f64],
+    scale: f64,
+    out: &mut [f64],
+) {
+    let n = r.len();
+    for (k, o) in out.iter_mut().enumerate() {
+        let mut v = th2[k];
+        if !th1.is_empty() {
+            for j in 0..n {
+                v += th1[k * n + j] * r[j];
+            }
+        }
+        if params.growth[u].radius_mode == RadiusMode::Paper {
+            v += params.growth[u].gamma;
+        }
+        *o = v * scale;
+    }
+}
+
 /// The level-0 cell holding cell `c` of a finer grid `fine`.
 fn ancestor(fine: &Grid, coarse0: &Grid, c: usize) -> usize {
     let d = fine.dim();
@@ -478,7 +490,7 @@ target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
         let prep = crate::plan::prepare(&r, 3).unwrap();
         assert!(prep.params.pairwise);
         let n_pairs = r.state_grid.len() * prep.params.inputs.len();
-        let check = |st: PairStatus, th1: f64, th2: f64| {
+        let check_levels = |st: PairStatus, th1: f64, th2: f64, levels: u32| {
             let theta = vec![(st, vec![th1; 4], vec![th2; 2]); n_pairs];
             let start = Start {
                 params: &prep.params,
@@ -488,8 +500,9 @@ target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
                 radius_scale: 1.0,
                 cover: None,
             };
-            hopeless(&r, &start, &r.state_grid, 3)
+            hopeless(&r, &start, &r.state_grid, levels)
         };
+        let check = |st, th1, th2| check_levels(st, th1, th2, 3);
         // a post 0.02 wide fits the target: not hopeless
         assert!(check(PairStatus::Valid, 0.0, 0.01).is_none());
         // 0.6 wide: stays in the domain but never fits the target
@@ -517,15 +530,6 @@ target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
             "{why}"
         );
         // a single level has nothing finer to decide
-        let theta = vec![(PairStatus::Valid, vec![0.0; 4], vec![0.6; 2]); n_pairs];
-        let start = Start {
-            params: &prep.params,
-            lspec: &prep.lipschitz_spec,
-            model: "dcdc",
-            theta: &theta,
-            radius_scale: 1.0,
-            cover: None,
-        };
-        assert!(hopeless(&r, &start, &r.state_grid, 1).is_none());
+        assert!(check_levels(PairStatus::Valid, 0.0, 0.6, 1).is_none());
     }
 }

@@ -654,7 +654,12 @@ fn falsify_finds_nothing_on_dcdc_and_the_planted_violation_on_a_shrunk_post() {
 
 /// `ddabs run CONFIG --in-process --record none --out DIR`, which must succeed.
 fn run_in_process(config: &str, out: &Path) {
-    let o = ddabs(&[
+    run_in_process_with(config, out, &[]);
+}
+
+/// [`run_in_process`] with more flags (e.g. `--force`).
+fn run_in_process_with(config: &str, out: &Path, extra: &[&str]) {
+    let mut args = vec![
         "run",
         config,
         "--in-process",
@@ -662,7 +667,9 @@ fn run_in_process(config: &str, out: &Path) {
         "none",
         "--out",
         out.to_str().unwrap(),
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    let o = ddabs(&args);
     assert!(o.status.success(), "{config}: {}", stderr(&o));
 }
 
@@ -1091,17 +1098,7 @@ fn a_target_narrower_than_every_post_gives_the_plans_verdict_and_a_forced_run_ag
     assert_eq!(s["winning_cells"], 1, "the one target cell");
     // forced: the sampled posts agree with the verdict (none lies inside the target)
     let forced = d.join("forced");
-    let o = ddabs(&[
-        "run",
-        cfg,
-        "--in-process",
-        "--force",
-        "--record",
-        "none",
-        "--out",
-        forced.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    run_in_process_with(cfg, &forced, &["--force"]);
     let f = common::summary(&forced);
     assert!(
         f["valid_pairs"].as_u64().unwrap() > 0,
@@ -1134,17 +1131,7 @@ fn the_vehicles_refinement_plan_says_no_controller_and_a_forced_run_agrees() {
     // forced through every level: the floor holds (no post is narrower than the plan said) and no
     // cell outside the target wins on any level
     let forced = d.join("forced");
-    let o = ddabs(&[
-        "run",
-        &cfg,
-        "--in-process",
-        "--force",
-        "--record",
-        "none",
-        "--out",
-        forced.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    run_in_process_with(&cfg, &forced, &["--force"]);
     let f = common::summary(&forced);
     assert_eq!(f["refinement_verdict"], serde_json::Value::Null);
     let levels = f["levels"].as_array().unwrap();

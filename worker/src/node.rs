@@ -428,8 +428,18 @@ async fn do_task(sh: &Arc<Shared>, run: &str, task: Task) {
     }
 }
 
-/// Successors for a request: from the local simulator, or from a live simulator on the bus (one
-/// that answered wrongly is not asked again; with none alive the worker waits and retries).
+/// The in-process simulator when it serves the run's model and no recording stands in for it:
+/// then a task draws, simulates and bounds its pairs in one pass on the pool.
+fn in_process_sim(sh: &Shared, params: &RunParams) -> Option<Arc<dyn Simulator>> {
+    match (&sh.opts.samples_from, &sh.opts.local_sim) {
+        (None, Some((model, sim))) if *model == params.model => Some(sim.clone()),
+        _ => None,
+    }
+}
+
+/// Successors for a request: from a recording, or from a live simulator on the bus (one that
+/// answered wrongly is not asked again; with none alive the worker waits and retries). An
+/// in-process simulator ([`in_process_sim`]) is used by the tasks directly, without a request.
 async fn successors(
     sh: &Shared,
     run: &str,
@@ -455,22 +465,6 @@ async fn successors(
             ));
         }
         return Ok(v);
-    }
-    if let Some((model, sim)) = &sh.opts.local_sim {
-        if *model == params.model {
-            let sim = sim.clone();
-            let bytes = protocol::encode(&req);
-            let model = model.clone();
-            let reply = tokio::task::spawn_blocking(move || {
-                ddabs_sim_adapters::node::answer(&model, sim.as_ref(), &bytes)
-            })
-            .await
-            .map_err(|e| e.to_string())?;
-            return match reply {
-                SimReply::Successors(v) if v.len() == expected => Ok(v),
-                other => Err(format!("local simulator: unexpected reply {other:?}")),
-            };
-        }
     }
     let bytes = protocol::encode(&req);
     let mut wait = Duration::from_millis(100);
@@ -613,11 +607,7 @@ async fn execute(
             for &(c, u) in pairs {
                 check_pair(s, c, u).map_err(|e| e.to_string())?;
             }
-            let local = match (&sh.opts.samples_from, &sh.opts.local_sim) {
-                (None, Some((model, sim))) if *model == params.model => Some(sim.clone()),
-                _ => None,
-            };
-            if let Some(sim) = local {
+            if let Some(sim) = in_process_sim(sh, params) {
                 // the built-in simulator in this process: draw, simulate and bound each pair in
                 // one pass on the pool, as an in-process run does (no request to encode, points
                 // drawn once)
@@ -783,11 +773,8 @@ async fn execute(
             };
             let per = job.points_per_group() * job.pairs_per_batch * s.n();
             let sims = (*to - *from) as u64 * (per / s.n()) as u64;
-            let local = match (&sh.opts.samples_from, &sh.opts.local_sim) {
-                (None, Some((model, sim))) if *model == params.model => Some(sim.clone()),
-                _ => None,
-            };
-            let (maxima, succ): (Vec<f64>, Vec<f64>) = if let Some(sim) = local {
+            let (maxima, succ): (Vec<f64>, Vec<f64>) = if let Some(sim) = in_process_sim(sh, params)
+            {
                 // the built-in simulator in this process: every batch drawn, simulated and
                 // reduced on the pool (successors kept only to be recorded)
                 let keep = params.record.is_some();
