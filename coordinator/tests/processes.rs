@@ -52,6 +52,11 @@ impl Drop for Proc {
 }
 
 fn spawn(args: &[&str]) -> Proc {
+    spawn_logging(args, "warn")
+}
+
+/// [`spawn`] with another `RUST_LOG`.
+fn spawn_logging(args: &[&str], rust_log: &str) -> Proc {
     static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let logs = std::env::temp_dir().join(format!("ddabs-proc-logs-{}", std::process::id()));
@@ -62,7 +67,7 @@ fn spawn(args: &[&str]) -> Proc {
     Proc(
         Command::new(bin())
             .args(args)
-            .env("RUST_LOG", "warn")
+            .env("RUST_LOG", rust_log)
             .stdin(Stdio::null())
             .stdout(out)
             .stderr(err)
@@ -70,6 +75,22 @@ fn spawn(args: &[&str]) -> Proc {
             .expect("starting ddabs"),
         base,
     )
+}
+
+/// Waits until the process's log holds `line` (panics after `limit` or if it exits first).
+fn wait_for_log(p: &mut Proc, line: &str, limit: Duration) {
+    let start = Instant::now();
+    while start.elapsed() < limit {
+        let err = std::fs::read_to_string(p.1.with_extension("err")).unwrap_or_default();
+        if err.contains(line) {
+            return;
+        }
+        if let Some(st) = p.0.try_wait().unwrap() {
+            panic!("the process exited ({st}) before logging {line:?}: {err}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    panic!("no {line:?} in the log after {limit:?}");
 }
 
 fn wait(p: &mut Proc, limit: Duration) -> Output {
@@ -250,7 +271,12 @@ fn run_with_sim(tag: &str, sims: &[&[&str]]) -> (Output, PathBuf, Tmp) {
     for extra in sims {
         let mut args = vec!["sim", "dcdc", "--connect", ep.as_str(), "--threads", "1"];
         args.extend_from_slice(extra);
-        keep.push(spawn(&args));
+        keep.push(spawn_logging(&args, "info"));
+    }
+    // every simulator serves before the worker looks for one: otherwise a worker may meet a
+    // faulty simulator alone and, rightly, stop the run
+    for p in &mut keep {
+        wait_for_log(p, "simulator serving", Duration::from_secs(60));
     }
     let _w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
     (wait(&mut coord, Duration::from_secs(120)), out, d)
