@@ -14,9 +14,7 @@ use ddabs_common::protocol::{
 use ddabs_common::task::{PairResult, SamplingParams};
 use ddabs_sim_adapters::bus;
 use ddabs_worker::LipschitzJob;
-use indicatif::{ProgressBar, ProgressStyle};
 use std::collections::{BTreeMap, HashMap, VecDeque};
-use std::io::IsTerminal;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
@@ -256,20 +254,14 @@ impl BusCoordinator {
                 tasks: tasks.clone(),
             });
         }
-        let pb = if std::io::stderr().is_terminal() {
-            let pb = ProgressBar::new(total_units);
-            pb.set_style(
-                ProgressStyle::with_template(
-                    "{msg} [{bar:30}] {pos}/{len} ({per_sec}, ETA {eta}) {prefix}",
-                )
-                .expect("static template")
-                .progress_chars("=> "),
-            );
-            pb.set_message(what.to_string());
-            Some(pb)
-        } else {
-            None
-        };
+        let pb = crate::progress::bar(
+            total_units,
+            what,
+            match tasks.first() {
+                Some(TaskKind::Lipschitz { .. }) => "batches",
+                _ => "pairs",
+            },
+        );
         let started = Instant::now();
         let mut last_log = Instant::now();
         let mut done_tasks = 0usize;

@@ -41,8 +41,19 @@ pub struct Report {
     pub trials: u64,
     /// Steps simulated.
     pub steps: u64,
-    /// Trials that reached the target (reach games).
+    /// The specification's kind.
+    pub kind: SpecKind,
+    /// What the closed loops are checked against, in words.
+    pub objective: String,
+    /// Trials that reached the target (reach-avoid, reach-and-stay).
     pub reached: u64,
+    /// Reach-and-stay: trials that were inside the target at the end of the horizon.
+    pub in_target_at_end: u64,
+    /// Safety: trials that stayed in the winning domain, and so in the safe set, for every step
+    /// of the horizon.
+    pub stayed_safe: u64,
+    /// Why the closed loops were not run, when they were not.
+    pub skipped: Option<String>,
     /// Broken promises.
     pub violations: Vec<Violation>,
     /// Pairs checked with fresh samples (scenario runs).
@@ -112,6 +123,15 @@ pub fn falsify(
     Ok(rep)
 }
 
+/// What one closed-loop trial did.
+struct Trial {
+    steps: u64,
+    reached: bool,
+    in_target_at_end: bool,
+    completed: bool,
+    violations: Vec<Violation>,
+}
+
 fn closed_loops(
     r: &Resolved,
     f: &AbstractionFile,
@@ -124,14 +144,29 @@ fn closed_loops(
     let g = &f.state_grid;
     let n = g.dim();
     let n_u = f.abstraction.n_u;
-    let reach = matches!(r.spec.kind, SpecKind::ReachAvoid);
+    let kind = r.spec.kind;
+    let target = crate::run::Classified::new(r, g).target_set();
+    let objective = match kind {
+        SpecKind::Safety => format!("stay in the safe set for {steps} steps"),
+        SpecKind::ReachAvoid => "reach the target without meeting an obstacle".to_string(),
+        SpecKind::ReachAndStay => {
+            format!("reach the target and stay in it, horizon {steps} steps")
+        }
+        SpecKind::Recurrence => "visit every target again and again".to_string(),
+    };
+    // reach-avoid trials start outside the target (inside it the specification already holds)
     let start_cells: Vec<usize> = (0..g.len())
         .filter(|&c| f.game.winning[c] && !f.target[c])
         .collect();
     let mut rep = Report {
+        kind,
+        objective,
         trials: 0,
         steps: 0,
         reached: 0,
+        in_target_at_end: 0,
+        stayed_safe: 0,
+        skipped: None,
         violations: Vec::new(),
         pairs_checked: 0,
         fresh_samples: 0,
@@ -141,33 +176,47 @@ fn closed_loops(
         rows_refuting: 0,
         epsilon: 0.0,
     };
-    if start_cells.is_empty() || f.game.controller.allowed.len() != 1 {
-        return Ok(rep); // nothing claimed (or a recurrence controller with memory: not checked here)
+    if f.game.controller.allowed.len() != 1 {
+        rep.skipped = Some(
+            "the controller has memory (one mode per target); closed loops are not checked for it yet".into(),
+        );
+        return Ok(rep);
     }
-    let results: Vec<(u64, bool, Vec<Violation>)> = (0..trials)
+    if start_cells.is_empty() {
+        rep.skipped = Some(if f.game.winning.iter().any(|&w| w) {
+            "only target cells win, where the specification already holds: nothing to check".into()
+        } else {
+            "no cell wins, so the controller promises nothing to check".into()
+        });
+        return Ok(rep);
+    }
+    let results: Vec<Trial> = (0..trials)
         .into_par_iter()
         .map(|t| {
             let c0 = start_cells[(unit(seed, t, 0, 0, 0) * start_cells.len() as f64) as usize % start_cells.len()];
             let b = g.cell_box(c0);
             let mut x: Vec<f64> = (0..n).map(|k| b.lo[k] + unit(seed, t, 1, 0, k as u64) * (b.hi[k] - b.lo[k])).collect();
             let extreme = t % 2 == 1;
-            let mut viol = Vec::new();
-            let mut done_steps = 0;
+            let mut tr = Trial { steps: 0, reached: false, in_target_at_end: false, completed: false, violations: Vec::new() };
             for s in 0..steps {
                 let Some(c) = g.cell_of(&x) else {
-                    viol.push(Violation { trial: t, step: s, state: x.clone(), cell: None, input: None, what: "left the state space".into() });
-                    break;
+                    tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: None, input: None, what: "left the state space".into() });
+                    return tr;
                 };
-                if reach && f.target[c] {
-                    return (done_steps, true, viol);
+                if target[c] {
+                    tr.reached = true;
+                    if kind == SpecKind::ReachAvoid {
+                        return tr;
+                    }
                 }
                 if !f.game.winning[c] {
-                    viol.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: None, what: "left the winning domain".into() });
-                    break;
+                    tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: None, what: "left the winning domain".into() });
+                    return tr;
                 }
                 let ins = f.game.controller.inputs(0, c);
                 if ins.is_empty() {
-                    break; // e.g. a target cell of reach-and-stay with nothing to do
+                    tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: None, what: "the controller allows no input in a winning cell".into() });
+                    return tr;
                 }
                 let u = ins[(unit(seed, t, 2, s, 0) * ins.len() as f64) as usize % ins.len()];
                 let w: Vec<f64> = (0..w_bar.len())
@@ -178,17 +227,17 @@ fn closed_loops(
                     .collect();
                 let mut y = vec![0.0; n];
                 if let Err(e) = sim.simulate(&x, &f.input_grid.center_vec(u), &w, &mut y) {
-                    viol.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: Some(u), what: format!("simulator: {e}") });
-                    break;
+                    tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: Some(u), what: format!("simulator: {e}") });
+                    return tr;
                 }
-                done_steps += 1;
+                tr.steps += 1;
                 let p = c * n_u + u;
                 let inside = (0..n).all(|k| {
                     let (cc, rr) = (f.center[p * n + k], f.radius[p * n + k]);
                     y[k] >= cc - rr && y[k] <= cc + rr
                 });
                 if !inside {
-                    viol.push(Violation {
+                    tr.violations.push(Violation {
                         trial: t,
                         step: s,
                         state: x.clone(),
@@ -197,18 +246,22 @@ fn closed_loops(
                         what: format!("the successor {y:?} lies outside the promised post (centre {:?}, radius {:?})",
                             &f.center[p * n..(p + 1) * n], &f.radius[p * n..(p + 1) * n]),
                     });
-                    break;
+                    return tr;
                 }
                 x = y;
             }
-            (done_steps, false, viol)
+            tr.completed = true;
+            tr.in_target_at_end = g.cell_of(&x).is_some_and(|c| target[c]);
+            tr
         })
         .collect();
-    for (s, reached, v) in results {
+    for tr in results {
         rep.trials += 1;
-        rep.steps += s;
-        rep.reached += reached as u64;
-        rep.violations.extend(v);
+        rep.steps += tr.steps;
+        rep.reached += tr.reached as u64;
+        rep.in_target_at_end += (tr.completed && tr.in_target_at_end) as u64;
+        rep.stayed_safe += (kind == SpecKind::Safety && tr.completed) as u64;
+        rep.violations.extend(tr.violations);
     }
     Ok(rep)
 }
@@ -318,13 +371,27 @@ pub fn log_upper_tail(m: u64, p: f64, k: u64) -> f64 {
 impl Report {
     /// For people.
     pub fn render(&self) -> String {
-        let mut s = format!(
-            "closed loops: {} trials, {} steps, {} reached the target (reach-avoid), {} violations\n",
-            self.trials,
-            self.steps,
-            self.reached,
-            self.violations.len()
-        );
+        let mut s = format!("closed loops (objective: {}): ", self.objective);
+        if let Some(why) = &self.skipped {
+            s.push_str(&format!("not run: {why}\n"));
+        } else {
+            s.push_str(&format!("{} trials, {} steps", self.trials, self.steps));
+            match self.kind {
+                SpecKind::Safety => s.push_str(&format!(
+                    ", {} stayed safe to the horizon",
+                    self.stayed_safe
+                )),
+                SpecKind::ReachAvoid => {
+                    s.push_str(&format!(", {} reached the target", self.reached))
+                }
+                SpecKind::ReachAndStay => s.push_str(&format!(
+                    ", {} reached the target, {} of them inside it at the horizon",
+                    self.reached, self.in_target_at_end
+                )),
+                SpecKind::Recurrence => {}
+            }
+            s.push_str(&format!(", {} violations\n", self.violations.len()));
+        }
         for v in self.violations.iter().take(20) {
             s.push_str(&format!(
                 "  VIOLATION trial {} step {}: state {:?}, cell {:?}, input {:?}: {}\n",

@@ -10,6 +10,7 @@ pub mod falsify;
 pub mod output;
 pub mod plan;
 pub mod plot;
+pub mod progress;
 pub mod refine;
 pub mod replay;
 pub mod run;

@@ -95,6 +95,10 @@ enum Command {
         /// MCAP chunk compression: none (default; random doubles barely compress) or zstd.
         #[arg(long, value_enum, default_value = "none")]
         compression: Compression,
+        /// Keep an earlier recording in DIR/recording as DIR/recording.previous-<time> (by
+        /// default this run's recording replaces it).
+        #[arg(long)]
+        keep_previous: bool,
         /// Take every sample from a recording (DIR/recording) instead of a simulator: the whole
         /// distributed path, offline. The recording must be of the same system, grids and seed.
         #[arg(long, conflicts_with = "in_process")]
@@ -248,6 +252,10 @@ enum Command {
         /// MCAP chunk compression: none (default) or zstd.
         #[arg(long, value_enum, default_value = "none")]
         compression: Compression,
+        /// Keep an earlier recording in DIR/recording as DIR/recording.previous-<time> (by
+        /// default this run's recording replaces it).
+        #[arg(long)]
+        keep_previous: bool,
         /// Sample even when the plan says no controller can come out.
         #[arg(long)]
         force: bool,
@@ -262,6 +270,12 @@ enum Command {
         /// Tasks in flight at once.
         #[arg(long, default_value_t = 2)]
         slots: usize,
+        #[command(flatten)]
+        bus: BusArgs,
+    },
+    /// A plain Zenoh router for a deployment, until stopped (Ctrl-C): coordinators, workers and
+    /// simulators connect to it, and it outlives any one run.
+    Router {
         #[command(flatten)]
         bus: BusArgs,
     },
@@ -320,6 +334,14 @@ impl BusArgs {
     }
 }
 
+/// Whether two existing paths name the same file or folder.
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    }
+}
+
 fn load(path: &Path) -> Result<Resolved> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
@@ -327,14 +349,7 @@ fn load(path: &Path) -> Result<Resolved> {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
-                "info,zenoh=warn,zenoh_transport=warn,zenoh_link_tcp=warn".into()
-            }),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    ddabs_coordinator::progress::init_logging();
     let cli = Cli::parse();
     match dispatch(cli) {
         Ok(()) => ExitCode::SUCCESS,
@@ -415,15 +430,31 @@ fn dispatch(cli: Cli) -> Result<()> {
             in_process,
             record,
             compression,
+            keep_previous,
             samples_from,
             force,
             bus,
         } => {
             let r = load(&config)?;
+            if let (Some(src), RecordMode::Samples | RecordMode::Bounds) = (&samples_from, record) {
+                let ours = out.join("recording");
+                if ours.exists() && same_file(src, &ours) {
+                    anyhow::bail!(
+                        "--samples-from {} is the recording this run would replace: choose another --out (or \
+                         --record none)",
+                        src.display()
+                    );
+                }
+            }
             let opts = RunOptions {
                 threads,
                 seed,
-                record: record_spec(record, &out, compression == Compression::Zstd)?,
+                record: record_spec(
+                    record,
+                    &out,
+                    compression == Compression::Zstd,
+                    keep_previous,
+                )?,
                 force,
             };
             let res = if in_process {
@@ -589,6 +620,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             seed,
             record,
             compression,
+            keep_previous,
             force,
             bus,
         } => {
@@ -599,7 +631,12 @@ fn dispatch(cli: Cli) -> Result<()> {
             let opts = RunOptions {
                 threads: None,
                 seed,
-                record: record_spec(record, &out, compression == Compression::Zstd)?,
+                record: record_spec(
+                    record,
+                    &out,
+                    compression == Compression::Zstd,
+                    keep_previous,
+                )?,
                 force,
             };
             let emb = Embedded {
@@ -611,6 +648,28 @@ fn dispatch(cli: Cli) -> Result<()> {
             };
             let res = run_on_bus(&r, &opts, bus.options(), emb)?;
             finish_run(&r, &res, &out)
+        }
+        Command::Router { bus } => {
+            if bus.listen.is_empty() && bus.zenoh_config.is_none() {
+                anyhow::bail!(
+                    "the router needs --listen ENDPOINT (or a --zenoh-config that listens)"
+                );
+            }
+            let rt = runtime()?;
+            rt.block_on(async {
+                let session = ddabs_sim_adapters::bus::open(&bus.options()).await?;
+                tracing::info!(
+                    endpoints = bus.listen.join(", "),
+                    id = %session.zid(),
+                    "router ready"
+                );
+                let _ = tokio::signal::ctrl_c().await;
+                session
+                    .close()
+                    .await
+                    .map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
+                Ok::<(), anyhow::Error>(())
+            })
         }
         Command::Worker {
             threads,
@@ -670,7 +729,7 @@ fn dispatch(cli: Cli) -> Result<()> {
 }
 
 fn finish_run(r: &Resolved, res: &ddabs_coordinator::run::RunOutput, out: &Path) -> Result<()> {
-    write_outputs(r, res, out)?;
+    ddabs_coordinator::progress::phase("writing", || write_outputs(r, res, out))?;
     let s = &res.summary;
     println!("{}", s.result);
     if let Some(levels) = &s.levels {

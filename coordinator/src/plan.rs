@@ -1411,8 +1411,15 @@ impl Plan {
             line(
                 "sample bound",
                 format!(
-                    "{:?}: q = {}, beta per program = {:.4e}",
-                    self.sample_bound, self.q, self.beta_program
+                    "{}: q = {}, beta per program = {:.4e}",
+                    match self.sample_bound {
+                        SampleBound::Rows => "one scenario program per row",
+                        SampleBound::Joint => "one joint program per pair (Theorem 1)",
+                        SampleBound::PaperCode =>
+                            "the authors' code's counts (not covered by the theorem)",
+                    },
+                    self.q,
+                    self.beta_program
                 ),
             );
         }
@@ -1515,18 +1522,21 @@ impl Plan {
             ),
         );
         for (u, f) in self.lipschitz_fit.iter().enumerate() {
-            line(
-                &format!("  fit input {u}"),
-                format!(
-                    "{:?}: location {:.6}, scale {:.3e}, shape {:.3}, loglik {:.2}, max observed {:.6}",
-                    f.kind, f.location, f.scale, f.shape, f.log_likelihood, f.max_observed
-                ),
-            );
+            line(&format!("  fit input {u}"), fit_words(f));
         }
         if self.cover.is_none() {
             line(
                 "gamma(u)",
-                format!("{:?} ({:?})", self.gamma, self.gamma_inverse),
+                format!(
+                    "{:?} ({})",
+                    self.gamma,
+                    match self.gamma_inverse {
+                        InverseKind::ClosedForm => "the paper's closed form holds",
+                        InverseKind::Piecewise =>
+                            "the exact inverse of h: the paper's closed form is out of its range here",
+                        InverseKind::Degenerate => "no sampled dimension has positive width",
+                    }
+                ),
             );
         }
         line("simulations", self.simulations.to_string());
@@ -1566,5 +1576,25 @@ impl Plan {
             s.push_str(&format!("warning: {w}\n"));
         }
         s
+    }
+}
+
+/// A reverse-Weibull fit in words, leaving out the figures the fit does not define.
+fn fit_words(f: &ddabs_common::lipschitz::WeibullFit) -> String {
+    use ddabs_common::lipschitz::FitKind;
+    let finite = |v: f64| v.is_finite();
+    match f.kind {
+        FitKind::Interior if finite(f.shape) && finite(f.log_likelihood) => format!(
+            "reverse-Weibull fit of {} batch maxima: upper end {:.6} (largest observed {:.6}), scale {:.3e}, shape {:.3}",
+            f.samples, f.location, f.max_observed, f.scale, f.shape
+        ),
+        FitKind::Interior | FitKind::Boundary => format!(
+            "the {} batch maxima fit no reverse Weibull with an upper end above them: L is the largest observed, {:.6}",
+            f.samples, f.max_observed
+        ),
+        FitKind::Degenerate => format!(
+            "all {} batch maxima are equal (the map's slope is reached everywhere): L is their value, {:.6}",
+            f.samples, f.max_observed
+        ),
     }
 }

@@ -10,18 +10,16 @@
 //!
 //! The run stops at the first level whose controller wins from the initial state.
 
-use crate::run::{build_abstraction, m_refuted_message, solve_game, Bounds, Executor};
+use crate::run::{build_abstraction, m_refuted_message, solve_game, Bounds, Executor, Solved};
 use anyhow::{bail, Result};
 use ddabs_common::abstraction::Abstraction;
 use ddabs_common::config::Resolved;
 use ddabs_common::cover::{padding, CoverGrid};
-use ddabs_common::games::GameResult;
 use ddabs_common::grid::Grid;
 use ddabs_common::growth::{PairStatus, RadiusMode};
 use ddabs_common::protocol::LipschitzSpec;
 use ddabs_common::task::{PairResult, SamplingParams};
 use serde::Serialize;
-use std::collections::BTreeMap;
 use std::time::Instant;
 
 /// One level of a refinement run, as `summary.json` lists it.
@@ -61,12 +59,8 @@ pub struct Level {
     pub bounds: Bounds,
     /// The abstraction.
     pub abs: Abstraction,
-    /// The game's result.
-    pub game: GameResult,
-    /// Target cells (reach-avoid).
-    pub target_cells: Vec<bool>,
-    /// Cells per class.
-    pub cells: BTreeMap<String, usize>,
+    /// The game solved on it.
+    pub solved: Solved,
 }
 
 /// Whether the initial state's cell wins on `level`.
@@ -75,7 +69,7 @@ pub fn initial_wins(r: &Resolved, level: &Level) -> Option<bool> {
         level
             .grid
             .cell_of(x0)
-            .map(|c| level.game.winning[c])
+            .map(|c| level.solved.game.winning[c])
             .unwrap_or(false)
     })
 }
@@ -92,8 +86,10 @@ pub fn won(r: &Resolved, level: &Level) -> bool {
         .initial
         .as_ref()
         .and_then(|x0| level.grid.cell_of(x0))
-        .is_some_and(|c| level.target_cells[c]);
-    !in_target || (0..level.grid.len()).any(|c| level.game.winning[c] && !level.target_cells[c])
+        .is_some_and(|c| level.solved.target_set[c]);
+    !in_target
+        || (0..level.grid.len())
+            .any(|c| level.solved.game.winning[c] && !level.solved.target_set[c])
 }
 
 /// The summary entry of a level.
@@ -113,7 +109,7 @@ pub fn summarize(
         eta: level.grid.eta.clone(),
         cells: level.grid.len(),
         valid_pairs: level.abs.valid_pairs(),
-        winning_cells: level.game.winning_cells(),
+        winning_cells: level.solved.game.winning_cells(),
         initial_state_winning: initial_wins(r, level),
         pairs_reused: reused,
         pairs_solved: solved,
@@ -330,7 +326,7 @@ pub fn finer_levels(
                 let pc = fine.parent(&cur.grid, c);
                 for u in 0..n_u {
                     let q = c * n_u + u;
-                    if cur.game.winning[pc] {
+                    if cur.solved.game.winning[pc] {
                         let pq = pc * n_u + u;
                         status[q] = cur.status[pq];
                         bounds.center[q * n..(q + 1) * n]
@@ -383,16 +379,16 @@ pub fn finer_levels(
                  {r_fine:?}); the {kept} pairs of cells inside the previous winning domain kept their parent's post"
             );
         }
-        let abs = build_abstraction(&fine, n_u, &status, &bounds);
-        let (game, target_cells, cells) = solve_game(r, &fine, &abs);
+        let abs = crate::progress::phase("abstraction", || {
+            build_abstraction(&fine, n_u, &status, &bounds)
+        });
+        let game = crate::progress::phase("game", || solve_game(r, &fine, &abs));
         let level = Level {
             grid: fine,
             status,
             bounds,
             abs,
-            game,
-            target_cells,
-            cells,
+            solved: game,
         };
         simulations += sims;
         let s = summarize(

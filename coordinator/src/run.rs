@@ -14,11 +14,9 @@ use ddabs_common::protocol::LipschitzSpec;
 use ddabs_common::protocol::RecordSpec;
 use ddabs_common::task::{PairResult, SamplingParams};
 use ddabs_worker::LipschitzJob;
-use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use std::collections::BTreeMap;
-use std::io::IsTerminal;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Options of `ddabs run`.
@@ -47,7 +45,16 @@ pub enum RecordMode {
 }
 
 /// The recording spec for an output folder (`DIR/recording`), or `None`.
-pub fn record_spec(mode: RecordMode, out: &Path, zstd: bool) -> Result<Option<RecordSpec>> {
+///
+/// An earlier run's recording in that folder is replaced: its files are deleted now, before this
+/// run writes its own ([`replace_previous_recording`]); with `keep_previous` it is moved aside to
+/// `DIR/recording.previous-<unix time>` and kept.
+pub fn record_spec(
+    mode: RecordMode,
+    out: &Path,
+    zstd: bool,
+    keep_previous: bool,
+) -> Result<Option<RecordSpec>> {
     if mode == RecordMode::None {
         return Ok(None);
     }
@@ -55,12 +62,7 @@ pub fn record_spec(mode: RecordMode, out: &Path, zstd: bool) -> Result<Option<Re
     let dir = std::fs::canonicalize(out)
         .with_context(|| format!("resolving {}", out.display()))?
         .join("recording");
-    // an earlier run's recording is kept, never mixed with this run's files or deleted
-    if dir.exists()
-        && std::fs::read_dir(&dir)
-            .map(|mut d| d.next().is_some())
-            .unwrap_or(false)
-    {
+    if keep_previous && !dir_is_empty(&dir) {
         let stamp = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_secs())
@@ -73,17 +75,75 @@ pub fn record_spec(mode: RecordMode, out: &Path, zstd: bool) -> Result<Option<Re
         }
         std::fs::rename(&dir, &kept)
             .with_context(|| format!("moving the earlier recording {} aside", dir.display()))?;
-        tracing::warn!(
-            "{} held an earlier recording; it is kept as {}",
+        tracing::info!(
+            "{} held an earlier recording; it is kept as {} (--keep-previous)",
             dir.display(),
             kept.display()
         );
+    } else {
+        replace_previous_recording(&dir)?;
     }
     Ok(Some(RecordSpec {
         dir: dir.display().to_string(),
         samples: mode == RecordMode::Samples,
         zstd,
     }))
+}
+
+fn dir_is_empty(dir: &Path) -> bool {
+    std::fs::read_dir(dir)
+        .map(|mut d| d.next().is_none())
+        .unwrap_or(true)
+}
+
+/// The files of an earlier recording in `dir` (MCAP files and the manifest) and their total size;
+/// an error when `dir` holds anything else, which a rerun never deletes.
+fn previous_recording(dir: &Path) -> Result<(Vec<PathBuf>, u64)> {
+    let mut files = Vec::new();
+    let mut bytes = 0;
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Ok((files, 0));
+    };
+    for e in entries {
+        let e = e.with_context(|| format!("listing {}", dir.display()))?;
+        let path = e.path();
+        let name = e.file_name().to_string_lossy().into_owned();
+        let ours = name == "manifest.json"
+            || name.ends_with(".mcap")
+            || (name.starts_with('.') && name.ends_with(".tmp"));
+        let meta = e
+            .metadata()
+            .with_context(|| format!("reading {}", path.display()))?;
+        if !ours || !meta.is_file() {
+            bail!(
+                "{} holds {}, which is not part of a ddabs recording; move it away (a rerun replaces only an \
+                 earlier recording's files)",
+                dir.display(),
+                path.display()
+            );
+        }
+        bytes += meta.len();
+        files.push(path);
+    }
+    Ok((files, bytes))
+}
+
+/// Deletes an earlier run's recording in `dir` so that this run's replaces it (only a recording's
+/// own files; anything else in `dir` is an error).
+pub fn replace_previous_recording(dir: &Path) -> Result<()> {
+    let (files, bytes) = previous_recording(dir)?;
+    if files.is_empty() {
+        return Ok(());
+    }
+    for f in &files {
+        std::fs::remove_file(f).with_context(|| format!("removing {}", f.display()))?;
+    }
+    tracing::info!(
+        "replaced the earlier recording in {} ({:.2} GB; --keep-previous keeps it)",
+        dir.display(),
+        bytes as f64 / 1e9
+    );
+    Ok(())
 }
 
 /// Free bytes on the file system holding `path` (`None` where unknown).
@@ -95,6 +155,11 @@ pub fn free_bytes(path: &Path) -> Option<u64> {
     let rc = unsafe { libc::statvfs(c.as_ptr(), &mut st) };
     (rc == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
 }
+
+/// A raise of an estimated L by at most this share of L is floating-point rounding of the same
+/// maximum (the estimate and the sampled slope are computed in different orders): it is still made,
+/// and `summary.json` has the exact figures, but no warning is given.
+pub const ROUNDING_RAISE: f64 = 1e-6;
 
 /// Per-pair growth bounds kept for export: centre and radius, `n` each per pair.
 pub struct Bounds {
@@ -114,8 +179,10 @@ pub struct RunOutput {
     pub bounds: Bounds,
     /// The game's result.
     pub game: GameResult,
-    /// Cells that count as target (reach-type games), for the `.scs` file.
-    pub target_cells: Vec<bool>,
+    /// Cells where a reach-avoid specification already holds ([`Solved::met_cells`]).
+    pub met_cells: Vec<bool>,
+    /// Cells inside the specification's target(s) ([`Solved::target_set`]).
+    pub target_set: Vec<bool>,
     /// The summary.
     pub summary: Summary,
     /// The grid of the abstraction (the last level's, with refinement).
@@ -173,20 +240,6 @@ pub struct Summary {
     pub refinement_verdict: Option<String>,
     /// The result in words.
     pub result: String,
-}
-
-fn progress(total: u64, what: &str) -> Option<ProgressBar> {
-    if !std::io::stderr().is_terminal() {
-        return None;
-    }
-    let pb = ProgressBar::new(total);
-    pb.set_style(
-        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} pairs, {per_sec}, ETA {eta}")
-            .expect("static template")
-            .progress_chars("=> "),
-    );
-    pb.set_message(what.to_string());
-    Some(pb)
 }
 
 /// Where the sampling work is done.
@@ -322,7 +375,7 @@ impl Executor for InProcess {
         pairs: &[(u32, u32)],
         sink: &mut dyn FnMut(PairResult) -> Result<()>,
     ) -> Result<u64> {
-        let pb = progress(pairs.len() as u64, "sampling");
+        let pb = crate::progress::bar(pairs.len() as u64, "sampling", "pairs");
         let chunk = 2048usize;
         let mut last_log = Instant::now();
         let sim = self.sim.as_ref();
@@ -632,10 +685,29 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
                 &grid.radius(),
                 &params.w_bar,
             );
-            plan.warnings.push(format!(
-                "input {u}: a sampled slope {} exceeded the estimated L {}; L was raised to it and gamma from {} to {}",
-                max_slope[u], plan.lipschitz[u], old_gamma, bias.gamma
-            ));
+            let rel =
+                (max_slope[u] - plan.lipschitz[u]) / plan.lipschitz[u].abs().max(f64::MIN_POSITIVE);
+            if rel > ROUNDING_RAISE {
+                plan.warnings.push(format!(
+                    "input {u}: a sampled slope {} exceeded the estimated L {} by {:.3e} ({:.2e} of L); L was raised \
+                     to it and gamma from {} to {}",
+                    max_slope[u],
+                    plan.lipschitz[u],
+                    max_slope[u] - plan.lipschitz[u],
+                    rel,
+                    old_gamma,
+                    bias.gamma
+                ));
+            } else {
+                // the same maximum, rounded differently: raised (the summary has the exact figures),
+                // but nothing a user needs to act on
+                tracing::debug!(
+                    input = u,
+                    "L raised by rounding only: {} -> {}",
+                    plan.lipschitz[u],
+                    max_slope[u]
+                );
+            }
             plan.lipschitz[u] = max_slope[u];
             plan.gamma[u] = bias.gamma;
             plan.gamma_closed_form[u] = bias.gamma_closed_form;
@@ -714,20 +786,20 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         };
         *methods.entry(name.to_string()).or_default() += 1;
     }
-    let abs = build_abstraction(grid, n_u, &status, &bounds);
+    let abs = crate::progress::phase("abstraction", || {
+        build_abstraction(grid, n_u, &status, &bounds)
+    });
     seconds.insert("sampling".to_string(), t_s.elapsed().as_secs_f64());
     let t_g = Instant::now();
     let spec = &r.spec;
-    let (game, target_cells, cells) = solve_game(r, grid, &abs);
+    let solved = crate::progress::phase("game", || solve_game(r, grid, &abs));
     seconds.insert("synthesis".to_string(), t_g.elapsed().as_secs_f64());
     let level0 = refine::Level {
         grid: grid.clone(),
         status,
         bounds,
         abs,
-        game,
-        target_cells,
-        cells,
+        solved,
     };
     let mut hopeless: Option<String> = None;
     let (level, levels, winning_level) = match &r.config.refinement {
@@ -783,9 +855,13 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         grid: final_grid,
         abs,
         bounds,
-        game,
-        target_cells,
-        cells,
+        solved:
+            Solved {
+                game,
+                met_cells,
+                target_set,
+                cells,
+            },
         ..
     } = level;
     let grid = &final_grid;
@@ -794,7 +870,7 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
 
     let winning_cells = game.winning_cells();
     let winning_outside = (0..n_x)
-        .filter(|&c| game.winning[c] && !target_cells[c])
+        .filter(|&c| game.winning[c] && !target_set[c])
         .count();
     let initial_state_winning = spec
         .initial
@@ -809,7 +885,7 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         .initial
         .as_ref()
         .and_then(|x0| grid.cell_of(x0))
-        .is_some_and(|c| target_cells[c]);
+        .is_some_and(|c| target_set[c]);
     let result = match (winning_cells, initial_state_winning) {
         _ if skip => format!(
             "No controller can come out, so nothing was sampled (--force samples anyway): {}.",
@@ -888,7 +964,8 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         abstraction: abs,
         bounds,
         game,
-        target_cells,
+        met_cells,
+        target_set,
         summary,
         grid: final_grid.clone(),
     })
@@ -1011,53 +1088,132 @@ pub fn build_abstraction(
     abs
 }
 
-/// Classifies the specification's sets on `grid` and solves the game on `abs`: the result, the
-/// target cells (reach-avoid) and the cell counts per class.
-pub fn solve_game(
-    r: &Resolved,
-    grid: &ddabs_common::grid::Grid,
-    abs: &Abstraction,
-) -> (GameResult, Vec<bool>, BTreeMap<String, usize>) {
+/// A game solved on one grid, with the classified sets its outputs need.
+pub struct Solved {
+    /// The game's result.
+    pub game: GameResult,
+    /// Cells where a reach-avoid specification already holds: left out of `controller.scs`
+    /// and marked as target in `abstraction.bin` (all false for the other games, whose
+    /// controllers act in the target too).
+    pub met_cells: Vec<bool>,
+    /// Cells that lie inside the specification's target (reach-avoid, reach-and-stay) or
+    /// inside one of its targets (recurrence); all false for safety, which has none. What
+    /// `winning_cells_outside_target` counts against.
+    pub target_set: Vec<bool>,
+    /// Cells per class.
+    pub cells: BTreeMap<String, usize>,
+}
+
+/// The specification's sets classified soundly on a grid (avoid members widened to every cell
+/// they may meet; target and safe cells only where they lie wholly inside, minus avoid cells).
+pub struct Classified {
+    /// Cells that may meet the avoid set.
+    pub avoid: Vec<bool>,
+    /// Safe cells (safety).
+    pub safe: Vec<bool>,
+    /// Target cells (reach-avoid, reach-and-stay).
+    pub target: Vec<bool>,
+    /// Target cells per target (recurrence).
+    pub targets: Vec<Vec<bool>>,
+}
+
+impl Classified {
+    /// Classifies the sets `r`'s specification kind uses on `grid`.
+    pub fn new(r: &Resolved, grid: &ddabs_common::grid::Grid) -> Self {
+        let n_x = grid.len();
+        let spec = &r.spec;
+        let avoid = if spec.avoid.is_empty() {
+            vec![false; n_x]
+        } else {
+            spec.avoid.cells_meeting(grid)
+        };
+        let minus_avoid = |v: Vec<bool>| -> Vec<bool> {
+            v.into_iter().zip(&avoid).map(|(a, b)| a && !b).collect()
+        };
+        let none = || vec![false; n_x];
+        let (safe, target, targets) = match spec.kind {
+            SpecKind::Safety => (
+                minus_avoid(spec.safe.cells_inside(grid)),
+                none(),
+                Vec::new(),
+            ),
+            SpecKind::ReachAvoid | SpecKind::ReachAndStay => (
+                none(),
+                minus_avoid(spec.target.cells_inside(grid)),
+                Vec::new(),
+            ),
+            SpecKind::Recurrence => (
+                none(),
+                none(),
+                spec.targets
+                    .iter()
+                    .map(|t| minus_avoid(t.cells_inside(grid)))
+                    .collect(),
+            ),
+        };
+        Classified {
+            avoid,
+            safe,
+            target,
+            targets,
+        }
+    }
+
+    /// Cells inside the target, or inside any of the recurrence targets; none for safety.
+    pub fn target_set(&self) -> Vec<bool> {
+        if self.targets.is_empty() {
+            self.target.clone()
+        } else {
+            (0..self.target.len())
+                .map(|c| self.targets.iter().any(|t| t[c]))
+                .collect()
+        }
+    }
+}
+
+/// Classifies the specification's sets on `grid` and solves the game on `abs`.
+pub fn solve_game(r: &Resolved, grid: &ddabs_common::grid::Grid, abs: &Abstraction) -> Solved {
     let n_x = grid.len();
-    let spec = &r.spec;
-    let avoid = if spec.avoid.is_empty() {
-        vec![false; n_x]
-    } else {
-        spec.avoid.cells_meeting(grid)
-    };
-    let minus_avoid =
-        |v: Vec<bool>| -> Vec<bool> { v.into_iter().zip(&avoid).map(|(a, b)| a && !b).collect() };
+    let sets = Classified::new(r, grid);
+    let count = |v: &[bool]| v.iter().filter(|&&b| b).count();
     let mut cells = BTreeMap::new();
-    cells.insert("obstacle".to_string(), avoid.iter().filter(|&&b| b).count());
-    let (game, target_cells) = match spec.kind {
+    cells.insert("obstacle".to_string(), count(&sets.avoid));
+    let target_set = sets.target_set();
+    let (game, met_cells) = match r.spec.kind {
         SpecKind::Safety => {
-            let safe = minus_avoid(spec.safe.cells_inside(grid));
-            cells.insert("safe".into(), safe.iter().filter(|&&b| b).count());
-            (games::safety(abs, &safe), vec![false; n_x])
+            cells.insert("safe".into(), count(&sets.safe));
+            (games::safety(abs, &sets.safe), vec![false; n_x])
         }
         SpecKind::ReachAvoid => {
-            let t = minus_avoid(spec.target.cells_inside(grid));
-            cells.insert("target".into(), t.iter().filter(|&&b| b).count());
-            (games::reach_avoid(abs, &t, &avoid), t)
+            cells.insert("target".into(), count(&sets.target));
+            (
+                games::reach_avoid(abs, &sets.target, &sets.avoid),
+                sets.target.clone(),
+            )
         }
         SpecKind::ReachAndStay => {
-            let t = minus_avoid(spec.target.cells_inside(grid));
-            cells.insert("target".into(), t.iter().filter(|&&b| b).count());
-            (games::reach_and_stay(abs, &t, &avoid), vec![false; n_x])
+            cells.insert("target".into(), count(&sets.target));
+            (
+                games::reach_and_stay(abs, &sets.target, &sets.avoid),
+                vec![false; n_x],
+            )
         }
         SpecKind::Recurrence => {
-            let ts: Vec<Vec<bool>> = spec
-                .targets
-                .iter()
-                .map(|t| minus_avoid(t.cells_inside(grid)))
-                .collect();
-            for (i, t) in ts.iter().enumerate() {
-                cells.insert(format!("target_{i}"), t.iter().filter(|&&b| b).count());
+            for (i, t) in sets.targets.iter().enumerate() {
+                cells.insert(format!("target_{i}"), count(t));
             }
-            (games::recurrence(abs, &ts, &avoid), vec![false; n_x])
+            (
+                games::recurrence(abs, &sets.targets, &sets.avoid),
+                vec![false; n_x],
+            )
         }
     };
-    (game, target_cells, cells)
+    Solved {
+        game,
+        met_cells,
+        target_set,
+        cells,
+    }
 }
 
 /// Writes a run's outputs into `dir`: `summary.json`, `controller.scs`, `abstraction.bin`.
@@ -1068,7 +1224,7 @@ pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
     output::write_atomic(&dir.join("config.toml"), r.text.as_bytes())?;
     let summary = serde_json::to_string_pretty(&out.summary)? + "\n";
     output::write_atomic(&dir.join("summary.json"), summary.as_bytes())?;
-    let scs = output::controller_scs(&out.grid, &r.input_grid, &out.game, &out.target_cells);
+    let scs = output::controller_scs(&out.grid, &r.input_grid, &out.game, &out.met_cells);
     output::write_atomic(&dir.join("controller.scs"), scs.as_bytes())?;
     let file = output::AbstractionRef {
         state_grid: &out.grid,
@@ -1077,7 +1233,7 @@ pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
         center: &out.bounds.center,
         radius: &out.bounds.radius,
         game: &out.game,
-        target: &out.target_cells,
+        target: &out.met_cells,
     };
     output::write_abstraction(&dir.join("abstraction.bin"), &file)?;
     Ok(())

@@ -451,10 +451,10 @@ for path in sorted(glob.glob(sys.argv[1] + "/*.mcap")):
                 total += 2 * struct.unpack_from("<I", message.data, 16)[0]
 print(total)
 "#;
-    let o = Command::new("python3")
+    let o = Command::new(common::python())
         .args(["-c", script, rec.to_str().unwrap()])
         .output()
-        .expect("python3 with the mcap package (pip install mcap) is needed");
+        .expect("running python");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let n = s["samples_per_pair"].as_u64().unwrap();
     let expected = 400 * 2 * (n + 1) + 2 * 1000 * 100 * 2;
@@ -494,12 +494,8 @@ fn a_run_can_take_its_samples_from_a_recording() {
     assert!(stderr(&o).contains("seed"), "{}", stderr(&o));
 }
 
-#[test]
-fn a_second_run_into_the_same_folder_keeps_the_first_recording_aside() {
-    let d = tmp("twice");
-    run_quick(&d, &[]);
-    run_quick(&d, &[]);
-    let kept = std::fs::read_dir(&d)
+fn previous_recordings(d: &Path) -> usize {
+    std::fs::read_dir(d)
         .unwrap()
         .filter(|e| {
             e.as_ref()
@@ -508,8 +504,11 @@ fn a_second_run_into_the_same_folder_keeps_the_first_recording_aside() {
                 .to_string_lossy()
                 .starts_with("recording.previous-")
         })
-        .count();
-    assert_eq!(kept, 1);
+        .count()
+}
+
+/// The recording of `d` holds one run's files only and every task it lists is complete.
+fn one_runs_recording(d: &Path) {
     let o = ddabs(&[
         "recording",
         "info",
@@ -528,6 +527,39 @@ fn a_second_run_into_the_same_folder_keeps_the_first_recording_aside() {
         1,
         "no files of the first run mixed in"
     );
+}
+
+#[test]
+fn a_second_run_into_the_same_folder_replaces_the_first_recording() {
+    let d = tmp("twice");
+    run_quick(&d, &[]);
+    run_quick(&d, &[]);
+    assert_eq!(previous_recordings(&d), 0, "nothing kept by default");
+    one_runs_recording(&d);
+    // --keep-previous keeps it aside
+    run_quick(&d, &["--keep-previous"]);
+    assert_eq!(previous_recordings(&d), 1);
+    one_runs_recording(&d);
+    // a foreign file in the recording folder is never deleted: the run refuses
+    std::fs::write(d.join("recording").join("notes.txt"), "mine").unwrap();
+    let cfg = example("dcdc-quick.toml");
+    let o = ddabs(&["run", &cfg, "--out", d.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("notes.txt"), "{}", stderr(&o));
+    assert!(d.join("recording").join("notes.txt").exists());
+    // a run that would replace the recording it reads is refused
+    std::fs::remove_file(d.join("recording").join("notes.txt")).unwrap();
+    let rec = d.join("recording").display().to_string();
+    let o = ddabs(&[
+        "run",
+        &cfg,
+        "--out",
+        d.to_str().unwrap(),
+        "--samples-from",
+        &rec,
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("would replace"), "{}", stderr(&o));
 }
 
 #[test]
@@ -1156,4 +1188,81 @@ fn abstraction_bin_is_streamed_in_its_documented_encoding() {
         "the streamed file differs from the documented encoding"
     );
     assert!(!out.join("abstraction.partial").exists());
+}
+
+/// `winning_cells_outside_target` for every game kind, against a count from the exported winning
+/// cells and the target classified here from the cell centres (faces chosen mid-cell, so there is
+/// no face on a grid line to argue about).
+#[test]
+fn winning_cells_outside_target_is_counted_against_the_classified_target_for_every_game() {
+    let d = tmp("outside");
+    let cfg = example("dcdc-cover.toml");
+    let o = ddabs(&["run", &cfg, "--in-process", "--out", d.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r = 0.0025; // the cell radius of dcdc-cover.toml (eta 0.005)
+    type B = ([f64; 2], [f64; 2]);
+    let inside = |x: &[f64], b: &B| (0..2).all(|k| x[k] - r >= b.0[k] && x[k] + r <= b.1[k]);
+    let meets = |x: &[f64], b: &B| (0..2).all(|k| x[k] + r >= b.0[k] && x[k] - r <= b.1[k]);
+    let t1: B = ([1.1025, 5.4025], [1.6025, 5.9025]);
+    let t2: B = ([0.7025, 5.0025], [0.9025, 5.3025]);
+    let avoid: B = ([1.3025, 5.1025], [1.4025, 5.2025]);
+    let b = |b: &B| format!("{{ lo = {:?}, hi = {:?} }}", b.0, b.1);
+    let cases: Vec<(&str, String, Vec<B>, Option<B>)> = vec![
+        (
+            "safety",
+            format!("safe = [{}]", b(&([0.7025, 5.0025], [1.6025, 5.9025]))),
+            vec![],
+            None,
+        ),
+        (
+            "reach-avoid",
+            format!("target = [{}]\navoid = [{}]", b(&t1), b(&avoid)),
+            vec![t1],
+            Some(avoid),
+        ),
+        (
+            "reach-and-stay",
+            format!("target = [{}]", b(&t1)),
+            vec![t1],
+            None,
+        ),
+        (
+            "recurrence",
+            format!("targets = [[{}], [{}]]", b(&t1), b(&t2)),
+            vec![t1, t2],
+            None,
+        ),
+    ];
+    for (kind, sets, targets, avoid) in cases {
+        let spec = d.join(format!("{kind}.toml"));
+        std::fs::write(&spec, format!("[spec]\nkind = \"{kind}\"\n{sets}\n")).unwrap();
+        let out = tmp(&format!("outside-{kind}"));
+        let o = ddabs(&[
+            "replay",
+            d.join("recording").to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--spec",
+            spec.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{kind}: {}", stderr(&o));
+        let s = common::summary(&out);
+        let o = ddabs(&["export", out.to_str().unwrap(), "winning"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let winning: Vec<Vec<f64>> = stdout(&o)
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').skip(2).map(|v| v.parse().unwrap()).collect())
+            .collect();
+        assert!(!winning.is_empty(), "{kind}: something wins");
+        let in_target = |x: &[f64]| {
+            targets.iter().any(|t| inside(x, t)) && !avoid.as_ref().is_some_and(|a| meets(x, a))
+        };
+        let outside = winning.iter().filter(|x| !in_target(x)).count();
+        assert_eq!(s["winning_cells"], winning.len(), "{kind}");
+        assert_eq!(s["winning_cells_outside_target"], outside, "{kind}");
+        if kind != "safety" {
+            assert!(outside < winning.len(), "{kind}: target cells win too");
+        }
+    }
 }

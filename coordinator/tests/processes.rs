@@ -347,7 +347,7 @@ fn python_dir() -> PathBuf {
 fn the_python_generator_matches_the_test_vectors() {
     let _turn = serial();
     // the same vectors as common/src/rng.rs, from the Python implementation of docs/protocol.md
-    let o = Command::new("python3")
+    let o = Command::new(common::python())
         .current_dir(python_dir())
         .args([
             "-c",
@@ -359,7 +359,7 @@ fn the_python_generator_matches_the_test_vectors() {
              assert p.point_in_box(k, [0.0, -1.0], [1.0, 1.0]) == [0.4160931049182556, -0.2741940348930354]\n",
         ])
         .output()
-        .expect("python3 is needed for the interoperability tests");
+        .expect("running python");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
@@ -370,21 +370,19 @@ fn the_python_simulator_serves_a_run_to_completion() {
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let out = d.join("out");
     let mut coord = start_coordinator(&example("pendulum.toml"), &ep, &out);
-    let py = Command::new("python3")
+    let py = Command::new(common::python())
         .arg(python_dir().join("pendulum_sim.py"))
         .args(["--connect", &ep])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
-        .expect(
-            "python3 with the eclipse-zenoh package (pip install eclipse-zenoh==1.10.2) is needed",
-        );
+        .expect("running python");
     let _py = Proc(py, d.join("python"));
     let _w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
     let o = wait(&mut coord, Duration::from_secs(120));
     assert!(
         o.status.success(),
-        "coordinator: {} (is the eclipse-zenoh Python package installed?)",
+        "coordinator: {}",
         String::from_utf8_lossy(&o.stderr)
     );
     let s: serde_json::Value = common::summary(&out);
@@ -453,8 +451,16 @@ fn two_runs_share_one_network_without_mixing() {
     .unwrap();
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let (oa, ob) = (d.join("a"), d.join("b"));
-    let mut ca = start_coordinator(&quick, &ep, &oa);
-    std::thread::sleep(Duration::from_millis(300));
+    // a router of its own, so that neither run's end takes the network away from the other
+    let _router = spawn(&["router", "--listen", &ep]);
+    let mut ca = spawn(&[
+        "coordinator",
+        &quick,
+        "--connect",
+        &ep,
+        "--out",
+        oa.to_str().unwrap(),
+    ]);
     let mut cb = spawn(&[
         "coordinator",
         other.to_str().unwrap(),
