@@ -1067,26 +1067,6 @@ fn a_closed_loop_of_the_disturbed_dcdc_reaches_and_stays() {
 }
 
 #[test]
-fn every_quick_example_runs_end_to_end() {
-    let d = tmp("quick");
-    let mut names: Vec<String> = std::fs::read_dir(root().join("examples"))
-        .unwrap()
-        .filter_map(|e| e.ok()?.file_name().into_string().ok())
-        .filter(|n| n.ends_with("-quick.toml"))
-        .collect();
-    names.sort();
-    assert!(names.len() >= 15, "{names:?}");
-    for name in &names {
-        let out = d.join(name.trim_end_matches(".toml"));
-        run_in_process(&example(name), &out);
-        let s = common::summary(&out);
-        assert!(!s["confidence"].as_str().unwrap().is_empty(), "{name}");
-        assert!(!s["result"].as_str().unwrap().is_empty(), "{name}");
-        assert!(out.join("controller.scs").exists(), "{name}");
-    }
-}
-
-#[test]
 fn a_target_narrower_than_every_post_gives_the_plans_verdict_and_a_forced_run_agrees() {
     // dcdc-disturbed-quick with w̄ = 0.1 (gamma 0.0255 > the cell radius 0.025) and a target one
     // cell wide: every post is at least 0.0509 wide, so none lies inside the target

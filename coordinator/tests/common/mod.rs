@@ -1,5 +1,8 @@
 //! Helpers shared by the coordinator's integration tests.
 
+// each test binary uses some of these helpers
+#![allow(dead_code)]
+
 use std::path::{Path, PathBuf};
 
 /// A scratch folder, removed when the test passes (kept after a failure, to look at).
