@@ -122,7 +122,7 @@ pub enum Guarantee {
     /// The paper's scenario guarantee: confidence 1 - β, conditional on L (default).
     #[default]
     Scenario,
-    /// The covering guarantee: every point of every cell, no β, conditional on M (design.md).
+    /// The covering guarantee: every point of every cell, no β, conditional on M (docs/design.md).
     Cover,
 }
 

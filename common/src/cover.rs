@@ -1,4 +1,4 @@
-//! The sound covering guarantee (design.md, "A sound covering guarantee"): samples on a product
+//! The sound covering guarantee (docs/design.md, "A sound covering guarantee"): samples on a product
 //! grid over `cell × W`, a coordinate-wise Lipschitz matrix M, and growth bounds padded by
 //! `Σ_j M_kj c_j` that hold at every point of the cell, conditional on M, with no β.
 //!

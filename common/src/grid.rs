@@ -1,6 +1,6 @@
 //! Axis-aligned boxes and uniform grids.
 //!
-//! Two state-grid conventions exist (design.md, "Grid"):
+//! Two state-grid conventions exist (docs/design.md, "Grid"):
 //! - [`GridConvention::Tile`] (default): cells start at `lb`; `n_i = ceil((ub_i-lb_i)/eta_i - 1e-9)`,
 //!   centres `lb_i + (k+1/2) eta_i`. When `eta` does not divide the range the last cell reaches past `ub`.
 //! - [`GridConvention::Scots`]: SCOTS v0.2 `UniformGrid`: grid points are integer multiples of `eta`

@@ -53,19 +53,6 @@ pub enum PairStatus {
 }
 
 impl PairStatus {
-    /// From its byte.
-    pub fn from_u8(v: u8) -> Option<PairStatus> {
-        Some(match v {
-            0 => PairStatus::Valid,
-            1 => PairStatus::OutOfDomain,
-            2 => PairStatus::LpFailed,
-            3 => PairStatus::ThetaBound,
-            4 => PairStatus::NonFinite,
-            5 => PairStatus::NotSampled,
-            _ => return None,
-        })
-    }
-
     /// Lower-case name, as used in exports.
     pub fn name(self) -> &'static str {
         match self {
@@ -102,7 +89,7 @@ pub struct GrowthParams {
     pub cover: Option<CoverTerms>,
 }
 
-/// The covering guarantee's terms of one input (design.md, "A sound covering guarantee"): the
+/// The covering guarantee's terms of one input (docs/design.md, "A sound covering guarantee"): the
 /// rows become `theta_1[k,:] . max(|x_i - x̂| - c_x, 0) + theta_2[k] >= |x'_i - x'_nom|_k + pad_k`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CoverTerms {

@@ -1,4 +1,4 @@
-//! `ddabs-common`: the domain and the mathematics of data-driven abstraction (design.md §1).
+//! `ddabs-common`: the domain and the mathematics of data-driven abstraction (docs/design.md §1).
 //!
 //! Nothing here performs I/O, touches the bus or spawns threads: it is math and types, shared by
 //! the coordinator, the workers, the simulator adapters and the recordings.

@@ -11,7 +11,7 @@
 //!
 //! Solvers, fastest first:
 //! 1. **Closed form.** When every weight `c_a[j] >= max_i d_ij` the point `a = 0, b = max_i e_i` is
-//!    optimal (design.md proves it: for the sample attaining the maximum, any feasible point has
+//!    optimal (docs/design.md proves it: for the sample attaining the maximum, any feasible point has
 //!    objective >= `a.d_{i*} + b >= e_{i*}`). No LP at all.
 //! 2. **Active-set simplex** on the `n+1` variables: a vertex-to-vertex walk from `a = 0`, one
 //!    ratio test over all samples per pivot, Bland's smallest-index rule against cycling. The

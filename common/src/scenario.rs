@@ -440,7 +440,7 @@ mod tests {
 
     #[test]
     fn power_system_bias_outside_the_closed_form() {
-        // rho = 0.00075 three times, then 0.2 and 0.3 (design.md)
+        // rho = 0.00075 three times, then 0.2 and 0.3 (docs/design.md)
         let rho = [0.00075, 0.00075, 0.00075, 0.2, 0.3];
         let cf = h_inv_closed_form(0.01, &rho);
         assert!(

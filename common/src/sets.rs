@@ -1,7 +1,7 @@
 //! Sets for specifications: unions of boxes and polytopes `{x : Hx <= h}`, and their sound
 //! classification against grid cells.
 //!
-//! Soundness rules (design.md, "Synthesis"):
+//! Soundness rules (docs/design.md, "Synthesis"):
 //! - a cell belongs to a *target* (or safe set) only if it lies wholly inside one member of the union;
 //!   (a cell covered only by several members together is left out: conservative);
 //! - a cell is an *obstacle* if it may meet the avoid set: exact for boxes and single half-spaces;

@@ -26,8 +26,6 @@ pub mod topics {
     pub const BOUNDS: &str = "/ddabs/bounds";
     /// Task completion (JSON).
     pub const TASK: &str = "/ddabs/task";
-    /// Run metadata (JSON, written by the coordinator).
-    pub const RUN: &str = "/ddabs/run";
 }
 
 /// Errors of recordings.
@@ -298,7 +296,6 @@ pub struct Writer {
     lipschitz: u16,
     bounds: u16,
     task: u16,
-    run: u16,
     seq: u32,
     with_samples: bool,
     scratch: Vec<u8>,
@@ -403,13 +400,6 @@ u16 points_per_pair (0 = 2), f64[points_per_pair*pairs*n] successors (docs/recor
                 ),
             )
             .map_err(e)?;
-        let s_run = inner
-            .add_schema(
-                "ddabs.Run",
-                "jsonschema",
-                &json_schema("ddabs run", &[("event", "string")]),
-            )
-            .map_err(e)?;
         let none = BTreeMap::new();
         let samples = inner
             .add_channel(s_samples, topics::SAMPLES, "x-ddabs-samples-v1", &none)
@@ -423,9 +413,6 @@ u16 points_per_pair (0 = 2), f64[points_per_pair*pairs*n] successors (docs/recor
         let task = inner
             .add_channel(s_task, topics::TASK, "json", &none)
             .map_err(e)?;
-        let run = inner
-            .add_channel(s_run, topics::RUN, "json", &none)
-            .map_err(e)?;
         Ok(Writer {
             path,
             inner,
@@ -433,7 +420,6 @@ u16 points_per_pair (0 = 2), f64[points_per_pair*pairs*n] successors (docs/recor
             lipschitz,
             bounds,
             task,
-            run,
             seq: 0,
             with_samples,
             scratch: Vec::new(),
@@ -511,13 +497,6 @@ u16 points_per_pair (0 = 2), f64[points_per_pair*pairs*n] successors (docs/recor
     pub fn task_done(&mut self, t: &TaskRecord) -> Result<(), RecordingError> {
         let j = serde_json::to_vec(t).expect("tasks serialise");
         self.put(self.task, &j)?;
-        self.inner.flush().map_err(|e| mcap_err(&self.path, e))
-    }
-
-    /// Writes a run event (JSON object with an `event` key).
-    pub fn run_event(&mut self, v: &serde_json::Value) -> Result<(), RecordingError> {
-        let j = serde_json::to_vec(v).expect("events serialise");
-        self.put(self.run, &j)?;
         self.inner.flush().map_err(|e| mcap_err(&self.path, e))
     }
 
@@ -614,8 +593,6 @@ pub enum Record {
     Bound(BoundRecord),
     /// A task completion.
     Task(TaskRecord),
-    /// A run event.
-    Run(serde_json::Value),
 }
 
 /// What reading a file found, besides its records.
@@ -687,9 +664,6 @@ pub fn read_file(path: &Path, mut f: impl FnMut(Record)) -> Result<FileReport, R
             }
             topics::TASK => {
                 Record::Task(serde_json::from_slice(&m.data).map_err(|e| bad(e.to_string()))?)
-            }
-            topics::RUN => {
-                Record::Run(serde_json::from_slice(&m.data).map_err(|e| bad(e.to_string()))?)
             }
             _ => continue,
         };

@@ -3,7 +3,7 @@
 //! A simulator is a black box `phi(x, u, w)`: the state after one sampling time τ from `x` under
 //! the input `u` held constant and the disturbance `w` held constant. Calls are batched.
 //!
-//! Built-in models (constants from design.md and the paper):
+//! Built-in models (constants from docs/design.md and the paper):
 //! - [`Dcdc`]: SCOTS v0.2's boost converter, two modes, additive disturbance, RK4 with 5 steps.
 //! - [`Vehicle`]: the kinematic vehicle of SCOTS, additive disturbance, RK4 with 10 steps.
 //! - [`Power3a3m`]: the paper's three-state reduction of the three-area three-machine power system,
