@@ -622,6 +622,18 @@ impl Resolved {
         }
         let input_grid = Grid::input_grid(inp.lb.get_ref(), inp.ub.get_ref(), inp.eta.get_ref())
             .map_err(|e| err_at(text, inp.eta.span(), format!("input grid: {e}")))?;
+        let max_inputs = crate::protocol::revision::MAX_INPUTS;
+        if input_grid.len() > max_inputs {
+            return Err(err_at(
+                text,
+                inp.eta.span(),
+                format!(
+                    "the input grid has {} points; a run may have at most {max_inputs} (the protocol's parameter \
+                     revisions number them per refinement level): choose a larger `input.eta`",
+                    input_grid.len()
+                ),
+            ));
+        }
         let w_bar = match &config.disturbance.bound {
             Some(b) => {
                 finite(text, "disturbance.bound", b)?;
@@ -946,6 +958,20 @@ target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
         assert_eq!(r.input_grid.len(), 2);
         assert_eq!(r.config.seed, 3);
         assert!(r.w_bar.is_empty());
+    }
+
+    #[test]
+    fn more_inputs_than_the_protocol_numbers_are_refused() {
+        // U = [0, 997] with eta 1 has 998 points, the most a run may have; one more is refused
+        let ok = BASE.replace("lb = [1]\nub = [2]", "lb = [0]\nub = [997]");
+        assert_eq!(Resolved::parse(&ok).unwrap().input_grid.len(), 998);
+        let bad = BASE.replace("lb = [1]\nub = [2]", "lb = [0]\nub = [998]");
+        let e = Resolved::parse(&bad).unwrap_err();
+        assert!(
+            e.message.contains("999 points") && e.message.contains("at most 998"),
+            "{e}"
+        );
+        assert_eq!(e.line, Some(12), "{e:?}");
     }
 
     #[test]

@@ -15,6 +15,42 @@ use serde::{Deserialize, Serialize};
 /// The protocol version carried by every message.
 pub const PROTOCOL_VERSION: u32 = 2;
 
+/// Parameter revisions: which `RunParams` a task needs (docs/protocol.md, "Revisions").
+///
+/// Level `l` of a refinement owns the revisions `LEVEL_STRIDE·l ..< LEVEL_STRIDE·(l + 1)`. On
+/// level 0: [`ESTIMATION`], [`SAMPLING`], and [`after_raise`]`(u)` once the data raised an
+/// estimated Lipschitz constant of input `u`; finer levels use their first revision only. A
+/// recording's samples belong to the level of their revision ([`level_of`]).
+pub mod revision {
+    /// What the Lipschitz (or M) estimation needs.
+    pub const ESTIMATION: u32 = 0;
+    /// The full sampling plan of the starting grid.
+    pub const SAMPLING: u32 = 1;
+    /// Revisions per refinement level.
+    pub const LEVEL_STRIDE: u32 = 1000;
+    /// The most inputs a run may have: [`after_raise`] must stay below [`LEVEL_STRIDE`].
+    pub const MAX_INPUTS: usize = (LEVEL_STRIDE - 2) as usize;
+
+    /// The revision that re-solves input `input`'s pairs after its estimated L was raised.
+    pub fn after_raise(input: u32) -> u32 {
+        debug_assert!(
+            (input as usize) < MAX_INPUTS,
+            "checked by the configuration"
+        );
+        SAMPLING + 1 + input
+    }
+
+    /// The first revision of refinement level `level`.
+    pub fn level(level: u32) -> u32 {
+        LEVEL_STRIDE * level
+    }
+
+    /// The refinement level a revision belongs to.
+    pub fn level_of(revision: u32) -> u32 {
+        revision / LEVEL_STRIDE
+    }
+}
+
 /// Largest payload accepted (bytes).
 pub const MAX_MESSAGE: usize = 64 << 20;
 

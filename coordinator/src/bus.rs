@@ -507,7 +507,12 @@ impl Executor for BusExecutor<'_> {
             delta: j0.delta,
             coordinate: j0.coordinate,
         };
-        self.publish(0, &r.config.system.simulator, &sampling, &spec);
+        self.publish(
+            protocol::revision::ESTIMATION,
+            &r.config.system.simulator,
+            &sampling,
+            &spec,
+        );
         let mut tasks = Vec::new();
         for (u, j) in jobs.iter().enumerate() {
             let mut b = 0u32;

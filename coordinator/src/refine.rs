@@ -246,7 +246,7 @@ pub fn finer_levels(
             center: vec![0.0; n_x * n_u * n],
             radius: vec![0.0; n_x * n_u * n],
         };
-        let revision = 1000 * l;
+        let revision = ddabs_common::protocol::revision::level(l);
         let (reused, solved, sims, words);
         if params.pairwise {
             // one nominal successor per fine pair; theta of the level-0 ancestor

@@ -6,7 +6,7 @@
 use crate::run::Executor;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::Resolved;
-use ddabs_common::protocol::LipschitzSpec;
+use ddabs_common::protocol::{revision, LipschitzSpec};
 use ddabs_common::task::{PairResult, SamplingParams};
 use ddabs_recordings::{FileReport, Manifest, Record, SampleBlock};
 use ddabs_worker::LipschitzJob;
@@ -161,8 +161,8 @@ impl Executor for ReplayExecutor {
             let mut blocks: Vec<SampleBlock> = Vec::new();
             for r in recs {
                 if let Record::Samples(b) = r {
-                    // refinement levels are revisions 1000·level: a level's samples only
-                    if b.revision / 1000 != revision / 1000 {
+                    // a refinement level's samples only
+                    if revision::level_of(b.revision) != revision::level_of(revision) {
                         continue;
                     }
                     found_samples = true;

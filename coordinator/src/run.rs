@@ -353,7 +353,7 @@ impl Executor for InProcess {
                 }
                 w.task_done(&ddabs_recordings::TaskRecord {
                     task: self.task,
-                    revision: 0,
+                    revision: ddabs_common::protocol::revision::ESTIMATION,
                     worker: "inprocess".into(),
                     kind: "lipschitz".into(),
                     pairs: Vec::new(),
@@ -622,7 +622,7 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         }
     }
     if !skip && !baseline {
-        simulations += exec.bounds(&params, &lspec, &model, 1, &pairs, &mut |res: PairResult| {
+        simulations += exec.bounds(&params, &lspec, &model, ddabs_common::protocol::revision::SAMPLING, &pairs, &mut |res: PairResult| {
         let p = res.cell as usize * n_u + res.input as usize;
         let b = &res.bound;
         let u = res.input as usize;
@@ -741,7 +741,7 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
                     &params,
                     &lspec,
                     &model,
-                    2 + u as u32,
+                    ddabs_common::protocol::revision::after_raise(u as u32),
                     &redo,
                     &mut |res: PairResult| {
                         let p = res.cell as usize * n_u + res.input as usize;

@@ -61,7 +61,7 @@ impl RecordedSamples {
                     match r {
                         ddabs_recordings::Record::Samples(b) => {
                             out.pairs
-                                .entry((b.revision / 1000, b.cell, b.input))
+                                .entry((protocol::revision::level_of(b.revision), b.cell, b.input))
                                 .or_insert((b.count, b.successors));
                         }
                         ddabs_recordings::Record::Lipschitz(b) => {
@@ -87,7 +87,7 @@ impl RecordedSamples {
         pairwise: bool,
         n: usize,
     ) -> Result<Vec<f64>, String> {
-        let level = revision / 1000;
+        let level = protocol::revision::level_of(revision);
         let mut out = Vec::new();
         match task {
             TaskKind::Bounds { pairs } => {
