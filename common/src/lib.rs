@@ -17,4 +17,5 @@ pub mod protocol;
 pub mod rng;
 pub mod scenario;
 pub mod sets;
+pub mod synthesis;
 pub mod task;

@@ -4,14 +4,6 @@
 #![warn(missing_docs)]
 
 pub mod bus;
-pub mod compare;
-pub mod embedded;
-pub mod falsify;
-pub mod output;
-pub mod plan;
-pub mod plot;
+pub mod pipeline;
 pub mod progress;
-pub mod refine;
-pub mod replay;
-pub mod run;
-pub mod simulate;
+pub mod tools;

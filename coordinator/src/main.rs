@@ -9,9 +9,9 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use ddabs_common::config::Resolved;
 use ddabs_common::scenario::sample_count;
-use ddabs_coordinator::embedded::{run_on_bus, runtime, Embedded};
-use ddabs_coordinator::plan::prepare;
-use ddabs_coordinator::run::{record_spec, run, write_outputs, RecordMode, RunOptions};
+use ddabs_coordinator::bus::embedded::{run_on_bus, runtime, Embedded};
+use ddabs_coordinator::pipeline::plan::prepare;
+use ddabs_coordinator::pipeline::run::{record_spec, run, write_outputs, RecordMode, RunOptions};
 use ddabs_sim_adapters::bus::BusOptions;
 use ddabs_worker::node::{run_worker, WorkerOptions};
 use std::io::Write as _;
@@ -166,10 +166,10 @@ enum Command {
         /// A run's output folder (with abstraction.bin).
         dir: PathBuf,
         /// What to write.
-        what: ddabs_coordinator::output::ExportWhat,
+        what: ddabs_coordinator::pipeline::output::ExportWhat,
         /// Format.
         #[arg(long, value_enum, default_value = "csv")]
-        format: ddabs_coordinator::output::ExportFormat,
+        format: ddabs_coordinator::pipeline::output::ExportFormat,
         /// Output file (default: stdout).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -217,7 +217,7 @@ enum Command {
         steps: u64,
         /// Disturbance: zero, max (w = w̄ throughout) or random (uniform in W each step).
         #[arg(long, value_enum, default_value = "zero")]
-        disturbance: ddabs_coordinator::simulate::Disturbance,
+        disturbance: ddabs_coordinator::tools::simulate::Disturbance,
         /// Seed of a random disturbance.
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -359,7 +359,7 @@ fn main() -> ExitCode {
         }
         Err(e) => {
             eprintln!("error: {e:#}");
-            if e.downcast_ref::<ddabs_coordinator::bus::Interrupted>()
+            if e.downcast_ref::<ddabs_coordinator::bus::scheduler::Interrupted>()
                 .is_some()
             {
                 ExitCode::from(130)
@@ -480,7 +480,8 @@ fn dispatch(cli: Cli) -> Result<()> {
             force,
         } => {
             let m = ddabs_recordings::Manifest::read(&recording)?;
-            let text = ddabs_coordinator::replay::modified_config(&m, &sets, spec.as_deref())?;
+            let text =
+                ddabs_coordinator::pipeline::replay::modified_config(&m, &sets, spec.as_deref())?;
             let r = Resolved::parse(&text).context("the replayed configuration")?;
             let opts = RunOptions {
                 threads,
@@ -488,8 +489,9 @@ fn dispatch(cli: Cli) -> Result<()> {
                 record: None,
                 force,
             };
-            let mut exec = ddabs_coordinator::replay::ReplayExecutor::new(&recording, threads)?;
-            let res = ddabs_coordinator::run::run_with(&r, &opts, &mut exec)?;
+            let mut exec =
+                ddabs_coordinator::pipeline::replay::ReplayExecutor::new(&recording, threads)?;
+            let res = ddabs_coordinator::pipeline::run::run_with(&r, &opts, &mut exec)?;
             finish_run(&r, &res, &out)
         }
         Command::Falsify {
@@ -500,7 +502,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             seed,
             json,
         } => {
-            let rep = ddabs_coordinator::falsify::falsify(&dir, trials, steps, fresh, seed)?;
+            let rep = ddabs_coordinator::tools::falsify::falsify(&dir, trials, steps, fresh, seed)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&rep)?);
             } else {
@@ -518,7 +520,7 @@ fn dispatch(cli: Cli) -> Result<()> {
         Command::Recording {
             command: RecordingCommand::Info { path, json },
         } => {
-            let info = ddabs_coordinator::replay::info(&path)?;
+            let info = ddabs_coordinator::pipeline::replay::info(&path)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&info)?);
             } else {
@@ -540,7 +542,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             let opts = bus.options();
             let on_bus =
                 !opts.connect.is_empty() || !opts.listen.is_empty() || opts.config_file.is_some();
-            let o = ddabs_coordinator::simulate::simulate(
+            let o = ddabs_coordinator::tools::simulate::simulate(
                 &dir,
                 &from,
                 steps,
@@ -583,12 +585,12 @@ fn dispatch(cli: Cli) -> Result<()> {
             if dims.len() != 2 {
                 anyhow::bail!("--dims takes two coordinates, e.g. 0,1");
             }
-            ddabs_coordinator::plot::plot(&dir, &trajectory, (dims[0], dims[1]), &out)?;
+            ddabs_coordinator::tools::plot::plot(&dir, &trajectory, (dims[0], dims[1]), &out)?;
             println!("wrote {}", out.display());
             Ok(())
         }
         Command::Compare { dirs, json } => {
-            let c = ddabs_coordinator::compare::compare(&dirs)?;
+            let c = ddabs_coordinator::tools::compare::compare(&dirs)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&c)?);
             } else {
@@ -602,7 +604,9 @@ fn dispatch(cli: Cli) -> Result<()> {
             format,
             out,
         } => {
-            let f = ddabs_coordinator::output::read_abstraction(&dir.join("abstraction.bin"))?;
+            let f = ddabs_coordinator::pipeline::output::read_abstraction(
+                &dir.join("abstraction.bin"),
+            )?;
             let mut w: Box<dyn std::io::Write> = match &out {
                 Some(p) => Box::new(std::io::BufWriter::new(
                     std::fs::File::create(p)
@@ -610,7 +614,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 )),
                 None => Box::new(std::io::BufWriter::new(std::io::stdout().lock())),
             };
-            ddabs_coordinator::output::export(&f, what, format, &mut w)?;
+            ddabs_coordinator::pipeline::output::export(&f, what, format, &mut w)?;
             w.flush()?;
             Ok(())
         }
@@ -728,7 +732,11 @@ fn dispatch(cli: Cli) -> Result<()> {
     }
 }
 
-fn finish_run(r: &Resolved, res: &ddabs_coordinator::run::RunOutput, out: &Path) -> Result<()> {
+fn finish_run(
+    r: &Resolved,
+    res: &ddabs_coordinator::pipeline::run::RunOutput,
+    out: &Path,
+) -> Result<()> {
     ddabs_coordinator::progress::phase("writing", || write_outputs(r, res, out))?;
     let s = &res.summary;
     println!("{}", s.result);

@@ -1160,8 +1160,8 @@ fn abstraction_bin_is_streamed_in_its_documented_encoding() {
     run_in_process(&example("dcdc-quick.toml"), &out);
     let path = out.join("abstraction.bin");
     let bytes = std::fs::read(&path).unwrap();
-    let file = ddabs_coordinator::output::read_abstraction(&path).unwrap();
-    let again = ddabs_coordinator::output::abstraction_bin(&file).unwrap();
+    let file = ddabs_coordinator::pipeline::output::read_abstraction(&path).unwrap();
+    let again = ddabs_coordinator::pipeline::output::abstraction_bin(&file).unwrap();
     assert_eq!(again.len(), bytes.len());
     assert!(
         again == bytes,

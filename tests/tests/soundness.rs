@@ -343,7 +343,7 @@ fn dcdc_coordinate_lipschitz_matrix_matches_the_exact_one() {
 /// M chosen or estimated exactly as a run does).
 fn planned(text: &str) -> (Box<dyn Simulator>, SamplingParams) {
     let r = ddabs_common::config::Resolved::parse(text).unwrap();
-    let prep = ddabs_coordinator::plan::prepare(&r, r.config.seed).unwrap();
+    let prep = ddabs_coordinator::pipeline::plan::prepare(&r, r.config.seed).unwrap();
     (prep.model.expect("a built-in model").sim, prep.params)
 }
 
@@ -675,22 +675,25 @@ fn cover_bound_with_exact_m_equals_the_exact_hull_for_any_grid() {
 }
 
 /// A whole refinement run in-process; returns the finest level's grid, statuses and bounds.
-fn refined_run(text: &str) -> ddabs_coordinator::run::RunOutput {
+fn refined_run(text: &str) -> ddabs_coordinator::pipeline::run::RunOutput {
     refined_run_with(text, false)
 }
 
 /// `force`: run every level even when the starting level shows that none can win.
-fn refined_run_with(text: &str, force: bool) -> ddabs_coordinator::run::RunOutput {
+fn refined_run_with(text: &str, force: bool) -> ddabs_coordinator::pipeline::run::RunOutput {
     let r = ddabs_common::config::Resolved::parse(text).unwrap();
-    let opts = ddabs_coordinator::run::RunOptions {
+    let opts = ddabs_coordinator::pipeline::run::RunOptions {
         force,
         ..Default::default()
     };
-    ddabs_coordinator::run::run(&r, &opts).unwrap()
+    ddabs_coordinator::pipeline::run::run(&r, &opts).unwrap()
 }
 
 /// Every valid post of the last level of a refinement run contains the exact hull.
-fn refined_posts_contain_hulls(out: &ddabs_coordinator::run::RunOutput, lin: &dyn Linear) -> usize {
+fn refined_posts_contain_hulls(
+    out: &ddabs_coordinator::pipeline::run::RunOutput,
+    lin: &dyn Linear,
+) -> usize {
     let grid = &out.grid;
     let n = grid.dim();
     let n_u = out.plan.n_u;

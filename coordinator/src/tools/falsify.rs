@@ -8,7 +8,7 @@
 //!   the growth bound without its bias γ is violated; the scenario theorem promises a share below
 //!   ε per program (with confidence 1 - β).
 
-use crate::output::AbstractionFile;
+use crate::pipeline::output::AbstractionFile;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::{Resolved, SpecKind};
 use ddabs_common::growth::{PairStatus, RadiusMode};
@@ -93,11 +93,11 @@ pub fn falsify(
         )
     })?;
     let r = Resolved::parse(&text).context("the run's configuration")?;
-    let f = crate::output::read_abstraction(&dir.join("abstraction.bin"))?;
+    let f = crate::pipeline::output::read_abstraction(&dir.join("abstraction.bin"))?;
     let summary: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(dir.join("summary.json")).context("reading summary.json")?,
     )?;
-    let (model, _, w_bar) = crate::plan::model_for(&r)?;
+    let (model, _, w_bar) = crate::pipeline::plan::model_for(&r)?;
     let Some(model) = model else {
         bail!(
             "falsify needs a built-in simulator; `{}` is not one",
@@ -145,7 +145,7 @@ fn closed_loops(
     let n = g.dim();
     let n_u = f.abstraction.n_u;
     let kind = r.spec.kind;
-    let target = crate::run::Classified::new(r, g).target_set();
+    let target = ddabs_common::synthesis::Classified::new(r, g).target_set();
     let objective = match kind {
         SpecKind::Safety => format!("stay in the safe set for {steps} steps"),
         SpecKind::ReachAvoid => "reach the target without meeting an obstacle".to_string(),

@@ -3,7 +3,7 @@
 //! replay runs exactly the pipeline of a live run and, with the recorded configuration, gives
 //! byte-identical outputs. Only samples of completed tasks are used, each pair once.
 
-use crate::run::Executor;
+use crate::pipeline::run::Executor;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::Resolved;
 use ddabs_common::protocol::{revision, LipschitzSpec};

@@ -2,7 +2,7 @@
 //! paper's Table 5 (cells in both, in one only, with their shares), and a few states one
 //! controller claims and another does not.
 
-use crate::output::read_abstraction;
+use crate::pipeline::output::read_abstraction;
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -87,7 +87,7 @@ pub fn compare(dirs: &[PathBuf]) -> Result<Comparison> {
             .with_context(|| format!("run folder {}", d.display()))?;
         if let Some((first, d0)) = files
             .first()
-            .map(|(f, d): &(crate::output::AbstractionFile, PathBuf)| (f, d))
+            .map(|(f, d): &(crate::pipeline::output::AbstractionFile, PathBuf)| (f, d))
         {
             if first.state_grid != f.state_grid {
                 bail!(

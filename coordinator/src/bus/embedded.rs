@@ -2,8 +2,8 @@
 //! the coordinator, K workers and the built-in simulator in one process, talking over real Zenoh
 //! sessions on loopback.
 
-use crate::bus::{BusCoordinator, BusExecutor, DEFAULT_LEASE};
-use crate::run::{run_with, write_manifest, RunOptions, RunOutput};
+use crate::bus::scheduler::{BusCoordinator, BusExecutor, DEFAULT_LEASE};
+use crate::pipeline::run::{run_with, write_manifest, RunOptions, RunOutput};
 use anyhow::{Context, Result};
 use ddabs_common::config::Resolved;
 use ddabs_common::protocol::keys;

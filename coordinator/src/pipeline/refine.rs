@@ -10,7 +10,7 @@
 //!
 //! The run stops at the first level whose controller wins from the initial state.
 
-use crate::run::{build_abstraction, m_refuted_message, solve_game, Bounds, Executor, Solved};
+use crate::pipeline::run::{m_refuted_message, Executor};
 use anyhow::{bail, Result};
 use ddabs_common::abstraction::Abstraction;
 use ddabs_common::config::Resolved;
@@ -18,6 +18,7 @@ use ddabs_common::cover::{padding, CoverGrid};
 use ddabs_common::grid::Grid;
 use ddabs_common::growth::{PairStatus, RadiusMode};
 use ddabs_common::protocol::LipschitzSpec;
+use ddabs_common::synthesis::{build_abstraction, solve_game, Bounds, Solved};
 use ddabs_common::task::{PairResult, SamplingParams};
 use serde::Serialize;
 use std::time::Instant;
@@ -133,7 +134,7 @@ pub struct Start<'a> {
     /// Scale applied to every post radius (the `radius_scale` test hook).
     pub radius_scale: f64,
     /// The covering guarantee's plan (for error messages).
-    pub cover: Option<&'a crate::plan::CoverPlan>,
+    pub cover: Option<&'a crate::pipeline::plan::CoverPlan>,
 }
 
 /// Pairwise refinement, after the starting level's bounds: why no finer level down to
@@ -162,7 +163,7 @@ pub fn hopeless(r: &Resolved, start: &Start, coarse0: &Grid, max_levels: u32) ->
     let finest = grids.last()?;
     let ext = finest.extent();
     let width: Vec<f64> = (0..n).map(|k| ext.hi[k] - ext.lo[k]).collect();
-    let target = crate::plan::target_widths(&r.spec, finest);
+    let target = crate::pipeline::plan::target_widths(&r.spec, finest);
     let (mut invalid, mut leaves, mut nofit) = (0u64, 0u64, 0u64);
     let mut smallest = vec![f64::INFINITY; n];
     let mut lam = vec![0.0; n];
@@ -185,7 +186,7 @@ pub fn hopeless(r: &Resolved, start: &Start, coarse0: &Grid, max_levels: u32) ->
             let out = (0..n).any(|k| 2.0 * lam[k] > width[k] * (1.0 + 1e-9));
             let fits = target
                 .as_ref()
-                .is_none_or(|t| crate::plan::post_can_fit(&lam, t, &width));
+                .is_none_or(|t| crate::pipeline::plan::post_can_fit(&lam, t, &width));
             if !out && fits {
                 return None;
             }
@@ -483,7 +484,7 @@ target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
     #[test]
     fn hopeless_knows_which_posts_can_serve() {
         let r = Resolved::parse(DCDC).unwrap();
-        let prep = crate::plan::prepare(&r, 3).unwrap();
+        let prep = crate::pipeline::plan::prepare(&r, 3).unwrap();
         assert!(prep.params.pairwise);
         let n_pairs = r.state_grid.len() * prep.params.inputs.len();
         let check_levels = |st: PairStatus, th1: f64, th2: f64, levels: u32| {

@@ -4,7 +4,7 @@
 //! 59.52–60.48 Hz band. Both formats carry their labels in DejaVu Sans, which is compiled into
 //! the binary (the `dejavu` crate), so a picture does not depend on the machine's fonts.
 
-use crate::output::read_abstraction;
+use crate::pipeline::output::read_abstraction;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::Resolved;
 use plotters::coord::Shift;
@@ -138,7 +138,7 @@ pub fn plot(
 fn draw<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     r: &Resolved,
-    f: &crate::output::AbstractionFile,
+    f: &crate::pipeline::output::AbstractionFile,
     trs: &[Trajectory],
     (a, b): (usize, usize),
     power: bool,

@@ -1,17 +1,18 @@
 //! Running the method in-process: sample and bound every pair, build the abstraction, solve the
 //! game, write the outputs.
 
-use crate::output;
-use crate::plan::{model_for, prepare_with, LipschitzSource, Plan};
-use crate::refine;
+use crate::pipeline::output;
+use crate::pipeline::plan::{model_for, prepare_with, LipschitzSource, Plan};
+use crate::pipeline::refine;
 use anyhow::{bail, Context, Result};
-use ddabs_common::abstraction::{post_cells, Abstraction};
+use ddabs_common::abstraction::Abstraction;
 use ddabs_common::config::{GrowthBoundKind, Resolved, SpecKind};
-use ddabs_common::games::{self, GameResult};
+use ddabs_common::games::GameResult;
 use ddabs_common::growth::{PairStatus, RadiusMode};
 use ddabs_common::lp::LpMethod;
 use ddabs_common::protocol::LipschitzSpec;
 use ddabs_common::protocol::RecordSpec;
+use ddabs_common::synthesis::{build_abstraction, solve_game, Bounds, Solved};
 use ddabs_common::task::{PairResult, SamplingParams};
 use ddabs_worker::LipschitzJob;
 use serde::Serialize;
@@ -160,14 +161,6 @@ pub fn free_bytes(path: &Path) -> Option<u64> {
 /// maximum (the estimate and the sampled slope are computed in different orders): it is still made,
 /// and `summary.json` has the exact figures, but no warning is given.
 pub const ROUNDING_RAISE: f64 = 1e-6;
-
-/// Per-pair growth bounds kept for export: centre and radius, `n` each per pair.
-pub struct Bounds {
-    /// Nominal successors.
-    pub center: Vec<f64>,
-    /// Post radii.
-    pub radius: Vec<f64>,
-}
 
 /// Everything a run produced.
 pub struct RunOutput {
@@ -678,7 +671,7 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
             raised[u] = true;
             let g = &r.config.growth;
             let old_gamma = plan.gamma[u];
-            let bias = crate::plan::bias_for(
+            let bias = crate::pipeline::plan::bias_for(
                 g,
                 params.pairwise,
                 max_slope[u],
@@ -1023,7 +1016,7 @@ pub fn m_refuted_message(
     cell: u32,
     input: usize,
     m: &ddabs_common::growth::MRefutation,
-    cover: Option<&crate::plan::CoverPlan>,
+    cover: Option<&crate::pipeline::plan::CoverPlan>,
 ) -> String {
     let n = grid.dim();
     let j = m.j as usize;
@@ -1050,170 +1043,6 @@ pub fn m_refuted_message(
             "M was estimated: estimate it with more batches or a smaller `cover.delta`, or give `cover.m`"
         },
     )
-}
-
-/// The abstraction of `grid` from per-pair statuses and growth bounds: valid pairs get the cells
-/// their post box meets; a post that leaves the domain makes the pair out of domain.
-pub fn build_abstraction(
-    grid: &ddabs_common::grid::Grid,
-    n_u: usize,
-    status: &[PairStatus],
-    bounds: &Bounds,
-) -> Abstraction {
-    let n = grid.dim();
-    let n_x = grid.len();
-    let mut abs = Abstraction::new(grid, n_u);
-    let mut lo = vec![0u32; n];
-    let mut hi = vec![0u32; n];
-    for p in 0..n_x * n_u {
-        let st = if status[p] != PairStatus::Valid {
-            status[p]
-        } else if post_cells(
-            grid,
-            &bounds.center[p * n..(p + 1) * n],
-            &bounds.radius[p * n..(p + 1) * n],
-            &mut lo,
-            &mut hi,
-        ) {
-            PairStatus::Valid
-        } else {
-            PairStatus::OutOfDomain
-        };
-        if st == PairStatus::Valid {
-            abs.set(p, st, &lo, &hi);
-        } else {
-            abs.status[p] = st;
-        }
-    }
-    abs
-}
-
-/// A game solved on one grid, with the classified sets its outputs need.
-pub struct Solved {
-    /// The game's result.
-    pub game: GameResult,
-    /// Cells where a reach-avoid specification already holds: left out of `controller.scs`
-    /// and marked as target in `abstraction.bin` (all false for the other games, whose
-    /// controllers act in the target too).
-    pub met_cells: Vec<bool>,
-    /// Cells that lie inside the specification's target (reach-avoid, reach-and-stay) or
-    /// inside one of its targets (recurrence); all false for safety, which has none. What
-    /// `winning_cells_outside_target` counts against.
-    pub target_set: Vec<bool>,
-    /// Cells per class.
-    pub cells: BTreeMap<String, usize>,
-}
-
-/// The specification's sets classified soundly on a grid (avoid members widened to every cell
-/// they may meet; target and safe cells only where they lie wholly inside, minus avoid cells).
-pub struct Classified {
-    /// Cells that may meet the avoid set.
-    pub avoid: Vec<bool>,
-    /// Safe cells (safety).
-    pub safe: Vec<bool>,
-    /// Target cells (reach-avoid, reach-and-stay).
-    pub target: Vec<bool>,
-    /// Target cells per target (recurrence).
-    pub targets: Vec<Vec<bool>>,
-}
-
-impl Classified {
-    /// Classifies the sets `r`'s specification kind uses on `grid`.
-    pub fn new(r: &Resolved, grid: &ddabs_common::grid::Grid) -> Self {
-        let n_x = grid.len();
-        let spec = &r.spec;
-        let avoid = if spec.avoid.is_empty() {
-            vec![false; n_x]
-        } else {
-            spec.avoid.cells_meeting(grid)
-        };
-        let minus_avoid = |v: Vec<bool>| -> Vec<bool> {
-            v.into_iter().zip(&avoid).map(|(a, b)| a && !b).collect()
-        };
-        let none = || vec![false; n_x];
-        let (safe, target, targets) = match spec.kind {
-            SpecKind::Safety => (
-                minus_avoid(spec.safe.cells_inside(grid)),
-                none(),
-                Vec::new(),
-            ),
-            SpecKind::ReachAvoid | SpecKind::ReachAndStay => (
-                none(),
-                minus_avoid(spec.target.cells_inside(grid)),
-                Vec::new(),
-            ),
-            SpecKind::Recurrence => (
-                none(),
-                none(),
-                spec.targets
-                    .iter()
-                    .map(|t| minus_avoid(t.cells_inside(grid)))
-                    .collect(),
-            ),
-        };
-        Classified {
-            avoid,
-            safe,
-            target,
-            targets,
-        }
-    }
-
-    /// Cells inside the target, or inside any of the recurrence targets; none for safety.
-    pub fn target_set(&self) -> Vec<bool> {
-        if self.targets.is_empty() {
-            self.target.clone()
-        } else {
-            (0..self.target.len())
-                .map(|c| self.targets.iter().any(|t| t[c]))
-                .collect()
-        }
-    }
-}
-
-/// Classifies the specification's sets on `grid` and solves the game on `abs`.
-pub fn solve_game(r: &Resolved, grid: &ddabs_common::grid::Grid, abs: &Abstraction) -> Solved {
-    let n_x = grid.len();
-    let sets = Classified::new(r, grid);
-    let count = |v: &[bool]| v.iter().filter(|&&b| b).count();
-    let mut cells = BTreeMap::new();
-    cells.insert("obstacle".to_string(), count(&sets.avoid));
-    let target_set = sets.target_set();
-    let (game, met_cells) = match r.spec.kind {
-        SpecKind::Safety => {
-            cells.insert("safe".into(), count(&sets.safe));
-            (games::safety(abs, &sets.safe), vec![false; n_x])
-        }
-        SpecKind::ReachAvoid => {
-            cells.insert("target".into(), count(&sets.target));
-            (
-                games::reach_avoid(abs, &sets.target, &sets.avoid),
-                sets.target.clone(),
-            )
-        }
-        SpecKind::ReachAndStay => {
-            cells.insert("target".into(), count(&sets.target));
-            (
-                games::reach_and_stay(abs, &sets.target, &sets.avoid),
-                vec![false; n_x],
-            )
-        }
-        SpecKind::Recurrence => {
-            for (i, t) in sets.targets.iter().enumerate() {
-                cells.insert(format!("target_{i}"), count(t));
-            }
-            (
-                games::recurrence(abs, &sets.targets, &sets.avoid),
-                vec![false; n_x],
-            )
-        }
-    };
-    Solved {
-        game,
-        met_cells,
-        target_set,
-        cells,
-    }
 }
 
 /// Writes a run's outputs into `dir`: `summary.json`, `controller.scs`, `abstraction.bin`.

@@ -7,7 +7,7 @@
 //! `--hold-input U`, inside the target (where a reach controller has nothing to say) the last
 //! input applied is kept (U before any), the paper's power-system protocol.
 
-use crate::output::read_abstraction;
+use crate::pipeline::output::read_abstraction;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::{Resolved, SpecKind};
 use ddabs_common::rng::{self, Stream};
@@ -52,7 +52,11 @@ pub struct Outcome {
 /// Among the inputs `listed` for cell `c`, the one whose post's worst value (steps to the target)
 /// is smallest, for reach-type games (the quickest promised progress); the first listed one
 /// otherwise.
-fn fastest(f: &crate::output::AbstractionFile, c: usize, listed: &[usize]) -> Option<usize> {
+fn fastest(
+    f: &crate::pipeline::output::AbstractionFile,
+    c: usize,
+    listed: &[usize],
+) -> Option<usize> {
     let first = *listed.first()?;
     if f.game.value.is_empty() {
         return Some(first);
@@ -99,7 +103,7 @@ pub fn simulate(
         .with_context(|| format!("reading {}", dir.join("config.toml").display()))?;
     let r = Resolved::parse(&text).context("the run's configuration")?;
     let f = read_abstraction(&dir.join("abstraction.bin"))?;
-    let (model, info, w_bar) = crate::plan::model_for(&r)?;
+    let (model, info, w_bar) = crate::pipeline::plan::model_for(&r)?;
     let sim: Box<dyn ddabs_sim_adapters::Simulator> = match (bus, model) {
         (Some(opts), _) => Box::new(BusSimulator::connect(
             opts,
@@ -276,7 +280,7 @@ impl BusSimulator {
         wait: std::time::Duration,
     ) -> Result<BusSimulator> {
         use ddabs_common::protocol::keys;
-        let rt = crate::embedded::runtime()?;
+        let rt = crate::bus::embedded::runtime()?;
         let session = rt
             .block_on(ddabs_sim_adapters::bus::open(opts))
             .context("joining the bus")?;

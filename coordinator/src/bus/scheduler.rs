@@ -2,7 +2,7 @@
 //! more often), tracks leases and worker liveliness, re-issues lost tasks, ignores late and
 //! duplicate results, and feeds accepted results to the run in task order-independent form.
 
-use crate::run::Executor;
+use crate::pipeline::run::Executor;
 use anyhow::{anyhow, bail, Result};
 use ddabs_common::config::Resolved;
 use ddabs_common::growth::GrowthParams;

@@ -1,0 +1,187 @@
+//! Synthesis: from growth bounds to a controller. The post boxes of every pair become the
+//! abstraction (a post that leaves the domain makes the pair out of domain), the specification's
+//! sets are classified soundly on the grid (docs/design.md, "Synthesis"), and the game of the
+//! specification's kind is solved on the abstraction ([`crate::games`]).
+//!
+//! Takes a grid, per-pair statuses and [`Bounds`], and a resolved configuration; gives a
+//! [`Solved`] game. Everything here is deterministic and single-threaded, so the same bounds give
+//! the same bytes.
+
+use crate::abstraction::{post_cells, Abstraction};
+use crate::config::{Resolved, SpecKind};
+use crate::games::{self, GameResult};
+use crate::grid::Grid;
+use crate::growth::PairStatus;
+use std::collections::BTreeMap;
+
+/// Per-pair growth bounds of a grid: centre and radius, `n` each per pair.
+pub struct Bounds {
+    /// Nominal successors.
+    pub center: Vec<f64>,
+    /// Post radii.
+    pub radius: Vec<f64>,
+}
+
+/// The abstraction of `grid` from per-pair statuses and growth bounds: valid pairs get the cells
+/// their post box meets; a post that leaves the domain makes the pair out of domain.
+pub fn build_abstraction(
+    grid: &Grid,
+    n_u: usize,
+    status: &[PairStatus],
+    bounds: &Bounds,
+) -> Abstraction {
+    let n = grid.dim();
+    let n_x = grid.len();
+    let mut abs = Abstraction::new(grid, n_u);
+    let mut lo = vec![0u32; n];
+    let mut hi = vec![0u32; n];
+    for p in 0..n_x * n_u {
+        let st = if status[p] != PairStatus::Valid {
+            status[p]
+        } else if post_cells(
+            grid,
+            &bounds.center[p * n..(p + 1) * n],
+            &bounds.radius[p * n..(p + 1) * n],
+            &mut lo,
+            &mut hi,
+        ) {
+            PairStatus::Valid
+        } else {
+            PairStatus::OutOfDomain
+        };
+        if st == PairStatus::Valid {
+            abs.set(p, st, &lo, &hi);
+        } else {
+            abs.status[p] = st;
+        }
+    }
+    abs
+}
+
+/// A game solved on one grid, with the classified sets its outputs need.
+pub struct Solved {
+    /// The game's result.
+    pub game: GameResult,
+    /// Cells where a reach-avoid specification already holds: left out of `controller.scs`
+    /// and marked as target in `abstraction.bin` (all false for the other games, whose
+    /// controllers act in the target too).
+    pub met_cells: Vec<bool>,
+    /// Cells that lie inside the specification's target (reach-avoid, reach-and-stay) or
+    /// inside one of its targets (recurrence); all false for safety, which has none. What
+    /// `winning_cells_outside_target` counts against.
+    pub target_set: Vec<bool>,
+    /// Cells per class.
+    pub cells: BTreeMap<String, usize>,
+}
+
+/// The specification's sets classified soundly on a grid (avoid members widened to every cell
+/// they may meet; target and safe cells only where they lie wholly inside, minus avoid cells).
+pub struct Classified {
+    /// Cells that may meet the avoid set.
+    pub avoid: Vec<bool>,
+    /// Safe cells (safety).
+    pub safe: Vec<bool>,
+    /// Target cells (reach-avoid, reach-and-stay).
+    pub target: Vec<bool>,
+    /// Target cells per target (recurrence).
+    pub targets: Vec<Vec<bool>>,
+}
+
+impl Classified {
+    /// Classifies the sets `r`'s specification kind uses on `grid`.
+    pub fn new(r: &Resolved, grid: &Grid) -> Self {
+        let n_x = grid.len();
+        let spec = &r.spec;
+        let avoid = if spec.avoid.is_empty() {
+            vec![false; n_x]
+        } else {
+            spec.avoid.cells_meeting(grid)
+        };
+        let minus_avoid = |v: Vec<bool>| -> Vec<bool> {
+            v.into_iter().zip(&avoid).map(|(a, b)| a && !b).collect()
+        };
+        let none = || vec![false; n_x];
+        let (safe, target, targets) = match spec.kind {
+            SpecKind::Safety => (
+                minus_avoid(spec.safe.cells_inside(grid)),
+                none(),
+                Vec::new(),
+            ),
+            SpecKind::ReachAvoid | SpecKind::ReachAndStay => (
+                none(),
+                minus_avoid(spec.target.cells_inside(grid)),
+                Vec::new(),
+            ),
+            SpecKind::Recurrence => (
+                none(),
+                none(),
+                spec.targets
+                    .iter()
+                    .map(|t| minus_avoid(t.cells_inside(grid)))
+                    .collect(),
+            ),
+        };
+        Classified {
+            avoid,
+            safe,
+            target,
+            targets,
+        }
+    }
+
+    /// Cells inside the target, or inside any of the recurrence targets; none for safety.
+    pub fn target_set(&self) -> Vec<bool> {
+        if self.targets.is_empty() {
+            self.target.clone()
+        } else {
+            (0..self.target.len())
+                .map(|c| self.targets.iter().any(|t| t[c]))
+                .collect()
+        }
+    }
+}
+
+/// Classifies the specification's sets on `grid` and solves the game on `abs`.
+pub fn solve_game(r: &Resolved, grid: &Grid, abs: &Abstraction) -> Solved {
+    let n_x = grid.len();
+    let sets = Classified::new(r, grid);
+    let count = |v: &[bool]| v.iter().filter(|&&b| b).count();
+    let mut cells = BTreeMap::new();
+    cells.insert("obstacle".to_string(), count(&sets.avoid));
+    let target_set = sets.target_set();
+    let (game, met_cells) = match r.spec.kind {
+        SpecKind::Safety => {
+            cells.insert("safe".into(), count(&sets.safe));
+            (games::safety(abs, &sets.safe), vec![false; n_x])
+        }
+        SpecKind::ReachAvoid => {
+            cells.insert("target".into(), count(&sets.target));
+            (
+                games::reach_avoid(abs, &sets.target, &sets.avoid),
+                sets.target.clone(),
+            )
+        }
+        SpecKind::ReachAndStay => {
+            cells.insert("target".into(), count(&sets.target));
+            (
+                games::reach_and_stay(abs, &sets.target, &sets.avoid),
+                vec![false; n_x],
+            )
+        }
+        SpecKind::Recurrence => {
+            for (i, t) in sets.targets.iter().enumerate() {
+                cells.insert(format!("target_{i}"), count(t));
+            }
+            (
+                games::recurrence(abs, &sets.targets, &sets.avoid),
+                vec![false; n_x],
+            )
+        }
+    };
+    Solved {
+        game,
+        met_cells,
+        target_set,
+        cells,
+    }
+}
