@@ -1,0 +1,380 @@
+//! The command line: every command and flag of `ddabs` (clap definitions only; the commands
+//! themselves are in `commands`).
+
+use clap::{Parser, Subcommand};
+use ddabs_coordinator::pipeline::run::RecordMode;
+use ddabs_sim_adapters::bus::BusOptions;
+use std::path::PathBuf;
+
+/// MCAP chunk compression.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Compression {
+    /// Uncompressed chunks.
+    None,
+    /// zstd chunks.
+    Zstd,
+}
+#[derive(Parser)]
+#[command(
+    name = "ddabs",
+    version,
+    about = "Data-driven abstractions and controllers with stated confidence"
+)]
+pub struct Cli {
+    /// The command.
+    #[command(subcommand)]
+    pub command: Command,
+}
+#[derive(Subcommand)]
+pub enum Command {
+    /// Print the scenario sample count N(epsilon, beta, q) alone on stdout.
+    Samples(SamplesArgs),
+    /// Print the plan of a run: grid, N, gamma, L, simulations, confidence.
+    Plan(PlanArgs),
+    /// Run the method: sample, bound, abstract, synthesise; write summary.json, controller.scs,
+    /// abstraction.bin. Starts the coordinator, K workers and the built-in simulator in one process
+    /// on loopback Zenoh sessions, or joins a deployment with --connect.
+    Run(RunArgs),
+    /// Rebuild the abstraction and the controller from a recording, with no simulator and no bus.
+    Replay(ReplayArgs),
+    /// Check a run's guarantee empirically: closed loops through the simulator from random states
+    /// of the winning domain under random and extreme disturbances, and (scenario runs) fresh
+    /// samples against the growth bounds without their bias. Exit code 3 when anything broke.
+    Falsify(FalsifyArgs),
+    /// Inspect recordings.
+    Recording(RecordingArgs),
+    /// Write a run's bounds, controller or winning domain for people and other tools.
+    Export(ExportArgs),
+    /// Draw a run's winning domain, target and obstacles (projected on two state coordinates) and
+    /// closed-loop trajectories; for the power system also the frequency over time.
+    Plot(PlotArgs),
+    /// Compare the winning domains of runs on the same grid, pairwise (the paper's Table 5): cells
+    /// in both, in one only, shares, and a few states one controller claims and another does not.
+    Compare(CompareArgs),
+    /// Run a run's controller in closed loop against the built-in simulator from a state; write the
+    /// trace as CSV and say whether (and when) the specification was met. Exit code 3 when not.
+    Simulate(SimulateArgs),
+    /// The coordinator role alone: plans, hands out tasks, writes the outputs.
+    Coordinator(CoordinatorArgs),
+    /// A solver worker: takes tasks from every coordinator it finds until stopped (Ctrl-C).
+    Worker(WorkerArgs),
+    /// A plain Zenoh router for a deployment, until stopped (Ctrl-C): coordinators, workers and
+    /// simulators connect to it, and it outlives any one run.
+    Router(RouterArgs),
+    /// Serve a built-in simulator on the bus until stopped (Ctrl-C).
+    Sim(SimArgs),
+}
+
+/// The arguments of `ddabs samples`.
+#[derive(clap::Args)]
+pub struct SamplesArgs {
+    /// Decision variables of the scenario program.
+    #[arg(long)]
+    pub q: u32,
+    /// Violation level epsilon in (0, 1).
+    #[arg(long)]
+    pub epsilon: f64,
+    /// Confidence parameter beta in (0, 1).
+    #[arg(long)]
+    pub beta: f64,
+}
+
+/// The arguments of `ddabs plan`.
+#[derive(clap::Args)]
+pub struct PlanArgs {
+    /// Run configuration (TOML).
+    pub config: PathBuf,
+    /// Print JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
+    /// Worker threads for the Lipschitz estimation (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Override the configuration's seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+}
+
+/// The arguments of `ddabs run`.
+#[derive(clap::Args)]
+pub struct RunArgs {
+    /// Run configuration (TOML).
+    pub config: PathBuf,
+    /// Output folder.
+    #[arg(long, default_value = "out")]
+    pub out: PathBuf,
+    /// Workers to start.
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
+    /// Solver threads per worker (default: cores / workers).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Override the configuration's seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Serve the built-in simulator as its own node and query it over the bus (by default the
+    /// embedded workers call a built-in simulator in-process, which is faster; external
+    /// simulators are always queried over the bus).
+    #[arg(long)]
+    pub sim_on_bus: bool,
+    /// What to record in DIR/recording: every sample, only the growth bounds, or nothing.
+    #[arg(long, value_enum, default_value = "samples")]
+    pub record: RecordMode,
+    /// MCAP chunk compression: none (default; random doubles barely compress) or zstd.
+    #[arg(long, value_enum, default_value = "none")]
+    pub compression: Compression,
+    /// Keep an earlier recording in DIR/recording as DIR/recording.previous-<time> (by
+    /// default this run's recording replaces it).
+    #[arg(long)]
+    pub keep_previous: bool,
+    /// Take every sample from a recording (DIR/recording) instead of a simulator: the whole
+    /// distributed path, offline. The recording must be of the same system, grids and seed.
+    #[arg(long, conflicts_with = "in_process")]
+    pub samples_from: Option<PathBuf>,
+    /// Sample even when the plan says no controller can come out.
+    #[arg(long)]
+    pub force: bool,
+    /// No bus at all: everything in this process, directly (for comparison and debugging).
+    #[arg(long, conflicts_with_all = ["connect", "zenoh_config"])]
+    pub in_process: bool,
+    #[command(flatten)]
+    pub bus: BusArgs,
+}
+
+/// The arguments of `ddabs replay`.
+#[derive(clap::Args)]
+pub struct ReplayArgs {
+    /// The recording folder (DIR/recording).
+    pub recording: PathBuf,
+    /// Output folder.
+    #[arg(long, default_value = "out-replay")]
+    pub out: PathBuf,
+    /// Change a setting: objective, radius, lipschitz, epsilon, beta, bound_form, sample_bound,
+    /// or any dotted key (growth.theta_max=[...]). Changes that need other samples are refused.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// A TOML file whose `[spec]` replaces the recorded specification.
+    #[arg(long)]
+    pub spec: Option<PathBuf>,
+    /// Threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Bound the pairs even when the plan says no controller can come out (as the recorded
+    /// run did if it was forced).
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// The arguments of `ddabs falsify`.
+#[derive(clap::Args)]
+pub struct FalsifyArgs {
+    /// A run's output folder.
+    pub dir: PathBuf,
+    /// Closed-loop trials.
+    #[arg(long, default_value_t = 1000)]
+    pub trials: u64,
+    /// Steps per trial at most.
+    #[arg(long, default_value_t = 200)]
+    pub steps: u64,
+    /// Fresh samples per checked pair (0: skip that check).
+    #[arg(long, default_value_t = 1000)]
+    pub fresh: u64,
+    /// Seed of the trials (independent of the run's).
+    #[arg(long, default_value_t = 2)]
+    pub seed: u64,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The arguments of `ddabs recording`.
+#[derive(clap::Args)]
+pub struct RecordingArgs {
+    /// What to do with the recording.
+    #[command(subcommand)]
+    pub command: RecordingCommand,
+}
+
+/// The arguments of `ddabs export`.
+#[derive(clap::Args)]
+pub struct ExportArgs {
+    /// A run's output folder (with abstraction.bin).
+    pub dir: PathBuf,
+    /// What to write.
+    pub what: ddabs_coordinator::pipeline::output::ExportWhat,
+    /// Format.
+    #[arg(long, value_enum, default_value = "csv")]
+    pub format: ddabs_coordinator::pipeline::output::ExportFormat,
+    /// Output file (default: stdout).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// The arguments of `ddabs plot`.
+#[derive(clap::Args)]
+pub struct PlotArgs {
+    /// A run's output folder.
+    pub dir: PathBuf,
+    /// Trajectories written by `ddabs simulate` (repeatable).
+    #[arg(long)]
+    pub trajectory: Vec<PathBuf>,
+    /// The two state coordinates to draw.
+    #[arg(long, value_delimiter = ',', default_value = "0,1")]
+    pub dims: Vec<usize>,
+    /// The figure: FILE.svg (with labels) or FILE.png (without text).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// The arguments of `ddabs compare`.
+#[derive(clap::Args)]
+pub struct CompareArgs {
+    /// Two or more run output folders.
+    #[arg(required = true, num_args = 2..)]
+    pub dirs: Vec<PathBuf>,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The arguments of `ddabs simulate`.
+#[derive(clap::Args)]
+pub struct SimulateArgs {
+    /// A run's output folder.
+    pub dir: PathBuf,
+    /// Initial state, comma-separated (e.g. 0,1.2,0).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_negative_numbers = true,
+        required = true
+    )]
+    pub from: Vec<f64>,
+    /// Steps (sampling instants) at most.
+    #[arg(long, default_value_t = 100)]
+    pub steps: u64,
+    /// Disturbance: zero, max (w = w̄ throughout) or random (uniform in W each step).
+    #[arg(long, value_enum, default_value = "zero")]
+    pub disturbance: ddabs_coordinator::tools::simulate::Disturbance,
+    /// Seed of a random disturbance.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Inside the target keep the last input applied (this one before any), the paper's
+    /// power-system protocol; comma-separated.
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub hold_input: Option<Vec<f64>>,
+    /// The CSV trace.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Simulate through a simulator on the bus (`--connect ENDPOINT`) instead of the built-in
+    /// model.
+    #[command(flatten)]
+    pub bus: BusArgs,
+}
+
+/// The arguments of `ddabs coordinator`.
+#[derive(clap::Args)]
+pub struct CoordinatorArgs {
+    /// Run configuration (TOML).
+    pub config: PathBuf,
+    /// Output folder.
+    #[arg(long, default_value = "out")]
+    pub out: PathBuf,
+    /// Override the configuration's seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// What to record in DIR/recording.
+    #[arg(long, value_enum, default_value = "samples")]
+    pub record: RecordMode,
+    /// MCAP chunk compression: none (default) or zstd.
+    #[arg(long, value_enum, default_value = "none")]
+    pub compression: Compression,
+    /// Keep an earlier recording in DIR/recording as DIR/recording.previous-<time> (by
+    /// default this run's recording replaces it).
+    #[arg(long)]
+    pub keep_previous: bool,
+    /// Sample even when the plan says no controller can come out.
+    #[arg(long)]
+    pub force: bool,
+    #[command(flatten)]
+    pub bus: BusArgs,
+}
+
+/// The arguments of `ddabs worker`.
+#[derive(clap::Args)]
+pub struct WorkerArgs {
+    /// Solver threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Tasks in flight at once.
+    #[arg(long, default_value_t = 2)]
+    pub slots: usize,
+    #[command(flatten)]
+    pub bus: BusArgs,
+}
+
+/// The arguments of `ddabs router`.
+#[derive(clap::Args)]
+pub struct RouterArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+}
+
+/// The arguments of `ddabs sim`.
+#[derive(clap::Args)]
+pub struct SimArgs {
+    /// Model: dcdc, vehicle, power3a3m.
+    pub model: String,
+    /// Simulation threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Sampling time (default: the model's).
+    #[arg(long)]
+    pub tau: Option<f64>,
+    /// Inject a fault into every reply (tests only): nan, short, old-version.
+    #[arg(long, hide = true)]
+    pub fault: Option<ddabs_sim_adapters::node::Fault>,
+    #[command(flatten)]
+    pub bus: BusArgs,
+}
+
+#[derive(Subcommand)]
+pub enum RecordingCommand {
+    /// Files, channels and message counts, samples, tasks, time range, size, and whether the
+    /// recording can be replayed.
+    Info {
+        /// A recording folder or one of its MCAP files.
+        path: PathBuf,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// How a role joins the bus.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct BusArgs {
+    /// Endpoint to listen on, e.g. tcp/127.0.0.1:7447 (a listening role runs as a Zenoh router).
+    #[arg(long)]
+    pub listen: Vec<String>,
+    /// Endpoint to connect to, e.g. tcp/127.0.0.1:7447.
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// A Zenoh JSON5 configuration file (routers, TLS, access control).
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+}
+
+impl BusArgs {
+    /// The bus options of these flags.
+    pub fn options(&self) -> BusOptions {
+        BusOptions {
+            listen: self.listen.clone(),
+            connect: self.connect.clone(),
+            config_file: self.zenoh_config.clone(),
+        }
+    }
+}

@@ -1,0 +1,460 @@
+//! One function per command: each loads what it needs, calls the library, prints the result.
+
+use super::args::*;
+use anyhow::{Context, Result};
+use ddabs_common::config::Resolved;
+use ddabs_common::scenario::sample_count;
+use ddabs_coordinator::bus::embedded::{run_on_bus, runtime, Embedded};
+use ddabs_coordinator::pipeline;
+use ddabs_coordinator::pipeline::plan::prepare;
+use ddabs_coordinator::pipeline::run::{record_spec, write_outputs, RecordMode, RunOptions};
+use ddabs_worker::node::{run_worker, WorkerOptions};
+use std::io::Write as _;
+
+use std::path::Path;
+
+/// Whether two existing paths name the same file or folder.
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    }
+}
+
+fn load(path: &Path) -> Result<Resolved> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    Resolved::parse(&text).with_context(|| format!("in {}", path.display()))
+}
+
+/// `ddabs falsify` found broken promises, or `ddabs simulate`'s closed loop missed the
+/// specification (exit code 3).
+#[derive(Debug)]
+pub struct Findings(pub String);
+
+impl std::fmt::Display for Findings {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.0)
+    }
+}
+
+impl std::error::Error for Findings {}
+
+/// Runs the command.
+pub fn dispatch(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Samples(a) => samples(a),
+        Command::Plan(a) => plan(a),
+        Command::Run(a) => run(a),
+        Command::Replay(a) => replay(a),
+        Command::Falsify(a) => falsify(a),
+        Command::Recording(a) => recording(a),
+        Command::Export(a) => export(a),
+        Command::Plot(a) => plot(a),
+        Command::Compare(a) => compare(a),
+        Command::Simulate(a) => simulate(a),
+        Command::Coordinator(a) => coordinator(a),
+        Command::Worker(a) => worker(a),
+        Command::Router(a) => router(a),
+        Command::Sim(a) => sim(a),
+    }
+}
+
+/// `ddabs samples`.
+fn samples(a: SamplesArgs) -> Result<()> {
+    let SamplesArgs { q, epsilon, beta } = a;
+    println!("{}", sample_count(epsilon, beta, q)?);
+    Ok(())
+}
+
+/// `ddabs plan`.
+fn plan(a: PlanArgs) -> Result<()> {
+    let PlanArgs {
+        config,
+        json,
+        threads,
+        seed,
+    } = a;
+    let r = load(&config)?;
+    let mut pool = rayon::ThreadPoolBuilder::new();
+    if let Some(t) = threads {
+        pool = pool.num_threads(t);
+    }
+    let pool = pool.build()?;
+    let prep = pool.install(|| prepare(&r, seed.unwrap_or(r.config.seed)))?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&prep.plan)?);
+    } else {
+        print!("{}", prep.plan.render());
+    }
+    Ok(())
+}
+
+/// `ddabs run`.
+fn run(a: RunArgs) -> Result<()> {
+    let RunArgs {
+        config,
+        out,
+        workers,
+        threads,
+        seed,
+        sim_on_bus,
+        record,
+        compression,
+        keep_previous,
+        samples_from,
+        force,
+        in_process,
+        bus,
+    } = a;
+    let r = load(&config)?;
+    if let (Some(src), RecordMode::Samples | RecordMode::Bounds) = (&samples_from, record) {
+        let ours = out.join("recording");
+        if ours.exists() && same_file(src, &ours) {
+            anyhow::bail!(
+                "--samples-from {} is the recording this run would replace: choose another --out (or \
+                 --record none)",
+                src.display()
+            );
+        }
+    }
+    let opts = RunOptions {
+        threads,
+        seed,
+        record: record_spec(
+            record,
+            &out,
+            compression == Compression::Zstd,
+            keep_previous,
+        )?,
+        force,
+    };
+    let res = if in_process {
+        pipeline::run::run(&r, &opts)?
+    } else {
+        let emb = Embedded {
+            workers,
+            threads,
+            local_sim: !sim_on_bus,
+            start_nodes: true,
+            samples_from,
+        };
+        run_on_bus(&r, &opts, bus.options(), emb)?
+    };
+    finish_run(&r, &res, &out)
+}
+
+/// `ddabs replay`.
+fn replay(a: ReplayArgs) -> Result<()> {
+    let ReplayArgs {
+        recording,
+        out,
+        sets,
+        spec,
+        threads,
+        force,
+    } = a;
+    let m = ddabs_recordings::Manifest::read(&recording)?;
+    let text = ddabs_coordinator::pipeline::replay::modified_config(&m, &sets, spec.as_deref())?;
+    let r = Resolved::parse(&text).context("the replayed configuration")?;
+    let opts = RunOptions {
+        threads,
+        seed: Some(m.seed),
+        record: None,
+        force,
+    };
+    let mut exec = ddabs_coordinator::pipeline::replay::ReplayExecutor::new(&recording, threads)?;
+    let res = ddabs_coordinator::pipeline::run::run_with(&r, &opts, &mut exec)?;
+    finish_run(&r, &res, &out)
+}
+
+/// `ddabs falsify`.
+fn falsify(a: FalsifyArgs) -> Result<()> {
+    let FalsifyArgs {
+        dir,
+        trials,
+        steps,
+        fresh,
+        seed,
+        json,
+    } = a;
+    let rep = ddabs_coordinator::tools::falsify::falsify(&dir, trials, steps, fresh, seed)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rep)?);
+    } else {
+        print!("{}", rep.render());
+    }
+    if !rep.violations.is_empty() || rep.rows_refuting > 0 {
+        return Err(anyhow::Error::new(Findings(format!(
+            "falsification found {} closed-loop violations, {} bound rows refuted by fresh samples",
+            rep.violations.len(),
+            rep.rows_refuting
+        ))));
+    }
+    Ok(())
+}
+
+/// `ddabs recording`.
+fn recording(a: RecordingArgs) -> Result<()> {
+    let RecordingArgs {
+        command: RecordingCommand::Info { path, json },
+    } = a;
+    let info = ddabs_coordinator::pipeline::replay::info(&path)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&info)?);
+    } else {
+        print!("{}", info.render());
+    }
+    Ok(())
+}
+
+/// `ddabs export`.
+fn export(a: ExportArgs) -> Result<()> {
+    let ExportArgs {
+        dir,
+        what,
+        format,
+        out,
+    } = a;
+    let f = ddabs_coordinator::pipeline::output::read_abstraction(&dir.join("abstraction.bin"))?;
+    let mut w: Box<dyn std::io::Write> = match &out {
+        Some(p) => Box::new(std::io::BufWriter::new(
+            std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?,
+        )),
+        None => Box::new(std::io::BufWriter::new(std::io::stdout().lock())),
+    };
+    ddabs_coordinator::pipeline::output::export(&f, what, format, &mut w)?;
+    w.flush()?;
+    Ok(())
+}
+
+/// `ddabs plot`.
+fn plot(a: PlotArgs) -> Result<()> {
+    let PlotArgs {
+        dir,
+        trajectory,
+        dims,
+        out,
+    } = a;
+    if dims.len() != 2 {
+        anyhow::bail!("--dims takes two coordinates, e.g. 0,1");
+    }
+    ddabs_coordinator::tools::plot::plot(&dir, &trajectory, (dims[0], dims[1]), &out)?;
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+/// `ddabs compare`.
+fn compare(a: CompareArgs) -> Result<()> {
+    let CompareArgs { dirs, json } = a;
+    let c = ddabs_coordinator::tools::compare::compare(&dirs)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&c)?);
+    } else {
+        print!("{}", c.render());
+    }
+    Ok(())
+}
+
+/// `ddabs simulate`.
+fn simulate(a: SimulateArgs) -> Result<()> {
+    let SimulateArgs {
+        dir,
+        from,
+        steps,
+        disturbance,
+        seed,
+        hold_input,
+        out,
+        json,
+        bus,
+    } = a;
+    let opts = bus.options();
+    let on_bus = !opts.connect.is_empty() || !opts.listen.is_empty() || opts.config_file.is_some();
+    let o = ddabs_coordinator::tools::simulate::simulate(
+        &dir,
+        &from,
+        steps,
+        disturbance,
+        seed,
+        hold_input.as_deref(),
+        &out,
+        on_bus.then_some(&opts),
+    )?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&o)?);
+    } else {
+        println!(
+            "{}: {} ({} steps of tau = {}; trace in {})",
+            if o.met {
+                "specification met"
+            } else {
+                "specification NOT met"
+            },
+            o.verdict,
+            o.steps,
+            o.tau,
+            out.display()
+        );
+    }
+    if !o.met {
+        return Err(anyhow::Error::new(Findings(format!(
+            "the closed loop did not meet the specification: {}",
+            o.verdict
+        ))));
+    }
+    Ok(())
+}
+
+/// `ddabs coordinator`.
+fn coordinator(a: CoordinatorArgs) -> Result<()> {
+    let CoordinatorArgs {
+        config,
+        out,
+        seed,
+        record,
+        compression,
+        keep_previous,
+        force,
+        bus,
+    } = a;
+    let r = load(&config)?;
+    if bus.listen.is_empty() && bus.connect.is_empty() && bus.zenoh_config.is_none() {
+        anyhow::bail!("the coordinator needs --listen, --connect or --zenoh-config");
+    }
+    let opts = RunOptions {
+        threads: None,
+        seed,
+        record: record_spec(
+            record,
+            &out,
+            compression == Compression::Zstd,
+            keep_previous,
+        )?,
+        force,
+    };
+    let emb = Embedded {
+        workers: 0,
+        threads: None,
+        local_sim: false,
+        start_nodes: false,
+        samples_from: None,
+    };
+    let res = run_on_bus(&r, &opts, bus.options(), emb)?;
+    finish_run(&r, &res, &out)
+}
+
+/// `ddabs worker`.
+fn worker(a: WorkerArgs) -> Result<()> {
+    let WorkerArgs {
+        threads,
+        slots,
+        bus,
+    } = a;
+    let rt = runtime()?;
+    rt.block_on(async {
+        let session = ddabs_sim_adapters::bus::open(&bus.options()).await?;
+        let threads = threads.unwrap_or_else(|| {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        });
+        let opts = WorkerOptions {
+            threads,
+            slots,
+            local_sim: None,
+            max_tasks: None,
+            samples_from: None,
+        };
+        run_worker(session, opts, async {
+            let _ = tokio::signal::ctrl_c().await;
+        })
+        .await?;
+        Ok::<(), anyhow::Error>(())
+    })
+}
+
+/// `ddabs router`.
+fn router(a: RouterArgs) -> Result<()> {
+    let RouterArgs { bus } = a;
+    if bus.listen.is_empty() && bus.zenoh_config.is_none() {
+        anyhow::bail!("the router needs --listen ENDPOINT (or a --zenoh-config that listens)");
+    }
+    let rt = runtime()?;
+    rt.block_on(async {
+        let session = ddabs_sim_adapters::bus::open(&bus.options()).await?;
+        tracing::info!(
+            endpoints = bus.listen.join(", "),
+            id = %session.zid(),
+            "router ready"
+        );
+        let _ = tokio::signal::ctrl_c().await;
+        session
+            .close()
+            .await
+            .map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
+        Ok::<(), anyhow::Error>(())
+    })
+}
+
+/// `ddabs sim`.
+fn sim(a: SimArgs) -> Result<()> {
+    let SimArgs {
+        model,
+        threads,
+        tau,
+        fault,
+        bus,
+    } = a;
+    let m = ddabs_sim_adapters::builtin(&model, tau, &toml::Table::new())?;
+    let rt = runtime()?;
+    rt.block_on(async {
+        let session = ddabs_sim_adapters::bus::open(&bus.options()).await?;
+        let sim: std::sync::Arc<dyn ddabs_sim_adapters::Simulator> = std::sync::Arc::from(m.sim);
+        ddabs_sim_adapters::node::serve_with_fault(session, model, sim, threads, fault, async {
+            let _ = tokio::signal::ctrl_c().await;
+        })
+        .await?;
+        Ok::<(), anyhow::Error>(())
+    })
+}
+
+fn finish_run(
+    r: &Resolved,
+    res: &ddabs_coordinator::pipeline::run::RunOutput,
+    out: &Path,
+) -> Result<()> {
+    ddabs_coordinator::progress::phase("writing", || write_outputs(r, res, out))?;
+    let s = &res.summary;
+    println!("{}", s.result);
+    if let Some(levels) = &s.levels {
+        for l in levels {
+            println!(
+                "level {}: eta {:?}, {} cells, {} valid pairs, {} winning{}, {:.2} s; {}",
+                l.level,
+                l.eta,
+                l.cells,
+                l.valid_pairs,
+                l.winning_cells,
+                if l.initial_state_winning == Some(true) {
+                    ", initial state winning"
+                } else {
+                    ""
+                },
+                l.seconds,
+                l.bounds
+            );
+        }
+    }
+    println!(
+        "winning cells {} of {}, valid pairs {} of {}, {:.2} s; outputs in {}",
+        s.winning_cells,
+        res.grid.len(),
+        s.valid_pairs,
+        res.grid.len() * s.plan.n_u,
+        s.seconds.get("total").copied().unwrap_or(0.0),
+        out.display()
+    );
+    println!("{}", s.plan.confidence);
+    Ok(())
+}
