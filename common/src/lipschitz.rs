@@ -275,6 +275,231 @@ pub fn slope(p: &[f64], q: &[f64], fp: &[f64], fq: &[f64]) -> Option<f64> {
     Some(df / dx)
 }
 
+/// A Lipschitz-estimation job for one input (Algorithm 2 over X × W).
+#[derive(Clone, Debug)]
+pub struct LipschitzJob {
+    /// Run seed.
+    pub seed: u64,
+    /// Input index (keys the generator).
+    pub input_index: u64,
+    /// The input point.
+    pub input: Vec<f64>,
+    /// Lower corner of X × W (state coordinates, then disturbance).
+    pub lo: Vec<f64>,
+    /// Upper corner of X × W.
+    pub hi: Vec<f64>,
+    /// State dimension.
+    pub n: usize,
+    /// Batches m.
+    pub batches: usize,
+    /// Pairs per batch.
+    pub pairs_per_batch: usize,
+    /// Pair distance δ (for `coordinate` jobs: the neighbour's offset as a fraction of each side).
+    pub delta: f64,
+    /// Single-coordinate slopes for the covering guarantee's M (each batch gives `n × D`
+    /// maxima) instead of Algorithm 2's pairs (one maximum per batch).
+    pub coordinate: bool,
+}
+
+impl LipschitzJob {
+    /// Sample-space dimension D (state, then disturbance).
+    pub fn dim(&self) -> usize {
+        self.lo.len()
+    }
+
+    /// Maxima per batch: 1 for Algorithm 2, `n × D` for coordinate slopes.
+    pub fn width(&self) -> usize {
+        if self.coordinate {
+            self.n * self.dim()
+        } else {
+            1
+        }
+    }
+
+    /// Points simulated per base point: 2 for a pair, `D + 1` for a base point and its
+    /// neighbours.
+    pub fn points_per_group(&self) -> usize {
+        if self.coordinate {
+            self.dim() + 1
+        } else {
+            2
+        }
+    }
+
+    /// Simulations of the whole job.
+    pub fn simulations(&self) -> u64 {
+        (self.batches * self.pairs_per_batch * self.points_per_group()) as u64
+    }
+}
+
+impl crate::protocol::LipschitzSpec {
+    /// The estimation job of input `input_index` (the point `input`) of a run with seed `seed`
+    /// and state dimension `n`: the one way every role builds it from the wire's spec.
+    pub fn job(&self, seed: u64, input_index: u64, input: &[f64], n: usize) -> LipschitzJob {
+        LipschitzJob {
+            seed,
+            input_index,
+            input: input.to_vec(),
+            lo: self.lo.clone(),
+            hi: self.hi.clone(),
+            n,
+            batches: self.batches as usize,
+            pairs_per_batch: self.pairs_per_batch as usize,
+            delta: self.delta,
+            coordinate: self.coordinate,
+        }
+    }
+}
+
+/// The maxima of one batch from its points and successors: Algorithm 2's largest slope, or the
+/// `n × D` largest single-coordinate slopes of a `coordinate` job.
+pub fn batch_maxima(job: &LipschitzJob, pts: &[f64], succ: &[f64]) -> Vec<f64> {
+    if job.coordinate {
+        coordinate_batch_max(job, pts, succ)
+    } else {
+        vec![lipschitz_batch_max(job, pts, succ)]
+    }
+}
+
+/// The points of batch `b` of a Lipschitz job: `(xs, us, ws, points)`; `points` are the (x, w)
+/// concatenations. Algorithm 2: the two points of pair i at positions 2i and 2i+1. Coordinate
+/// jobs: base point i at `i (D + 1)`, followed by its neighbour in each coordinate.
+pub fn lipschitz_points(job: &LipschitzJob, b: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
+    if job.coordinate {
+        return coordinate_points(job, b);
+    }
+    let d = job.lo.len();
+    let n = job.n;
+    let np = job.pairs_per_batch;
+    let mut xs = Vec::with_capacity(2 * np * n);
+    let mut ws = Vec::with_capacity(2 * np * (d - n));
+    let mut pts = Vec::with_capacity(2 * np * d);
+    let (mut p, mut q) = (vec![0.0; d], vec![0.0; d]);
+    for i in 0..np {
+        lipschitz_pair(
+            job.seed,
+            job.input_index,
+            b as u64,
+            i as u64,
+            np as u64,
+            &job.lo,
+            &job.hi,
+            job.delta,
+            &mut p,
+            &mut q,
+        );
+        for v in [&p, &q] {
+            xs.extend_from_slice(&v[..n]);
+            ws.extend_from_slice(&v[n..]);
+            pts.extend_from_slice(v);
+        }
+    }
+    let us: Vec<f64> = (0..2 * np)
+        .flat_map(|_| job.input.iter().copied())
+        .collect();
+    (xs, us, ws, pts)
+}
+
+/// The largest slope of a batch from its points and successors; infinite when a successor is
+/// not finite.
+pub fn lipschitz_batch_max(job: &LipschitzJob, pts: &[f64], succ: &[f64]) -> f64 {
+    let d = job.lo.len();
+    let n = job.n;
+    let mut mx = 0.0f64;
+    for i in 0..job.pairs_per_batch {
+        let (a, b2) = (2 * i, 2 * i + 1);
+        if let Some(s) = slope(
+            &pts[a * d..(a + 1) * d],
+            &pts[b2 * d..(b2 + 1) * d],
+            &succ[a * n..(a + 1) * n],
+            &succ[b2 * n..(b2 + 1) * n],
+        ) {
+            mx = if s.is_finite() {
+                mx.max(s)
+            } else {
+                f64::INFINITY
+            };
+        }
+    }
+    mx
+}
+
+/// The points of batch `b` of a coordinate job: per base point (uniform in `lo..hi`, keyed by
+/// stream `CoordinateSlope`), the point itself and one neighbour per coordinate j that differs in
+/// j only, by an offset of magnitude uniform in `[delta/2, delta]·side_j` and random sign
+/// (reflected to stay inside the box).
+fn coordinate_points(job: &LipschitzJob, b: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
+    use crate::rng::{key, point_in_box, unit, word, Stream};
+    let d = job.dim();
+    let n = job.n;
+    let np = job.pairs_per_batch;
+    let mut xs = Vec::with_capacity(np * (d + 1) * n);
+    let mut ws = Vec::with_capacity(np * (d + 1) * (d - n));
+    let mut pts = Vec::with_capacity(np * (d + 1) * d);
+    let mut base = vec![0.0; d];
+    for i in 0..np {
+        let k0 = key(
+            job.seed,
+            Stream::CoordinateSlope,
+            0,
+            job.input_index,
+            (b * np + i) as u64,
+        );
+        point_in_box(k0, &job.lo, &job.hi, &mut base);
+        for pt in 0..=d {
+            let mut q = base.clone();
+            if pt > 0 {
+                let j = pt - 1;
+                let side = job.hi[j] - job.lo[j];
+                if side > 0.0 {
+                    // magnitude in [delta/2, delta]·side: tiny offsets would turn rounding into slope
+                    let t = 2.0 * unit(word(k0, (d + j) as u64)) - 1.0;
+                    let off = t.signum() * (0.5 + 0.5 * t.abs()) * job.delta * side;
+                    let mut v = base[j] + off;
+                    if v > job.hi[j] || v < job.lo[j] {
+                        v = base[j] - off;
+                    }
+                    q[j] = v.clamp(job.lo[j], job.hi[j]);
+                }
+            }
+            xs.extend_from_slice(&q[..n]);
+            ws.extend_from_slice(&q[n..]);
+            pts.extend_from_slice(&q);
+        }
+    }
+    let us: Vec<f64> = (0..np * (d + 1))
+        .flat_map(|_| job.input.iter().copied())
+        .collect();
+    (xs, us, ws, pts)
+}
+
+/// The `n × D` largest single-coordinate slopes of a coordinate batch (row k: successor
+/// coordinate, column j: state then disturbance coordinate; zero-width columns stay 0; a
+/// non-finite successor makes its entries infinite).
+pub fn coordinate_batch_max(job: &LipschitzJob, pts: &[f64], succ: &[f64]) -> Vec<f64> {
+    let d = job.dim();
+    let n = job.n;
+    let mut mx = vec![0.0f64; n * d];
+    for i in 0..job.pairs_per_batch {
+        let b0 = i * (d + 1);
+        for j in 0..d {
+            let gap = (pts[(b0 + 1 + j) * d + j] - pts[b0 * d + j]).abs();
+            if gap <= 0.0 {
+                continue;
+            }
+            for k in 0..n {
+                let s = (succ[(b0 + 1 + j) * n + k] - succ[b0 * n + k]).abs() / gap;
+                mx[k * d + j] = if s.is_finite() {
+                    mx[k * d + j].max(s)
+                } else {
+                    f64::INFINITY
+                };
+            }
+        }
+    }
+    mx
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -5,10 +5,11 @@
 use ddabs_common::grid::{Grid, GridConvention};
 use ddabs_common::growth::{GrowthParams, Objective, RadiusMode};
 use ddabs_common::lipschitz::fit_reverse_weibull;
+use ddabs_common::lipschitz::LipschitzJob;
 use ddabs_common::scenario::{bias_nominal, sample_plan, BoundForm, SampleBound};
 use ddabs_common::task::SamplingParams;
 use ddabs_sim_adapters::{Dcdc, Discretisation, Linear, Power3a3m, Simulator};
-use ddabs_worker::{lipschitz_maxima, solve_pairs, LipschitzJob};
+use ddabs_worker::{lipschitz_maxima, solve_pairs};
 
 /// The exact Lipschitz constant of `x' = Phi x + G w` with respect to (x, w) in the infinity
 /// norm: the largest absolute row sum of `[Phi G]` (only the disturbance columns with w̄ > 0).
@@ -343,7 +344,8 @@ fn dcdc_coordinate_lipschitz_matrix_matches_the_exact_one() {
 /// M chosen or estimated exactly as a run does).
 fn planned(text: &str) -> (Box<dyn Simulator>, SamplingParams) {
     let r = ddabs_common::config::Resolved::parse(text).unwrap();
-    let prep = ddabs_coordinator::pipeline::plan::prepare(&r, r.config.seed).unwrap();
+    let prep =
+        ddabs_coordinator::pipeline::estimate::plan_in_process(&r, r.config.seed, None).unwrap();
     (prep.model.expect("a built-in model").sim, prep.params)
 }
 

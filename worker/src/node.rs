@@ -9,7 +9,7 @@
 
 use crate::{
     batch_maxima, bound_from_successors, check_pair, lipschitz_points, pair_points, solve_pairs,
-    solve_pairs_with_successors, LipschitzJob,
+    solve_pairs_with_successors,
 };
 use ddabs_common::protocol::{
     self, keys, KeyedBlock, ResultAck, ResultBody, RunParams, SimReply, SimRequest, Task, TaskKind,
@@ -758,19 +758,10 @@ async fn execute(
                     "Lipschitz task outside the run: input {input}, batches {from}..{to}"
                 ));
             }
-            let l = &params.lipschitz;
-            let job = LipschitzJob {
-                seed: s.seed,
-                input_index: *input as u64,
-                input: s.inputs[*input as usize].clone(),
-                lo: l.lo.clone(),
-                hi: l.hi.clone(),
-                n: s.n(),
-                batches: l.batches as usize,
-                pairs_per_batch: l.pairs_per_batch as usize,
-                delta: l.delta,
-                coordinate: l.coordinate,
-            };
+            let job =
+                params
+                    .lipschitz
+                    .job(s.seed, *input as u64, &s.inputs[*input as usize], s.n());
             let per = job.points_per_group() * job.pairs_per_batch * s.n();
             let sims = (*to - *from) as u64 * (per / s.n()) as u64;
             let (maxima, succ): (Vec<f64>, Vec<f64>) = if let Some(sim) = in_process_sim(sh, params)

@@ -2,10 +2,11 @@
 //! more often), tracks leases and worker liveliness, re-issues lost tasks, ignores late and
 //! duplicate results, and feeds accepted results to the run in task order-independent form.
 
-use crate::pipeline::run::Executor;
+use crate::pipeline::executor::Executor;
 use anyhow::{anyhow, bail, Result};
 use ddabs_common::config::Resolved;
 use ddabs_common::growth::GrowthParams;
+use ddabs_common::lipschitz::LipschitzJob;
 use ddabs_common::protocol::LipschitzSpec;
 use ddabs_common::protocol::{
     self, keys, ResultAck, ResultBody, RunParams, Task, TaskKind, TaskResult, WorkReply,
@@ -13,7 +14,6 @@ use ddabs_common::protocol::{
 };
 use ddabs_common::task::{PairResult, SamplingParams};
 use ddabs_sim_adapters::bus;
-use ddabs_worker::LipschitzJob;
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};

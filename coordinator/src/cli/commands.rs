@@ -6,7 +6,7 @@ use ddabs_common::config::Resolved;
 use ddabs_common::scenario::sample_count;
 use ddabs_coordinator::bus::embedded::{run_on_bus, runtime, Embedded};
 use ddabs_coordinator::pipeline;
-use ddabs_coordinator::pipeline::plan::prepare;
+use ddabs_coordinator::pipeline::estimate::plan_in_process;
 use ddabs_coordinator::pipeline::run::{record_spec, write_outputs, RecordMode, RunOptions};
 use ddabs_worker::node::{run_worker, WorkerOptions};
 use std::io::Write as _;
@@ -81,7 +81,7 @@ fn plan(a: PlanArgs) -> Result<()> {
         pool = pool.num_threads(t);
     }
     let pool = pool.build()?;
-    let prep = pool.install(|| prepare(&r, seed.unwrap_or(r.config.seed)))?;
+    let prep = pool.install(|| plan_in_process(&r, seed.unwrap_or(r.config.seed), threads))?;
     if json {
         println!("{}", serde_json::to_string_pretty(&prep.plan)?);
     } else {

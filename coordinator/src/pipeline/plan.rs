@@ -1,18 +1,18 @@
 //! Planning a run: grid sizes, sample counts, Lipschitz constants (given, or estimated by
 //! Algorithm 2 on the workers' code), bias per input, and what the result will be able to claim.
 
+use crate::pipeline::estimate::Estimate;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::{BiasMode, GrowthBoundKind, Guarantee, Resolved};
 use ddabs_common::cover::{choose_grid, grid_weights, padding, CoverGrid};
 use ddabs_common::growth::{CoverTerms, GrowthParams, Objective, RadiusMode};
-use ddabs_common::lipschitz::{default_delta, fit_reverse_weibull, WeibullFit};
+use ddabs_common::lipschitz::{fit_reverse_weibull, WeibullFit};
 use ddabs_common::protocol;
 use ddabs_common::scenario::{
     bias_nominal, sample_plan, Bias, BoundForm, InverseKind, SampleBound,
 };
 use ddabs_common::task::SamplingParams;
 use ddabs_sim_adapters::{builtin, Model, SystemInfo, BUILTIN};
-use ddabs_worker::{lipschitz_maxima, LipschitzJob};
 use serde::Serialize;
 
 /// Where the Lipschitz constants come from.
@@ -614,30 +614,10 @@ pub fn model_for(r: &Resolved) -> Result<(Option<Model>, SystemInfo, Vec<f64>)> 
     Ok((Some(model), info, w_bar))
 }
 
-/// Plans a run with an in-process simulator (built-in models).
-pub fn prepare(r: &Resolved, seed: u64) -> Result<Prepared> {
-    let (model, _, _) = model_for(r)?;
-    let Some(model) = model else {
-        bail!("simulator `{}` is not built in: run it on the bus (`ddabs run` starts a coordinator and waits for it)", r.config.system.simulator);
-    };
-    let sim = model.sim;
-    prepare_with(r, seed, |jobs| {
-        jobs.iter()
-            .map(|job| {
-                lipschitz_maxima(job, sim.as_ref(), 0, job.batches)
-                    .with_context(|| format!("Lipschitz estimation for input {}", job.input_index))
-            })
-            .collect()
-    })
-}
-
-/// Plans a run; `maxima(jobs)` returns the batch maxima of Algorithm 2 for each job (one per
-/// input) when the configuration does not give L.
-pub fn prepare_with(
-    r: &Resolved,
-    seed: u64,
-    mut maxima: impl FnMut(&[LipschitzJob]) -> Result<Vec<Vec<f64>>>,
-) -> Result<Prepared> {
+/// Stage 2, *plan*: a pure function of the resolved configuration, the seed and the
+/// [`Estimate`] (fits of L or M from its maxima, N, γ, the cover grid, diagnostics, the verdict,
+/// the confidence statement). No executor, no simulation.
+pub fn plan(r: &Resolved, seed: u64, est: &Estimate) -> Result<Prepared> {
     let (model, info, w_bar) = model_for(r)?;
     let g = &r.config.growth;
     let n = r.n();
@@ -709,7 +689,6 @@ pub fn prepare_with(
     }
     let cover_mode = g.guarantee == Guarantee::Cover;
     // Lipschitz constants (scenario) or the covering matrices M (cover)
-    let started = std::time::Instant::now();
     let mut lo: Vec<f64> = r.state_grid.lb.clone();
     let mut hi: Vec<f64> = r.state_grid.ub.clone();
     if cover_mode {
@@ -721,9 +700,8 @@ pub fn prepare_with(
     lo.extend(w_bar.iter().map(|w| 0.0 - w));
     hi.extend(w_bar.iter().copied());
     let radius = r.state_grid.radius();
-    let cfg_l = &r.config.lipschitz;
     let (lipschitz, source, fits, delta, lip_sims, cover_plan, lspec) = if cover_mode {
-        let (cp, lip_sims, lspec) = plan_cover(r, seed, &inputs, &w_bar, &lo, &hi, &mut maxima)?;
+        let (cp, lip_sims, lspec) = plan_cover(r, &inputs, &w_bar, &lo, &hi, est)?;
         // theta_1's row-sum bound: the infinity-norm constant M implies
         let ls: Vec<f64> =
             cp.m.iter()
@@ -746,14 +724,7 @@ pub fn prepare_with(
                 None,
                 0u64,
                 None,
-                protocol::LipschitzSpec {
-                    lo: lo.clone(),
-                    hi: hi.clone(),
-                    batches: cfg_l.batches as u32,
-                    pairs_per_batch: cfg_l.pairs_per_batch as u32,
-                    delta: 0.0,
-                    coordinate: false,
-                },
+                est.estimation.spec.clone(),
             ),
             Some(l) => (
                 l,
@@ -762,36 +733,18 @@ pub fn prepare_with(
                 None,
                 0u64,
                 None,
-                protocol::LipschitzSpec {
-                    lo: lo.clone(),
-                    hi: hi.clone(),
-                    batches: cfg_l.batches as u32,
-                    pairs_per_batch: cfg_l.pairs_per_batch as u32,
-                    delta: 0.0,
-                    coordinate: false,
-                },
+                est.estimation.spec.clone(),
             ),
             None => {
-                let delta = cfg_l
-                    .delta
-                    .unwrap_or_else(|| default_delta(&r.state_grid.lb, &r.state_grid.ub, &w_bar));
-                let jobs: Vec<LipschitzJob> = inputs
-                    .iter()
-                    .enumerate()
-                    .map(|(ui, u)| LipschitzJob {
-                        seed,
-                        input_index: ui as u64,
-                        input: u.clone(),
-                        lo: lo.clone(),
-                        hi: hi.clone(),
-                        n,
-                        batches: cfg_l.batches,
-                        pairs_per_batch: cfg_l.pairs_per_batch,
-                        delta,
-                        coordinate: false,
-                    })
-                    .collect();
-                let all = maxima(&jobs)?;
+                let delta = est.estimation.spec.delta;
+                let jobs = &est.estimation.jobs;
+                let all = &est.maxima;
+                if all.len() != jobs.len() || jobs.len() != n_u {
+                    bail!(
+                        "the Lipschitz estimation returned maxima for {} of {n_u} inputs",
+                        all.len()
+                    );
+                }
                 let mut ls = Vec::with_capacity(n_u);
                 let mut fits = Vec::with_capacity(n_u);
                 for (ui, m) in all.iter().enumerate() {
@@ -808,14 +761,7 @@ pub fn prepare_with(
                     fits.push(fit);
                 }
                 let sims = jobs.iter().map(|j| j.simulations()).sum();
-                let spec = protocol::LipschitzSpec {
-                    lo: lo.clone(),
-                    hi: hi.clone(),
-                    batches: cfg_l.batches as u32,
-                    pairs_per_batch: cfg_l.pairs_per_batch as u32,
-                    delta,
-                    coordinate: false,
-                };
+                let spec = est.estimation.spec.clone();
                 (
                     ls,
                     LipschitzSource::Estimated,
@@ -828,7 +774,7 @@ pub fn prepare_with(
             }
         }
     };
-    let lipschitz_seconds = started.elapsed().as_secs_f64();
+    let lipschitz_seconds = est.seconds;
     let biases: Vec<Bias> = if cover_mode || gb.sample_free() || gb == GrowthBoundKind::Pac {
         // no bias: the covering guarantee pads instead; the baselines have none
         Vec::new()
@@ -1107,12 +1053,11 @@ fn half_widths(cell_radius: &[f64], w_bar: &[f64]) -> Vec<f64> {
 #[allow(clippy::too_many_arguments)]
 fn plan_cover(
     r: &Resolved,
-    seed: u64,
     inputs: &[Vec<f64>],
     w_bar: &[f64],
     lo: &[f64],
     hi: &[f64],
-    maxima: &mut impl FnMut(&[LipschitzJob]) -> Result<Vec<Vec<f64>>>,
+    est: &Estimate,
 ) -> Result<(CoverPlan, u64, protocol::LipschitzSpec)> {
     let cv = &r.config.cover;
     let n = r.n();
@@ -1120,14 +1065,7 @@ fn plan_cover(
     let n_u = inputs.len();
     let radius = r.state_grid.radius();
     let rho = half_widths(&radius, w_bar);
-    let spec = protocol::LipschitzSpec {
-        lo: lo.to_vec(),
-        hi: hi.to_vec(),
-        batches: cv.batches as u32,
-        pairs_per_batch: cv.pairs_per_batch as u32,
-        delta: cv.delta,
-        coordinate: true,
-    };
+    let spec = est.estimation.spec.clone();
     let mut affine_entries: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n_u];
     let (m, source, observed, weights, sims) = match r.given_m() {
         Some(ms) => {
@@ -1155,23 +1093,14 @@ fn plan_cover(
             (ms, LipschitzSource::Given, Vec::new(), w, 0u64)
         }
         None => {
-            let jobs: Vec<LipschitzJob> = inputs
-                .iter()
-                .enumerate()
-                .map(|(ui, u)| LipschitzJob {
-                    seed,
-                    input_index: ui as u64,
-                    input: u.clone(),
-                    lo: lo.to_vec(),
-                    hi: hi.to_vec(),
-                    n,
-                    batches: cv.batches,
-                    pairs_per_batch: cv.pairs_per_batch,
-                    delta: cv.delta,
-                    coordinate: true,
-                })
-                .collect();
-            let all = maxima(&jobs)?;
+            let jobs = &est.estimation.jobs;
+            let all = &est.maxima;
+            if all.len() != jobs.len() || jobs.len() != n_u {
+                bail!(
+                    "the estimation of M returned maxima for {} of {n_u} inputs",
+                    all.len()
+                );
+            }
             let mut ms = Vec::with_capacity(n_u);
             let mut observed = Vec::with_capacity(n_u);
             let mut weights = vec![0.0f64; n * d];

@@ -10,7 +10,8 @@
 //!
 //! The run stops at the first level whose controller wins from the initial state.
 
-use crate::pipeline::run::{m_refuted_message, Executor};
+use crate::pipeline::executor::Executor;
+use crate::pipeline::run::m_refuted_message;
 use anyhow::{bail, Result};
 use ddabs_common::abstraction::Abstraction;
 use ddabs_common::config::Resolved;
@@ -484,7 +485,7 @@ target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
     #[test]
     fn hopeless_knows_which_posts_can_serve() {
         let r = Resolved::parse(DCDC).unwrap();
-        let prep = crate::pipeline::plan::prepare(&r, 3).unwrap();
+        let prep = crate::pipeline::estimate::plan_in_process(&r, 3, None).unwrap();
         assert!(prep.params.pairwise);
         let n_pairs = r.state_grid.len() * prep.params.inputs.len();
         let check_levels = |st: PairStatus, th1: f64, th2: f64, levels: u32| {

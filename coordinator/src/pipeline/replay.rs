@@ -3,13 +3,13 @@
 //! replay runs exactly the pipeline of a live run and, with the recorded configuration, gives
 //! byte-identical outputs. Only samples of completed tasks are used, each pair once.
 
-use crate::pipeline::run::Executor;
+use crate::pipeline::executor::Executor;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::Resolved;
+use ddabs_common::lipschitz::LipschitzJob;
 use ddabs_common::protocol::{revision, LipschitzSpec};
 use ddabs_common::task::{PairResult, SamplingParams};
 use ddabs_recordings::{FileReport, Manifest, Record, SampleBlock};
-use ddabs_worker::LipschitzJob;
 use rayon::prelude::*;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -110,8 +110,12 @@ impl Executor for ReplayExecutor {
                     .par_iter()
                     .enumerate()
                     .map(|(k, s)| {
-                        let (_, _, _, pts) = ddabs_worker::lipschitz_points(j, k);
-                        ddabs_worker::batch_maxima(j, &pts, s.as_ref().expect("checked above"))
+                        let (_, _, _, pts) = ddabs_common::lipschitz::lipschitz_points(j, k);
+                        ddabs_common::lipschitz::batch_maxima(
+                            j,
+                            &pts,
+                            s.as_ref().expect("checked above"),
+                        )
                     })
                     .collect()
             });
