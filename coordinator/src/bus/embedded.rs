@@ -236,6 +236,8 @@ pub fn run_on_bus(
         task_pairs: 64,
         task_batches: 50,
         record: opts.record.clone(),
+        model: r.config.system.simulator.clone(),
+        spec: crate::pipeline::estimate::estimation(r, opts.seed.unwrap_or(r.config.seed))?.spec,
     };
     let run = exec.coord.run.clone();
     write_manifest(r, opts, &run, None)?;

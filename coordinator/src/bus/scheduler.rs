@@ -455,16 +455,20 @@ pub struct BusExecutor<'a> {
     pub task_batches: u32,
     /// What workers record, and where.
     pub record: Option<ddabs_common::protocol::RecordSpec>,
+    /// The run's model (the simulators workers ask).
+    pub model: String,
+    /// The run's estimation spec, part of every parameter revision.
+    pub spec: LipschitzSpec,
 }
 
 impl BusExecutor<'_> {
-    fn publish(&self, revision: u32, model: &str, sampling: &SamplingParams, spec: &LipschitzSpec) {
+    fn publish(&self, revision: u32, sampling: &SamplingParams) {
         self.coord.set_params(&RunParams {
             run: self.coord.run.clone(),
             revision,
-            model: model.to_string(),
+            model: self.model.clone(),
             sampling: sampling.clone(),
-            lipschitz: spec.clone(),
+            lipschitz: self.spec.clone(),
             record: self.record.clone(),
         });
     }
@@ -499,20 +503,7 @@ impl Executor for BusExecutor<'_> {
             cover: None,
             pairwise: false,
         };
-        let spec = LipschitzSpec {
-            lo: j0.lo.clone(),
-            hi: j0.hi.clone(),
-            batches: j0.batches as u32,
-            pairs_per_batch: j0.pairs_per_batch as u32,
-            delta: j0.delta,
-            coordinate: j0.coordinate,
-        };
-        self.publish(
-            protocol::revision::ESTIMATION,
-            &r.config.system.simulator,
-            &sampling,
-            &spec,
-        );
+        self.publish(protocol::revision::ESTIMATION, &sampling);
         let mut tasks = Vec::new();
         for (u, j) in jobs.iter().enumerate() {
             let mut b = 0u32;
@@ -556,13 +547,11 @@ impl Executor for BusExecutor<'_> {
     fn bounds(
         &mut self,
         params: &SamplingParams,
-        spec: &LipschitzSpec,
-        model: &str,
         revision: u32,
         pairs: &[(u32, u32)],
         sink: &mut dyn FnMut(PairResult) -> Result<()>,
     ) -> Result<u64> {
-        self.publish(revision, model, params, spec);
+        self.publish(revision, params);
         let per_task = task_size(self.task_pairs, params.samples);
         let tasks: Vec<TaskKind> = pairs
             .chunks(per_task)

@@ -7,7 +7,7 @@ use crate::pipeline::plan::model_for;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::Resolved;
 use ddabs_common::lipschitz::LipschitzJob;
-use ddabs_common::protocol::{LipschitzSpec, RecordSpec};
+use ddabs_common::protocol::RecordSpec;
 use ddabs_common::task::{PairResult, SamplingParams};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -18,12 +18,10 @@ pub trait Executor {
     /// Batch maxima of Algorithm 2 for each job (one per input).
     fn lipschitz(&mut self, r: &Resolved, jobs: &[LipschitzJob]) -> Result<Vec<Vec<f64>>>;
     /// Growth bounds of `pairs` under `params` (revision `revision`); every result goes to `sink`
-    /// exactly once, in any order.
+    /// exactly once, in any order. Returns the simulations made.
     fn bounds(
         &mut self,
         params: &SamplingParams,
-        spec: &LipschitzSpec,
-        model: &str,
         revision: u32,
         pairs: &[(u32, u32)],
         sink: &mut dyn FnMut(PairResult) -> Result<()>,
@@ -144,8 +142,6 @@ impl Executor for InProcess {
     fn bounds(
         &mut self,
         params: &SamplingParams,
-        _spec: &LipschitzSpec,
-        _model: &str,
         revision: u32,
         pairs: &[(u32, u32)],
         sink: &mut dyn FnMut(PairResult) -> Result<()>,

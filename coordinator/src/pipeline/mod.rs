@@ -4,6 +4,7 @@
 //! §5, composed of the same stages), [`replay`] (a recording as an executor) and [`output`] (the
 //! files a run writes and reads back).
 
+pub mod bounds;
 pub mod estimate;
 pub mod executor;
 pub mod output;

@@ -548,8 +548,6 @@ pub struct Prepared {
     pub params: SamplingParams,
     /// The model (built-in simulators only).
     pub model: Option<Model>,
-    /// Algorithm 2's domain (X × W) and δ, for the workers.
-    pub lipschitz_spec: protocol::LipschitzSpec,
     /// Seconds spent estimating L.
     pub lipschitz_seconds: f64,
 }
@@ -700,8 +698,8 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate) -> Result<Prepared> {
     lo.extend(w_bar.iter().map(|w| 0.0 - w));
     hi.extend(w_bar.iter().copied());
     let radius = r.state_grid.radius();
-    let (lipschitz, source, fits, delta, lip_sims, cover_plan, lspec) = if cover_mode {
-        let (cp, lip_sims, lspec) = plan_cover(r, &inputs, &w_bar, &lo, &hi, est)?;
+    let (lipschitz, source, fits, delta, lip_sims, cover_plan) = if cover_mode {
+        let (cp, lip_sims) = plan_cover(r, &inputs, &w_bar, &lo, &hi, est)?;
         // theta_1's row-sum bound: the infinity-norm constant M implies
         let ls: Vec<f64> =
             cp.m.iter()
@@ -714,7 +712,7 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate) -> Result<Prepared> {
                 .collect();
         let source = cp.m_source;
         let delta = cp.m_delta;
-        (ls, source, Vec::new(), delta, lip_sims, Some(cp), lspec)
+        (ls, source, Vec::new(), delta, lip_sims, Some(cp))
     } else {
         match r.given_lipschitz() {
             _ if matches!(gb, GrowthBoundKind::Model | GrowthBoundKind::Exact) => (
@@ -724,17 +722,8 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate) -> Result<Prepared> {
                 None,
                 0u64,
                 None,
-                est.estimation.spec.clone(),
             ),
-            Some(l) => (
-                l,
-                LipschitzSource::Given,
-                Vec::new(),
-                None,
-                0u64,
-                None,
-                est.estimation.spec.clone(),
-            ),
+            Some(l) => (l, LipschitzSource::Given, Vec::new(), None, 0u64, None),
             None => {
                 let delta = est.estimation.spec.delta;
                 let jobs = &est.estimation.jobs;
@@ -761,7 +750,6 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate) -> Result<Prepared> {
                     fits.push(fit);
                 }
                 let sims = jobs.iter().map(|j| j.simulations()).sum();
-                let spec = est.estimation.spec.clone();
                 (
                     ls,
                     LipschitzSource::Estimated,
@@ -769,7 +757,6 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate) -> Result<Prepared> {
                     Some(delta),
                     sims,
                     None,
-                    spec,
                 )
             }
         }
@@ -1037,7 +1024,6 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate) -> Result<Prepared> {
         plan,
         params,
         model,
-        lipschitz_spec: lspec,
         lipschitz_seconds,
     })
 }
@@ -1058,14 +1044,13 @@ fn plan_cover(
     lo: &[f64],
     hi: &[f64],
     est: &Estimate,
-) -> Result<(CoverPlan, u64, protocol::LipschitzSpec)> {
+) -> Result<(CoverPlan, u64)> {
     let cv = &r.config.cover;
     let n = r.n();
     let d = n + w_bar.len();
     let n_u = inputs.len();
     let radius = r.state_grid.radius();
     let rho = half_widths(&radius, w_bar);
-    let spec = est.estimation.spec.clone();
     let mut affine_entries: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n_u];
     let (m, source, observed, weights, sims) = match r.given_m() {
         Some(ms) => {
@@ -1185,7 +1170,7 @@ fn plan_cover(
         domain_lo: lo.to_vec(),
         domain_hi: hi.to_vec(),
     };
-    Ok((cp, sims, spec))
+    Ok((cp, sims))
 }
 
 /// `[a, b, ...]` in scientific notation with 4 decimals.

@@ -10,15 +10,14 @@
 //!
 //! The run stops at the first level whose controller wins from the initial state.
 
+use crate::pipeline::bounds::m_refuted_message;
 use crate::pipeline::executor::Executor;
-use crate::pipeline::run::m_refuted_message;
 use anyhow::{bail, Result};
 use ddabs_common::abstraction::Abstraction;
 use ddabs_common::config::Resolved;
 use ddabs_common::cover::{padding, CoverGrid};
 use ddabs_common::grid::Grid;
 use ddabs_common::growth::{PairStatus, RadiusMode};
-use ddabs_common::protocol::LipschitzSpec;
 use ddabs_common::synthesis::{build_abstraction, solve_game, Bounds, Solved};
 use ddabs_common::task::{PairResult, SamplingParams};
 use serde::Serialize;
@@ -125,10 +124,6 @@ pub fn summarize(
 pub struct Start<'a> {
     /// The run's (level-0) sampling parameters.
     pub params: &'a SamplingParams,
-    /// The estimation's spec (for the executor).
-    pub lspec: &'a LipschitzSpec,
-    /// The model name.
-    pub model: &'a str,
     /// Status, θ₁ (row-major n × n, empty in the constant form) and θ₂ per level-0 pair
     /// (pairwise).
     pub theta: &'a [(PairStatus, Vec<f64>, Vec<f64>)],
@@ -260,44 +255,37 @@ pub fn finer_levels(
                 .flat_map(|c| (0..n_u as u32).map(move |u| (c, u)))
                 .collect();
             let level0: Vec<usize> = (0..n_x).map(|c| ancestor(&fine, &coarse0, c)).collect();
-            sims = exec.bounds(
-                &p,
-                start.lspec,
-                start.model,
-                revision,
-                &pairs,
-                &mut |res: PairResult| {
-                    let c = res.cell as usize;
-                    let u = res.input as usize;
-                    let q = c * n_u + u;
-                    let parent = level0[c] * n_u + u;
-                    let b = &res.bound;
-                    if b.center.len() != n {
-                        bail!(
-                            "a nominal successor of dimension {}, not {n}",
-                            b.center.len()
-                        );
-                    }
-                    let (st0, th1, th2) = &start.theta[parent];
-                    bounds.center[q * n..(q + 1) * n].copy_from_slice(&b.center);
-                    fine_radius(
-                        params,
-                        u,
-                        th1,
-                        th2,
-                        &r_fine,
-                        start.radius_scale,
-                        &mut bounds.radius[q * n..(q + 1) * n],
+            sims = exec.bounds(&p, revision, &pairs, &mut |res: PairResult| {
+                let c = res.cell as usize;
+                let u = res.input as usize;
+                let q = c * n_u + u;
+                let parent = level0[c] * n_u + u;
+                let b = &res.bound;
+                if b.center.len() != n {
+                    bail!(
+                        "a nominal successor of dimension {}, not {n}",
+                        b.center.len()
                     );
-                    // an invalid ancestor bound (LP failed, θ₂ at its bound, non-finite) stays invalid
-                    status[q] = if b.status != PairStatus::Valid {
-                        b.status
-                    } else {
-                        *st0
-                    };
-                    Ok(())
-                },
-            )?;
+                }
+                let (st0, th1, th2) = &start.theta[parent];
+                bounds.center[q * n..(q + 1) * n].copy_from_slice(&b.center);
+                fine_radius(
+                    params,
+                    u,
+                    th1,
+                    th2,
+                    &r_fine,
+                    start.radius_scale,
+                    &mut bounds.radius[q * n..(q + 1) * n],
+                );
+                // an invalid ancestor bound (LP failed, θ₂ at its bound, non-finite) stays invalid
+                status[q] = if b.status != PairStatus::Valid {
+                    b.status
+                } else {
+                    *st0
+                };
+                Ok(())
+            })?;
             reused = (n_x * n_u) as u64;
             solved = 0;
             words = format!(
@@ -341,39 +329,25 @@ pub fn finer_levels(
                     }
                 }
             }
-            sims = exec.bounds(
-                &p,
-                start.lspec,
-                start.model,
-                revision,
-                &redo,
-                &mut |res: PairResult| {
-                    let q = res.cell as usize * n_u + res.input as usize;
-                    let b = &res.bound;
-                    if b.center.len() != n || b.radius.len() != n {
-                        bail!("a growth bound of dimension {}, not {n}", b.center.len());
-                    }
-                    if let Some(m) = &b.m_refuted {
-                        bail!(
-                            "refinement level {l}: {}",
-                            m_refuted_message(
-                                &fine,
-                                &p,
-                                res.cell,
-                                res.input as usize,
-                                m,
-                                start.cover
-                            )
-                        );
-                    }
-                    status[q] = b.status;
-                    bounds.center[q * n..(q + 1) * n].copy_from_slice(&b.center);
-                    for k in 0..n {
-                        bounds.radius[q * n + k] = b.radius[k] * start.radius_scale;
-                    }
-                    Ok(())
-                },
-            )?;
+            sims = exec.bounds(&p, revision, &redo, &mut |res: PairResult| {
+                let q = res.cell as usize * n_u + res.input as usize;
+                let b = &res.bound;
+                if b.center.len() != n || b.radius.len() != n {
+                    bail!("a growth bound of dimension {}, not {n}", b.center.len());
+                }
+                if let Some(m) = &b.m_refuted {
+                    bail!(
+                        "refinement level {l}: {}",
+                        m_refuted_message(&fine, &p, res.cell, res.input as usize, m, start.cover)
+                    );
+                }
+                status[q] = b.status;
+                bounds.center[q * n..(q + 1) * n].copy_from_slice(&b.center);
+                for k in 0..n {
+                    bounds.radius[q * n + k] = b.radius[k] * start.radius_scale;
+                }
+                Ok(())
+            })?;
             reused = kept;
             solved = redo.len() as u64;
             words = format!(
@@ -492,8 +466,6 @@ target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
             let theta = vec![(st, vec![th1; 4], vec![th2; 2]); n_pairs];
             let start = Start {
                 params: &prep.params,
-                lspec: &prep.lipschitz_spec,
-                model: "dcdc",
                 theta: &theta,
                 radius_scale: 1.0,
                 cover: None,

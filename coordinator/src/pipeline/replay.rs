@@ -7,7 +7,7 @@ use crate::pipeline::executor::Executor;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::Resolved;
 use ddabs_common::lipschitz::LipschitzJob;
-use ddabs_common::protocol::{revision, LipschitzSpec};
+use ddabs_common::protocol::revision;
 use ddabs_common::task::{PairResult, SamplingParams};
 use ddabs_recordings::{FileReport, Manifest, Record, SampleBlock};
 use rayon::prelude::*;
@@ -127,8 +127,6 @@ impl Executor for ReplayExecutor {
     fn bounds(
         &mut self,
         params: &SamplingParams,
-        _spec: &LipschitzSpec,
-        _model: &str,
         revision: u32,
         pairs: &[(u32, u32)],
         sink: &mut dyn FnMut(PairResult) -> Result<()>,

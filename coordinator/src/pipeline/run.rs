@@ -1,20 +1,19 @@
 //! Running the method in-process: sample and bound every pair, build the abstraction, solve the
 //! game, write the outputs.
 
+use crate::pipeline::bounds::{bound, Bounded};
 use crate::pipeline::estimate::estimate;
 use crate::pipeline::executor::{Executor, InProcess};
 use crate::pipeline::output;
-use crate::pipeline::plan::{model_for, plan as make_plan, LipschitzSource, Plan};
+use crate::pipeline::plan::{plan as make_plan, Plan};
 use crate::pipeline::refine;
 use anyhow::{bail, Context, Result};
 use ddabs_common::abstraction::Abstraction;
-use ddabs_common::config::{GrowthBoundKind, Resolved, SpecKind};
+use ddabs_common::config::{Resolved, SpecKind};
 use ddabs_common::games::GameResult;
-use ddabs_common::growth::{PairStatus, RadiusMode};
-use ddabs_common::lp::LpMethod;
+use ddabs_common::growth::PairStatus;
 use ddabs_common::protocol::RecordSpec;
 use ddabs_common::synthesis::{build_abstraction, solve_game, Bounds, Solved};
-use ddabs_common::task::{PairResult, SamplingParams};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -157,11 +156,6 @@ pub fn free_bytes(path: &Path) -> Option<u64> {
     (rc == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
 }
 
-/// A raise of an estimated L by at most this share of L is floating-point rounding of the same
-/// maximum (the estimate and the sampled slope are computed in different orders): it is still made,
-/// and `summary.json` has the exact figures, but no warning is given.
-pub const ROUNDING_RAISE: f64 = 1e-6;
-
 /// Everything a run produced.
 pub struct RunOutput {
     /// The plan.
@@ -290,20 +284,9 @@ pub fn write_manifest(
     Ok(())
 }
 
-/// Runs a configuration with the given executor and returns its outputs (nothing written).
-pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Result<RunOutput> {
-    let t0 = Instant::now();
-    let seed = opts.seed.unwrap_or(r.config.seed);
-    let est = estimate(r, seed, exec)?;
-    let prep = make_plan(r, seed, &est)?;
-    let mut seconds = BTreeMap::new();
-    seconds.insert("lipschitz".to_string(), prep.lipschitz_seconds);
-    let plan = prep.plan;
-    let params = prep.params;
-    let lspec = prep.lipschitz_spec;
-    let model = r.config.system.simulator.clone();
-    let skip = !plan.verdict.possible && !opts.force;
-    if let (Some(spec), false) = (&opts.record, skip) {
+/// Refuses a run whose recording would not fit on its disk, before anything is sampled.
+fn check_disk(r: &Resolved, plan: &Plan, record: Option<&RecordSpec>, skip: bool) -> Result<()> {
+    if let (Some(spec), false) = (record, skip) {
         let dir = Path::new(&spec.dir);
         let need = if spec.samples {
             plan.recording_bytes
@@ -322,276 +305,37 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
             }
         }
     }
+    Ok(())
+}
+
+/// Runs a configuration with the given executor and returns its outputs (nothing written).
+pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Result<RunOutput> {
+    let t0 = Instant::now();
+    let seed = opts.seed.unwrap_or(r.config.seed);
+    let est = estimate(r, seed, exec)?;
+    let prep = make_plan(r, seed, &est)?;
+    let mut seconds = BTreeMap::new();
+    seconds.insert("lipschitz".to_string(), prep.lipschitz_seconds);
+    let plan = prep.plan;
+    let params = prep.params;
+    let skip = !plan.verdict.possible && !opts.force;
+    check_disk(r, &plan, opts.record.as_ref(), skip)?;
+    let t_s = Instant::now();
+    let Bounded {
+        plan,
+        params,
+        status,
+        bounds,
+        methods,
+        theta,
+        max_slope,
+        raised,
+        mut simulations,
+        nonfinite_detail,
+    } = bound(r, plan, params, skip, opts.threads, exec)?;
     let grid = &r.state_grid;
     let (n, n_x, n_u) = (grid.dim(), grid.len(), params.inputs.len());
-    tracing::info!(
-        n_x,
-        n_u,
-        samples = params.samples,
-        "sampling and bounding every pair"
-    );
-
-    // sampling and LPs; memory stays bounded by the abstraction
-    let t_s = Instant::now();
-    let mut bounds = Bounds {
-        center: vec![0.0; n_x * n_u * n],
-        radius: vec![0.0; n_x * n_u * n],
-    };
-    let mut max_slope = vec![0.0f64; n_u];
-    let mut status = vec![PairStatus::Valid; n_x * n_u];
-    let mut method = vec![LpMethod::ClosedForm; n_x * n_u];
-    let mut nonfinite_detail: Option<String> = None;
-    let pairs: Vec<(u32, u32)> = (0..n_x as u32)
-        .flat_map(|c| (0..n_u as u32).map(move |u| (c, u)))
-        .collect();
-    let given = plan.lipschitz_source == LipschitzSource::Given;
-    let cover_mode = params.cover.is_some();
-    // the pairwise bound's theta per pair, reused by finer refinement levels
-    let mut theta: Vec<(PairStatus, Vec<f64>, Vec<f64>)> = if params.pairwise {
-        vec![(PairStatus::LpFailed, Vec::new(), Vec::new()); n_x * n_u]
-    } else {
-        Vec::new()
-    };
-    let mut simulations = plan.lipschitz_simulations;
-    if skip {
-        // every post provably leaves the domain (out of domain), or none can lie inside the
-        // target (not sampled): no sample needed
-        tracing::warn!(
-            "{}; nothing is sampled (--force samples anyway)",
-            plan.verdict.reason
-        );
-        for u in 0..n_u {
-            let lam = plan.diagnostics[u].min_post_radius;
-            let st = if plan.diagnostics[u].every_post_leaves {
-                PairStatus::OutOfDomain
-            } else {
-                PairStatus::NotSampled
-            };
-            for c in 0..n_x {
-                let p = c * n_u + u;
-                status[p] = st;
-                bounds.center[p * n..(p + 1) * n]
-                    .iter_mut()
-                    .for_each(|v| *v = f64::NAN);
-                bounds.radius[p * n..(p + 1) * n]
-                    .iter_mut()
-                    .for_each(|v| *v = lam);
-            }
-        }
-    }
-    let baseline = plan.growth_bound.sample_free();
-    if baseline && !skip {
-        // model, exact and Lipschitz posts need the model (or one nominal successor), no samples
-        let (m, _, _) = model_for(r)?;
-        let m = m.context("this growth bound needs a built-in model")?;
-        let kind = plan.growth_bound;
-        let radius0 = grid.radius();
-        let w_bar = params.w_bar.clone();
-        let results: Vec<(Vec<f64>, Vec<f64>)> = {
-            use rayon::prelude::*;
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(opts.threads.unwrap_or(0))
-                .build()
-                .context("building the thread pool")?;
-            pool.install(|| {
-                (0..n_x * n_u)
-                    .into_par_iter()
-                    .map(|p| {
-                        let (c, u) = (p / n_u, p % n_u);
-                        let x = grid.center_vec(c);
-                        let inp = &params.inputs[u];
-                        baseline_post(
-                            kind,
-                            &m,
-                            &x,
-                            &radius0,
-                            inp,
-                            &w_bar,
-                            &grid.eta,
-                            plan.lipschitz[u],
-                        )
-                    })
-                    .collect()
-            })
-        };
-        for (p, (c, rad)) in results.into_iter().enumerate() {
-            status[p] = if c.iter().chain(&rad).all(|v| v.is_finite()) {
-                PairStatus::Valid
-            } else {
-                PairStatus::NonFinite
-            };
-            bounds.center[p * n..(p + 1) * n].copy_from_slice(&c);
-            bounds.radius[p * n..(p + 1) * n].copy_from_slice(&rad);
-        }
-        if kind != ddabs_common::config::GrowthBoundKind::Exact {
-            simulations += (n_x * n_u) as u64;
-        }
-    }
-    if !skip && !baseline {
-        simulations += exec.bounds(&params, &lspec, &model, ddabs_common::protocol::revision::SAMPLING, &pairs, &mut |res: PairResult| {
-        let p = res.cell as usize * n_u + res.input as usize;
-        let b = &res.bound;
-        let u = res.input as usize;
-        if b.center.len() != n || b.radius.len() != n {
-            bail!("a growth bound for cell {}, input {u} has dimension {}, not {n}", res.cell, b.center.len());
-        }
-        if b.status == PairStatus::NonFinite && nonfinite_detail.is_none() {
-            nonfinite_detail = Some(format!("first at cell {}, input {u}", res.cell));
-        }
-        max_slope[u] = max_slope[u].max(b.max_slope);
-        if let Some(m) = &b.m_refuted {
-            bail!(
-                "{}",
-                m_refuted_message(grid, &params, res.cell, u, m, plan.cover.as_ref())
-            );
-        }
-        if cover_mode {
-            // L plays no part in the covering guarantee
-        } else if given && b.max_slope > plan.lipschitz[u] * (1.0 + 1e-9) {
-            bail!(
-                "cell {} (centre {:?}), input {} ({:?}): observed slope {} exceeds the Lipschitz constant {} \
-                 given in the configuration; the guarantee would not hold. Give a larger `lipschitz.value`, or \
-                 leave it out to estimate it.",
-                res.cell,
-                grid.center_vec(res.cell as usize),
-                u,
-                params.inputs[u],
-                b.max_slope,
-                plan.lipschitz[u],
-            );
-        }
-        method[p] = b.method;
-        status[p] = b.status;
-        bounds.center[p * n..(p + 1) * n].copy_from_slice(&b.center);
-        bounds.radius[p * n..(p + 1) * n].copy_from_slice(&b.radius);
-        if params.pairwise {
-            theta[p] = (b.status, b.theta1.clone(), b.theta2.clone());
-        }
-        Ok(())
-    })?;
-    }
-    // An estimated L is never left below a slope the data showed: raise it, and with it gamma.
-    let mut plan = plan;
-    let mut params = params;
-    let mut raised = vec![false; n_u];
-    for u in 0..n_u {
-        // only the scenario and pairwise bounds carry a bias that depends on L
-        let biased = matches!(
-            plan.growth_bound,
-            GrowthBoundKind::Scenario | GrowthBoundKind::Pairwise
-        );
-        if biased && !given && !cover_mode && max_slope[u] > plan.lipschitz[u] {
-            raised[u] = true;
-            let g = &r.config.growth;
-            let old_gamma = plan.gamma[u];
-            let bias = crate::pipeline::plan::bias_for(
-                g,
-                params.pairwise,
-                max_slope[u],
-                &grid.radius(),
-                &params.w_bar,
-            );
-            let rel =
-                (max_slope[u] - plan.lipschitz[u]) / plan.lipschitz[u].abs().max(f64::MIN_POSITIVE);
-            if rel > ROUNDING_RAISE {
-                plan.warnings.push(format!(
-                    "input {u}: a sampled slope {} exceeded the estimated L {} by {:.3e} ({:.2e} of L); L was raised \
-                     to it and gamma from {} to {}",
-                    max_slope[u],
-                    plan.lipschitz[u],
-                    max_slope[u] - plan.lipschitz[u],
-                    rel,
-                    old_gamma,
-                    bias.gamma
-                ));
-            } else {
-                // the same maximum, rounded differently: raised (the summary has the exact figures),
-                // but nothing a user needs to act on
-                tracing::debug!(
-                    input = u,
-                    "L raised by rounding only: {} -> {}",
-                    plan.lipschitz[u],
-                    max_slope[u]
-                );
-            }
-            plan.lipschitz[u] = max_slope[u];
-            plan.gamma[u] = bias.gamma;
-            plan.gamma_closed_form[u] = bias.gamma_closed_form;
-            params.growth[u].lipschitz = max_slope[u];
-            params.growth[u].gamma = bias.gamma;
-            let shift = (bias.gamma - old_gamma)
-                * if g.radius == RadiusMode::Paper {
-                    2.0
-                } else {
-                    1.0
-                };
-            let mut redo = Vec::new();
-            for c in 0..n_x {
-                let p = c * n_u + u;
-                if method[p] == LpMethod::ClosedForm {
-                    // lambda = max_i e_i + gamma: only gamma moves
-                    for v in &mut bounds.radius[p * n..(p + 1) * n] {
-                        *v += shift;
-                    }
-                    if params.pairwise {
-                        for v in &mut theta[p].2 {
-                            *v += bias.gamma - old_gamma;
-                        }
-                    }
-                } else {
-                    redo.push((c as u32, u as u32));
-                }
-            }
-            if !redo.is_empty() {
-                simulations += exec.bounds(
-                    &params,
-                    &lspec,
-                    &model,
-                    ddabs_common::protocol::revision::after_raise(u as u32),
-                    &redo,
-                    &mut |res: PairResult| {
-                        let p = res.cell as usize * n_u + res.input as usize;
-                        method[p] = res.bound.method;
-                        status[p] = res.bound.status;
-                        bounds.radius[p * n..(p + 1) * n].copy_from_slice(&res.bound.radius);
-                        if params.pairwise {
-                            let b = &res.bound;
-                            theta[p] = (b.status, b.theta1.clone(), b.theta2.clone());
-                        }
-                        Ok(())
-                    },
-                )?;
-            }
-        }
-    }
-    plan.confidence = plan.confidence_text();
     let scale = r.config.growth.radius_scale;
-    if scale != 1.0 {
-        for v in &mut bounds.radius {
-            *v *= scale;
-        }
-        let w = format!(
-            "growth.radius_scale = {scale}: every post radius was scaled; {}",
-            if scale < 1.0 {
-                "THE GUARANTEE DOES NOT HOLD (a test hook for ddabs falsify)"
-            } else {
-                "posts are wider than the method's"
-            }
-        );
-        if scale < 1.0 {
-            plan.confidence = format!("NOT VALID: {w}. {}", plan.confidence);
-        }
-        plan.warnings.push(w);
-    }
-    let mut methods: BTreeMap<String, usize> = BTreeMap::new();
-    for m in &method {
-        let name = match m {
-            LpMethod::ClosedForm => "closed-form",
-            LpMethod::Simplex => "simplex",
-            LpMethod::Clarabel => "clarabel",
-        };
-        *methods.entry(name.to_string()).or_default() += 1;
-    }
     let abs = crate::progress::phase("abstraction", || {
         build_abstraction(grid, n_u, &status, &bounds)
     });
@@ -627,8 +371,6 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
             );
             let start = refine::Start {
                 params: &params,
-                lspec: &lspec,
-                model: &model,
                 theta: &theta,
                 radius_scale: scale,
                 cover: plan.cover.as_ref(),
@@ -775,87 +517,6 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         summary,
         grid: final_grid.clone(),
     })
-}
-
-/// The post of a sample-free baseline for the cell centred at `x` with radius `r` under input
-/// `u`: `(centre, radius)`.
-/// - `model`: SCOTS v0.2's: the radius starts at `r + eta·1e-10`, goes through the model's growth
-///   bound, and the post is `x' ± (r' + eta·1e-10)` about the nominal successor `x'`;
-/// - `exact`: the interval hull of the linear model's reachable set;
-/// - `lipschitz`: `x' ± L·max(r, w̄)`.
-#[allow(clippy::too_many_arguments)]
-pub fn baseline_post(
-    kind: ddabs_common::config::GrowthBoundKind,
-    m: &ddabs_sim_adapters::Model,
-    x: &[f64],
-    r: &[f64],
-    u: &[f64],
-    w_bar: &[f64],
-    eta: &[f64],
-    l: f64,
-) -> (Vec<f64>, Vec<f64>) {
-    use ddabs_common::config::GrowthBoundKind as K;
-    let n = x.len();
-    if kind == K::Exact {
-        let lin = m.linear.as_ref().expect("checked by the plan");
-        return lin.exact_hull(x, r, u, w_bar);
-    }
-    let mut xs = vec![0.0; n];
-    m.sim.step(x, u, &vec![0.0; w_bar.len()], &mut xs);
-    let rad = match kind {
-        K::Model => {
-            let z: Vec<f64> = eta.iter().map(|e| e * 1e-10).collect();
-            let r0: Vec<f64> = r.iter().zip(&z).map(|(a, b)| a + b).collect();
-            m.model_based
-                .growth_bound(&r0, u, w_bar)
-                .iter()
-                .zip(&z)
-                .map(|(a, b)| a + b)
-                .collect()
-        }
-        _ => {
-            let spread = r.iter().chain(w_bar).cloned().fold(0.0, f64::max);
-            vec![l * spread; n]
-        }
-    };
-    (xs, rad)
-}
-
-/// The error of a run whose matrix M the neighbour check refuted, with everything a user needs
-/// to act on it.
-pub fn m_refuted_message(
-    grid: &ddabs_common::grid::Grid,
-    params: &SamplingParams,
-    cell: u32,
-    input: usize,
-    m: &ddabs_common::growth::MRefutation,
-    cover: Option<&crate::pipeline::plan::CoverPlan>,
-) -> String {
-    let n = grid.dim();
-    let j = m.j as usize;
-    let wrt = if j < n {
-        format!("x_{j}")
-    } else {
-        format!("w_{}", j - n)
-    };
-    format!(
-        "cell {cell} (centre {:?}, eta {:?}), input {input} ({:?}): neighbouring grid samples {:?} and {:?} show a \
-         slope {} of successor coordinate x_{} with respect to {wrt} above M = {}; the covering guarantee would not \
-         hold. {}",
-        grid.center_vec(cell as usize),
-        grid.eta,
-        params.inputs[input],
-        m.points[0],
-        m.points[1],
-        m.slope,
-        m.k,
-        m.m,
-        if cover.is_some_and(|c| c.m_source == LipschitzSource::Given) {
-            "M was given in the configuration: give a larger `cover.m`"
-        } else {
-            "M was estimated: estimate it with more batches or a smaller `cover.delta`, or give `cover.m`"
-        },
-    )
 }
 
 /// Writes a run's outputs into `dir`: `summary.json`, `controller.scs`, `abstraction.bin`.

@@ -1,0 +1,496 @@
+//! Stage 3, *bounds*: the growth bound of every pair, through the executor (scenario and cover
+//! bounds from samples and LPs) or from the model (the sample-free baselines).
+//!
+//! Takes the plan and its sampling parameters; gives [`Bounded`]: per pair the status and the
+//! post (centre and radius), and the plan's revision after the data have been seen. When sampled
+//! slopes exceed an estimated L, L and γ are raised and the pairs they change are re-solved under
+//! a new parameter revision; the returned plan is that revision (a given L or M the data refute
+//! stops the run instead).
+
+use crate::pipeline::executor::Executor;
+use crate::pipeline::plan::{model_for, CoverPlan, LipschitzSource, Plan};
+use anyhow::{bail, Context, Result};
+use ddabs_common::config::{GrowthBoundKind, Resolved};
+use ddabs_common::growth::{PairStatus, RadiusMode};
+use ddabs_common::lp::LpMethod;
+use ddabs_common::synthesis::Bounds;
+use ddabs_common::task::{PairResult, SamplingParams};
+use std::collections::BTreeMap;
+
+/// A raise of an estimated L by at most this share of L is floating-point rounding of the same
+/// maximum (the estimate and the sampled slope are computed in different orders): it is still made,
+/// and `summary.json` has the exact figures, but no warning is given.
+pub const ROUNDING_RAISE: f64 = 1e-6;
+
+/// What the bounds stage gives.
+pub struct Bounded {
+    /// The plan's revision after the data (L and γ raised where sampled slopes exceeded an
+    /// estimated L; `growth.radius_scale` stated).
+    pub plan: Plan,
+    /// The sampling parameters of that revision.
+    pub params: SamplingParams,
+    /// Per pair: status as bounded (before the domain check).
+    pub status: Vec<PairStatus>,
+    /// Per pair: the post's centre and radius.
+    pub bounds: Bounds,
+    /// Pairs per LP method.
+    pub methods: BTreeMap<String, usize>,
+    /// The pairwise bound's (status, θ₁, θ₂) per pair, which finer refinement levels reuse (empty
+    /// unless the bound is pairwise).
+    pub theta: Vec<(PairStatus, Vec<f64>, Vec<f64>)>,
+    /// Largest slope observed against the nominal successor, per input.
+    pub max_slope: Vec<f64>,
+    /// Per input: whether the data raised the estimated L.
+    pub raised: Vec<bool>,
+    /// Simulations so far (the estimation's included).
+    pub simulations: u64,
+    /// Where non-finite successors first appeared.
+    pub nonfinite_detail: Option<String>,
+}
+
+/// The per-pair results as they come in.
+struct Pairs {
+    n: usize,
+    n_u: usize,
+    status: Vec<PairStatus>,
+    bounds: Bounds,
+    method: Vec<LpMethod>,
+    theta: Vec<(PairStatus, Vec<f64>, Vec<f64>)>,
+    max_slope: Vec<f64>,
+    nonfinite_detail: Option<String>,
+}
+
+impl Pairs {
+    fn new(n: usize, n_x: usize, n_u: usize, pairwise: bool) -> Pairs {
+        Pairs {
+            n,
+            n_u,
+            status: vec![PairStatus::Valid; n_x * n_u],
+            bounds: Bounds {
+                center: vec![0.0; n_x * n_u * n],
+                radius: vec![0.0; n_x * n_u * n],
+            },
+            method: vec![LpMethod::ClosedForm; n_x * n_u],
+            // the pairwise bound's theta per pair, reused by finer refinement levels
+            theta: if pairwise {
+                vec![(PairStatus::LpFailed, Vec::new(), Vec::new()); n_x * n_u]
+            } else {
+                Vec::new()
+            },
+            max_slope: vec![0.0f64; n_u],
+            nonfinite_detail: None,
+        }
+    }
+
+    /// Stores a pair's result (`center`: also its centre; a re-solve keeps the centre).
+    fn store(&mut self, res: &PairResult, center: bool) {
+        let (n, p) = (self.n, res.cell as usize * self.n_u + res.input as usize);
+        let b = &res.bound;
+        self.method[p] = b.method;
+        self.status[p] = b.status;
+        if center {
+            self.bounds.center[p * n..(p + 1) * n].copy_from_slice(&b.center);
+        }
+        self.bounds.radius[p * n..(p + 1) * n].copy_from_slice(&b.radius);
+        if !self.theta.is_empty() {
+            self.theta[p] = (b.status, b.theta1.clone(), b.theta2.clone());
+        }
+    }
+}
+
+/// Bounds every pair of the starting grid. `skip`: the plan's verdict says no controller can come
+/// out and the run was not forced, so nothing is sampled (every pair gets the status the verdict
+/// proves). `threads`: the pool of the sample-free baselines.
+pub fn bound(
+    r: &Resolved,
+    plan: Plan,
+    params: SamplingParams,
+    skip: bool,
+    threads: Option<usize>,
+    exec: &mut dyn Executor,
+) -> Result<Bounded> {
+    let grid = &r.state_grid;
+    let (n, n_x, n_u) = (grid.dim(), grid.len(), params.inputs.len());
+    tracing::info!(
+        n_x,
+        n_u,
+        samples = params.samples,
+        "sampling and bounding every pair"
+    );
+    // memory stays bounded by the abstraction
+    let mut pairs = Pairs::new(n, n_x, n_u, params.pairwise);
+    let mut simulations = plan.lipschitz_simulations;
+    if skip {
+        verdict_statuses(&plan, &mut pairs);
+    } else if plan.growth_bound.sample_free() {
+        simulations += baseline_bounds(r, &plan, &params, threads, &mut pairs)?;
+    } else {
+        simulations += sampled_bounds(r, &plan, &params, exec, &mut pairs)?;
+    }
+    let (plan, params, raised, sims) = raise_estimated_l(r, plan, params, exec, &mut pairs)?;
+    simulations += sims;
+    let plan = state_radius_scale(r.config.growth.radius_scale, plan, &mut pairs.bounds);
+    let mut methods: BTreeMap<String, usize> = BTreeMap::new();
+    for m in &pairs.method {
+        let name = match m {
+            LpMethod::ClosedForm => "closed-form",
+            LpMethod::Simplex => "simplex",
+            LpMethod::Clarabel => "clarabel",
+        };
+        *methods.entry(name.to_string()).or_default() += 1;
+    }
+    Ok(Bounded {
+        plan,
+        params,
+        status: pairs.status,
+        bounds: pairs.bounds,
+        methods,
+        theta: pairs.theta,
+        max_slope: pairs.max_slope,
+        raised,
+        simulations,
+        nonfinite_detail: pairs.nonfinite_detail,
+    })
+}
+
+/// The plan's verdict says no controller can come out: every post provably leaves the domain
+/// (out of domain), or none can lie inside the target (not sampled); no sample is needed.
+fn verdict_statuses(plan: &Plan, pairs: &mut Pairs) {
+    tracing::warn!(
+        "{}; nothing is sampled (--force samples anyway)",
+        plan.verdict.reason
+    );
+    let (n, n_u) = (pairs.n, pairs.n_u);
+    for p in 0..pairs.status.len() {
+        let u = p % n_u;
+        let lam = plan.diagnostics[u].min_post_radius;
+        pairs.status[p] = if plan.diagnostics[u].every_post_leaves {
+            PairStatus::OutOfDomain
+        } else {
+            PairStatus::NotSampled
+        };
+        pairs.bounds.center[p * n..(p + 1) * n].fill(f64::NAN);
+        pairs.bounds.radius[p * n..(p + 1) * n].fill(lam);
+    }
+}
+
+/// The sample-free baselines: model, exact and Lipschitz posts need the model (or one nominal
+/// successor), no samples. Returns the simulations made.
+fn baseline_bounds(
+    r: &Resolved,
+    plan: &Plan,
+    params: &SamplingParams,
+    threads: Option<usize>,
+    pairs: &mut Pairs,
+) -> Result<u64> {
+    use rayon::prelude::*;
+    let grid = &r.state_grid;
+    let (n, n_u) = (pairs.n, pairs.n_u);
+    let (m, _, _) = model_for(r)?;
+    let m = m.context("this growth bound needs a built-in model")?;
+    let kind = plan.growth_bound;
+    let radius0 = grid.radius();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.unwrap_or(0))
+        .build()
+        .context("building the thread pool")?;
+    let results: Vec<(Vec<f64>, Vec<f64>)> = pool.install(|| {
+        (0..pairs.status.len())
+            .into_par_iter()
+            .map(|p| {
+                let (c, u) = (p / n_u, p % n_u);
+                let post = BaselinePost {
+                    kind,
+                    model: &m,
+                    r: &radius0,
+                    w_bar: &params.w_bar,
+                    eta: &grid.eta,
+                    l: plan.lipschitz[u],
+                };
+                post.of(&grid.center_vec(c), &params.inputs[u])
+            })
+            .collect()
+    });
+    for (p, (c, rad)) in results.into_iter().enumerate() {
+        pairs.status[p] = if c.iter().chain(&rad).all(|v| v.is_finite()) {
+            PairStatus::Valid
+        } else {
+            PairStatus::NonFinite
+        };
+        pairs.bounds.center[p * n..(p + 1) * n].copy_from_slice(&c);
+        pairs.bounds.radius[p * n..(p + 1) * n].copy_from_slice(&rad);
+    }
+    Ok(if kind == GrowthBoundKind::Exact {
+        0
+    } else {
+        pairs.status.len() as u64
+    })
+}
+
+/// Every pair's bound from samples, through the executor (revision `SAMPLING`). Each result is
+/// checked before it is stored: its dimension, a refuted M (the run stops), a slope above a
+/// given L (the run stops). Returns the simulations made.
+fn sampled_bounds(
+    r: &Resolved,
+    plan: &Plan,
+    params: &SamplingParams,
+    exec: &mut dyn Executor,
+    pairs: &mut Pairs,
+) -> Result<u64> {
+    let grid = &r.state_grid;
+    let (n, n_x, n_u) = (pairs.n, grid.len(), pairs.n_u);
+    let given = plan.lipschitz_source == LipschitzSource::Given;
+    let cover_mode = params.cover.is_some();
+    let all: Vec<(u32, u32)> = (0..n_x as u32)
+        .flat_map(|c| (0..n_u as u32).map(move |u| (c, u)))
+        .collect();
+    let revision = ddabs_common::protocol::revision::SAMPLING;
+    exec.bounds(params, revision, &all, &mut |res: PairResult| {
+        let b = &res.bound;
+        let u = res.input as usize;
+        if b.center.len() != n || b.radius.len() != n {
+            bail!(
+                "a growth bound for cell {}, input {u} has dimension {}, not {n}",
+                res.cell,
+                b.center.len()
+            );
+        }
+        if b.status == PairStatus::NonFinite && pairs.nonfinite_detail.is_none() {
+            pairs.nonfinite_detail = Some(format!("first at cell {}, input {u}", res.cell));
+        }
+        pairs.max_slope[u] = pairs.max_slope[u].max(b.max_slope);
+        if let Some(m) = &b.m_refuted {
+            bail!(
+                "{}",
+                m_refuted_message(grid, params, res.cell, u, m, plan.cover.as_ref())
+            );
+        }
+        // L plays no part in the covering guarantee
+        if !cover_mode && given && b.max_slope > plan.lipschitz[u] * (1.0 + 1e-9) {
+            bail!(
+                "cell {} (centre {:?}), input {} ({:?}): observed slope {} exceeds the Lipschitz constant {} \
+                 given in the configuration; the guarantee would not hold. Give a larger `lipschitz.value`, or \
+                 leave it out to estimate it.",
+                res.cell,
+                grid.center_vec(res.cell as usize),
+                u,
+                params.inputs[u],
+                b.max_slope,
+                plan.lipschitz[u],
+            );
+        }
+        pairs.store(&res, true);
+        Ok(())
+    })
+}
+
+/// An estimated L is never left below a slope the data showed: it is raised, and γ with it, and
+/// the pairs whose radius γ does not simply shift are re-solved under the revision
+/// `after_raise(u)`. Takes the plan and parameters and gives their new revision, the inputs raised
+/// and the simulations made.
+fn raise_estimated_l(
+    r: &Resolved,
+    plan: Plan,
+    params: SamplingParams,
+    exec: &mut dyn Executor,
+    pairs: &mut Pairs,
+) -> Result<(Plan, SamplingParams, Vec<bool>, u64)> {
+    let (mut plan, mut params) = (plan, params);
+    let grid = &r.state_grid;
+    let (n, n_x, n_u) = (pairs.n, grid.len(), pairs.n_u);
+    let given = plan.lipschitz_source == LipschitzSource::Given;
+    let cover_mode = params.cover.is_some();
+    // only the scenario and pairwise bounds carry a bias that depends on L
+    let biased = matches!(
+        plan.growth_bound,
+        GrowthBoundKind::Scenario | GrowthBoundKind::Pairwise
+    );
+    let mut raised = vec![false; n_u];
+    let mut simulations = 0;
+    for u in 0..n_u {
+        let slope = pairs.max_slope[u];
+        // (written so that a NaN slope raises nothing)
+        let above = slope > plan.lipschitz[u];
+        if !biased || given || cover_mode || !above {
+            continue;
+        }
+        raised[u] = true;
+        let g = &r.config.growth;
+        let old_gamma = plan.gamma[u];
+        let bias = crate::pipeline::plan::bias_for(
+            g,
+            params.pairwise,
+            slope,
+            &grid.radius(),
+            &params.w_bar,
+        );
+        let rel = (slope - plan.lipschitz[u]) / plan.lipschitz[u].abs().max(f64::MIN_POSITIVE);
+        if rel > ROUNDING_RAISE {
+            plan.warnings.push(format!(
+                "input {u}: a sampled slope {slope} exceeded the estimated L {} by {:.3e} ({rel:.2e} of L); L was \
+                 raised to it and gamma from {old_gamma} to {}",
+                plan.lipschitz[u],
+                slope - plan.lipschitz[u],
+                bias.gamma
+            ));
+        } else {
+            // the same maximum, rounded differently: raised (the summary has the exact figures),
+            // but nothing a user needs to act on
+            tracing::debug!(
+                input = u,
+                "L raised by rounding only: {} -> {slope}",
+                plan.lipschitz[u]
+            );
+        }
+        plan.lipschitz[u] = slope;
+        plan.gamma[u] = bias.gamma;
+        plan.gamma_closed_form[u] = bias.gamma_closed_form;
+        params.growth[u].lipschitz = slope;
+        params.growth[u].gamma = bias.gamma;
+        let shift = (bias.gamma - old_gamma)
+            * if g.radius == RadiusMode::Paper {
+                2.0
+            } else {
+                1.0
+            };
+        let mut redo = Vec::new();
+        for c in 0..n_x {
+            let p = c * n_u + u;
+            if pairs.method[p] == LpMethod::ClosedForm {
+                // lambda = max_i e_i + gamma: only gamma moves
+                for v in &mut pairs.bounds.radius[p * n..(p + 1) * n] {
+                    *v += shift;
+                }
+                if params.pairwise {
+                    for v in &mut pairs.theta[p].2 {
+                        *v += bias.gamma - old_gamma;
+                    }
+                }
+            } else {
+                redo.push((c as u32, u as u32));
+            }
+        }
+        if !redo.is_empty() {
+            let revision = ddabs_common::protocol::revision::after_raise(u as u32);
+            simulations += exec.bounds(&params, revision, &redo, &mut |res: PairResult| {
+                pairs.store(&res, false);
+                Ok(())
+            })?;
+        }
+    }
+    plan.confidence = plan.confidence_text();
+    Ok((plan, params, raised, simulations))
+}
+
+/// `growth.radius_scale` (a test hook for `ddabs falsify`): every post radius scaled, and the
+/// plan's revision that says so (NOT VALID below 1).
+fn state_radius_scale(scale: f64, plan: Plan, bounds: &mut Bounds) -> Plan {
+    let mut plan = plan;
+    if scale == 1.0 {
+        return plan;
+    }
+    for v in &mut bounds.radius {
+        *v *= scale;
+    }
+    let w = format!(
+        "growth.radius_scale = {scale}: every post radius was scaled; {}",
+        if scale < 1.0 {
+            "THE GUARANTEE DOES NOT HOLD (a test hook for ddabs falsify)"
+        } else {
+            "posts are wider than the method's"
+        }
+    );
+    if scale < 1.0 {
+        plan.confidence = format!("NOT VALID: {w}. {}", plan.confidence);
+    }
+    plan.warnings.push(w);
+    plan
+}
+
+/// A sample-free baseline's posts for cells of radius `r`:
+/// - `model`: SCOTS v0.2's: the radius starts at `r + eta·1e-10`, goes through the model's growth
+///   bound, and the post is `x' ± (r' + eta·1e-10)` about the nominal successor `x'`;
+/// - `exact`: the interval hull of the linear model's reachable set;
+/// - `lipschitz`: `x' ± L·max(r, w̄)`.
+pub struct BaselinePost<'a> {
+    /// Which baseline.
+    pub kind: GrowthBoundKind,
+    /// The built-in model.
+    pub model: &'a ddabs_sim_adapters::Model,
+    /// The cell radius.
+    pub r: &'a [f64],
+    /// The disturbance bound w̄.
+    pub w_bar: &'a [f64],
+    /// The grid's cell width (SCOTS's padding).
+    pub eta: &'a [f64],
+    /// L of the input (`lipschitz`).
+    pub l: f64,
+}
+
+impl BaselinePost<'_> {
+    /// The post `(centre, radius)` of the cell centred at `x` under input `u`.
+    pub fn of(&self, x: &[f64], u: &[f64]) -> (Vec<f64>, Vec<f64>) {
+        let (m, r, w_bar) = (self.model, self.r, self.w_bar);
+        let n = x.len();
+        if self.kind == GrowthBoundKind::Exact {
+            let lin = m.linear.as_ref().expect("checked by the plan");
+            return lin.exact_hull(x, r, u, w_bar);
+        }
+        let mut xs = vec![0.0; n];
+        m.sim.step(x, u, &vec![0.0; w_bar.len()], &mut xs);
+        let rad = match self.kind {
+            GrowthBoundKind::Model => {
+                let z: Vec<f64> = self.eta.iter().map(|e| e * 1e-10).collect();
+                let r0: Vec<f64> = r.iter().zip(&z).map(|(a, b)| a + b).collect();
+                m.model_based
+                    .growth_bound(&r0, u, w_bar)
+                    .iter()
+                    .zip(&z)
+                    .map(|(a, b)| a + b)
+                    .collect()
+            }
+            _ => {
+                let spread = r.iter().chain(w_bar).cloned().fold(0.0, f64::max);
+                vec![self.l * spread; n]
+            }
+        };
+        (xs, rad)
+    }
+}
+
+/// The error of a run whose matrix M the neighbour check refuted, with everything a user needs
+/// to act on it.
+pub fn m_refuted_message(
+    grid: &ddabs_common::grid::Grid,
+    params: &SamplingParams,
+    cell: u32,
+    input: usize,
+    m: &ddabs_common::growth::MRefutation,
+    cover: Option<&CoverPlan>,
+) -> String {
+    let n = grid.dim();
+    let j = m.j as usize;
+    let wrt = if j < n {
+        format!("x_{j}")
+    } else {
+        format!("w_{}", j - n)
+    };
+    format!(
+        "cell {cell} (centre {:?}, eta {:?}), input {input} ({:?}): neighbouring grid samples {:?} and {:?} show a \
+         slope {} of successor coordinate x_{} with respect to {wrt} above M = {}; the covering guarantee would not \
+         hold. {}",
+        grid.center_vec(cell as usize),
+        grid.eta,
+        params.inputs[input],
+        m.points[0],
+        m.points[1],
+        m.slope,
+        m.k,
+        m.m,
+        if cover.is_some_and(|c| c.m_source == LipschitzSource::Given) {
+            "M was given in the configuration: give a larger `cover.m`"
+        } else {
+            "M was estimated: estimate it with more batches or a smaller `cover.delta`, or give `cover.m`"
+        },
+    )
+}
