@@ -344,8 +344,7 @@ fn dcdc_coordinate_lipschitz_matrix_matches_the_exact_one() {
 /// M chosen or estimated exactly as a run does).
 fn planned(text: &str) -> (Box<dyn Simulator>, SamplingParams) {
     let r = ddabs_common::config::Resolved::parse(text).unwrap();
-    let prep =
-        ddabs_coordinator::pipeline::estimate::plan_in_process(&r, r.config.seed, None).unwrap();
+    let prep = ddabs_coordinator::pipeline::run::plan_in_process(&r, r.config.seed, None).unwrap();
     (prep.model.expect("a built-in model").sim, prep.params)
 }
 
@@ -677,12 +676,12 @@ fn cover_bound_with_exact_m_equals_the_exact_hull_for_any_grid() {
 }
 
 /// A whole refinement run in-process; returns the finest level's grid, statuses and bounds.
-fn refined_run(text: &str) -> ddabs_coordinator::pipeline::run::RunOutput {
+fn refined_run(text: &str) -> ddabs_coordinator::pipeline::report::RunOutput {
     refined_run_with(text, false)
 }
 
 /// `force`: run every level even when the starting level shows that none can win.
-fn refined_run_with(text: &str, force: bool) -> ddabs_coordinator::pipeline::run::RunOutput {
+fn refined_run_with(text: &str, force: bool) -> ddabs_coordinator::pipeline::report::RunOutput {
     let r = ddabs_common::config::Resolved::parse(text).unwrap();
     let opts = ddabs_coordinator::pipeline::run::RunOptions {
         force,
@@ -693,7 +692,7 @@ fn refined_run_with(text: &str, force: bool) -> ddabs_coordinator::pipeline::run
 
 /// Every valid post of the last level of a refinement run contains the exact hull.
 fn refined_posts_contain_hulls(
-    out: &ddabs_coordinator::pipeline::run::RunOutput,
+    out: &ddabs_coordinator::pipeline::report::RunOutput,
     lin: &dyn Linear,
 ) -> usize {
     let grid = &out.grid;

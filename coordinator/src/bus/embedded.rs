@@ -3,7 +3,8 @@
 //! sessions on loopback.
 
 use crate::bus::scheduler::{BusCoordinator, BusExecutor, DEFAULT_LEASE};
-use crate::pipeline::run::{run_with, write_manifest, RunOptions, RunOutput};
+use crate::pipeline::report::RunOutput;
+use crate::pipeline::run::{run_with, write_manifest, RunOptions};
 use anyhow::{Context, Result};
 use ddabs_common::config::Resolved;
 use ddabs_common::protocol::keys;

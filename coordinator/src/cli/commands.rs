@@ -6,8 +6,9 @@ use ddabs_common::config::Resolved;
 use ddabs_common::scenario::sample_count;
 use ddabs_coordinator::bus::embedded::{run_on_bus, runtime, Embedded};
 use ddabs_coordinator::pipeline;
-use ddabs_coordinator::pipeline::estimate::plan_in_process;
-use ddabs_coordinator::pipeline::run::{record_spec, write_outputs, RecordMode, RunOptions};
+use ddabs_coordinator::pipeline::report::write_outputs;
+use ddabs_coordinator::pipeline::run::plan_in_process;
+use ddabs_coordinator::pipeline::run::{record_spec, RecordMode, RunOptions};
 use ddabs_worker::node::{run_worker, WorkerOptions};
 use std::io::Write as _;
 
@@ -421,7 +422,7 @@ fn sim(a: SimArgs) -> Result<()> {
 
 fn finish_run(
     r: &Resolved,
-    res: &ddabs_coordinator::pipeline::run::RunOutput,
+    res: &ddabs_coordinator::pipeline::report::RunOutput,
     out: &Path,
 ) -> Result<()> {
     ddabs_coordinator::progress::phase("writing", || write_outputs(r, res, out))?;

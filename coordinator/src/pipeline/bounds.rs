@@ -8,7 +8,8 @@
 //! stops the run instead).
 
 use crate::pipeline::executor::Executor;
-use crate::pipeline::plan::{model_for, CoverPlan, LipschitzSource, Plan};
+use crate::pipeline::model::model_for;
+use crate::pipeline::plan::{CoverPlan, LipschitzSource, Plan};
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::{GrowthBoundKind, Resolved};
 use ddabs_common::growth::{PairStatus, RadiusMode};

@@ -6,8 +6,8 @@
 //! M is given or not used) and their maxima, run through an [`Executor`]. Nothing is fitted here
 //! (the plan does that, purely), and nothing but the executor simulates.
 
-use crate::pipeline::executor::{Executor, InProcess};
-use crate::pipeline::plan::{model_for, plan, Prepared};
+use crate::pipeline::executor::Executor;
+use crate::pipeline::model::model_for;
 use anyhow::Result;
 use ddabs_common::config::{GrowthBoundKind, Guarantee, Resolved};
 use ddabs_common::lipschitz::{default_delta, LipschitzJob};
@@ -111,12 +111,4 @@ pub fn estimate(r: &Resolved, seed: u64, exec: &mut dyn Executor) -> Result<Esti
         maxima,
         seconds: started.elapsed().as_secs_f64(),
     })
-}
-
-/// Estimates and plans with the built-in simulator in this process (`ddabs plan`), on a pool of
-/// `threads` (default: every core).
-pub fn plan_in_process(r: &Resolved, seed: u64, threads: Option<usize>) -> Result<Prepared> {
-    let mut exec = InProcess::new(r, threads, None)?;
-    let est = estimate(r, seed, &mut exec)?;
-    plan(r, seed, &est)
 }

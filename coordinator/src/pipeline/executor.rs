@@ -3,7 +3,7 @@
 //! bus executor (`bus::embedded`) hands tasks to workers; the replay executor (`replay`) reads
 //! them from a recording. The stages never know which.
 
-use crate::pipeline::plan::model_for;
+use crate::pipeline::model::model_for;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::Resolved;
 use ddabs_common::lipschitz::LipschitzJob;

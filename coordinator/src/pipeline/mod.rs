@@ -7,8 +7,10 @@
 pub mod bounds;
 pub mod estimate;
 pub mod executor;
+pub mod model;
 pub mod output;
 pub mod plan;
 pub mod refine;
 pub mod replay;
+pub mod report;
 pub mod run;

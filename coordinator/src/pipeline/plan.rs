@@ -2,17 +2,17 @@
 //! Algorithm 2 on the workers' code), bias per input, and what the result will be able to claim.
 
 use crate::pipeline::estimate::Estimate;
+use crate::pipeline::model::model_for;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::{BiasMode, GrowthBoundKind, Guarantee, Resolved};
 use ddabs_common::cover::{choose_grid, grid_weights, padding, CoverGrid};
 use ddabs_common::growth::{CoverTerms, GrowthParams, Objective, RadiusMode};
 use ddabs_common::lipschitz::{fit_reverse_weibull, WeibullFit};
-use ddabs_common::protocol;
 use ddabs_common::scenario::{
     bias_nominal, sample_plan, Bias, BoundForm, InverseKind, SampleBound,
 };
 use ddabs_common::task::SamplingParams;
-use ddabs_sim_adapters::{builtin, Model, SystemInfo, BUILTIN};
+use ddabs_sim_adapters::Model;
 use serde::Serialize;
 
 /// Where the Lipschitz constants come from.
@@ -550,66 +550,6 @@ pub struct Prepared {
     pub model: Option<Model>,
     /// Seconds spent estimating L.
     pub lipschitz_seconds: f64,
-}
-
-/// Builds the model (built-in simulators only; `None` for an external simulator that serves the
-/// bus) and checks the configuration's dimensions against it. For an external simulator the
-/// dimensions come from the configuration and its replies are checked against them.
-pub fn model_for(r: &Resolved) -> Result<(Option<Model>, SystemInfo, Vec<f64>)> {
-    let sys = &r.config.system;
-    if !BUILTIN.contains(&sys.simulator.as_str()) {
-        if !protocol::keys::valid_chunk(&sys.simulator) {
-            bail!(
-                "[system] simulator {:?} is not a valid model name (letters, digits, - _ .)",
-                sys.simulator
-            );
-        }
-        let Some(tau) = sys.tau else {
-            bail!(
-                "[system] tau is required for the external simulator `{}`",
-                sys.simulator
-            );
-        };
-        let info = SystemInfo {
-            name: sys.simulator.clone(),
-            state_dim: r.n(),
-            input_dim: r.input_grid.dim(),
-            dist_dim: r.w_bar.len(),
-            tau,
-        };
-        return Ok((None, info, r.w_bar.clone()));
-    }
-    let model = builtin(&sys.simulator, sys.tau, &sys.options).context("[system]")?;
-    let info = model.sim.info();
-    if r.n() != info.state_dim {
-        bail!(
-            "[state] has {} dimensions but simulator `{}` has {} state coordinates",
-            r.n(),
-            info.name,
-            info.state_dim
-        );
-    }
-    if r.input_grid.dim() != info.input_dim {
-        bail!(
-            "[input] has {} dimensions but simulator `{}` takes {} inputs",
-            r.input_grid.dim(),
-            info.name,
-            info.input_dim
-        );
-    }
-    let w_bar = if r.w_bar.is_empty() {
-        vec![0.0; info.dist_dim]
-    } else if r.w_bar.len() == info.dist_dim {
-        r.w_bar.clone()
-    } else {
-        bail!(
-            "`disturbance.bound` has {} entries but simulator `{}` has {} disturbance coordinates",
-            r.w_bar.len(),
-            info.name,
-            info.dist_dim
-        );
-    };
-    Ok((Some(model), info, w_bar))
 }
 
 /// Stage 2, *plan*: a pure function of the resolved configuration, the seed and the

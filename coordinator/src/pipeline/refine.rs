@@ -428,6 +428,97 @@ fn ancestor(fine: &Grid, coarse0: &Grid, c: usize) -> usize {
     coarse0.id(&idx)
 }
 
+/// The starting level of a run and what it cost.
+pub struct StartingLevel {
+    /// The level.
+    pub level: Level,
+    /// Simulations so far.
+    pub simulations: u64,
+    /// Seconds so far.
+    pub seconds: f64,
+}
+
+/// What refinement gave: the last level run and its account.
+pub struct Refined {
+    /// The last level run (the starting level without `[refinement]`).
+    pub level: Level,
+    /// One entry per level run (`None` without `[refinement]`).
+    pub levels: Option<Vec<LevelSummary>>,
+    /// The first level that won from the initial state.
+    pub winning_level: Option<u32>,
+    /// Why the finer levels were not run, when the starting level shows none can serve.
+    pub verdict: Option<String>,
+    /// Simulations of the finer levels.
+    pub simulations: u64,
+    /// Seconds of the finer levels (`None` without `[refinement]`).
+    pub seconds: Option<f64>,
+}
+
+/// Refinement (§5) composed of the stages: the finer levels of `[refinement]` from the starting
+/// one, unless the plan's verdict stopped the run (`skip`) or, without `force`, the starting
+/// level shows that no finer post can serve ([`hopeless`]).
+pub fn refine(
+    r: &Resolved,
+    exec: &mut dyn Executor,
+    start: &Start,
+    starting: StartingLevel,
+    skip: bool,
+    force: bool,
+) -> Result<Refined> {
+    let Some(rf) = &r.config.refinement else {
+        return Ok(Refined {
+            level: starting.level,
+            levels: None,
+            winning_level: None,
+            verdict: None,
+            simulations: 0,
+            seconds: None,
+        });
+    };
+    let grid = &r.state_grid;
+    let pairs = (grid.len() * start.params.inputs.len()) as u64;
+    let level0 = starting.level;
+    let s0 = summarize(
+        r,
+        0,
+        &level0,
+        0,
+        pairs,
+        if start.params.pairwise {
+            "solved the pairwise bound (2N samples per pair) on the starting grid"
+        } else {
+            "solved the cover bound of every pair on the starting grid"
+        },
+        starting.simulations,
+        starting.seconds,
+    );
+    let t_r = std::time::Instant::now();
+    let verdict = if start.params.pairwise && !skip && !force {
+        hopeless(r, start, grid, rf.max_levels)
+    } else {
+        None
+    };
+    if let Some(why) = &verdict {
+        tracing::warn!("refinement stops: {why}");
+    }
+    let (last, mut more, sims) = if skip || verdict.is_some() {
+        (level0, Vec::new(), 0)
+    } else {
+        finer_levels(r, exec, start, level0, rf.max_levels)?
+    };
+    let mut all = vec![s0];
+    all.append(&mut more);
+    let winning_level = won(r, &last).then(|| all.last().map(|l| l.level)).flatten();
+    Ok(Refined {
+        level: last,
+        levels: Some(all),
+        winning_level,
+        verdict,
+        simulations: sims,
+        seconds: Some(t_r.elapsed().as_secs_f64()),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -459,7 +550,11 @@ target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
     #[test]
     fn hopeless_knows_which_posts_can_serve() {
         let r = Resolved::parse(DCDC).unwrap();
-        let prep = crate::pipeline::estimate::plan_in_process(&r, 3, None).unwrap();
+        let prep = {
+            let mut exec = crate::pipeline::executor::InProcess::new(&r, None, None).unwrap();
+            let est = crate::pipeline::estimate::estimate(&r, 3, &mut exec).unwrap();
+            crate::pipeline::plan::plan(&r, 3, &est).unwrap()
+        };
         assert!(prep.params.pairwise);
         let n_pairs = r.state_grid.len() * prep.params.inputs.len();
         let check_levels = |st: PairStatus, th1: f64, th2: f64, levels: u32| {

@@ -97,7 +97,7 @@ pub fn falsify(
     let summary: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(dir.join("summary.json")).context("reading summary.json")?,
     )?;
-    let (model, _, w_bar) = crate::pipeline::plan::model_for(&r)?;
+    let (model, _, w_bar) = crate::pipeline::model::model_for(&r)?;
     let Some(model) = model else {
         bail!(
             "falsify needs a built-in simulator; `{}` is not one",

@@ -103,7 +103,7 @@ pub fn simulate(
         .with_context(|| format!("reading {}", dir.join("config.toml").display()))?;
     let r = Resolved::parse(&text).context("the run's configuration")?;
     let f = read_abstraction(&dir.join("abstraction.bin"))?;
-    let (model, info, w_bar) = crate::pipeline::plan::model_for(&r)?;
+    let (model, info, w_bar) = crate::pipeline::model::model_for(&r)?;
     let sim: Box<dyn ddabs_sim_adapters::Simulator> = match (bus, model) {
         (Some(opts), _) => Box::new(BusSimulator::connect(
             opts,

@@ -1,0 +1,67 @@
+//! The run's simulator: the built-in model named by `[system] simulator`, or the description of
+//! an external one, and the configuration's dimensions checked against it.
+
+use anyhow::{bail, Context, Result};
+use ddabs_common::config::Resolved;
+use ddabs_common::protocol;
+use ddabs_sim_adapters::{builtin, Model, SystemInfo, BUILTIN};
+
+/// Builds the model (built-in simulators only; `None` for an external simulator that serves the
+/// bus) and checks the configuration's dimensions against it. For an external simulator the
+/// dimensions come from the configuration and its replies are checked against them.
+pub fn model_for(r: &Resolved) -> Result<(Option<Model>, SystemInfo, Vec<f64>)> {
+    let sys = &r.config.system;
+    if !BUILTIN.contains(&sys.simulator.as_str()) {
+        if !protocol::keys::valid_chunk(&sys.simulator) {
+            bail!(
+                "[system] simulator {:?} is not a valid model name (letters, digits, - _ .)",
+                sys.simulator
+            );
+        }
+        let Some(tau) = sys.tau else {
+            bail!(
+                "[system] tau is required for the external simulator `{}`",
+                sys.simulator
+            );
+        };
+        let info = SystemInfo {
+            name: sys.simulator.clone(),
+            state_dim: r.n(),
+            input_dim: r.input_grid.dim(),
+            dist_dim: r.w_bar.len(),
+            tau,
+        };
+        return Ok((None, info, r.w_bar.clone()));
+    }
+    let model = builtin(&sys.simulator, sys.tau, &sys.options).context("[system]")?;
+    let info = model.sim.info();
+    if r.n() != info.state_dim {
+        bail!(
+            "[state] has {} dimensions but simulator `{}` has {} state coordinates",
+            r.n(),
+            info.name,
+            info.state_dim
+        );
+    }
+    if r.input_grid.dim() != info.input_dim {
+        bail!(
+            "[input] has {} dimensions but simulator `{}` takes {} inputs",
+            r.input_grid.dim(),
+            info.name,
+            info.input_dim
+        );
+    }
+    let w_bar = if r.w_bar.is_empty() {
+        vec![0.0; info.dist_dim]
+    } else if r.w_bar.len() == info.dist_dim {
+        r.w_bar.clone()
+    } else {
+        bail!(
+            "`disturbance.bound` has {} entries but simulator `{}` has {} disturbance coordinates",
+            r.w_bar.len(),
+            info.name,
+            info.dist_dim
+        );
+    };
+    Ok((Some(model), info, w_bar))
+}
