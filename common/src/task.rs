@@ -4,6 +4,7 @@
 use crate::cover::CoverGrid;
 use crate::grid::Grid;
 use crate::growth::{GrowthBound, GrowthParams};
+use crate::protocol::KeyedBlock;
 use crate::rng::{self, Stream};
 use serde::{Deserialize, Serialize};
 
@@ -41,18 +42,82 @@ impl SamplingParams {
         self.w_bar.len()
     }
 
-    /// Fills `xs` (N x n) and `ws` (N x n_w) with the samples of pair (cell, input):
-    /// sample k is `key(seed, Nominal, cell, input, k)`, coordinates 0..n in the cell box,
-    /// n..n+n_w in W = [-w̄, w̄]. Under the covering guarantee the samples are the points of the
-    /// cover grid over `cell × W` instead ([`CoverGrid::samples`]).
+    /// The sample space of a pair: `cell × W`, lower and upper corners (state coordinates, then
+    /// disturbance).
+    pub fn sample_box(&self, cell: usize) -> (Vec<f64>, Vec<f64>) {
+        let b = self.grid.cell_box(cell);
+        let (mut lo, mut hi) = (b.lo, b.hi);
+        lo.extend(self.w_bar.iter().map(|w| 0.0 - w));
+        hi.extend(self.w_bar.iter().copied());
+        (lo, hi)
+    }
+
+    /// The keyed draws of a pair's samples, in order, as `(stream, count)`: the pairwise bound's
+    /// `N/2` first draws then `N/2` second draws, otherwise `N` nominal samples. Under the covering
+    /// guarantee the samples are the cover grid's points, not keyed: no draws. The one place the
+    /// keys of a pair's samples are decided (the worker's requests, its recording and
+    /// [`SamplingParams::samples_of`] follow it).
+    pub fn draws(&self) -> Vec<(Stream, u64)> {
+        if self.cover.is_some() {
+            Vec::new()
+        } else if self.pairwise {
+            vec![
+                (Stream::PairFirst, self.samples / 2),
+                (Stream::PairSecond, self.samples / 2),
+            ]
+        } else {
+            vec![(Stream::Nominal, self.samples)]
+        }
+    }
+
+    /// The stream a recording names for a pair's sample block: [`crate::cover::GRID_STREAM`]
+    /// under the covering guarantee, else the first draw's.
+    pub fn recorded_stream(&self) -> u32 {
+        match self.draws().first() {
+            Some(&(stream, _)) => stream as u32,
+            None => crate::cover::GRID_STREAM,
+        }
+    }
+
+    /// The keyed blocks that ask a simulator for a pair's samples and its nominal successor
+    /// (docs/protocol.md, "Sample generator"): one block per draw over `cell × W`, the nominal
+    /// point (cell centre, w = 0) as the last block's explicit point. Not for the covering
+    /// guarantee, whose points are sent explicitly.
+    pub fn keyed_blocks(&self, cell: u32, input: u32) -> Vec<KeyedBlock> {
+        let (lo, hi) = self.sample_box(cell as usize);
+        let draws = self.draws();
+        draws
+            .iter()
+            .enumerate()
+            .map(|(i, &(stream, count))| KeyedBlock {
+                stream: stream as u64,
+                cell: cell as u64,
+                input: input as u64,
+                start: 0,
+                count,
+                lo: lo.clone(),
+                hi: hi.clone(),
+                u: self.inputs[input as usize].clone(),
+                extra: if i + 1 == draws.len() {
+                    let mut x = self.grid.center_vec(cell as usize);
+                    x.extend(std::iter::repeat_n(0.0, self.n_w()));
+                    x
+                } else {
+                    Vec::new()
+                },
+            })
+            .collect()
+    }
+
+    /// Fills `xs` (N x n) and `ws` (N x n_w) with the samples of pair (cell, input): the draws of
+    /// [`SamplingParams::draws`], sample k of a draw being `key(seed, stream, cell, input, k)`,
+    /// coordinates 0..n in the cell box, n..n+n_w in W = [-w̄, w̄]. Under the covering guarantee
+    /// the samples are the points of the cover grid over `cell × W` instead
+    /// ([`CoverGrid::samples`]).
     pub fn samples_of(&self, cell: usize, input: usize, xs: &mut Vec<f64>, ws: &mut Vec<f64>) {
         let n = self.n();
         let nw = self.n_w();
-        let b = self.grid.cell_box(cell);
-        let mut lo = b.lo.clone();
-        let mut hi = b.hi.clone();
-        lo.extend(self.w_bar.iter().map(|w| 0.0 - w));
-        hi.extend(self.w_bar.iter().copied());
+        let (lo, hi) = self.sample_box(cell);
         xs.clear();
         ws.clear();
         if let Some(g) = &self.cover {
@@ -62,14 +127,7 @@ impl SamplingParams {
             }
             return;
         }
-        let draws: &[(Stream, u64)] = if self.pairwise {
-            &[
-                (Stream::PairFirst, self.samples / 2),
-                (Stream::PairSecond, self.samples / 2),
-            ]
-        } else {
-            &[(Stream::Nominal, self.samples)]
-        };
+        let draws = self.draws();
         let total = draws.iter().map(|d| d.1 as usize).sum::<usize>();
         // room for the nominal point a caller may append
         xs.reserve((total + 1) * n);
@@ -77,7 +135,7 @@ impl SamplingParams {
         xs.resize(total * n, 0.0);
         ws.resize(total * nw, 0.0);
         let mut i = 0;
-        for &(stream, count) in draws {
+        for &(stream, count) in &draws {
             let pre = rng::prefix(self.seed, stream, cell as u64, input as u64);
             for k in 0..count {
                 // rng::point_in_box of (x, w), written in place

@@ -816,11 +816,9 @@ mod tests {
         assert_eq!(LipschitzBlock::decode(&l.encode()).unwrap(), l);
     }
 
-    #[test]
-    fn written_files_read_back_and_truncation_is_reported() {
-        let dir = std::env::temp_dir().join(format!("ddabs-rec-unit-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let mut w = Writer::create(&dir, "w1", true, Compression::Zstd).unwrap();
+    /// Three tasks of one sample block each, written with `compression`.
+    fn three_tasks(dir: &Path, name: &str, compression: Compression) -> PathBuf {
+        let mut w = Writer::create(dir, name, true, compression).unwrap();
         for t in 0..3u64 {
             let b = SampleBlock {
                 cell: t as u32,
@@ -848,7 +846,30 @@ mod tests {
             })
             .unwrap();
         }
-        let path = w.finish().unwrap();
+        w.finish().unwrap()
+    }
+
+    #[test]
+    fn a_flipped_bit_in_an_uncompressed_chunk_is_found_by_its_crc() {
+        let dir = std::env::temp_dir().join(format!("ddabs-rec-crc-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let bytes = std::fs::read(three_tasks(&dir, "w1", Compression::None)).unwrap();
+        assert!(first_damage(&bytes).is_none());
+        let mut flipped = bytes.clone();
+        flipped[bytes.len() / 3] ^= 0x04;
+        let (off, why) = first_damage(&flipped).expect("damage found");
+        assert!(
+            off < bytes.len() as u64 / 3 && why.contains("CRC"),
+            "{off} {why}"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn written_files_read_back_and_truncation_is_reported() {
+        let dir = std::env::temp_dir().join(format!("ddabs-rec-unit-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let path = three_tasks(&dir, "w1", Compression::Zstd);
         let mut n = 0;
         let rep = read_file(&path, |r| {
             if let Record::Samples(_) = r {
@@ -877,12 +898,14 @@ mod tests {
             rep.error
         );
         assert!(first_damage(&bytes).is_none());
-        // a flipped bit inside a chunk is found by its CRC, at that chunk's offset
+        // a flipped bit inside a chunk is found at that chunk's offset: by the chunk's CRC, or, in
+        // a zstd chunk, already by the decompressor (where the bit lands depends on the layout)
         let mut flipped = bytes.clone();
         flipped[bytes.len() / 3] ^= 0x04;
         let (off, why) = first_damage(&flipped).expect("damage found");
         assert!(
-            off < bytes.len() as u64 / 3 && why.contains("CRC"),
+            off < bytes.len() as u64 / 3
+                && (why.contains("CRC") || why.contains("does not decompress")),
             "{off} {why}"
         );
     }

@@ -8,6 +8,7 @@
 #![warn(missing_docs)]
 
 pub mod node;
+pub mod record;
 
 use ddabs_common::growth::growth_bound;
 use ddabs_common::lipschitz::{batch_maxima, lipschitz_points, LipschitzJob};

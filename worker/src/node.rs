@@ -7,15 +7,15 @@
 //! `ddabs/live/sim/<model>/<id>/<v>` on `ddabs/<run>/sim/<model>/<id>`, and delivers results on
 //! `ddabs/<run>/result` until the coordinator acknowledges them.
 
+use crate::record;
 use crate::{
     batch_maxima, bound_from_successors, check_pair, lipschitz_points, pair_points, solve_pairs,
     solve_pairs_with_successors,
 };
 use ddabs_common::protocol::{
-    self, keys, KeyedBlock, ResultAck, ResultBody, RunParams, SimReply, SimRequest, Task, TaskKind,
-    TaskResult, WorkReply, WorkRequest, PROTOCOL_VERSION,
+    self, keys, ResultAck, ResultBody, RunParams, SimReply, SimRequest, Task, TaskKind, TaskResult,
+    WorkReply, WorkRequest, PROTOCOL_VERSION,
 };
-use ddabs_common::rng::Stream;
 use ddabs_common::task::PairResult;
 use ddabs_sim_adapters::bus::{self, BusError};
 use ddabs_sim_adapters::Simulator;
@@ -601,325 +601,238 @@ async fn execute(
     params: &Arc<RunParams>,
     task: &Task,
 ) -> Result<(ResultBody, u64), String> {
-    let s = &params.sampling;
     match &task.kind {
-        TaskKind::Bounds { pairs } => {
-            for &(c, u) in pairs {
-                check_pair(s, c, u).map_err(|e| e.to_string())?;
-            }
-            if let Some(sim) = in_process_sim(sh, params) {
-                // the built-in simulator in this process: draw, simulate and bound each pair in
-                // one pass on the pool, as an in-process run does (no request to encode, points
-                // drawn once)
-                let sh2 = sh.clone();
-                let p2 = params.clone();
-                let pairs2 = pairs.clone();
-                let run2 = run.to_string();
-                let (task_id, revision) = (task.id, task.revision);
-                let results =
-                    tokio::task::spawn_blocking(move || -> Result<Vec<PairResult>, String> {
-                        let s = &p2.sampling;
-                        let (succ, results) = sh2
-                            .pool
-                            .install(|| {
-                                if p2.record.is_some() {
-                                    solve_pairs_with_successors(s, sim.as_ref(), &pairs2)
-                                } else {
-                                    solve_pairs(s, sim.as_ref(), &pairs2).map(|r| (Vec::new(), r))
-                                }
-                            })
-                            .map_err(|e| e.to_string())?;
-                        if let Some(spec) = &p2.record {
-                            sh2.record(&run2, spec, |w| {
-                                record_task(
-                                    w, task_id, revision, &sh2.id, s, &pairs2, &succ, &results,
-                                )
-                            })?;
-                        }
-                        Ok(results)
-                    })
-                    .await
-                    .map_err(|e| e.to_string())??;
-                return Ok((
-                    ResultBody::Bounds(results),
-                    pairs.len() as u64 * (s.samples + 1),
-                ));
-            }
-            let n = s.n();
-            let req = if s.cover.is_some() {
-                // cover-grid points are not keyed: send them explicitly
-                let (mut xs, mut us, mut ws) = (Vec::new(), Vec::new(), Vec::new());
-                for &(c, u) in pairs {
-                    let (x, w) = pair_points(s, c, u);
-                    let k = x.len() / n;
-                    for _ in 0..k {
-                        us.extend_from_slice(&s.inputs[u as usize]);
-                    }
-                    xs.extend(x);
-                    ws.extend(w);
-                }
-                SimRequest::Points { xs, us, ws }
-            } else {
-                let mut blocks = Vec::with_capacity(pairs.len());
-                for &(c, u) in pairs {
-                    let b = s.grid.cell_box(c as usize);
-                    let mut lo = b.lo.clone();
-                    let mut hi = b.hi.clone();
-                    lo.extend(s.w_bar.iter().map(|w| -w));
-                    hi.extend(s.w_bar.iter().copied());
-                    let mut extra = s.grid.center_vec(c as usize);
-                    extra.extend(std::iter::repeat_n(0.0, s.n_w()));
-                    if s.pairwise {
-                        // all first draws, then all second draws and the nominal point
-                        blocks.push(KeyedBlock {
-                            stream: Stream::PairFirst as u64,
-                            cell: c as u64,
-                            input: u as u64,
-                            start: 0,
-                            count: s.samples / 2,
-                            lo: lo.clone(),
-                            hi: hi.clone(),
-                            u: s.inputs[u as usize].clone(),
-                            extra: Vec::new(),
-                        });
-                    }
-                    blocks.push(KeyedBlock {
-                        stream: if s.pairwise {
-                            Stream::PairSecond as u64
-                        } else {
-                            Stream::Nominal as u64
-                        },
-                        cell: c as u64,
-                        input: u as u64,
-                        start: 0,
-                        count: if s.pairwise { s.samples / 2 } else { s.samples },
-                        lo,
-                        hi,
-                        u: s.inputs[u as usize].clone(),
-                        extra,
-                    });
-                }
-                SimRequest::Keyed {
-                    seed: s.seed,
-                    n: n as u32,
-                    blocks,
-                }
-            };
-            let (c0, u0) = pairs[0];
-            let what = format!(
-                "the samples of cell {c0}, input {u0} (and {} more pairs)",
-                pairs.len() - 1
-            );
-            let succ = successors(sh, run, params, req, &what, &task.kind).await?;
-            let per = (s.samples as usize + 1) * n;
-            let sh2 = sh.clone();
-            let p2 = params.clone();
-            let pairs2 = pairs.clone();
-            let run2 = run.to_string();
-            let (task_id, revision) = (task.id, task.revision);
-            let results: Vec<PairResult> =
-                tokio::task::spawn_blocking(move || -> Result<Vec<PairResult>, String> {
-                    let s = &p2.sampling;
-                    let results: Vec<PairResult> = sh2.pool.install(|| {
-                        pairs2
-                            .par_iter()
-                            .enumerate()
-                            .map(|(i, &(c, u))| {
-                                let (xs, ws) = pair_points(s, c, u);
-                                bound_from_successors(
-                                    s,
-                                    c,
-                                    u,
-                                    &xs,
-                                    &ws,
-                                    &succ[i * per..(i + 1) * per],
-                                )
-                            })
-                            .collect()
-                    });
-                    if let Some(spec) = &p2.record {
-                        // recorded before the result is sent: an acknowledged task is a recorded one
-                        sh2.record(&run2, spec, |w| {
-                            record_task(w, task_id, revision, &sh2.id, s, &pairs2, &succ, &results)
-                        })?;
-                    }
-                    Ok(results)
-                })
-                .await
-                .map_err(|e| e.to_string())??;
-            Ok((
-                ResultBody::Bounds(results),
-                pairs.len() as u64 * (s.samples + 1),
-            ))
-        }
+        TaskKind::Bounds { pairs } => bounds_task(sh, run, params, task, pairs).await,
         TaskKind::Lipschitz { input, from, to } => {
-            if *input as usize >= s.inputs.len() || *to > params.lipschitz.batches {
-                return Err(format!(
-                    "Lipschitz task outside the run: input {input}, batches {from}..{to}"
-                ));
+            lipschitz_task(sh, run, params, task, *input, *from, *to).await
+        }
+    }
+}
+
+/// A bounds task: every pair's samples simulated (in this process, or by a simulator on the
+/// bus), bounded, recorded, and returned with the simulations made.
+async fn bounds_task(
+    sh: &Arc<Shared>,
+    run: &str,
+    params: &Arc<RunParams>,
+    task: &Task,
+    pairs: &[(u32, u32)],
+) -> Result<(ResultBody, u64), String> {
+    let s = &params.sampling;
+    for &(c, u) in pairs {
+        check_pair(s, c, u).map_err(|e| e.to_string())?;
+    }
+    if let Some(sim) = in_process_sim(sh, params) {
+        return bounds_in_process(sh, run, params, task, pairs, sim).await;
+    }
+    let n = s.n();
+    let req = if s.cover.is_some() {
+        // cover-grid points are not keyed: send them explicitly
+        let (mut xs, mut us, mut ws) = (Vec::new(), Vec::new(), Vec::new());
+        for &(c, u) in pairs {
+            let (x, w) = pair_points(s, c, u);
+            let k = x.len() / n;
+            for _ in 0..k {
+                us.extend_from_slice(&s.inputs[u as usize]);
             }
-            let job =
-                params
-                    .lipschitz
-                    .job(s.seed, *input as u64, &s.inputs[*input as usize], s.n());
-            let per = job.points_per_group() * job.pairs_per_batch * s.n();
-            let sims = (*to - *from) as u64 * (per / s.n()) as u64;
-            let (maxima, succ): (Vec<f64>, Vec<f64>) = if let Some(sim) = in_process_sim(sh, params)
-            {
-                // the built-in simulator in this process: every batch drawn, simulated and
-                // reduced on the pool (successors kept only to be recorded)
-                let keep = params.record.is_some();
-                let sh2 = sh.clone();
-                let job2 = job.clone();
-                let (from, to) = (*from as usize, *to as usize);
-                let parts = tokio::task::spawn_blocking(move || {
-                    sh2.pool.install(|| {
-                        (from..to)
-                            .into_par_iter()
-                            .map(|b| {
-                                let (xs, us, ws, pts) = lipschitz_points(&job2, b);
-                                let mut succ = vec![0.0; xs.len()];
-                                sim.simulate(&xs, &us, &ws, &mut succ)?;
-                                let m = batch_maxima(&job2, &pts, &succ);
-                                Ok((m, if keep { succ } else { Vec::new() }))
-                            })
-                            .collect::<Result<Vec<_>, ddabs_sim_adapters::SimError>>()
-                    })
-                })
-                .await
-                .map_err(|e| e.to_string())?
-                .map_err(|e| format!("the local simulator: {e}"))?;
-                let (m, v): (Vec<Vec<f64>>, Vec<Vec<f64>>) = parts.into_iter().unzip();
-                (m.concat(), v.concat())
-            } else {
-                let mut xs = Vec::new();
-                let mut us = Vec::new();
-                let mut ws = Vec::new();
-                let mut pts = Vec::new();
-                for b in *from..*to {
-                    let (x, u, w, p) = lipschitz_points(&job, b as usize);
-                    xs.extend(x);
-                    us.extend(u);
-                    ws.extend(w);
-                    pts.push(p);
-                }
-                let what = format!("the Lipschitz batches {from}..{to} of input {input}");
-                let succ = successors(
-                    sh,
-                    run,
-                    params,
-                    SimRequest::Points { xs, us, ws },
-                    &what,
-                    &task.kind,
-                )
-                .await?;
-                let maxima = pts
-                    .iter()
+            xs.extend(x);
+            ws.extend(w);
+        }
+        SimRequest::Points { xs, us, ws }
+    } else {
+        let blocks = pairs
+            .iter()
+            .flat_map(|&(c, u)| s.keyed_blocks(c, u))
+            .collect();
+        SimRequest::Keyed {
+            seed: s.seed,
+            n: n as u32,
+            blocks,
+        }
+    };
+    let (c0, u0) = pairs[0];
+    let what = format!(
+        "the samples of cell {c0}, input {u0} (and {} more pairs)",
+        pairs.len() - 1
+    );
+    let succ = successors(sh, run, params, req, &what, &task.kind).await?;
+    let per = (s.samples as usize + 1) * n;
+    let sh2 = sh.clone();
+    let p2 = params.clone();
+    let pairs2 = pairs.to_vec();
+    let run2 = run.to_string();
+    let (task_id, revision) = (task.id, task.revision);
+    let results: Vec<PairResult> =
+        tokio::task::spawn_blocking(move || -> Result<Vec<PairResult>, String> {
+            let s = &p2.sampling;
+            let results: Vec<PairResult> = sh2.pool.install(|| {
+                pairs2
+                    .par_iter()
                     .enumerate()
-                    .flat_map(|(i, p)| batch_maxima(&job, p, &succ[i * per..(i + 1) * per]))
-                    .collect();
-                (maxima, succ)
-            };
-            if let Some(spec) = &params.record {
-                sh.record(run, spec, |w| {
-                    for (i, b) in (*from..*to).enumerate() {
-                        w.lipschitz_block(&ddabs_recordings::LipschitzBlock {
-                            input: *input,
-                            batch: b,
-                            task: task.id,
-                            pairs: job.pairs_per_batch as u32,
-                            n: s.n() as u16,
-                            points_per_pair: job.points_per_group() as u16,
-                            successors: succ[i * per..(i + 1) * per].to_vec(),
-                        })?;
-                    }
-                    w.task_done(&ddabs_recordings::TaskRecord {
-                        task: task.id,
-                        revision: task.revision,
-                        worker: sh.id.clone(),
-                        kind: "lipschitz".into(),
-                        pairs: Vec::new(),
-                        batches: Some((*input, *from, *to)),
-                        simulations: sims,
+                    .map(|(i, &(c, u))| {
+                        let (xs, ws) = pair_points(s, c, u);
+                        bound_from_successors(s, c, u, &xs, &ws, &succ[i * per..(i + 1) * per])
                     })
+                    .collect()
+            });
+            if let Some(spec) = &p2.record {
+                // recorded before the result is sent: an acknowledged task is a recorded one
+                sh2.record(&run2, spec, |w| {
+                    let meta = record::TaskMeta {
+                        task: task_id,
+                        revision,
+                        worker: &sh2.id,
+                    };
+                    record::bounds_task(w, &meta, s, &pairs2, &succ, &results)
                 })?;
             }
-            Ok((ResultBody::Lipschitz(maxima), sims))
-        }
-    }
+            Ok(results)
+        })
+        .await
+        .map_err(|e| e.to_string())??;
+    Ok((
+        ResultBody::Bounds(results),
+        pairs.len() as u64 * (s.samples + 1),
+    ))
 }
 
-/// Records a bounds task (its sample blocks and bounds, then that it is done).
-#[allow(clippy::too_many_arguments)]
-fn record_task(
-    w: &mut ddabs_recordings::Writer,
-    task: u64,
-    revision: u32,
-    worker: &str,
-    s: &ddabs_common::task::SamplingParams,
+/// A bounds task with the built-in simulator in this process: draw, simulate and bound each pair
+/// in one pass on the pool, as an in-process run does (no request to encode, points drawn once).
+async fn bounds_in_process(
+    sh: &Arc<Shared>,
+    run: &str,
+    params: &Arc<RunParams>,
+    task: &Task,
     pairs: &[(u32, u32)],
-    succ: &[f64],
-    results: &[PairResult],
-) -> Result<(), ddabs_recordings::RecordingError> {
-    record_bounds(w, task, revision, s, pairs, succ, results)?;
-    w.task_done(&ddabs_recordings::TaskRecord {
-        task,
-        revision,
-        worker: worker.to_string(),
-        kind: "bounds".into(),
-        pairs: pairs.to_vec(),
-        batches: None,
-        simulations: pairs.len() as u64 * (s.samples + 1),
-    })
-}
-
-/// Writes a bounds task's samples and growth bounds to a recording.
-pub fn record_bounds(
-    w: &mut ddabs_recordings::Writer,
-    task: u64,
-    revision: u32,
-    s: &ddabs_common::task::SamplingParams,
-    pairs: &[(u32, u32)],
-    succ: &[f64],
-    results: &[PairResult],
-) -> Result<(), ddabs_recordings::RecordingError> {
-    let n = s.n();
-    let per = (s.samples as usize + 1) * n;
-    for (i, (&(c, u), r)) in pairs.iter().zip(results).enumerate() {
-        w.sample_block_from(
-            &ddabs_recordings::SampleBlock {
-                cell: c,
-                input: u,
-                stream: if s.cover.is_some() {
-                    ddabs_common::cover::GRID_STREAM
-                } else if s.pairwise {
-                    Stream::PairFirst as u32
+    sim: Arc<dyn Simulator>,
+) -> Result<(ResultBody, u64), String> {
+    let s = &params.sampling;
+    // the built-in simulator in this process: draw, simulate and bound each pair in
+    // one pass on the pool, as an in-process run does (no request to encode, points
+    // drawn once)
+    let sh2 = sh.clone();
+    let p2 = params.clone();
+    let pairs2 = pairs.to_vec();
+    let run2 = run.to_string();
+    let (task_id, revision) = (task.id, task.revision);
+    let results = tokio::task::spawn_blocking(move || -> Result<Vec<PairResult>, String> {
+        let s = &p2.sampling;
+        let (succ, results) = sh2
+            .pool
+            .install(|| {
+                if p2.record.is_some() {
+                    solve_pairs_with_successors(s, sim.as_ref(), &pairs2)
                 } else {
-                    Stream::Nominal as u32
-                },
-                task,
-                revision,
-                start: 0,
-                count: s.samples as u32,
-                n: n as u16,
-                n_w: s.n_w() as u16,
-                successors: Vec::new(),
-            },
-            &succ[i * per..(i + 1) * per],
-        )?;
-        let b = &r.bound;
-        w.bound(&ddabs_recordings::BoundRecord {
-            task,
-            revision,
-            cell: c,
-            input: u,
-            status: b.status.name().to_string(),
-            center: b.center.clone(),
-            radius: b.radius.clone(),
-            theta2: b.theta2.clone(),
-            theta1: b.theta1.clone(),
-            max_slope: b.max_slope,
+                    solve_pairs(s, sim.as_ref(), &pairs2).map(|r| (Vec::new(), r))
+                }
+            })
+            .map_err(|e| e.to_string())?;
+        if let Some(spec) = &p2.record {
+            sh2.record(&run2, spec, |w| {
+                let meta = record::TaskMeta {
+                    task: task_id,
+                    revision,
+                    worker: &sh2.id,
+                };
+                record::bounds_task(w, &meta, s, &pairs2, &succ, &results)
+            })?;
+        }
+        Ok(results)
+    })
+    .await
+    .map_err(|e| e.to_string())??;
+    Ok((
+        ResultBody::Bounds(results),
+        pairs.len() as u64 * (s.samples + 1),
+    ))
+}
+
+/// A Lipschitz task: batches `from..to` of input `input`'s estimation simulated, reduced to
+/// their maxima, recorded, and returned with the simulations made.
+async fn lipschitz_task(
+    sh: &Arc<Shared>,
+    run: &str,
+    params: &Arc<RunParams>,
+    task: &Task,
+    input: u32,
+    from: u32,
+    to: u32,
+) -> Result<(ResultBody, u64), String> {
+    let s = &params.sampling;
+    if input as usize >= s.inputs.len() || to > params.lipschitz.batches {
+        return Err(format!(
+            "Lipschitz task outside the run: input {input}, batches {from}..{to}"
+        ));
+    }
+    let job = params
+        .lipschitz
+        .job(s.seed, input as u64, &s.inputs[input as usize], s.n());
+    let per = job.points_per_group() * job.pairs_per_batch * s.n();
+    let sims = (to - from) as u64 * (per / s.n()) as u64;
+    let (maxima, succ): (Vec<f64>, Vec<f64>) = if let Some(sim) = in_process_sim(sh, params) {
+        // the built-in simulator in this process: every batch drawn, simulated and
+        // reduced on the pool (successors kept only to be recorded)
+        let keep = params.record.is_some();
+        let sh2 = sh.clone();
+        let job2 = job.clone();
+        let (from, to) = (from as usize, to as usize);
+        let parts = tokio::task::spawn_blocking(move || {
+            sh2.pool.install(|| {
+                (from..to)
+                    .into_par_iter()
+                    .map(|b| {
+                        let (xs, us, ws, pts) = lipschitz_points(&job2, b);
+                        let mut succ = vec![0.0; xs.len()];
+                        sim.simulate(&xs, &us, &ws, &mut succ)?;
+                        let m = batch_maxima(&job2, &pts, &succ);
+                        Ok((m, if keep { succ } else { Vec::new() }))
+                    })
+                    .collect::<Result<Vec<_>, ddabs_sim_adapters::SimError>>()
+            })
+        })
+        .await
+        .map_err(|e| e.to_string())?
+        .map_err(|e| format!("the local simulator: {e}"))?;
+        let (m, v): (Vec<Vec<f64>>, Vec<Vec<f64>>) = parts.into_iter().unzip();
+        (m.concat(), v.concat())
+    } else {
+        let mut xs = Vec::new();
+        let mut us = Vec::new();
+        let mut ws = Vec::new();
+        let mut pts = Vec::new();
+        for b in from..to {
+            let (x, u, w, p) = lipschitz_points(&job, b as usize);
+            xs.extend(x);
+            us.extend(u);
+            ws.extend(w);
+            pts.push(p);
+        }
+        let what = format!("the Lipschitz batches {from}..{to} of input {input}");
+        let succ = successors(
+            sh,
+            run,
+            params,
+            SimRequest::Points { xs, us, ws },
+            &what,
+            &task.kind,
+        )
+        .await?;
+        let maxima = pts
+            .iter()
+            .enumerate()
+            .flat_map(|(i, p)| batch_maxima(&job, p, &succ[i * per..(i + 1) * per]))
+            .collect();
+        (maxima, succ)
+    };
+    if let Some(spec) = &params.record {
+        sh.record(run, spec, |w| {
+            let meta = record::TaskMeta {
+                task: task.id,
+                revision: task.revision,
+                worker: &sh.id,
+            };
+            record::lipschitz_task(w, &meta, &job, from..to, &succ)
         })?;
     }
-    Ok(())
+    Ok((ResultBody::Lipschitz(maxima), sims))
 }

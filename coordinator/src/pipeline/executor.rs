@@ -9,6 +9,7 @@ use ddabs_common::config::Resolved;
 use ddabs_common::lipschitz::LipschitzJob;
 use ddabs_common::protocol::RecordSpec;
 use ddabs_common::task::{PairResult, SamplingParams};
+use ddabs_worker::record::{self, TaskMeta};
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
@@ -113,26 +114,13 @@ impl Executor for InProcess {
                 .with_context(|| format!("Lipschitz estimation for input {}", job.input_index))?;
             if let Some(w) = &mut self.recorder {
                 self.task += 1;
-                for (b, (_, succ)) in per.iter().enumerate() {
-                    w.lipschitz_block(&ddabs_recordings::LipschitzBlock {
-                        input: job.input_index as u32,
-                        batch: b as u32,
-                        task: self.task,
-                        pairs: job.pairs_per_batch as u32,
-                        n: job.n as u16,
-                        points_per_pair: job.points_per_group() as u16,
-                        successors: succ.clone(),
-                    })?;
-                }
-                w.task_done(&ddabs_recordings::TaskRecord {
+                let meta = TaskMeta {
                     task: self.task,
                     revision: ddabs_common::protocol::revision::ESTIMATION,
-                    worker: "inprocess".into(),
-                    kind: "lipschitz".into(),
-                    pairs: Vec::new(),
-                    batches: Some((job.input_index as u32, 0, job.batches as u32)),
-                    simulations: job.simulations(),
-                })?;
+                    worker: "inprocess",
+                };
+                let succ: Vec<f64> = per.iter().flat_map(|(_, s)| s.iter().copied()).collect();
+                record::lipschitz_task(w, &meta, job, 0..job.batches as u32, &succ)?;
             }
             out.push(per.into_iter().flat_map(|(m, _)| m).collect());
         }
@@ -158,18 +146,12 @@ impl Executor for InProcess {
                     let (succ, results) = self
                         .pool
                         .install(|| ddabs_worker::solve_pairs_with_successors(params, sim, t))?;
-                    ddabs_worker::node::record_bounds(
-                        w, self.task, revision, params, t, &succ, &results,
-                    )?;
-                    w.task_done(&ddabs_recordings::TaskRecord {
+                    let meta = TaskMeta {
                         task: self.task,
                         revision,
-                        worker: "inprocess".into(),
-                        kind: "bounds".into(),
-                        pairs: t.to_vec(),
-                        batches: None,
-                        simulations: t.len() as u64 * (params.samples + 1),
-                    })?;
+                        worker: "inprocess",
+                    };
+                    record::bounds_task(w, &meta, params, t, &succ, &results)?;
                     for res in results {
                         sink(res)?;
                     }

@@ -654,52 +654,8 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate) -> Result<Prepared> {
         let delta = cp.m_delta;
         (ls, source, Vec::new(), delta, lip_sims, Some(cp))
     } else {
-        match r.given_lipschitz() {
-            _ if matches!(gb, GrowthBoundKind::Model | GrowthBoundKind::Exact) => (
-                vec![0.0; n_u],
-                LipschitzSource::NotUsed,
-                Vec::new(),
-                None,
-                0u64,
-                None,
-            ),
-            Some(l) => (l, LipschitzSource::Given, Vec::new(), None, 0u64, None),
-            None => {
-                let delta = est.estimation.spec.delta;
-                let jobs = &est.estimation.jobs;
-                let all = &est.maxima;
-                if all.len() != jobs.len() || jobs.len() != n_u {
-                    bail!(
-                        "the Lipschitz estimation returned maxima for {} of {n_u} inputs",
-                        all.len()
-                    );
-                }
-                let mut ls = Vec::with_capacity(n_u);
-                let mut fits = Vec::with_capacity(n_u);
-                for (ui, m) in all.iter().enumerate() {
-                    if m.iter().any(|v| !v.is_finite()) {
-                        bail!(
-                            "Lipschitz estimation for input {ui} ({:?}): the simulator returned non-finite successors",
-                            inputs[ui]
-                        );
-                    }
-                    let fit = fit_reverse_weibull(m);
-                    // a relative margin of 1e-9 covers floating-point rounding of the slopes (a
-                    // linear system's slopes tie with the estimate up to rounding)
-                    ls.push(fit.estimate * (1.0 + 1e-9));
-                    fits.push(fit);
-                }
-                let sims = jobs.iter().map(|j| j.simulations()).sum();
-                (
-                    ls,
-                    LipschitzSource::Estimated,
-                    fits,
-                    Some(delta),
-                    sims,
-                    None,
-                )
-            }
-        }
+        let (l, source, fits, delta, sims) = lipschitz_constants(r, est, &inputs)?;
+        (l, source, fits, delta, sims, None)
     };
     let lipschitz_seconds = est.seconds;
     let biases: Vec<Bias> = if cover_mode || gb.sample_free() || gb == GrowthBoundKind::Pac {
@@ -856,34 +812,8 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate) -> Result<Prepared> {
         .map(|lg| (lg.len() * n_u) as u64 * if pairwise { 1 } else { samples_per_pair + 1 })
         .sum();
     let simulations = pairs * (samples_per_pair + 1) + lip_sims + finer;
-    let refinement = refining.then(|| RefinementPlan {
-        max_levels: levels,
-        factor: 2,
-        bound: if pairwise {
-            "pairwise: 2N samples per coarse pair once; every finer cell gets theta_1 r + theta_2 around its own \
-             nominal successor"
-                .into()
-        } else {
-            "cover: each level re-solves (nominal cover bound) every pair of the cells not yet winning; cells \
-             inside the previous level's winning domain keep their parent's post"
-                .into()
-        },
-        objective_radius: if pairwise {
-            finest_radius.clone()
-        } else {
-            radius.clone()
-        },
-        levels: level_grids
-            .iter()
-            .enumerate()
-            .map(|(l, lg)| LevelPlan {
-                level: l as u32,
-                eta: lg.eta.clone(),
-                cells: lg.len(),
-                cells_per_dim: lg.n.clone(),
-            })
-            .collect(),
-    });
+    let refinement =
+        refining.then(|| refinement_plan(levels, pairwise, &level_grids, &finest_radius, &radius));
     if pairwise {
         warnings.push(format!(
             "refinement reuses the pairwise bound: two draws may differ by the whole disturbance range, so a valid \
@@ -891,13 +821,7 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate) -> Result<Prepared> {
             biases.iter().map(|b| b.gamma).collect::<Vec<_>>()
         ));
     }
-    // recording estimate (docs/recording.md): per pair a sample block (36-byte header, the N
-    // successors and the nominal one) and its growth bound as JSON (about 150 + 50n bytes), each with
-    // 31 bytes of MCAP message header; per Lipschitz point its successor; plus task messages
-    let recording_bytes = pairs
-        * (36 + 31 + 8 * n as u64 * (samples_per_pair + 1) + 31 + 150 + 50 * n as u64)
-        + lip_sims * 8 * n as u64
-        + pairs / 64 * 600;
+    let recording_bytes = recording_bytes(pairs, n, samples_per_pair, lip_sims);
     let plan = Plan {
         simulator: info.name.clone(),
         n,
@@ -1430,6 +1354,110 @@ impl Plan {
             s.push_str(&format!("warning: {w}\n"));
         }
         s
+    }
+}
+
+/// L(u) under the scenario guarantee: not used by the model and exact baselines, given by the
+/// configuration, or fitted to the estimate's batch maxima (a reverse Weibull per input, its
+/// estimate with a relative margin of 1e-9). Gives (L, source, fits, δ, simulations).
+#[allow(clippy::type_complexity)]
+fn lipschitz_constants(
+    r: &Resolved,
+    est: &Estimate,
+    inputs: &[Vec<f64>],
+) -> Result<(Vec<f64>, LipschitzSource, Vec<WeibullFit>, Option<f64>, u64)> {
+    let n_u = inputs.len();
+    let gb = r.config.growth.growth_bound;
+    if matches!(gb, GrowthBoundKind::Model | GrowthBoundKind::Exact) {
+        return Ok((
+            vec![0.0; n_u],
+            LipschitzSource::NotUsed,
+            Vec::new(),
+            None,
+            0,
+        ));
+    }
+    if let Some(l) = r.given_lipschitz() {
+        return Ok((l, LipschitzSource::Given, Vec::new(), None, 0));
+    }
+    let jobs = &est.estimation.jobs;
+    let all = &est.maxima;
+    if all.len() != jobs.len() || jobs.len() != n_u {
+        bail!(
+            "the Lipschitz estimation returned maxima for {} of {n_u} inputs",
+            all.len()
+        );
+    }
+    let mut ls = Vec::with_capacity(n_u);
+    let mut fits = Vec::with_capacity(n_u);
+    for (ui, m) in all.iter().enumerate() {
+        if m.iter().any(|v| !v.is_finite()) {
+            bail!(
+                "Lipschitz estimation for input {ui} ({:?}): the simulator returned non-finite successors",
+                inputs[ui]
+            );
+        }
+        let fit = fit_reverse_weibull(m);
+        // a relative margin of 1e-9 covers floating-point rounding of the slopes (a linear
+        // system's slopes tie with the estimate up to rounding)
+        ls.push(fit.estimate * (1.0 + 1e-9));
+        fits.push(fit);
+    }
+    let sims = jobs.iter().map(|j| j.simulations()).sum();
+    Ok((
+        ls,
+        LipschitzSource::Estimated,
+        fits,
+        Some(est.estimation.spec.delta),
+        sims,
+    ))
+}
+
+/// The recording's expected size (docs/recording.md): per pair a sample block (36-byte header,
+/// the N successors and the nominal one) and its growth bound as JSON (about 150 + 50n bytes),
+/// each with 31 bytes of MCAP message header; per Lipschitz point its successor; plus task
+/// messages.
+fn recording_bytes(pairs: u64, n: usize, samples_per_pair: u64, lip_sims: u64) -> u64 {
+    pairs * (36 + 31 + 8 * n as u64 * (samples_per_pair + 1) + 31 + 150 + 50 * n as u64)
+        + lip_sims * 8 * n as u64
+        + pairs / 64 * 600
+}
+
+/// The refinement part of the plan: the levels' grids and how each level is bounded.
+fn refinement_plan(
+    levels: u32,
+    pairwise: bool,
+    level_grids: &[ddabs_common::grid::Grid],
+    finest_radius: &[f64],
+    radius: &[f64],
+) -> RefinementPlan {
+    RefinementPlan {
+        max_levels: levels,
+        factor: 2,
+        bound: if pairwise {
+            "pairwise: 2N samples per coarse pair once; every finer cell gets theta_1 r + theta_2 around its own \
+             nominal successor"
+                .into()
+        } else {
+            "cover: each level re-solves (nominal cover bound) every pair of the cells not yet winning; cells \
+             inside the previous level's winning domain keep their parent's post"
+                .into()
+        },
+        objective_radius: if pairwise {
+            finest_radius.to_vec()
+        } else {
+            radius.to_vec()
+        },
+        levels: level_grids
+            .iter()
+            .enumerate()
+            .map(|(l, lg)| LevelPlan {
+                level: l as u32,
+                eta: lg.eta.clone(),
+                cells: lg.len(),
+                cells_per_dim: lg.n.clone(),
+            })
+            .collect(),
     }
 }
 
