@@ -15,7 +15,16 @@
 
 #![warn(missing_docs)]
 
-pub mod bus;
+/// The one way ddabs builds a thread pool: `threads` threads, or rayon's default (one per core)
+/// when `None` or 0. Every role's parallel work runs in such a pool, never in rayon's global one.
+pub fn thread_pool(
+    threads: Option<usize>,
+) -> Result<rayon::ThreadPool, rayon::ThreadPoolBuildError> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.unwrap_or(0))
+        .build()
+}
+
 pub mod node;
 
 use nalgebra::{DMatrix, DVector};

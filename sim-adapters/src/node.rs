@@ -5,8 +5,8 @@
 //! are decoded and validated before anything is computed; simulation runs on a rayon pool, never
 //! on Zenoh's threads.
 
-use crate::bus::BusError;
 use crate::Simulator;
+use ddabs_bus::BusError;
 use ddabs_common::protocol::{self, keys, KeyedBlock, SimInfo, SimReply, SimRequest};
 use ddabs_common::rng;
 use rayon::prelude::*;
@@ -59,7 +59,7 @@ pub async fn serve_with_fault(
         return Err(BusError::Config(format!("bad model name {model:?}")));
     }
     let pool = Arc::new(build_pool(threads)?);
-    let id = crate::bus::node_id("sim");
+    let id = ddabs_bus::node_id("sim");
     let queryable = session
         .declare_queryable(keys::sim("*", &model, &id))
         .await
@@ -110,11 +110,7 @@ pub async fn serve_with_fault(
 }
 
 fn build_pool(threads: Option<usize>) -> Result<rayon::ThreadPool, BusError> {
-    let mut pool = rayon::ThreadPoolBuilder::new();
-    if let Some(t) = threads {
-        pool = pool.num_threads(t);
-    }
-    pool.build().map_err(|e| BusError::Config(e.to_string()))
+    crate::thread_pool(threads).map_err(|e| BusError::Config(e.to_string()))
 }
 
 /// Decodes, validates and answers one request (never panics on remote input).

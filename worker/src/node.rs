@@ -12,12 +12,12 @@ use crate::{
     batch_maxima, bound_from_successors, check_pair, lipschitz_points, pair_points, solve_pairs,
     solve_pairs_with_successors,
 };
+use ddabs_bus::{self as bus, BusError};
 use ddabs_common::protocol::{
     self, keys, ResultAck, ResultBody, RunParams, SimReply, SimRequest, Task, TaskKind, TaskResult,
     WorkReply, WorkRequest, PROTOCOL_VERSION,
 };
 use ddabs_common::task::PairResult;
-use ddabs_sim_adapters::bus::{self, BusError};
 use ddabs_sim_adapters::Simulator;
 use rayon::prelude::*;
 use std::collections::HashMap;
@@ -197,9 +197,7 @@ pub async fn run_worker(
     stop: impl std::future::Future<Output = ()>,
 ) -> Result<(), BusError> {
     let id = bus::node_id("worker");
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(opts.threads.max(1))
-        .build()
+    let pool = ddabs_sim_adapters::thread_pool(Some(opts.threads.max(1)))
         .map_err(|e| BusError::Config(e.to_string()))?;
     let _token = session
         .liveliness()

@@ -4,6 +4,7 @@
 
 use crate::pipeline::executor::Executor;
 use anyhow::{anyhow, bail, Result};
+use ddabs_bus as bus;
 use ddabs_common::config::Resolved;
 use ddabs_common::growth::GrowthParams;
 use ddabs_common::lipschitz::LipschitzJob;
@@ -13,7 +14,6 @@ use ddabs_common::protocol::{
     WorkRequest,
 };
 use ddabs_common::task::{PairResult, SamplingParams};
-use ddabs_sim_adapters::bus;
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};

@@ -2,8 +2,8 @@
 //! themselves are in `commands`).
 
 use clap::{Parser, Subcommand};
+use ddabs_bus::BusOptions;
 use ddabs_coordinator::pipeline::run::RecordMode;
-use ddabs_sim_adapters::bus::BusOptions;
 use std::path::PathBuf;
 
 /// MCAP chunk compression.

@@ -77,11 +77,7 @@ fn plan(a: PlanArgs) -> Result<()> {
         seed,
     } = a;
     let r = load(&config)?;
-    let mut pool = rayon::ThreadPoolBuilder::new();
-    if let Some(t) = threads {
-        pool = pool.num_threads(t);
-    }
-    let pool = pool.build()?;
+    let pool = ddabs_sim_adapters::thread_pool(threads)?;
     let prep = pool.install(|| plan_in_process(&r, seed.unwrap_or(r.config.seed), threads))?;
     if json {
         println!("{}", serde_json::to_string_pretty(&prep.plan)?);
@@ -354,7 +350,7 @@ fn worker(a: WorkerArgs) -> Result<()> {
     } = a;
     let rt = runtime()?;
     rt.block_on(async {
-        let session = ddabs_sim_adapters::bus::open(&bus.options()).await?;
+        let session = ddabs_bus::open(&bus.options()).await?;
         let threads = threads.unwrap_or_else(|| {
             std::thread::available_parallelism()
                 .map(|n| n.get())
@@ -383,7 +379,7 @@ fn router(a: RouterArgs) -> Result<()> {
     }
     let rt = runtime()?;
     rt.block_on(async {
-        let session = ddabs_sim_adapters::bus::open(&bus.options()).await?;
+        let session = ddabs_bus::open(&bus.options()).await?;
         tracing::info!(
             endpoints = bus.listen.join(", "),
             id = %session.zid(),
@@ -410,7 +406,7 @@ fn sim(a: SimArgs) -> Result<()> {
     let m = ddabs_sim_adapters::builtin(&model, tau, &toml::Table::new())?;
     let rt = runtime()?;
     rt.block_on(async {
-        let session = ddabs_sim_adapters::bus::open(&bus.options()).await?;
+        let session = ddabs_bus::open(&bus.options()).await?;
         let sim: std::sync::Arc<dyn ddabs_sim_adapters::Simulator> = std::sync::Arc::from(m.sim);
         ddabs_sim_adapters::node::serve_with_fault(session, model, sim, threads, fault, async {
             let _ = tokio::signal::ctrl_c().await;

@@ -191,10 +191,7 @@ fn baseline_bounds(
     let m = m.context("this growth bound needs a built-in model")?;
     let kind = plan.growth_bound;
     let radius0 = grid.radius();
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads.unwrap_or(0))
-        .build()
-        .context("building the thread pool")?;
+    let pool = ddabs_sim_adapters::thread_pool(threads).context("building the thread pool")?;
     let results: Vec<(Vec<f64>, Vec<f64>)> = pool.install(|| {
         (0..pairs.status.len())
             .into_par_iter()

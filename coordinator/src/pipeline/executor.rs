@@ -53,10 +53,6 @@ impl InProcess {
                 r.config.system.simulator
             );
         };
-        let mut pool = rayon::ThreadPoolBuilder::new();
-        if let Some(t) = threads {
-            pool = pool.num_threads(t);
-        }
         let recorder = match &record {
             Some(spec) => Some(ddabs_recordings::Writer::create(
                 Path::new(&spec.dir),
@@ -72,7 +68,7 @@ impl InProcess {
         };
         Ok(InProcess {
             sim: model.sim,
-            pool: pool.build().context("building the thread pool")?,
+            pool: ddabs_sim_adapters::thread_pool(threads).context("building the thread pool")?,
             recorder,
             task: 0,
         })

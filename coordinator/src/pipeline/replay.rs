@@ -30,10 +30,6 @@ impl ReplayExecutor {
         if files.is_empty() {
             bail!("{} holds no MCAP files", dir.display());
         }
-        let mut pool = rayon::ThreadPoolBuilder::new();
-        if let Some(t) = threads {
-            pool = pool.num_threads(t);
-        }
         let recorded_cover = Manifest::read(dir).ok().and_then(|m| {
             let c = m.plan.get("cover")?.get("counts")?.as_array()?.clone();
             c.iter()
@@ -42,7 +38,7 @@ impl ReplayExecutor {
         });
         Ok(ReplayExecutor {
             files,
-            pool: pool.build()?,
+            pool: ddabs_sim_adapters::thread_pool(threads)?,
             recorded_cover,
         })
     }

@@ -97,7 +97,7 @@ pub fn simulate(
     seed: u64,
     hold_input: Option<&[f64]>,
     out: &Path,
-    bus: Option<&ddabs_sim_adapters::bus::BusOptions>,
+    bus: Option<&ddabs_bus::BusOptions>,
 ) -> Result<Outcome> {
     let text = std::fs::read_to_string(dir.join("config.toml"))
         .with_context(|| format!("reading {}", dir.join("config.toml").display()))?;
@@ -274,7 +274,7 @@ pub struct BusSimulator {
 impl BusSimulator {
     /// Joins the bus and picks a live simulator of `model` (waiting up to `wait`).
     pub fn connect(
-        opts: &ddabs_sim_adapters::bus::BusOptions,
+        opts: &ddabs_bus::BusOptions,
         model: &str,
         info: ddabs_sim_adapters::SystemInfo,
         wait: std::time::Duration,
@@ -282,7 +282,7 @@ impl BusSimulator {
         use ddabs_common::protocol::keys;
         let rt = crate::bus::embedded::runtime()?;
         let session = rt
-            .block_on(ddabs_sim_adapters::bus::open(opts))
+            .block_on(ddabs_bus::open(opts))
             .context("joining the bus")?;
         let prefix = format!("{}/live/sim/{model}", keys::ROOT);
         let start = std::time::Instant::now();
@@ -359,7 +359,7 @@ impl ddabs_sim_adapters::Simulator for BusSimulator {
         let key = keys::sim("simulate", &self.model, &self.id);
         let reply = self
             .rt
-            .block_on(ddabs_sim_adapters::bus::query(
+            .block_on(ddabs_bus::query(
                 &self.session,
                 &key,
                 protocol::encode(&req),

@@ -1,5 +1,9 @@
-//! Zenoh sessions for ddabs roles: explicit endpoints, multicast scouting off, and the options
-//! every role shares (`--listen`, `--connect`, `--zenoh-config`).
+//! `ddabs-bus`: the Zenoh plumbing every ddabs role shares — sessions with explicit endpoints
+//! and multicast scouting off, the options of `--listen`, `--connect` and `--zenoh-config`, node
+//! ids and the reliable, blocking query. It knows no message of the protocol (those are
+//! `ddabs_common::protocol`), only how bytes travel.
+
+#![warn(missing_docs)]
 
 use std::path::PathBuf;
 use std::time::Duration;
