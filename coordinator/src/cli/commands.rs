@@ -268,16 +268,14 @@ fn simulate(a: SimulateArgs) -> Result<()> {
     } = a;
     let opts = bus.options();
     let on_bus = !opts.connect.is_empty() || !opts.listen.is_empty() || opts.config_file.is_some();
-    let o = ddabs_coordinator::tools::simulate::simulate(
-        &dir,
-        &from,
+    let cl = ddabs_coordinator::tools::simulate::ClosedLoop {
+        x0: &from,
         steps,
         disturbance,
         seed,
-        hold_input.as_deref(),
-        &out,
-        on_bus.then_some(&opts),
-    )?;
+        hold_input: hold_input.as_deref(),
+    };
+    let o = ddabs_coordinator::tools::simulate::simulate(&dir, &cl, &out, on_bus.then_some(&opts))?;
     if json {
         println!("{}", serde_json::to_string_pretty(&o)?);
     } else {

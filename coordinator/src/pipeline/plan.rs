@@ -345,21 +345,34 @@ pub fn post_can_fit(lam: &[f64], widths: &[f64], extent: &[f64]) -> bool {
     (0..lam.len()).all(|k| 2.0 * lam[k] <= widths[k] + 1e-9 * extent[k])
 }
 
-/// The bias's (or the padding's) consequences per input, and the verdict. `lams[u][k]` is the
-/// smallest post radius input u can have in coordinate k.
-#[allow(clippy::too_many_arguments)]
-fn diagnose(
-    grid: &ddabs_common::grid::Grid,
-    w_bar: &[f64],
-    biases: &[Bias],
-    lams: &[Vec<f64>],
-    cover: Option<&CoverPlan>,
-    target: Option<&[f64]>,
+/// What the diagnosis looks at.
+struct Diagnosis<'a> {
+    grid: &'a ddabs_common::grid::Grid,
+    w_bar: &'a [f64],
+    biases: &'a [Bias],
+    /// `lams[u][k]`: the smallest post radius input u can have in coordinate k.
+    lams: &'a [Vec<f64>],
+    cover: Option<&'a CoverPlan>,
+    /// The target's widths, for reach-type games.
+    target: Option<&'a [f64]>,
     epsilon: f64,
     beta_program: f64,
     q: u32,
-    warnings: &mut Vec<String>,
-) -> (Vec<InputDiagnostic>, Verdict) {
+}
+
+/// The bias's (or the padding's) consequences per input, and the verdict.
+fn diagnose(d: &Diagnosis, warnings: &mut Vec<String>) -> (Vec<InputDiagnostic>, Verdict) {
+    let Diagnosis {
+        grid,
+        w_bar,
+        biases,
+        lams,
+        cover,
+        target,
+        epsilon,
+        beta_program,
+        q,
+    } = *d;
     let n = grid.dim();
     let r = grid.radius();
     // the domain a post must stay in: X for tile grids, SCOTS's extent for scots grids
@@ -658,144 +671,53 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate) -> Result<Prepared> {
         (l, source, fits, delta, sims, None)
     };
     let lipschitz_seconds = est.seconds;
-    let biases: Vec<Bias> = if cover_mode || gb.sample_free() || gb == GrowthBoundKind::Pac {
-        // no bias: the covering guarantee pads instead; the baselines have none
-        Vec::new()
-    } else {
-        lipschitz
-            .iter()
-            .map(|&l| bias_for(g, pairwise, l, &radius, &w_bar))
-            .collect()
-    };
-    let gamma_inverse = biases
-        .first()
-        .map(|b| b.kind)
-        .unwrap_or(InverseKind::ClosedForm);
-    if gamma_inverse == InverseKind::Piecewise && g.bias == BiasMode::PaperCode {
-        warnings.push(format!(
-            "bias = \"paper-code\": the authors' closed-form bias gamma = {:?} is used outside its range (its eps-ball \
-             is wider than a side of cell x W); THE BOUND IS NOT VALID HERE — the valid gamma would be larger. This \
-             run only reproduces the paper's numbers",
-            biases.iter().map(|b| b.gamma).collect::<Vec<_>>()
-        ));
-    } else if gamma_inverse == InverseKind::Piecewise {
-        warnings.push(format!(
-            "the paper's closed-form bias is not valid here (its eps-ball is wider than a side of cell x W): \
-             it would give gamma = {:?}; the valid gamma is {:?}",
-            biases.iter().map(|b| b.gamma_closed_form).collect::<Vec<_>>(),
-            biases.iter().map(|b| b.gamma).collect::<Vec<_>>()
-        ));
-    }
-    let growth: Vec<GrowthParams> = (0..n_u)
-        .map(|u| GrowthParams {
-            form: g.bound_form,
-            objective: g.objective,
-            radius_mode: g.radius,
-            gamma: biases.get(u).map(|b| b.gamma).unwrap_or(0.0),
-            lipschitz: lipschitz[u],
-            theta_max: r.theta_max.clone(),
-            cell_radius: radius.clone(),
-            weight_radius: if pairwise {
-                finest_radius.clone()
-            } else {
-                radius.clone()
-            },
-            cover: cover_plan.as_ref().map(|c| CoverTerms {
-                shrink: c.half_spacing[..n].to_vec(),
-                padding: c.padding[u].clone(),
-                m: c.m[u].concat(),
-            }),
-        })
-        .collect();
-    let lams: Vec<Vec<f64>> = match &cover_plan {
-        Some(c) => c.padding.clone(),
-        None if gb == GrowthBoundKind::Lipschitz => lipschitz
-            .iter()
-            .map(|&l| vec![l * radius.iter().chain(&w_bar).cloned().fold(0.0, f64::max); n])
-            .collect(),
-        None if biases.is_empty() => vec![vec![0.0; n]; n_u],
-        // the affine pairwise bound's rows bind only at the sampled pair distances: its floor
-        // comes from the seed's points (no simulation), or is 0 when that is too much work
-        None if pairwise && g.bound_form == BoundForm::Affine => {
-            let probe = SamplingParams {
-                seed,
-                grid: r.state_grid.clone(),
-                inputs: inputs.clone(),
-                w_bar: w_bar.clone(),
-                samples: 2 * sp.samples_per_pair,
-                growth: growth.clone(),
-                cover: None,
-                pairwise: true,
-            };
-            match pairwise_floor(&probe, &finest_radius) {
-                Some(floor) => floor.into_iter().map(|f| vec![f; n]).collect(),
-                None => {
-                    warnings.push(format!(
-                        "the affine pairwise bound's floor was not computed before sampling (more than {PAIRWISE_FLOOR_BUDGET} \
-                         sample pairs to look at); the run decides after the starting level"
-                    ));
-                    biases
-                        .iter()
-                        .map(|b| {
-                            vec![
-                                if g.radius == RadiusMode::Paper {
-                                    b.gamma
-                                } else {
-                                    0.0
-                                };
-                                n
-                            ]
-                        })
-                        .collect()
-                }
-            }
-        }
-        None => biases
-            .iter()
-            .map(|b| {
-                vec![
-                    b.gamma
-                        * if g.radius == RadiusMode::Paper {
-                            2.0
-                        } else {
-                            1.0
-                        };
-                    n
-                ]
-            })
-            .collect(),
-    };
+    let (biases, gamma_inverse) = biases(r, pairwise, &lipschitz, &w_bar, &mut warnings);
+    let growth = growth_params(
+        r,
+        &biases,
+        &lipschitz,
+        pairwise,
+        &finest_radius,
+        cover_plan.as_ref(),
+    );
+    let lams = post_floors(
+        &Floors {
+            r,
+            seed,
+            cover: cover_plan.as_ref(),
+            lipschitz: &lipschitz,
+            biases: &biases,
+            growth: &growth,
+            inputs: &inputs,
+            w_bar: &w_bar,
+            samples_per_pair: sp.samples_per_pair,
+            pairwise,
+            finest_radius: &finest_radius,
+        },
+        &mut warnings,
+    );
     // every post is scaled by the `radius_scale` test hook, its floor with it
     let lams: Vec<Vec<f64>> = lams
         .into_iter()
         .map(|l| l.into_iter().map(|v| v * g.radius_scale).collect())
         .collect();
+    let widths = target_widths(&r.spec, level_grids.last().unwrap_or(&r.state_grid));
     let (diagnostics, mut verdict) = diagnose(
-        &r.state_grid,
-        &w_bar,
-        &biases,
-        &lams,
-        cover_plan.as_ref(),
-        target_widths(&r.spec, level_grids.last().unwrap_or(&r.state_grid)).as_deref(),
-        g.epsilon,
-        sp.beta_program,
-        sp.q,
+        &Diagnosis {
+            grid: &r.state_grid,
+            w_bar: &w_bar,
+            biases: &biases,
+            lams: &lams,
+            cover: cover_plan.as_ref(),
+            target: widths.as_deref(),
+            epsilon: g.epsilon,
+            beta_program: sp.beta_program,
+            q: sp.q,
+        },
         &mut warnings,
     );
     if pairwise && g.bound_form == BoundForm::Affine && cover_plan.is_none() {
-        let how = "the affine pairwise bound's posts theta_1 r + theta_2 are at least gamma_e - L s, s the smallest \
-                   excess over the finest cell radius of a pair's sampled distances |x_a - x_b| (the seed's points, \
-                   known before any simulation; theta_1 >= 0 with row sums <= L, theta_2 >= gamma_e - theta_1 |x_a - x_b|)";
-        verdict.reason = if verdict.possible && refining {
-            format!(
-                "not decided before sampling: {how}, and some pairs' floors fit; after the starting level's bounds the \
-                 run checks every finer level's posts and stops there when none can serve the specification"
-            )
-        } else if verdict.possible {
-            format!("not decided before sampling: {how}, and some pairs' floors fit")
-        } else {
-            format!("{} (the floor: {how})", verdict.reason)
-        };
+        verdict.reason = affine_pairwise_reason(&verdict, refining);
     }
     let samples_per_pair = match &cover_plan {
         Some(c) => c.points_per_pair,
@@ -899,8 +821,7 @@ fn half_widths(cell_radius: &[f64], w_bar: &[f64]) -> Vec<f64> {
 
 /// The covering guarantee's plan: M (given, or estimated from single-coordinate slopes), the grid
 /// (given, or chosen from the padding it buys), and the padding per input. Returns the plan, the
-/// simulations of the estimation and the estimation's spec for the workers.
-#[allow(clippy::too_many_arguments)]
+/// simulations of the estimation.
 fn plan_cover(
     r: &Resolved,
     inputs: &[Vec<f64>],
@@ -1458,6 +1379,189 @@ fn refinement_plan(
                 cells_per_dim: lg.n.clone(),
             })
             .collect(),
+    }
+}
+
+/// What the floors of the posts depend on.
+struct Floors<'a> {
+    r: &'a Resolved,
+    seed: u64,
+    cover: Option<&'a CoverPlan>,
+    lipschitz: &'a [f64],
+    biases: &'a [Bias],
+    growth: &'a [GrowthParams],
+    inputs: &'a [Vec<f64>],
+    w_bar: &'a [f64],
+    samples_per_pair: u64,
+    pairwise: bool,
+    finest_radius: &'a [f64],
+}
+
+/// The floor of every post radius per input and coordinate, before any simulation: the cover
+/// padding, the Lipschitz baseline's radius, the bias (doubled by the paper's radius), or the
+/// affine pairwise bound's floor from the seed's points.
+fn post_floors(f: &Floors, warnings: &mut Vec<String>) -> Vec<Vec<f64>> {
+    let (r, seed) = (f.r, f.seed);
+    let g = &r.config.growth;
+    let gb = g.growth_bound;
+    let n = r.n();
+    let n_u = f.inputs.len();
+    let radius = r.state_grid.radius();
+    let (lipschitz, biases, w_bar, pairwise) = (f.lipschitz, f.biases, f.w_bar, f.pairwise);
+    match f.cover {
+        Some(c) => c.padding.clone(),
+        None if gb == GrowthBoundKind::Lipschitz => lipschitz
+            .iter()
+            .map(|&l| vec![l * radius.iter().chain(w_bar).cloned().fold(0.0, f64::max); n])
+            .collect(),
+        None if biases.is_empty() => vec![vec![0.0; n]; n_u],
+        // the affine pairwise bound's rows bind only at the sampled pair distances: its floor
+        // comes from the seed's points (no simulation), or is 0 when that is too much work
+        None if pairwise && g.bound_form == BoundForm::Affine => {
+            let probe = SamplingParams {
+                seed,
+                grid: r.state_grid.clone(),
+                inputs: f.inputs.to_vec(),
+                w_bar: w_bar.to_vec(),
+                samples: 2 * f.samples_per_pair,
+                growth: f.growth.to_vec(),
+                cover: None,
+                pairwise: true,
+            };
+            match pairwise_floor(&probe, f.finest_radius) {
+                Some(floor) => floor.into_iter().map(|f| vec![f; n]).collect(),
+                None => {
+                    warnings.push(format!(
+                        "the affine pairwise bound's floor was not computed before sampling (more than {PAIRWISE_FLOOR_BUDGET} \
+                         sample pairs to look at); the run decides after the starting level"
+                    ));
+                    biases
+                        .iter()
+                        .map(|b| {
+                            vec![
+                                if g.radius == RadiusMode::Paper {
+                                    b.gamma
+                                } else {
+                                    0.0
+                                };
+                                n
+                            ]
+                        })
+                        .collect()
+                }
+            }
+        }
+        None => biases
+            .iter()
+            .map(|b| {
+                vec![
+                    b.gamma
+                        * if g.radius == RadiusMode::Paper {
+                            2.0
+                        } else {
+                            1.0
+                        };
+                    n
+                ]
+            })
+            .collect(),
+    }
+}
+
+/// The bias γ per input and which inverse of h gave it (none under the covering guarantee, which
+/// pads instead, and for the baselines); warns where the paper's closed form is out of range.
+fn biases(
+    r: &Resolved,
+    pairwise: bool,
+    lipschitz: &[f64],
+    w_bar: &[f64],
+    warnings: &mut Vec<String>,
+) -> (Vec<Bias>, InverseKind) {
+    let g = &r.config.growth;
+    let gb = g.growth_bound;
+    let cover_mode = g.guarantee == Guarantee::Cover;
+    let radius = r.state_grid.radius();
+    let biases: Vec<Bias> = if cover_mode || gb.sample_free() || gb == GrowthBoundKind::Pac {
+        // no bias: the covering guarantee pads instead; the baselines have none
+        Vec::new()
+    } else {
+        lipschitz
+            .iter()
+            .map(|&l| bias_for(g, pairwise, l, &radius, w_bar))
+            .collect()
+    };
+    let gamma_inverse = biases
+        .first()
+        .map(|b| b.kind)
+        .unwrap_or(InverseKind::ClosedForm);
+    if gamma_inverse == InverseKind::Piecewise && g.bias == BiasMode::PaperCode {
+        warnings.push(format!(
+            "bias = \"paper-code\": the authors' closed-form bias gamma = {:?} is used outside its range (its eps-ball \
+             is wider than a side of cell x W); THE BOUND IS NOT VALID HERE — the valid gamma would be larger. This \
+             run only reproduces the paper's numbers",
+            biases.iter().map(|b| b.gamma).collect::<Vec<_>>()
+        ));
+    } else if gamma_inverse == InverseKind::Piecewise {
+        warnings.push(format!(
+            "the paper's closed-form bias is not valid here (its eps-ball is wider than a side of cell x W): \
+             it would give gamma = {:?}; the valid gamma is {:?}",
+            biases.iter().map(|b| b.gamma_closed_form).collect::<Vec<_>>(),
+            biases.iter().map(|b| b.gamma).collect::<Vec<_>>()
+        ));
+    }
+    (biases, gamma_inverse)
+}
+
+/// The growth-bound parameters per input, as the workers receive them.
+fn growth_params(
+    r: &Resolved,
+    biases: &[Bias],
+    lipschitz: &[f64],
+    pairwise: bool,
+    finest_radius: &[f64],
+    cover_plan: Option<&CoverPlan>,
+) -> Vec<GrowthParams> {
+    let g = &r.config.growth;
+    let (n, n_u) = (r.n(), lipschitz.len());
+    let radius = r.state_grid.radius();
+    (0..n_u)
+        .map(|u| GrowthParams {
+            form: g.bound_form,
+            objective: g.objective,
+            radius_mode: g.radius,
+            gamma: biases.get(u).map(|b| b.gamma).unwrap_or(0.0),
+            lipschitz: lipschitz[u],
+            theta_max: r.theta_max.clone(),
+            cell_radius: radius.clone(),
+            weight_radius: if pairwise {
+                finest_radius.to_vec()
+            } else {
+                radius.clone()
+            },
+            cover: cover_plan.map(|c| CoverTerms {
+                shrink: c.half_spacing[..n].to_vec(),
+                padding: c.padding[u].clone(),
+                m: c.m[u].concat(),
+            }),
+        })
+        .collect()
+}
+
+/// The verdict's reason for the affine pairwise bound, whose floor is known only from the seed's
+/// points (and whose refinement decides after the starting level).
+fn affine_pairwise_reason(verdict: &Verdict, refining: bool) -> String {
+    let how = "the affine pairwise bound's posts theta_1 r + theta_2 are at least gamma_e - L s, s the smallest \
+               excess over the finest cell radius of a pair's sampled distances |x_a - x_b| (the seed's points, \
+               known before any simulation; theta_1 >= 0 with row sums <= L, theta_2 >= gamma_e - theta_1 |x_a - x_b|)";
+    if verdict.possible && refining {
+        format!(
+            "not decided before sampling: {how}, and some pairs' floors fit; after the starting level's bounds the \
+             run checks every finer level's posts and stops there when none can serve the specification"
+        )
+    } else if verdict.possible {
+        format!("not decided before sampling: {how}, and some pairs' floors fit")
+    } else {
+        format!("{} (the floor: {how})", verdict.reason)
     }
 }
 

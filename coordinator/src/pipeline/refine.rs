@@ -93,30 +93,36 @@ pub fn won(r: &Resolved, level: &Level) -> bool {
             .any(|c| level.solved.game.winning[c] && !level.solved.target_set[c])
 }
 
+/// What a level cost and how its bounds came about.
+pub struct LevelAccount<'a> {
+    /// The level (0: the starting grid).
+    pub level: u32,
+    /// Pairs that kept a bound from the level before.
+    pub reused: u64,
+    /// Pairs bounded anew.
+    pub solved: u64,
+    /// How the bounds came about, in words.
+    pub bounds: &'a str,
+    /// Simulations of the level.
+    pub simulations: u64,
+    /// Seconds of the level.
+    pub seconds: f64,
+}
+
 /// The summary entry of a level.
-#[allow(clippy::too_many_arguments)]
-pub fn summarize(
-    r: &Resolved,
-    l: u32,
-    level: &Level,
-    reused: u64,
-    solved: u64,
-    bounds: &str,
-    simulations: u64,
-    seconds: f64,
-) -> LevelSummary {
+pub fn summarize(r: &Resolved, level: &Level, a: LevelAccount) -> LevelSummary {
     LevelSummary {
-        level: l,
+        level: a.level,
         eta: level.grid.eta.clone(),
         cells: level.grid.len(),
         valid_pairs: level.abs.valid_pairs(),
         winning_cells: level.solved.game.winning_cells(),
         initial_state_winning: initial_wins(r, level),
-        pairs_reused: reused,
-        pairs_solved: solved,
-        bounds: bounds.to_string(),
-        simulations,
-        seconds,
+        pairs_reused: a.reused,
+        pairs_solved: a.solved,
+        bounds: a.bounds.to_string(),
+        simulations: a.simulations,
+        seconds: a.seconds,
     }
 }
 
@@ -369,13 +375,15 @@ pub fn finer_levels(
         simulations += sims;
         let s = summarize(
             r,
-            l,
             &level,
-            reused,
-            solved,
-            &words,
-            sims,
-            t.elapsed().as_secs_f64(),
+            LevelAccount {
+                level: l,
+                reused,
+                solved,
+                bounds: &words,
+                simulations: sims,
+                seconds: t.elapsed().as_secs_f64(),
+            },
         );
         tracing::info!(
             level = l,
@@ -480,17 +488,19 @@ pub fn refine(
     let level0 = starting.level;
     let s0 = summarize(
         r,
-        0,
         &level0,
-        0,
-        pairs,
-        if start.params.pairwise {
-            "solved the pairwise bound (2N samples per pair) on the starting grid"
-        } else {
-            "solved the cover bound of every pair on the starting grid"
+        LevelAccount {
+            level: 0,
+            reused: 0,
+            solved: pairs,
+            bounds: if start.params.pairwise {
+                "solved the pairwise bound (2N samples per pair) on the starting grid"
+            } else {
+                "solved the cover bound of every pair on the starting grid"
+            },
+            simulations: starting.simulations,
+            seconds: starting.seconds,
         },
-        starting.simulations,
-        starting.seconds,
     );
     let t_r = std::time::Instant::now();
     let verdict = if start.params.pairwise && !skip && !force {

@@ -118,7 +118,13 @@ pub fn falsify(
     };
     rep.epsilon = r.config.growth.epsilon;
     if gammas.len() == f.input_grid.len() && fresh > 0 {
-        fresh_check(&f, sim, &w_bar, &gammas, mult, fresh, seed, &mut rep)?;
+        let check = Fresh {
+            gammas: &gammas,
+            mult,
+            fresh,
+            seed,
+        };
+        fresh_check(&f, sim, &w_bar, &check, &mut rep)?;
     }
     Ok(rep)
 }
@@ -266,17 +272,28 @@ fn closed_loops(
     Ok(rep)
 }
 
-#[allow(clippy::too_many_arguments)]
+/// The fresh-sample check of a scenario run's bounds: its γ per input, counted `mult` times
+/// (twice with the paper's radius), `fresh` samples per checked pair drawn from `seed`.
+struct Fresh<'a> {
+    gammas: &'a [f64],
+    mult: f64,
+    fresh: u64,
+    seed: u64,
+}
+
 fn fresh_check(
     f: &AbstractionFile,
     sim: &dyn Simulator,
     w_bar: &[f64],
-    gammas: &[f64],
-    mult: f64,
-    fresh: u64,
-    seed: u64,
+    check: &Fresh,
     rep: &mut Report,
 ) -> Result<()> {
+    let Fresh {
+        gammas,
+        mult,
+        fresh,
+        seed,
+    } = *check;
     let g = &f.state_grid;
     let n = g.dim();
     let n_u = f.abstraction.n_u;

@@ -134,7 +134,6 @@ pub fn plot(
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
 fn draw<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     r: &Resolved,

@@ -86,19 +86,37 @@ fn fastest(
     listed.iter().copied().min_by_key(|&u| (worst(u), u))
 }
 
-/// Runs the closed loop of the run in `dir` from `x0`; writes the trace to `out` (CSV:
+/// A closed loop to run: from where, how long, under which disturbance.
+pub struct ClosedLoop<'a> {
+    /// The initial state.
+    pub x0: &'a [f64],
+    /// Sampling instants to simulate.
+    pub steps: u64,
+    /// The disturbance: zero, extreme or random.
+    pub disturbance: Disturbance,
+    /// Seed of the random disturbance and of the choice among allowed inputs.
+    pub seed: u64,
+    /// Inside the target keep the last input applied (this one before any): the paper's
+    /// power-system protocol.
+    pub hold_input: Option<&'a [f64]>,
+}
+
+/// Runs the closed loop `cl` of the run in `dir`, through the built-in simulator or (with
+/// `bus`) a simulator on the bus; writes the trace to `out` (CSV:
 /// `step,t,x_..,u_..,w_..,cell,winning,in_target,in_avoid`).
-#[allow(clippy::too_many_arguments)]
 pub fn simulate(
     dir: &Path,
-    x0: &[f64],
-    steps: u64,
-    disturbance: Disturbance,
-    seed: u64,
-    hold_input: Option<&[f64]>,
+    cl: &ClosedLoop,
     out: &Path,
     bus: Option<&ddabs_bus::BusOptions>,
 ) -> Result<Outcome> {
+    let ClosedLoop {
+        x0,
+        steps,
+        disturbance,
+        seed,
+        hold_input,
+    } = *cl;
     let text = std::fs::read_to_string(dir.join("config.toml"))
         .with_context(|| format!("reading {}", dir.join("config.toml").display()))?;
     let r = Resolved::parse(&text).context("the run's configuration")?;
