@@ -1123,72 +1123,7 @@ impl Plan {
             );
         }
         if let Some(c) = &self.cover {
-            line(
-                "guarantee",
-                "cover (every point of every cell, conditional on M; no epsilon, no beta)".into(),
-            );
-            line(
-                "cover grid",
-                format!(
-                    "{:?} points per coordinate of cell x W ({}), {} per pair, half-spacing {:?}",
-                    c.counts, c.grid_source, c.points_per_pair, c.half_spacing
-                ),
-            );
-            line(
-                "  target",
-                format!(
-                    "padding <= {} x cell radius, at most {} points",
-                    c.pad_ratio, c.max_points
-                ),
-            );
-            line(
-                "matrix M(u)",
-                format!(
-                    "{} on {:?}..{:?}{}",
-                    match c.m_source {
-                        LipschitzSource::Given => "given".to_string(),
-                        LipschitzSource::Estimated | LipschitzSource::NotUsed => format!(
-                            "estimated (neighbour offset {} of each side)",
-                            c.m_delta.unwrap_or(0.0)
-                        ),
-                    },
-                    c.domain_lo,
-                    c.domain_hi,
-                    if self.n_u > 4 {
-                        ", inputs 0 and last shown"
-                    } else {
-                        ""
-                    }
-                ),
-            );
-            for (u, m) in c.m.iter().enumerate() {
-                if self.n_u > 4 && u != 0 && u + 1 != self.n_u {
-                    continue;
-                }
-                line(
-                    &format!("  M input {u}"),
-                    format!(
-                        "[{}]",
-                        m.iter().map(|row| sci(row)).collect::<Vec<_>>().join(", ")
-                    ),
-                );
-                line(
-                    &format!("  padding input {u}"),
-                    format!(
-                        "{} = {:.3?} x cell radius{}",
-                        sci(&c.padding[u]),
-                        c.padding_over_cell_radius[u],
-                        if c.affine_entries[u].is_empty() {
-                            String::new()
-                        } else {
-                            format!(
-                                "; affine in entries (k, j) {:?}: more points buy nothing there",
-                                c.affine_entries[u]
-                            )
-                        }
-                    ),
-                );
-            }
+            self.render_cover(c, &mut line);
         } else {
             line("epsilon, beta", format!("{}, {}", self.epsilon, self.beta));
         }
@@ -1240,18 +1175,98 @@ impl Plan {
         }
         line("simulations", self.simulations.to_string());
         line("recording bytes", self.recording_bytes.to_string());
-        for d in &self.diagnostics {
+        self.render_verdict(&mut line);
+        s.push_str(&format!("\n{}\n", self.confidence));
+        for w in &self.warnings {
+            s.push_str(&format!("warning: {w}\n"));
+        }
+        s
+    }
+
+    /// The covering guarantee's lines of [`Plan::render`].
+    fn render_cover(&self, c: &CoverPlan, line: &mut dyn FnMut(&str, String)) {
+        line(
+            "guarantee",
+            "cover (every point of every cell, conditional on M; no epsilon, no beta)".into(),
+        );
+        line(
+            "cover grid",
+            format!(
+                "{:?} points per coordinate of cell x W ({}), {} per pair, half-spacing {:?}",
+                c.counts, c.grid_source, c.points_per_pair, c.half_spacing
+            ),
+        );
+        line(
+            "  target",
+            format!(
+                "padding <= {} x cell radius, at most {} points",
+                c.pad_ratio, c.max_points
+            ),
+        );
+        line(
+            "matrix M(u)",
+            format!(
+                "{} on {:?}..{:?}{}",
+                match c.m_source {
+                    LipschitzSource::Given => "given".to_string(),
+                    LipschitzSource::Estimated | LipschitzSource::NotUsed => format!(
+                        "estimated (neighbour offset {} of each side)",
+                        c.m_delta.unwrap_or(0.0)
+                    ),
+                },
+                c.domain_lo,
+                c.domain_hi,
+                if self.n_u > 4 {
+                    ", inputs 0 and last shown"
+                } else {
+                    ""
+                }
+            ),
+        );
+        for (u, m) in c.m.iter().enumerate() {
+            if self.n_u > 4 && u != 0 && u + 1 != self.n_u {
+                continue;
+            }
             line(
-                &format!("  input {}", d.input),
+                &format!("  M input {u}"),
                 format!(
-                    "post radius >= {:.3e} = {:.2} x cell radius, >= {:.1} % of the domain, >= {:?} cells wide{}",
-                    d.min_post_radius,
-                    d.min_radius_over_cell_radius.iter().cloned().fold(0.0, f64::max),
-                    100.0 * d.min_width_over_domain.iter().cloned().fold(0.0, f64::max),
-                    d.min_post_cells,
-                    if d.every_post_leaves { " (every post leaves the domain)" } else { "" }
+                    "[{}]",
+                    m.iter().map(|row| sci(row)).collect::<Vec<_>>().join(", ")
                 ),
             );
+            line(
+                &format!("  padding input {u}"),
+                format!(
+                    "{} = {:.3?} x cell radius{}",
+                    sci(&c.padding[u]),
+                    c.padding_over_cell_radius[u],
+                    if c.affine_entries[u].is_empty() {
+                        String::new()
+                    } else {
+                        format!(
+                            "; affine in entries (k, j) {:?}: more points buy nothing there",
+                            c.affine_entries[u]
+                        )
+                    }
+                ),
+            );
+        }
+    }
+
+    /// The per-input diagnostics and the verdict, for [`Plan::render`].
+    fn render_verdict(&self, line: &mut dyn FnMut(&str, String)) {
+        for d in &self.diagnostics {
+            line(
+            &format!("  input {}", d.input),
+            format!(
+                "post radius >= {:.3e} = {:.2} x cell radius, >= {:.1} % of the domain, >= {:?} cells wide{}",
+                d.min_post_radius,
+                d.min_radius_over_cell_radius.iter().cloned().fold(0.0, f64::max),
+                100.0 * d.min_width_over_domain.iter().cloned().fold(0.0, f64::max),
+                d.min_post_cells,
+                if d.every_post_leaves { " (every post leaves the domain)" } else { "" }
+            ),
+        );
         }
         line(
             "verdict",
@@ -1270,11 +1285,6 @@ impl Plan {
                 line("  would help", sg.clone());
             }
         }
-        s.push_str(&format!("\n{}\n", self.confidence));
-        for w in &self.warnings {
-            s.push_str(&format!("warning: {w}\n"));
-        }
-        s
     }
 }
 

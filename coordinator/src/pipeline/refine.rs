@@ -228,7 +228,6 @@ pub fn finer_levels(
     max_levels: u32,
 ) -> Result<(Level, Vec<LevelSummary>, u64)> {
     let params = start.params;
-    let n = params.n();
     let n_u = params.inputs.len();
     let mut cur = first;
     let mut out = Vec::new();
@@ -242,125 +241,20 @@ pub fn finer_levels(
         let Some(fine) = cur.grid.refined() else {
             bail!("refinement level {l}: the grid cannot be refined further");
         };
-        let n_x = fine.len();
-        let r_fine = fine.radius();
-        let mut status = vec![PairStatus::Valid; n_x * n_u];
-        let mut bounds = Bounds {
-            center: vec![0.0; n_x * n_u * n],
-            radius: vec![0.0; n_x * n_u * n],
-        };
         let revision = ddabs_common::protocol::revision::level(l);
-        let (reused, solved, sims, words);
-        if params.pairwise {
-            // one nominal successor per fine pair; theta of the level-0 ancestor
-            let mut p = params.clone();
-            p.grid = fine.clone();
-            p.samples = 0;
-            p.pairwise = false;
-            let pairs: Vec<(u32, u32)> = (0..n_x as u32)
-                .flat_map(|c| (0..n_u as u32).map(move |u| (c, u)))
-                .collect();
-            let level0: Vec<usize> = (0..n_x).map(|c| ancestor(&fine, &coarse0, c)).collect();
-            sims = exec.bounds(&p, revision, &pairs, &mut |res: PairResult| {
-                let c = res.cell as usize;
-                let u = res.input as usize;
-                let q = c * n_u + u;
-                let parent = level0[c] * n_u + u;
-                let b = &res.bound;
-                if b.center.len() != n {
-                    bail!(
-                        "a nominal successor of dimension {}, not {n}",
-                        b.center.len()
-                    );
-                }
-                let (st0, th1, th2) = &start.theta[parent];
-                bounds.center[q * n..(q + 1) * n].copy_from_slice(&b.center);
-                fine_radius(
-                    params,
-                    u,
-                    th1,
-                    th2,
-                    &r_fine,
-                    start.radius_scale,
-                    &mut bounds.radius[q * n..(q + 1) * n],
-                );
-                // an invalid ancestor bound (LP failed, θ₂ at its bound, non-finite) stays invalid
-                status[q] = if b.status != PairStatus::Valid {
-                    b.status
-                } else {
-                    *st0
-                };
-                Ok(())
-            })?;
-            reused = (n_x * n_u) as u64;
-            solved = 0;
-            words = format!(
-                "reused the level-0 pairwise bound (theta_1 r + theta_2 with r = {r_fine:?}) around one nominal \
-                 successor per pair"
-            );
+        let fb = if params.pairwise {
+            pairwise_level(exec, start, &coarse0, &fine, revision)?
         } else {
-            // covering guarantee: re-solve the pairs of cells not yet winning
-            let Some(cg) = &params.cover else {
-                bail!("refinement needs the pairwise bound or the covering guarantee");
-            };
-            let rho: Vec<f64> = r_fine.iter().chain(&params.w_bar).copied().collect();
-            let grid_f = CoverGrid::new(cg.counts.clone(), &rho);
-            let mut p = params.clone();
-            p.grid = fine.clone();
-            for g in &mut p.growth {
-                g.cell_radius = r_fine.clone();
-                g.weight_radius = r_fine.clone();
-                if let Some(t) = &mut g.cover {
-                    t.shrink = grid_f.half_spacing[..n].to_vec();
-                    t.padding = padding(&t.m, n, &grid_f.half_spacing);
-                }
-            }
-            p.cover = Some(grid_f);
-            let mut redo = Vec::new();
-            let mut kept = 0u64;
-            for c in 0..n_x {
-                let pc = fine.parent(&cur.grid, c);
-                for u in 0..n_u {
-                    let q = c * n_u + u;
-                    if cur.solved.game.winning[pc] {
-                        let pq = pc * n_u + u;
-                        status[q] = cur.status[pq];
-                        bounds.center[q * n..(q + 1) * n]
-                            .copy_from_slice(&cur.bounds.center[pq * n..(pq + 1) * n]);
-                        bounds.radius[q * n..(q + 1) * n]
-                            .copy_from_slice(&cur.bounds.radius[pq * n..(pq + 1) * n]);
-                        kept += 1;
-                    } else {
-                        redo.push((c as u32, u as u32));
-                    }
-                }
-            }
-            sims = exec.bounds(&p, revision, &redo, &mut |res: PairResult| {
-                let q = res.cell as usize * n_u + res.input as usize;
-                let b = &res.bound;
-                if b.center.len() != n || b.radius.len() != n {
-                    bail!("a growth bound of dimension {}, not {n}", b.center.len());
-                }
-                if let Some(m) = &b.m_refuted {
-                    bail!(
-                        "refinement level {l}: {}",
-                        m_refuted_message(&fine, &p, res.cell, res.input as usize, m, start.cover)
-                    );
-                }
-                status[q] = b.status;
-                bounds.center[q * n..(q + 1) * n].copy_from_slice(&b.center);
-                for k in 0..n {
-                    bounds.radius[q * n + k] = b.radius[k] * start.radius_scale;
-                }
-                Ok(())
-            })?;
-            reused = kept;
-            solved = redo.len() as u64;
-            words = format!(
-                "re-solved the cover bound of the {solved} pairs of cells not yet winning (padding for cells of radius \
-                 {r_fine:?}); the {kept} pairs of cells inside the previous winning domain kept their parent's post"
-            );
-        }
+            cover_level(exec, start, &cur, &fine, l, revision)?
+        };
+        let FineBounds {
+            status,
+            bounds,
+            reused,
+            solved,
+            simulations: sims,
+            words,
+        } = fb;
         let abs = crate::progress::phase("abstraction", || {
             build_abstraction(&fine, n_u, &status, &bounds)
         });
@@ -396,6 +290,174 @@ pub fn finer_levels(
         cur = level;
     }
     Ok((cur, out, simulations))
+}
+
+/// A finer level's bounds and how they came about.
+struct FineBounds {
+    status: Vec<PairStatus>,
+    bounds: Bounds,
+    reused: u64,
+    solved: u64,
+    simulations: u64,
+    words: String,
+}
+
+impl FineBounds {
+    fn new(n: usize, n_x: usize, n_u: usize) -> FineBounds {
+        FineBounds {
+            status: vec![PairStatus::Valid; n_x * n_u],
+            bounds: Bounds {
+                center: vec![0.0; n_x * n_u * n],
+                radius: vec![0.0; n_x * n_u * n],
+            },
+            reused: 0,
+            solved: 0,
+            simulations: 0,
+            words: String::new(),
+        }
+    }
+}
+
+/// A finer level under the pairwise bound: one nominal successor per fine pair, the radius from
+/// the θ of its level-0 ancestor.
+fn pairwise_level(
+    exec: &mut dyn Executor,
+    start: &Start,
+    coarse0: &Grid,
+    fine: &Grid,
+    revision: u32,
+) -> Result<FineBounds> {
+    let params = start.params;
+    let (n, n_x, n_u) = (params.n(), fine.len(), params.inputs.len());
+    let r_fine = fine.radius();
+    let mut fb = FineBounds::new(n, n_x, n_u);
+    let (status, bounds) = (&mut fb.status, &mut fb.bounds);
+    // one nominal successor per fine pair; theta of the level-0 ancestor
+    let mut p = params.clone();
+    p.grid = fine.clone();
+    p.samples = 0;
+    p.pairwise = false;
+    let pairs: Vec<(u32, u32)> = (0..n_x as u32)
+        .flat_map(|c| (0..n_u as u32).map(move |u| (c, u)))
+        .collect();
+    let level0: Vec<usize> = (0..n_x).map(|c| ancestor(fine, coarse0, c)).collect();
+    fb.simulations = exec.bounds(&p, revision, &pairs, &mut |res: PairResult| {
+        let c = res.cell as usize;
+        let u = res.input as usize;
+        let q = c * n_u + u;
+        let parent = level0[c] * n_u + u;
+        let b = &res.bound;
+        if b.center.len() != n {
+            bail!(
+                "a nominal successor of dimension {}, not {n}",
+                b.center.len()
+            );
+        }
+        let (st0, th1, th2) = &start.theta[parent];
+        bounds.center[q * n..(q + 1) * n].copy_from_slice(&b.center);
+        fine_radius(
+            params,
+            u,
+            th1,
+            th2,
+            &r_fine,
+            start.radius_scale,
+            &mut bounds.radius[q * n..(q + 1) * n],
+        );
+        // an invalid ancestor bound (LP failed, θ₂ at its bound, non-finite) stays invalid
+        status[q] = if b.status != PairStatus::Valid {
+            b.status
+        } else {
+            *st0
+        };
+        Ok(())
+    })?;
+    fb.reused = (n_x * n_u) as u64;
+    fb.words = format!(
+        "reused the level-0 pairwise bound (theta_1 r + theta_2 with r = {r_fine:?}) around one nominal \
+         successor per pair"
+    );
+    Ok(fb)
+}
+
+/// A finer level under the covering guarantee: the pairs of cells not yet winning re-solved with
+/// the fine cells' padding; cells inside the previous winning domain keep their parent's post.
+fn cover_level(
+    exec: &mut dyn Executor,
+    start: &Start,
+    cur: &Level,
+    fine: &Grid,
+    l: u32,
+    revision: u32,
+) -> Result<FineBounds> {
+    let params = start.params;
+    let (n, n_x, n_u) = (params.n(), fine.len(), params.inputs.len());
+    let r_fine = fine.radius();
+    let mut fb = FineBounds::new(n, n_x, n_u);
+    let (status, bounds) = (&mut fb.status, &mut fb.bounds);
+    // covering guarantee: re-solve the pairs of cells not yet winning
+    let Some(cg) = &params.cover else {
+        bail!("refinement needs the pairwise bound or the covering guarantee");
+    };
+    let rho: Vec<f64> = r_fine.iter().chain(&params.w_bar).copied().collect();
+    let grid_f = CoverGrid::new(cg.counts.clone(), &rho);
+    let mut p = params.clone();
+    p.grid = fine.clone();
+    for g in &mut p.growth {
+        g.cell_radius = r_fine.clone();
+        g.weight_radius = r_fine.clone();
+        if let Some(t) = &mut g.cover {
+            t.shrink = grid_f.half_spacing[..n].to_vec();
+            t.padding = padding(&t.m, n, &grid_f.half_spacing);
+        }
+    }
+    p.cover = Some(grid_f);
+    let mut redo = Vec::new();
+    let mut kept = 0u64;
+    for c in 0..n_x {
+        let pc = fine.parent(&cur.grid, c);
+        for u in 0..n_u {
+            let q = c * n_u + u;
+            if cur.solved.game.winning[pc] {
+                let pq = pc * n_u + u;
+                status[q] = cur.status[pq];
+                bounds.center[q * n..(q + 1) * n]
+                    .copy_from_slice(&cur.bounds.center[pq * n..(pq + 1) * n]);
+                bounds.radius[q * n..(q + 1) * n]
+                    .copy_from_slice(&cur.bounds.radius[pq * n..(pq + 1) * n]);
+                kept += 1;
+            } else {
+                redo.push((c as u32, u as u32));
+            }
+        }
+    }
+    fb.simulations = exec.bounds(&p, revision, &redo, &mut |res: PairResult| {
+        let q = res.cell as usize * n_u + res.input as usize;
+        let b = &res.bound;
+        if b.center.len() != n || b.radius.len() != n {
+            bail!("a growth bound of dimension {}, not {n}", b.center.len());
+        }
+        if let Some(m) = &b.m_refuted {
+            bail!(
+                "refinement level {l}: {}",
+                m_refuted_message(fine, &p, res.cell, res.input as usize, m, start.cover)
+            );
+        }
+        status[q] = b.status;
+        bounds.center[q * n..(q + 1) * n].copy_from_slice(&b.center);
+        for k in 0..n {
+            bounds.radius[q * n + k] = b.radius[k] * start.radius_scale;
+        }
+        Ok(())
+    })?;
+    fb.reused = kept;
+    fb.solved = redo.len() as u64;
+    let solved = fb.solved;
+    fb.words = format!(
+        "re-solved the cover bound of the {solved} pairs of cells not yet winning (padding for cells of radius \
+         {r_fine:?}); the {kept} pairs of cells inside the previous winning domain kept their parent's post"
+    );
+    Ok(fb)
 }
 
 /// The post radius a level-0 pair's pairwise bound gives a cell of radius `r`:
