@@ -364,14 +364,11 @@ struct Diagnosis<'a> {
 fn diagnose(d: &Diagnosis, warnings: &mut Vec<String>) -> (Vec<InputDiagnostic>, Verdict) {
     let Diagnosis {
         grid,
-        w_bar,
         biases,
         lams,
         cover,
         target,
-        epsilon,
-        beta_program,
-        q,
+        ..
     } = *d;
     let n = grid.dim();
     let r = grid.radius();
@@ -416,6 +413,30 @@ fn diagnose(d: &Diagnosis, warnings: &mut Vec<String>) -> (Vec<InputDiagnostic>,
     }
     let fits = |d: &InputDiagnostic| d.post_fits_target != Some(false);
     let possible = diags.iter().any(|d| !d.every_post_leaves && fits(d));
+    let (dominant, suggestions) = dominant_and_suggestions(d);
+    let reason = if possible {
+        "some pairs can have posts inside the domain; whether a controller wins depends on the samples".to_string()
+    } else {
+        no_controller_reason(d, &diags, &dominant)
+    };
+    (
+        diags,
+        Verdict {
+            possible,
+            reason,
+            dominant,
+            suggestions,
+        },
+    )
+}
+
+/// What dominates the posts' width (the sides of the sample space, or the cover grid's
+/// coordinates) and what would help.
+fn dominant_and_suggestions(d: &Diagnosis) -> (Vec<String>, Vec<String>) {
+    let (grid, w_bar, biases, cover) = (d.grid, d.w_bar, d.biases, d.cover);
+    let (epsilon, beta_program, q) = (d.epsilon, d.beta_program, d.q);
+    let n = grid.dim();
+    let r = grid.radius();
     let mut dominant = Vec::new();
     let mut suggestions = Vec::new();
     if let Some(c) = cover {
@@ -484,73 +505,72 @@ fn diagnose(d: &Diagnosis, warnings: &mut Vec<String>) -> (Vec<InputDiagnostic>,
                 .to_string(),
         );
     }
-    let reason = if possible {
-        "some pairs can have posts inside the domain; whether a controller wins depends on the samples".to_string()
+    (dominant, suggestions)
+}
+
+/// Why no controller can come out, in words (the verdict when every input's posts leave the
+/// domain or none fits inside the target).
+fn no_controller_reason(d: &Diagnosis, diags: &[InputDiagnostic], dominant: &[String]) -> String {
+    let (target, cover) = (d.target, d.cover);
+    let n = d.grid.dim();
+    let what = if cover.is_some() {
+        "the padding"
     } else {
+        "the bias"
+    };
+    let k = (0..n)
+        .max_by(|&a, &b| {
+            diags[0].min_width_over_domain[a].total_cmp(&diags[0].min_width_over_domain[b])
+        })
+        .unwrap_or(0);
+    let dom = if dominant.is_empty() {
+        "the sample space as a whole".to_string()
+    } else {
+        dominant.join(", ")
+    };
+    let leaves = diags.iter().all(|d| d.every_post_leaves);
+    if !leaves {
+        // some posts stay in the domain, but none fits inside the target
+        let t = target.unwrap_or(&[]);
+        let d = diags
+            .iter()
+            .find(|d| !d.every_post_leaves)
+            .unwrap_or(&diags[0]);
         let k = (0..n)
             .max_by(|&a, &b| {
-                diags[0].min_width_over_domain[a].total_cmp(&diags[0].min_width_over_domain[b])
-            })
-            .unwrap_or(0);
-        let dom = if dominant.is_empty() {
-            "the sample space as a whole".to_string()
-        } else {
-            dominant.join(", ")
-        };
-        let leaves = diags.iter().all(|d| d.every_post_leaves);
-        if !leaves {
-            // some posts stay in the domain, but none fits inside the target
-            let t = target.unwrap_or(&[]);
-            let d = diags
-                .iter()
-                .find(|d| !d.every_post_leaves)
-                .unwrap_or(&diags[0]);
-            let k = (0..n)
-                .max_by(|&a, &b| {
-                    (d.min_post_radius_per_coordinate[a]
-                        / t.get(a).copied().unwrap_or(1.0).max(1e-300))
+                (d.min_post_radius_per_coordinate[a] / t.get(a).copied().unwrap_or(1.0).max(1e-300))
                     .total_cmp(
                         &(d.min_post_radius_per_coordinate[b]
                             / t.get(b).copied().unwrap_or(1.0).max(1e-300)),
                     )
-                })
-                .unwrap_or(0);
-            format!(
-                "no controller can come out from outside the target: for every input {what} alone makes every post \
-                 wider than the target's bounding box in some coordinate (input {}: at least {:.4} wide in coordinate \
-                 {k} against the target's {:.4}), so no post lies inside the target, no cell outside it can reach it in \
-                 one step and hence in any number of steps; the posts' width is dominated by {}",
-                d.input,
-                2.0 * d.min_post_radius_per_coordinate[k],
-                t.get(k).copied().unwrap_or(0.0),
-                if dominant.is_empty() { "the sample space as a whole".to_string() } else { dominant.join(", ") },
-            )
-        } else if cover.is_some() {
-            format!(
-                "no controller can come out: for every input the covering padding alone makes every post wider \
-                 than the domain ({:.1} times its width in coordinate {k}), so every (cell, input) pair leaves the \
-                 state space and is invalid; the padding is dominated by {dom}",
-                diags[0].min_width_over_domain[k],
-            )
-        } else {
-            format!(
-                "no controller can come out: for every input the bias gamma (smallest {:.4}) alone makes every post wider \
-                 than the domain ({:.1} times its width in coordinate {k}), so every (cell, input) pair leaves the state \
-                 space and is invalid; the bias is dominated by {dom}",
-                diags.iter().map(|d| d.gamma).fold(f64::INFINITY, f64::min),
-                diags[0].min_width_over_domain[k],
-            )
-        }
-    };
-    (
-        diags,
-        Verdict {
-            possible,
-            reason,
-            dominant,
-            suggestions,
-        },
-    )
+            })
+            .unwrap_or(0);
+        format!(
+            "no controller can come out from outside the target: for every input {what} alone makes every post \
+             wider than the target's bounding box in some coordinate (input {}: at least {:.4} wide in coordinate \
+             {k} against the target's {:.4}), so no post lies inside the target, no cell outside it can reach it in \
+             one step and hence in any number of steps; the posts' width is dominated by {}",
+            d.input,
+            2.0 * d.min_post_radius_per_coordinate[k],
+            t.get(k).copied().unwrap_or(0.0),
+            if dominant.is_empty() { "the sample space as a whole".to_string() } else { dominant.join(", ") },
+        )
+    } else if cover.is_some() {
+        format!(
+            "no controller can come out: for every input the covering padding alone makes every post wider \
+             than the domain ({:.1} times its width in coordinate {k}), so every (cell, input) pair leaves the \
+             state space and is invalid; the padding is dominated by {dom}",
+            diags[0].min_width_over_domain[k],
+        )
+    } else {
+        format!(
+            "no controller can come out: for every input the bias gamma (smallest {:.4}) alone makes every post wider \
+             than the domain ({:.1} times its width in coordinate {k}), so every (cell, input) pair leaves the state \
+             space and is invalid; the bias is dominated by {dom}",
+            diags.iter().map(|d| d.gamma).fold(f64::INFINITY, f64::min),
+            diags[0].min_width_over_domain[k],
+        )
+    }
 }
 
 /// A plan with what the workers need.
@@ -588,28 +608,8 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate) -> Result<Prepared> {
     let gb = g.growth_bound;
     let pairwise =
         (refining && g.guarantee == Guarantee::Scenario) || gb == GrowthBoundKind::Pairwise;
-    // the baselines that need the model itself
-    if matches!(gb, GrowthBoundKind::Model | GrowthBoundKind::Exact) {
-        match &model {
-            None => bail!(
-                "`growth_bound = {gb:?}` needs a built-in model; `{}` is an external simulator",
-                r.config.system.simulator
-            ),
-            Some(m) if gb == GrowthBoundKind::Exact && m.linear.is_none() => bail!(
-                "`growth_bound = \"exact\"` needs a linear model (dcdc, power3a3m); `{}` is not linear",
-                r.config.system.simulator
-            ),
-            _ => {}
-        }
-    }
-    let mut level_grids = vec![r.state_grid.clone()];
-    for _ in 1..levels {
-        let next = level_grids
-            .last()
-            .and_then(|g| g.refined())
-            .context("refinement: the grid cannot be refined")?;
-        level_grids.push(next);
-    }
+    check_baseline_model(r, model.as_ref())?;
+    let level_grids = level_grids(r, levels)?;
     let finest_radius = level_grids.last().map(|g| g.radius()).unwrap_or_default();
     let sp = sample_plan(
         g.sample_bound,
@@ -622,22 +622,7 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate) -> Result<Prepared> {
         g.epsilon,
         g.beta,
     )?;
-    let mut warnings = Vec::new();
-    if r.state_grid.convention == ddabs_common::grid::GridConvention::Tile
-        && !r.state_grid.tiles_exactly()
-    {
-        warnings.push(format!(
-            "eta does not divide X: the last cell of some dimension reaches past ub (grid extent {:?})",
-            r.state_grid.extent().hi
-        ));
-    }
-    if g.sample_bound == SampleBound::PaperCode {
-        warnings.push(
-            "sample_bound = \"paper-code\" reproduces the authors' sample counts; they are not covered by the \
-             scenario theorem for this abstraction"
-                .into(),
-        );
-    }
+    let mut warnings = grid_warnings(r);
     let cover_mode = g.guarantee == Guarantee::Cover;
     // Lipschitz constants (scenario) or the covering matrices M (cover)
     let mut lo: Vec<f64> = r.state_grid.lb.clone();
@@ -1573,6 +1558,61 @@ fn affine_pairwise_reason(verdict: &Verdict, refining: bool) -> String {
     } else {
         format!("{} (the floor: {how})", verdict.reason)
     }
+}
+
+/// The baselines that need the model itself: `model` and `exact` need a built-in model, `exact`
+/// a linear one.
+fn check_baseline_model(r: &Resolved, model: Option<&Model>) -> Result<()> {
+    let gb = r.config.growth.growth_bound;
+    if matches!(gb, GrowthBoundKind::Model | GrowthBoundKind::Exact) {
+        match model {
+            None => bail!(
+                "`growth_bound = {gb:?}` needs a built-in model; `{}` is an external simulator",
+                r.config.system.simulator
+            ),
+            Some(m) if gb == GrowthBoundKind::Exact && m.linear.is_none() => bail!(
+                "`growth_bound = \"exact\"` needs a linear model (dcdc, power3a3m); `{}` is not linear",
+                r.config.system.simulator
+            ),
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
+/// The grid of every refinement level, the starting one first.
+fn level_grids(r: &Resolved, levels: u32) -> Result<Vec<ddabs_common::grid::Grid>> {
+    let mut level_grids = vec![r.state_grid.clone()];
+    for _ in 1..levels {
+        let next = level_grids
+            .last()
+            .and_then(|g| g.refined())
+            .context("refinement: the grid cannot be refined")?;
+        level_grids.push(next);
+    }
+    Ok(level_grids)
+}
+
+/// What the configuration's grid and sample bound need said.
+fn grid_warnings(r: &Resolved) -> Vec<String> {
+    let g = &r.config.growth;
+    let mut warnings = Vec::new();
+    if r.state_grid.convention == ddabs_common::grid::GridConvention::Tile
+        && !r.state_grid.tiles_exactly()
+    {
+        warnings.push(format!(
+            "eta does not divide X: the last cell of some dimension reaches past ub (grid extent {:?})",
+            r.state_grid.extent().hi
+        ));
+    }
+    if g.sample_bound == SampleBound::PaperCode {
+        warnings.push(
+            "sample_bound = \"paper-code\" reproduces the authors' sample counts; they are not covered by the \
+             scenario theorem for this abstraction"
+                .into(),
+        );
+    }
+    warnings
 }
 
 /// A reverse-Weibull fit in words, leaving out the figures the fit does not define.
