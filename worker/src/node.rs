@@ -136,6 +136,30 @@ struct Shared {
 
 impl Shared {
     /// Runs `f` on this worker's recording file of `run` (created on first use).
+    /// Records a bounds task of run `run` (task id and revision in `task`), when the run
+    /// records.
+    fn record_bounds(
+        &self,
+        run: &str,
+        params: &RunParams,
+        task: (u64, u32),
+        pairs: &[(u32, u32)],
+        succ: &[f64],
+        results: &[PairResult],
+    ) -> Result<(), String> {
+        let Some(spec) = &params.record else {
+            return Ok(());
+        };
+        self.record(run, spec, |w| {
+            let meta = record::TaskMeta {
+                task: task.0,
+                revision: task.1,
+                worker: &self.id,
+            };
+            record::bounds_task(w, &meta, &params.sampling, pairs, succ, results)
+        })
+    }
+
     fn record(
         &self,
         run: &str,
@@ -673,17 +697,8 @@ async fn bounds_task(
                     })
                     .collect()
             });
-            if let Some(spec) = &p2.record {
-                // recorded before the result is sent: an acknowledged task is a recorded one
-                sh2.record(&run2, spec, |w| {
-                    let meta = record::TaskMeta {
-                        task: task_id,
-                        revision,
-                        worker: &sh2.id,
-                    };
-                    record::bounds_task(w, &meta, s, &pairs2, &succ, &results)
-                })?;
-            }
+            // recorded before the result is sent: an acknowledged task is a recorded one
+            sh2.record_bounds(&run2, &p2, (task_id, revision), &pairs2, &succ, &results)?;
             Ok(results)
         })
         .await
@@ -725,16 +740,7 @@ async fn bounds_in_process(
                 }
             })
             .map_err(|e| e.to_string())?;
-        if let Some(spec) = &p2.record {
-            sh2.record(&run2, spec, |w| {
-                let meta = record::TaskMeta {
-                    task: task_id,
-                    revision,
-                    worker: &sh2.id,
-                };
-                record::bounds_task(w, &meta, s, &pairs2, &succ, &results)
-            })?;
-        }
+        sh2.record_bounds(&run2, &p2, (task_id, revision), &pairs2, &succ, &results)?;
         Ok(results)
     })
     .await
