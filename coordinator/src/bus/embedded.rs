@@ -238,7 +238,7 @@ pub fn run_on_bus(
         task_batches: 50,
         record: opts.record.clone(),
         model: r.config.system.simulator.clone(),
-        spec: crate::pipeline::estimate::estimation(r, opts.seed.unwrap_or(r.config.seed))?.spec,
+        spec: None,
     };
     let run = exec.coord.run.clone();
     write_manifest(r, opts, &run, None)?;

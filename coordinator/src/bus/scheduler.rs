@@ -2,12 +2,12 @@
 //! more often), tracks leases and worker liveliness, re-issues lost tasks, ignores late and
 //! duplicate results, and feeds accepted results to the run in task order-independent form.
 
+use crate::pipeline::estimate::Estimation;
 use crate::pipeline::executor::Executor;
 use anyhow::{anyhow, bail, Result};
 use ddabs_bus as bus;
 use ddabs_common::config::Resolved;
 use ddabs_common::growth::GrowthParams;
-use ddabs_common::lipschitz::LipschitzJob;
 use ddabs_common::protocol::LipschitzSpec;
 use ddabs_common::protocol::{
     self, keys, ResultAck, ResultBody, RunParams, Task, TaskKind, TaskResult, WorkReply,
@@ -457,8 +457,9 @@ pub struct BusExecutor<'a> {
     pub record: Option<ddabs_common::protocol::RecordSpec>,
     /// The run's model (the simulators workers ask).
     pub model: String,
-    /// The run's estimation spec, part of every parameter revision.
-    pub spec: LipschitzSpec,
+    /// The run's estimation spec, part of every parameter revision (learnt from the estimation
+    /// stage).
+    pub spec: Option<LipschitzSpec>,
 }
 
 impl BusExecutor<'_> {
@@ -468,14 +469,23 @@ impl BusExecutor<'_> {
             revision,
             model: self.model.clone(),
             sampling: sampling.clone(),
-            lipschitz: self.spec.clone(),
+            lipschitz: self.spec.clone().unwrap_or_else(|| LipschitzSpec {
+                lo: Vec::new(),
+                hi: Vec::new(),
+                batches: 0,
+                pairs_per_batch: 0,
+                delta: 0.0,
+                coordinate: false,
+            }),
             record: self.record.clone(),
         });
     }
 }
 
 impl Executor for BusExecutor<'_> {
-    fn lipschitz(&mut self, r: &Resolved, jobs: &[LipschitzJob]) -> Result<Vec<Vec<f64>>> {
+    fn lipschitz(&mut self, r: &Resolved, est: &Estimation) -> Result<Vec<Vec<f64>>> {
+        self.spec = Some(est.spec.clone());
+        let jobs = &est.jobs;
         let Some(j0) = jobs.first() else {
             return Ok(Vec::new());
         };

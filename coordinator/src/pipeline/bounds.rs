@@ -8,7 +8,6 @@
 //! stops the run instead).
 
 use crate::pipeline::executor::Executor;
-use crate::pipeline::model::model_for;
 use crate::pipeline::plan::{CoverPlan, LipschitzSource, Plan};
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::{GrowthBoundKind, Resolved};
@@ -16,6 +15,7 @@ use ddabs_common::growth::{PairStatus, RadiusMode};
 use ddabs_common::lp::LpMethod;
 use ddabs_common::synthesis::Bounds;
 use ddabs_common::task::{PairResult, SamplingParams};
+use ddabs_sim_adapters::Model;
 use std::collections::BTreeMap;
 
 /// A raise of an estimated L by at most this share of L is floating-point rounding of the same
@@ -101,11 +101,13 @@ impl Pairs {
 
 /// Bounds every pair of the starting grid. `skip`: the plan's verdict says no controller can come
 /// out and the run was not forced, so nothing is sampled (every pair gets the status the verdict
-/// proves). `threads`: the pool of the sample-free baselines.
+/// proves). `model`: the built-in model, which the sample-free baselines need. `threads`: their
+/// pool.
 pub fn bound(
     r: &Resolved,
     plan: Plan,
     params: SamplingParams,
+    model: Option<&Model>,
     skip: bool,
     threads: Option<usize>,
     exec: &mut dyn Executor,
@@ -124,7 +126,8 @@ pub fn bound(
     if skip {
         verdict_statuses(&plan, &mut pairs);
     } else if plan.growth_bound.sample_free() {
-        simulations += baseline_bounds(r, &plan, &params, threads, &mut pairs)?;
+        let m = model.context("this growth bound needs a built-in model")?;
+        simulations += baseline_bounds(r, &plan, &params, m, threads, &mut pairs)?;
     } else {
         simulations += sampled_bounds(r, &plan, &params, exec, &mut pairs)?;
     }
@@ -181,14 +184,13 @@ fn baseline_bounds(
     r: &Resolved,
     plan: &Plan,
     params: &SamplingParams,
+    m: &Model,
     threads: Option<usize>,
     pairs: &mut Pairs,
 ) -> Result<u64> {
     use rayon::prelude::*;
     let grid = &r.state_grid;
     let (n, n_u) = (pairs.n, pairs.n_u);
-    let (m, _, _) = model_for(r)?;
-    let m = m.context("this growth bound needs a built-in model")?;
     let kind = plan.growth_bound;
     let radius0 = grid.radius();
     let pool = ddabs_sim_adapters::thread_pool(threads).context("building the thread pool")?;
@@ -199,7 +201,7 @@ fn baseline_bounds(
                 let (c, u) = (p / n_u, p % n_u);
                 let post = BaselinePost {
                     kind,
-                    model: &m,
+                    model: m,
                     r: &radius0,
                     w_bar: &params.w_bar,
                     eta: &grid.eta,
@@ -414,7 +416,7 @@ pub struct BaselinePost<'a> {
     /// Which baseline.
     pub kind: GrowthBoundKind,
     /// The built-in model.
-    pub model: &'a ddabs_sim_adapters::Model,
+    pub model: &'a Model,
     /// The cell radius.
     pub r: &'a [f64],
     /// The disturbance bound w̄.

@@ -7,7 +7,6 @@
 //! (the plan does that, purely), and nothing but the executor simulates.
 
 use crate::pipeline::executor::Executor;
-use crate::pipeline::model::model_for;
 use anyhow::Result;
 use ddabs_common::config::{GrowthBoundKind, Guarantee, Resolved};
 use ddabs_common::lipschitz::{default_delta, LipschitzJob};
@@ -38,8 +37,7 @@ pub struct Estimate {
 /// The estimation of a run: Algorithm 2 over X × W (scenario guarantee, L not given, a bound
 /// that uses L), single-coordinate slopes over the grid's extent × W (covering guarantee, M not
 /// given), or nothing to run.
-pub fn estimation(r: &Resolved, seed: u64) -> Result<Estimation> {
-    let (_, _, w_bar) = model_for(r)?;
+pub fn estimation(r: &Resolved, seed: u64, w_bar: &[f64]) -> Result<Estimation> {
     let g = &r.config.growth;
     let cover = g.guarantee == Guarantee::Cover;
     // M must hold on every cell x W, also where a tile cell reaches past X
@@ -71,7 +69,7 @@ pub fn estimation(r: &Resolved, seed: u64) -> Result<Estimation> {
         let run = !not_used && r.given_lipschitz().is_none();
         let delta = if run {
             cl.delta
-                .unwrap_or_else(|| default_delta(&r.state_grid.lb, &r.state_grid.ub, &w_bar))
+                .unwrap_or_else(|| default_delta(&r.state_grid.lb, &r.state_grid.ub, w_bar))
         } else {
             0.0
         };
@@ -97,15 +95,16 @@ pub fn estimation(r: &Resolved, seed: u64) -> Result<Estimation> {
     Ok(Estimation { spec, jobs })
 }
 
-/// Runs the estimation of a run through `exec`.
-pub fn estimate(r: &Resolved, seed: u64, exec: &mut dyn Executor) -> Result<Estimate> {
+/// Runs the estimation of a run through `exec` (`w_bar`: the system's disturbance bound).
+pub fn estimate(
+    r: &Resolved,
+    seed: u64,
+    w_bar: &[f64],
+    exec: &mut dyn Executor,
+) -> Result<Estimate> {
     let started = Instant::now();
-    let estimation = estimation(r, seed)?;
-    let maxima = if estimation.jobs.is_empty() {
-        Vec::new()
-    } else {
-        exec.lipschitz(r, &estimation.jobs)?
-    };
+    let estimation = estimation(r, seed, w_bar)?;
+    let maxima = exec.lipschitz(r, &estimation)?;
     Ok(Estimate {
         estimation,
         maxima,

@@ -3,10 +3,10 @@
 //! bus executor (`bus::embedded`) hands tasks to workers; the replay executor (`replay`) reads
 //! them from a recording. The stages never know which.
 
+use crate::pipeline::estimate::Estimation;
 use crate::pipeline::model::model_for;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::Resolved;
-use ddabs_common::lipschitz::LipschitzJob;
 use ddabs_common::protocol::RecordSpec;
 use ddabs_common::task::{PairResult, SamplingParams};
 use ddabs_worker::record::{self, TaskMeta};
@@ -17,7 +17,9 @@ use std::time::Instant;
 /// Where the sampling work is done.
 pub trait Executor {
     /// Batch maxima of Algorithm 2 for each job (one per input).
-    fn lipschitz(&mut self, r: &Resolved, jobs: &[LipschitzJob]) -> Result<Vec<Vec<f64>>>;
+    /// Called once per run, also when nothing is estimated (`est.jobs` empty: the executor still
+    /// learns the estimation's spec, which the workers receive with every parameter revision).
+    fn lipschitz(&mut self, r: &Resolved, est: &Estimation) -> Result<Vec<Vec<f64>>>;
     /// Growth bounds of `pairs` under `params` (revision `revision`); every result goes to `sink`
     /// exactly once, in any order. Returns the simulations made.
     fn bounds(
@@ -84,7 +86,8 @@ impl InProcess {
 }
 
 impl Executor for InProcess {
-    fn lipschitz(&mut self, _r: &Resolved, jobs: &[LipschitzJob]) -> Result<Vec<Vec<f64>>> {
+    fn lipschitz(&mut self, _r: &Resolved, est: &Estimation) -> Result<Vec<Vec<f64>>> {
+        let jobs = &est.jobs;
         use rayon::prelude::*;
         let sim = self.sim.as_ref();
         let mut out = Vec::with_capacity(jobs.len());

@@ -6,6 +6,22 @@ use ddabs_common::config::Resolved;
 use ddabs_common::protocol;
 use ddabs_sim_adapters::{builtin, Model, SystemInfo, BUILTIN};
 
+/// The run's simulator as the stages need it.
+pub struct System {
+    /// The built-in model (`None` for an external simulator that serves the bus).
+    pub model: Option<Model>,
+    /// What it is: name, dimensions, τ.
+    pub info: SystemInfo,
+    /// The disturbance bound w̄, one entry per disturbance coordinate of the model.
+    pub w_bar: Vec<f64>,
+}
+
+/// [`model_for`] as a [`System`].
+pub fn system(r: &Resolved) -> Result<System> {
+    let (model, info, w_bar) = model_for(r)?;
+    Ok(System { model, info, w_bar })
+}
+
 /// Builds the model (built-in simulators only; `None` for an external simulator that serves the
 /// bus) and checks the configuration's dimensions against it. For an external simulator the
 /// dimensions come from the configuration and its replies are checked against them.

@@ -2,7 +2,7 @@
 //! Algorithm 2 on the workers' code), bias per input, and what the result will be able to claim.
 
 use crate::pipeline::estimate::Estimate;
-use crate::pipeline::model::model_for;
+use crate::pipeline::model::System;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::{BiasMode, GrowthBoundKind, Guarantee, Resolved};
 use ddabs_common::cover::{choose_grid, grid_weights, padding, CoverGrid};
@@ -588,8 +588,8 @@ pub struct Prepared {
 /// Stage 2, *plan*: a pure function of the resolved configuration, the seed and the
 /// [`Estimate`] (fits of L or M from its maxima, N, γ, the cover grid, diagnostics, the verdict,
 /// the confidence statement). No executor, no simulation.
-pub fn plan(r: &Resolved, seed: u64, est: &Estimate) -> Result<Prepared> {
-    let (model, info, w_bar) = model_for(r)?;
+pub fn plan(r: &Resolved, seed: u64, est: &Estimate, system: System) -> Result<Prepared> {
+    let System { model, info, w_bar } = system;
     let g = &r.config.growth;
     let n = r.n();
     let n_x = r.state_grid.len();

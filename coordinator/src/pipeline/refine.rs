@@ -624,8 +624,9 @@ target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
         let r = Resolved::parse(DCDC).unwrap();
         let prep = {
             let mut exec = crate::pipeline::executor::InProcess::new(&r, None, None).unwrap();
-            let est = crate::pipeline::estimate::estimate(&r, 3, &mut exec).unwrap();
-            crate::pipeline::plan::plan(&r, 3, &est).unwrap()
+            let system = crate::pipeline::model::system(&r).unwrap();
+            let est = crate::pipeline::estimate::estimate(&r, 3, &system.w_bar, &mut exec).unwrap();
+            crate::pipeline::plan::plan(&r, 3, &est, system).unwrap()
         };
         assert!(prep.params.pairwise);
         let n_pairs = r.state_grid.len() * prep.params.inputs.len();

@@ -3,10 +3,10 @@
 //! replay runs exactly the pipeline of a live run and, with the recorded configuration, gives
 //! byte-identical outputs. Only samples of completed tasks are used, each pair once.
 
+use crate::pipeline::estimate::Estimation;
 use crate::pipeline::executor::Executor;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::Resolved;
-use ddabs_common::lipschitz::LipschitzJob;
 use ddabs_common::protocol::revision;
 use ddabs_common::task::{PairResult, SamplingParams};
 use ddabs_recordings::{FileReport, Manifest, Record, SampleBlock};
@@ -59,7 +59,8 @@ impl ReplayExecutor {
 }
 
 impl Executor for ReplayExecutor {
-    fn lipschitz(&mut self, _r: &Resolved, jobs: &[LipschitzJob]) -> Result<Vec<Vec<f64>>> {
+    fn lipschitz(&mut self, _r: &Resolved, est: &Estimation) -> Result<Vec<Vec<f64>>> {
+        let jobs = &est.jobs;
         let mut succ: Vec<Vec<Option<Vec<f64>>>> =
             jobs.iter().map(|j| vec![None; j.batches]).collect();
         self.completed(|kind, recs| {

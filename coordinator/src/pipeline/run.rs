@@ -4,6 +4,7 @@
 use crate::pipeline::bounds::{bound, Bounded};
 use crate::pipeline::estimate::estimate;
 use crate::pipeline::executor::{Executor, InProcess};
+use crate::pipeline::model::system;
 use crate::pipeline::plan::{plan as make_plan, Plan, Prepared};
 use crate::pipeline::refine;
 use crate::pipeline::report::{self, RunOutput};
@@ -156,8 +157,9 @@ pub fn free_bytes(path: &Path) -> Option<u64> {
 /// `threads` (default: every core).
 pub fn plan_in_process(r: &Resolved, seed: u64, threads: Option<usize>) -> Result<Prepared> {
     let mut exec = InProcess::new(r, threads, None)?;
-    let est = estimate(r, seed, &mut exec)?;
-    make_plan(r, seed, &est)
+    let system = system(r)?;
+    let est = estimate(r, seed, &system.w_bar, &mut exec)?;
+    make_plan(r, seed, &est, system)
 }
 
 /// Runs a configuration in-process (built-in simulators) and returns its outputs.
@@ -246,12 +248,12 @@ fn check_disk(r: &Resolved, plan: &Plan, record: Option<&RecordSpec>, skip: bool
 pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Result<RunOutput> {
     let t0 = Instant::now();
     let seed = opts.seed.unwrap_or(r.config.seed);
-    let est = estimate(r, seed, exec)?;
-    let prep = make_plan(r, seed, &est)?;
+    let system = system(r)?;
+    let est = estimate(r, seed, &system.w_bar, exec)?;
+    let prep = make_plan(r, seed, &est, system)?;
     let mut seconds = BTreeMap::new();
     seconds.insert("lipschitz".to_string(), prep.lipschitz_seconds);
-    let plan = prep.plan;
-    let params = prep.params;
+    let (plan, params, model) = (prep.plan, prep.params, prep.model);
     let skip = !plan.verdict.possible && !opts.force;
     check_disk(r, &plan, opts.record.as_ref(), skip)?;
     let t_s = Instant::now();
@@ -266,7 +268,7 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         raised,
         simulations,
         nonfinite_detail,
-    } = bound(r, plan, params, skip, opts.threads, exec)?;
+    } = bound(r, plan, params, model.as_ref(), skip, opts.threads, exec)?;
     let grid = &r.state_grid;
     let n_u = params.inputs.len();
     let abs = crate::progress::phase("abstraction", || {
