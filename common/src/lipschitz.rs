@@ -400,14 +400,25 @@ pub fn lipschitz_points(job: &LipschitzJob, b: usize) -> (Vec<f64>, Vec<f64>, Ve
     (xs, us, ws, pts)
 }
 
-/// The largest slope of a batch from its points and successors; infinite when a successor is
-/// not finite.
+/// The largest slope of a batch from its points and successors over the pairs whose successors
+/// are all finite; NaN when no pair of the batch has finite successors (the batch says nothing),
+/// infinite when a slope overflows.
 pub fn lipschitz_batch_max(job: &LipschitzJob, pts: &[f64], succ: &[f64]) -> f64 {
     let d = job.lo.len();
     let n = job.n;
     let mut mx = 0.0f64;
+    let mut informative = false;
     for i in 0..job.pairs_per_batch {
         let (a, b2) = (2 * i, 2 * i + 1);
+        // a pair with a non-finite successor carries no slope (f64::max would ignore a NaN
+        // difference and report a slope of 0): it is skipped, and a batch of such pairs only
+        // has no maximum
+        let fa = &succ[a * n..(a + 1) * n];
+        let fb = &succ[b2 * n..(b2 + 1) * n];
+        if fa.iter().chain(fb).any(|v| !v.is_finite()) {
+            continue;
+        }
+        informative = true;
         if let Some(s) = slope(
             &pts[a * d..(a + 1) * d],
             &pts[b2 * d..(b2 + 1) * d],
@@ -421,7 +432,11 @@ pub fn lipschitz_batch_max(job: &LipschitzJob, pts: &[f64], succ: &[f64]) -> f64
             };
         }
     }
-    mx
+    if informative {
+        mx
+    } else {
+        f64::NAN
+    }
 }
 
 /// The points of batch `b` of a coordinate job: per base point (uniform in `lo..hi`, keyed by
@@ -503,6 +518,45 @@ pub fn coordinate_batch_max(job: &LipschitzJob, pts: &[f64], succ: &[f64]) -> Ve
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A job of `pairs` pairs on [0, 1]² (no disturbance), the map x ↦ 2x (slope 2 exactly).
+    fn doubling(pairs: usize) -> (LipschitzJob, Vec<f64>, Vec<f64>) {
+        let spec = crate::protocol::LipschitzSpec {
+            lo: vec![0.0, 0.0],
+            hi: vec![1.0, 1.0],
+            batches: 1,
+            pairs_per_batch: pairs as u32,
+            delta: 0.01,
+            coordinate: false,
+        };
+        let job = spec.job(7, 0, &[0.0], 2);
+        let (xs, _, _, pts) = lipschitz_points(&job, 0);
+        let succ: Vec<f64> = xs.iter().map(|x| 2.0 * x).collect();
+        (job, pts, succ)
+    }
+
+    #[test]
+    fn a_pair_with_a_non_finite_successor_is_skipped_and_a_batch_of_them_has_no_maximum() {
+        let (job, pts, succ) = doubling(4);
+        let m = lipschitz_batch_max(&job, &pts, &succ);
+        assert!((m - 2.0).abs() < 1e-9, "{m}");
+        // one NaN coordinate in every pair but the last: the slope comes from the last pair alone,
+        // never from the finite coordinate of a broken successor (f64::max would ignore the NaN)
+        let mut some = succ.clone();
+        for i in 0..3 {
+            some[(2 * i) * 2] = f64::NAN;
+        }
+        let m = lipschitz_batch_max(&job, &pts, &some);
+        assert!((m - 2.0).abs() < 1e-9, "{m}");
+        // every successor NaN: the batch says nothing (it used to give a slope of 0, so L = 0)
+        let all = vec![f64::NAN; succ.len()];
+        assert!(lipschitz_batch_max(&job, &pts, &all).is_nan());
+        // an infinite successor is no slope either
+        let mut inf = succ.clone();
+        inf[0] = f64::INFINITY;
+        let m = lipschitz_batch_max(&job, &pts, &inf);
+        assert!((m - 2.0).abs() < 1e-9, "{m}");
+    }
 
     fn rw_sample(a: f64, b: f64, c: f64, u: f64) -> f64 {
         // inverse CDF of G(s) = exp(-((a-s)/b)^c): s = a - b (-ln u)^(1/c)

@@ -296,6 +296,27 @@ fn a_simulator_answering_nan_makes_pairs_invalid_not_the_run() {
     assert_eq!(s["pair_status"]["non-finite"], s["non_finite_pairs"]);
 }
 
+/// No data, no bound: a simulator answering NaN for everything used to give L = γ = 0 and exit 0.
+#[test]
+fn a_simulator_answering_nan_for_everything_stops_the_run_with_a_clear_error() {
+    let _turn = serial();
+    let (o, out, _dir) = run_with_sim("allnan", &[&["--fault", "all-nan"]]);
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("input 0")
+            && e.contains("every one of the 1000 batches")
+            && e.contains("non-finite"),
+        "{e}"
+    );
+    assert!(!out.join("summary.json").exists(), "no result is written");
+}
+
 #[test]
 fn a_simulator_answering_the_wrong_length_stops_the_run_with_a_clear_error() {
     let _turn = serial();

@@ -17,6 +17,8 @@ use std::sync::Arc;
 pub enum Fault {
     /// Every 7th successor value is NaN (data, not a protocol error).
     Nan,
+    /// Every successor value is NaN.
+    AllNan,
     /// One value too few.
     Short,
     /// Replies carry protocol version 0.
@@ -28,9 +30,12 @@ impl std::str::FromStr for Fault {
     fn from_str(s: &str) -> Result<Fault, String> {
         match s {
             "nan" => Ok(Fault::Nan),
+            "all-nan" => Ok(Fault::AllNan),
             "short" => Ok(Fault::Short),
             "old-version" => Ok(Fault::OldVersion),
-            _ => Err(format!("unknown fault {s:?} (nan, short, old-version)")),
+            _ => Err(format!(
+                "unknown fault {s:?} (nan, all-nan, short, old-version)"
+            )),
         }
     }
 }
@@ -91,6 +96,7 @@ pub async fn serve_with_fault(
                                 *x = f64::NAN;
                             }
                         }
+                        (Some(Fault::AllNan), SimReply::Successors(v)) => v.fill(f64::NAN),
                         (Some(Fault::Short), SimReply::Successors(v)) => {
                             v.pop();
                         }

@@ -334,7 +334,7 @@ pub struct SimArgs {
     /// Sampling time (default: the model's).
     #[arg(long)]
     pub tau: Option<f64>,
-    /// Inject a fault into every reply (tests only): nan, short, old-version.
+    /// Inject a fault into every reply (tests only): nan, all-nan, short, old-version.
     #[arg(long, hide = true)]
     pub fault: Option<ddabs_sim_adapters::node::Fault>,
     #[command(flatten)]

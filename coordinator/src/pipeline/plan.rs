@@ -1307,13 +1307,33 @@ fn lipschitz_constants(
     let mut ls = Vec::with_capacity(n_u);
     let mut fits = Vec::with_capacity(n_u);
     for (ui, m) in all.iter().enumerate() {
-        if m.iter().any(|v| !v.is_finite()) {
+        // a NaN maximum: no pair of that batch had finite successors
+        let m: Vec<f64> = m.iter().copied().filter(|v| !v.is_nan()).collect();
+        let (batches, empty) = (all[ui].len(), all[ui].len() - m.len());
+        if m.is_empty() {
             bail!(
-                "Lipschitz estimation for input {ui} ({:?}): the simulator returned non-finite successors",
+                "Lipschitz estimation for input {ui} ({:?}): every one of the {batches} batches ({} pairs) had \
+                 non-finite successors, so the data say nothing about L; the simulator gives no finite successor \
+                 for this input near the sampled points (check it, or give `lipschitz.value`)",
+                inputs[ui],
+                batches * r.config.lipschitz.pairs_per_batch
+            );
+        }
+        if m.iter().any(|v| v.is_infinite()) {
+            bail!(
+                "Lipschitz estimation for input {ui} ({:?}): a slope overflowed (the simulator returned huge \
+                 successors)",
                 inputs[ui]
             );
         }
-        let fit = fit_reverse_weibull(m);
+        if empty > 0 {
+            tracing::warn!(
+                input = ui,
+                "{empty} of {batches} Lipschitz batches had no pair with finite successors; L is fitted to the other {}",
+                m.len()
+            );
+        }
+        let fit = fit_reverse_weibull(&m);
         // a relative margin of 1e-9 covers floating-point rounding of the slopes (a linear
         // system's slopes tie with the estimate up to rounding)
         ls.push(fit.estimate * (1.0 + 1e-9));
