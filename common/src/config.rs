@@ -362,6 +362,9 @@ pub struct SetEntry {
     pub strict: bool,
 }
 
+/// The most batches, or pairs per batch, an estimation of L or M may have.
+pub const MAX_ESTIMATION_SIZE: usize = 1_000_000;
+
 /// The game to solve.
 #[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
 #[serde(rename_all = "kebab-case")]
@@ -703,6 +706,26 @@ impl Resolved {
                         input_grid.len()
                     ),
                 ));
+            }
+        }
+        for (key, v) in [
+            ("lipschitz.batches", config.lipschitz.batches),
+            (
+                "lipschitz.pairs_per_batch",
+                config.lipschitz.pairs_per_batch,
+            ),
+            ("cover.batches", config.cover.batches),
+            ("cover.pairs_per_batch", config.cover.pairs_per_batch),
+        ] {
+            if v > MAX_ESTIMATION_SIZE {
+                return Err(ConfigError {
+                    line: None,
+                    message: format!(
+                        "`{key}` = {v} is more than the {MAX_ESTIMATION_SIZE} allowed (a batch's points are held in \
+                         memory, and {v} of them would take {:.1} GB or hours of simulation)",
+                        v as f64 * 2.0 * 8.0 * 8.0 / 1e9
+                    ),
+                });
             }
         }
         if config.lipschitz.batches < 3 || config.lipschitz.pairs_per_batch < 1 {

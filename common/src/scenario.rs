@@ -8,17 +8,27 @@ use serde::{Deserialize, Serialize};
 pub fn log_tail(n: u64, eps: f64, q: u32) -> f64 {
     let ln_e = eps.ln();
     let ln_1e = (-eps).ln_1p();
-    let mut terms = Vec::with_capacity(q as usize);
+    // a streaming log-sum-exp: no allocation whatever q is
+    let (mut mx, mut sum) = (f64::NEG_INFINITY, 0.0f64);
     let mut ln_c = 0.0f64; // ln C(n, 0)
     for i in 0..(q as u64).min(n + 1) {
         if i > 0 {
             ln_c += ((n - i + 1) as f64).ln() - (i as f64).ln();
         }
-        terms.push(ln_c + i as f64 * ln_e + (n - i) as f64 * ln_1e);
+        let t = ln_c + i as f64 * ln_e + (n - i) as f64 * ln_1e;
+        if t > mx {
+            sum = sum * (mx - t).exp() + 1.0;
+            mx = t;
+        } else {
+            sum += (t - mx).exp();
+        }
     }
-    let mx = terms.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-    mx + terms.iter().map(|t| (t - mx).exp()).sum::<f64>().ln()
+    mx + sum.ln()
 }
+
+/// The most decision variables a scenario program may have here: the joint affine bound of an
+/// n-dimensional system has n² + n, so this allows n up to about 1,000.
+pub const MAX_Q: u32 = 1_000_000;
 
 /// Errors in scenario parameters.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -37,6 +47,11 @@ pub enum ScenarioError {
     /// N beyond any practical size.
     #[error("the sample count exceeds 2^53")]
     TooLarge,
+    /// More decision variables than [`MAX_Q`].
+    #[error(
+        "q = {0} decision variables is more than the {MAX_Q} a scenario program may have here"
+    )]
+    QTooLarge(u32),
 }
 
 /// `N(eps, beta, q) = min{N : sum_{i<q} C(N,i) eps^i (1-eps)^(N-i) <= beta}`.
@@ -55,6 +70,9 @@ pub fn sample_count(eps: f64, beta: f64, q: u32) -> Result<u64, ScenarioError> {
     }
     if q == 0 {
         return Err(ScenarioError::ZeroQ);
+    }
+    if q > MAX_Q {
+        return Err(ScenarioError::QTooLarge(q));
     }
     let lb = beta.ln();
     let ok = |n: u64| log_tail(n, eps, q) <= lb;

@@ -396,7 +396,7 @@ fn damaged_recordings_give_clear_errors_and_no_panic() {
     std::fs::copy(rec.join("manifest.json"), cut.join("manifest.json")).unwrap();
     std::fs::write(cut.join("inprocess.mcap"), &bytes[..bytes.len() / 2]).unwrap();
     let o = ddabs(&["recording", "info", cut.to_str().unwrap()]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(o.status.code(), Some(1), "not replayable: {}", stderr(&o));
     assert!(
         stdout(&o).contains("NOT closed properly") && stdout(&o).contains("replayable: no"),
         "{}",
@@ -1245,4 +1245,76 @@ fn winning_cells_outside_target_is_counted_against_the_classified_target_for_eve
             assert!(outside < winning.len(), "{kind}: target cells win too");
         }
     }
+}
+
+/// Sizes that come from input are checked before anything is allocated or started: each of these
+/// used to abort with "memory allocation failed" (exit 134) or run for minutes.
+#[test]
+fn sizes_from_input_are_refused_before_anything_is_allocated() {
+    let o = ddabs(&[
+        "samples",
+        "--q",
+        "4294967295",
+        "--epsilon",
+        "0.01",
+        "--beta",
+        "0.01",
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("q = 4294967295"), "{}", stderr(&o));
+    let base = std::fs::read_to_string(example("dcdc-quick.toml")).unwrap();
+    let d = tmp("sizes");
+    let cases: [(&str, String, &str); 6] = [
+        (
+            "epsilon",
+            base.replace("epsilon = 0.01", "epsilon = 1e-12"),
+            "`growth.epsilon`",
+        ),
+        (
+            "pairs",
+            base.replace("pairs_per_batch = 100", "pairs_per_batch = 1000000000"),
+            "`lipschitz.pairs_per_batch`",
+        ),
+        (
+            "steps",
+            base.replace(
+                "simulator = \"dcdc\"",
+                "simulator = \"dcdc\"\noptions = { steps = 1000000000 }",
+            ),
+            "`steps`",
+        ),
+        (
+            "cells",
+            base.replace("eta = [0.05, 0.05]", "eta = [1.6e-5, 1.6e-5]"), // 3.9e9 cells: about 640 GB
+            "`state.eta`",
+        ),
+        (
+            "ids",
+            base.replace("eta = [0.05, 0.05]", "eta = [1e-6, 1e-6]"),
+            "more than a 32-bit cell id can name",
+        ),
+        (
+            "batches",
+            base.replace("batches = 1000", "batches = 4000000000"),
+            "`lipschitz.batches`",
+        ),
+    ];
+    for (tag, text, key) in cases {
+        let cfg = d.join(format!("{tag}.toml"));
+        std::fs::write(&cfg, text).unwrap();
+        let o = ddabs(&["plan", cfg.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(1), "{tag}: {}", stderr(&o));
+        assert!(stderr(&o).contains(key), "{tag}: {}", stderr(&o));
+    }
+    // an output folder that cannot be written is refused before any computation
+    let file = d.join("a-file");
+    std::fs::write(&file, "x").unwrap();
+    let o = ddabs(&[
+        "run",
+        &example("dcdc-quick.toml"),
+        "--out",
+        file.join("out").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--out"), "{}", stderr(&o));
 }

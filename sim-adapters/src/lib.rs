@@ -199,12 +199,16 @@ fn arr<const N: usize>(x: &[f64]) -> [f64; N] {
     a
 }
 
+/// The most integration steps a built-in model takes per sampling interval.
+pub const MAX_STEPS: usize = 100_000;
+
 fn opt_usize(options: &toml::Table, key: &str, default: usize) -> Result<usize, SimError> {
     match options.get(key) {
         None => Ok(default),
-        Some(toml::Value::Integer(v)) if *v >= 1 => Ok(*v as usize),
+        Some(toml::Value::Integer(v)) if *v >= 1 && *v as u64 <= MAX_STEPS as u64 => Ok(*v as usize),
         Some(v) => Err(SimError::Config(format!(
-            "option `{key}` must be a positive integer, got {v}"
+            "option `{key}` must be an integer from 1 to {MAX_STEPS}, got {v} (every simulation would take \
+             that many integration steps)"
         ))),
     }
 }

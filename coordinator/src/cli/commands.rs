@@ -14,6 +14,18 @@ use std::io::Write as _;
 
 use std::path::Path;
 
+/// Checks that the output folder can be written, before any computation: it is made if missing and
+/// a probe file is written to it and removed.
+fn writable(out: &Path) -> Result<()> {
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("--out {}: the output folder cannot be made", out.display()))?;
+    let probe = out.join(".ddabs-write-probe");
+    std::fs::write(&probe, b"")
+        .with_context(|| format!("--out {}: the output folder is not writable", out.display()))?;
+    let _ = std::fs::remove_file(&probe);
+    Ok(())
+}
+
 /// Whether two existing paths name the same file or folder.
 fn same_file(a: &Path, b: &Path) -> bool {
     match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
@@ -105,6 +117,7 @@ fn run(a: RunArgs) -> Result<()> {
         bus,
     } = a;
     let r = load(&config)?;
+    writable(&out)?;
     if let (Some(src), RecordMode::Samples | RecordMode::Bounds) = (&samples_from, record) {
         let ours = out.join("recording");
         if ours.exists() && same_file(src, &ours) {
@@ -151,6 +164,7 @@ fn replay(a: ReplayArgs) -> Result<()> {
         threads,
         force,
     } = a;
+    writable(&out)?;
     let m = ddabs_recordings::Manifest::read(&recording)?;
     let text = ddabs_coordinator::pipeline::replay::modified_config(&m, &sets, spec.as_deref())?;
     let r = Resolved::parse(&text).context("the replayed configuration")?;
@@ -201,6 +215,14 @@ fn recording(a: RecordingArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&info)?);
     } else {
         print!("{}", info.render());
+    }
+    if !info.replayable {
+        // the report is printed in full; the exit code says that it cannot be replayed
+        anyhow::bail!(
+            "{} cannot be replayed: {}",
+            path.display(),
+            info.reason.as_deref().unwrap_or("see the report above")
+        );
     }
     Ok(())
 }
@@ -314,6 +336,7 @@ fn coordinator(a: CoordinatorArgs) -> Result<()> {
         bus,
     } = a;
     let r = load(&config)?;
+    writable(&out)?;
     if bus.listen.is_empty() && bus.connect.is_empty() && bus.zenoh_config.is_none() {
         anyhow::bail!("the coordinator needs --listen, --connect or --zenoh-config");
     }

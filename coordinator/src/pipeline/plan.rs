@@ -573,6 +573,42 @@ fn no_controller_reason(d: &Diagnosis, diags: &[InputDiagnostic], dominant: &[St
     }
 }
 
+/// The memory a run's per-pair arrays need (post boxes, bounds, statuses, of the finest level)
+/// against the machine's, before anything is allocated.
+fn check_memory(r: &Resolved, level_grids: &[ddabs_common::grid::Grid], n_u: usize) -> Result<()> {
+    let n = r.n() as f64;
+    let cells = level_grids
+        .iter()
+        .map(|g| g.len() as f64)
+        .fold(0.0, f64::max);
+    // centre and radius (2n f64), post box corners (2n u32), status and LP method, the game's
+    // per-cell arrays
+    let need = cells * n_u as f64 * (24.0 * n + 2.0) + cells * 16.0;
+    let total = std::fs::read_to_string("/proc/meminfo").ok().and_then(|m| {
+        m.lines()
+            .find(|l| l.starts_with("MemTotal:"))
+            .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+            .map(|kib| kib * 1024.0)
+    });
+    if let Some(total) = total {
+        if need > total {
+            bail!(
+                "{} cells x {n_u} inputs{} need about {:.1} GB for the abstraction alone, and this machine has {:.1} \
+                 GB: choose a larger `state.eta` (or `input.eta`), or fewer refinement levels",
+                cells,
+                if level_grids.len() > 1 { " (the finest level)" } else { "" },
+                need / 1e9,
+                total / 1e9
+            );
+        }
+    }
+    Ok(())
+}
+
+/// The most samples one (cell, input) pair may have: they are held in memory while it is
+/// bounded.
+pub const MAX_SAMPLES_PER_PAIR: u64 = 10_000_000;
+
 /// A plan with what the workers need.
 pub struct Prepared {
     /// The plan.
@@ -711,6 +747,17 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate, system: System) -> Result<P
         None if pairwise => 2 * sp.samples_per_pair,
         None => sp.samples_per_pair,
     };
+    check_memory(r, &level_grids, n_u)?;
+    if samples_per_pair > MAX_SAMPLES_PER_PAIR {
+        bail!(
+            "`growth.epsilon` = {} and `growth.beta` = {} need N = {samples_per_pair} samples per pair, more than the \
+             {MAX_SAMPLES_PER_PAIR} allowed (a pair's samples are held in memory: {:.1} GB each); choose a larger \
+             epsilon or beta",
+            g.epsilon,
+            g.beta,
+            samples_per_pair as f64 * (n + w_bar.len()) as f64 * 8.0 / 1e9
+        );
+    }
     let pairs = (n_x * n_u) as u64;
     // finer levels: one nominal successor per pair (pairwise), at most a re-solve of every pair
     // (cover)
