@@ -605,6 +605,23 @@ fn check_memory(r: &Resolved, level_grids: &[ddabs_common::grid::Grid], n_u: usi
     Ok(())
 }
 
+/// Refuses more samples per pair than [`MAX_SAMPLES_PER_PAIR`], naming the keys that ask for them.
+fn check_samples(r: &Resolved, samples_per_pair: u64, n_w: usize) -> Result<()> {
+    let g = &r.config.growth;
+    let n = r.n();
+    if samples_per_pair > MAX_SAMPLES_PER_PAIR {
+        bail!(
+            "`growth.epsilon` = {} and `growth.beta` = {} need N = {samples_per_pair} samples per pair, more than the \
+             {MAX_SAMPLES_PER_PAIR} allowed (a pair's samples are held in memory: {:.1} GB each); choose a larger \
+             epsilon or beta",
+            g.epsilon,
+            g.beta,
+            samples_per_pair as f64 * (n + n_w) as f64 * 8.0 / 1e9
+        );
+    }
+    Ok(())
+}
+
 /// The most samples one (cell, input) pair may have: they are held in memory while it is
 /// bounded.
 pub const MAX_SAMPLES_PER_PAIR: u64 = 10_000_000;
@@ -748,16 +765,7 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate, system: System) -> Result<P
         None => sp.samples_per_pair,
     };
     check_memory(r, &level_grids, n_u)?;
-    if samples_per_pair > MAX_SAMPLES_PER_PAIR {
-        bail!(
-            "`growth.epsilon` = {} and `growth.beta` = {} need N = {samples_per_pair} samples per pair, more than the \
-             {MAX_SAMPLES_PER_PAIR} allowed (a pair's samples are held in memory: {:.1} GB each); choose a larger \
-             epsilon or beta",
-            g.epsilon,
-            g.beta,
-            samples_per_pair as f64 * (n + w_bar.len()) as f64 * 8.0 / 1e9
-        );
-    }
+    check_samples(r, samples_per_pair, w_bar.len())?;
     let pairs = (n_x * n_u) as u64;
     // finer levels: one nominal successor per pair (pairwise), at most a re-solve of every pair
     // (cover)

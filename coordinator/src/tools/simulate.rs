@@ -206,19 +206,7 @@ pub fn simulate(
             (None, _, Some(h)) if hold_input.is_some() => Some(h.clone()),
             _ => None,
         };
-        let w: Vec<f64> = (0..w_bar.len())
-            .map(|j| match disturbance {
-                Disturbance::Zero => 0.0,
-                Disturbance::Max => w_bar[j],
-                Disturbance::Random => {
-                    let v = rng::unit(rng::word(
-                        rng::key(seed, Stream::Falsify, 1 << 40, s, 0),
-                        j as u64,
-                    ));
-                    (2.0 * v - 1.0) * w_bar[j]
-                }
-            })
-            .collect();
+        let w = disturbance_at(disturbance, &w_bar, seed, s);
         let mut row = vec![s.to_string(), format!("{}", s as f64 * info.tau)];
         row.extend(x.iter().map(|v| format!("{v}")));
         match &u {
@@ -248,8 +236,21 @@ pub fn simulate(
         x = y;
     }
     w_file.flush()?;
-    let t = |s: u64| s as f64 * info.tau;
-    (o.met, o.verdict) = match spec.kind {
+    (o.met, o.verdict) = verdict(spec.kind, &o, info.tau);
+    if let Some(s) = stuck {
+        o.met = false;
+        o.verdict = format!(
+            "{}; the controller had no input at step {s} (state outside its winning domain)",
+            o.verdict
+        );
+    }
+    Ok(o)
+}
+
+/// Whether a closed loop met the specification of kind `kind`, and the verdict in words.
+fn verdict(kind: SpecKind, o: &Outcome, tau: f64) -> (bool, String) {
+    let t = |s: u64| s as f64 * tau;
+    match kind {
         SpecKind::ReachAvoid => match (o.reached_at, o.avoided_failed_at) {
             (Some(k), None) => (true, format!("reached the target at step {k} (t = {}), never entered the avoid set", t(k))),
             (Some(k), Some(a)) if a > k => (true, format!("reached the target at step {k} (t = {}); entered the avoid set later, at step {a}, after the specification was met", t(k))),
@@ -267,15 +268,24 @@ pub fn simulate(
             _ => (false, "left the safe set".to_string()),
         },
         SpecKind::Recurrence => (false, "not checked for recurrence".into()),
-    };
-    if let Some(s) = stuck {
-        o.met = false;
-        o.verdict = format!(
-            "{}; the controller had no input at step {s} (state outside its winning domain)",
-            o.verdict
-        );
     }
-    Ok(o)
+}
+
+/// The disturbance at step `s` of a closed loop: zero, the bound w̄, or uniform in W from `seed`.
+fn disturbance_at(disturbance: Disturbance, w_bar: &[f64], seed: u64, s: u64) -> Vec<f64> {
+    (0..w_bar.len())
+        .map(|j| match disturbance {
+            Disturbance::Zero => 0.0,
+            Disturbance::Max => w_bar[j],
+            Disturbance::Random => {
+                let v = rng::unit(rng::word(
+                    rng::key(seed, Stream::Falsify, 1 << 40, s, 0),
+                    j as u64,
+                ));
+                (2.0 * v - 1.0) * w_bar[j]
+            }
+        })
+        .collect()
 }
 
 /// A simulator on the bus as a [`ddabs_sim_adapters::Simulator`]: every batch is one `Points`
