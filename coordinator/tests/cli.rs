@@ -392,8 +392,17 @@ fn damaged_recordings_give_clear_errors_and_no_panic() {
     let file = rec.join("inprocess.mcap");
     let bytes = std::fs::read(&file).unwrap();
     // truncated: info still reports what is readable; replay says what is missing
+    // the manifests are copied without their digests (as an older recording's), so that the
+    // tolerant reader's own findings are what is tested here; the digests have their own test
+    let no_digest = |to: &Path| {
+        let mut m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(rec.join("manifest.json")).unwrap())
+                .unwrap();
+        m.as_object_mut().unwrap().remove("digest");
+        std::fs::write(to.join("manifest.json"), m.to_string()).unwrap();
+    };
     let cut = tmp("cut");
-    std::fs::copy(rec.join("manifest.json"), cut.join("manifest.json")).unwrap();
+    no_digest(&cut);
     std::fs::write(cut.join("inprocess.mcap"), &bytes[..bytes.len() / 2]).unwrap();
     let o = ddabs(&["recording", "info", cut.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(1), "not replayable: {}", stderr(&o));
@@ -412,7 +421,7 @@ fn damaged_recordings_give_clear_errors_and_no_panic() {
     assert!(stderr(&o).contains("lacks"), "{}", stderr(&o));
     // a flipped bit in the data section: the chunk checksum catches it
     let flip = tmp("flip");
-    std::fs::copy(rec.join("manifest.json"), flip.join("manifest.json")).unwrap();
+    no_digest(&flip);
     let mut b2 = bytes.clone();
     let at = b2.len() / 3;
     b2[at] ^= 0x10;
@@ -1317,4 +1326,56 @@ fn sizes_from_input_are_refused_before_anything_is_allocated() {
     ]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     assert!(stderr(&o).contains("--out"), "{}", stderr(&o));
+}
+
+/// The manifest's digests: an edited seed in manifest.json, or a file changed after the run, is
+/// refused by `replay` and `recording info` (an edited seed used to replay with exit 0 and other
+/// outputs); the untouched recording replays.
+#[test]
+fn a_recording_that_does_not_match_its_digests_is_refused() {
+    let d = tmp("digest");
+    run_quick(&d, &["--in-process"]);
+    let rec = d.join("recording");
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rec.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["digest"]["algorithm"], "sha256");
+    assert!(
+        m["digest"]["files"]["inprocess.mcap"]
+            .as_str()
+            .unwrap()
+            .len()
+            == 64
+    );
+    let replay = |from: &Path, tag: &str| {
+        ddabs(&[
+            "replay",
+            from.to_str().unwrap(),
+            "--out",
+            tmp(tag).to_str().unwrap(),
+        ])
+    };
+    let o = replay(&rec, "digest-ok");
+    assert!(o.status.success(), "{}", stderr(&o));
+    // an edited seed
+    let edited = tmp("digest-seed");
+    std::fs::copy(rec.join("inprocess.mcap"), edited.join("inprocess.mcap")).unwrap();
+    let text = std::fs::read_to_string(rec.join("manifest.json"))
+        .unwrap()
+        .replace("\"seed\": 1,", "\"seed\": 2,");
+    std::fs::write(edited.join("manifest.json"), text).unwrap();
+    let o = replay(&edited, "digest-seed-out");
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("seed"), "{}", stderr(&o));
+    let o = ddabs(&["recording", "info", edited.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1), "{}", stdout(&o));
+    // a file changed after the run (one byte of a successor, same length)
+    let changed = tmp("digest-file");
+    std::fs::copy(rec.join("manifest.json"), changed.join("manifest.json")).unwrap();
+    let mut bytes = std::fs::read(rec.join("inprocess.mcap")).unwrap();
+    let at = bytes.len() / 2;
+    bytes[at] ^= 0x01;
+    std::fs::write(changed.join("inprocess.mcap"), &bytes).unwrap();
+    let o = replay(&changed, "digest-file-out");
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("inprocess.mcap"), "{}", stderr(&o));
 }

@@ -542,9 +542,126 @@ pub struct Manifest {
     pub files: Vec<String>,
     /// Whether the run completed.
     pub complete: bool,
+    /// Digests of the configuration and of each file, written when the run ends (absent in
+    /// recordings made before they existed, and while a run is under way).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub digest: Option<Digest>,
+}
+
+/// SHA-256 digests of a recording: they catch accidents and edits (a changed seed or
+/// configuration in `manifest.json`, a damaged or replaced file), not a forger who rewrites the
+/// digests too — they are not keyed.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Digest {
+    /// `"sha256"`.
+    pub algorithm: String,
+    /// Of the configuration and the seed ([`config_digest`]).
+    pub config: String,
+    /// Per MCAP file of the folder when the run ended: the digest of its bytes.
+    pub files: BTreeMap<String, String>,
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The digest of a run's configuration text and seed: SHA-256 of the UTF-8 text, a NUL byte and
+/// the seed in decimal.
+pub fn config_digest(config: &str, seed: u64) -> String {
+    use sha2::{Digest as _, Sha256};
+    let mut h = Sha256::new();
+    h.update(config.as_bytes());
+    h.update([0u8]);
+    h.update(seed.to_string().as_bytes());
+    hex(&h.finalize())
+}
+
+/// The SHA-256 of a file's bytes, read in 1 MiB pieces.
+pub fn file_digest(path: &Path) -> Result<String, RecordingError> {
+    use sha2::{Digest as _, Sha256};
+    use std::io::Read;
+    let io = |source| RecordingError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let k = f.read(&mut buf).map_err(io)?;
+        if k == 0 {
+            break;
+        }
+        h.update(&buf[..k]);
+    }
+    Ok(hex(&h.finalize()))
+}
+
+impl Digest {
+    /// The digests of the configuration and of `files` (names in `dir`).
+    pub fn of(
+        config: &str,
+        seed: u64,
+        dir: &Path,
+        files: &[String],
+    ) -> Result<Digest, RecordingError> {
+        let mut out = BTreeMap::new();
+        for f in files {
+            out.insert(f.clone(), file_digest(&dir.join(f))?);
+        }
+        Ok(Digest {
+            algorithm: "sha256".into(),
+            config: config_digest(config, seed),
+            files: out,
+        })
+    }
 }
 
 impl Manifest {
+    /// Checks the recording in `dir` against the manifest's digests: the configuration and seed,
+    /// and every file the digest names (present, same bytes). Returns the MCAP files of `dir` the
+    /// digest does not name (a remote worker's file gathered after the run, say), which the
+    /// caller may use but cannot check. Without a digest (an older recording, or a run that did
+    /// not end) nothing is checked and every file is returned.
+    pub fn verify(&self, dir: &Path) -> Result<Vec<String>, RecordingError> {
+        let present: Vec<String> = files(dir)?
+            .iter()
+            .filter_map(|p| p.file_name().map(|f| f.to_string_lossy().into_owned()))
+            .collect();
+        let Some(d) = &self.digest else {
+            return Ok(present);
+        };
+        let bad = |message: String| RecordingError::Format {
+            path: dir.join("manifest.json"),
+            message,
+        };
+        if d.algorithm != "sha256" {
+            return Err(bad(format!("unknown digest algorithm {:?}", d.algorithm)));
+        }
+        if config_digest(&self.config, self.seed) != d.config {
+            return Err(bad(
+                "the configuration or the seed in manifest.json does not match the digest written when the run \
+                 ended (edited?): this recording's samples may not be the points that configuration draws"
+                    .into(),
+            ));
+        }
+        for (name, want) in &d.files {
+            let path = dir.join(name);
+            if !path.exists() {
+                return Err(bad(format!("{name} is missing (the digest names it)")));
+            }
+            if &file_digest(&path)? != want {
+                return Err(bad(format!(
+                    "{name} does not match its digest: it was changed or damaged after the run ended"
+                )));
+            }
+        }
+        Ok(present
+            .into_iter()
+            .filter(|f| !d.files.contains_key(f))
+            .collect())
+    }
+
     /// Reads `dir/manifest.json`.
     pub fn read(dir: &Path) -> Result<Manifest, RecordingError> {
         let path = dir.join("manifest.json");

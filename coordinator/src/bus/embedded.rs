@@ -34,6 +34,8 @@ pub struct Embedded {
 /// disturbance, seed, Lipschitz estimation), so that its successors belong to this run's points.
 pub fn check_recording_matches(r: &Resolved, seed: u64, dir: &std::path::Path) -> Result<()> {
     let m = ddabs_recordings::Manifest::read(dir)?;
+    m.verify(dir)
+        .with_context(|| format!("--samples-from {}", dir.display()))?;
     let rec = Resolved::parse(&m.config).context("the recording's configuration")?;
     let mut diffs = Vec::new();
     if m.seed != seed {

@@ -26,6 +26,28 @@ fn writable(out: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Checks a recording against its manifest's digests before it is replayed; says which files the
+/// digest does not cover.
+fn verified(m: &ddabs_recordings::Manifest, dir: &Path) -> Result<()> {
+    let unchecked = m
+        .verify(dir)
+        .with_context(|| format!("{} cannot be replayed", dir.display()))?;
+    if m.digest.is_none() {
+        tracing::warn!(
+            "{} has no digests (made before they existed, or its run did not end): nothing checks that its files \
+             and configuration are the ones recorded",
+            dir.display()
+        );
+    } else if !unchecked.is_empty() {
+        tracing::warn!(
+            "{} holds files its digest does not name (gathered after the run?), used unchecked: {}",
+            dir.display(),
+            unchecked.join(", ")
+        );
+    }
+    Ok(())
+}
+
 /// Whether two existing paths name the same file or folder.
 fn same_file(a: &Path, b: &Path) -> bool {
     match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
@@ -166,6 +188,7 @@ fn replay(a: ReplayArgs) -> Result<()> {
     } = a;
     writable(&out)?;
     let m = ddabs_recordings::Manifest::read(&recording)?;
+    verified(&m, &recording)?;
     let text = ddabs_coordinator::pipeline::replay::modified_config(&m, &sets, spec.as_deref())?;
     let r = Resolved::parse(&text).context("the replayed configuration")?;
     let opts = RunOptions {

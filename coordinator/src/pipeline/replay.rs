@@ -376,6 +376,11 @@ pub fn info(path: &Path) -> Result<Info> {
         let p = &m.plan;
         Some(p.get("n_x")?.as_u64()? * p.get("n_u")?.as_u64()?)
     });
+    // the files and configuration against the digests written when the run ended
+    let digest_error = match (&manifest, &dir) {
+        (Some(m), Some(d)) => m.verify(d).err().map(|e| e.to_string()),
+        _ => None,
+    };
     let (replayable, reason) = match (&manifest, expected) {
         (None, _) => (
             false,
@@ -386,6 +391,7 @@ pub fn info(path: &Path) -> Result<Info> {
             Some("recorded with --record bounds: no samples".into()),
         ),
         (Some(m), _) if !m.complete => (false, Some("the run did not complete".into())),
+        (Some(_), _) if digest_error.is_some() => (false, digest_error.clone()),
         (Some(_), Some(e)) if (pairs.len() as u64) < e => (
             false,
             Some(format!("samples of {} of {e} pairs", pairs.len())),

@@ -106,6 +106,7 @@ fn previous_recording(dir: &Path) -> Result<(Vec<PathBuf>, u64)> {
         let path = e.path();
         let name = e.file_name().to_string_lossy().into_owned();
         let ours = name == "manifest.json"
+            || name == "manifest.json.partial"
             || name.ends_with(".mcap")
             || (name.starts_with('.') && name.ends_with(".tmp"));
         let meta = e
@@ -210,6 +211,15 @@ pub fn write_manifest(
             .map(|o| serde_json::to_value(&o.plan))
             .transpose()?
             .unwrap_or(serde_json::Value::Null),
+        digest: match out {
+            Some(_) => Some(ddabs_recordings::Digest::of(
+                &r.text,
+                opts.seed.unwrap_or(r.config.seed),
+                dir,
+                &files,
+            )?),
+            None => None,
+        },
         files,
         complete: out.is_some(),
     };
