@@ -13,7 +13,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 /// The protocol version carried by every message.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// Parameter revisions: which `RunParams` a task needs (docs/protocol.md, "Revisions").
 ///
@@ -259,6 +259,9 @@ pub struct Task {
     pub revision: u32,
     /// Lease: after this many milliseconds without a result the task is issued again.
     pub lease_ms: u64,
+    /// The lease token: 128 random bits, fresh for every lease. A result is accepted only with
+    /// the token of a live lease, from the worker it was leased to.
+    pub lease: [u8; 16],
     /// What to do.
     pub kind: TaskKind,
 }
@@ -336,12 +339,95 @@ pub struct RunParams {
     pub lipschitz: LipschitzSpec,
     /// Where and what workers record (`None`: no recording).
     pub record: Option<RecordSpec>,
+    /// The sampling time τ every simulator must serve.
+    pub tau: f64,
+    /// `[system] options` in canonical form ([`canonical_options`]); every simulator must serve
+    /// exactly these.
+    pub options: String,
+}
+
+/// Longest canonical options text accepted (bytes).
+pub const MAX_OPTIONS: usize = 1 << 16;
+
+/// The canonical form of a model's options: a TOML inline table with every key sorted at every
+/// level, `{ a = 1, b = "x" }`, `{}` when empty (docs/protocol.md, "Simulator setup"). Two
+/// configurations ask for the same simulator exactly when their canonical forms are equal.
+pub fn canonical_options(options: &toml::Table) -> String {
+    fn value(v: &toml::Value, out: &mut String) {
+        match v {
+            toml::Value::Table(t) => table(t, out),
+            toml::Value::Array(a) => {
+                out.push('[');
+                for (i, x) in a.iter().enumerate() {
+                    if i > 0 {
+                        out.push_str(", ");
+                    }
+                    value(x, out);
+                }
+                out.push(']');
+            }
+            scalar => out.push_str(&scalar.to_string()),
+        }
+    }
+    fn table(t: &toml::Table, out: &mut String) {
+        if t.is_empty() {
+            out.push_str("{}");
+            return;
+        }
+        let mut keys: Vec<&String> = t.keys().collect();
+        keys.sort();
+        out.push_str("{ ");
+        for (i, k) in keys.into_iter().enumerate() {
+            if i > 0 {
+                out.push_str(", ");
+            }
+            let bare = !k.is_empty()
+                && k.bytes()
+                    .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+            if bare {
+                out.push_str(k);
+            } else {
+                out.push_str(&toml::Value::String(k.clone()).to_string());
+            }
+            out.push_str(" = ");
+            value(&t[k.as_str()], out);
+        }
+        out.push_str(" }");
+    }
+    let mut out = String::new();
+    table(options, &mut out);
+    out
+}
+
+/// Parses the canonical options text of a request back into a table.
+pub fn parse_options(text: &str) -> Result<toml::Table, String> {
+    if text.len() > MAX_OPTIONS {
+        return Err(format!("{} bytes of options", text.len()));
+    }
+    let mut doc: toml::Table = toml::from_str(&format!("options = {text}"))
+        .map_err(|e| format!("options {text:?} are not a TOML inline table: {e}"))?;
+    match doc.remove("options") {
+        Some(toml::Value::Table(t)) if doc.is_empty() => Ok(t),
+        _ => Err(format!("options {text:?} are not a TOML inline table")),
+    }
+}
+
+fn check_setup(tau: f64, options: &str) -> Result<(), String> {
+    if !(tau.is_finite() && tau > 0.0) {
+        return Err(format!("tau = {tau} is not a positive number"));
+    }
+    if options.len() > MAX_OPTIONS {
+        return Err(format!("{} bytes of options", options.len()));
+    }
+    Ok(())
 }
 
 /// What workers record and where (docs/recording.md).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RecordSpec {
-    /// The recording folder (on the worker's machine; the coordinator's path).
+    /// On the wire: the folder, under the worker's own recording folder, that the run's files go
+    /// into (the run id; a plain name, never a path). In a coordinator's run options: its own
+    /// recording folder.
     pub dir: String,
     /// Record the samples (true) or only the growth bounds (false).
     pub samples: bool,
@@ -425,9 +511,13 @@ impl Validate for RunParams {
         if !keys::valid_chunk(&self.model) {
             return Err(format!("bad model name {:?}", self.model));
         }
+        check_setup(self.tau, &self.options)?;
         if let Some(r) = &self.record {
-            if r.dir.is_empty() || r.dir.len() > 4096 || r.dir.contains('\0') {
-                return Err("bad recording folder".into());
+            if !keys::valid_chunk(&r.dir) || r.dir == "." || r.dir == ".." {
+                return Err(format!(
+                    "the recording folder {:?} is not a plain folder name",
+                    r.dir
+                ));
             }
         }
         Ok(())
@@ -455,6 +545,8 @@ pub enum ResultBody {
 pub struct TaskResult {
     /// Task id.
     pub task: u64,
+    /// The token of the lease the task came with.
+    pub lease: [u8; 16],
     /// Parameter revision used.
     pub revision: u32,
     /// Worker id.
@@ -541,10 +633,15 @@ pub struct KeyedBlock {
 /// Worker -> simulator (`ddabs/<run>/sim/<model>/<sim>`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum SimRequest {
-    /// Dimensions and τ.
-    Info,
+    /// The handshake: what the run needs (model, dimensions, τ, options). The simulator answers
+    /// with what it will serve ([`SimReply::Info`]) or refuses ([`SimReply::Error`]).
+    Info(SimInfo),
     /// Explicit points: `xs` (k × n), `us` (k × m), `ws` (k × n_w).
     Points {
+        /// τ to simulate over.
+        tau: f64,
+        /// Model options, canonical form ([`canonical_options`]).
+        options: String,
         /// States.
         xs: Vec<f64>,
         /// Inputs.
@@ -554,6 +651,10 @@ pub enum SimRequest {
     },
     /// Points the simulator regenerates from their keys.
     Keyed {
+        /// τ to simulate over.
+        tau: f64,
+        /// Model options, canonical form ([`canonical_options`]).
+        options: String,
         /// Run seed.
         seed: u64,
         /// State dimension (the first `n` coordinates of each point).
@@ -566,13 +667,27 @@ pub enum SimRequest {
 impl Validate for SimRequest {
     fn validate(&self) -> Result<(), String> {
         match self {
-            SimRequest::Info => Ok(()),
-            SimRequest::Points { xs, us, ws } => {
+            SimRequest::Info(i) => i.validate(),
+            SimRequest::Points {
+                tau,
+                options,
+                xs,
+                us,
+                ws,
+            } => {
+                check_setup(*tau, options)?;
                 finite("xs", xs)?;
                 finite("us", us)?;
                 finite("ws", ws)
             }
-            SimRequest::Keyed { n, blocks, .. } => {
+            SimRequest::Keyed {
+                tau,
+                options,
+                n,
+                blocks,
+                ..
+            } => {
+                check_setup(*tau, options)?;
                 let mut total = 0u64;
                 for b in blocks {
                     let d = b.lo.len();
@@ -598,7 +713,7 @@ impl SimRequest {
     /// Number of points (successors of dimension `n` the reply must carry).
     pub fn expected_points(&self, n: usize) -> usize {
         match self {
-            SimRequest::Info => 0,
+            SimRequest::Info(_) => 0,
             SimRequest::Points { xs, .. } => xs.len() / n.max(1),
             SimRequest::Keyed { blocks, .. } => blocks
                 .iter()
@@ -608,7 +723,8 @@ impl SimRequest {
     }
 }
 
-/// What a simulator offers.
+/// A simulator setup: what a run asks for in [`SimRequest::Info`], and what a simulator will serve
+/// in [`SimReply::Info`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SimInfo {
     /// Model name.
@@ -621,12 +737,63 @@ pub struct SimInfo {
     pub dist_dim: u32,
     /// τ.
     pub tau: f64,
+    /// Model options, canonical form ([`canonical_options`]).
+    pub options: String,
+}
+
+impl SimInfo {
+    /// How `served` differs from this setup, in words (`None`: it serves exactly this).
+    pub fn mismatch(&self, served: &SimInfo) -> Option<String> {
+        let mut d = Vec::new();
+        if served.model != self.model {
+            d.push(format!(
+                "model `{}` (the run needs `{}`)",
+                served.model, self.model
+            ));
+        }
+        for (what, theirs, ours) in [
+            ("state dimension", served.state_dim, self.state_dim),
+            ("input dimension", served.input_dim, self.input_dim),
+            ("disturbance dimension", served.dist_dim, self.dist_dim),
+        ] {
+            if theirs != ours {
+                d.push(format!("{what} {theirs} (the run needs {ours})"));
+            }
+        }
+        if served.tau.to_bits() != self.tau.to_bits() {
+            d.push(format!(
+                "tau = {} (the run needs tau = {})",
+                served.tau, self.tau
+            ));
+        }
+        if served.options != self.options {
+            d.push(format!(
+                "options {} (the run needs {})",
+                served.options, self.options
+            ));
+        }
+        (!d.is_empty()).then(|| d.join(", "))
+    }
+}
+
+impl Validate for SimInfo {
+    fn validate(&self) -> Result<(), String> {
+        if self.state_dim == 0
+            || self.state_dim > 64
+            || self.input_dim > 64
+            || self.dist_dim > 64
+            || !keys::valid_chunk(&self.model)
+        {
+            return Err("implausible simulator description".into());
+        }
+        check_setup(self.tau, &self.options)
+    }
 }
 
 /// Simulator -> worker.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum SimReply {
-    /// Dimensions and τ.
+    /// The setup the simulator will serve (the handshake's answer).
     Info(SimInfo),
     /// Successors, `n` per point, in request order (may be non-finite: that is data).
     Successors(Vec<f64>),
@@ -636,18 +803,13 @@ pub enum SimReply {
 
 impl Validate for SimReply {
     fn validate(&self) -> Result<(), String> {
-        if let SimReply::Info(i) = self {
-            if i.state_dim == 0
-                || i.state_dim > 64
-                || i.input_dim > 64
-                || i.dist_dim > 64
-                || i.tau.is_nan()
-                || i.tau <= 0.0
-            {
-                return Err("implausible simulator description".into());
+        match self {
+            SimReply::Info(i) => i.validate(),
+            SimReply::Error(e) if e.len() > MAX_OPTIONS => {
+                Err(format!("an error message of {} bytes", e.len()))
             }
+            _ => Ok(()),
         }
-        Ok(())
     }
 }
 
@@ -684,6 +846,64 @@ mod tests {
             decode::<WorkRequest>(&bad, "c", "w"),
             Err(ProtocolError::Invalid { .. })
         ));
+    }
+
+    #[test]
+    fn canonical_options_sort_keys_and_round_trip() {
+        let t: toml::Table =
+            toml::from_str("z = 1\na = { y = \"s\", b = [1.0, 2] }\n\"odd key\" = true").unwrap();
+        let c = canonical_options(&t);
+        assert_eq!(
+            c,
+            r#"{ a = { b = [1.0, 2], y = "s" }, "odd key" = true, z = 1 }"#
+        );
+        assert_eq!(parse_options(&c).unwrap(), t);
+        assert_eq!(canonical_options(&parse_options(&c).unwrap()), c);
+        assert_eq!(canonical_options(&toml::Table::new()), "{}");
+        assert!(parse_options("{}").unwrap().is_empty());
+        // 50 and 50.0 are different options
+        assert_ne!(
+            canonical_options(&toml::from_str("steps = 50").unwrap()),
+            canonical_options(&toml::from_str("steps = 50.0").unwrap())
+        );
+        assert!(parse_options("steps = 5").is_err());
+        assert!(parse_options("{ a = 1 }\nb = 2").is_err());
+    }
+
+    #[test]
+    fn a_setup_mismatch_names_both_values() {
+        let want = SimInfo {
+            model: "dcdc".into(),
+            state_dim: 2,
+            input_dim: 1,
+            dist_dim: 2,
+            tau: 0.4,
+            options: "{ steps = 50 }".into(),
+        };
+        assert_eq!(want.mismatch(&want), None);
+        let served = SimInfo {
+            tau: 0.5,
+            options: "{}".into(),
+            dist_dim: 0,
+            ..want.clone()
+        };
+        let d = want.mismatch(&served).unwrap();
+        assert!(d.contains("tau = 0.5 (the run needs tau = 0.4)"), "{d}");
+        assert!(
+            d.contains("options {} (the run needs { steps = 50 })"),
+            "{d}"
+        );
+        assert!(
+            d.contains("disturbance dimension 0 (the run needs 2)"),
+            "{d}"
+        );
+        let b = encode(&SimRequest::Info(want.clone()));
+        assert_eq!(
+            decode::<SimRequest>(&b, "simulator", "worker").unwrap(),
+            SimRequest::Info(want.clone())
+        );
+        let bad = encode(&SimRequest::Info(SimInfo { tau: -1.0, ..want }));
+        assert!(decode::<SimRequest>(&bad, "simulator", "worker").is_err());
     }
 
     #[test]

@@ -57,6 +57,12 @@ fn spawn(args: &[&str]) -> Proc {
 
 /// [`spawn`] with another `RUST_LOG`.
 fn spawn_logging(args: &[&str], rust_log: &str) -> Proc {
+    spawn_with(args, rust_log, None)
+}
+
+/// Starts `ddabs ARGS` with `RUST_LOG=rust_log` in the working directory `cwd` (default: a
+/// fresh folder of its own).
+fn spawn_with(args: &[&str], rust_log: &str, cwd: Option<&Path>) -> Proc {
     static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let logs = std::env::temp_dir().join(format!("ddabs-proc-logs-{}", std::process::id()));
@@ -64,8 +70,12 @@ fn spawn_logging(args: &[&str], rust_log: &str) -> Proc {
     let base = logs.join(format!("{k}"));
     let out = std::fs::File::create(base.with_extension("out")).unwrap();
     let err = std::fs::File::create(base.with_extension("err")).unwrap();
+    // each process in its own working directory (a worker's default recording folder is there)
+    let cwd = cwd.map(Path::to_path_buf).unwrap_or_else(|| base.with_extension("d"));
+    std::fs::create_dir_all(&cwd).unwrap();
     Proc(
         Command::new(bin())
+            .current_dir(cwd)
             .args(args)
             .env("RUST_LOG", rust_log)
             .stdin(Stdio::null())
@@ -214,7 +224,20 @@ fn a_worker_killed_half_way_changes_nothing() {
     let out = d.join("bus");
     let mut coord = start_coordinator(&cfg, &ep, &out);
     let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
-    let mut victim = spawn(&["worker", "--connect", &ep, "--threads", "1", "--slots", "1"]);
+    // the workers' own recording folder: a run's files go to <rec>/<run id>/
+    let rec = d.join("worker-recordings");
+    let rec_arg = rec.to_str().unwrap();
+    let mut victim = spawn(&[
+        "worker",
+        "--connect",
+        &ep,
+        "--threads",
+        "1",
+        "--slots",
+        "1",
+        "--record-dir",
+        rec_arg,
+    ]);
     std::thread::sleep(Duration::from_millis(2500));
     assert!(
         coord.0.try_wait().unwrap().is_none(),
@@ -222,9 +245,27 @@ fn a_worker_killed_half_way_changes_nothing() {
     );
     victim.0.kill().unwrap(); // SIGKILL
     let _ = victim.0.wait();
-    let _rescuer = spawn(&["worker", "--connect", &ep, "--threads", "2"]);
+    let _rescuer = spawn(&[
+        "worker",
+        "--connect",
+        &ep,
+        "--threads",
+        "2",
+        "--record-dir",
+        rec_arg,
+    ]);
     let o = wait(&mut coord, Duration::from_secs(300));
     assert_ok(&o, "coordinator");
+    // as from workers on other machines: their files are copied into the run's recording
+    let runs: Vec<_> = std::fs::read_dir(&rec)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(runs.len(), 1, "one folder per run: {runs:?}");
+    for f in std::fs::read_dir(&runs[0]).unwrap() {
+        let f = f.unwrap().path();
+        std::fs::copy(&f, out.join("recording").join(f.file_name().unwrap())).unwrap();
+    }
     let emb = d.join("embedded");
     embedded(&cfg, &emb);
     same_outputs(&out, &emb);
@@ -262,8 +303,18 @@ fn a_worker_killed_half_way_changes_nothing() {
 }
 
 fn run_with_sim(tag: &str, sims: &[&[&str]]) -> (Output, PathBuf, Tmp) {
+    run_config_with_sim(tag, |_| example("dcdc-quick.toml"), sims)
+}
+
+/// A coordinator on the configuration `cfg` writes (into the test's folder), the simulators
+/// `sims` (extra arguments of `ddabs sim dcdc`) and one worker.
+fn run_config_with_sim(
+    tag: &str,
+    cfg: impl FnOnce(&Path) -> String,
+    sims: &[&[&str]],
+) -> (Output, PathBuf, Tmp) {
     let d = tmp(tag);
-    let cfg = example("dcdc-quick.toml");
+    let cfg = cfg(&d);
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let out = d.join("out");
     let mut coord = start_coordinator(&cfg, &ep, &out);
@@ -354,6 +405,86 @@ fn a_bad_simulator_next_to_a_good_one_is_routed_around() {
     let emb = out.parent().unwrap().join("embedded");
     embedded(&example("dcdc-quick.toml"), &emb);
     same_outputs(&out, &emb);
+}
+
+/// dcdc-quick with another τ and integration steps than the model's defaults (0.5, 5).
+fn dcdc_tau_04(dir: &Path) -> String {
+    let text = std::fs::read_to_string(example("dcdc-quick.toml"))
+        .unwrap()
+        .replace(
+            "simulator = \"dcdc\"",
+            "simulator = \"dcdc\"\ntau = 0.4\noptions = { steps = 50 }",
+        );
+    let p = dir.join("tau04.toml");
+    std::fs::write(&p, text).unwrap();
+    p.display().to_string()
+}
+
+/// `ddabs sim dcdc` serves the τ and options the run asks for (it used to answer with its own
+/// defaults, and the run wrote the τ = 0.5 abstraction under a summary saying 0.4).
+#[test]
+fn a_simulator_serves_the_runs_tau_and_options() {
+    let _turn = serial();
+    let (o, out, d) = run_config_with_sim("tau-served", dcdc_tau_04, &[&[]]);
+    assert_ok(&o, "coordinator");
+    let local = d.join("in-process");
+    let o = Command::new(bin())
+        .args(["run", &dcdc_tau_04(&d), "--in-process", "--out"])
+        .arg(&local)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert_ok(&o, "in-process run");
+    same_outputs(&out, &local);
+    // and the τ matters: the default τ gives another abstraction
+    let default = d.join("default");
+    let o = Command::new(bin())
+        .args(["run", &example("dcdc-quick.toml"), "--in-process", "--out"])
+        .arg(&default)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert_ok(&o, "default run");
+    assert_ne!(
+        std::fs::read(out.join("abstraction.bin")).unwrap(),
+        std::fs::read(default.join("abstraction.bin")).unwrap()
+    );
+}
+
+/// A simulator pinned to another τ is refused at the `Info` handshake, naming both values; with
+/// no other simulator the run stops with that error.
+#[test]
+fn a_simulator_of_another_tau_is_refused_naming_both_values() {
+    let _turn = serial();
+    let (o, out, _d) = run_config_with_sim(
+        "tau-pinned",
+        dcdc_tau_04,
+        &[&["--tau", "0.5", "--options", "{ steps = 50 }"]],
+    );
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("tau = 0.5") && e.contains("tau = 0.4") && e.contains("sim-"),
+        "{e}"
+    );
+    assert!(!out.join("summary.json").exists(), "no result is written");
+    // options are checked the same way
+    let (o, _out, _d) = run_config_with_sim(
+        "options-pinned",
+        dcdc_tau_04,
+        &[&["--options", "{ steps = 5 }"]],
+    );
+    assert_eq!(o.status.code(), Some(1));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("{ steps = 5 }") && e.contains("{ steps = 50 }"),
+        "{e}"
+    );
 }
 
 fn python_dir() -> PathBuf {
@@ -557,5 +688,131 @@ fn a_closed_loop_through_a_simulator_on_the_bus_equals_the_built_in_one() {
         std::fs::read_to_string(&a).unwrap(),
         std::fs::read_to_string(&b).unwrap(),
         "the bus simulator's trace differs from the built-in one's"
+    );
+}
+
+/// A client on the bus that was never given a task: it sends results for every task id, with no
+/// lease token, with a made-up one, and fatal failures, racing the honest worker. Returns every
+/// answer it got.
+fn forge_results(ep: &str, stop: std::sync::Arc<std::sync::atomic::AtomicBool>) -> Vec<String> {
+    use ddabs_common::protocol::{self, keys, ResultAck, ResultBody, TaskResult};
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let session = ddabs_bus::open(&ddabs_bus::BusOptions {
+            listen: Vec::new(),
+            connect: vec![ep.to_string()],
+            config_file: None,
+        })
+        .await
+        .unwrap();
+        let prefix = format!("{}/live/coordinator", keys::ROOT);
+        let run = loop {
+            let replies = session
+                .liveliness()
+                .get(format!("{prefix}/*"))
+                .await
+                .unwrap();
+            if let Ok(r) = replies.recv_async().await {
+                if let Ok(s) = r.result() {
+                    break ddabs_bus::key_chunks(s.key_expr().as_str(), &prefix)[0].to_string();
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        };
+        let mut acks = Vec::new();
+        let mut k = 0u8;
+        while !stop.load(std::sync::atomic::Ordering::Relaxed) && acks.len() < 3000 {
+            for task in 0..8u64 {
+                k = k.wrapping_add(1);
+                let body = match k % 3 {
+                    0 => ResultBody::Failed {
+                        message: "forged".into(),
+                        fatal: true,
+                    },
+                    1 => ResultBody::Lipschitz(vec![0.0; 50]),
+                    _ => ResultBody::Bounds(Vec::new()),
+                };
+                let res = TaskResult {
+                    task,
+                    lease: if k.is_multiple_of(2) {
+                        [0; 16]
+                    } else {
+                        [k; 16]
+                    },
+                    revision: 0,
+                    worker: "worker-forger".into(),
+                    simulations: 1,
+                    body,
+                };
+                if let Ok(Some(b)) = ddabs_bus::query(
+                    &session,
+                    &keys::result(&run),
+                    protocol::encode(&res),
+                    Duration::from_secs(5),
+                )
+                .await
+                {
+                    match protocol::decode::<ResultAck>(&b, "forger", "coordinator") {
+                        Ok(a) => acks.push(format!("{a:?}")),
+                        Err(e) => acks.push(e.to_string()),
+                    }
+                }
+            }
+        }
+        acks
+    })
+}
+
+/// Results bound to their lease: forged results (right task ids, no lease token or a made-up
+/// one, fatal failures) used to be accepted and decide the run; now every one is rejected, the
+/// outputs are the honest run's, and the coordinator logs the rejections once per sender per
+/// minute, not per message.
+#[test]
+fn forged_results_are_rejected_and_change_nothing() {
+    let _turn = serial();
+    let d = tmp("forged");
+    let cfg = example("dcdc-quick.toml");
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let out = d.join("bus");
+    let mut coord = spawn(&[
+        "coordinator",
+        &cfg,
+        "--listen",
+        &ep,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let forger = {
+        let (ep, stop) = (ep.clone(), stop.clone());
+        std::thread::spawn(move || forge_results(&ep, stop))
+    };
+    // the forger has the run to itself for a while, then races the honest nodes
+    std::thread::sleep(Duration::from_millis(1500));
+    let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
+    let _w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    let o = wait(&mut coord, Duration::from_secs(120));
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let acks = forger.join().unwrap();
+    assert_ok(&o, "coordinator");
+    assert!(acks.len() >= 8, "the forger got {} answers", acks.len());
+    assert!(
+        acks.iter().all(|a| a.starts_with("Rejected")),
+        "{:?}",
+        acks.iter().find(|a| !a.starts_with("Rejected"))
+    );
+    let emb = d.join("embedded");
+    embedded(&cfg, &emb);
+    same_outputs(&out, &emb);
+    let log = String::from_utf8_lossy(&o.stderr);
+    let lines = log.lines().filter(|l| l.contains("rejected")).count();
+    assert!(
+        (1..=2).contains(&lines),
+        "{lines} log lines for {} rejected results: {log}",
+        acks.len()
     );
 }

@@ -3,7 +3,7 @@ the project's sample generator, written from docs/protocol.md alone (no Rust cod
 
 import struct
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 M64 = (1 << 64) - 1
 
 
@@ -49,6 +49,15 @@ class Reader:
     def u64(self):
         return struct.unpack("<Q", self.take(8))[0]
 
+    def f64(self):
+        return struct.unpack("<d", self.take(8))[0]
+
+    def string(self):
+        n = self.u64()
+        if n > len(self.data) - self.pos:
+            raise ValueError("string longer than the message")
+        return self.take(n).decode()
+
     def f64s(self):
         n = self.u64()
         if n > (len(self.data) - self.pos) // 8:
@@ -66,7 +75,8 @@ def string(s):
 
 
 def decode_request(payload):
-    """SimRequest: ("info",) | ("points", xs, us, ws) | ("keyed", seed, n, blocks)."""
+    """SimRequest: ("info", setup) | ("points", tau, options, xs, us, ws)
+    | ("keyed", tau, options, seed, n, blocks); setup is a dict of the SimInfo fields."""
     if len(payload) < 4:
         raise ValueError("shorter than the version prefix")
     version = struct.unpack("<I", payload[:4])[0]
@@ -77,10 +87,15 @@ def decode_request(payload):
     r = Reader(payload[4:])
     tag = r.u32()
     if tag == 0:
-        out = ("info",)
+        setup = dict(model=r.string(), state_dim=r.u32(), input_dim=r.u32(), dist_dim=r.u32())
+        setup["tau"] = r.f64()
+        setup["options"] = r.string()
+        out = ("info", setup)
     elif tag == 1:
-        out = ("points", r.f64s(), r.f64s(), r.f64s())
+        tau, options = r.f64(), r.string()
+        out = ("points", tau, options, r.f64s(), r.f64s(), r.f64s())
     elif tag == 2:
+        tau, options = r.f64(), r.string()
         seed = r.u64()
         n = r.u32()
         blocks = []
@@ -91,7 +106,7 @@ def decode_request(payload):
             b["u"] = r.f64s()
             b["extra"] = r.f64s()
             blocks.append(b)
-        out = ("keyed", seed, n, blocks)
+        out = ("keyed", tau, options, seed, n, blocks)
     else:
         raise ValueError("unknown request variant %d" % tag)
     if r.pos != len(r.data):
@@ -99,8 +114,8 @@ def decode_request(payload):
     return out
 
 
-def encode_info(model, n, m, nw, tau):
-    body = struct.pack("<I", 0) + string(model) + struct.pack("<IIId", n, m, nw, tau)
+def encode_info(model, n, m, nw, tau, options="{}"):
+    body = struct.pack("<I", 0) + string(model) + struct.pack("<IIId", n, m, nw, tau) + string(options)
     return struct.pack("<I", PROTOCOL_VERSION) + body
 
 

@@ -46,17 +46,22 @@ def answer(model, tau, payload):
     except (ValueError, OverflowError) as e:
         return proto.encode_error(str(e))
     if req[0] == "info":
-        return proto.encode_info(model, 2, 1, 1, tau)
+        # answer with what this simulator serves; the worker compares it with what it asked
+        return proto.encode_info(model, 2, 1, 1, tau, "{}")
+    # this simulator serves one tau and no options: refuse anything else
+    if req[1] != tau or req[2] != "{}":
+        return proto.encode_error("this pendulum serves tau = %r with options {} only; asked for tau = %r, options %s"
+                                  % (tau, req[1], req[2]))
     out = []
     if req[0] == "points":
-        _, xs, us, ws = req
+        _, _, _, xs, us, ws = req
         k = len(xs) // 2
         if len(xs) != 2 * k or len(us) != k or len(ws) != k:
             return proto.encode_error("points of the wrong dimensions for the pendulum (n = 2, m = 1, n_w = 1)")
         for i in range(k):
             out.extend(step((xs[2 * i], xs[2 * i + 1]), us[i], ws[i], tau))
         return proto.encode_successors(out)
-    _, seed, n, blocks = req
+    _, _, _, seed, n, blocks = req
     if n != 2:
         return proto.encode_error("the pendulum has 2 state coordinates, not %d" % n)
     for b in blocks:

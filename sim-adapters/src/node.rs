@@ -23,6 +23,8 @@ pub enum Fault {
     Short,
     /// Replies carry protocol version 0.
     OldVersion,
+    /// Every successor value is off by +0.002 (a wrong simulator that looks right).
+    Offset,
 }
 
 impl std::str::FromStr for Fault {
@@ -33,33 +35,152 @@ impl std::str::FromStr for Fault {
             "all-nan" => Ok(Fault::AllNan),
             "short" => Ok(Fault::Short),
             "old-version" => Ok(Fault::OldVersion),
+            "offset" => Ok(Fault::Offset),
             _ => Err(format!(
-                "unknown fault {s:?} (nan, all-nan, short, old-version)"
+                "unknown fault {s:?} (nan, all-nan, short, old-version, offset)"
             )),
         }
     }
 }
 
-/// Serves `sim` as model `model` until `stop` resolves.
+/// What a simulator node serves: its model, built for the τ and options each request names
+/// (a run asks for its own; docs/protocol.md, "Simulator setup"), or refused when the node was
+/// pinned to other values. Models are built once per setup and kept (at most [`KEPT`]).
+pub struct Catalogue {
+    model: String,
+    build: Builder,
+    built: std::sync::Mutex<Vec<Built>>,
+}
+
+/// A model built for one setup: τ's bits, the canonical options, the simulator.
+type Built = (u64, String, Arc<dyn Simulator>);
+
+/// Builds the model for a τ and an options table, or says why it cannot.
+pub type Builder =
+    Box<dyn Fn(f64, &toml::Table) -> Result<Arc<dyn Simulator>, String> + Send + Sync>;
+
+/// Setups a [`Catalogue`] keeps built.
+pub const KEPT: usize = 8;
+
+impl Catalogue {
+    /// A catalogue of model `model` built by `build`.
+    pub fn new(model: impl Into<String>, build: Builder) -> Catalogue {
+        Catalogue {
+            model: model.into(),
+            build,
+            built: std::sync::Mutex::new(Vec::new()),
+        }
+    }
+
+    /// One simulator that serves only its own τ and the options `options` (canonical form).
+    pub fn fixed(model: impl Into<String>, sim: Arc<dyn Simulator>, options: String) -> Catalogue {
+        let model = model.into();
+        let name = model.clone();
+        Catalogue::new(
+            model,
+            Box::new(move |tau, opts| {
+                let own = sim.info().tau;
+                let asked = protocol::canonical_options(opts);
+                if own.to_bits() != tau.to_bits() {
+                    return Err(format!(
+                        "this simulator of `{name}` serves tau = {own} only; the run asks for tau = {tau}"
+                    ));
+                }
+                if asked != options {
+                    return Err(format!(
+                        "this simulator of `{name}` serves options {options} only; the run asks for {asked}"
+                    ));
+                }
+                Ok(sim.clone())
+            }),
+        )
+    }
+
+    /// A built-in model that serves whatever τ and options a run asks for, except where pinned
+    /// (`tau`, `options`: the values given when the node was started). The pinned values are
+    /// checked at once, so a bad model name or option fails before the node serves.
+    pub fn builtin(
+        model: &str,
+        tau: Option<f64>,
+        options: Option<toml::Table>,
+    ) -> Result<Catalogue, crate::SimError> {
+        crate::builtin(model, tau, options.as_ref().unwrap_or(&toml::Table::new()))?;
+        let name = model.to_string();
+        let pinned = options.as_ref().map(protocol::canonical_options);
+        Ok(Catalogue::new(
+            model,
+            Box::new(move |t, opts| {
+                if let Some(p) = tau {
+                    if p.to_bits() != t.to_bits() {
+                        return Err(format!(
+                            "this simulator of `{name}` was started with --tau {p} and serves tau = {p} only; the run asks for tau = {t}"
+                        ));
+                    }
+                }
+                if let Some(p) = &pinned {
+                    let asked = protocol::canonical_options(opts);
+                    if *p != asked {
+                        return Err(format!(
+                            "this simulator of `{name}` was started with --options {p} and serves those only; the run asks for {asked}"
+                        ));
+                    }
+                }
+                crate::builtin(&name, Some(t), opts)
+                    .map(|m| Arc::from(m.sim))
+                    .map_err(|e| {
+                        format!(
+                            "model `{name}` cannot serve tau = {t}, options {}: {e}",
+                            protocol::canonical_options(opts)
+                        )
+                    })
+            }),
+        ))
+    }
+
+    /// The model's name.
+    pub fn model(&self) -> &str {
+        &self.model
+    }
+
+    /// The simulator for a setup (built on first use).
+    pub fn get(&self, tau: f64, options: &str) -> Result<Arc<dyn Simulator>, String> {
+        let key = tau.to_bits();
+        {
+            let g = self.built.lock().unwrap_or_else(|p| p.into_inner());
+            if let Some((_, _, s)) = g.iter().find(|(t, o, _)| *t == key && o == options) {
+                return Ok(s.clone());
+            }
+        }
+        let table = protocol::parse_options(options)?;
+        let sim = (self.build)(tau, &table)?;
+        let mut g = self.built.lock().unwrap_or_else(|p| p.into_inner());
+        if g.len() >= KEPT {
+            g.remove(0);
+        }
+        g.push((key, options.to_string(), sim.clone()));
+        Ok(sim)
+    }
+}
+
+/// Serves `catalogue` until `stop` resolves.
 pub async fn serve(
     session: zenoh::Session,
-    model: String,
-    sim: Arc<dyn Simulator>,
+    catalogue: Arc<Catalogue>,
     threads: Option<usize>,
     stop: impl std::future::Future<Output = ()>,
 ) -> Result<(), BusError> {
-    serve_with_fault(session, model, sim, threads, None, stop).await
+    serve_with_fault(session, catalogue, threads, None, stop).await
 }
 
 /// [`serve`], optionally injecting a [`Fault`] into every reply.
 pub async fn serve_with_fault(
     session: zenoh::Session,
-    model: String,
-    sim: Arc<dyn Simulator>,
+    catalogue: Arc<Catalogue>,
     threads: Option<usize>,
     fault: Option<Fault>,
     stop: impl std::future::Future<Output = ()>,
 ) -> Result<(), BusError> {
+    let model = catalogue.model().to_string();
     if !keys::valid_chunk(&model) {
         return Err(BusError::Config(format!("bad model name {model:?}")));
     }
@@ -81,12 +202,11 @@ pub async fn serve_with_fault(
             _ = &mut stop => break,
             q = queryable.recv_async() => {
                 let Ok(query) = q else { break };
-                let sim = sim.clone();
+                let cat = catalogue.clone();
                 let pool = pool.clone();
-                let model = model.clone();
                 tokio::spawn(async move {
                     let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-                    let mut reply = tokio::task::spawn_blocking(move || pool.install(|| answer(&model, sim.as_ref(), &bytes)))
+                    let mut reply = tokio::task::spawn_blocking(move || pool.install(|| answer(&cat, &bytes)))
                         .await
                         .unwrap_or_else(|e| SimReply::Error(format!("simulator task failed: {e}")));
                     let mut version = protocol::PROTOCOL_VERSION;
@@ -97,6 +217,9 @@ pub async fn serve_with_fault(
                             }
                         }
                         (Some(Fault::AllNan), SimReply::Successors(v)) => v.fill(f64::NAN),
+                        (Some(Fault::Offset), SimReply::Successors(v)) => {
+                            v.iter_mut().for_each(|x| *x += 0.002)
+                        }
                         (Some(Fault::Short), SimReply::Successors(v)) => {
                             v.pop();
                         }
@@ -120,22 +243,46 @@ fn build_pool(threads: Option<usize>) -> Result<rayon::ThreadPool, BusError> {
 }
 
 /// Decodes, validates and answers one request (never panics on remote input).
-pub fn answer(model: &str, sim: &dyn Simulator, bytes: &[u8]) -> SimReply {
+pub fn answer(catalogue: &Catalogue, bytes: &[u8]) -> SimReply {
     let req: SimRequest = match protocol::decode(bytes, "simulator", "worker") {
         Ok(r) => r,
         Err(e) => return SimReply::Error(e.to_string()),
     };
+    let (tau, options) = match &req {
+        SimRequest::Info(i) => {
+            if i.model != catalogue.model() {
+                return SimReply::Error(format!(
+                    "this simulator serves model `{}`, not `{}`",
+                    catalogue.model(),
+                    i.model
+                ));
+            }
+            (i.tau, i.options.as_str())
+        }
+        SimRequest::Points { tau, options, .. } | SimRequest::Keyed { tau, options, .. } => {
+            (*tau, options.as_str())
+        }
+    };
+    let sim = match catalogue.get(tau, options) {
+        Ok(s) => s,
+        Err(e) => return SimReply::Error(e),
+    };
+    let sim = sim.as_ref();
     let info = sim.info();
     let (n, m, nw) = (info.state_dim, info.input_dim, info.dist_dim);
     match req {
-        SimRequest::Info => SimReply::Info(SimInfo {
-            model: model.to_string(),
+        SimRequest::Info(_) => SimReply::Info(SimInfo {
+            model: catalogue.model().to_string(),
             state_dim: n as u32,
             input_dim: m as u32,
             dist_dim: nw as u32,
             tau: info.tau,
+            options: match protocol::parse_options(options) {
+                Ok(t) => protocol::canonical_options(&t),
+                Err(e) => return SimReply::Error(e),
+            },
         }),
-        SimRequest::Points { xs, us, ws } => {
+        SimRequest::Points { xs, us, ws, .. } => {
             let k = xs.len() / n;
             if xs.len() != k * n || us.len() != k * m || ws.len() != k * nw {
                 return SimReply::Error(format!(
@@ -165,6 +312,7 @@ pub fn answer(model: &str, sim: &dyn Simulator, bytes: &[u8]) -> SimReply {
             seed,
             n: kn,
             blocks,
+            ..
         } => {
             if kn as usize != n
                 || blocks

@@ -18,6 +18,7 @@ use ddabs_common::protocol::{
     WorkReply, WorkRequest, PROTOCOL_VERSION,
 };
 use ddabs_common::task::PairResult;
+use ddabs_sim_adapters::node::Catalogue;
 use ddabs_sim_adapters::Simulator;
 use rayon::prelude::*;
 use std::collections::HashMap;
@@ -32,12 +33,62 @@ pub struct WorkerOptions {
     pub threads: usize,
     /// Tasks in flight at once.
     pub slots: usize,
-    /// An in-process simulator to use instead of the bus, when its model is the run's.
-    pub local_sim: Option<(String, Arc<dyn Simulator>)>,
+    /// In-process simulators to use instead of the bus, for runs of their model whose τ and
+    /// options they serve.
+    pub local_sim: Option<Arc<Catalogue>>,
     /// Stop after this many tasks (tests of worker loss); `None` runs on.
     pub max_tasks: Option<u64>,
     /// Take successors from a recording instead of any simulator.
     pub samples_from: Option<Arc<RecordedSamples>>,
+    /// Serve only these runs (`ddabs worker --run ID`); `None` serves every run it can see.
+    pub runs: Option<Vec<String>>,
+    /// Where this worker's recording files go.
+    pub record: RecordTarget,
+}
+
+/// Where a worker writes recording files. A coordinator never names a path on the worker's
+/// machine: it names a folder (its run id) that the worker creates under its own root.
+#[derive(Clone, Debug)]
+pub enum RecordTarget {
+    /// `ROOT/<folder the run names>/` (`ddabs worker --record-dir ROOT`); folders that leave the
+    /// root (`..`, absolute paths, symlinks out) are refused.
+    Under(std::path::PathBuf),
+    /// Exactly this folder (the embedded workers of `ddabs run`, which serve only their own run).
+    Exact(std::path::PathBuf),
+}
+
+impl RecordTarget {
+    /// The folder for a run's files, created, and checked to lie inside the root.
+    pub fn folder(&self, named: &str) -> Result<std::path::PathBuf, String> {
+        match self {
+            RecordTarget::Exact(p) => Ok(p.clone()),
+            RecordTarget::Under(root) => {
+                if !keys::valid_chunk(named) || named == "." || named == ".." {
+                    return Err(format!(
+                        "the coordinator named the recording folder {named:?}, not a plain folder name; refused"
+                    ));
+                }
+                std::fs::create_dir_all(root)
+                    .map_err(|e| format!("creating {}: {e}", root.display()))?;
+                let root = std::fs::canonicalize(root)
+                    .map_err(|e| format!("resolving {}: {e}", root.display()))?;
+                let dir = root.join(named);
+                std::fs::create_dir_all(&dir)
+                    .map_err(|e| format!("creating {}: {e}", dir.display()))?;
+                let real = std::fs::canonicalize(&dir)
+                    .map_err(|e| format!("resolving {}: {e}", dir.display()))?;
+                if real.parent() != Some(root.as_path()) {
+                    return Err(format!(
+                        "{} leads out of the recording folder {} (to {}); refused",
+                        dir.display(),
+                        root.display(),
+                        real.display()
+                    ));
+                }
+                Ok(real)
+            }
+        }
+    }
 }
 
 /// Recorded successors, as a sample source (`ddabs run --samples-from DIR/recording`): the
@@ -129,6 +180,8 @@ struct Shared {
     params: Mutex<HashMap<String, Arc<RunParams>>>,
     /// simulators that answered a request wrongly, per run (never asked again in that run)
     bad_sims: Mutex<HashMap<String, String>>,
+    /// simulators whose `Info` answer matched the run's setup, per run (`run/id`)
+    checked_sims: Mutex<std::collections::HashSet<String>>,
     done_tasks: std::sync::atomic::AtomicU64,
     /// one recording file per run, written by this worker
     recorders: std::sync::Mutex<HashMap<String, ddabs_recordings::Writer>>,
@@ -173,13 +226,9 @@ impl Shared {
             } else {
                 ddabs_recordings::Compression::None
             };
-            let w = ddabs_recordings::Writer::create(
-                std::path::Path::new(&spec.dir),
-                &self.id,
-                spec.samples,
-                compression,
-            )
-            .map_err(|e| format!("recording: {e}"))?;
+            let dir = self.opts.record.folder(&spec.dir)?;
+            let w = ddabs_recordings::Writer::create(&dir, &self.id, spec.samples, compression)
+                .map_err(|e| format!("recording: {e}"))?;
             g.insert(run.to_string(), w);
         }
         f(g.get_mut(run).expect("just inserted")).map_err(|e| format!("recording: {e}"))
@@ -236,6 +285,7 @@ pub async fn run_worker(
         pool,
         params: Mutex::new(HashMap::new()),
         bad_sims: Mutex::new(HashMap::new()),
+        checked_sims: Mutex::new(std::collections::HashSet::new()),
         done_tasks: std::sync::atomic::AtomicU64::new(0),
         recorders: std::sync::Mutex::new(HashMap::new()),
     });
@@ -287,6 +337,7 @@ async fn live_runs(session: &zenoh::Session) -> Vec<String> {
         }
     }
     runs.sort();
+    runs.dedup();
     runs
 }
 
@@ -298,7 +349,10 @@ async fn slot_loop(sh: Arc<Shared>) {
                 return;
             }
         }
-        let runs = live_runs(&sh.session).await;
+        let mut runs = live_runs(&sh.session).await;
+        if let Some(only) = &sh.opts.runs {
+            runs.retain(|r| only.contains(r));
+        }
         // a run whose coordinator is gone is over: close its recording file properly
         let ended: Vec<String> = sh
             .recorders
@@ -412,6 +466,7 @@ async fn do_task(sh: &Arc<Shared>, run: &str, task: Task) {
     };
     let res = TaskResult {
         task: task.id,
+        lease: task.lease,
         revision: task.revision,
         worker: sh.id.clone(),
         simulations,
@@ -450,12 +505,78 @@ async fn do_task(sh: &Arc<Shared>, run: &str, task: Task) {
     }
 }
 
-/// The in-process simulator when it serves the run's model and no recording stands in for it:
-/// then a task draws, simulates and bounds its pairs in one pass on the pool.
+/// The in-process simulator when it serves the run's model, τ and options and no recording
+/// stands in for it: then a task draws, simulates and bounds its pairs in one pass on the pool.
 fn in_process_sim(sh: &Shared, params: &RunParams) -> Option<Arc<dyn Simulator>> {
     match (&sh.opts.samples_from, &sh.opts.local_sim) {
-        (None, Some((model, sim))) if *model == params.model => Some(sim.clone()),
+        (None, Some(cat)) if cat.model() == params.model => {
+            let sim = cat.get(params.tau, &params.options).ok()?;
+            let info = sim.info();
+            (info.state_dim == params.sampling.n()
+                && info.dist_dim == params.sampling.w_bar.len()
+                && params
+                    .sampling
+                    .inputs
+                    .iter()
+                    .all(|u| u.len() == info.input_dim))
+            .then_some(sim)
+        }
         _ => None,
+    }
+}
+
+/// What the run needs from a simulator (the `Info` handshake's request).
+fn setup(params: &RunParams) -> protocol::SimInfo {
+    protocol::SimInfo {
+        model: params.model.clone(),
+        state_dim: params.sampling.n() as u32,
+        input_dim: params.sampling.inputs.first().map_or(0, |u| u.len()) as u32,
+        dist_dim: params.sampling.w_bar.len() as u32,
+        tau: params.tau,
+        options: params.options.clone(),
+    }
+}
+
+/// The `Info` handshake with simulator `id` before its first request of the run: `Ok(true)`
+/// when it serves the run's setup, `Ok(false)` when it did not answer (try another), `Err` with
+/// the reason to set it aside.
+async fn handshake(sh: &Shared, run: &str, params: &RunParams, id: &str) -> Result<bool, String> {
+    let key = format!("{run}/{id}");
+    if sh.checked_sims.lock().await.contains(&key) {
+        return Ok(true);
+    }
+    let want = setup(params);
+    let reply = match bus::query(
+        &sh.session,
+        &keys::sim(run, &params.model, id),
+        protocol::encode(&SimRequest::Info(want.clone())),
+        Duration::from_secs(30),
+    )
+    .await
+    {
+        Ok(Some(b)) => b,
+        Ok(None) => return Ok(false),
+        Err(e) => {
+            tracing::warn!(sim = id, "query failed: {e}");
+            return Ok(false);
+        }
+    };
+    match protocol::decode::<SimReply>(&reply, "worker", "simulator") {
+        Ok(SimReply::Info(served)) => match want.mismatch(&served) {
+            None => {
+                sh.checked_sims.lock().await.insert(key);
+                Ok(true)
+            }
+            Some(d) => Err(format!("simulator {id} serves {d}")),
+        },
+        Ok(SimReply::Error(e)) => Err(format!(
+            "simulator {id} refused the run's setup (model `{}`, tau = {}, options {}): {e}",
+            want.model, want.tau, want.options
+        )),
+        Ok(SimReply::Successors(_)) => Err(format!(
+            "simulator {id} answered the Info handshake with successors"
+        )),
+        Err(e) => Err(format!("simulator {id}: {e}")),
     }
 }
 
@@ -545,6 +666,19 @@ async fn successors(
                     errors.last().cloned().unwrap_or_default(),
                 );
                 continue;
+            }
+            match handshake(sh, run, params, id).await {
+                Ok(true) => {}
+                Ok(false) => {
+                    tracing::warn!(sim = id, "simulator did not answer the Info handshake");
+                    continue;
+                }
+                Err(why) => {
+                    tracing::error!(sim = id, "{why}");
+                    errors.push(why.clone());
+                    sh.bad_sims.lock().await.insert(format!("{run}/{id}"), why);
+                    continue;
+                }
             }
             let timeout = Duration::from_secs(60 + (expected as u64 / 200_000));
             match bus::query(
@@ -660,13 +794,21 @@ async fn bounds_task(
             xs.extend(x);
             ws.extend(w);
         }
-        SimRequest::Points { xs, us, ws }
+        SimRequest::Points {
+            tau: params.tau,
+            options: params.options.clone(),
+            xs,
+            us,
+            ws,
+        }
     } else {
         let blocks = pairs
             .iter()
             .flat_map(|&(c, u)| s.keyed_blocks(c, u))
             .collect();
         SimRequest::Keyed {
+            tau: params.tau,
+            options: params.options.clone(),
             seed: s.seed,
             n: n as u32,
             blocks,
@@ -816,7 +958,13 @@ async fn lipschitz_task(
             sh,
             run,
             params,
-            SimRequest::Points { xs, us, ws },
+            SimRequest::Points {
+                tau: params.tau,
+                options: params.options.clone(),
+                xs,
+                us,
+                ws,
+            },
             &what,
             &task.kind,
         )
@@ -839,4 +987,30 @@ async fn lipschitz_task(
         })?;
     }
     Ok((ResultBody::Lipschitz(maxima), sims))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::RecordTarget;
+
+    #[test]
+    fn a_coordinator_cannot_make_a_worker_write_outside_its_recording_folder() {
+        let base = std::env::temp_dir().join(format!("ddabs-record-target-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&base);
+        let root = base.join("root");
+        let t = RecordTarget::Under(root.clone());
+        let ok = t.folder("run-abc").unwrap();
+        assert_eq!(ok, std::fs::canonicalize(&root).unwrap().join("run-abc"));
+        for bad in ["..", ".", "/etc", "../x", "a/b", "", "a\0b"] {
+            assert!(t.folder(bad).is_err(), "{bad:?} accepted");
+        }
+        // a symlink inside the root that leads out is refused
+        let outside = base.join("outside");
+        std::fs::create_dir_all(&outside).unwrap();
+        std::os::unix::fs::symlink(&outside, root.join("escape")).unwrap();
+        let e = t.folder("escape").unwrap_err();
+        assert!(e.contains("leads out"), "{e}");
+        assert!(std::fs::read_dir(&outside).unwrap().next().is_none());
+        let _ = std::fs::remove_dir_all(&base);
+    }
 }

@@ -10,7 +10,7 @@ use ddabs_bus::{self as bus, BusOptions};
 use ddabs_common::config::Resolved;
 use ddabs_common::protocol::keys;
 use ddabs_sim_adapters::BUILTIN;
-use ddabs_worker::node::{run_worker, WorkerOptions};
+use ddabs_worker::node::{run_worker, RecordTarget, WorkerOptions};
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::watch;
@@ -133,6 +133,7 @@ pub fn run_on_bus(
         bus_opts.connect.clone()
     };
     let (stop_tx, stop_rx) = watch::channel(false);
+    let run = run_id();
     let mut handles = Vec::new();
     let recorded = match &emb.samples_from {
         Some(dir) => {
@@ -160,12 +161,12 @@ pub fn run_on_bus(
             },
         };
         let builtin = BUILTIN.contains(&model.as_str());
-        let model_obj = if builtin {
-            Some(ddabs_sim_adapters::builtin(
-                &model,
-                r.config.system.tau,
-                &r.config.system.options,
-            )?)
+        // the embedded simulator and in-process simulators serve whatever τ and options a run
+        // asks for (each request names them), like `ddabs sim MODEL`
+        let catalogue = if builtin {
+            Some(Arc::new(ddabs_sim_adapters::node::Catalogue::builtin(
+                &model, None, None,
+            )?))
         } else {
             None
         };
@@ -175,19 +176,15 @@ pub fn run_on_bus(
         if recorded.is_some() {
             tracing::info!("samples come from the recording; no simulator is started");
         } else if have_sims == 0 && builtin && !emb.local_sim {
-            let m =
-                ddabs_sim_adapters::builtin(&model, r.config.system.tau, &r.config.system.options)?;
             let sess = rt.block_on(bus::open(&node_opts))?;
             let mut stop = stop_rx.clone();
-            let sim: Arc<dyn ddabs_sim_adapters::Simulator> = Arc::from(m.sim);
-            let model = model.clone();
+            let cat = catalogue.clone().expect("built-in");
             let threads = emb.threads.unwrap_or(cores);
             handles.push(rt.spawn(async move {
-                let _ =
-                    ddabs_sim_adapters::node::serve(sess, model, sim, Some(threads), async move {
-                        let _ = stop.wait_for(|s| *s).await;
-                    })
-                    .await;
+                let _ = ddabs_sim_adapters::node::serve(sess, cat, Some(threads), async move {
+                    let _ = stop.wait_for(|s| *s).await;
+                })
+                .await;
             }));
         } else if have_sims == 0 && !builtin {
             tracing::info!(
@@ -198,16 +195,7 @@ pub fn run_on_bus(
         if have_workers == 0 || recorded.is_some() {
             let k = emb.workers.max(1);
             let threads = emb.threads.unwrap_or((cores / k).max(1));
-            let local = if emb.local_sim {
-                model_obj.map(|m| {
-                    (
-                        model.clone(),
-                        Arc::<dyn ddabs_sim_adapters::Simulator>::from(m.sim),
-                    )
-                })
-            } else {
-                None
-            };
+            let local = if emb.local_sim { catalogue } else { None };
             for _ in 0..k {
                 let sess = rt.block_on(bus::open(&node_opts))?;
                 let mut stop = stop_rx.clone();
@@ -217,6 +205,15 @@ pub fn run_on_bus(
                     local_sim: local.clone(),
                     max_tasks: None,
                     samples_from: recorded.clone(),
+                    runs: Some(vec![run.clone()]),
+                    // nothing is recorded without a spec; the folder is then never made
+                    record: RecordTarget::Exact(
+                        opts.record
+                            .as_ref()
+                            .map(|r| r.dir.clone())
+                            .unwrap_or_default()
+                            .into(),
+                    ),
                 };
                 handles.push(rt.spawn(async move {
                     let _ = run_worker(sess, wo, async move {
@@ -227,7 +224,7 @@ pub fn run_on_bus(
             }
         }
     }
-    let coord = rt.block_on(BusCoordinator::start(session, run_id(), DEFAULT_LEASE))?;
+    let coord = rt.block_on(BusCoordinator::start(session, run, DEFAULT_LEASE))?;
     tracing::info!(
         run = coord.run,
         endpoints = endpoint.join(", "),
@@ -240,6 +237,8 @@ pub fn run_on_bus(
         task_batches: 50,
         record: opts.record.clone(),
         model: r.config.system.simulator.clone(),
+        tau: crate::pipeline::model::system(r)?.info.tau,
+        options: ddabs_common::protocol::canonical_options(&r.config.system.options),
         spec: None,
     };
     let run = exec.coord.run.clone();

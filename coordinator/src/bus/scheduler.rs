@@ -22,6 +22,17 @@ use tokio::sync::mpsc;
 /// How long a worker may hold a task before it is issued again.
 pub const DEFAULT_LEASE: Duration = Duration::from_secs(120);
 
+/// A lease token: 128 bits from the operating system's random source.
+type Token = [u8; 16];
+
+/// One task leased to one worker.
+struct Lease {
+    task: usize,
+    worker: String,
+    issued: Instant,
+    deadline: Instant,
+}
+
 #[derive(Default)]
 struct Phase {
     revision: u32,
@@ -29,7 +40,98 @@ struct Phase {
     tasks: Vec<TaskKind>,
     done: Vec<bool>,
     pending: VecDeque<usize>,
-    leased: HashMap<usize, (String, Instant)>,
+    /// live leases by token (a task may have a second, backup lease: see [`hand_out`])
+    leases: HashMap<Token, Lease>,
+    /// time from lease to accepted result, summed, and the number of such results
+    took: (Duration, u32),
+}
+
+impl Phase {
+    fn leases_of(&self, task: usize) -> usize {
+        self.leases.values().filter(|l| l.task == task).count()
+    }
+
+    /// Ends the leases `which` selects (their tokens go to `ended`); returns their tasks that
+    /// are neither done nor leased to anyone else, to be issued again.
+    fn end_leases(&mut self, ended: &mut Ended, which: impl Fn(&Lease) -> bool) -> Vec<usize> {
+        let gone: Vec<Token> = self
+            .leases
+            .iter()
+            .filter(|(_, l)| which(l))
+            .map(|(t, _)| *t)
+            .collect();
+        let mut orphans = Vec::new();
+        for t in gone {
+            if let Some(l) = self.leases.remove(&t) {
+                ended.insert(t);
+                if !self.done[l.task] && self.leases_of(l.task) == 0 {
+                    orphans.push(l.task);
+                }
+            }
+        }
+        orphans.sort_unstable();
+        orphans.dedup();
+        orphans
+    }
+}
+
+/// Tokens of leases that ended (ran out, lost, or their task was done by another worker): a
+/// result carrying one is answered `Ignored`, not `Rejected`. Bounded; forgetting old tokens
+/// only turns a very late `Ignored` into a `Rejected`.
+#[derive(Default)]
+struct Ended(std::collections::HashSet<Token>);
+
+impl Ended {
+    const MAX: usize = 1 << 20;
+    fn insert(&mut self, t: Token) {
+        if self.0.len() >= Self::MAX {
+            self.0.clear();
+        }
+        self.0.insert(t);
+    }
+}
+
+/// At most one log line per key per minute, saying how many were not logged (a peer can make a
+/// message repeat as fast as it likes).
+#[derive(Default)]
+pub struct RateLimit(HashMap<String, (Instant, u64)>);
+
+impl RateLimit {
+    const PERIOD: Duration = Duration::from_secs(60);
+    const KEYS: usize = 4096;
+
+    /// `Some(suppressed)` when a line for `key` may be logged now (with the number of earlier
+    /// ones that were not), `None` when it is to be suppressed.
+    pub fn allow(&mut self, key: &str) -> Option<u64> {
+        let now = Instant::now();
+        if self.0.len() >= Self::KEYS && !self.0.contains_key(key) {
+            // many distinct senders: one line per minute for all of them
+            self.0
+                .retain(|_, (t, _)| now.duration_since(*t) < Self::PERIOD);
+            if self.0.len() >= Self::KEYS {
+                return self.allow_shared("(many senders)", now);
+            }
+        }
+        self.allow_shared(key, now)
+    }
+
+    fn allow_shared(&mut self, key: &str, now: Instant) -> Option<u64> {
+        match self.0.get_mut(key) {
+            Some((t, n)) if now.duration_since(*t) < Self::PERIOD => {
+                *n += 1;
+                None
+            }
+            Some((t, n)) => {
+                let s = *n;
+                (*t, *n) = (now, 0);
+                Some(s)
+            }
+            None => {
+                self.0.insert(key.to_string(), (now, 0));
+                Some(0)
+            }
+        }
+    }
 }
 
 #[derive(Default)]
@@ -40,6 +142,32 @@ struct State {
     /// tasks done per worker
     workers: BTreeMap<String, u64>,
     alive: BTreeMap<String, bool>,
+    /// threads each worker's token declares
+    threads: HashMap<String, usize>,
+    /// workers whose leases ran out unanswered (cleared by their next accepted result)
+    strikes: HashMap<String, u32>,
+    ended: Ended,
+    log: RateLimit,
+}
+
+impl State {
+    /// Logs `msg` about `sender`, at most once per sender and kind per minute.
+    fn warn(&mut self, kind: &str, sender: &str, msg: impl FnOnce() -> String) {
+        if let Some(suppressed) = self.log.allow(&format!("{kind}/{sender}")) {
+            if suppressed > 0 {
+                tracing::warn!("{} ({suppressed} more like it in the last minute)", msg());
+            } else {
+                tracing::warn!("{}", msg());
+            }
+        }
+    }
+}
+
+/// A fresh lease token.
+fn token() -> Token {
+    let mut t = [0u8; 16];
+    getrandom::fill(&mut t).expect("the operating system's random source");
+    t
 }
 
 /// A coordinator's presence on the bus for one run.
@@ -102,7 +230,8 @@ impl BusCoordinator {
                         match protocol::decode::<WorkRequest>(&bytes, "coordinator", "worker") {
                             Ok(req) => hand_out(&st, &req.worker, lease),
                             Err(e) => {
-                                tracing::warn!("work request refused: {e}");
+                                lock(&st)
+                                    .warn("work", "?", || format!("work request refused: {e}"));
                                 WorkReply::Wait(1000)
                             }
                         };
@@ -123,7 +252,10 @@ impl BusCoordinator {
                     let ack = match protocol::decode::<TaskResult>(&bytes, "coordinator", "worker")
                     {
                         Ok(res) => accept(&st, res, &tx),
-                        Err(e) => ResultAck::Rejected(e.to_string()),
+                        Err(e) => {
+                            lock(&st).warn("result", "?", || format!("result refused: {e}"));
+                            ResultAck::Rejected(e.to_string())
+                        }
                     };
                     let _ = q.reply(q.key_expr().clone(), protocol::encode(&ack)).await;
                 }
@@ -166,6 +298,9 @@ impl BusCoordinator {
                     let alive = s.kind() == zenoh::sample::SampleKind::Put;
                     let mut g = lock(&st);
                     g.alive.insert(id.clone(), alive);
+                    if let Some(t) = ch.get(2).and_then(|t| t.parse::<usize>().ok()) {
+                        g.threads.insert(id.clone(), t);
+                    }
                     if alive {
                         if let Some(v) = ch.get(1).and_then(|v| v.parse::<u32>().ok()) {
                             if v != protocol::PROTOCOL_VERSION {
@@ -178,14 +313,11 @@ impl BusCoordinator {
                         }
                         tracing::debug!(worker = id, "worker joined");
                     } else {
-                        let lost: Vec<usize> = g
-                            .phase
-                            .as_ref()
-                            .map(|p| p.leased.iter().filter(|(_, (w, _))| *w == id).map(|(t, _)| *t).collect())
-                            .unwrap_or_default();
+                        let g = &mut *g;
+                        let mut lost = Vec::new();
                         if let Some(p) = g.phase.as_mut() {
-                            for t in &lost {
-                                p.leased.remove(t);
+                            lost = p.end_leases(&mut g.ended, |l| l.worker == id);
+                            for t in lost.iter().rev() {
                                 p.pending.push_front(*t);
                             }
                         }
@@ -250,7 +382,8 @@ impl BusCoordinator {
                 batch_width,
                 done: vec![false; tasks.len()],
                 pending: (0..tasks.len()).collect(),
-                leased: HashMap::new(),
+                leases: HashMap::new(),
+                took: (Duration::ZERO, 0),
                 tasks: tasks.clone(),
             });
         }
@@ -315,7 +448,16 @@ impl BusCoordinator {
         if let Some(pb) = pb {
             pb.finish_and_clear();
         }
-        lock(&self.state).phase = None;
+        {
+            // leases still out (backups of done tasks) end with the phase
+            let mut g = lock(&self.state);
+            let g = &mut *g;
+            if let Some(p) = g.phase.take() {
+                for t in p.leases.into_keys() {
+                    g.ended.insert(t);
+                }
+            }
+        }
         Ok(simulations)
     }
 
@@ -345,64 +487,189 @@ impl std::fmt::Display for Interrupted {
 
 impl std::error::Error for Interrupted {}
 
+/// The most tasks a worker that declares `threads` threads may hold at once (a worker that
+/// takes tasks and never answers cannot take them all).
+fn max_leases(threads: usize) -> usize {
+    (2 * threads).clamp(4, 256)
+}
+
+/// A worker with an unanswered lease that ran out holds at most this many tasks until it
+/// answers again.
+const STRUCK_SLOTS: usize = 1;
+
+/// Hands a task to `worker`: the next pending one, or, when none is pending, a backup lease on
+/// the task leased longest ago (held by another worker for more than twice the mean task time
+/// and at least [`BACKUP_AFTER`]), so that a worker that takes tasks and never answers delays a
+/// run by little while honest workers are idle. Only workers with a liveliness token get tasks;
+/// a worker whose leases ran out unanswered gets at most [`STRUCK_SLOTS`] until it answers.
 fn hand_out(st: &Mutex<State>, worker: &str, lease: Duration) -> WorkReply {
-    let mut g = lock(st);
+    let mut guard = lock(st);
+    let g = &mut *guard;
     if g.finished {
         return WorkReply::Done;
     }
-    g.alive.entry(worker.to_string()).or_insert(true);
+    if g.alive.get(worker) != Some(&true) {
+        // no liveliness token (yet): the subscriber may not have seen it; ask again soon
+        return WorkReply::Wait(200);
+    }
     let Some(p) = g.phase.as_mut() else {
         return WorkReply::Wait(50);
     };
-    // leases that ran out go back to the queue
+    // leases that ran out: their tasks go back to the queue, their holders are struck
     let now = Instant::now();
-    let expired: Vec<usize> = p
-        .leased
-        .iter()
-        .filter(|(_, (_, d))| *d < now)
-        .map(|(t, _)| *t)
+    let expired: Vec<(usize, String)> = p
+        .leases
+        .values()
+        .filter(|l| l.deadline < now)
+        .map(|l| (l.task, l.worker.clone()))
         .collect();
-    for t in expired {
-        tracing::warn!(task = t, "lease ran out; the task is issued again");
-        p.leased.remove(&t);
-        p.pending.push_back(t);
-    }
-    while let Some(t) = p.pending.pop_front() {
-        if p.done[t] {
-            continue;
+    if !expired.is_empty() {
+        let again = p.end_leases(&mut g.ended, |l| l.deadline < now);
+        p.pending.extend(again);
+        for (task, w) in expired {
+            *g.strikes.entry(w.clone()).or_default() += 1;
+            if let Some(s) = g.log.allow(&format!("expired/{w}")) {
+                tracing::warn!(
+                    task,
+                    worker = w,
+                    "lease ran out unanswered; the task is issued again and {w} gets at most {STRUCK_SLOTS} task until it answers{}",
+                    if s > 0 { format!(" ({s} more in the last minute)") } else { String::new() }
+                );
+            }
         }
-        p.leased.insert(t, (worker.to_string(), now + lease));
-        return WorkReply::Task(Task {
-            id: t as u64,
-            revision: p.revision,
-            lease_ms: lease.as_millis() as u64,
-            kind: p.tasks[t].clone(),
-        });
     }
-    WorkReply::Wait(100)
+    let held = p.leases.values().filter(|l| l.worker == worker).count();
+    if g.strikes.get(worker).is_some_and(|s| *s > 0) && held >= STRUCK_SLOTS {
+        return WorkReply::Wait(500);
+    }
+    if held >= max_leases(g.threads.get(worker).copied().unwrap_or(1)) {
+        return WorkReply::Wait(200);
+    }
+    let mut next = None;
+    while let Some(t) = p.pending.pop_front() {
+        if !p.done[t] {
+            next = Some(t);
+            break;
+        }
+    }
+    if next.is_none() {
+        let mean = match p.took {
+            (d, k) if k > 0 => d / k,
+            _ => Duration::ZERO,
+        };
+        let after = (mean * 2).max(BACKUP_AFTER);
+        next = p
+            .leases
+            .values()
+            .filter(|l| {
+                !p.done[l.task]
+                    && now.duration_since(l.issued) > after
+                    && p.leases
+                        .values()
+                        .all(|o| o.task != l.task || o.worker != worker)
+                    && p.leases_of(l.task) < 2
+            })
+            .min_by_key(|l| (l.issued, l.task))
+            .map(|l| l.task);
+    }
+    let Some(t) = next else {
+        return WorkReply::Wait(100);
+    };
+    let tok = token();
+    p.leases.insert(
+        tok,
+        Lease {
+            task: t,
+            worker: worker.to_string(),
+            issued: now,
+            deadline: now + lease,
+        },
+    );
+    WorkReply::Task(Task {
+        id: t as u64,
+        revision: p.revision,
+        lease_ms: lease.as_millis() as u64,
+        lease: tok,
+        kind: p.tasks[t].clone(),
+    })
 }
 
+/// The least time a task is leased before a backup lease may be issued for it.
+pub const BACKUP_AFTER: Duration = Duration::from_secs(2);
+
+/// Checks a result against its lease and task; `Accepted` ones go to the running phase.
 fn accept(
     st: &Mutex<State>,
     res: TaskResult,
     tx: &mpsc::UnboundedSender<(usize, TaskResult)>,
 ) -> ResultAck {
-    let mut g = lock(st);
-    let Some(p) = g.phase.as_mut() else {
-        return ResultAck::Ignored("no phase is running".into());
-    };
+    let mut guard = lock(st);
+    let g = &mut *guard;
+    let ack = check_result(g, &res);
+    match &ack {
+        Ok(()) => {}
+        Err(ResultAck::Rejected(why)) => {
+            let w = res.worker.clone();
+            let why = why.clone();
+            g.warn("rejected", &w, || {
+                format!("result for task {} from {w} rejected: {why}", res.task)
+            });
+        }
+        Err(_) => {}
+    }
+    if let Err(a) = ack {
+        return a;
+    }
+    let p = g.phase.as_mut().expect("checked");
     let t = res.task as usize;
-    if t >= p.tasks.len() {
-        return ResultAck::Rejected(format!("unknown task {t}"));
+    let lease = p.leases.remove(&res.lease).expect("checked");
+    g.ended.insert(res.lease);
+    let failed = matches!(res.body, ResultBody::Failed { .. });
+    if !failed {
+        p.done[t] = true;
+        // a backup lease of the same task is over: its result will be ignored
+        p.end_leases(&mut g.ended, |l| l.task == t);
+        p.took.0 += lease.issued.elapsed();
+        p.took.1 += 1;
+        *g.workers.entry(res.worker.clone()).or_default() += 1;
+        // an answer gives a struck worker its full share back
+        g.strikes.remove(&res.worker);
+    } else if p.leases_of(t) > 0 {
+        // another worker holds the task too: let it finish (a fatal failure still stops the run)
+        if !matches!(res.body, ResultBody::Failed { fatal: true, .. }) {
+            return ResultAck::Accepted;
+        }
+    }
+    let _ = tx.send((t, res));
+    ResultAck::Accepted
+}
+
+/// `Ok` when `res` comes with the token of a live lease of its task, from the lease's holder,
+/// and fits the task; otherwise the answer to send.
+fn check_result(g: &State, res: &TaskResult) -> Result<(), ResultAck> {
+    let t = res.task as usize;
+    let Some(lease) = g.phase.as_ref().and_then(|p| p.leases.get(&res.lease)) else {
+        return Err(if g.ended.0.contains(&res.lease) {
+            ResultAck::Ignored("the lease ended (ran out, or the task was done)".into())
+        } else {
+            ResultAck::Rejected("no live lease has this token".into())
+        });
+    };
+    let p = g.phase.as_ref().expect("a lease lives in a phase");
+    if lease.task != t || lease.worker != res.worker {
+        return Err(ResultAck::Rejected(format!(
+            "the lease is not for task {t} of worker {}",
+            res.worker
+        )));
     }
     if res.revision != p.revision {
-        return ResultAck::Ignored(format!(
-            "revision {} is not the current {}",
+        return Err(ResultAck::Rejected(format!(
+            "revision {} is not the task's {}",
             res.revision, p.revision
-        ));
+        )));
     }
     if p.done[t] {
-        return ResultAck::Ignored("duplicate or late".into());
+        return Err(ResultAck::Ignored("duplicate or late".into()));
     }
     // the result must fit its task
     let fits = match (&p.tasks[t], &res.body) {
@@ -420,18 +687,11 @@ fn accept(
         _ => false,
     };
     if !fits {
-        return ResultAck::Rejected(format!("the result does not fit task {t}"));
+        return Err(ResultAck::Rejected(format!(
+            "the result does not fit task {t}"
+        )));
     }
-    let failed = matches!(res.body, ResultBody::Failed { .. });
-    if !failed {
-        p.done[t] = true;
-    }
-    p.leased.remove(&t);
-    if !failed {
-        *g.workers.entry(res.worker.clone()).or_default() += 1;
-    }
-    let _ = tx.send((t, res));
-    ResultAck::Accepted
+    Ok(())
 }
 
 /// Pairs per bounds task: `task_pairs` at 2000 samples per pair and more for cheaper pairs
@@ -457,6 +717,10 @@ pub struct BusExecutor<'a> {
     pub record: Option<ddabs_common::protocol::RecordSpec>,
     /// The run's model (the simulators workers ask).
     pub model: String,
+    /// The τ every simulator must serve.
+    pub tau: f64,
+    /// `[system] options`, canonical form.
+    pub options: String,
     /// The run's estimation spec, part of every parameter revision (learnt from the estimation
     /// stage).
     pub spec: Option<LipschitzSpec>,
@@ -477,7 +741,14 @@ impl BusExecutor<'_> {
                 delta: 0.0,
                 coordinate: false,
             }),
-            record: self.record.clone(),
+            // workers are told a folder name, never a path: their files go under their own
+            // recording folder (embedded workers write to this run's folder directly)
+            record: self.record.as_ref().map(|r| protocol::RecordSpec {
+                dir: self.coord.run.clone(),
+                ..r.clone()
+            }),
+            tau: self.tau,
+            options: self.options.clone(),
         });
     }
 }
@@ -587,5 +858,182 @@ impl Executor for BusExecutor<'_> {
 
     fn workers(&self) -> BTreeMap<String, u64> {
         self.coord.worker_tasks()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(tasks: usize, workers: &[(&str, usize)]) -> Mutex<State> {
+        let mut g = State::default();
+        for (w, t) in workers {
+            g.alive.insert(w.to_string(), true);
+            g.threads.insert(w.to_string(), *t);
+        }
+        g.phase = Some(Phase {
+            revision: 1,
+            batch_width: 1,
+            tasks: (0..tasks)
+                .map(|i| TaskKind::Lipschitz {
+                    input: 0,
+                    from: i as u32,
+                    to: i as u32 + 1,
+                })
+                .collect(),
+            done: vec![false; tasks],
+            pending: (0..tasks).collect(),
+            ..Phase::default()
+        });
+        Mutex::new(g)
+    }
+
+    fn task(r: WorkReply) -> Task {
+        match r {
+            WorkReply::Task(t) => t,
+            other => panic!("no task: {other:?}"),
+        }
+    }
+
+    fn result(t: &Task, worker: &str, body: ResultBody) -> TaskResult {
+        TaskResult {
+            task: t.id,
+            lease: t.lease,
+            revision: t.revision,
+            worker: worker.into(),
+            simulations: 1,
+            body,
+        }
+    }
+
+    const LEASE: Duration = Duration::from_secs(60);
+
+    #[test]
+    fn a_result_needs_the_token_of_a_live_lease_from_its_holder() {
+        let st = state(3, &[("a", 1), ("b", 1)]);
+        let (tx, mut rx) = mpsc::unbounded_channel();
+        let t = task(hand_out(&st, "a", LEASE));
+        assert_ne!(t.lease, [0; 16]);
+        let t2 = task(hand_out(&st, "a", LEASE));
+        assert_ne!(t.lease, t2.lease, "every lease has its own token");
+        // no token, a made-up token, another worker with the right token, another task's token
+        let mut forged = result(&t, "a", ResultBody::Lipschitz(vec![1.0]));
+        forged.lease = [0; 16];
+        assert!(matches!(accept(&st, forged, &tx), ResultAck::Rejected(_)));
+        let by_b = result(&t, "b", ResultBody::Lipschitz(vec![1.0]));
+        assert!(matches!(accept(&st, by_b, &tx), ResultAck::Rejected(_)));
+        let mut crossed = result(&t, "a", ResultBody::Lipschitz(vec![1.0]));
+        crossed.task = t2.id;
+        assert!(matches!(accept(&st, crossed, &tx), ResultAck::Rejected(_)));
+        // a fatal failure from anyone but the holder changes nothing
+        let fatal = result(
+            &t,
+            "b",
+            ResultBody::Failed {
+                message: "forged".into(),
+                fatal: true,
+            },
+        );
+        assert!(matches!(accept(&st, fatal, &tx), ResultAck::Rejected(_)));
+        assert!(rx.try_recv().is_err(), "nothing reached the run");
+        // the holder's result is accepted once; a repeat is ignored, not rejected
+        let ok = result(&t, "a", ResultBody::Lipschitz(vec![1.0]));
+        assert_eq!(accept(&st, ok.clone(), &tx), ResultAck::Accepted);
+        assert_eq!(rx.try_recv().unwrap().0, t.id as usize);
+        assert!(matches!(accept(&st, ok, &tx), ResultAck::Ignored(_)));
+        // a result that does not fit its task is rejected even with the right token
+        let bad = result(&t2, "a", ResultBody::Lipschitz(vec![1.0, 2.0]));
+        assert!(matches!(accept(&st, bad, &tx), ResultAck::Rejected(_)));
+    }
+
+    #[test]
+    fn only_workers_with_a_token_get_tasks_and_no_more_than_their_share() {
+        let st = state(40, &[("a", 1)]);
+        assert!(matches!(hand_out(&st, "ghost", LEASE), WorkReply::Wait(_)));
+        let held = (0..40)
+            .take_while(|_| matches!(hand_out(&st, "a", LEASE), WorkReply::Task(_)))
+            .count();
+        assert_eq!(held, max_leases(1));
+    }
+
+    #[test]
+    fn a_worker_that_lets_leases_run_out_gets_one_task_until_it_answers() {
+        let st = state(10, &[("slow", 1), ("b", 1)]);
+        let (tx, _rx) = mpsc::unbounded_channel();
+        let lost = task(hand_out(&st, "slow", Duration::ZERO));
+        std::thread::sleep(Duration::from_millis(2));
+        // the expired lease is noticed at the next hand-out; its task is issued again
+        let again = task(hand_out(&st, "b", LEASE));
+        let mut seen = vec![again.id];
+        while let WorkReply::Task(t) = hand_out(&st, "b", LEASE) {
+            seen.push(t.id);
+        }
+        assert!(
+            seen.contains(&lost.id)
+                || lock(&st)
+                    .phase
+                    .as_ref()
+                    .unwrap()
+                    .pending
+                    .contains(&(lost.id as usize)),
+            "the lost task is issued again"
+        );
+        assert_eq!(lock(&st).strikes.get("slow"), Some(&1));
+        let one = task(hand_out(&st, "slow", LEASE));
+        assert!(
+            matches!(hand_out(&st, "slow", LEASE), WorkReply::Wait(_)),
+            "a struck worker holds one task"
+        );
+        // its late result of the expired lease is ignored; an answer restores its share
+        let late = result(&lost, "slow", ResultBody::Lipschitz(vec![1.0]));
+        assert!(matches!(accept(&st, late, &tx), ResultAck::Ignored(_)));
+        let answer = result(&one, "slow", ResultBody::Lipschitz(vec![1.0]));
+        assert_eq!(accept(&st, answer, &tx), ResultAck::Accepted);
+        assert_eq!(lock(&st).strikes.get("slow"), None);
+        assert!(matches!(hand_out(&st, "slow", LEASE), WorkReply::Task(_)));
+        assert!(matches!(hand_out(&st, "slow", LEASE), WorkReply::Task(_)));
+    }
+
+    #[test]
+    fn an_idle_worker_backs_up_a_task_held_too_long_and_the_first_result_wins() {
+        let st = state(1, &[("hog", 1), ("b", 1)]);
+        let (tx, mut rx) = mpsc::unbounded_channel();
+        let t = task(hand_out(&st, "hog", LEASE));
+        assert!(matches!(hand_out(&st, "b", LEASE), WorkReply::Wait(_)));
+        // pretend the lease was issued long ago
+        for l in lock(&st).phase.as_mut().unwrap().leases.values_mut() {
+            l.issued -= BACKUP_AFTER * 2;
+        }
+        assert!(
+            matches!(hand_out(&st, "hog", LEASE), WorkReply::Wait(_)),
+            "never a backup of one's own task"
+        );
+        let backup = task(hand_out(&st, "b", LEASE));
+        assert_eq!(backup.id, t.id);
+        assert_ne!(backup.lease, t.lease);
+        assert!(matches!(hand_out(&st, "b", LEASE), WorkReply::Wait(_)));
+        let first = result(&backup, "b", ResultBody::Lipschitz(vec![1.0]));
+        assert_eq!(accept(&st, first, &tx), ResultAck::Accepted);
+        let second = result(&t, "hog", ResultBody::Lipschitz(vec![1.0]));
+        assert!(matches!(accept(&st, second, &tx), ResultAck::Ignored(_)));
+        assert!(
+            rx.try_recv().is_ok() && rx.try_recv().is_err(),
+            "one result reaches the run"
+        );
+    }
+
+    #[test]
+    fn the_rate_limit_logs_once_per_key_per_minute() {
+        let mut r = RateLimit::default();
+        assert_eq!(r.allow("a"), Some(0));
+        for _ in 0..1000 {
+            assert_eq!(r.allow("a"), None);
+        }
+        assert_eq!(r.allow("b"), Some(0));
+        // many senders share one line
+        let allowed = (0..20_000)
+            .filter(|i| r.allow(&format!("s{i}")).is_some())
+            .count();
+        assert!(allowed <= RateLimit::KEYS + 1, "{allowed}");
     }
 }

@@ -312,6 +312,13 @@ pub struct WorkerArgs {
     /// Tasks in flight at once.
     #[arg(long, default_value_t = 2)]
     pub slots: usize,
+    /// Serve only this run (its id, as the coordinator logs it); repeat for several. Default:
+    /// every run the network lets this worker see.
+    #[arg(long = "run", value_name = "ID")]
+    pub runs: Vec<String>,
+    /// This worker's recording folder: a run's files go to `DIR/<run id>/`, and nowhere else.
+    #[arg(long, value_name = "DIR", default_value = "ddabs-recordings")]
+    pub record_dir: PathBuf,
     #[command(flatten)]
     pub bus: BusArgs,
 }
@@ -331,10 +338,14 @@ pub struct SimArgs {
     /// Simulation threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Sampling time (default: the model's).
+    /// Serve this sampling time only (default: the τ each run asks for).
     #[arg(long)]
     pub tau: Option<f64>,
-    /// Inject a fault into every reply (tests only): nan, all-nan, short, old-version.
+    /// Serve these model options only, as a TOML inline table such as `{ steps = 50 }`
+    /// (default: the options each run asks for).
+    #[arg(long)]
+    pub options: Option<String>,
+    /// Inject a fault into every reply (tests only): nan, all-nan, short, old-version, offset.
     #[arg(long, hide = true)]
     pub fault: Option<ddabs_sim_adapters::node::Fault>,
     #[command(flatten)]

@@ -390,8 +390,16 @@ fn worker(a: WorkerArgs) -> Result<()> {
     let WorkerArgs {
         threads,
         slots,
+        runs,
+        record_dir,
         bus,
     } = a;
+    if let Some(bad) = runs
+        .iter()
+        .find(|r| !ddabs_common::protocol::keys::valid_chunk(r))
+    {
+        anyhow::bail!("--run {bad:?} is not a run id (letters, digits, - _ .)");
+    }
     let rt = runtime()?;
     rt.block_on(async {
         let session = ddabs_bus::open(&bus.options()).await?;
@@ -406,6 +414,8 @@ fn worker(a: WorkerArgs) -> Result<()> {
             local_sim: None,
             max_tasks: None,
             samples_from: None,
+            runs: (!runs.is_empty()).then_some(runs),
+            record: ddabs_worker::node::RecordTarget::Under(record_dir),
         };
         run_worker(session, opts, async {
             let _ = tokio::signal::ctrl_c().await;
@@ -444,15 +454,24 @@ fn sim(a: SimArgs) -> Result<()> {
         model,
         threads,
         tau,
+        options,
         fault,
         bus,
     } = a;
-    let m = ddabs_sim_adapters::builtin(&model, tau, &toml::Table::new())?;
+    let options = options
+        .map(|o| {
+            ddabs_common::protocol::parse_options(&o).map_err(|e| {
+                anyhow::anyhow!("--options: {e} (write e.g. --options '{{ steps = 50 }}')")
+            })
+        })
+        .transpose()?;
+    let catalogue = std::sync::Arc::new(ddabs_sim_adapters::node::Catalogue::builtin(
+        &model, tau, options,
+    )?);
     let rt = runtime()?;
     rt.block_on(async {
         let session = ddabs_bus::open(&bus.options()).await?;
-        let sim: std::sync::Arc<dyn ddabs_sim_adapters::Simulator> = std::sync::Arc::from(m.sim);
-        ddabs_sim_adapters::node::serve_with_fault(session, model, sim, threads, fault, async {
+        ddabs_sim_adapters::node::serve_with_fault(session, catalogue, threads, fault, async {
             let _ = tokio::signal::ctrl_c().await;
         })
         .await?;

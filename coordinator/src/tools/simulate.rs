@@ -127,6 +127,7 @@ pub fn simulate(
             opts,
             &r.config.system.simulator,
             info.clone(),
+            ddabs_common::protocol::canonical_options(&r.config.system.options),
             std::time::Duration::from_secs(30),
         )?),
         (None, Some(m)) => m.sim,
@@ -297,6 +298,7 @@ pub struct BusSimulator {
     model: String,
     id: String,
     info: ddabs_sim_adapters::SystemInfo,
+    options: String,
 }
 
 impl BusSimulator {
@@ -305,6 +307,7 @@ impl BusSimulator {
         opts: &ddabs_bus::BusOptions,
         model: &str,
         info: ddabs_sim_adapters::SystemInfo,
+        options: String,
         wait: std::time::Duration,
     ) -> Result<BusSimulator> {
         use ddabs_common::protocol::keys;
@@ -349,13 +352,52 @@ impl BusSimulator {
             }
             std::thread::sleep(std::time::Duration::from_millis(200));
         };
-        Ok(BusSimulator {
+        let sim = BusSimulator {
             rt,
             session,
             model: model.to_string(),
             id,
             info,
-        })
+            options,
+        };
+        sim.handshake()?;
+        Ok(sim)
+    }
+
+    /// The `Info` handshake: the simulator must serve the run's dimensions, τ and options.
+    fn handshake(&self) -> Result<()> {
+        use ddabs_common::protocol::{self, keys, SimInfo, SimReply, SimRequest};
+        let want = SimInfo {
+            model: self.model.clone(),
+            state_dim: self.info.state_dim as u32,
+            input_dim: self.info.input_dim as u32,
+            dist_dim: self.info.dist_dim as u32,
+            tau: self.info.tau,
+            options: self.options.clone(),
+        };
+        let reply = self
+            .rt
+            .block_on(ddabs_bus::query(
+                &self.session,
+                &keys::sim("simulate", &self.model, &self.id),
+                protocol::encode(&SimRequest::Info(want.clone())),
+                std::time::Duration::from_secs(30),
+            ))
+            .with_context(|| format!("simulator {}", self.id))?
+            .ok_or_else(|| anyhow::anyhow!("simulator {} did not answer", self.id))?;
+        match protocol::decode::<SimReply>(&reply, "ddabs simulate", "simulator")? {
+            SimReply::Info(served) => match want.mismatch(&served) {
+                None => Ok(()),
+                Some(d) => bail!("simulator {} serves {d}", self.id),
+            },
+            SimReply::Error(e) => bail!("simulator {} refused the run's setup: {e}", self.id),
+            SimReply::Successors(_) => {
+                bail!(
+                    "simulator {} answered the Info handshake with successors",
+                    self.id
+                )
+            }
+        }
     }
 }
 
@@ -380,6 +422,8 @@ impl ddabs_sim_adapters::Simulator for BusSimulator {
         use ddabs_common::protocol::{self, keys, SimReply, SimRequest};
         use ddabs_sim_adapters::SimError;
         let req = SimRequest::Points {
+            tau: self.info.tau,
+            options: self.options.clone(),
             xs: xs.to_vec(),
             us: us.to_vec(),
             ws: ws.to_vec(),
