@@ -40,22 +40,48 @@ fn json_list(v: &[String]) -> String {
 }
 
 /// Builds the Zenoh configuration of a role.
+///
+/// Without a file: client mode (router mode when the role listens), multicast scouting off, and
+/// a client that waits for its router. With `--zenoh-config FILE` the file is the base and
+/// ddabs's rules still hold ([`check_file`]): `peer` mode is refused (peers may talk to each
+/// other past a router's access control), the mode is `router` for a role that listens and
+/// `client` otherwise unless the file names one of those, multicast scouting stays off and a
+/// client waits for its router unless the file says otherwise, and settings this build cannot
+/// enforce are errors.
 pub fn config(opts: &BusOptions) -> Result<zenoh::Config, BusError> {
+    let set = |c: &mut zenoh::Config, k: &str, v: &str| {
+        c.insert_json5(k, v)
+            .map_err(|e| BusError::Config(format!("{k}: {e}")))
+    };
+    let ours = if opts.listen.is_empty() {
+        "client"
+    } else {
+        "router"
+    };
     let mut c = match &opts.config_file {
-        Some(p) => zenoh::Config::from_file(p)
-            .map_err(|e| BusError::Config(format!("{}: {e}", p.display())))?,
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .map_err(|e| BusError::Config(format!("reading {}: {e}", p.display())))?;
+            let file: FileSettings =
+                check_file(&text).map_err(|e| BusError::Config(format!("{}: {e}", p.display())))?;
+            let mut c = zenoh::Config::from_file(p)
+                .map_err(|e| BusError::Config(format!("{}: {e}", p.display())))?;
+            if file.mode.is_none() {
+                set(&mut c, "mode", &format!("{ours:?}"))?;
+            }
+            if !file.multicast {
+                set(&mut c, "scouting/multicast/enabled", "false")?;
+            }
+            let client = file.mode.as_deref().unwrap_or(ours) == "client";
+            if client && !file.connect_timeout {
+                set(&mut c, "connect/timeout_ms", "-1")?;
+                set(&mut c, "connect/exit_on_failure", "false")?;
+            }
+            c
+        }
         None => {
             let mut c = zenoh::Config::default();
-            let mode = if opts.listen.is_empty() {
-                "client"
-            } else {
-                "router"
-            };
-            let set = |c: &mut zenoh::Config, k: &str, v: &str| {
-                c.insert_json5(k, v)
-                    .map_err(|e| BusError::Config(format!("{k}: {e}")))
-            };
-            set(&mut c, "mode", &format!("{mode:?}"))?;
+            set(&mut c, "mode", &format!("{ours:?}"))?;
             set(&mut c, "scouting/multicast/enabled", "false")?;
             set(&mut c, "scouting/delay", "0")?;
             // a client waits for its router instead of failing at once
@@ -66,14 +92,102 @@ pub fn config(opts: &BusOptions) -> Result<zenoh::Config, BusError> {
         }
     };
     if !opts.connect.is_empty() {
-        c.insert_json5("connect/endpoints", &json_list(&opts.connect))
-            .map_err(|e| BusError::Config(format!("connect/endpoints: {e}")))?;
+        set(&mut c, "connect/endpoints", &json_list(&opts.connect))?;
     }
     if opts.config_file.is_some() && !opts.listen.is_empty() {
-        c.insert_json5("listen/endpoints", &json_list(&opts.listen))
-            .map_err(|e| BusError::Config(format!("listen/endpoints: {e}")))?;
+        set(&mut c, "listen/endpoints", &json_list(&opts.listen))?;
     }
     Ok(c)
+}
+
+/// What ddabs needs to know of a `--zenoh-config` file.
+#[derive(Debug, Default, PartialEq)]
+pub struct FileSettings {
+    /// `mode`, when the file names it (`client` or `router`).
+    pub mode: Option<String>,
+    /// Whether the file sets `scouting/multicast/enabled` itself.
+    pub multicast: bool,
+    /// Whether the file sets `connect/timeout_ms` itself.
+    pub connect_timeout: bool,
+}
+
+/// Checks a Zenoh JSON5 configuration against ddabs's rules: no `peer` mode, no authentication
+/// or transport this build does not include (public-key authentication; endpoints other than
+/// tcp/, tls/ and quic/), no access-control
+/// subject keyed on Zenoh ids (they are not authenticated: any node may claim one).
+pub fn check_file(text: &str) -> Result<FileSettings, String> {
+    let v: serde_json::Value =
+        json5::from_str(text).map_err(|e| format!("not a JSON5 configuration: {e}"))?;
+    let at = |path: &[&str]| {
+        let mut x = &v;
+        for k in path {
+            x = x.get(k)?;
+        }
+        (!x.is_null()).then_some(x)
+    };
+    let mode = match at(&["mode"]) {
+        None => None,
+        Some(serde_json::Value::String(m)) if m == "client" || m == "router" => Some(m.clone()),
+        Some(serde_json::Value::String(m)) if m == "peer" => {
+            return Err("mode \"peer\" is refused: peers may talk to each other past a router's access control; ddabs nodes run as clients of a router (or as the router)".into())
+        }
+        Some(m) => return Err(format!("mode {m} is not \"client\" or \"router\"")),
+    };
+    if let Some(pk) = at(&["transport", "auth", "pubkey"]) {
+        if pk
+            .as_object()
+            .is_some_and(|o| o.values().any(|x| !x.is_null()))
+        {
+            return Err("transport/auth/pubkey asks for public-key authentication, which this build of ddabs does not include (it would be ignored, not enforced); use mutual TLS or user/password".into());
+        }
+    }
+    for list in [&["listen", "endpoints"][..], &["connect", "endpoints"][..]] {
+        let eps: Vec<String> = match at(list) {
+            Some(serde_json::Value::Array(a)) => a
+                .iter()
+                .filter_map(|e| e.as_str().map(String::from))
+                .collect(),
+            // per-mode endpoint maps: { router: [...], client: [...] }
+            Some(serde_json::Value::Object(o)) => o
+                .values()
+                .filter_map(|a| a.as_array())
+                .flatten()
+                .filter_map(|e| e.as_str().map(String::from))
+                .collect(),
+            _ => Vec::new(),
+        };
+        if let Some(e) = eps
+            .iter()
+            .find(|e| !["tcp/", "tls/", "quic/"].iter().any(|p| e.starts_with(p)))
+        {
+            return Err(format!(
+                "{}: endpoint {e:?} uses a transport this build does not include (tcp/, tls/ and quic/ only)",
+                list.join("/")
+            ));
+        }
+    }
+    if let Some(acl) = at(&["access_control"]) {
+        let enabled = acl
+            .get("enabled")
+            .and_then(|e| e.as_bool())
+            .unwrap_or(false);
+        let subjects = acl.get("subjects").and_then(|s| s.as_array());
+        if enabled {
+            for s in subjects.into_iter().flatten() {
+                if s.get("zids").is_some_and(|z| !z.is_null()) {
+                    return Err(format!(
+                        "access_control subject {} is keyed on Zenoh ids, which are not authenticated (any node may claim one); key subjects on cert_common_names (mutual TLS) or usernames (user/password)",
+                        s.get("id").map(|i| i.to_string()).unwrap_or_default()
+                    ));
+                }
+            }
+        }
+    }
+    Ok(FileSettings {
+        mode,
+        multicast: at(&["scouting", "multicast", "enabled"]).is_some(),
+        connect_timeout: at(&["connect", "timeout_ms"]).is_some(),
+    })
 }
 
 /// Opens a session for a role.
@@ -136,4 +250,54 @@ pub fn key_chunks<'a>(key: &'a str, prefix: &str) -> Vec<&'a str> {
     key.strip_prefix(prefix)
         .map(|r| r.trim_start_matches('/').split('/').collect())
         .unwrap_or_default()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn configuration_files_that_ddabs_cannot_enforce_are_refused() {
+        assert_eq!(check_file("{}").unwrap(), FileSettings::default());
+        let e = check_file(r#"{ mode: "peer" }"#).unwrap_err();
+        assert!(e.contains("peer"), "{e}");
+        let e = check_file(r#"{ transport: { auth: { pubkey: { public_key_file: "k.pem" } } } }"#)
+            .unwrap_err();
+        assert!(e.contains("public-key"), "{e}");
+        let e = check_file(r#"{ connect: { endpoints: ["udp/127.0.0.1:7447"] } }"#).unwrap_err();
+        assert!(e.contains("udp"), "{e}");
+        assert!(check_file(r#"{ listen: { endpoints: ["quic/127.0.0.1:7447"] } }"#).is_ok());
+        let e = check_file(
+            r#"{ access_control: { enabled: true, subjects: [{ id: "s", zids: ["38a4829bce9166ee"] }] } }"#,
+        )
+        .unwrap_err();
+        assert!(e.contains("not authenticated"), "{e}");
+        let ok = check_file(
+            r#"{ mode: "client", connect: { timeout_ms: 100, endpoints: ["tls/localhost:1"] },
+                 transport: { auth: { usrpwd: { user: "w", password: "p" } } } }"#,
+        )
+        .unwrap();
+        assert_eq!(ok.mode.as_deref(), Some("client"));
+        assert!(ok.connect_timeout && !ok.multicast);
+        assert!(check_file("{ mode: ").is_err());
+    }
+
+    #[test]
+    fn a_file_keeps_ddabs_defaults_unless_it_says_otherwise() {
+        let dir = std::env::temp_dir().join(format!("ddabs-bus-cfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("c.json5");
+        std::fs::write(&f, "{ }").unwrap();
+        let opts = BusOptions {
+            listen: Vec::new(),
+            connect: vec!["tcp/127.0.0.1:1".into()],
+            config_file: Some(f.clone()),
+        };
+        let c = config(&opts).unwrap();
+        assert_eq!(c.get_json("mode").unwrap(), "\"client\"");
+        assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
+        std::fs::write(&f, r#"{ mode: "peer" }"#).unwrap();
+        assert!(config(&opts).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

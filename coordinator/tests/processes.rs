@@ -71,7 +71,9 @@ fn spawn_with(args: &[&str], rust_log: &str, cwd: Option<&Path>) -> Proc {
     let out = std::fs::File::create(base.with_extension("out")).unwrap();
     let err = std::fs::File::create(base.with_extension("err")).unwrap();
     // each process in its own working directory (a worker's default recording folder is there)
-    let cwd = cwd.map(Path::to_path_buf).unwrap_or_else(|| base.with_extension("d"));
+    let cwd = cwd
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| base.with_extension("d"));
     std::fs::create_dir_all(&cwd).unwrap();
     Proc(
         Command::new(bin())
@@ -245,7 +247,7 @@ fn a_worker_killed_half_way_changes_nothing() {
     );
     victim.0.kill().unwrap(); // SIGKILL
     let _ = victim.0.wait();
-    let _rescuer = spawn(&[
+    let mut rescuer = spawn(&[
         "worker",
         "--connect",
         &ep,
@@ -256,6 +258,10 @@ fn a_worker_killed_half_way_changes_nothing() {
     ]);
     let o = wait(&mut coord, Duration::from_secs(300));
     assert_ok(&o, "coordinator");
+    // Ctrl-C: the worker closes its recording files and exits
+    unsafe { libc::kill(rescuer.0.id() as i32, libc::SIGINT) };
+    let o = wait(&mut rescuer, Duration::from_secs(30));
+    assert_ok(&o, "rescuing worker");
     // as from workers on other machines: their files are copied into the run's recording
     let runs: Vec<_> = std::fs::read_dir(&rec)
         .unwrap()
@@ -815,4 +821,324 @@ fn forged_results_are_rejected_and_change_nothing() {
         "{lines} log lines for {} rejected results: {log}",
         acks.len()
     );
+}
+
+/// A certificate authority and, signed by it, a certificate per role with the common name the
+/// shipped ACL enrols (`coordinator`, `worker`, `simulator`, `client`), the router's (`router`,
+/// subject alternative names `localhost` and `127.0.0.1`), and one for `intruder`, a name the
+/// ACL does not enrol. Written as `DIR/certs/<name>.pem` and `<name>-key.pem`, the paths of
+/// examples/zenoh/*-mtls.json5 relative to the working directory.
+fn make_certs(dir: &Path) {
+    use rcgen::{BasicConstraints, CertificateParams, DnType, IsCa, KeyPair};
+    let certs = dir.join("certs");
+    std::fs::create_dir_all(&certs).unwrap();
+    let mut ca_params = CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    ca_params
+        .distinguished_name
+        .push(DnType::CommonName, "ddabs test CA");
+    let ca_key = KeyPair::generate().unwrap();
+    let ca = ca_params.self_signed(&ca_key).unwrap();
+    std::fs::write(certs.join("ca.pem"), ca.pem()).unwrap();
+    for name in [
+        "router",
+        "coordinator",
+        "worker",
+        "simulator",
+        "client",
+        "intruder",
+    ] {
+        let mut p =
+            CertificateParams::new(vec!["localhost".to_string(), "127.0.0.1".to_string()]).unwrap();
+        p.distinguished_name.push(DnType::CommonName, name);
+        let key = KeyPair::generate().unwrap();
+        let cert = p.signed_by(&key, &ca, &ca_key).unwrap();
+        std::fs::write(certs.join(format!("{name}.pem")), cert.pem()).unwrap();
+        std::fs::write(certs.join(format!("{name}-key.pem")), key.serialize_pem()).unwrap();
+    }
+}
+
+fn zenoh_example(name: &str) -> String {
+    example(&format!("zenoh/{name}"))
+}
+
+/// [`spawn`] with the working directory `dir` (where `certs/` is).
+fn spawn_in(dir: &Path, args: &[&str]) -> Proc {
+    spawn_with(args, "warn", Some(dir))
+}
+
+/// A session with the client configuration `role-mtls.json5` but the certificate `cert` (None:
+/// no client certificate), from the working directory `dir`, giving up after 5 s.
+async fn tls_session(dir: &Path, cert: Option<&str>, ep: &str) -> Result<zenoh::Session, String> {
+    let certs = dir.join("certs");
+    let mut c = zenoh::Config::default();
+    let set = |c: &mut zenoh::Config, k: &str, v: String| c.insert_json5(k, &v).unwrap();
+    set(&mut c, "mode", "\"client\"".into());
+    set(&mut c, "scouting/multicast/enabled", "false".into());
+    set(&mut c, "connect/endpoints", format!("[\"{ep}\"]"));
+    set(&mut c, "connect/timeout_ms", "5000".into());
+    set(&mut c, "connect/exit_on_failure", "true".into());
+    let ca = certs.join("ca.pem");
+    set(
+        &mut c,
+        "transport/link/tls/root_ca_certificate",
+        format!("{:?}", ca.to_str().unwrap()),
+    );
+    if let Some(name) = cert {
+        set(&mut c, "transport/link/tls/enable_mtls", "true".into());
+        for (k, f) in [
+            ("connect_certificate", format!("{name}.pem")),
+            ("connect_private_key", format!("{name}-key.pem")),
+        ] {
+            let p = certs.join(f);
+            set(
+                &mut c,
+                &format!("transport/link/tls/{k}"),
+                format!("{:?}", p.to_str().unwrap()),
+            );
+        }
+    }
+    zenoh::open(c).await.map_err(|e| e.to_string())
+}
+
+/// What a session can see of the run: coordinator tokens, and whether `work` answers.
+async fn probe(session: &zenoh::Session) -> (Vec<String>, bool) {
+    use ddabs_common::protocol::{self, keys, WorkRequest};
+    let mut runs = Vec::new();
+    if let Ok(r) = session
+        .liveliness()
+        .get("ddabs/live/coordinator/*")
+        .timeout(Duration::from_secs(3))
+        .await
+    {
+        while let Ok(x) = r.recv_async().await {
+            if let Ok(s) = x.result() {
+                runs.push(s.key_expr().to_string());
+            }
+        }
+    }
+    let run = runs
+        .first()
+        .and_then(|k| k.rsplit('/').next())
+        .unwrap_or("*")
+        .to_string();
+    let req = WorkRequest {
+        worker: "worker-probe".into(),
+        in_flight: 0,
+    };
+    let answered = matches!(
+        ddabs_bus::query(
+            session,
+            &keys::work(&run),
+            protocol::encode(&req),
+            Duration::from_secs(3)
+        )
+        .await,
+        Ok(Some(_))
+    );
+    (runs, answered)
+}
+
+/// The mutual-TLS deployment of docs/security.md with the shipped configurations and ACL: a
+/// router, a coordinator, a simulator and a worker, each with its own certificate, give the
+/// loopback run's outputs; a client without a certificate cannot connect; a client with a valid
+/// certificate that the ACL does not enrol sees no run and reaches no `work` (while an enrolled
+/// one, on the same path, does: denials are silent, so the probe is checked to work).
+#[test]
+fn an_mtls_deployment_with_access_control_gives_the_loopback_outputs() {
+    let _turn = serial();
+    let d = tmp("mtls");
+    make_certs(&d);
+    let cfg = example("dcdc-quick.toml");
+    let port = free_port();
+    // QUIC with the TLS certificates: zenoh 1.10's tls/ link drops links under load
+    // (eclipse-zenoh/zenoh#2557), QUIC's does not (docs/security.md)
+    let listen = format!("quic/127.0.0.1:{port}");
+    let ep = format!("quic/localhost:{port}");
+    let out = d.join("out");
+    let _router = spawn_in(
+        &d,
+        &[
+            "router",
+            "--listen",
+            &listen,
+            "--zenoh-config",
+            &zenoh_example("router-mtls.json5"),
+        ],
+    );
+    let mut coord = spawn_in(
+        &d,
+        &[
+            "coordinator",
+            &cfg,
+            "--connect",
+            &ep,
+            "--zenoh-config",
+            &zenoh_example("coordinator-mtls.json5"),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        // nothing connects without a certificate
+        assert!(
+            tls_session(&d, None, &ep).await.is_err(),
+            "a client without a certificate connected"
+        );
+        // an enrolled worker identity sees the run (retrying until the coordinator is up)
+        let worker = tls_session(&d, Some("worker"), &ep).await.unwrap();
+        let start = Instant::now();
+        let (runs, answered) = loop {
+            let p = probe(&worker).await;
+            if p.1 || start.elapsed() > Duration::from_secs(60) {
+                break p;
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        };
+        assert!(
+            runs.len() == 1 && answered,
+            "the enrolled worker sees {runs:?}, answered {answered}"
+        );
+        // a valid certificate the ACL does not enrol: no run, no work
+        let intruder = tls_session(&d, Some("intruder"), &ep).await.unwrap();
+        let (runs, answered) = probe(&intruder).await;
+        assert!(
+            runs.is_empty() && !answered,
+            "the intruder sees {runs:?}, answered {answered}"
+        );
+        let _ = worker.close().await;
+        let _ = intruder.close().await;
+    });
+    let _sim = spawn_in(
+        &d,
+        &[
+            "sim",
+            "dcdc",
+            "--connect",
+            &ep,
+            "--threads",
+            "1",
+            "--zenoh-config",
+            &zenoh_example("simulator-mtls.json5"),
+        ],
+    );
+    let _w = spawn_in(
+        &d,
+        &[
+            "worker",
+            "--connect",
+            &ep,
+            "--threads",
+            "1",
+            "--zenoh-config",
+            &zenoh_example("worker-mtls.json5"),
+        ],
+    );
+    let o = wait(&mut coord, Duration::from_secs(120));
+    assert_ok(&o, "coordinator");
+    let emb = d.join("embedded");
+    embedded(&cfg, &emb);
+    same_outputs(&out, &emb);
+}
+
+/// The user/password deployment of docs/security.md with the shipped router configuration and
+/// ACL: enrolled users complete the run with the loopback outputs; a wrong password does not
+/// connect.
+#[test]
+fn a_user_password_deployment_with_access_control_gives_the_loopback_outputs() {
+    let _turn = serial();
+    let d = tmp("usrpwd");
+    let roles = ["coordinator", "worker", "simulator"];
+    let users: String = roles.iter().map(|r| format!("{r}:pw-{r}\n")).collect();
+    std::fs::write(d.join("users.txt"), users).unwrap();
+    let template = std::fs::read_to_string(zenoh_example("worker-usrpwd.json5")).unwrap();
+    for r in roles {
+        let text = template
+            .replace("user: \"worker\"", &format!("user: \"{r}\""))
+            .replace("CHANGE-ME", &format!("pw-{r}"));
+        std::fs::write(d.join(format!("{r}.json5")), text).unwrap();
+    }
+    let wrong = template.replace("CHANGE-ME", "wrong");
+    std::fs::write(d.join("wrong.json5"), wrong).unwrap();
+    let conf = |r: &str| d.join(format!("{r}.json5")).display().to_string();
+    let cfg = example("dcdc-quick.toml");
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let out = d.join("out");
+    let _router = spawn_in(
+        &d,
+        &[
+            "router",
+            "--listen",
+            &ep,
+            "--zenoh-config",
+            &zenoh_example("router-usrpwd.json5"),
+        ],
+    );
+    let mut coord = spawn_in(
+        &d,
+        &[
+            "coordinator",
+            &cfg,
+            "--connect",
+            &ep,
+            "--zenoh-config",
+            &conf("coordinator"),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
+    // a wrong password: the session is refused (a client that may not connect waits for ever,
+    // so give it a deadline)
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let mut c = zenoh::Config::from_file(d.join("wrong.json5")).unwrap();
+        for (k, v) in [
+            ("connect/endpoints", format!("[\"{ep}\"]")),
+            ("connect/timeout_ms", "5000".into()),
+            ("connect/exit_on_failure", "true".into()),
+            ("scouting/multicast/enabled", "false".into()),
+        ] {
+            c.insert_json5(k, &v).unwrap();
+        }
+        assert!(zenoh::open(c).await.is_err(), "a wrong password connected");
+    });
+    let _sim = spawn_in(
+        &d,
+        &[
+            "sim",
+            "dcdc",
+            "--connect",
+            &ep,
+            "--threads",
+            "1",
+            "--zenoh-config",
+            &conf("simulator"),
+        ],
+    );
+    let _w = spawn_in(
+        &d,
+        &[
+            "worker",
+            "--connect",
+            &ep,
+            "--threads",
+            "1",
+            "--zenoh-config",
+            &conf("worker"),
+        ],
+    );
+    let o = wait(&mut coord, Duration::from_secs(120));
+    assert_ok(&o, "coordinator");
+    let emb = d.join("embedded");
+    embedded(&cfg, &emb);
+    same_outputs(&out, &emb);
 }

@@ -185,7 +185,13 @@ struct Shared {
     done_tasks: std::sync::atomic::AtomicU64,
     /// one recording file per run, written by this worker
     recorders: std::sync::Mutex<HashMap<String, ddabs_recordings::Writer>>,
+    /// runs with a recording file whose coordinator token is missing, since when
+    missing: std::sync::Mutex<HashMap<String, std::time::Instant>>,
 }
+
+/// How long a run's coordinator token must be missing before the run's recording file is
+/// closed (without `Done`).
+const RUN_GONE: Duration = Duration::from_secs(10);
 
 impl Shared {
     /// Runs `f` on this worker's recording file of `run` (created on first use).
@@ -288,6 +294,7 @@ pub async fn run_worker(
         checked_sims: Mutex::new(std::collections::HashSet::new()),
         done_tasks: std::sync::atomic::AtomicU64::new(0),
         recorders: std::sync::Mutex::new(HashMap::new()),
+        missing: std::sync::Mutex::new(HashMap::new()),
     });
     let mut slots = Vec::new();
     for _ in 0..opts.slots.max(1) {
@@ -353,15 +360,25 @@ async fn slot_loop(sh: Arc<Shared>) {
         if let Some(only) = &sh.opts.runs {
             runs.retain(|r| only.contains(r));
         }
-        // a run whose coordinator is gone is over: close its recording file properly
-        let ended: Vec<String> = sh
-            .recorders
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .keys()
-            .filter(|r| !runs.contains(r))
-            .cloned()
-            .collect();
+        // a run whose coordinator is gone is over: close its recording file properly (after
+        // RUN_GONE without its token: a link that drops and re-opens hides it for a moment)
+        let ended: Vec<String> = {
+            let recorders = sh.recorders.lock().unwrap_or_else(|p| p.into_inner());
+            let mut missing = sh.missing.lock().unwrap_or_else(|p| p.into_inner());
+            missing.retain(|r, _| recorders.contains_key(r) && !runs.contains(r));
+            recorders
+                .keys()
+                .filter(|r| !runs.contains(r))
+                .filter(|r| {
+                    missing
+                        .entry(r.to_string())
+                        .or_insert_with(std::time::Instant::now)
+                        .elapsed()
+                        > RUN_GONE
+                })
+                .cloned()
+                .collect()
+        };
         for r in ended {
             sh.finish_recording(&r);
         }
