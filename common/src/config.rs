@@ -49,6 +49,31 @@ pub struct Config {
     pub refinement: Option<RefinementSection>,
     /// Specification.
     pub spec: SpecSection,
+    /// How the run is carried out (audit of untrusted workers and simulators).
+    #[serde(default)]
+    pub run: RunSection,
+}
+
+/// `[run]`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RunSection {
+    /// Share of tasks re-executed on another worker (and simulator) and compared byte for byte
+    /// (docs/security.md); `0` turns the audit off.
+    #[serde(default = "default_audit")]
+    pub audit: f64,
+}
+
+impl Default for RunSection {
+    fn default() -> RunSection {
+        RunSection {
+            audit: default_audit(),
+        }
+    }
+}
+
+fn default_audit() -> f64 {
+    0.02
 }
 
 fn default_seed() -> u64 {
@@ -576,6 +601,18 @@ impl Resolved {
             }
             ConfigError { line, message }
         })?;
+        let audit = config.run.audit;
+        if !(0.0..=1.0).contains(&audit) {
+            return Err(ConfigError {
+                line: text
+                    .lines()
+                    .position(|l| l.trim_start().starts_with("audit"))
+                    .map(|i| i + 1),
+                message: format!(
+                    "`run.audit` must be a share of tasks in [0, 1] (0 turns the audit off), got {audit}"
+                ),
+            });
+        }
         let st = &config.state;
         for (k, v) in [
             ("state.lb", &st.lb),
@@ -1034,5 +1071,12 @@ target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
             .contains("lipschitz.value"));
         let text = BASE.replace("[spec]", "[growth]\nobjective = \"fastest\"\n[spec]");
         assert!(Resolved::parse(&text).is_err());
+        // the audit share
+        assert_eq!(Resolved::parse(BASE).unwrap().config.run.audit, 0.02);
+        let text = BASE.replace("[spec]", "[run]\naudit = 1.5\n[spec]");
+        let e = Resolved::parse(&text).unwrap_err();
+        assert!(e.message.contains("run.audit") && e.line.is_some(), "{e}");
+        let text = BASE.replace("[spec]", "[run]\naudit = 0\n[spec]");
+        assert_eq!(Resolved::parse(&text).unwrap().config.run.audit, 0.0);
     }
 }

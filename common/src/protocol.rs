@@ -262,6 +262,9 @@ pub struct Task {
     /// The lease token: 128 random bits, fresh for every lease. A result is accepted only with
     /// the token of a live lease, from the worker it was leased to.
     pub lease: [u8; 16],
+    /// Simulators not to use when another one of the model is alive (an audit replica names
+    /// those of the first execution).
+    pub avoid_sims: Vec<String>,
     /// What to do.
     pub kind: TaskKind,
 }
@@ -280,6 +283,9 @@ pub enum WorkReply {
 impl Validate for WorkReply {
     fn validate(&self) -> Result<(), String> {
         if let WorkReply::Task(t) = self {
+            if t.avoid_sims.len() > 16 || t.avoid_sims.iter().any(|s| s.len() > 160) {
+                return Err("an implausible list of simulators to avoid".into());
+            }
             match &t.kind {
                 TaskKind::Bounds { pairs } if pairs.is_empty() || pairs.len() > 1 << 20 => {
                     return Err(format!("a task with {} pairs", pairs.len()))
@@ -553,6 +559,9 @@ pub struct TaskResult {
     pub worker: String,
     /// Simulations the task ran.
     pub simulations: u64,
+    /// The simulators whose successors the result comes from (`in-process:<worker>` for a
+    /// simulator inside the worker, `recording` for recorded successors).
+    pub sims: Vec<String>,
     /// The result.
     pub body: ResultBody,
 }
@@ -561,6 +570,9 @@ impl Validate for TaskResult {
     fn validate(&self) -> Result<(), String> {
         if !keys::valid_chunk(&self.worker) {
             return Err(format!("bad worker id {:?}", self.worker));
+        }
+        if self.sims.len() > 16 || self.sims.iter().any(|s| s.len() > 160) {
+            return Err("an implausible list of simulators".into());
         }
         if let ResultBody::Bounds(rs) = &self.body {
             for r in rs {

@@ -173,12 +173,13 @@ fn same_outputs(a: &Path, b: &Path) {
         let o = v.as_object_mut().unwrap();
         o.remove("seconds");
         o.remove("workers");
+        o.remove("audit");
         v
     };
     assert_eq!(
         strip(a),
         strip(b),
-        "summary.json differs beyond seconds and workers"
+        "summary.json differs beyond seconds, workers and audit"
     );
 }
 
@@ -214,6 +215,75 @@ fn separate_processes_match_the_embedded_run() {
         2,
         "both workers should have worked: {}",
         s["workers"]
+    );
+    // the default audit ran (two workers) and found nothing; the embedded run had none to do
+    let a = &s["audit"];
+    assert!(
+        a["tasks_audited"].as_u64().unwrap() >= 2 && a["mismatches"] == 0,
+        "{a}"
+    );
+    let e = common::summary(&emb);
+    assert!(
+        e["audit"]["note"].as_str().unwrap().starts_with("skipped"),
+        "{}",
+        e["audit"]
+    );
+}
+
+/// A simulator off by +0.002 next to an honest one used to change the controller silently; the
+/// audit (a higher share than the default, so that the test is quick) compares tasks done
+/// through both and stops the run, naming the task, both workers and both simulators.
+#[test]
+fn a_simulator_off_by_a_little_is_caught_by_the_audit() {
+    let _turn = serial();
+    let d = tmp("audit");
+    let text =
+        std::fs::read_to_string(example("dcdc-quick.toml")).unwrap() + "\n[run]\naudit = 0.2\n";
+    let cfg = d.join("audited.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let out = d.join("out");
+    let mut coord = start_coordinator(cfg.to_str().unwrap(), &ep, &out);
+    let mut honest = spawn_logging(&["sim", "dcdc", "--connect", &ep, "--threads", "1"], "info");
+    let mut wrong = spawn_logging(
+        &[
+            "sim",
+            "dcdc",
+            "--connect",
+            &ep,
+            "--threads",
+            "1",
+            "--fault",
+            "offset",
+        ],
+        "info",
+    );
+    for p in [&mut honest, &mut wrong] {
+        wait_for_log(p, "simulator serving", Duration::from_secs(60));
+    }
+    let _w1 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    let _w2 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    let o = wait(&mut coord, Duration::from_secs(120));
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("audit: task")
+            && e.contains("different results")
+            && e.matches("sim-").count() >= 2,
+        "{e}"
+    );
+    assert!(
+        !out.join("summary.json").exists(),
+        "no controller is written"
+    );
+    assert!(
+        !out.join("controller.scs").exists(),
+        "no controller is written"
     );
 }
 
@@ -368,6 +438,36 @@ fn a_simulator_answering_nan_for_everything_stops_the_run_with_a_clear_error() {
     assert!(
         e.contains("input 0")
             && e.contains("every one of the 1000 batches")
+            && e.contains("non-finite"),
+        "{e}"
+    );
+    assert!(!out.join("summary.json").exists(), "no result is written");
+}
+
+/// The same with L given, so that the first data are the pairs' samples: an input none of whose
+/// pairs has a finite successor stops the run (it used to end as "no controller", exit 0).
+#[test]
+fn a_simulator_answering_nan_for_every_sample_stops_the_run_at_the_bounds() {
+    let _turn = serial();
+    let given_l = |d: &Path| {
+        let text = std::fs::read_to_string(example("dcdc-quick.toml"))
+            .unwrap()
+            .replace("# value = 1.1 ", "value = 1.1 ");
+        let p = d.join("given-l.toml");
+        std::fs::write(&p, text).unwrap();
+        p.display().to_string()
+    };
+    let (o, out, _dir) = run_config_with_sim("allnan-bounds", given_l, &[&["--fault", "all-nan"]]);
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("input 0")
+            && e.contains("every one of the 400 pairs")
             && e.contains("non-finite"),
         "{e}"
     );
@@ -752,6 +852,7 @@ fn forge_results(ep: &str, stop: std::sync::Arc<std::sync::atomic::AtomicBool>) 
                     revision: 0,
                     worker: "worker-forger".into(),
                     simulations: 1,
+                    sims: Vec::new(),
                     body,
                 };
                 if let Ok(Some(b)) = ddabs_bus::query(
@@ -901,7 +1002,8 @@ async fn tls_session(dir: &Path, cert: Option<&str>, ep: &str) -> Result<zenoh::
     zenoh::open(c).await.map_err(|e| e.to_string())
 }
 
-/// What a session can see of the run: coordinator tokens, and whether `work` answers.
+/// What a session can see of the run: coordinator tokens, and whether `work` and `result`
+/// answer.
 async fn probe(session: &zenoh::Session) -> (Vec<String>, bool) {
     use ddabs_common::protocol::{self, keys, WorkRequest};
     let mut runs = Vec::new();
@@ -926,16 +1028,17 @@ async fn probe(session: &zenoh::Session) -> (Vec<String>, bool) {
         worker: "worker-probe".into(),
         in_flight: 0,
     };
-    let answered = matches!(
-        ddabs_bus::query(
-            session,
-            &keys::work(&run),
-            protocol::encode(&req),
-            Duration::from_secs(3)
-        )
-        .await,
-        Ok(Some(_))
-    );
+    let mut answered = true;
+    // both the work and the result queryable must answer (a malformed result is answered too)
+    for (key, payload) in [
+        (keys::work(&run), protocol::encode(&req)),
+        (keys::result(&run), protocol::encode(&req)),
+    ] {
+        answered &= matches!(
+            ddabs_bus::query(session, &key, payload, Duration::from_secs(3)).await,
+            Ok(Some(_))
+        );
+    }
     (runs, answered)
 }
 
@@ -1138,6 +1241,107 @@ fn a_user_password_deployment_with_access_control_gives_the_loopback_outputs() {
     );
     let o = wait(&mut coord, Duration::from_secs(120));
     assert_ok(&o, "coordinator");
+    let emb = d.join("embedded");
+    embedded(&cfg, &emb);
+    same_outputs(&out, &emb);
+}
+
+/// A node that declares a worker token, takes every task it can and never answers (it used to
+/// stall a run for minutes): the run still ends, well within one lease, with the honest outputs,
+/// because idle workers back up tasks held too long and the hog may hold only a few.
+#[test]
+fn a_worker_that_takes_tasks_and_never_answers_delays_the_run_little() {
+    use ddabs_common::protocol::{self, keys, WorkReply, WorkRequest};
+    let _turn = serial();
+    let d = tmp("hog");
+    let cfg = example("dcdc-quick.toml");
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let out = d.join("bus");
+    let mut coord = spawn_logging(
+        &[
+            "coordinator",
+            &cfg,
+            "--listen",
+            &ep,
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        "info",
+    );
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let hog = {
+        let (ep, stop) = (ep.clone(), stop.clone());
+        std::thread::spawn(move || {
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(1)
+                .enable_all()
+                .build()
+                .unwrap();
+            rt.block_on(async {
+                let session = ddabs_bus::open(&ddabs_bus::BusOptions {
+                    listen: Vec::new(),
+                    connect: vec![ep],
+                    config_file: None,
+                })
+                .await
+                .unwrap();
+                let id = "worker-hog";
+                let _token = session
+                    .liveliness()
+                    .declare_token(keys::live_worker(id, 64))
+                    .await
+                    .unwrap();
+                let prefix = format!("{}/live/coordinator", keys::ROOT);
+                let mut taken = 0u64;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    let Ok(replies) = session.liveliness().get(format!("{prefix}/*")).await else {
+                        continue;
+                    };
+                    let mut runs = Vec::new();
+                    while let Ok(r) = replies.recv_async().await {
+                        if let Ok(s) = r.result() {
+                            runs.push(
+                                ddabs_bus::key_chunks(s.key_expr().as_str(), &prefix)[0]
+                                    .to_string(),
+                            );
+                        }
+                    }
+                    for run in runs {
+                        let req = WorkRequest {
+                            worker: id.into(),
+                            in_flight: 0,
+                        };
+                        if let Ok(Some(b)) = ddabs_bus::query(
+                            &session,
+                            &keys::work(&run),
+                            protocol::encode(&req),
+                            Duration::from_secs(5),
+                        )
+                        .await
+                        {
+                            if let Ok(WorkReply::Task(_)) =
+                                protocol::decode::<WorkReply>(&b, "hog", "coordinator")
+                            {
+                                taken += 1;
+                            }
+                        }
+                    }
+                    tokio::time::sleep(Duration::from_millis(20)).await;
+                }
+                taken
+            })
+        })
+    };
+    // the hog has the run to itself first: it takes what it may
+    std::thread::sleep(Duration::from_millis(1500));
+    let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
+    let _w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    // well below the 120 s lease: the run cannot have waited for the hog's leases to run out
+    let o = wait(&mut coord, Duration::from_secs(100));
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let taken = hog.join().unwrap();
+    assert_ok(&o, "coordinator");
+    assert!(taken > 0, "the hog took no task; the test tests nothing");
     let emb = d.join("embedded");
     embedded(&cfg, &emb);
     same_outputs(&out, &emb);

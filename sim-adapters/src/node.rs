@@ -15,7 +15,8 @@ use std::sync::Arc;
 /// Faults a test simulator injects into its replies (for tests of the workers' validation).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Fault {
-    /// Every 7th successor value is NaN (data, not a protocol error).
+    /// Every 7th successor value is NaN in every other reply (data, not a protocol error: the
+    /// pairs of those replies are invalid, the others are not).
     Nan,
     /// Every successor value is NaN.
     AllNan,
@@ -196,6 +197,7 @@ pub async fn serve_with_fault(
         .await
         .map_err(|e| BusError::Zenoh(e.to_string()))?;
     tracing::info!(model, id, "simulator serving");
+    let replies = Arc::new(std::sync::atomic::AtomicU64::new(0));
     tokio::pin!(stop);
     loop {
         tokio::select! {
@@ -204,6 +206,7 @@ pub async fn serve_with_fault(
                 let Ok(query) = q else { break };
                 let cat = catalogue.clone();
                 let pool = pool.clone();
+                let k = replies.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 tokio::spawn(async move {
                     let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
                     let mut reply = tokio::task::spawn_blocking(move || pool.install(|| answer(&cat, &bytes)))
@@ -211,7 +214,7 @@ pub async fn serve_with_fault(
                         .unwrap_or_else(|e| SimReply::Error(format!("simulator task failed: {e}")));
                     let mut version = protocol::PROTOCOL_VERSION;
                     match (fault, &mut reply) {
-                        (Some(Fault::Nan), SimReply::Successors(v)) => {
+                        (Some(Fault::Nan), SimReply::Successors(v)) if k % 2 == 1 => {
                             for x in v.iter_mut().step_by(7) {
                                 *x = f64::NAN;
                             }

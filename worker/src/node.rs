@@ -471,7 +471,7 @@ async fn do_task(sh: &Arc<Shared>, run: &str, task: Task) {
     let Some(params) = params_for(sh, run, task.revision).await else {
         return; // the lease runs out and the task goes to another worker
     };
-    let (body, simulations) = match execute(sh, run, &params, &task).await {
+    let (body, simulations, sims) = match execute(sh, run, &params, &task).await {
         Ok(x) => x,
         Err(message) => (
             ResultBody::Failed {
@@ -479,6 +479,7 @@ async fn do_task(sh: &Arc<Shared>, run: &str, task: Task) {
                 fatal: true,
             },
             0,
+            Vec::new(),
         ),
     };
     let res = TaskResult {
@@ -487,6 +488,7 @@ async fn do_task(sh: &Arc<Shared>, run: &str, task: Task) {
         revision: task.revision,
         worker: sh.id.clone(),
         simulations,
+        sims,
         body,
     };
     let bytes = protocol::encode(&res);
@@ -606,13 +608,13 @@ async fn successors(
     params: &RunParams,
     req: SimRequest,
     what: &str,
-    task: &TaskKind,
-) -> Result<Vec<f64>, String> {
+    task: &Task,
+) -> Result<(Vec<f64>, String), String> {
     let n = params.sampling.n();
     let expected = req.expected_points(n) * n;
     if let Some(rec) = &sh.opts.samples_from {
         let v = rec.answer(
-            task,
+            &task.kind,
             params.revision,
             params.sampling.samples,
             params.sampling.pairwise,
@@ -624,7 +626,7 @@ async fn successors(
                 v.len()
             ));
         }
-        return Ok(v);
+        return Ok((v, "recording".to_string()));
     }
     let bytes = protocol::encode(&req);
     let mut wait = Duration::from_millis(100);
@@ -632,10 +634,14 @@ async fn successors(
     loop {
         let sims = live_sims(&sh.session, &params.model).await;
         let bad = sh.bad_sims.lock().await.clone();
-        let usable: Vec<&(String, u32)> = sims
+        let mut usable: Vec<&(String, u32)> = sims
             .iter()
             .filter(|(id, _)| !bad.contains_key(&format!("{run}/{id}")))
             .collect();
+        // an audit replica goes through another simulator when there is one
+        if usable.iter().any(|(id, _)| !task.avoid_sims.contains(id)) {
+            usable.retain(|(id, _)| !task.avoid_sims.contains(id));
+        }
         if usable.is_empty() {
             if !sims.is_empty() || !errors.is_empty() {
                 return Err(format!(
@@ -707,7 +713,9 @@ async fn successors(
             .await
             {
                 Ok(Some(b)) => match protocol::decode::<SimReply>(&b, "worker", "simulator") {
-                    Ok(SimReply::Successors(v)) if v.len() == expected => return Ok(v),
+                    Ok(SimReply::Successors(v)) if v.len() == expected => {
+                        return Ok((v, id.clone()))
+                    }
                     Ok(SimReply::Successors(v)) => errors.push(format!(
                         "simulator {id} returned {} values, {expected} expected",
                         v.len()
@@ -773,7 +781,7 @@ async fn execute(
     run: &str,
     params: &Arc<RunParams>,
     task: &Task,
-) -> Result<(ResultBody, u64), String> {
+) -> Result<(ResultBody, u64, Vec<String>), String> {
     match &task.kind {
         TaskKind::Bounds { pairs } => bounds_task(sh, run, params, task, pairs).await,
         TaskKind::Lipschitz { input, from, to } => {
@@ -790,7 +798,7 @@ async fn bounds_task(
     params: &Arc<RunParams>,
     task: &Task,
     pairs: &[(u32, u32)],
-) -> Result<(ResultBody, u64), String> {
+) -> Result<(ResultBody, u64, Vec<String>), String> {
     let s = &params.sampling;
     for &(c, u) in pairs {
         check_pair(s, c, u).map_err(|e| e.to_string())?;
@@ -836,7 +844,7 @@ async fn bounds_task(
         "the samples of cell {c0}, input {u0} (and {} more pairs)",
         pairs.len() - 1
     );
-    let succ = successors(sh, run, params, req, &what, &task.kind).await?;
+    let (succ, sim) = successors(sh, run, params, req, &what, task).await?;
     let per = (s.samples as usize + 1) * n;
     let sh2 = sh.clone();
     let p2 = params.clone();
@@ -865,6 +873,7 @@ async fn bounds_task(
     Ok((
         ResultBody::Bounds(results),
         pairs.len() as u64 * (s.samples + 1),
+        vec![sim],
     ))
 }
 
@@ -877,7 +886,7 @@ async fn bounds_in_process(
     task: &Task,
     pairs: &[(u32, u32)],
     sim: Arc<dyn Simulator>,
-) -> Result<(ResultBody, u64), String> {
+) -> Result<(ResultBody, u64, Vec<String>), String> {
     let s = &params.sampling;
     // the built-in simulator in this process: draw, simulate and bound each pair in
     // one pass on the pool, as an in-process run does (no request to encode, points
@@ -907,6 +916,7 @@ async fn bounds_in_process(
     Ok((
         ResultBody::Bounds(results),
         pairs.len() as u64 * (s.samples + 1),
+        vec![format!("in-process:{}", sh.id)],
     ))
 }
 
@@ -920,7 +930,7 @@ async fn lipschitz_task(
     input: u32,
     from: u32,
     to: u32,
-) -> Result<(ResultBody, u64), String> {
+) -> Result<(ResultBody, u64, Vec<String>), String> {
     let s = &params.sampling;
     if input as usize >= s.inputs.len() || to > params.lipschitz.batches {
         return Err(format!(
@@ -932,67 +942,68 @@ async fn lipschitz_task(
         .job(s.seed, input as u64, &s.inputs[input as usize], s.n());
     let per = job.points_per_group() * job.pairs_per_batch * s.n();
     let sims = (to - from) as u64 * (per / s.n()) as u64;
-    let (maxima, succ): (Vec<f64>, Vec<f64>) = if let Some(sim) = in_process_sim(sh, params) {
-        // the built-in simulator in this process: every batch drawn, simulated and
-        // reduced on the pool (successors kept only to be recorded)
-        let keep = params.record.is_some();
-        let sh2 = sh.clone();
-        let job2 = job.clone();
-        let (from, to) = (from as usize, to as usize);
-        let parts = tokio::task::spawn_blocking(move || {
-            sh2.pool.install(|| {
-                (from..to)
-                    .into_par_iter()
-                    .map(|b| {
-                        let (xs, us, ws, pts) = lipschitz_points(&job2, b);
-                        let mut succ = vec![0.0; xs.len()];
-                        sim.simulate(&xs, &us, &ws, &mut succ)?;
-                        let m = batch_maxima(&job2, &pts, &succ);
-                        Ok((m, if keep { succ } else { Vec::new() }))
-                    })
-                    .collect::<Result<Vec<_>, ddabs_sim_adapters::SimError>>()
+    let (maxima, succ, used): (Vec<f64>, Vec<f64>, String) =
+        if let Some(sim) = in_process_sim(sh, params) {
+            // the built-in simulator in this process: every batch drawn, simulated and
+            // reduced on the pool (successors kept only to be recorded)
+            let keep = params.record.is_some();
+            let sh2 = sh.clone();
+            let job2 = job.clone();
+            let (from, to) = (from as usize, to as usize);
+            let parts = tokio::task::spawn_blocking(move || {
+                sh2.pool.install(|| {
+                    (from..to)
+                        .into_par_iter()
+                        .map(|b| {
+                            let (xs, us, ws, pts) = lipschitz_points(&job2, b);
+                            let mut succ = vec![0.0; xs.len()];
+                            sim.simulate(&xs, &us, &ws, &mut succ)?;
+                            let m = batch_maxima(&job2, &pts, &succ);
+                            Ok((m, if keep { succ } else { Vec::new() }))
+                        })
+                        .collect::<Result<Vec<_>, ddabs_sim_adapters::SimError>>()
+                })
             })
-        })
-        .await
-        .map_err(|e| e.to_string())?
-        .map_err(|e| format!("the local simulator: {e}"))?;
-        let (m, v): (Vec<Vec<f64>>, Vec<Vec<f64>>) = parts.into_iter().unzip();
-        (m.concat(), v.concat())
-    } else {
-        let mut xs = Vec::new();
-        let mut us = Vec::new();
-        let mut ws = Vec::new();
-        let mut pts = Vec::new();
-        for b in from..to {
-            let (x, u, w, p) = lipschitz_points(&job, b as usize);
-            xs.extend(x);
-            us.extend(u);
-            ws.extend(w);
-            pts.push(p);
-        }
-        let what = format!("the Lipschitz batches {from}..{to} of input {input}");
-        let succ = successors(
-            sh,
-            run,
-            params,
-            SimRequest::Points {
-                tau: params.tau,
-                options: params.options.clone(),
-                xs,
-                us,
-                ws,
-            },
-            &what,
-            &task.kind,
-        )
-        .await?;
-        let maxima = pts
-            .iter()
-            .enumerate()
-            .flat_map(|(i, p)| batch_maxima(&job, p, &succ[i * per..(i + 1) * per]))
-            .collect();
-        (maxima, succ)
-    };
+            .await
+            .map_err(|e| e.to_string())?
+            .map_err(|e| format!("the local simulator: {e}"))?;
+            let (m, v): (Vec<Vec<f64>>, Vec<Vec<f64>>) = parts.into_iter().unzip();
+            (m.concat(), v.concat(), format!("in-process:{}", sh.id))
+        } else {
+            let mut xs = Vec::new();
+            let mut us = Vec::new();
+            let mut ws = Vec::new();
+            let mut pts = Vec::new();
+            for b in from..to {
+                let (x, u, w, p) = lipschitz_points(&job, b as usize);
+                xs.extend(x);
+                us.extend(u);
+                ws.extend(w);
+                pts.push(p);
+            }
+            let what = format!("the Lipschitz batches {from}..{to} of input {input}");
+            let (succ, used) = successors(
+                sh,
+                run,
+                params,
+                SimRequest::Points {
+                    tau: params.tau,
+                    options: params.options.clone(),
+                    xs,
+                    us,
+                    ws,
+                },
+                &what,
+                task,
+            )
+            .await?;
+            let maxima = pts
+                .iter()
+                .enumerate()
+                .flat_map(|(i, p)| batch_maxima(&job, p, &succ[i * per..(i + 1) * per]))
+                .collect();
+            (maxima, succ, used)
+        };
     if let Some(spec) = &params.record {
         sh.record(run, spec, |w| {
             let meta = record::TaskMeta {
@@ -1003,7 +1014,7 @@ async fn lipschitz_task(
             record::lipschitz_task(w, &meta, &job, from..to, &succ)
         })?;
     }
-    Ok((ResultBody::Lipschitz(maxima), sims))
+    Ok((ResultBody::Lipschitz(maxima), sims, vec![used]))
 }
 
 #[cfg(test)]

@@ -241,6 +241,13 @@ pub fn run_on_bus(
         options: ddabs_common::protocol::canonical_options(&r.config.system.options),
         spec: None,
     };
+    // the audit checks workers and simulators that are not this process's own
+    let trusted = standalone && emb.start_nodes;
+    exec.coord.set_audit(
+        r.config.run.audit,
+        opts.seed.unwrap_or(r.config.seed),
+        trusted.then(|| "every worker and simulator runs inside this process".to_string()),
+    );
     let run = exec.coord.run.clone();
     write_manifest(r, opts, &run, None)?;
     let out = run_with(r, opts, &mut exec);

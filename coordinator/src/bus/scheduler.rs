@@ -44,9 +44,23 @@ struct Phase {
     leases: HashMap<Token, Lease>,
     /// time from lease to accepted result, summed, and the number of such results
     took: (Duration, u32),
+    /// tasks to be done twice and compared (the audit)
+    audited: Vec<bool>,
+    /// first results of audited tasks, waiting for their replica
+    first: HashMap<usize, TaskResult>,
 }
 
 impl Phase {
+    /// How long a lease is held before an idle worker may back it up: twice the mean task time,
+    /// at least [`BACKUP_AFTER`].
+    fn backup_after(&self) -> Duration {
+        let mean = match self.took {
+            (d, k) if k > 0 => d / k,
+            _ => Duration::ZERO,
+        };
+        (mean * 2).max(BACKUP_AFTER)
+    }
+
     fn leases_of(&self, task: usize) -> usize {
         self.leases.values().filter(|l| l.task == task).count()
     }
@@ -148,6 +162,44 @@ struct State {
     strikes: HashMap<String, u32>,
     ended: Ended,
     log: RateLimit,
+    audit: AuditState,
+}
+
+/// The audit's settings and counts (docs/security.md).
+#[derive(Default)]
+struct AuditState {
+    share: f64,
+    seed: u64,
+    /// why no task is audited (nothing untrusted on the bus), when so
+    off: Option<String>,
+    report: crate::pipeline::report::AuditSummary,
+}
+
+/// Worker name of the messages the audit sends to the running phase.
+const AUDIT: &str = "(audit)";
+
+/// Which tasks of a phase the audit re-executes: each with probability `share`, drawn from the
+/// run's seed, the revision and the task (so the choice is the same in every run of the
+/// configuration, and unknown to the workers before they have answered), and at least one.
+fn audit_draw(share: f64, seed: u64, revision: u32, tasks: usize) -> Vec<bool> {
+    if share <= 0.0 || tasks == 0 {
+        return vec![false; tasks];
+    }
+    let h = |t: usize| {
+        ddabs_common::rng::mix(
+            ddabs_common::rng::mix(seed ^ 0x6175_6469_7400_0000)
+                ^ ((revision as u64) << 32)
+                ^ t as u64,
+        )
+    };
+    let mut a: Vec<bool> = (0..tasks)
+        .map(|t| ddabs_common::rng::unit(h(t)) < share)
+        .collect();
+    if !a.contains(&true) {
+        let t = (0..tasks).min_by_key(|&t| h(t)).expect("tasks > 0");
+        a[t] = true;
+    }
+    a
 }
 
 impl State {
@@ -160,6 +212,50 @@ impl State {
                 tracing::warn!("{}", msg());
             }
         }
+    }
+}
+
+impl State {
+    /// First results of audited tasks whose replica no live worker but the first one could do:
+    /// they are taken as they are (and counted as skipped audits).
+    fn release_unauditable(&mut self) -> Vec<(usize, TaskResult)> {
+        let Some(p) = self.phase.as_mut() else {
+            return Vec::new();
+        };
+        let alive: Vec<&String> = self
+            .alive
+            .iter()
+            .filter(|(_, a)| **a)
+            .map(|(w, _)| w)
+            .collect();
+        // a replica nobody but the first worker could do, or whose lease has been held too long
+        // (a worker that takes replicas and never answers must not stall the run)
+        let after = p.backup_after();
+        let now = Instant::now();
+        let stuck: Vec<usize> = p
+            .first
+            .iter()
+            .filter(|(t, f)| {
+                let leases: Vec<&Lease> = p.leases.values().filter(|l| l.task == **t).collect();
+                (leases.is_empty() && alive.iter().all(|w| **w == f.worker))
+                    || (!leases.is_empty()
+                        && leases
+                            .iter()
+                            .all(|l| now.duration_since(l.issued) > after * 2))
+            })
+            .map(|(t, _)| *t)
+            .collect();
+        let mut out = Vec::new();
+        for t in stuck {
+            if let Some(f) = p.first.remove(&t) {
+                p.done[t] = true;
+                p.end_leases(&mut self.ended, |l| l.task == t);
+                self.audit.report.skipped += 1;
+                *self.workers.entry(f.worker.clone()).or_default() += 1;
+                out.push((t, f));
+            }
+        }
+        out
     }
 }
 
@@ -177,6 +273,7 @@ pub struct BusCoordinator {
     session: zenoh::Session,
     state: Arc<Mutex<State>>,
     results: mpsc::UnboundedReceiver<(usize, TaskResult)>,
+    tx: mpsc::UnboundedSender<(usize, TaskResult)>,
     lease: Duration,
     _token: zenoh::liveliness::LivelinessToken,
     tasks: Vec<tokio::task::JoinHandle<()>>,
@@ -198,6 +295,7 @@ impl BusCoordinator {
         }
         let state = Arc::new(Mutex::new(State::default()));
         let (tx, rx) = mpsc::unbounded_channel();
+        let tx_keep = tx.clone();
         let zerr = |e: zenoh::Error| anyhow!("zenoh: {e}");
         let work = session
             .declare_queryable(keys::work(&run))
@@ -338,6 +436,7 @@ impl BusCoordinator {
             session,
             state,
             results: rx,
+            tx: tx_keep,
             lease,
             _token: token,
             tasks,
@@ -349,6 +448,44 @@ impl BusCoordinator {
         lock(&self.state)
             .params
             .insert(p.revision, protocol::encode(p));
+    }
+
+    /// Sets the audit: `share` of each phase's tasks, drawn from `seed`, are done twice
+    /// (`off`: the reason none is, e.g. nothing untrusted is on the bus).
+    pub fn set_audit(&self, share: f64, seed: u64, off: Option<String>) {
+        let mut g = lock(&self.state);
+        g.audit.share = share;
+        g.audit.seed = seed;
+        g.audit.report.share = share;
+        g.audit.report.note = match (&off, share > 0.0) {
+            (Some(why), _) => format!("skipped: {why}"),
+            (None, false) => "off (run.audit = 0)".to_string(),
+            (None, true) => String::new(),
+        };
+        g.audit.off = off.or_else(|| (share <= 0.0).then(|| "run.audit = 0".to_string()));
+    }
+
+    /// What the audit did so far.
+    pub fn audit_report(&self) -> crate::pipeline::report::AuditSummary {
+        let g = lock(&self.state);
+        let mut r = g.audit.report.clone();
+        if r.note.is_empty() {
+            r.note = format!(
+                "{} tasks done twice on different workers ({} also through different simulators), {} mismatches{}",
+                r.tasks_audited,
+                r.different_simulators,
+                r.mismatches,
+                if r.skipped > 0 {
+                    format!(
+                        ", {} audits skipped for want of a second worker or of its answer in time",
+                        r.skipped
+                    )
+                } else {
+                    String::new()
+                }
+            );
+        }
+        r
     }
 
     /// Workers alive now.
@@ -377,6 +514,7 @@ impl BusCoordinator {
         let total_units: u64 = tasks.iter().map(&units).sum();
         {
             let mut g = lock(&self.state);
+            let g = &mut *g;
             g.phase = Some(Phase {
                 revision,
                 batch_width,
@@ -384,6 +522,12 @@ impl BusCoordinator {
                 pending: (0..tasks.len()).collect(),
                 leases: HashMap::new(),
                 took: (Duration::ZERO, 0),
+                audited: if g.audit.off.is_some() {
+                    vec![false; tasks.len()]
+                } else {
+                    audit_draw(g.audit.share, g.audit.seed, revision, tasks.len())
+                },
+                first: HashMap::new(),
                 tasks: tasks.clone(),
             });
         }
@@ -407,6 +551,9 @@ impl BusCoordinator {
                 r = self.results.recv() => {
                     let Some((idx, res)) = r else { bail!("the result channel closed") };
                     if let ResultBody::Failed { message, fatal } = &res.body {
+                        if res.worker == AUDIT {
+                            bail!("{message}");
+                        }
                         if *fatal {
                             bail!("worker {} failed on task {}: {message}", res.worker, res.task);
                         }
@@ -425,6 +572,9 @@ impl BusCoordinator {
                     if let Some(pb) = &pb { pb.set_position(done_units); }
                 }
                 _ = tick.tick() => {
+                    for (t, res) in lock(&self.state).release_unauditable() {
+                        let _ = self.tx.send((t, res));
+                    }
                     let alive = self.workers_alive();
                     if let Some(pb) = &pb {
                         let sps = simulations as f64 / started.elapsed().as_secs_f64().max(1e-9);
@@ -546,23 +696,30 @@ fn hand_out(st: &Mutex<State>, worker: &str, lease: Duration) -> WorkReply {
         return WorkReply::Wait(200);
     }
     let mut next = None;
+    let mut not_for_this_one = Vec::new();
     while let Some(t) = p.pending.pop_front() {
-        if !p.done[t] {
-            next = Some(t);
-            break;
+        if p.done[t] {
+            continue;
         }
+        // an audit replica goes to another worker than the first execution's
+        if p.first.get(&t).is_some_and(|f| f.worker == worker) {
+            not_for_this_one.push(t);
+            continue;
+        }
+        next = Some(t);
+        break;
+    }
+    for t in not_for_this_one.into_iter().rev() {
+        p.pending.push_front(t);
     }
     if next.is_none() {
-        let mean = match p.took {
-            (d, k) if k > 0 => d / k,
-            _ => Duration::ZERO,
-        };
-        let after = (mean * 2).max(BACKUP_AFTER);
+        let after = p.backup_after();
         next = p
             .leases
             .values()
             .filter(|l| {
                 !p.done[l.task]
+                    && p.first.get(&l.task).is_none_or(|f| f.worker != worker)
                     && now.duration_since(l.issued) > after
                     && p.leases
                         .values()
@@ -576,6 +733,7 @@ fn hand_out(st: &Mutex<State>, worker: &str, lease: Duration) -> WorkReply {
         return WorkReply::Wait(100);
     };
     let tok = token();
+    let avoid_sims = p.first.get(&t).map(|f| f.sims.clone()).unwrap_or_default();
     p.leases.insert(
         tok,
         Lease {
@@ -590,6 +748,7 @@ fn hand_out(st: &Mutex<State>, worker: &str, lease: Duration) -> WorkReply {
         revision: p.revision,
         lease_ms: lease.as_millis() as u64,
         lease: tok,
+        avoid_sims,
         kind: p.tasks[t].clone(),
     })
 }
@@ -625,6 +784,64 @@ fn accept(
     let lease = p.leases.remove(&res.lease).expect("checked");
     g.ended.insert(res.lease);
     let failed = matches!(res.body, ResultBody::Failed { .. });
+    if !failed && p.audited.get(t).copied().unwrap_or(false) {
+        match p.first.remove(&t) {
+            None => {
+                let others = g.alive.iter().any(|(w, a)| *a && *w != res.worker);
+                if others {
+                    // hold it: the task is done again by another worker, then compared
+                    p.end_leases(&mut g.ended, |l| l.task == t);
+                    p.first.insert(t, res);
+                    p.pending.push_front(t);
+                    return ResultAck::Accepted;
+                }
+                g.audit.report.skipped += 1;
+            }
+            Some(first) => {
+                let same = protocol::encode(&first.body) == protocol::encode(&res.body);
+                g.audit.report.tasks_audited += 1;
+                if first.sims.iter().all(|s| !res.sims.contains(s)) {
+                    g.audit.report.different_simulators += 1;
+                }
+                if !same {
+                    g.audit.report.mismatches += 1;
+                    let message = format!(
+                        "audit: task {t} gave different results on worker {} (simulators {}) and worker {} (simulators {}); \
+                         one of them (or its simulator) is wrong, and with no third to decide the run stops; \
+                         set the odd one aside and run again",
+                        first.worker,
+                        first.sims.join(", "),
+                        res.worker,
+                        res.sims.join(", ")
+                    );
+                    tracing::error!("{message}");
+                    let _ = tx.send((
+                        t,
+                        TaskResult {
+                            worker: AUDIT.to_string(),
+                            body: ResultBody::Failed {
+                                message,
+                                fatal: true,
+                            },
+                            ..res
+                        },
+                    ));
+                    return ResultAck::Accepted;
+                }
+                // agreed: the first result stands (the same bytes)
+                p.done[t] = true;
+                p.end_leases(&mut g.ended, |l| l.task == t);
+                p.took.0 += lease.issued.elapsed();
+                p.took.1 += 1;
+                for w in [&first.worker, &res.worker] {
+                    *g.workers.entry(w.clone()).or_default() += 1;
+                }
+                g.strikes.remove(&res.worker);
+                let _ = tx.send((t, first));
+                return ResultAck::Accepted;
+            }
+        }
+    }
     if !failed {
         p.done[t] = true;
         // a backup lease of the same task is over: its result will be ignored
@@ -859,6 +1076,10 @@ impl Executor for BusExecutor<'_> {
     fn workers(&self) -> BTreeMap<String, u64> {
         self.coord.worker_tasks()
     }
+
+    fn audit(&self) -> crate::pipeline::report::AuditSummary {
+        self.coord.audit_report()
+    }
 }
 
 #[cfg(test)]
@@ -883,6 +1104,7 @@ mod tests {
                 .collect(),
             done: vec![false; tasks],
             pending: (0..tasks).collect(),
+            audited: vec![false; tasks],
             ..Phase::default()
         });
         Mutex::new(g)
@@ -902,6 +1124,7 @@ mod tests {
             revision: t.revision,
             worker: worker.into(),
             simulations: 1,
+            sims: vec![format!("sim-of-{worker}")],
             body,
         }
     }
@@ -1020,6 +1243,88 @@ mod tests {
             rx.try_recv().is_ok() && rx.try_recv().is_err(),
             "one result reaches the run"
         );
+    }
+
+    #[test]
+    fn the_audit_draw_is_the_seeds_and_never_empty() {
+        let a = audit_draw(0.02, 7, 1, 1000);
+        assert_eq!(a, audit_draw(0.02, 7, 1, 1000));
+        assert_ne!(a, audit_draw(0.02, 8, 1, 1000));
+        let k = a.iter().filter(|x| **x).count();
+        assert!((5..=40).contains(&k), "{k} of 1000 at 2 %");
+        for n in 1..20 {
+            assert_eq!(audit_draw(1e-9, 3, 0, n).iter().filter(|x| **x).count(), 1);
+        }
+        assert!(!audit_draw(0.0, 3, 0, 10).contains(&true));
+        assert!(audit_draw(1.0, 3, 0, 10).iter().all(|x| *x));
+    }
+
+    /// An audited task is done again by another worker, through other simulators, and one
+    /// result reaches the run when the two agree; a disagreement stops the run naming both.
+    #[test]
+    fn an_audited_task_is_done_twice_and_compared() {
+        for agree in [true, false] {
+            let st = state(1, &[("a", 1), ("b", 1)]);
+            lock(&st).phase.as_mut().unwrap().audited = vec![true];
+            let (tx, mut rx) = mpsc::unbounded_channel();
+            let t = task(hand_out(&st, "a", LEASE));
+            let r1 = result(&t, "a", ResultBody::Lipschitz(vec![1.0]));
+            assert_eq!(accept(&st, r1, &tx), ResultAck::Accepted);
+            assert!(rx.try_recv().is_err(), "held until the replica is in");
+            assert!(
+                matches!(hand_out(&st, "a", LEASE), WorkReply::Wait(_)),
+                "the replica goes to another worker"
+            );
+            let t2 = task(hand_out(&st, "b", LEASE));
+            assert_eq!(t2.id, t.id);
+            assert_eq!(t2.avoid_sims, vec!["sim-of-a".to_string()]);
+            let r2 = result(
+                &t2,
+                "b",
+                ResultBody::Lipschitz(vec![if agree { 1.0 } else { 1.002 }]),
+            );
+            assert_eq!(accept(&st, r2, &tx), ResultAck::Accepted);
+            let (_, got) = rx.try_recv().unwrap();
+            let rep = lock(&st).audit.report.clone();
+            assert_eq!((rep.tasks_audited, rep.different_simulators), (1, 1));
+            if agree {
+                assert_eq!(got.worker, "a");
+                assert_eq!(rep.mismatches, 0);
+            } else {
+                assert_eq!(got.worker, AUDIT);
+                let ResultBody::Failed { message, fatal } = got.body else {
+                    panic!("{:?}", got.body)
+                };
+                assert!(fatal && message.contains("worker a") && message.contains("worker b"));
+                assert!(message.contains("sim-of-a") && message.contains("sim-of-b"));
+                assert_eq!(rep.mismatches, 1);
+            }
+            assert!(rx.try_recv().is_err());
+        }
+    }
+
+    #[test]
+    fn an_audit_with_no_second_worker_is_skipped_not_stuck() {
+        let st = state(1, &[("a", 1)]);
+        lock(&st).phase.as_mut().unwrap().audited = vec![true];
+        let (tx, mut rx) = mpsc::unbounded_channel();
+        let t = task(hand_out(&st, "a", LEASE));
+        assert_eq!(
+            accept(&st, result(&t, "a", ResultBody::Lipschitz(vec![1.0])), &tx),
+            ResultAck::Accepted
+        );
+        assert_eq!(rx.try_recv().unwrap().1.worker, "a");
+        assert_eq!(lock(&st).audit.report.skipped, 1);
+        // a second worker that leaves before the replica: released at the next tick
+        let st = state(1, &[("a", 1), ("b", 1)]);
+        lock(&st).phase.as_mut().unwrap().audited = vec![true];
+        let t = task(hand_out(&st, "a", LEASE));
+        accept(&st, result(&t, "a", ResultBody::Lipschitz(vec![1.0])), &tx);
+        assert!(lock(&st).release_unauditable().is_empty());
+        lock(&st).alive.insert("b".into(), false);
+        let released = lock(&st).release_unauditable();
+        assert_eq!(released.len(), 1);
+        assert_eq!(lock(&st).audit.report.skipped, 1);
     }
 
     #[test]

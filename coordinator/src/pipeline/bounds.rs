@@ -282,6 +282,36 @@ fn sampled_bounds(
         pairs.store(&res, true);
         Ok(())
     })
+    .and_then(|sims| {
+        no_data_no_bound(&pairs.status, n_x, n_u, params)?;
+        Ok(sims)
+    })
+}
+
+/// No data, no bound: an input every one of whose pairs had non-finite successors stops the run
+/// (a simulator answering NaN for everything is broken, not a system without a controller).
+fn no_data_no_bound(
+    status: &[PairStatus],
+    n_x: usize,
+    n_u: usize,
+    params: &SamplingParams,
+) -> Result<()> {
+    for u in 0..n_u {
+        let bad = (0..n_x)
+            .filter(|c| status[c * n_u + u] == PairStatus::NonFinite)
+            .count();
+        if n_x > 0 && bad == n_x {
+            bail!(
+                "input {u} ({:?}): every one of the {n_x} pairs had non-finite successors ({} samples each), \
+                 so no growth bound of this input can be claimed; a simulator that answers NaN or infinity \
+                 at every state is broken (or the system leaves every bound at once): check the simulator \
+                 at these states",
+                params.inputs[u],
+                params.samples
+            );
+        }
+    }
+    Ok(())
 }
 
 /// An estimated L is never left below a slope the data showed: it is raised, and γ with it, and

@@ -31,6 +31,14 @@ pub trait Executor {
     ) -> Result<u64>;
     /// Tasks done per worker (empty in-process).
     fn workers(&self) -> BTreeMap<String, u64>;
+    /// What the audit by replication did (in-process: nothing to audit).
+    fn audit(&self) -> crate::pipeline::report::AuditSummary {
+        crate::pipeline::report::AuditSummary {
+            note: "skipped: the run is done in this process, with no worker or simulator to check"
+                .into(),
+            ..Default::default()
+        }
+    }
 }
 
 /// The in-process executor: the built-in simulator called directly, in a local rayon pool.

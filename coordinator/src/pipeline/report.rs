@@ -15,9 +15,26 @@ use ddabs_common::config::{Resolved, SpecKind};
 use ddabs_common::games::GameResult;
 use ddabs_common::growth::PairStatus;
 use ddabs_common::synthesis::{Bounds, Solved};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
+
+/// What the audit by replication did (`summary.json` key `audit`).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct AuditSummary {
+    /// `[run] audit`: the share of tasks done twice.
+    pub share: f64,
+    /// Tasks done twice on different workers and compared byte for byte.
+    pub tasks_audited: u64,
+    /// Of those, tasks whose two executions also went through different simulators.
+    pub different_simulators: u64,
+    /// Tasks whose two results differed (the run stops at the first).
+    pub mismatches: u64,
+    /// Audits skipped for want of a second worker, or of its answer in time.
+    pub skipped: u64,
+    /// In words.
+    pub note: String,
+}
 
 /// What the report needs besides the plan and the last level: what the stages counted.
 pub struct Facts {
@@ -35,6 +52,8 @@ pub struct Facts {
     pub nonfinite_detail: Option<String>,
     /// Tasks per worker.
     pub workers: BTreeMap<String, u64>,
+    /// What the audit did.
+    pub audit: AuditSummary,
     /// Seconds per phase.
     pub seconds: BTreeMap<String, f64>,
     /// Refinement: one entry per level run.
@@ -106,6 +125,8 @@ pub struct Summary {
     pub non_finite_detail: Option<String>,
     /// Tasks done per worker (empty for an in-process run).
     pub workers: BTreeMap<String, u64>,
+    /// The audit by replication (docs/security.md).
+    pub audit: AuditSummary,
     /// Refinement: one entry per level run (`null` without `[refinement]`).
     pub levels: Option<Vec<refine::LevelSummary>>,
     /// The first level whose controller wins from the initial state (`null`: none, or no
@@ -128,6 +149,7 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
         simulations,
         nonfinite_detail,
         workers,
+        audit,
         seconds,
         levels,
         winning_level,
@@ -215,6 +237,7 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
             .count(),
         non_finite_detail: nonfinite_detail,
         workers,
+        audit,
         post_cells_median: (0..n_u)
             .map(|u| {
                 (0..n)
