@@ -265,6 +265,8 @@ pub struct Task {
     /// Simulators not to use when another one of the model is alive (an audit replica names
     /// those of the first execution).
     pub avoid_sims: Vec<String>,
+    /// Simulators never to use (an audit set them aside).
+    pub banned_sims: Vec<String>,
     /// What to do.
     pub kind: TaskKind,
 }
@@ -283,7 +285,13 @@ pub enum WorkReply {
 impl Validate for WorkReply {
     fn validate(&self) -> Result<(), String> {
         if let WorkReply::Task(t) = self {
-            if t.avoid_sims.len() > 16 || t.avoid_sims.iter().any(|s| s.len() > 160) {
+            if t.avoid_sims.len() > 16
+                || t.banned_sims.len() > 1024
+                || t.avoid_sims
+                    .iter()
+                    .chain(&t.banned_sims)
+                    .any(|s| s.len() > 160)
+            {
                 return Err("an implausible list of simulators to avoid".into());
             }
             match &t.kind {

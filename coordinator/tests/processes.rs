@@ -1346,3 +1346,55 @@ fn a_worker_that_takes_tasks_and_never_answers_delays_the_run_little() {
     embedded(&cfg, &emb);
     same_outputs(&out, &emb);
 }
+
+/// A worker whose every result is slightly wrong, among two honest ones: with every task audited
+/// the first dispute goes to the third worker, the odd one is set aside and what it did is done
+/// again, and the run ends with the honest outputs (the summary names the worker set aside).
+#[test]
+fn a_wrong_worker_is_outvoted_set_aside_and_its_tasks_done_again() {
+    let _turn = serial();
+    let d = tmp("outvoted");
+    let text =
+        std::fs::read_to_string(example("dcdc-quick.toml")).unwrap() + "\n[run]\naudit = 1\n";
+    let cfg = d.join("audited.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let cfg = cfg.to_str().unwrap();
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let out = d.join("out");
+    let mut coord = start_coordinator(cfg, &ep, &out);
+    let mut sim = spawn_logging(&["sim", "dcdc", "--connect", &ep, "--threads", "1"], "info");
+    wait_for_log(&mut sim, "simulator serving", Duration::from_secs(60));
+    let mut wrong = spawn_logging(
+        &[
+            "worker",
+            "--connect",
+            &ep,
+            "--threads",
+            "1",
+            "--fault",
+            "offset",
+        ],
+        "info",
+    );
+    wait_for_log(&mut wrong, "worker ready", Duration::from_secs(60));
+    let _w1 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    let _w2 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    let o = wait(&mut coord, Duration::from_secs(180));
+    assert_ok(&o, "coordinator");
+    let emb = d.join("embedded");
+    embedded(cfg, &emb);
+    same_outputs(&out, &emb);
+    let s = common::summary(&out);
+    let a = &s["audit"];
+    let log = std::fs::read_to_string(wrong.1.with_extension("err")).unwrap();
+    let id = log
+        .split("id=\"")
+        .nth(1)
+        .and_then(|r| r.split('"').next())
+        .expect("the wrong worker logs its id");
+    assert!(
+        a["set_aside"].as_array().unwrap().iter().any(|w| w == id)
+            && a["mismatches"].as_u64().unwrap() >= 1,
+        "{a}"
+    );
+}

@@ -44,6 +44,25 @@ pub struct WorkerOptions {
     pub runs: Option<Vec<String>>,
     /// Where this worker's recording files go.
     pub record: RecordTarget,
+    /// Tests only: corrupt every result (a wrong worker that looks right).
+    pub fault: Option<WorkerFault>,
+}
+
+/// Faults a test worker injects into its results (for tests of the audit).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WorkerFault {
+    /// Every growth-bound radius and every Lipschitz maximum is off by +0.001.
+    Offset,
+}
+
+impl std::str::FromStr for WorkerFault {
+    type Err = String;
+    fn from_str(s: &str) -> Result<WorkerFault, String> {
+        match s {
+            "offset" => Ok(WorkerFault::Offset),
+            _ => Err(format!("unknown worker fault {s:?} (offset)")),
+        }
+    }
 }
 
 /// Where a worker writes recording files. A coordinator never names a path on the worker's
@@ -471,7 +490,7 @@ async fn do_task(sh: &Arc<Shared>, run: &str, task: Task) {
     let Some(params) = params_for(sh, run, task.revision).await else {
         return; // the lease runs out and the task goes to another worker
     };
-    let (body, simulations, sims) = match execute(sh, run, &params, &task).await {
+    let (mut body, simulations, sims) = match execute(sh, run, &params, &task).await {
         Ok(x) => x,
         Err(message) => (
             ResultBody::Failed {
@@ -482,6 +501,15 @@ async fn do_task(sh: &Arc<Shared>, run: &str, task: Task) {
             Vec::new(),
         ),
     };
+    if sh.opts.fault == Some(WorkerFault::Offset) {
+        match &mut body {
+            ResultBody::Bounds(rs) => rs
+                .iter_mut()
+                .for_each(|r| r.bound.radius.iter_mut().for_each(|x| *x += 0.001)),
+            ResultBody::Lipschitz(m) => m.iter_mut().for_each(|x| *x += 0.001),
+            ResultBody::Failed { .. } => {}
+        }
+    }
     let res = TaskResult {
         task: task.id,
         lease: task.lease,
@@ -636,7 +664,9 @@ async fn successors(
         let bad = sh.bad_sims.lock().await.clone();
         let mut usable: Vec<&(String, u32)> = sims
             .iter()
-            .filter(|(id, _)| !bad.contains_key(&format!("{run}/{id}")))
+            .filter(|(id, _)| {
+                !bad.contains_key(&format!("{run}/{id}")) && !task.banned_sims.contains(id)
+            })
             .collect();
         // an audit replica goes through another simulator when there is one
         if usable.iter().any(|(id, _)| !task.avoid_sims.contains(id)) {

@@ -206,6 +206,7 @@ pub fn run_on_bus(
                     max_tasks: None,
                     samples_from: recorded.clone(),
                     runs: Some(vec![run.clone()]),
+                    fault: None,
                     // nothing is recorded without a spec; the folder is then never made
                     record: RecordTarget::Exact(
                         opts.record

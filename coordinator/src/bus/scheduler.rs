@@ -48,6 +48,10 @@ struct Phase {
     audited: Vec<bool>,
     /// first results of audited tasks, waiting for their replica
     first: HashMap<usize, TaskResult>,
+    /// audited tasks whose two results differed, waiting for a third
+    disputed: HashMap<usize, (TaskResult, TaskResult)>,
+    /// the worker and simulators of each task's accepted result
+    by: Vec<Option<(String, Vec<String>)>>,
 }
 
 impl Phase {
@@ -163,6 +167,13 @@ struct State {
     ended: Ended,
     log: RateLimit,
     audit: AuditState,
+    /// workers and simulators an audit set aside for the run
+    banned_workers: std::collections::BTreeSet<String>,
+    banned_sims: std::collections::BTreeSet<String>,
+    /// workers and simulators whose results an earlier phase used
+    contributed: std::collections::HashSet<String>,
+    /// simulators alive now (from their tokens)
+    live_sims: std::collections::BTreeSet<String>,
 }
 
 /// The audit's settings and counts (docs/security.md).
@@ -246,12 +257,55 @@ impl State {
             .map(|(t, _)| *t)
             .collect();
         let mut out = Vec::new();
+        // a dispute no third worker can decide (none left, or it did not answer in time) stops
+        // the run
+        let undecided: Vec<usize> = p
+            .disputed
+            .iter()
+            .filter(|(t, (a, b))| {
+                let leases: Vec<&Lease> = p.leases.values().filter(|l| l.task == **t).collect();
+                (leases.is_empty()
+                    && !alive.iter().any(|w| {
+                        **w != a.worker && **w != b.worker && !self.banned_workers.contains(*w)
+                    }))
+                    || (!leases.is_empty()
+                        && leases
+                            .iter()
+                            .all(|l| now.duration_since(l.issued) > after * 2))
+            })
+            .map(|(t, _)| *t)
+            .collect();
+        for t in undecided {
+            if let Some((a, b)) = p.disputed.remove(&t) {
+                let message = format!(
+                    "audit: task {t} gave different results on worker {} (simulators {}) and worker {} (simulators {}), \
+                     and no third worker decided in time; the run stops",
+                    a.worker,
+                    a.sims.join(", "),
+                    b.worker,
+                    b.sims.join(", ")
+                );
+                tracing::error!("{message}");
+                out.push((
+                    t,
+                    TaskResult {
+                        worker: AUDIT.to_string(),
+                        body: ResultBody::Failed {
+                            message,
+                            fatal: true,
+                        },
+                        ..b
+                    },
+                ));
+            }
+        }
         for t in stuck {
             if let Some(f) = p.first.remove(&t) {
                 p.done[t] = true;
                 p.end_leases(&mut self.ended, |l| l.task == t);
                 self.audit.report.skipped += 1;
                 *self.workers.entry(f.worker.clone()).or_default() += 1;
+                p.by[t] = Some((f.worker.clone(), f.sims.clone()));
                 out.push((t, f));
             }
         }
@@ -315,7 +369,34 @@ impl BusCoordinator {
             .history(true)
             .await
             .map_err(zerr)?;
+        let sims = session
+            .liveliness()
+            .declare_subscriber(format!("{}/live/sim/**", keys::ROOT))
+            .history(true)
+            .await
+            .map_err(zerr)?;
         let mut tasks = Vec::new();
+        {
+            // simulators alive (a dispute needs a third one when two simulators disagree)
+            let st = state.clone();
+            let prefix = format!("{}/live/sim", keys::ROOT);
+            tasks.push(tokio::spawn(async move {
+                while let Ok(s) = sims.recv_async().await {
+                    let ch = bus::key_chunks(s.key_expr().as_str(), &prefix);
+                    let Some(id) = ch.get(1).map(|s| s.to_string()) else {
+                        continue;
+                    };
+                    let mut g = lock(&st);
+                    if s.kind() == zenoh::sample::SampleKind::Put {
+                        if g.live_sims.len() < 4096 {
+                            g.live_sims.insert(id);
+                        }
+                    } else {
+                        g.live_sims.remove(&id);
+                    }
+                }
+            }));
+        }
         {
             let st = state.clone();
             tasks.push(tokio::spawn(async move {
@@ -528,6 +609,8 @@ impl BusCoordinator {
                     audit_draw(g.audit.share, g.audit.seed, revision, tasks.len())
                 },
                 first: HashMap::new(),
+                disputed: HashMap::new(),
+                by: vec![None; tasks.len()],
                 tasks: tasks.clone(),
             });
         }
@@ -550,6 +633,12 @@ impl BusCoordinator {
             tokio::select! {
                 r = self.results.recv() => {
                     let Some((idx, res)) = r else { bail!("the result channel closed") };
+                    if res.worker == UNDO {
+                        // a result of a worker the audit set aside: its task is done again
+                        done_tasks -= 1;
+                        done_units -= units(&tasks[idx]);
+                        continue;
+                    }
                     if let ResultBody::Failed { message, fatal } = &res.body {
                         if res.worker == AUDIT {
                             bail!("{message}");
@@ -606,6 +695,10 @@ impl BusCoordinator {
                 for t in p.leases.into_keys() {
                     g.ended.insert(t);
                 }
+                for (w, sims) in p.by.into_iter().flatten() {
+                    g.contributed.insert(w);
+                    g.contributed.extend(sims);
+                }
             }
         }
         Ok(simulations)
@@ -658,6 +751,9 @@ fn hand_out(st: &Mutex<State>, worker: &str, lease: Duration) -> WorkReply {
     if g.finished {
         return WorkReply::Done;
     }
+    if g.banned_workers.contains(worker) {
+        return WorkReply::Done;
+    }
     if g.alive.get(worker) != Some(&true) {
         // no liveliness token (yet): the subscriber may not have seen it; ask again soon
         return WorkReply::Wait(200);
@@ -701,8 +797,13 @@ fn hand_out(st: &Mutex<State>, worker: &str, lease: Duration) -> WorkReply {
         if p.done[t] {
             continue;
         }
-        // an audit replica goes to another worker than the first execution's
-        if p.first.get(&t).is_some_and(|f| f.worker == worker) {
+        // an audit replica goes to another worker than the first execution's, a referee to a
+        // third one
+        if p.first.get(&t).is_some_and(|f| f.worker == worker)
+            || p.disputed
+                .get(&t)
+                .is_some_and(|(a, b)| a.worker == worker || b.worker == worker)
+        {
             not_for_this_one.push(t);
             continue;
         }
@@ -720,6 +821,9 @@ fn hand_out(st: &Mutex<State>, worker: &str, lease: Duration) -> WorkReply {
             .filter(|l| {
                 !p.done[l.task]
                     && p.first.get(&l.task).is_none_or(|f| f.worker != worker)
+                    && p.disputed
+                        .get(&l.task)
+                        .is_none_or(|(a, b)| a.worker != worker && b.worker != worker)
                     && now.duration_since(l.issued) > after
                     && p.leases
                         .values()
@@ -733,7 +837,11 @@ fn hand_out(st: &Mutex<State>, worker: &str, lease: Duration) -> WorkReply {
         return WorkReply::Wait(100);
     };
     let tok = token();
-    let avoid_sims = p.first.get(&t).map(|f| f.sims.clone()).unwrap_or_default();
+    let avoid_sims = match (p.first.get(&t), p.disputed.get(&t)) {
+        (Some(f), _) => f.sims.clone(),
+        (None, Some((a, b))) => a.sims.iter().chain(&b.sims).cloned().collect(),
+        (None, None) => Vec::new(),
+    };
     p.leases.insert(
         tok,
         Lease {
@@ -749,6 +857,7 @@ fn hand_out(st: &Mutex<State>, worker: &str, lease: Duration) -> WorkReply {
         lease_ms: lease.as_millis() as u64,
         lease: tok,
         avoid_sims,
+        banned_sims: g.banned_sims.iter().cloned().collect(),
         kind: p.tasks[t].clone(),
     })
 }
@@ -785,63 +894,12 @@ fn accept(
     g.ended.insert(res.lease);
     let failed = matches!(res.body, ResultBody::Failed { .. });
     if !failed && p.audited.get(t).copied().unwrap_or(false) {
-        match p.first.remove(&t) {
-            None => {
-                let others = g.alive.iter().any(|(w, a)| *a && *w != res.worker);
-                if others {
-                    // hold it: the task is done again by another worker, then compared
-                    p.end_leases(&mut g.ended, |l| l.task == t);
-                    p.first.insert(t, res);
-                    p.pending.push_front(t);
-                    return ResultAck::Accepted;
-                }
-                g.audit.report.skipped += 1;
-            }
-            Some(first) => {
-                let same = protocol::encode(&first.body) == protocol::encode(&res.body);
-                g.audit.report.tasks_audited += 1;
-                if first.sims.iter().all(|s| !res.sims.contains(s)) {
-                    g.audit.report.different_simulators += 1;
-                }
-                if !same {
-                    g.audit.report.mismatches += 1;
-                    let message = format!(
-                        "audit: task {t} gave different results on worker {} (simulators {}) and worker {} (simulators {}); \
-                         one of them (or its simulator) is wrong, and with no third to decide the run stops; \
-                         set the odd one aside and run again",
-                        first.worker,
-                        first.sims.join(", "),
-                        res.worker,
-                        res.sims.join(", ")
-                    );
-                    tracing::error!("{message}");
-                    let _ = tx.send((
-                        t,
-                        TaskResult {
-                            worker: AUDIT.to_string(),
-                            body: ResultBody::Failed {
-                                message,
-                                fatal: true,
-                            },
-                            ..res
-                        },
-                    ));
-                    return ResultAck::Accepted;
-                }
-                // agreed: the first result stands (the same bytes)
-                p.done[t] = true;
-                p.end_leases(&mut g.ended, |l| l.task == t);
-                p.took.0 += lease.issued.elapsed();
-                p.took.1 += 1;
-                for w in [&first.worker, &res.worker] {
-                    *g.workers.entry(w.clone()).or_default() += 1;
-                }
-                g.strikes.remove(&res.worker);
-                let _ = tx.send((t, first));
-                return ResultAck::Accepted;
-            }
+        if let Some(ack) = audit_result(g, t, res.clone(), lease.issued, tx) {
+            return ack;
         }
+        g.audit.report.skipped += 1;
     }
+    let p = g.phase.as_mut().expect("checked");
     if !failed {
         p.done[t] = true;
         // a backup lease of the same task is over: its result will be ignored
@@ -849,6 +907,7 @@ fn accept(
         p.took.0 += lease.issued.elapsed();
         p.took.1 += 1;
         *g.workers.entry(res.worker.clone()).or_default() += 1;
+        p.by[t] = Some((res.worker.clone(), res.sims.clone()));
         // an answer gives a struck worker its full share back
         g.strikes.remove(&res.worker);
     } else if p.leases_of(t) > 0 {
@@ -861,9 +920,234 @@ fn accept(
     ResultAck::Accepted
 }
 
+/// The audit's part in accepting `res` for audited task `t`: `None` when the task cannot be
+/// audited (no other live worker) and `res` is to be taken as it is; otherwise the answer, with
+/// the first result held, the two compared, a dispute sent to a third worker, or decided.
+fn audit_result(
+    g: &mut State,
+    t: usize,
+    res: TaskResult,
+    issued: Instant,
+    tx: &mpsc::UnboundedSender<(usize, TaskResult)>,
+) -> Option<ResultAck> {
+    let p = g.phase.as_mut().expect("a phase is running");
+    if let Some((first, second)) = p.disputed.remove(&t) {
+        decide(g, t, first, second, res, tx);
+        return Some(ResultAck::Accepted);
+    }
+    let Some(first) = p.first.remove(&t) else {
+        if !g
+            .alive
+            .iter()
+            .any(|(w, a)| *a && *w != res.worker && !g.banned_workers.contains(w))
+        {
+            return None;
+        }
+        // hold it: the task is done again by another worker, then compared
+        p.end_leases(&mut g.ended, |l| l.task == t);
+        p.first.insert(t, res);
+        p.pending.push_front(t);
+        return Some(ResultAck::Accepted);
+    };
+    g.audit.report.tasks_audited += 1;
+    if first.sims.iter().all(|s| !res.sims.contains(s)) {
+        g.audit.report.different_simulators += 1;
+    }
+    if protocol::encode(&first.body) != protocol::encode(&res.body) {
+        g.audit.report.mismatches += 1;
+        // a third worker, and a third simulator where the two used different ones, decides
+        let two = [&first.worker, &res.worker];
+        let third_worker = g
+            .alive
+            .iter()
+            .any(|(w, a)| *a && !two.contains(&w) && !g.banned_workers.contains(w));
+        let sims_differ = first.sims != res.sims;
+        let third_sim = !sims_differ
+            || g.live_sims.iter().any(|s| {
+                !first.sims.contains(s) && !res.sims.contains(s) && !g.banned_sims.contains(s)
+            })
+            || first
+                .sims
+                .iter()
+                .chain(&res.sims)
+                .any(|s| s.starts_with("in-process:"));
+        let message = format!(
+            "audit: task {t} gave different results on worker {} (simulators {}) and worker {} (simulators {})",
+            first.worker,
+            first.sims.join(", "),
+            res.worker,
+            res.sims.join(", ")
+        );
+        if third_worker && third_sim {
+            tracing::warn!("{message}; a third worker decides");
+            p.end_leases(&mut g.ended, |l| l.task == t);
+            p.disputed.insert(t, (first, res));
+            p.pending.push_front(t);
+            return Some(ResultAck::Accepted);
+        }
+        stop(
+            tx,
+            t,
+            res,
+            format!(
+                "{message}; one of them (or its simulator) is wrong, and with no third worker{} to decide the run \
+                 stops; set the odd one aside and run again",
+                if third_worker { " and simulator" } else { "" }
+            ),
+        );
+        return Some(ResultAck::Accepted);
+    }
+    // agreed: the first result stands (the same bytes)
+    p.done[t] = true;
+    p.end_leases(&mut g.ended, |l| l.task == t);
+    p.took.0 += issued.elapsed();
+    p.took.1 += 1;
+    p.by[t] = Some((first.worker.clone(), first.sims.clone()));
+    for w in [&first.worker, &res.worker] {
+        *g.workers.entry(w.clone()).or_default() += 1;
+    }
+    g.strikes.remove(&res.worker);
+    let _ = tx.send((t, first));
+    Some(ResultAck::Accepted)
+}
+
+/// Stops the run with `message` (the audit never resolves a dispute silently).
+fn stop(
+    tx: &mpsc::UnboundedSender<(usize, TaskResult)>,
+    t: usize,
+    res: TaskResult,
+    message: String,
+) {
+    tracing::error!("{message}");
+    let _ = tx.send((
+        t,
+        TaskResult {
+            worker: AUDIT.to_string(),
+            body: ResultBody::Failed {
+                message,
+                fatal: true,
+            },
+            ..res
+        },
+    ));
+}
+
+/// A third execution `third` decides a dispute between `first` and `second`: the result two of
+/// them share stands; the odd one's worker, and its simulators the majority did not use, are set
+/// aside for the run, and every task of this phase they did is done again (a task of an earlier
+/// phase, whose results are already used, stops the run instead). Three different results stop
+/// the run.
+fn decide(
+    g: &mut State,
+    t: usize,
+    first: TaskResult,
+    second: TaskResult,
+    third: TaskResult,
+    tx: &mpsc::UnboundedSender<(usize, TaskResult)>,
+) {
+    let same =
+        |a: &TaskResult, b: &TaskResult| protocol::encode(&a.body) == protocol::encode(&b.body);
+    let (majority, odd) = if same(&third, &first) {
+        (first, second)
+    } else if same(&third, &second) {
+        (second, first)
+    } else {
+        let m = format!(
+            "audit: task {t} gave three different results, on workers {}, {} and {} (simulators {}; {}; {}); \
+             the run stops",
+            first.worker,
+            second.worker,
+            third.worker,
+            first.sims.join(", "),
+            second.sims.join(", "),
+            third.sims.join(", ")
+        );
+        stop(tx, t, third, m);
+        return;
+    };
+    let bad_sims: Vec<String> = odd
+        .sims
+        .iter()
+        .filter(|s| !majority.sims.contains(s) && !third.sims.contains(s))
+        .cloned()
+        .collect();
+    let suspects: Vec<&String> = std::iter::once(&odd.worker).chain(&bad_sims).collect();
+    if let Some(s) = suspects.iter().find(|s| g.contributed.contains(**s)) {
+        let m = format!(
+            "audit: task {t}: worker {} (simulators {}) was outvoted by {} and {}; {s} also did tasks of an \
+             earlier phase, whose results are already used, so the run stops; run again without it",
+            odd.worker,
+            odd.sims.join(", "),
+            majority.worker,
+            third.worker
+        );
+        stop(tx, t, third, m);
+        return;
+    }
+    tracing::warn!(
+        "audit: task {t}: worker {} (simulators {}) was outvoted by {} and {}; it is set aside for this run and \
+         every task it did is done again",
+        odd.worker,
+        odd.sims.join(", "),
+        majority.worker,
+        third.worker
+    );
+    g.audit.report.set_aside.push(odd.worker.clone());
+    g.audit.report.set_aside.extend(bad_sims.iter().cloned());
+    g.banned_workers.insert(odd.worker.clone());
+    g.banned_sims.extend(bad_sims.iter().cloned());
+    let p = g.phase.as_mut().expect("a phase is running");
+    // the odd one's leases end; what it did is done again
+    let odd_worker = odd.worker.clone();
+    let again = p.end_leases(&mut g.ended, |l| l.worker == odd_worker);
+    p.pending.extend(again);
+    p.first.retain(|task, f| {
+        let drop = f.worker == odd.worker || f.sims.iter().any(|s| bad_sims.contains(s));
+        if drop && !p.pending.contains(task) {
+            p.pending.push_back(*task);
+        }
+        !drop
+    });
+    let redo: Vec<usize> = (0..p.by.len())
+        .filter(|&k| {
+            p.by[k].as_ref().is_some_and(|(w, sims)| {
+                *w == odd.worker || sims.iter().any(|s| bad_sims.contains(s))
+            })
+        })
+        .collect();
+    for k in redo {
+        p.done[k] = false;
+        p.by[k] = None;
+        p.pending.push_back(k);
+        let _ = tx.send((
+            k,
+            TaskResult {
+                worker: UNDO.to_string(),
+                ..majority.clone()
+            },
+        ));
+    }
+    p.done[t] = true;
+    p.end_leases(&mut g.ended, |l| l.task == t);
+    p.by[t] = Some((majority.worker.clone(), majority.sims.clone()));
+    for w in [&majority.worker, &third.worker] {
+        *g.workers.entry(w.clone()).or_default() += 1;
+    }
+    let _ = tx.send((t, majority));
+}
+
+/// Worker name of the message that takes back a result of a worker set aside (its task is done
+/// again).
+const UNDO: &str = "(undo)";
+
 /// `Ok` when `res` comes with the token of a live lease of its task, from the lease's holder,
 /// and fits the task; otherwise the answer to send.
 fn check_result(g: &State, res: &TaskResult) -> Result<(), ResultAck> {
+    if g.banned_workers.contains(&res.worker) {
+        return Err(ResultAck::Rejected(
+            "this worker was set aside by the audit for this run".into(),
+        ));
+    }
     let t = res.task as usize;
     let Some(lease) = g.phase.as_ref().and_then(|p| p.leases.get(&res.lease)) else {
         return Err(if g.ended.0.contains(&res.lease) {
@@ -1105,6 +1389,7 @@ mod tests {
             done: vec![false; tasks],
             pending: (0..tasks).collect(),
             audited: vec![false; tasks],
+            by: vec![None; tasks],
             ..Phase::default()
         });
         Mutex::new(g)
@@ -1301,6 +1586,67 @@ mod tests {
             }
             assert!(rx.try_recv().is_err());
         }
+    }
+
+    /// A dispute goes to a third worker; the odd one is set aside (its later results rejected,
+    /// its earlier tasks of the phase done again) and the majority's result stands.
+    #[test]
+    fn a_third_worker_decides_a_dispute_and_the_odd_one_is_set_aside() {
+        let st = state(2, &[("bad", 1), ("a", 1), ("b", 1)]);
+        {
+            let mut g = lock(&st);
+            g.phase.as_mut().unwrap().audited = vec![true, false];
+            for w in ["bad", "a", "b"] {
+                g.live_sims.insert(format!("sim-of-{w}"));
+            }
+        }
+        let (tx, mut rx) = mpsc::unbounded_channel();
+        let right = || ResultBody::Lipschitz(vec![1.0]);
+        let wrong = || ResultBody::Lipschitz(vec![1.001]);
+        let t0 = task(hand_out(&st, "bad", LEASE));
+        let t1 = task(hand_out(&st, "bad", LEASE));
+        assert_eq!((t0.id, t1.id), (0, 1));
+        // task 1 (not audited) is taken as it comes; task 0 is held
+        accept(&st, result(&t1, "bad", wrong()), &tx);
+        assert_eq!(rx.try_recv().unwrap().0, 1);
+        accept(&st, result(&t0, "bad", wrong()), &tx);
+        let r = task(hand_out(&st, "a", LEASE));
+        assert_eq!(r.id, 0);
+        accept(&st, result(&r, "a", right()), &tx);
+        assert!(
+            rx.try_recv().is_err(),
+            "a dispute is not resolved by itself"
+        );
+        assert!(matches!(hand_out(&st, "bad", LEASE), WorkReply::Wait(_)));
+        assert!(matches!(hand_out(&st, "a", LEASE), WorkReply::Wait(_)));
+        let referee = task(hand_out(&st, "b", LEASE));
+        assert_eq!(referee.id, 0);
+        let mut avoid = referee.avoid_sims.clone();
+        avoid.sort();
+        assert_eq!(
+            avoid,
+            vec!["sim-of-a".to_string(), "sim-of-bad".to_string()]
+        );
+        accept(&st, result(&referee, "b", right()), &tx);
+        // task 1, done by the odd worker, is taken back and issued again; task 0's majority stands
+        let (k, undo) = rx.try_recv().unwrap();
+        assert_eq!((k, undo.worker.as_str()), (1, UNDO));
+        let (k, kept) = rx.try_recv().unwrap();
+        assert_eq!((k, kept.worker.as_str()), (0, "a"));
+        assert_eq!(kept.body, right());
+        let g = lock(&st);
+        assert!(g.banned_workers.contains("bad") && g.banned_sims.contains("sim-of-bad"));
+        assert_eq!(g.audit.report.set_aside, vec!["bad", "sim-of-bad"]);
+        assert!(g.phase.as_ref().unwrap().pending.contains(&1));
+        drop(g);
+        assert_eq!(hand_out(&st, "bad", LEASE), WorkReply::Done);
+        let again = task(hand_out(&st, "a", LEASE));
+        assert_eq!(again.id, 1);
+        assert_eq!(again.banned_sims, vec!["sim-of-bad".to_string()]);
+        assert!(matches!(
+            accept(&st, result(&again, "bad", right()), &tx),
+            ResultAck::Rejected(_)
+        ));
     }
 
     #[test]

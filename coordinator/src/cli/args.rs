@@ -316,6 +316,9 @@ pub struct WorkerArgs {
     /// every run the network lets this worker see.
     #[arg(long = "run", value_name = "ID")]
     pub runs: Vec<String>,
+    /// Corrupt every result (tests of the audit only): offset.
+    #[arg(long, hide = true)]
+    pub fault: Option<ddabs_worker::node::WorkerFault>,
     /// This worker's recording folder: a run's files go to `DIR/<run id>/`, and nowhere else.
     #[arg(long, value_name = "DIR", default_value = "ddabs-recordings")]
     pub record_dir: PathBuf,

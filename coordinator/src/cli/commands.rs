@@ -392,6 +392,7 @@ fn worker(a: WorkerArgs) -> Result<()> {
         slots,
         runs,
         record_dir,
+        fault,
         bus,
     } = a;
     if let Some(bad) = runs
@@ -416,6 +417,7 @@ fn worker(a: WorkerArgs) -> Result<()> {
             samples_from: None,
             runs: (!runs.is_empty()).then_some(runs),
             record: ddabs_worker::node::RecordTarget::Under(record_dir),
+            fault,
         };
         run_worker(session, opts, async {
             let _ = tokio::signal::ctrl_c().await;

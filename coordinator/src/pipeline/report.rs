@@ -32,6 +32,8 @@ pub struct AuditSummary {
     pub mismatches: u64,
     /// Audits skipped for want of a second worker, or of its answer in time.
     pub skipped: u64,
+    /// Workers and simulators a third execution outvoted and the run set aside.
+    pub set_aside: Vec<String>,
     /// In words.
     pub note: String,
 }
