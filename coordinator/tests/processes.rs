@@ -160,6 +160,13 @@ fn embedded(cfg: &str, dir: &Path) {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
+/// The outputs in `out` are those of the embedded run of `cfg` (made in `dir/embedded`).
+fn same_as_embedded(dir: &Path, cfg: &str, out: &Path) {
+    let emb = dir.join("embedded");
+    embedded(cfg, &emb);
+    same_outputs(out, &emb);
+}
+
 fn same_outputs(a: &Path, b: &Path) {
     for f in ["controller.scs", "abstraction.bin"] {
         assert_eq!(
@@ -206,9 +213,7 @@ fn separate_processes_match_the_embedded_run() {
     let _w2 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
     let o = wait(&mut coord, Duration::from_secs(120));
     assert_ok(&o, "coordinator");
-    let emb = d.join("embedded");
-    embedded(&cfg, &emb);
-    same_outputs(&out, &emb);
+    same_as_embedded(&d, &cfg, &out);
     let s: serde_json::Value = common::summary(&out);
     assert_eq!(
         s["workers"].as_object().unwrap().len(),
@@ -222,7 +227,7 @@ fn separate_processes_match_the_embedded_run() {
         a["tasks_audited"].as_u64().unwrap() >= 2 && a["mismatches"] == 0,
         "{a}"
     );
-    let e = common::summary(&emb);
+    let e = common::summary(&d.join("embedded"));
     assert!(
         e["audit"]["note"].as_str().unwrap().starts_with("skipped"),
         "{}",
@@ -342,9 +347,7 @@ fn a_worker_killed_half_way_changes_nothing() {
         let f = f.unwrap().path();
         std::fs::copy(&f, out.join("recording").join(f.file_name().unwrap())).unwrap();
     }
-    let emb = d.join("embedded");
-    embedded(&cfg, &emb);
-    same_outputs(&out, &emb);
+    same_as_embedded(&d, &cfg, &out);
     // the killed worker's file is cut short; what it completed still counts, once
     let rep = d.join("replay");
     let o = Command::new(bin())
@@ -428,19 +431,18 @@ fn a_simulator_answering_nan_makes_pairs_invalid_not_the_run() {
 fn a_simulator_answering_nan_for_everything_stops_the_run_with_a_clear_error() {
     let _turn = serial();
     let (o, out, _dir) = run_with_sim("allnan", &[&["--fault", "all-nan"]]);
-    assert_eq!(
-        o.status.code(),
-        Some(1),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
+    assert_stops_with(
+        &o,
+        &out,
+        &["input 0", "every one of the 1000 batches", "non-finite"],
     );
+}
+
+/// The run failed (exit 1) with every one of `needles` in its error, and wrote no result.
+fn assert_stops_with(o: &Output, out: &Path, needles: &[&str]) {
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        e.contains("input 0")
-            && e.contains("every one of the 1000 batches")
-            && e.contains("non-finite"),
-        "{e}"
-    );
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(needles.iter().all(|n| e.contains(n)), "{needles:?} in {e}");
     assert!(!out.join("summary.json").exists(), "no result is written");
 }
 
@@ -458,20 +460,11 @@ fn a_simulator_answering_nan_for_every_sample_stops_the_run_at_the_bounds() {
         p.display().to_string()
     };
     let (o, out, _dir) = run_config_with_sim("allnan-bounds", given_l, &[&["--fault", "all-nan"]]);
-    assert_eq!(
-        o.status.code(),
-        Some(1),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
+    assert_stops_with(
+        &o,
+        &out,
+        &["input 0", "every one of the 400 pairs", "non-finite"],
     );
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        e.contains("input 0")
-            && e.contains("every one of the 400 pairs")
-            && e.contains("non-finite"),
-        "{e}"
-    );
-    assert!(!out.join("summary.json").exists(), "no result is written");
 }
 
 #[test]
@@ -567,30 +560,14 @@ fn a_simulator_of_another_tau_is_refused_naming_both_values() {
         dcdc_tau_04,
         &[&["--tau", "0.5", "--options", "{ steps = 50 }"]],
     );
-    assert_eq!(
-        o.status.code(),
-        Some(1),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        e.contains("tau = 0.5") && e.contains("tau = 0.4") && e.contains("sim-"),
-        "{e}"
-    );
-    assert!(!out.join("summary.json").exists(), "no result is written");
+    assert_stops_with(&o, &out, &["tau = 0.5", "tau = 0.4", "sim-"]);
     // options are checked the same way
-    let (o, _out, _d) = run_config_with_sim(
+    let (o, out, _d) = run_config_with_sim(
         "options-pinned",
         dcdc_tau_04,
         &[&["--options", "{ steps = 5 }"]],
     );
-    assert_eq!(o.status.code(), Some(1));
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        e.contains("{ steps = 5 }") && e.contains("{ steps = 50 }"),
-        "{e}"
-    );
+    assert_stops_with(&o, &out, &["{ steps = 5 }", "{ steps = 50 }"]);
 }
 
 fn python_dir() -> PathBuf {
@@ -689,9 +666,7 @@ fn a_simulator_lost_half_way_is_waited_for_and_the_run_goes_on() {
         wlog.contains("waiting for a simulator"),
         "the worker should say it waits: {wlog}"
     );
-    let emb = d.join("embedded");
-    embedded(&cfg, &emb);
-    same_outputs(&out, &emb);
+    same_as_embedded(&d, &cfg, &out);
 }
 
 #[test]
@@ -912,9 +887,7 @@ fn forged_results_are_rejected_and_change_nothing() {
         "{:?}",
         acks.iter().find(|a| !a.starts_with("Rejected"))
     );
-    let emb = d.join("embedded");
-    embedded(&cfg, &emb);
-    same_outputs(&out, &emb);
+    same_as_embedded(&d, &cfg, &out);
     let log = String::from_utf8_lossy(&o.stderr);
     let lines = log.lines().filter(|l| l.contains("rejected")).count();
     assert!(
@@ -1042,6 +1015,86 @@ async fn probe(session: &zenoh::Session) -> (Vec<String>, bool) {
     (runs, answered)
 }
 
+/// A deployment through a router in `dir` (where `certs/` or `users.txt` is): the router with
+/// its configuration, then the coordinator of `cfg`; [`Deployment::finish`] starts a simulator
+/// and a worker and checks the outputs against the loopback run's.
+struct Deployment<'a> {
+    dir: &'a Path,
+    cfg: String,
+    ep: String,
+    out: PathBuf,
+    _router: Proc,
+    coord: Proc,
+}
+
+impl<'a> Deployment<'a> {
+    fn start(dir: &'a Path, listen: &str, ep: &str, router: &str, coordinator: &str) -> Self {
+        let cfg = example("dcdc-quick.toml");
+        let out = dir.join("out");
+        let _router = spawn_in(
+            dir,
+            &["router", "--listen", listen, "--zenoh-config", router],
+        );
+        let coord = spawn_in(
+            dir,
+            &[
+                "coordinator",
+                &cfg,
+                "--connect",
+                ep,
+                "--zenoh-config",
+                coordinator,
+                "--out",
+                out.to_str().unwrap(),
+            ],
+        );
+        Deployment {
+            dir,
+            cfg,
+            ep: ep.to_string(),
+            out,
+            _router,
+            coord,
+        }
+    }
+
+    /// Starts the simulator and the worker with their configurations; the run must end with the
+    /// loopback outputs.
+    fn finish(mut self, simulator: &str, worker: &str) {
+        let ep = self.ep.clone();
+        let _sim = spawn_in(
+            self.dir,
+            &[
+                "sim",
+                "dcdc",
+                "--connect",
+                &ep,
+                "--threads",
+                "1",
+                "--zenoh-config",
+                simulator,
+            ],
+        );
+        let _w = spawn_in(
+            self.dir,
+            &[
+                "worker",
+                "--connect",
+                &ep,
+                "--threads",
+                "1",
+                "--zenoh-config",
+                worker,
+            ],
+        );
+        let o = wait(&mut self.coord, Duration::from_secs(120));
+        assert_ok(&o, "coordinator");
+        let emb = self.dir.join("embedded");
+        embedded(&self.cfg, &emb);
+        same_outputs(&self.out, &emb);
+    }
+}
+
 /// The mutual-TLS deployment of docs/security.md with the shipped configurations and ACL: a
 /// router, a coordinator, a simulator and a worker, each with its own certificate, give the
 /// loopback run's outputs; a client without a certificate cannot connect; a client with a valid
@@ -1052,35 +1105,17 @@ fn an_mtls_deployment_with_access_control_gives_the_loopback_outputs() {
     let _turn = serial();
     let d = tmp("mtls");
     make_certs(&d);
-    let cfg = example("dcdc-quick.toml");
     let port = free_port();
     // QUIC with the TLS certificates: zenoh 1.10's tls/ link drops links under load
     // (eclipse-zenoh/zenoh#2557), QUIC's does not (docs/security.md)
     let listen = format!("quic/127.0.0.1:{port}");
     let ep = format!("quic/localhost:{port}");
-    let out = d.join("out");
-    let _router = spawn_in(
+    let dep = Deployment::start(
         &d,
-        &[
-            "router",
-            "--listen",
-            &listen,
-            "--zenoh-config",
-            &zenoh_example("router-mtls.json5"),
-        ],
-    );
-    let mut coord = spawn_in(
-        &d,
-        &[
-            "coordinator",
-            &cfg,
-            "--connect",
-            &ep,
-            "--zenoh-config",
-            &zenoh_example("coordinator-mtls.json5"),
-            "--out",
-            out.to_str().unwrap(),
-        ],
+        &listen,
+        &ep,
+        &zenoh_example("router-mtls.json5"),
+        &zenoh_example("coordinator-mtls.json5"),
     );
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
@@ -1117,36 +1152,10 @@ fn an_mtls_deployment_with_access_control_gives_the_loopback_outputs() {
         let _ = worker.close().await;
         let _ = intruder.close().await;
     });
-    let _sim = spawn_in(
-        &d,
-        &[
-            "sim",
-            "dcdc",
-            "--connect",
-            &ep,
-            "--threads",
-            "1",
-            "--zenoh-config",
-            &zenoh_example("simulator-mtls.json5"),
-        ],
+    dep.finish(
+        &zenoh_example("simulator-mtls.json5"),
+        &zenoh_example("worker-mtls.json5"),
     );
-    let _w = spawn_in(
-        &d,
-        &[
-            "worker",
-            "--connect",
-            &ep,
-            "--threads",
-            "1",
-            "--zenoh-config",
-            &zenoh_example("worker-mtls.json5"),
-        ],
-    );
-    let o = wait(&mut coord, Duration::from_secs(120));
-    assert_ok(&o, "coordinator");
-    let emb = d.join("embedded");
-    embedded(&cfg, &emb);
-    same_outputs(&out, &emb);
 }
 
 /// The user/password deployment of docs/security.md with the shipped router configuration and
@@ -1169,31 +1178,13 @@ fn a_user_password_deployment_with_access_control_gives_the_loopback_outputs() {
     let wrong = template.replace("CHANGE-ME", "wrong");
     std::fs::write(d.join("wrong.json5"), wrong).unwrap();
     let conf = |r: &str| d.join(format!("{r}.json5")).display().to_string();
-    let cfg = example("dcdc-quick.toml");
     let ep = format!("tcp/127.0.0.1:{}", free_port());
-    let out = d.join("out");
-    let _router = spawn_in(
+    let dep = Deployment::start(
         &d,
-        &[
-            "router",
-            "--listen",
-            &ep,
-            "--zenoh-config",
-            &zenoh_example("router-usrpwd.json5"),
-        ],
-    );
-    let mut coord = spawn_in(
-        &d,
-        &[
-            "coordinator",
-            &cfg,
-            "--connect",
-            &ep,
-            "--zenoh-config",
-            &conf("coordinator"),
-            "--out",
-            out.to_str().unwrap(),
-        ],
+        &ep,
+        &ep,
+        &zenoh_example("router-usrpwd.json5"),
+        &conf("coordinator"),
     );
     // a wrong password: the session is refused (a client that may not connect waits for ever,
     // so give it a deadline)
@@ -1214,36 +1205,7 @@ fn a_user_password_deployment_with_access_control_gives_the_loopback_outputs() {
         }
         assert!(zenoh::open(c).await.is_err(), "a wrong password connected");
     });
-    let _sim = spawn_in(
-        &d,
-        &[
-            "sim",
-            "dcdc",
-            "--connect",
-            &ep,
-            "--threads",
-            "1",
-            "--zenoh-config",
-            &conf("simulator"),
-        ],
-    );
-    let _w = spawn_in(
-        &d,
-        &[
-            "worker",
-            "--connect",
-            &ep,
-            "--threads",
-            "1",
-            "--zenoh-config",
-            &conf("worker"),
-        ],
-    );
-    let o = wait(&mut coord, Duration::from_secs(120));
-    assert_ok(&o, "coordinator");
-    let emb = d.join("embedded");
-    embedded(&cfg, &emb);
-    same_outputs(&out, &emb);
+    dep.finish(&conf("simulator"), &conf("worker"));
 }
 
 /// A node that declares a worker token, takes every task it can and never answers (it used to
@@ -1342,9 +1304,7 @@ fn a_worker_that_takes_tasks_and_never_answers_delays_the_run_little() {
     let taken = hog.join().unwrap();
     assert_ok(&o, "coordinator");
     assert!(taken > 0, "the hog took no task; the test tests nothing");
-    let emb = d.join("embedded");
-    embedded(&cfg, &emb);
-    same_outputs(&out, &emb);
+    same_as_embedded(&d, &cfg, &out);
 }
 
 /// A worker whose every result is slightly wrong, among two honest ones: with every task audited
@@ -1381,9 +1341,7 @@ fn a_wrong_worker_is_outvoted_set_aside_and_its_tasks_done_again() {
     let _w2 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
     let o = wait(&mut coord, Duration::from_secs(180));
     assert_ok(&o, "coordinator");
-    let emb = d.join("embedded");
-    embedded(cfg, &emb);
-    same_outputs(&out, &emb);
+    same_as_embedded(&d, cfg, &out);
     let s = common::summary(&out);
     let a = &s["audit"];
     let log = std::fs::read_to_string(wrong.1.with_extension("err")).unwrap();

@@ -572,6 +572,17 @@ fn in_process_sim(sh: &Shared, params: &RunParams) -> Option<Arc<dyn Simulator>>
     }
 }
 
+/// A `Points` request under the run's τ and options.
+fn points_request(params: &RunParams, xs: Vec<f64>, us: Vec<f64>, ws: Vec<f64>) -> SimRequest {
+    SimRequest::Points {
+        tau: params.tau,
+        options: params.options.clone(),
+        xs,
+        us,
+        ws,
+    }
+}
+
 /// What the run needs from a simulator (the `Info` handshake's request).
 fn setup(params: &RunParams) -> protocol::SimInfo {
     protocol::SimInfo {
@@ -849,13 +860,7 @@ async fn bounds_task(
             xs.extend(x);
             ws.extend(w);
         }
-        SimRequest::Points {
-            tau: params.tau,
-            options: params.options.clone(),
-            xs,
-            us,
-            ws,
-        }
+        points_request(params, xs, us, ws)
     } else {
         let blocks = pairs
             .iter()
@@ -1016,13 +1021,7 @@ async fn lipschitz_task(
                 sh,
                 run,
                 params,
-                SimRequest::Points {
-                    tau: params.tau,
-                    options: params.options.clone(),
-                    xs,
-                    us,
-                    ws,
-                },
+                points_request(params, xs, us, ws),
                 &what,
                 task,
             )

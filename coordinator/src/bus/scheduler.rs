@@ -65,6 +65,14 @@ impl Phase {
         (mean * 2).max(BACKUP_AFTER)
     }
 
+    /// `None` when `task` is leased to nobody; otherwise whether every lease of it was issued
+    /// more than `limit` before `now`.
+    fn overdue(&self, task: usize, now: Instant, limit: Duration) -> Option<bool> {
+        let mut leases = self.leases.values().filter(|l| l.task == task).peekable();
+        leases.peek()?;
+        Some(leases.all(|l| now.duration_since(l.issued) > limit))
+    }
+
     fn leases_of(&self, task: usize) -> usize {
         self.leases.values().filter(|l| l.task == task).count()
     }
@@ -246,13 +254,9 @@ impl State {
         let stuck: Vec<usize> = p
             .first
             .iter()
-            .filter(|(t, f)| {
-                let leases: Vec<&Lease> = p.leases.values().filter(|l| l.task == **t).collect();
-                (leases.is_empty() && alive.iter().all(|w| **w == f.worker))
-                    || (!leases.is_empty()
-                        && leases
-                            .iter()
-                            .all(|l| now.duration_since(l.issued) > after * 2))
+            .filter(|(t, f)| match p.overdue(**t, now, after * 2) {
+                Some(late) => late,
+                None => alive.iter().all(|w| **w == f.worker),
             })
             .map(|(t, _)| *t)
             .collect();
@@ -262,16 +266,11 @@ impl State {
         let undecided: Vec<usize> = p
             .disputed
             .iter()
-            .filter(|(t, (a, b))| {
-                let leases: Vec<&Lease> = p.leases.values().filter(|l| l.task == **t).collect();
-                (leases.is_empty()
-                    && !alive.iter().any(|w| {
-                        **w != a.worker && **w != b.worker && !self.banned_workers.contains(*w)
-                    }))
-                    || (!leases.is_empty()
-                        && leases
-                            .iter()
-                            .all(|l| now.duration_since(l.issued) > after * 2))
+            .filter(|(t, (a, b))| match p.overdue(**t, now, after * 2) {
+                Some(late) => late,
+                None => !alive.iter().any(|w| {
+                    **w != a.worker && **w != b.worker && !self.banned_workers.contains(*w)
+                }),
             })
             .map(|(t, _)| *t)
             .collect();
