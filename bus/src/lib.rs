@@ -283,6 +283,32 @@ mod tests {
     }
 
     #[test]
+    fn every_shipped_configuration_is_accepted_by_ddabs_and_by_zenoh() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/zenoh");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "json5") {
+                let text = std::fs::read_to_string(&p).unwrap();
+                let f = check_file(&text).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+                let router = p
+                    .file_name()
+                    .unwrap()
+                    .to_str()
+                    .unwrap()
+                    .starts_with("router");
+                assert_eq!(
+                    f.mode.as_deref(),
+                    Some(if router { "router" } else { "client" })
+                );
+                zenoh::Config::from_file(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+                n += 1;
+            }
+        }
+        assert!(n >= 7, "{n} configurations");
+    }
+
+    #[test]
     fn a_file_keeps_ddabs_defaults_unless_it_says_otherwise() {
         let dir = std::env::temp_dir().join(format!("ddabs-bus-cfg-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
