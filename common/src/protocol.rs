@@ -200,9 +200,12 @@ pub mod keys {
             super::PROTOCOL_VERSION
         )
     }
-    /// Liveliness token of a simulator: `ddabs/live/sim/<model>/<id>/<version>`.
-    pub fn live_sim(model: &str, id: &str) -> String {
-        format!("{ROOT}/live/sim/{model}/{id}/{}", super::PROTOCOL_VERSION)
+    /// Liveliness token of a simulator: `ddabs/live/sim/<model>/<id>/<version>/<threads>`.
+    pub fn live_sim(model: &str, id: &str, threads: usize) -> String {
+        format!(
+            "{ROOT}/live/sim/{model}/{id}/{}/{threads}",
+            super::PROTOCOL_VERSION
+        )
     }
     /// Checks that an id or model name is a single safe key chunk.
     pub fn valid_chunk(s: &str) -> bool {

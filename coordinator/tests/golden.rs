@@ -1,7 +1,8 @@
 //! Byte-identical outputs: every `examples/*-quick.toml`, run four ways — the default `ddabs run`,
 //! `--in-process`, `--sim-on-bus`, and `ddabs replay` of the default run's recording — gives the
 //! `controller.scs` and `abstraction.bin` whose SHA-256 is recorded in `golden/quick-examples.json`,
-//! and every recorded `summary.json` value (all keys but `seconds` and `workers`, at any depth;
+//! and every recorded `summary.json` value (all keys but `seconds`, `workers`, `simulators` and
+//! `audit`, which say who did the work, at any depth;
 //! new keys are allowed).
 //!
 //! A change that alters an output on purpose re-records the values in the same commit and says
@@ -47,12 +48,15 @@ fn sha256(p: &Path) -> String {
         .collect()
 }
 
-/// `v` without the keys that may differ between runs (`seconds`, `workers`), at every depth.
+/// `v` without the keys that may differ between runs (`seconds`, and who did the work:
+/// `workers`, `simulators`, `audit`), at every depth.
 fn stable(v: &Value) -> Value {
     match v {
         Value::Object(m) => Value::Object(
             m.iter()
-                .filter(|(k, _)| k.as_str() != "seconds" && k.as_str() != "workers")
+                .filter(|(k, _)| {
+                    !["seconds", "workers", "simulators", "audit"].contains(&k.as_str())
+                })
                 .map(|(k, v)| (k.clone(), stable(v)))
                 .collect(),
         ),

@@ -180,13 +180,14 @@ fn same_outputs(a: &Path, b: &Path) {
         let o = v.as_object_mut().unwrap();
         o.remove("seconds");
         o.remove("workers");
+        o.remove("simulators");
         o.remove("audit");
         v
     };
     assert_eq!(
         strip(a),
         strip(b),
-        "summary.json differs beyond seconds, workers and audit"
+        "summary.json differs beyond seconds, workers, simulators and audit"
     );
 }
 
@@ -568,6 +569,25 @@ fn a_simulator_of_another_tau_is_refused_naming_both_values() {
         &[&["--options", "{ steps = 5 }"]],
     );
     assert_stops_with(&o, &out, &["{ steps = 5 }", "{ steps = 50 }"]);
+}
+
+/// Requests spread over every live simulator of the model (the second one used to do nothing):
+/// with two simulators and one worker both serve, and the outputs are the same.
+#[test]
+fn two_simulators_both_serve_a_run() {
+    let _turn = serial();
+    let (o, out, d) = run_with_sim("two-sims", &[&[], &[]]);
+    assert_ok(&o, "coordinator");
+    let s = common::summary(&out);
+    let sims = s["simulators"].as_object().unwrap();
+    let counts: Vec<u64> = sims.values().map(|n| n.as_u64().unwrap()).collect();
+    let total: u64 = counts.iter().sum();
+    // two requests in flight (the worker's two slots) go to the two simulators
+    assert!(
+        counts.len() == 2 && counts.iter().all(|&c| c * 5 >= total),
+        "each simulator should serve at least a fifth of the tasks: {sims:?}"
+    );
+    same_as_embedded(&d, &example("dcdc-quick.toml"), &out);
 }
 
 fn python_dir() -> PathBuf {

@@ -96,7 +96,8 @@ def main():
         query.reply(query.key_expr, answer(args.model, args.tau, payload))
 
     queryable = session.declare_queryable("ddabs/*/sim/%s/%s" % (args.model, sim_id), on_query)
-    token = session.liveliness().declare_token("ddabs/live/sim/%s/%s/%d" % (args.model, sim_id, proto.PROTOCOL_VERSION))
+    # the last chunk is the number of requests it can compute at once (one: Zenoh's callback thread)
+    token = session.liveliness().declare_token("ddabs/live/sim/%s/%s/%d/1" % (args.model, sim_id, proto.PROTOCOL_VERSION))
     print("pendulum simulator %s serving model %s" % (sim_id, args.model), file=sys.stderr, flush=True)
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())

@@ -1,6 +1,6 @@
 //! The simulator node: serves any [`Simulator`] on the bus for every run that asks.
 //!
-//! It announces itself with the liveliness token `ddabs/live/sim/<model>/<id>/<version>` and
+//! It announces itself with the liveliness token `ddabs/live/sim/<model>/<id>/<version>/<threads>` and
 //! answers queries on `ddabs/*/sim/<model>/<id>` ([`SimRequest`] in, [`SimReply`] out). Requests
 //! are decoded and validated before anything is computed; simulation runs on a rayon pool, never
 //! on Zenoh's threads.
@@ -193,7 +193,7 @@ pub async fn serve_with_fault(
         .map_err(|e| BusError::Zenoh(e.to_string()))?;
     let _token = session
         .liveliness()
-        .declare_token(keys::live_sim(&model, &id))
+        .declare_token(keys::live_sim(&model, &id, pool.current_num_threads()))
         .await
         .map_err(|e| BusError::Zenoh(e.to_string()))?;
     tracing::info!(model, id, "simulator serving");

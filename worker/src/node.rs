@@ -201,6 +201,8 @@ struct Shared {
     bad_sims: Mutex<HashMap<String, String>>,
     /// simulators whose `Info` answer matched the run's setup, per run (`run/id`)
     checked_sims: Mutex<std::collections::HashSet<String>>,
+    /// requests in flight, measured rate and missed deadlines per simulator
+    loads: std::sync::Mutex<HashMap<String, SimLoad>>,
     done_tasks: std::sync::atomic::AtomicU64,
     /// one recording file per run, written by this worker
     recorders: std::sync::Mutex<HashMap<String, ddabs_recordings::Writer>>,
@@ -311,6 +313,7 @@ pub async fn run_worker(
         params: Mutex::new(HashMap::new()),
         bad_sims: Mutex::new(HashMap::new()),
         checked_sims: Mutex::new(std::collections::HashSet::new()),
+        loads: std::sync::Mutex::new(HashMap::new()),
         done_tasks: std::sync::atomic::AtomicU64::new(0),
         recorders: std::sync::Mutex::new(HashMap::new()),
         missing: std::sync::Mutex::new(HashMap::new()),
@@ -572,6 +575,104 @@ fn in_process_sim(sh: &Shared, params: &RunParams) -> Option<Arc<dyn Simulator>>
     }
 }
 
+/// How a simulator has been doing, as this worker saw it.
+#[derive(Default)]
+struct SimLoad {
+    /// This worker's requests to it now.
+    in_flight: usize,
+    /// Points per second, smoothed (0: not measured yet).
+    rate: f64,
+    /// Deadlines missed in a row.
+    misses: u32,
+}
+
+impl SimLoad {
+    fn answered(&mut self, points: usize, took: Duration) {
+        self.misses = 0;
+        let r = points as f64 / took.as_secs_f64().max(1e-6);
+        self.rate = if self.rate > 0.0 {
+            0.7 * self.rate + 0.3 * r
+        } else {
+            r
+        };
+    }
+}
+
+/// Deadlines a simulator may miss in a row before it is set aside for the run.
+const MISSES: u32 = 3;
+
+/// Requests one worker keeps in flight per simulator thread.
+const PER_THREAD: usize = 2;
+
+/// Runs `f` on simulator `id`'s load.
+fn with_load<T>(
+    loads: &std::sync::Mutex<HashMap<String, SimLoad>>,
+    id: &str,
+    f: impl FnOnce(&mut SimLoad) -> T,
+) -> T {
+    let mut g = loads.lock().unwrap_or_else(|p| p.into_inner());
+    f(g.entry(id.to_string()).or_default())
+}
+
+/// The simulators to try, least loaded for their capacity first (capacity: the measured rate
+/// where there is one, else the declared threads at the mean measured rate per thread); those at
+/// their bound of requests in flight are left out.
+fn rank<'a>(
+    loads: &std::sync::Mutex<HashMap<String, SimLoad>>,
+    usable: &[&'a LiveSim],
+) -> Vec<&'a LiveSim> {
+    let g = loads.lock().unwrap_or_else(|p| p.into_inner());
+    let measured: Vec<f64> = usable
+        .iter()
+        .filter_map(|s| {
+            g.get(&s.id)
+                .filter(|l| l.rate > 0.0)
+                .map(|l| l.rate / s.threads as f64)
+        })
+        .collect();
+    let per_thread = if measured.is_empty() {
+        1.0
+    } else {
+        measured.iter().sum::<f64>() / measured.len() as f64
+    };
+    let mut scored: Vec<(f64, &'a LiveSim)> = usable
+        .iter()
+        .filter_map(|s| {
+            let l = g.get(&s.id);
+            let in_flight = l.map_or(0, |l| l.in_flight);
+            if in_flight >= PER_THREAD * s.threads {
+                return None;
+            }
+            let cap = match l {
+                Some(l) if l.rate > 0.0 => l.rate,
+                _ => per_thread * s.threads as f64,
+            };
+            Some(((in_flight + 1) as f64 / cap, *s))
+        })
+        .collect();
+    scored.sort_by(|a, b| a.0.total_cmp(&b.0).then_with(|| a.1.id.cmp(&b.1.id)));
+    scored.into_iter().map(|(_, s)| s).collect()
+}
+
+/// How long to wait for `points` successors from simulator `id`: four times what its measured
+/// rate needs, at least 10 s; 60 s (and more for big requests) before it has been measured.
+fn deadline(
+    loads: &std::sync::Mutex<HashMap<String, SimLoad>>,
+    id: &str,
+    points: usize,
+) -> Duration {
+    let rate = loads
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .get(id)
+        .map_or(0.0, |l| l.rate);
+    if rate > 0.0 {
+        Duration::from_secs_f64((4.0 * points as f64 / rate).clamp(10.0, 3600.0))
+    } else {
+        Duration::from_secs(60 + points as u64 / 100_000)
+    }
+}
+
 /// A `Points` request under the run's τ and options.
 fn points_request(params: &RunParams, xs: Vec<f64>, us: Vec<f64>, ws: Vec<f64>) -> SimRequest {
     SimRequest::Points {
@@ -673,15 +774,15 @@ async fn successors(
     loop {
         let sims = live_sims(&sh.session, &params.model).await;
         let bad = sh.bad_sims.lock().await.clone();
-        let mut usable: Vec<&(String, u32)> = sims
+        let mut usable: Vec<&LiveSim> = sims
             .iter()
-            .filter(|(id, _)| {
-                !bad.contains_key(&format!("{run}/{id}")) && !task.banned_sims.contains(id)
+            .filter(|s| {
+                !bad.contains_key(&format!("{run}/{}", s.id)) && !task.banned_sims.contains(&s.id)
             })
             .collect();
         // an audit replica goes through another simulator when there is one
-        if usable.iter().any(|(id, _)| !task.avoid_sims.contains(id)) {
-            usable.retain(|(id, _)| !task.avoid_sims.contains(id));
+        if usable.iter().any(|s| !task.avoid_sims.contains(&s.id)) {
+            usable.retain(|s| !task.avoid_sims.contains(&s.id));
         }
         if usable.is_empty() {
             if !sims.is_empty() || !errors.is_empty() {
@@ -692,7 +793,7 @@ async fn successors(
                         // name why each was set aside, as the task that found out did
                         let mut why: Vec<String> = sims
                             .iter()
-                            .filter_map(|(id, _)| bad.get(&format!("{run}/{id}")).cloned())
+                            .filter_map(|s| bad.get(&format!("{run}/{}", s.id)).cloned())
                             .collect();
                         why.sort();
                         format!(
@@ -716,10 +817,16 @@ async fn successors(
             }
             continue;
         }
-        // spread load: start at a simulator chosen by the request's size
-        let start = (expected / n.max(1)) % usable.len();
-        for k in 0..usable.len() {
-            let (id, version) = usable[(start + k) % usable.len()];
+        // spread load: the least loaded simulator for its capacity first; those at their bound
+        // of requests in flight wait
+        let points = expected / n.max(1);
+        let order = rank(&sh.loads, &usable);
+        if order.is_empty() {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+            continue;
+        }
+        for sim in order {
+            let (id, version) = (&sim.id, &sim.version);
             if *version != PROTOCOL_VERSION {
                 errors.push(format!(
                     "simulator {id} speaks protocol version {version}, this worker {PROTOCOL_VERSION}; upgrade the {}",
@@ -744,15 +851,41 @@ async fn successors(
                     continue;
                 }
             }
-            let timeout = Duration::from_secs(60 + (expected as u64 / 200_000));
-            match bus::query(
+            let timeout = deadline(&sh.loads, id, points);
+            let started = std::time::Instant::now();
+            with_load(&sh.loads, id, |l| l.in_flight += 1);
+            let answer = bus::query(
                 &sh.session,
                 &keys::sim(run, &params.model, id),
                 bytes.clone(),
                 timeout,
             )
-            .await
-            {
+            .await;
+            let missed = with_load(&sh.loads, id, |l| {
+                l.in_flight = l.in_flight.saturating_sub(1);
+                match &answer {
+                    Ok(Some(_)) => {
+                        l.answered(points, started.elapsed());
+                        None
+                    }
+                    // no answer within the deadline (an immediate "nobody answered" is a
+                    // simulator that is gone or unreachable for a moment, not a miss)
+                    _ if started.elapsed() >= timeout.mul_f64(0.9) => {
+                        l.misses += 1;
+                        (l.misses >= MISSES).then_some(l.misses)
+                    }
+                    _ => None,
+                }
+            });
+            if let Some(m) = missed {
+                let why = format!(
+                    "simulator {id} missed {m} deadlines in a row (the last {:.1} s for {points} points); set aside for this run",
+                    timeout.as_secs_f64()
+                );
+                tracing::warn!(sim = id, "{why}");
+                sh.bad_sims.lock().await.insert(format!("{run}/{id}"), why);
+            }
+            match answer {
                 Ok(Some(b)) => match protocol::decode::<SimReply>(&b, "worker", "simulator") {
                     Ok(SimReply::Successors(v)) if v.len() == expected => {
                         return Ok((v, id.clone()))
@@ -792,7 +925,15 @@ async fn successors(
     }
 }
 
-async fn live_sims(session: &zenoh::Session, model: &str) -> Vec<(String, u32)> {
+/// A simulator alive now, as its token says: `ddabs/live/sim/<model>/<id>/<version>/<threads>`
+/// (a token without threads counts as one thread).
+struct LiveSim {
+    id: String,
+    version: u32,
+    threads: usize,
+}
+
+async fn live_sims(session: &zenoh::Session, model: &str) -> Vec<LiveSim> {
     let prefix = format!("{}/live/sim/{model}", keys::ROOT);
     let Ok(replies) = session
         .liveliness()
@@ -806,14 +947,23 @@ async fn live_sims(session: &zenoh::Session, model: &str) -> Vec<(String, u32)> 
     while let Ok(r) = replies.recv_async().await {
         if let Ok(s) = r.result() {
             let ch = bus::key_chunks(s.key_expr().as_str(), &prefix);
-            if ch.len() == 2 {
-                if let Ok(v) = ch[1].parse::<u32>() {
-                    out.push((ch[0].to_string(), v));
+            if ch.len() == 2 || ch.len() == 3 {
+                if let Ok(version) = ch[1].parse::<u32>() {
+                    let threads = ch
+                        .get(2)
+                        .and_then(|t| t.parse::<usize>().ok())
+                        .unwrap_or(1)
+                        .clamp(1, 4096);
+                    out.push(LiveSim {
+                        id: ch[0].to_string(),
+                        version,
+                        threads,
+                    });
                 }
             }
         }
     }
-    out.sort();
+    out.sort_by(|a, b| a.id.cmp(&b.id));
     out
 }
 

@@ -167,6 +167,8 @@ struct State {
     finished: bool,
     /// tasks done per worker
     workers: BTreeMap<String, u64>,
+    /// tasks whose accepted result came through each simulator
+    simulators: BTreeMap<String, u64>,
     alive: BTreeMap<String, bool>,
     /// threads each worker's token declares
     threads: HashMap<String, usize>,
@@ -578,6 +580,11 @@ impl BusCoordinator {
         lock(&self.state).workers.clone()
     }
 
+    /// Tasks whose accepted result came through each simulator so far.
+    pub fn simulator_tasks(&self) -> BTreeMap<String, u64> {
+        lock(&self.state).simulators.clone()
+    }
+
     /// Runs one phase: every task is done by some worker; `sink` gets each accepted result once.
     /// `units(task)` counts what the progress bar shows (pairs, batches); a Lipschitz result
     /// carries `batch_width` maxima per batch.
@@ -906,6 +913,9 @@ fn accept(
         p.took.0 += lease.issued.elapsed();
         p.took.1 += 1;
         *g.workers.entry(res.worker.clone()).or_default() += 1;
+        for s in &res.sims {
+            *g.simulators.entry(s.clone()).or_default() += 1;
+        }
         p.by[t] = Some((res.worker.clone(), res.sims.clone()));
         // an answer gives a struck worker its full share back
         g.strikes.remove(&res.worker);
@@ -1004,6 +1014,9 @@ fn audit_result(
     p.by[t] = Some((first.worker.clone(), first.sims.clone()));
     for w in [&first.worker, &res.worker] {
         *g.workers.entry(w.clone()).or_default() += 1;
+    }
+    for s in &first.sims {
+        *g.simulators.entry(s.clone()).or_default() += 1;
     }
     g.strikes.remove(&res.worker);
     let _ = tx.send((t, first));
@@ -1131,6 +1144,9 @@ fn decide(
     p.by[t] = Some((majority.worker.clone(), majority.sims.clone()));
     for w in [&majority.worker, &third.worker] {
         *g.workers.entry(w.clone()).or_default() += 1;
+    }
+    for s in &majority.sims {
+        *g.simulators.entry(s.clone()).or_default() += 1;
     }
     let _ = tx.send((t, majority));
 }
@@ -1362,6 +1378,10 @@ impl Executor for BusExecutor<'_> {
 
     fn audit(&self) -> crate::pipeline::report::AuditSummary {
         self.coord.audit_report()
+    }
+
+    fn simulators(&self) -> BTreeMap<String, u64> {
+        self.coord.simulator_tasks()
     }
 }
 

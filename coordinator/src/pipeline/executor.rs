@@ -31,6 +31,10 @@ pub trait Executor {
     ) -> Result<u64>;
     /// Tasks done per worker (empty in-process).
     fn workers(&self) -> BTreeMap<String, u64>;
+    /// Tasks whose results came through each simulator (empty in-process).
+    fn simulators(&self) -> BTreeMap<String, u64> {
+        BTreeMap::new()
+    }
     /// What the audit by replication did (in-process: nothing to audit).
     fn audit(&self) -> crate::pipeline::report::AuditSummary {
         crate::pipeline::report::AuditSummary {

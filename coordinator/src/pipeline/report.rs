@@ -54,6 +54,8 @@ pub struct Facts {
     pub nonfinite_detail: Option<String>,
     /// Tasks per worker.
     pub workers: BTreeMap<String, u64>,
+    /// Tasks per simulator.
+    pub simulators: BTreeMap<String, u64>,
     /// What the audit did.
     pub audit: AuditSummary,
     /// Seconds per phase.
@@ -127,6 +129,9 @@ pub struct Summary {
     pub non_finite_detail: Option<String>,
     /// Tasks done per worker (empty for an in-process run).
     pub workers: BTreeMap<String, u64>,
+    /// Tasks whose results came through each simulator (`in-process:<worker>` for a simulator
+    /// inside a worker; empty for an in-process run).
+    pub simulators: BTreeMap<String, u64>,
     /// The audit by replication (docs/security.md).
     pub audit: AuditSummary,
     /// Refinement: one entry per level run (`null` without `[refinement]`).
@@ -151,6 +156,7 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
         simulations,
         nonfinite_detail,
         workers,
+        simulators,
         audit,
         seconds,
         levels,
@@ -239,6 +245,7 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
             .count(),
         non_finite_detail: nonfinite_detail,
         workers,
+        simulators,
         audit,
         post_cells_median: (0..n_u)
             .map(|u| {

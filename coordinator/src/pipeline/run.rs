@@ -323,6 +323,7 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
             simulations: simulations + refined.simulations,
             nonfinite_detail,
             workers: exec.workers(),
+            simulators: exec.simulators(),
             audit: exec.audit(),
             seconds,
             levels: refined.levels,

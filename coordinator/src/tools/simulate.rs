@@ -330,7 +330,7 @@ impl BusSimulator {
                         if let Ok(s) = r.result() {
                             let rest = s.key_expr().as_str().strip_prefix(&prefix).unwrap_or("");
                             let ch: Vec<&str> = rest.trim_start_matches('/').split('/').collect();
-                            if ch.len() == 2
+                            if (ch.len() == 2 || ch.len() == 3)
                                 && ch[1] == ddabs_common::protocol::PROTOCOL_VERSION.to_string()
                             {
                                 ids.push(ch[0].to_string());
