@@ -190,12 +190,37 @@ pub fn check_file(text: &str) -> Result<FileSettings, String> {
     })
 }
 
-/// Opens a session for a role.
+/// Opens a session for a role. A client waits for its router as long as it takes (unless its
+/// configuration says otherwise) and says so: after 2 s, then every 10 s, naming the endpoints.
 pub async fn open(opts: &BusOptions) -> Result<zenoh::Session, BusError> {
     let c = config(opts)?;
-    zenoh::open(c)
-        .await
-        .map_err(|e| BusError::Open(e.to_string()))
+    // zenoh's open blocks its thread while it retries: on a task of its own, so that this one
+    // can speak meanwhile
+    let mut open = tokio::spawn(async move { zenoh::open(c).await });
+    let started = std::time::Instant::now();
+    let mut next = Duration::from_secs(2);
+    loop {
+        tokio::select! {
+            s = &mut open => {
+                return match s {
+                    Ok(s) => s.map_err(|e| BusError::Open(e.to_string())),
+                    Err(e) => Err(BusError::Open(format!("the opening task failed: {e}"))),
+                }
+            }
+            _ = tokio::time::sleep_until(tokio::time::Instant::from_std(started + next)) => {
+                let to = if opts.connect.is_empty() {
+                    "the endpoints of the Zenoh configuration".to_string()
+                } else {
+                    opts.connect.join(", ")
+                };
+                tracing::warn!(
+                    "still connecting to {to} after {} s: is a router or coordinator listening there (and does it let this node in)?",
+                    started.elapsed().as_secs()
+                );
+                next += Duration::from_secs(10);
+            }
+        }
+    }
 }
 
 /// A free TCP port on loopback (bound and released; the embedded run listens on it).

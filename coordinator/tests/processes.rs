@@ -590,6 +590,35 @@ fn two_simulators_both_serve_a_run() {
     same_as_embedded(&d, &example("dcdc-quick.toml"), &out);
 }
 
+/// Waiting is not silent: a worker (and a run) that connects to an endpoint nobody listens on
+/// says so, naming the endpoint (it used to wait for ever without a line).
+#[test]
+fn connecting_to_nobody_says_so() {
+    let _turn = serial();
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let mut w = spawn(&["worker", "--connect", &ep]);
+    wait_for_log(
+        &mut w,
+        &format!("still connecting to {ep}"),
+        Duration::from_secs(60),
+    );
+    let d = tmp("nobody");
+    let out = d.join("out");
+    let mut r = spawn(&[
+        "run",
+        &example("dcdc-quick.toml"),
+        "--connect",
+        &ep,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    wait_for_log(
+        &mut r,
+        &format!("still connecting to {ep}"),
+        Duration::from_secs(60),
+    );
+}
+
 fn python_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .parent()
