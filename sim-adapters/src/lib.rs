@@ -534,8 +534,53 @@ pub struct Model {
 /// Names of the built-in models.
 pub const BUILTIN: &[&str] = &["dcdc", "vehicle", "power3a3m"];
 
-/// Builds a built-in model by key, with an optional τ and model options.
+/// A simulator that spends a fixed CPU time on every successor (the benchmark option
+/// `cost_us`): it stands in for an expensive simulator; its successors are the inner model's.
+pub struct Costly {
+    inner: Box<dyn Simulator>,
+    cost: std::time::Duration,
+}
+
+impl Simulator for Costly {
+    fn info(&self) -> SystemInfo {
+        self.inner.info()
+    }
+
+    fn step(&self, x: &[f64], u: &[f64], w: &[f64], out: &mut [f64]) {
+        let t = std::time::Instant::now();
+        self.inner.step(x, u, w, out);
+        while t.elapsed() < self.cost {
+            std::hint::spin_loop();
+        }
+    }
+}
+
+/// The most CPU time `cost_us` may give one successor (µs).
+pub const MAX_COST_US: u64 = 1_000_000;
+
+/// Builds a built-in model by key, with an optional τ and model options. Every model also takes
+/// `cost_us` (benchmarks: each successor costs that much CPU time, the successors unchanged).
 pub fn builtin(name: &str, tau: Option<f64>, options: &toml::Table) -> Result<Model, SimError> {
+    let mut options = options.clone();
+    let cost = match options.remove("cost_us") {
+        None => None,
+        Some(toml::Value::Integer(v)) if v >= 1 && v as u64 <= MAX_COST_US => {
+            Some(std::time::Duration::from_micros(v as u64))
+        }
+        Some(v) => {
+            return Err(SimError::Config(format!(
+                "option `cost_us` must be an integer from 1 to {MAX_COST_US} (microseconds of CPU per successor), got {v}"
+            )))
+        }
+    };
+    let mut m = builtin_model(name, tau, &options)?;
+    if let Some(cost) = cost {
+        m.sim = Box::new(Costly { inner: m.sim, cost });
+    }
+    Ok(m)
+}
+
+fn builtin_model(name: &str, tau: Option<f64>, options: &toml::Table) -> Result<Model, SimError> {
     if let Some(t) = tau {
         if !(t.is_finite() && t > 0.0) {
             return Err(SimError::Config(format!("tau must be positive, got {t}")));
@@ -655,6 +700,26 @@ mod tests {
         let mut opts = toml::Table::new();
         opts.insert("bogus".into(), toml::Value::Integer(1));
         assert!(builtin("dcdc", None, &opts).is_err());
+    }
+
+    #[test]
+    fn cost_us_costs_time_and_changes_no_successor() {
+        let plain = builtin("vehicle", None, &toml::Table::new()).unwrap();
+        let opts: toml::Table = toml::from_str("cost_us = 2000").unwrap();
+        let costly = builtin("vehicle", None, &opts).unwrap();
+        let (x, u, w) = ([1.0, 2.0, 0.3], [0.5, 0.2], [0.0; 3]);
+        let (mut a, mut b) = ([0.0; 3], [0.0; 3]);
+        plain.sim.simulate(&x, &u, &w, &mut a).unwrap();
+        let t = std::time::Instant::now();
+        costly.sim.simulate(&x, &u, &w, &mut b).unwrap();
+        assert!(t.elapsed() >= std::time::Duration::from_micros(2000));
+        assert_eq!(a, b);
+        for bad in ["cost_us = 0", "cost_us = 2.5", "cost_us = 10000000"] {
+            assert!(
+                builtin("dcdc", None, &toml::from_str(bad).unwrap()).is_err(),
+                "{bad}"
+            );
+        }
     }
 
     #[test]
