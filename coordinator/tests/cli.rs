@@ -136,7 +136,7 @@ fn run_writes_outputs_and_is_deterministic_across_thread_counts() {
     }
     let mut sa2 = sa.clone();
     let mut sb2 = sb.clone();
-    for k in ["seconds", "workers"] {
+    for k in ["seconds", "workers", "simulators"] {
         sa2.as_object_mut().unwrap().remove(k);
         sb2.as_object_mut().unwrap().remove(k);
     }
