@@ -1104,8 +1104,11 @@ fn decide(
         majority.worker,
         third.worker
     );
-    g.audit.report.set_aside.push(odd.worker.clone());
-    g.audit.report.set_aside.extend(bad_sims.iter().cloned());
+    for name in std::iter::once(&odd.worker).chain(&bad_sims) {
+        if !g.audit.report.set_aside.contains(name) {
+            g.audit.report.set_aside.push(name.clone());
+        }
+    }
     g.banned_workers.insert(odd.worker.clone());
     g.banned_sims.extend(bad_sims.iter().cloned());
     let p = g.phase.as_mut().expect("a phase is running");
