@@ -191,14 +191,19 @@ fn same_outputs(a: &Path, b: &Path) {
     );
 }
 
-fn medium_config(dir: &Path) -> String {
-    // dcdc on a 100 x 100 grid: long enough to kill a worker half-way
-    let text = std::fs::read_to_string(example("dcdc-quick.toml"))
-        .unwrap()
-        .replace("eta = [0.05, 0.05]", "eta = [0.01, 0.01]");
-    let p = dir.join("medium.toml");
+/// `dir/name`: examples/dcdc-quick.toml as `edit` changes it; returns its path.
+fn quick_variant(dir: &Path, name: &str, edit: impl FnOnce(String) -> String) -> String {
+    let text = edit(std::fs::read_to_string(example("dcdc-quick.toml")).unwrap());
+    let p = dir.join(name);
     std::fs::write(&p, text).unwrap();
     p.display().to_string()
+}
+
+fn medium_config(dir: &Path) -> String {
+    // dcdc on a 100 x 100 grid: long enough to kill a worker half-way
+    quick_variant(dir, "medium.toml", |t| {
+        t.replace("eta = [0.05, 0.05]", "eta = [0.01, 0.01]")
+    })
 }
 
 #[test]
@@ -243,13 +248,10 @@ fn separate_processes_match_the_embedded_run() {
 fn a_simulator_off_by_a_little_is_caught_by_the_audit() {
     let _turn = serial();
     let d = tmp("audit");
-    let text =
-        std::fs::read_to_string(example("dcdc-quick.toml")).unwrap() + "\n[run]\naudit = 0.2\n";
-    let cfg = d.join("audited.toml");
-    std::fs::write(&cfg, text).unwrap();
+    let cfg = quick_variant(&d, "audited.toml", |t| t + "\n[run]\naudit = 0.2\n");
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let out = d.join("out");
-    let mut coord = start_coordinator(cfg.to_str().unwrap(), &ep, &out);
+    let mut coord = start_coordinator(&cfg, &ep, &out);
     let mut honest = spawn_logging(&["sim", "dcdc", "--connect", &ep, "--threads", "1"], "info");
     let mut wrong = spawn_logging(
         &[
@@ -453,12 +455,9 @@ fn assert_stops_with(o: &Output, out: &Path, needles: &[&str]) {
 fn a_simulator_answering_nan_for_every_sample_stops_the_run_at_the_bounds() {
     let _turn = serial();
     let given_l = |d: &Path| {
-        let text = std::fs::read_to_string(example("dcdc-quick.toml"))
-            .unwrap()
-            .replace("# value = 1.1 ", "value = 1.1 ");
-        let p = d.join("given-l.toml");
-        std::fs::write(&p, text).unwrap();
-        p.display().to_string()
+        quick_variant(d, "given-l.toml", |t| {
+            t.replace("# value = 1.1 ", "value = 1.1 ")
+        })
     };
     let (o, out, _dir) = run_config_with_sim("allnan-bounds", given_l, &[&["--fault", "all-nan"]]);
     assert_stops_with(
@@ -509,15 +508,12 @@ fn a_bad_simulator_next_to_a_good_one_is_routed_around() {
 
 /// dcdc-quick with another τ and integration steps than the model's defaults (0.5, 5).
 fn dcdc_tau_04(dir: &Path) -> String {
-    let text = std::fs::read_to_string(example("dcdc-quick.toml"))
-        .unwrap()
-        .replace(
+    quick_variant(dir, "tau04.toml", |t| {
+        t.replace(
             "simulator = \"dcdc\"",
             "simulator = \"dcdc\"\ntau = 0.4\noptions = { steps = 50 }",
-        );
-    let p = dir.join("tau04.toml");
-    std::fs::write(&p, text).unwrap();
-    p.display().to_string()
+        )
+    })
 }
 
 /// `ddabs sim dcdc` serves the τ and options the run asks for (it used to answer with its own
@@ -1363,11 +1359,8 @@ fn a_worker_that_takes_tasks_and_never_answers_delays_the_run_little() {
 fn a_wrong_worker_is_outvoted_set_aside_and_its_tasks_done_again() {
     let _turn = serial();
     let d = tmp("outvoted");
-    let text =
-        std::fs::read_to_string(example("dcdc-quick.toml")).unwrap() + "\n[run]\naudit = 1\n";
-    let cfg = d.join("audited.toml");
-    std::fs::write(&cfg, text).unwrap();
-    let cfg = cfg.to_str().unwrap();
+    let cfg = quick_variant(&d, "audited.toml", |t| t + "\n[run]\naudit = 1\n");
+    let cfg = cfg.as_str();
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let out = d.join("out");
     let mut coord = start_coordinator(cfg, &ep, &out);
