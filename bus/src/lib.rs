@@ -20,6 +20,9 @@ pub enum BusError {
     /// A declaration or query failed.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// What the node waited for did not come within `--connect-timeout`.
+    #[error("{0}")]
+    Timeout(String),
 }
 
 /// How a role joins the bus.
@@ -32,6 +35,66 @@ pub struct BusOptions {
     /// A full Zenoh JSON5 configuration (routers, TLS, access control); `listen`/`connect` are
     /// added to it.
     pub config_file: Option<PathBuf>,
+    /// Give up (with [`BusError::Timeout`]) when the endpoint, or what the node waits for on the
+    /// bus (a coordinator, a worker, a simulator), is not there within this time; `None` waits
+    /// and says so every few seconds.
+    pub connect_timeout: Option<Duration>,
+}
+
+impl BusOptions {
+    /// Where this node connects (or listens), for messages.
+    pub fn where_(&self) -> String {
+        match (self.connect.is_empty(), self.listen.is_empty()) {
+            (false, _) => self.connect.join(", "),
+            (true, false) => format!("listening on {}", self.listen.join(", ")),
+            (true, true) => "the endpoints of the Zenoh configuration".to_string(),
+        }
+    }
+}
+
+/// Says every few seconds that a node still waits for something, and gives up after a timeout.
+#[derive(Debug)]
+pub struct Waiting {
+    since: std::time::Instant,
+    next: Duration,
+    timeout: Option<Duration>,
+}
+
+impl Waiting {
+    /// Starts waiting now (`timeout`: `--connect-timeout`).
+    pub fn new(timeout: Option<Duration>) -> Waiting {
+        Waiting {
+            since: std::time::Instant::now(),
+            next: Duration::from_secs(2),
+            timeout,
+        }
+    }
+
+    /// Seconds waited so far.
+    pub fn seconds(&self) -> u64 {
+        self.since.elapsed().as_secs()
+    }
+
+    /// Called while still waiting for `what` (e.g. "a coordinator on tcp/…"): logs
+    /// "still waiting for WHAT after N s" after 2 s and then every 10 s, and returns the error to
+    /// give up with once the timeout has passed.
+    pub fn tick(&mut self, what: &str) -> Result<(), BusError> {
+        let waited = self.since.elapsed();
+        if let Some(t) = self.timeout {
+            if waited >= t {
+                return Err(BusError::Timeout(format!(
+                    "gave up waiting for {what} after {} s (--connect-timeout {})",
+                    waited.as_secs(),
+                    t.as_secs()
+                )));
+            }
+        }
+        if waited >= self.next {
+            tracing::warn!("still waiting for {what} after {} s", waited.as_secs());
+            self.next = waited + Duration::from_secs(10);
+        }
+        Ok(())
+    }
 }
 
 fn json_list(v: &[String]) -> String {
@@ -199,7 +262,16 @@ pub async fn open(opts: &BusOptions) -> Result<zenoh::Session, BusError> {
     let mut open = tokio::spawn(async move { zenoh::open(c).await });
     let started = std::time::Instant::now();
     let mut next = Duration::from_secs(2);
+    let to = if opts.connect.is_empty() {
+        "the endpoints of the Zenoh configuration".to_string()
+    } else {
+        opts.connect.join(", ")
+    };
     loop {
+        let wake = match opts.connect_timeout {
+            Some(t) => next.min(t),
+            None => next,
+        };
         tokio::select! {
             s = &mut open => {
                 return match s {
@@ -207,17 +279,23 @@ pub async fn open(opts: &BusOptions) -> Result<zenoh::Session, BusError> {
                     Err(e) => Err(BusError::Open(format!("the opening task failed: {e}"))),
                 }
             }
-            _ = tokio::time::sleep_until(tokio::time::Instant::from_std(started + next)) => {
-                let to = if opts.connect.is_empty() {
-                    "the endpoints of the Zenoh configuration".to_string()
-                } else {
-                    opts.connect.join(", ")
-                };
-                tracing::warn!(
-                    "still connecting to {to} after {} s: is a router or coordinator listening there (and does it let this node in)?",
-                    started.elapsed().as_secs()
-                );
-                next += Duration::from_secs(10);
+            _ = tokio::time::sleep_until(tokio::time::Instant::from_std(started + wake)) => {
+                let waited = started.elapsed();
+                if let Some(t) = opts.connect_timeout.filter(|t| waited >= *t) {
+                    open.abort();
+                    return Err(BusError::Timeout(format!(
+                        "could not connect to {to} within {} s (--connect-timeout): is a router or coordinator \
+                         listening there (and does it let this node in)?",
+                        t.as_secs()
+                    )));
+                }
+                if waited >= next {
+                    tracing::warn!(
+                        "still connecting to {to} after {} s: is a router or coordinator listening there (and does it let this node in)?",
+                        waited.as_secs()
+                    );
+                    next += Duration::from_secs(10);
+                }
             }
         }
     }
@@ -343,6 +421,7 @@ mod tests {
             listen: Vec::new(),
             connect: vec!["tcp/127.0.0.1:1".into()],
             config_file: Some(f.clone()),
+            ..Default::default()
         };
         let c = config(&opts).unwrap();
         assert_eq!(c.get_json("mode").unwrap(), "\"client\"");

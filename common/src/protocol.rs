@@ -235,7 +235,7 @@ impl Validate for WorkRequest {
 }
 
 /// What a task asks for.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum TaskKind {
     /// Growth bounds of these (cell, input) pairs.
     Bounds {

@@ -136,7 +136,7 @@ fn run_writes_outputs_and_is_deterministic_across_thread_counts() {
     }
     let mut sa2 = sa.clone();
     let mut sb2 = sb.clone();
-    for k in ["seconds", "workers", "simulators"] {
+    for k in ["seconds", "workers", "simulators", "resumed"] {
         sa2.as_object_mut().unwrap().remove(k);
         sb2.as_object_mut().unwrap().remove(k);
     }
@@ -1378,4 +1378,89 @@ fn a_recording_that_does_not_match_its_digests_is_refused() {
     let o = replay(&changed, "digest-file-out");
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     assert!(stderr(&o).contains("inprocess.mcap"), "{}", stderr(&o));
+}
+
+#[test]
+fn a_finished_run_resumed_reuses_every_result_and_refuses_what_it_cannot_resume() {
+    let d = tmp("resume");
+    let out = d.join("out");
+    let o = ddabs(&[
+        "run",
+        &example("dcdc-quick.toml"),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let first = common::summary(&out);
+    let scs = std::fs::read(out.join("controller.scs")).unwrap();
+    let o = ddabs(&[
+        "run",
+        &example("dcdc-quick.toml"),
+        "--out",
+        out.to_str().unwrap(),
+        "--resume",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let again = common::summary(&out);
+    assert_eq!(std::fs::read(out.join("controller.scs")).unwrap(), scs);
+    assert_eq!(again["simulations_done"], first["simulations_done"]);
+    assert_eq!(
+        again["resumed"]["simulations_saved"],
+        first["simulations_done"]
+    );
+    assert_eq!(first["resumed"]["tasks"], 0);
+    // the recording was continued, not replaced: it still replays
+    let o = ddabs(&[
+        "replay",
+        out.join("recording").to_str().unwrap(),
+        "--out",
+        d.join("replay").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(std::fs::read(d.join("replay/controller.scs")).unwrap(), scs);
+    // what differs is named; nothing to resume and --in-process are refused with the reason
+    let o = ddabs(&[
+        "run",
+        &example("dcdc-quick.toml"),
+        "--out",
+        out.to_str().unwrap(),
+        "--resume",
+        "--record",
+        "bounds",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("--record samples in the journal, bounds now"),
+        "{}",
+        stderr(&o)
+    );
+    let o = ddabs(&[
+        "run",
+        &example("dcdc.toml"),
+        "--out",
+        out.to_str().unwrap(),
+        "--resume",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("the configuration ("), "{}", stderr(&o));
+    let empty = d.join("empty");
+    let o = ddabs(&[
+        "run",
+        &example("dcdc-quick.toml"),
+        "--out",
+        empty.to_str().unwrap(),
+        "--resume",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("--resume needs it"), "{}", stderr(&o));
+    let o = ddabs(&[
+        "run",
+        &example("dcdc-quick.toml"),
+        "--out",
+        empty.to_str().unwrap(),
+        "--resume",
+        "--in-process",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("keeps no journal"), "{}", stderr(&o));
 }

@@ -49,13 +49,13 @@ fn sha256(p: &Path) -> String {
 }
 
 /// `v` without the keys that may differ between runs (`seconds`, and who did the work:
-/// `workers`, `simulators`, `audit`), at every depth.
+/// `workers`, `simulators`, `audit`, `resumed`), at every depth.
 fn stable(v: &Value) -> Value {
     match v {
         Value::Object(m) => Value::Object(
             m.iter()
                 .filter(|(k, _)| {
-                    !["seconds", "workers", "simulators", "audit"].contains(&k.as_str())
+                    !["seconds", "workers", "simulators", "audit", "resumed"].contains(&k.as_str())
                 })
                 .map(|(k, v)| (k.clone(), stable(v)))
                 .collect(),

@@ -182,12 +182,13 @@ fn same_outputs(a: &Path, b: &Path) {
         o.remove("workers");
         o.remove("simulators");
         o.remove("audit");
+        o.remove("resumed");
         v
     };
     assert_eq!(
         strip(a),
         strip(b),
-        "summary.json differs beyond seconds, workers, simulators and audit"
+        "summary.json differs beyond seconds, workers, simulators, audit and resumed"
     );
 }
 
@@ -382,6 +383,99 @@ fn a_worker_killed_half_way_changes_nothing() {
         })
         .count();
     assert_eq!(files, 2, "one recording file per worker");
+}
+
+#[test]
+fn a_coordinator_killed_half_way_is_resumed_with_identical_outputs() {
+    let _turn = serial();
+    let d = tmp("resume");
+    let cfg = medium_config(&d);
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let out = d.join("bus");
+    let out_arg = out.to_str().unwrap();
+    let rec = d.join("worker-recordings");
+    let rec_arg = rec.to_str().unwrap();
+    let mut coord = start_coordinator(&cfg, &ep, &out);
+    let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
+    // half-way without timing: a worker that stops after 60 of the run's 279 tasks, then the
+    // coordinator waits for another one
+    let mut first = spawn(&[
+        "worker",
+        "--connect",
+        &ep,
+        "--threads",
+        "1",
+        "--slots",
+        "1",
+        "--max-tasks",
+        "60",
+        "--record-dir",
+        rec_arg,
+    ]);
+    let o = wait(&mut first, Duration::from_secs(300));
+    assert_ok(&o, "worker stopping after 60 tasks");
+    assert!(
+        coord.0.try_wait().unwrap().is_none(),
+        "the run finished with 60 tasks"
+    );
+    coord.0.kill().unwrap(); // SIGKILL
+    let _ = coord.0.wait();
+    let run_before = std::fs::read_to_string(out.join("recording/manifest.json")).unwrap();
+    // a resume under another seed or configuration is refused, naming what differs
+    let o = Command::new(bin())
+        .args(["coordinator", &cfg, "--listen", &ep, "--out", out_arg])
+        .args(["--resume", "--seed", "7"])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("the seed (1 in the journal, 7 now)"), "{err}");
+    let mut coord = spawn(&[
+        "coordinator",
+        &cfg,
+        "--listen",
+        &ep,
+        "--out",
+        out_arg,
+        "--resume",
+    ]);
+    let mut second = spawn(&[
+        "worker",
+        "--connect",
+        &ep,
+        "--threads",
+        "2",
+        "--record-dir",
+        rec_arg,
+    ]);
+    let o = wait(&mut coord, Duration::from_secs(300));
+    assert_ok(&o, "resumed coordinator");
+    unsafe { libc::kill(second.0.id() as i32, libc::SIGINT) };
+    assert_ok(&wait(&mut second, Duration::from_secs(30)), "second worker");
+    let s = common::summary(&out);
+    let resumed = &s["resumed"];
+    let tasks = resumed["tasks"].as_u64().unwrap();
+    // 60 done; the audit may hold a first result that died with the coordinator
+    assert!((50..=60).contains(&tasks), "{resumed}");
+    assert!(
+        resumed["simulations_saved"].as_u64().unwrap() > 400_000,
+        "{resumed}"
+    );
+    // the same run: same id, one folder of worker files
+    let run_id = |m: &str| {
+        let v: serde_json::Value = serde_json::from_str(m).unwrap();
+        v["run"].as_str().unwrap().to_string()
+    };
+    let run_after = std::fs::read_to_string(out.join("recording/manifest.json")).unwrap();
+    assert_eq!(run_id(&run_before), run_id(&run_after));
+    assert_eq!(std::fs::read_dir(&rec).unwrap().count(), 1);
+    // outputs and simulations_done are those of an undisturbed run
+    same_as_embedded(&d, &cfg, &out);
+    assert_eq!(
+        s["simulations_done"],
+        common::summary(&d.join("embedded"))["simulations_done"]
+    );
 }
 
 fn run_with_sim(tag: &str, sims: &[&[&str]]) -> (Output, PathBuf, Tmp) {
@@ -615,6 +709,44 @@ fn connecting_to_nobody_says_so() {
     );
 }
 
+/// `--connect-timeout` makes a node give up, with exit 1 and what it waited for: the endpoint,
+/// a coordinator, a worker.
+#[test]
+fn connect_timeout_gives_up_naming_what_was_missing() {
+    let _turn = serial();
+    let gives_up = |p: &mut Proc, needle: &str| {
+        let o = wait(p, Duration::from_secs(120));
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{err}");
+        assert!(err.contains(needle), "{needle:?} not in: {err}");
+    };
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let mut w = spawn(&["worker", "--connect", &ep, "--connect-timeout", "2"]);
+    gives_up(&mut w, &format!("could not connect to {ep} within 2 s"));
+    // a router with nobody else: the worker waits for a coordinator, the coordinator for a worker
+    let _router = spawn(&["router", "--listen", &ep]);
+    let mut w = spawn(&["worker", "--connect", &ep, "--connect-timeout", "4"]);
+    gives_up(
+        &mut w,
+        &format!("gave up waiting for a coordinator (a run to serve) on {ep}"),
+    );
+    let d = tmp("patience");
+    let mut c = spawn(&[
+        "coordinator",
+        &example("dcdc-quick.toml"),
+        "--connect",
+        &ep,
+        "--out",
+        d.join("out").to_str().unwrap(),
+        "--connect-timeout",
+        "5",
+    ]);
+    gives_up(
+        &mut c,
+        "gave up waiting for a worker (`ddabs worker --connect",
+    );
+}
+
 fn python_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .parent()
@@ -831,7 +963,7 @@ fn forge_results(ep: &str, stop: std::sync::Arc<std::sync::atomic::AtomicBool>) 
         let session = ddabs_bus::open(&ddabs_bus::BusOptions {
             listen: Vec::new(),
             connect: vec![ep.to_string()],
-            config_file: None,
+            ..Default::default()
         })
         .await
         .unwrap();
@@ -1288,7 +1420,7 @@ fn a_worker_that_takes_tasks_and_never_answers_delays_the_run_little() {
                 let session = ddabs_bus::open(&ddabs_bus::BusOptions {
                     listen: Vec::new(),
                     connect: vec![ep],
-                    config_file: None,
+                    ..Default::default()
                 })
                 .await
                 .unwrap();

@@ -46,6 +46,11 @@ pub struct WorkerOptions {
     pub record: RecordTarget,
     /// Tests only: corrupt every result (a wrong worker that looks right).
     pub fault: Option<WorkerFault>,
+    /// Give up (exit) when no coordinator, or no simulator a task needs, is there within this
+    /// time (`--connect-timeout`); `None` waits, saying so every few seconds.
+    pub connect_timeout: Option<Duration>,
+    /// Where the worker is connected, for messages about what it waits for.
+    pub endpoint: String,
 }
 
 /// Faults a test worker injects into its results (for tests of the audit).
@@ -208,6 +213,10 @@ struct Shared {
     recorders: std::sync::Mutex<HashMap<String, ddabs_recordings::Writer>>,
     /// runs with a recording file whose coordinator token is missing, since when
     missing: std::sync::Mutex<HashMap<String, std::time::Instant>>,
+    /// when a slot last saw a run to serve
+    last_run: std::sync::Mutex<std::time::Instant>,
+    /// why the worker gives up (a wait longer than `--connect-timeout`)
+    gave_up: std::sync::Mutex<Option<String>>,
 }
 
 /// How long a run's coordinator token must be missing before the run's recording file is
@@ -317,6 +326,8 @@ pub async fn run_worker(
         done_tasks: std::sync::atomic::AtomicU64::new(0),
         recorders: std::sync::Mutex::new(HashMap::new()),
         missing: std::sync::Mutex::new(HashMap::new()),
+        last_run: std::sync::Mutex::new(std::time::Instant::now()),
+        gave_up: std::sync::Mutex::new(None),
     });
     let mut slots = Vec::new();
     for _ in 0..opts.slots.max(1) {
@@ -325,17 +336,55 @@ pub async fn run_worker(
     }
     tokio::pin!(stop);
     let all = futures_join(slots);
-    tokio::select! {
-        _ = &mut stop => {},
-        _ = all => {},
-    }
+    let why = tokio::select! {
+        _ = &mut stop => None,
+        _ = all => None,
+        e = watch_waiting(&shared) => Some(e),
+    };
     shared.finish_all_recordings();
     tracing::info!(
         id = shared.id,
         tasks = shared.done_tasks.load(std::sync::atomic::Ordering::Relaxed),
         "worker stopped"
     );
-    Ok(())
+    match why {
+        Some(e) => Err(e),
+        None => Ok(()),
+    }
+}
+
+/// Says, every few seconds, that the worker waits for a coordinator (no run to serve), and
+/// returns the error to give up with after `--connect-timeout` (or when a task gave up waiting
+/// for a simulator).
+async fn watch_waiting(sh: &Shared) -> BusError {
+    let mut waiting: Option<bus::Waiting> = None;
+    loop {
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        if let Some(why) = sh.gave_up.lock().unwrap_or_else(|p| p.into_inner()).take() {
+            return BusError::Timeout(why);
+        }
+        let idle = sh
+            .last_run
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .elapsed();
+        if idle < Duration::from_secs(3) {
+            waiting = None;
+            continue;
+        }
+        let w = waiting.get_or_insert_with(|| bus::Waiting::new(sh.opts.connect_timeout));
+        let what = match &sh.opts.runs {
+            Some(r) => format!(
+                "the coordinator of run {} on {}",
+                r.join(", "),
+                sh.opts.endpoint
+            ),
+            None => format!("a coordinator (a run to serve) on {}", sh.opts.endpoint),
+        };
+        if let Err(e) = w.tick(&what) {
+            return e;
+        }
+    }
 }
 
 async fn futures_join(handles: Vec<tokio::task::JoinHandle<()>>) {
@@ -381,6 +430,9 @@ async fn slot_loop(sh: Arc<Shared>) {
         let mut runs = live_runs(&sh.session).await;
         if let Some(only) = &sh.opts.runs {
             runs.retain(|r| only.contains(r));
+        }
+        if !runs.is_empty() {
+            *sh.last_run.lock().unwrap_or_else(|p| p.into_inner()) = std::time::Instant::now();
         }
         // a run whose coordinator is gone is over: close its recording file properly (after
         // RUN_GONE without its token: a link that drops and re-opens hides it for a moment)
@@ -771,6 +823,8 @@ async fn successors(
     let bytes = protocol::encode(&req);
     let mut wait = Duration::from_millis(100);
     let mut errors: Vec<String> = Vec::new();
+    let mut waiting = bus::Waiting::new(sh.opts.connect_timeout);
+    let mut said = false;
     loop {
         let sims = live_sims(&sh.session, &params.model).await;
         let bad = sh.bad_sims.lock().await.clone();
@@ -805,11 +859,19 @@ async fn successors(
                     }
                 ));
             }
-            tracing::warn!(
-                model = params.model,
-                "waiting for a simulator of model `{}`",
-                params.model
+            let what = format!(
+                "a simulator of model `{}` on {}",
+                params.model, sh.opts.endpoint
             );
+            if !said {
+                said = true;
+                tracing::warn!("waiting for {what}");
+            }
+            if let Err(e) = waiting.tick(&what) {
+                let e = e.to_string();
+                *sh.gave_up.lock().unwrap_or_else(|p| p.into_inner()) = Some(e.clone());
+                return Err(e);
+            }
             tokio::time::sleep(wait).await;
             wait = (wait * 2).min(Duration::from_secs(5));
             if !live_runs(&sh.session).await.iter().any(|r| r == run) {

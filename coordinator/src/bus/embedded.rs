@@ -2,13 +2,14 @@
 //! the coordinator, K workers and the built-in simulator in one process, talking over real Zenoh
 //! sessions on loopback.
 
-use crate::bus::scheduler::{BusCoordinator, BusExecutor, DEFAULT_LEASE};
+use crate::bus::journal::{self, Header, Journal};
+use crate::bus::scheduler::{BusCoordinator, BusExecutor, ResumeFilter, DEFAULT_LEASE};
 use crate::pipeline::report::RunOutput;
 use crate::pipeline::run::{run_with, write_manifest, RunOptions};
 use anyhow::{Context, Result};
 use ddabs_bus::{self as bus, BusOptions};
 use ddabs_common::config::Resolved;
-use ddabs_common::protocol::keys;
+use ddabs_common::protocol::{keys, TaskKind};
 use ddabs_sim_adapters::BUILTIN;
 use ddabs_worker::node::{run_worker, RecordTarget, WorkerOptions};
 use std::sync::Arc;
@@ -75,11 +76,174 @@ pub fn check_recording_matches(r: &Resolved, seed: u64, dir: &std::path::Path) -
     Ok(())
 }
 
+/// The run's journal: a new one, or the one `--resume` continues.
+struct JournalPlan {
+    /// The run id (a resumed run keeps its own).
+    run: String,
+    dir: Option<std::path::PathBuf>,
+    header: Option<Header>,
+    /// what `--resume` found
+    found: Option<journal::Contents>,
+    filter: Option<ResumeFilter>,
+}
+
+impl JournalPlan {
+    fn new(r: &Resolved, opts: &RunOptions) -> Result<JournalPlan> {
+        let Some(dir) = opts.journal.clone() else {
+            if opts.resume {
+                anyhow::bail!("--resume needs the output folder of the run (--out)");
+            }
+            return Ok(JournalPlan {
+                run: run_id(),
+                dir: None,
+                header: None,
+                found: None,
+                filter: None,
+            });
+        };
+        let mut header = Header {
+            run: String::new(),
+            config: r.text.clone(),
+            seed: opts.seed.unwrap_or(r.config.seed),
+            record: match &opts.record {
+                None => "none",
+                Some(s) if s.samples => "samples",
+                Some(_) => "bounds",
+            }
+            .to_string(),
+            software: format!("ddabs {}", env!("CARGO_PKG_VERSION")),
+        };
+        if !opts.resume {
+            if let Ok(c) = Journal::read(&dir) {
+                if !c.finished {
+                    tracing::warn!(
+                        "{} held the journal of run {}, which did not finish; this run starts over and replaces                          it (--resume would have continued it)",
+                        Journal::path_in(&dir).display(),
+                        c.header.run
+                    );
+                }
+            }
+            header.run = run_id();
+            return Ok(JournalPlan {
+                run: header.run.clone(),
+                dir: Some(dir),
+                header: Some(header),
+                found: None,
+                filter: None,
+            });
+        }
+        let c = Journal::read(&dir).context("--resume")?;
+        header.run = c.header.run.clone();
+        let diffs = journal::differences(&c.header, &header);
+        if !diffs.is_empty() {
+            anyhow::bail!(
+                "--resume: the run in {} differs from this one in {}; resume it with its own configuration, seed and                  --record, or start a new run without --resume",
+                dir.display(),
+                diffs.join("; ")
+            );
+        }
+        if c.torn > 0 {
+            tracing::warn!(
+                bytes = c.torn,
+                "the journal's last entry was cut short (the coordinator died while writing it); it is dropped"
+            );
+        }
+        let filter = match &opts.record {
+            Some(spec) => Some(recorded_tasks(std::path::Path::new(&spec.dir))?),
+            None => None,
+        };
+        tracing::info!(
+            run = c.header.run,
+            results = c.results.len(),
+            finished = c.finished,
+            "resuming from {}",
+            Journal::path_in(&dir).display()
+        );
+        Ok(JournalPlan {
+            run: c.header.run.clone(),
+            dir: Some(dir),
+            header: Some(header),
+            found: Some(c),
+            filter,
+        })
+    }
+
+    /// Opens the journal and hands it (and what it held) to the coordinator.
+    fn start(self, coord: &BusCoordinator) -> Result<()> {
+        let (Some(dir), Some(header)) = (self.dir, self.header) else {
+            return Ok(());
+        };
+        match self.found {
+            Some(c) => {
+                let j = Journal::resume(&dir, &c)?;
+                coord.set_journal(j, c.results, self.filter);
+            }
+            None => coord.set_journal(Journal::create(&dir, header)?, Default::default(), None),
+        }
+        Ok(())
+    }
+}
+
+/// The tasks complete in the recording folder `dir` and the workers that wrote there.
+fn recorded_tasks(dir: &std::path::Path) -> Result<ResumeFilter> {
+    let mut f = ResumeFilter::default();
+    if !dir.exists() {
+        return Ok(f);
+    }
+    for path in ddabs_recordings::files(dir)? {
+        // a worker's file is named by its id (`worker-<pid>-<n>-<hex>`, `-<k>` added when the
+        // name was taken): a file cut short before its first task still names its worker
+        if let Some(stem) = path.file_stem().and_then(|s| s.to_str()) {
+            let id: Vec<&str> = stem.split('-').take(4).collect();
+            f.local_workers.insert(id.join("-"));
+        }
+        let (rep, _) = ddabs_recordings::read_completed(&path, |t, _| {
+            f.local_workers.insert(t.worker.clone());
+            let kind = match (t.kind.as_str(), t.batches) {
+                ("lipschitz", Some((input, from, to))) => TaskKind::Lipschitz { input, from, to },
+                _ => TaskKind::Bounds {
+                    pairs: t.pairs.clone(),
+                },
+            };
+            f.complete.insert((t.revision, kind));
+            Ok(())
+        })?;
+        if let Some(e) = rep.error {
+            tracing::info!(
+                file = %path.display(),
+                "read up to where the file is cut short ({e}); the tasks after it are sampled again"
+            );
+        }
+    }
+    Ok(f)
+}
+
+/// A tokio runtime for the bus roles, shut down with a time limit when dropped: a session that
+/// is still opening blocks one of its threads (Zenoh retries inside), and a plain drop would wait
+/// for it for ever, after `--connect-timeout` gave up too.
+pub struct Rt(Option<tokio::runtime::Runtime>);
+
+impl std::ops::Deref for Rt {
+    type Target = tokio::runtime::Runtime;
+    fn deref(&self) -> &tokio::runtime::Runtime {
+        self.0.as_ref().expect("taken only on drop")
+    }
+}
+
+impl Drop for Rt {
+    fn drop(&mut self) {
+        if let Some(rt) = self.0.take() {
+            rt.shutdown_timeout(Duration::from_secs(2));
+        }
+    }
+}
+
 /// A tokio runtime for the bus roles.
-pub fn runtime() -> Result<tokio::runtime::Runtime> {
+pub fn runtime() -> Result<Rt> {
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
+        .map(|rt| Rt(Some(rt)))
         .context("starting the async runtime")
 }
 
@@ -133,7 +297,8 @@ pub fn run_on_bus(
         bus_opts.connect.clone()
     };
     let (stop_tx, stop_rx) = watch::channel(false);
-    let run = run_id();
+    let journal = JournalPlan::new(r, opts)?;
+    let run = journal.run.clone();
     let mut handles = Vec::new();
     let recorded = match &emb.samples_from {
         Some(dir) => {
@@ -154,6 +319,7 @@ pub fn run_on_bus(
         let node_opts = BusOptions {
             listen: Vec::new(),
             connect: endpoint.clone(),
+            connect_timeout: bus_opts.connect_timeout,
             config_file: if standalone {
                 None
             } else {
@@ -207,6 +373,8 @@ pub fn run_on_bus(
                     samples_from: recorded.clone(),
                     runs: Some(vec![run.clone()]),
                     fault: None,
+                    connect_timeout: bus_opts.connect_timeout,
+                    endpoint: endpoint.join(", "),
                     // nothing is recorded without a spec; the folder is then never made
                     record: RecordTarget::Exact(
                         opts.record
@@ -225,7 +393,9 @@ pub fn run_on_bus(
             }
         }
     }
-    let coord = rt.block_on(BusCoordinator::start(session, run, DEFAULT_LEASE))?;
+    let mut coord = rt.block_on(BusCoordinator::start(session, run, DEFAULT_LEASE))?;
+    coord.connect_timeout = bus_opts.connect_timeout;
+    coord.endpoint = endpoint.join(", ");
     tracing::info!(
         run = coord.run,
         endpoints = endpoint.join(", "),
@@ -250,8 +420,12 @@ pub fn run_on_bus(
         trusted.then(|| "every worker and simulator runs inside this process".to_string()),
     );
     let run = exec.coord.run.clone();
+    journal.start(&exec.coord)?;
     write_manifest(r, opts, &run, None)?;
     let out = run_with(r, opts, &mut exec);
+    if out.is_ok() {
+        exec.coord.finish_journal()?;
+    }
     let BusExecutor { coord, .. } = exec;
     rt.block_on(coord.finish());
     let _ = stop_tx.send(true);
@@ -260,7 +434,7 @@ pub fn run_on_bus(
             let _ = tokio::time::timeout(Duration::from_secs(5), h).await;
         }
     });
-    rt.shutdown_timeout(Duration::from_secs(2));
+    drop(rt);
     let out = out?;
     write_manifest(r, opts, &run, Some(&out))?;
     Ok(out)

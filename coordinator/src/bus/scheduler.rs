@@ -2,6 +2,7 @@
 //! more often), tracks leases and worker liveliness, re-issues lost tasks, ignores late and
 //! duplicate results, and feeds accepted results to the run in task order-independent form.
 
+use crate::bus::journal::{self, Entry, Journal, Journaled, TaskKey};
 use crate::pipeline::estimate::Estimation;
 use crate::pipeline::executor::Executor;
 use anyhow::{anyhow, bail, Result};
@@ -52,6 +53,8 @@ struct Phase {
     disputed: HashMap<usize, (TaskResult, TaskResult)>,
     /// the worker and simulators of each task's accepted result
     by: Vec<Option<(String, Vec<String>)>>,
+    /// each task's key in the journal (empty: not journaled)
+    keys: Vec<TaskKey>,
 }
 
 impl Phase {
@@ -184,6 +187,33 @@ struct State {
     contributed: std::collections::HashSet<String>,
     /// simulators alive now (from their tokens)
     live_sims: std::collections::BTreeSet<String>,
+    /// where accepted results go before their worker hears `Accepted`
+    journal: Option<Journal>,
+    /// results of an earlier coordinator of this run, by task key (`--resume`)
+    resume: HashMap<TaskKey, Journaled>,
+    /// which of them a local recording must also hold
+    resume_filter: Option<ResumeFilter>,
+    /// what resuming saved
+    resumed: crate::pipeline::report::ResumeSummary,
+}
+
+/// The tasks a recording in the output folder holds complete, and the workers that wrote it:
+/// a journaled result of one of those workers is taken only when its task is complete in the
+/// recording (a killed `ddabs run` loses the last part of its workers' files; those tasks are
+/// sampled again so that the recording stays whole).
+#[derive(Clone, Debug, Default)]
+pub struct ResumeFilter {
+    /// Workers with a file in the recording.
+    pub local_workers: std::collections::HashSet<String>,
+    /// (revision, task) of every task complete in it.
+    pub complete: std::collections::HashSet<(u32, TaskKind)>,
+}
+
+impl ResumeFilter {
+    fn allows(&self, j: &Journaled) -> bool {
+        !self.local_workers.contains(&j.worker)
+            || self.complete.contains(&(j.revision, j.kind.clone()))
+    }
 }
 
 /// The audit's settings and counts (docs/security.md).
@@ -233,6 +263,80 @@ impl State {
                 tracing::warn!("{}", msg());
             }
         }
+    }
+}
+
+impl State {
+    /// Journals `res`, the accepted result of task `t` of the running phase (an undo takes back
+    /// the task's result); an error when the journal cannot be written.
+    fn journal(&mut self, t: usize, res: &TaskResult) -> Result<(), String> {
+        let (Some(j), Some(p)) = (self.journal.as_mut(), self.phase.as_ref()) else {
+            return Ok(());
+        };
+        let Some(key) = p.keys.get(t) else {
+            return Ok(());
+        };
+        let entry = match (&res.body, res.worker.as_str()) {
+            (ResultBody::Failed { .. }, _) | (_, AUDIT) => return Ok(()),
+            (_, UNDO) => Entry::Undo { key: *key },
+            (body, _) => Entry::Result {
+                key: *key,
+                revision: p.revision,
+                kind: p.tasks[t].clone(),
+                worker: res.worker.clone(),
+                simulations: res.simulations,
+                body: body.clone(),
+            },
+        };
+        j.append(&entry).map_err(|e| format!("{e:#}"))
+    }
+
+    /// `res` journaled, or, when the journal cannot be written, a failure that stops the run.
+    fn journaled(&mut self, t: usize, res: TaskResult) -> TaskResult {
+        match self.journal(t, &res) {
+            Ok(()) => res,
+            Err(message) => {
+                tracing::error!("{message}");
+                TaskResult {
+                    worker: AUDIT.to_string(),
+                    body: ResultBody::Failed {
+                        message: format!(
+                            "{message}; the run stops (no accepted result may be lost)"
+                        ),
+                        fatal: true,
+                    },
+                    ..res
+                }
+            }
+        }
+    }
+
+    /// Marks the tasks of the new phase whose results an earlier coordinator of this run
+    /// journaled as done, and returns them.
+    fn take_resumed(&mut self) -> Vec<(usize, Journaled)> {
+        let Some(p) = self.phase.as_mut() else {
+            return Vec::new();
+        };
+        let mut out = Vec::new();
+        for t in 0..p.keys.len() {
+            let Some(j) = self.resume.get(&p.keys[t]) else {
+                continue;
+            };
+            let ok = j.revision == p.revision
+                && j.kind == p.tasks[t]
+                && fits(&p.tasks[t], &j.body, p.batch_width)
+                && self.resume_filter.as_ref().is_none_or(|f| f.allows(j));
+            if !ok {
+                continue;
+            }
+            let j = self.resume.remove(&p.keys[t]).expect("present");
+            p.done[t] = true;
+            self.resumed.tasks += 1;
+            self.resumed.simulations_saved += j.simulations;
+            out.push((t, j));
+        }
+        p.pending.retain(|t| !p.done[*t]);
+        out
     }
 }
 
@@ -310,7 +414,9 @@ impl State {
                 out.push((t, f));
             }
         }
-        out
+        out.into_iter()
+            .map(|(t, r)| (t, self.journaled(t, r)))
+            .collect()
     }
 }
 
@@ -332,6 +438,10 @@ pub struct BusCoordinator {
     lease: Duration,
     _token: zenoh::liveliness::LivelinessToken,
     tasks: Vec<tokio::task::JoinHandle<()>>,
+    /// Give up when no worker is connected for this long (`--connect-timeout`).
+    pub connect_timeout: Option<Duration>,
+    /// Where workers connect, for messages.
+    pub endpoint: String,
 }
 
 fn lock(s: &Mutex<State>) -> std::sync::MutexGuard<'_, State> {
@@ -522,6 +632,8 @@ impl BusCoordinator {
             lease,
             _token: token,
             tasks,
+            connect_timeout: None,
+            endpoint: String::new(),
         })
     }
 
@@ -570,6 +682,35 @@ impl BusCoordinator {
         r
     }
 
+    /// Journals every accepted result in `journal` from now on; `resume` holds the results an
+    /// earlier coordinator of this run journaled, taken instead of issuing their tasks (those
+    /// `filter` allows).
+    pub fn set_journal(
+        &self,
+        journal: Journal,
+        resume: HashMap<TaskKey, Journaled>,
+        filter: Option<ResumeFilter>,
+    ) {
+        let mut g = lock(&self.state);
+        g.resumed.journal = journal.path().display().to_string();
+        g.journal = Some(journal);
+        g.resume = resume;
+        g.resume_filter = filter;
+    }
+
+    /// Marks the journal finished (the run's outputs are written).
+    pub fn finish_journal(&self) -> Result<()> {
+        match lock(&self.state).journal.as_mut() {
+            Some(j) => j.append(&Entry::Finished),
+            None => Ok(()),
+        }
+    }
+
+    /// What resuming saved.
+    pub fn resume_report(&self) -> crate::pipeline::report::ResumeSummary {
+        lock(&self.state).resumed.clone()
+    }
+
     /// Workers alive now.
     pub fn workers_alive(&self) -> usize {
         lock(&self.state).alive.values().filter(|a| **a).count()
@@ -588,10 +729,12 @@ impl BusCoordinator {
     /// Runs one phase: every task is done by some worker; `sink` gets each accepted result once.
     /// `units(task)` counts what the progress bar shows (pairs, batches); a Lipschitz result
     /// carries `batch_width` maxima per batch.
+    #[allow(clippy::too_many_arguments)]
     pub async fn run_phase(
         &mut self,
         what: &str,
         revision: u32,
+        setup: &[u8; 32],
         batch_width: usize,
         tasks: Vec<TaskKind>,
         units: impl Fn(&TaskKind) -> u64,
@@ -617,9 +760,11 @@ impl BusCoordinator {
                 first: HashMap::new(),
                 disputed: HashMap::new(),
                 by: vec![None; tasks.len()],
+                keys: tasks.iter().map(|k| journal::task_key(setup, k)).collect(),
                 tasks: tasks.clone(),
             });
         }
+        let resumed = lock(&self.state).take_resumed();
         let pb = crate::progress::bar(
             total_units,
             what,
@@ -634,7 +779,26 @@ impl BusCoordinator {
         let mut done_units = 0u64;
         let mut simulations = 0u64;
         let mut tick = tokio::time::interval(Duration::from_millis(500));
-        let mut warned_alone = false;
+        let mut waiting: Option<bus::Waiting> = None;
+        if !resumed.is_empty() {
+            let saved: u64 = resumed.iter().map(|(_, j)| j.simulations).sum();
+            tracing::info!(
+                phase = what,
+                tasks = resumed.len(),
+                of = total_tasks,
+                simulations = saved,
+                "resumed from the journal"
+            );
+        }
+        for (idx, j) in resumed {
+            done_tasks += 1;
+            done_units += units(&tasks[idx]);
+            simulations += j.simulations;
+            sink(idx, j.body)?;
+        }
+        if let Some(pb) = &pb {
+            pb.set_position(done_units);
+        }
         while done_tasks < total_tasks {
             tokio::select! {
                 r = self.results.recv() => {
@@ -678,11 +842,14 @@ impl BusCoordinator {
                         last_log = Instant::now();
                         tracing::info!(phase = what, done = done_units, total = total_units, workers = alive, "progress");
                     }
-                    if alive == 0 && !warned_alone && started.elapsed() > Duration::from_secs(3) {
-                        warned_alone = true;
-                        tracing::warn!("no worker is connected; waiting for `ddabs worker --connect ...`");
+                    if alive == 0 && started.elapsed() > Duration::from_secs(3) {
+                        let w = waiting.get_or_insert_with(|| {
+                            tracing::warn!("no worker is connected; waiting for `ddabs worker --connect {}`", self.endpoint);
+                            bus::Waiting::new(self.connect_timeout)
+                        });
+                        w.tick(&format!("a worker (`ddabs worker --connect {}`)", self.endpoint))?;
                     }
-                    if alive > 0 { warned_alone = false; }
+                    if alive > 0 { waiting = None; }
                 }
                 _ = tokio::signal::ctrl_c() => {
                     if let Some(pb) = &pb { pb.abandon(); }
@@ -925,6 +1092,8 @@ fn accept(
             return ResultAck::Accepted;
         }
     }
+    // on disk before the worker hears `Accepted`
+    let res = g.journaled(t, res);
     let _ = tx.send((t, res));
     ResultAck::Accepted
 }
@@ -1019,6 +1188,7 @@ fn audit_result(
         *g.simulators.entry(s.clone()).or_default() += 1;
     }
     g.strikes.remove(&res.worker);
+    let first = g.journaled(t, first);
     let _ = tx.send((t, first));
     Some(ResultAck::Accepted)
 }
@@ -1130,18 +1300,22 @@ fn decide(
             })
         })
         .collect();
+    for k in &redo {
+        p.done[*k] = false;
+        p.by[*k] = None;
+        p.pending.push_back(*k);
+    }
     for k in redo {
-        p.done[k] = false;
-        p.by[k] = None;
-        p.pending.push_back(k);
-        let _ = tx.send((
+        let undo = g.journaled(
             k,
             TaskResult {
                 worker: UNDO.to_string(),
                 ..majority.clone()
             },
-        ));
+        );
+        let _ = tx.send((k, undo));
     }
+    let p = g.phase.as_mut().expect("a phase is running");
     p.done[t] = true;
     p.end_leases(&mut g.ended, |l| l.task == t);
     p.by[t] = Some((majority.worker.clone(), majority.sims.clone()));
@@ -1151,6 +1325,7 @@ fn decide(
     for s in &majority.sims {
         *g.simulators.entry(s.clone()).or_default() += 1;
     }
+    let majority = g.journaled(t, majority);
     let _ = tx.send((t, majority));
 }
 
@@ -1191,7 +1366,19 @@ fn check_result(g: &State, res: &TaskResult) -> Result<(), ResultAck> {
         return Err(ResultAck::Ignored("duplicate or late".into()));
     }
     // the result must fit its task
-    let fits = match (&p.tasks[t], &res.body) {
+    if !matches!(res.body, ResultBody::Failed { .. })
+        && !fits(&p.tasks[t], &res.body, p.batch_width)
+    {
+        return Err(ResultAck::Rejected(format!(
+            "the result does not fit task {t}"
+        )));
+    }
+    Ok(())
+}
+
+/// Whether `body` is a result of `task` (its pairs in order, or `batch_width` maxima per batch).
+fn fits(task: &TaskKind, body: &ResultBody, batch_width: usize) -> bool {
+    match (task, body) {
         (TaskKind::Bounds { pairs }, ResultBody::Bounds(rs)) => {
             rs.len() == pairs.len()
                 && rs
@@ -1200,17 +1387,10 @@ fn check_result(g: &State, res: &TaskResult) -> Result<(), ResultAck> {
                     .all(|(r, &(c, u))| r.cell == c && r.input == u)
         }
         (TaskKind::Lipschitz { from, to, .. }, ResultBody::Lipschitz(m)) => {
-            m.len() == (*to - *from) as usize * p.batch_width
+            m.len() == (*to - *from) as usize * batch_width
         }
-        (_, ResultBody::Failed { .. }) => true,
         _ => false,
-    };
-    if !fits {
-        return Err(ResultAck::Rejected(format!(
-            "the result does not fit task {t}"
-        )));
     }
-    Ok(())
 }
 
 /// Pairs per bounds task: `task_pairs` at 2000 samples per pair and more for cheaper pairs
@@ -1246,8 +1426,9 @@ pub struct BusExecutor<'a> {
 }
 
 impl BusExecutor<'_> {
-    fn publish(&self, revision: u32, sampling: &SamplingParams) {
-        self.coord.set_params(&RunParams {
+    /// Publishes a parameter revision; returns its setup digest (the journal's task keys).
+    fn publish(&self, revision: u32, sampling: &SamplingParams) -> [u8; 32] {
+        let p = RunParams {
             run: self.coord.run.clone(),
             revision,
             model: self.model.clone(),
@@ -1268,7 +1449,9 @@ impl BusExecutor<'_> {
             }),
             tau: self.tau,
             options: self.options.clone(),
-        });
+        };
+        self.coord.set_params(&p);
+        journal::setup_digest(&p)
     }
 }
 
@@ -1303,7 +1486,7 @@ impl Executor for BusExecutor<'_> {
             cover: None,
             pairwise: false,
         };
-        self.publish(protocol::revision::ESTIMATION, &sampling);
+        let setup = self.publish(protocol::revision::ESTIMATION, &sampling);
         let mut tasks = Vec::new();
         for (u, j) in jobs.iter().enumerate() {
             let mut b = 0u32;
@@ -1328,8 +1511,14 @@ impl Executor for BusExecutor<'_> {
             TaskKind::Bounds { pairs } => pairs.len() as u64,
         };
         let coord = &mut self.coord;
-        self.rt.block_on(
-            coord.run_phase("lipschitz", 0, width, tasks, units, |i, body| {
+        self.rt.block_on(coord.run_phase(
+            "lipschitz",
+            0,
+            &setup,
+            width,
+            tasks,
+            units,
+            |i, body| {
                 let (TaskKind::Lipschitz { input, from, .. }, ResultBody::Lipschitz(m)) =
                     (&t2[i], body)
                 else {
@@ -1339,8 +1528,8 @@ impl Executor for BusExecutor<'_> {
                     out[*input as usize][*from as usize * width + k] = v;
                 }
                 Ok(())
-            }),
-        )?;
+            },
+        ))?;
         Ok(out)
     }
 
@@ -1351,7 +1540,7 @@ impl Executor for BusExecutor<'_> {
         pairs: &[(u32, u32)],
         sink: &mut dyn FnMut(PairResult) -> Result<()>,
     ) -> Result<u64> {
-        self.publish(revision, params);
+        let setup = self.publish(revision, params);
         let per_task = task_size(self.task_pairs, params.samples);
         let tasks: Vec<TaskKind> = pairs
             .chunks(per_task)
@@ -1362,8 +1551,14 @@ impl Executor for BusExecutor<'_> {
             TaskKind::Lipschitz { from, to, .. } => (*to - *from) as u64,
         };
         let coord = &mut self.coord;
-        self.rt.block_on(
-            coord.run_phase("sampling", revision, 1, tasks, units, |_, body| {
+        self.rt.block_on(coord.run_phase(
+            "sampling",
+            revision,
+            &setup,
+            1,
+            tasks,
+            units,
+            |_, body| {
                 let ResultBody::Bounds(rs) = body else {
                     bail!("a result of the wrong kind")
                 };
@@ -1371,8 +1566,8 @@ impl Executor for BusExecutor<'_> {
                     sink(r)?;
                 }
                 Ok(())
-            }),
-        )
+            },
+        ))
     }
 
     fn workers(&self) -> BTreeMap<String, u64> {
@@ -1385,6 +1580,10 @@ impl Executor for BusExecutor<'_> {
 
     fn simulators(&self) -> BTreeMap<String, u64> {
         self.coord.simulator_tasks()
+    }
+
+    fn resumed(&self) -> crate::pipeline::report::ResumeSummary {
+        self.coord.resume_report()
     }
 }
 
@@ -1437,6 +1636,87 @@ mod tests {
     }
 
     const LEASE: Duration = Duration::from_secs(60);
+
+    #[test]
+    fn accepted_results_are_journaled_and_a_new_coordinator_takes_them_and_only_them() {
+        let dir = std::env::temp_dir().join(format!("ddabs-sched-journal-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let header = journal::Header {
+            run: "r".into(),
+            config: String::new(),
+            seed: 1,
+            record: "none".into(),
+            software: "t".into(),
+        };
+        let setup = [7u8; 32];
+        let st = state(4, &[("w1", 4)]);
+        {
+            let mut g = lock(&st);
+            g.journal = Some(Journal::create(&dir, header).unwrap());
+            let p = g.phase.as_mut().unwrap();
+            p.keys = p
+                .tasks
+                .iter()
+                .map(|k| journal::task_key(&setup, k))
+                .collect();
+        }
+        let (tx, mut rx) = mpsc::unbounded_channel();
+        // tasks 0 and 1 done; task 2 leased when the coordinator dies
+        for _ in 0..2 {
+            let t = task(hand_out(&st, "w1", LEASE));
+            let r = result(&t, "w1", ResultBody::Lipschitz(vec![t.id as f64]));
+            assert_eq!(accept(&st, r, &tx), ResultAck::Accepted);
+        }
+        let leased = task(hand_out(&st, "w1", LEASE));
+        assert_eq!(rx.try_recv().unwrap().0, 0);
+        drop(st);
+        let c = Journal::read(&dir).unwrap();
+        assert_eq!(c.results.len(), 2, "accepted results are on disk");
+        // the new coordinator: the same phase again, with the journal's results
+        let st = state(4, &[("w1", 4)]);
+        let mut resume = c.results.clone();
+        // a journaled result of a worker that wrote into the local recording, whose task the
+        // recording does not hold complete, is not taken
+        let filter = ResumeFilter {
+            local_workers: ["w1".to_string()].into(),
+            complete: [(
+                1,
+                TaskKind::Lipschitz {
+                    input: 0,
+                    from: 0,
+                    to: 1,
+                },
+            )]
+            .into(),
+        };
+        {
+            let mut g = lock(&st);
+            g.resume = std::mem::take(&mut resume);
+            g.resume_filter = Some(filter);
+            let p = g.phase.as_mut().unwrap();
+            p.keys = p
+                .tasks
+                .iter()
+                .map(|k| journal::task_key(&setup, k))
+                .collect();
+            let taken = g.take_resumed();
+            assert_eq!(taken.len(), 1);
+            assert_eq!(
+                (taken[0].0, &taken[0].1.body),
+                (0, &ResultBody::Lipschitz(vec![0.0]))
+            );
+            assert_eq!(g.resumed.tasks, 1);
+            let p = g.phase.as_ref().unwrap();
+            assert_eq!(p.done, vec![true, false, false, false]);
+            assert_eq!(p.pending, VecDeque::from(vec![1, 2, 3]));
+        }
+        // the dead coordinator's lease is unknown here: its result is rejected
+        let late = result(&leased, "w1", ResultBody::Lipschitz(vec![2.0]));
+        let (tx2, _rx2) = mpsc::unbounded_channel();
+        assert!(matches!(accept(&st, late, &tx2), ResultAck::Rejected(_)));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn a_result_needs_the_token_of_a_live_lease_from_its_holder() {

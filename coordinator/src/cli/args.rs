@@ -137,6 +137,10 @@ pub struct RunArgs {
     /// No bus at all: everything in this process, directly (for comparison and debugging).
     #[arg(long, conflicts_with_all = ["connect", "zenoh_config"])]
     pub in_process: bool,
+    /// Continue the run in DIR whose coordinator died: every result in DIR/journal.bin is
+    /// taken from it and only the other tasks are issued; same run id, same outputs.
+    #[arg(long, conflicts_with = "keep_previous")]
+    pub resume: bool,
     #[command(flatten)]
     pub bus: BusArgs,
 }
@@ -299,6 +303,10 @@ pub struct CoordinatorArgs {
     /// Sample even when the plan says no controller can come out.
     #[arg(long)]
     pub force: bool,
+    /// Continue the run in DIR whose coordinator died: every result in DIR/journal.bin is
+    /// taken from it and only the other tasks are issued; same run id, same outputs.
+    #[arg(long, conflicts_with = "keep_previous")]
+    pub resume: bool,
     #[command(flatten)]
     pub bus: BusArgs,
 }
@@ -316,6 +324,9 @@ pub struct WorkerArgs {
     /// every run the network lets this worker see.
     #[arg(long = "run", value_name = "ID")]
     pub runs: Vec<String>,
+    /// Stop after this many tasks (and close the recording files).
+    #[arg(long, value_name = "N")]
+    pub max_tasks: Option<u64>,
     /// Corrupt every result (tests of the audit only): offset.
     #[arg(long, hide = true)]
     pub fault: Option<ddabs_worker::node::WorkerFault>,
@@ -380,6 +391,11 @@ pub struct BusArgs {
     /// A Zenoh JSON5 configuration file (routers, TLS, access control).
     #[arg(long)]
     pub zenoh_config: Option<PathBuf>,
+    /// Give up with exit 1 when the endpoint cannot be reached, or what this node waits for (a
+    /// coordinator, a worker, a simulator) is not there, within SECS seconds (default: wait,
+    /// saying so every 10 s).
+    #[arg(long, value_name = "SECS")]
+    pub connect_timeout: Option<u64>,
 }
 
 impl BusArgs {
@@ -389,6 +405,7 @@ impl BusArgs {
             listen: self.listen.clone(),
             connect: self.connect.clone(),
             config_file: self.zenoh_config.clone(),
+            connect_timeout: self.connect_timeout.map(std::time::Duration::from_secs),
         }
     }
 }

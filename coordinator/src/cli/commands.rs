@@ -8,7 +8,7 @@ use ddabs_coordinator::bus::embedded::{run_on_bus, runtime, Embedded};
 use ddabs_coordinator::pipeline;
 use ddabs_coordinator::pipeline::report::write_outputs;
 use ddabs_coordinator::pipeline::run::plan_in_process;
-use ddabs_coordinator::pipeline::run::{record_spec, RecordMode, RunOptions};
+use ddabs_coordinator::pipeline::run::{record_spec, Previous, RecordMode, RunOptions};
 use ddabs_worker::node::{run_worker, WorkerOptions};
 use std::io::Write as _;
 
@@ -121,6 +121,15 @@ fn plan(a: PlanArgs) -> Result<()> {
     Ok(())
 }
 
+/// What a run does with an earlier recording in its output folder.
+fn previous(keep: bool, resume: bool) -> Previous {
+    match (keep, resume) {
+        (_, true) => Previous::Continue,
+        (true, false) => Previous::Keep,
+        (false, false) => Previous::Replace,
+    }
+}
+
 /// `ddabs run`.
 fn run(a: RunArgs) -> Result<()> {
     let RunArgs {
@@ -136,8 +145,14 @@ fn run(a: RunArgs) -> Result<()> {
         samples_from,
         force,
         in_process,
+        resume,
         bus,
     } = a;
+    if resume && in_process {
+        anyhow::bail!(
+            "--resume continues a run on the bus, whose coordinator journals every result; an --in-process run              keeps no journal (run without --in-process to be able to resume)"
+        );
+    }
     let r = load(&config)?;
     writable(&out)?;
     if let (Some(src), RecordMode::Samples | RecordMode::Bounds) = (&samples_from, record) {
@@ -157,9 +172,11 @@ fn run(a: RunArgs) -> Result<()> {
             record,
             &out,
             compression == Compression::Zstd,
-            keep_previous,
+            previous(keep_previous, resume),
         )?,
         force,
+        journal: (!in_process).then(|| out.clone()),
+        resume,
     };
     let res = if in_process {
         pipeline::run::run(&r, &opts)?
@@ -196,6 +213,7 @@ fn replay(a: ReplayArgs) -> Result<()> {
         seed: Some(m.seed),
         record: None,
         force,
+        ..Default::default()
     };
     let mut exec = ddabs_coordinator::pipeline::replay::ReplayExecutor::new(&recording, threads)?;
     let res = ddabs_coordinator::pipeline::run::run_with(&r, &opts, &mut exec)?;
@@ -356,6 +374,7 @@ fn coordinator(a: CoordinatorArgs) -> Result<()> {
         compression,
         keep_previous,
         force,
+        resume,
         bus,
     } = a;
     let r = load(&config)?;
@@ -370,9 +389,11 @@ fn coordinator(a: CoordinatorArgs) -> Result<()> {
             record,
             &out,
             compression == Compression::Zstd,
-            keep_previous,
+            previous(keep_previous, resume),
         )?,
         force,
+        journal: Some(out.clone()),
+        resume,
     };
     let emb = Embedded {
         workers: 0,
@@ -392,6 +413,7 @@ fn worker(a: WorkerArgs) -> Result<()> {
         slots,
         runs,
         record_dir,
+        max_tasks,
         fault,
         bus,
     } = a;
@@ -413,11 +435,13 @@ fn worker(a: WorkerArgs) -> Result<()> {
             threads,
             slots,
             local_sim: None,
-            max_tasks: None,
+            max_tasks,
             samples_from: None,
             runs: (!runs.is_empty()).then_some(runs),
             record: ddabs_worker::node::RecordTarget::Under(record_dir),
             fault,
+            connect_timeout: bus.options().connect_timeout,
+            endpoint: bus.options().where_(),
         };
         run_worker(session, opts, async {
             let _ = tokio::signal::ctrl_c().await;

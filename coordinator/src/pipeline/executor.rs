@@ -35,6 +35,11 @@ pub trait Executor {
     fn simulators(&self) -> BTreeMap<String, u64> {
         BTreeMap::new()
     }
+    /// What resuming an earlier coordinator's run saved (only a bus run keeps a journal).
+    fn resumed(&self) -> crate::pipeline::report::ResumeSummary {
+        Default::default()
+    }
+
     /// What the audit by replication did (in-process: nothing to audit).
     fn audit(&self) -> crate::pipeline::report::AuditSummary {
         crate::pipeline::report::AuditSummary {

@@ -38,6 +38,18 @@ pub struct AuditSummary {
     pub note: String,
 }
 
+/// What resuming a run whose coordinator died saved (`summary.json` key `resumed`; zeros for a
+/// run that was not resumed).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ResumeSummary {
+    /// Tasks whose results came from the journal of an earlier coordinator of the run.
+    pub tasks: u64,
+    /// The simulations those tasks had run (not run again; counted in `simulations_done`).
+    pub simulations_saved: u64,
+    /// The journal (empty without one).
+    pub journal: String,
+}
+
 /// What the report needs besides the plan and the last level: what the stages counted.
 pub struct Facts {
     /// The plan's verdict stopped the run before sampling.
@@ -58,6 +70,8 @@ pub struct Facts {
     pub simulators: BTreeMap<String, u64>,
     /// What the audit did.
     pub audit: AuditSummary,
+    /// What resuming saved.
+    pub resumed: ResumeSummary,
     /// Seconds per phase.
     pub seconds: BTreeMap<String, f64>,
     /// Refinement: one entry per level run.
@@ -134,6 +148,8 @@ pub struct Summary {
     pub simulators: BTreeMap<String, u64>,
     /// The audit by replication (docs/security.md).
     pub audit: AuditSummary,
+    /// What resuming a run whose coordinator died saved (`--resume`).
+    pub resumed: ResumeSummary,
     /// Refinement: one entry per level run (`null` without `[refinement]`).
     pub levels: Option<Vec<refine::LevelSummary>>,
     /// The first level whose controller wins from the initial state (`null`: none, or no
@@ -158,6 +174,7 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
         workers,
         simulators,
         audit,
+        resumed,
         seconds,
         levels,
         winning_level,
@@ -247,6 +264,7 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
         workers,
         simulators,
         audit,
+        resumed,
         post_cells_median: (0..n_u)
             .map(|u| {
                 (0..n)

@@ -27,6 +27,10 @@ pub struct RunOptions {
     pub record: Option<RecordSpec>,
     /// Sample even when the plan's verdict says no controller can come out.
     pub force: bool,
+    /// The output folder, where a run on the bus keeps its journal (`journal.bin`).
+    pub journal: Option<PathBuf>,
+    /// Continue the run whose journal is in [`RunOptions::journal`] (its coordinator died).
+    pub resume: bool,
 }
 
 /// What `--record` keeps.
@@ -41,16 +45,28 @@ pub enum RecordMode {
     Samples,
 }
 
+/// What to do with an earlier run's recording in the output folder.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Previous {
+    /// Delete its files before this run writes its own.
+    Replace,
+    /// Move it aside to `DIR/recording.previous-<unix time>`.
+    Keep,
+    /// Continue it: this run is the same run, resumed.
+    Continue,
+}
+
 /// The recording spec for an output folder (`DIR/recording`), or `None`.
 ///
 /// An earlier run's recording in that folder is replaced: its files are deleted now, before this
-/// run writes its own ([`replace_previous_recording`]); with `keep_previous` it is moved aside to
-/// `DIR/recording.previous-<unix time>` and kept.
+/// run writes its own ([`replace_previous_recording`]); with [`Previous::Keep`] it is moved aside
+/// to `DIR/recording.previous-<unix time>` and kept; with [`Previous::Continue`] (`--resume`) it
+/// is left as it is and this run adds its files.
 pub fn record_spec(
     mode: RecordMode,
     out: &Path,
     zstd: bool,
-    keep_previous: bool,
+    previous: Previous,
 ) -> Result<Option<RecordSpec>> {
     if mode == RecordMode::None {
         return Ok(None);
@@ -59,7 +75,10 @@ pub fn record_spec(
     let dir = std::fs::canonicalize(out)
         .with_context(|| format!("resolving {}", out.display()))?
         .join("recording");
-    if keep_previous && !dir_is_empty(&dir) {
+    if previous == Previous::Continue {
+        // only a recording's own files may be there
+        previous_recording(&dir)?;
+    } else if previous == Previous::Keep && !dir_is_empty(&dir) {
         let stamp = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_secs())
@@ -325,6 +344,7 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
             workers: exec.workers(),
             simulators: exec.simulators(),
             audit: exec.audit(),
+            resumed: exec.resumed(),
             seconds,
             levels: refined.levels,
             winning_level: refined.winning_level,

@@ -293,7 +293,7 @@ fn disturbance_at(disturbance: Disturbance, w_bar: &[f64], seed: u64, s: u64) ->
 /// query to a live simulator of the model (`ddabs simulate --connect`). Replies are validated
 /// (version, length); a failing simulator is an error naming it.
 pub struct BusSimulator {
-    rt: tokio::runtime::Runtime,
+    rt: crate::bus::embedded::Rt,
     session: zenoh::Session,
     model: String,
     id: String,
