@@ -478,6 +478,52 @@ fn a_coordinator_killed_half_way_is_resumed_with_identical_outputs() {
     );
 }
 
+/// A simulator that takes requests and never answers is set aside after three missed deadlines
+/// (derived from the other simulator's measured rate, at least 5 s each), and the run goes on
+/// with the other one; it used to cost 60 s per request, again and again.
+#[test]
+fn a_hanging_simulator_is_set_aside_and_the_run_goes_on() {
+    let _turn = serial();
+    let d = tmp("hang");
+    // about 30 s of simulation on one thread (1 µs per successor): longer than three deadlines
+    let cfg = quick_variant(&d, "hang.toml", |t| {
+        t.replace("eta = [0.05, 0.05]", "eta = [0.01, 0.01]")
+            .replace("[system]\n", "[system]\noptions = { cost_us = 1 }\n")
+    });
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let out = d.join("bus");
+    let mut coord = start_coordinator(&cfg, &ep, &out);
+    let _good = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
+    let _hung = spawn(&[
+        "sim",
+        "dcdc",
+        "--connect",
+        &ep,
+        "--threads",
+        "1",
+        "--fault",
+        "hang",
+    ]);
+    let mut w = spawn(&["worker", "--connect", &ep, "--threads", "1", "--slots", "2"]);
+    let o = wait(&mut coord, Duration::from_secs(600));
+    assert_ok(&o, "coordinator");
+    unsafe { libc::kill(w.0.id() as i32, libc::SIGINT) };
+    let wo = wait(&mut w, Duration::from_secs(30));
+    let wlog = String::from_utf8_lossy(&wo.stderr);
+    assert!(
+        wlog.contains("missed 3 deadlines in a row") && wlog.contains("set aside for this run"),
+        "the worker should set the hanging simulator aside: {wlog}"
+    );
+    let s = common::summary(&out);
+    assert_eq!(
+        s["simulators"].as_object().unwrap().len(),
+        1,
+        "every result came through the simulator that answers: {}",
+        s["simulators"]
+    );
+    same_as_embedded(&d, &cfg, &out);
+}
+
 fn run_with_sim(tag: &str, sims: &[&[&str]]) -> (Output, PathBuf, Tmp) {
     run_config_with_sim(tag, |_| example("dcdc-quick.toml"), sims)
 }

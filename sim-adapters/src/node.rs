@@ -11,6 +11,7 @@ use ddabs_common::protocol::{self, keys, KeyedBlock, SimInfo, SimReply, SimReque
 use ddabs_common::rng;
 use rayon::prelude::*;
 use std::sync::Arc;
+use std::time::Duration;
 
 /// Faults a test simulator injects into its replies (for tests of the workers' validation).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -26,6 +27,9 @@ pub enum Fault {
     OldVersion,
     /// Every successor value is off by +0.002 (a wrong simulator that looks right).
     Offset,
+    /// Answers the `Info` handshake, then holds every other query open and never answers (a
+    /// simulator that hangs).
+    Hang,
 }
 
 impl std::str::FromStr for Fault {
@@ -37,8 +41,9 @@ impl std::str::FromStr for Fault {
             "short" => Ok(Fault::Short),
             "old-version" => Ok(Fault::OldVersion),
             "offset" => Ok(Fault::Offset),
+            "hang" => Ok(Fault::Hang),
             _ => Err(format!(
-                "unknown fault {s:?} (nan, all-nan, short, old-version, offset)"
+                "unknown fault {s:?} (nan, all-nan, short, old-version, offset, hang)"
             )),
         }
     }
@@ -227,6 +232,11 @@ pub async fn serve_with_fault(
                             v.pop();
                         }
                         (Some(Fault::OldVersion), _) => version = 0,
+                        (Some(Fault::Hang), SimReply::Successors(_)) => {
+                            // hold the query (it is answered when the querier gives up)
+                            tokio::time::sleep(Duration::from_secs(24 * 3600)).await;
+                            return;
+                        }
                         _ => {}
                     }
                     let payload = protocol::encode_with_version(&reply, version);

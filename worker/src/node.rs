@@ -706,22 +706,94 @@ fn rank<'a>(
     scored.into_iter().map(|(_, s)| s).collect()
 }
 
-/// How long to wait for `points` successors from simulator `id`: four times what its measured
-/// rate needs, at least 10 s; 60 s (and more for big requests) before it has been measured.
+/// How long to wait for `points` successors from simulator `sim`: four times what its measured
+/// rate needs — or, before it has answered, what the other simulators' mean rate per thread
+/// would need on its declared threads — at least [`DEADLINE_FLOOR`]; when it is the only usable
+/// simulator (`peers` holds it alone), doubled for every deadline it missed in a row, so that a
+/// slow simulator that is the only one gets ever longer deadlines instead of being set aside. With
+/// nothing measured at all, 60 s (and more for big requests).
 fn deadline(
     loads: &std::sync::Mutex<HashMap<String, SimLoad>>,
-    id: &str,
+    sim: &LiveSim,
+    peers: &[&LiveSim],
     points: usize,
 ) -> Duration {
-    let rate = loads
-        .lock()
-        .unwrap_or_else(|p| p.into_inner())
-        .get(id)
-        .map_or(0.0, |l| l.rate);
-    if rate > 0.0 {
-        Duration::from_secs_f64((4.0 * points as f64 / rate).clamp(10.0, 3600.0))
+    let g = loads.lock().unwrap_or_else(|p| p.into_inner());
+    let own = g.get(&sim.id);
+    // only the last usable simulator gets longer deadlines for its misses; next to others it is
+    // set aside after MISSES
+    let misses = if peers.len() > 1 {
+        0
+    } else {
+        own.map_or(0, |l| l.misses).min(6)
+    };
+    let rate = match own.filter(|l| l.rate > 0.0) {
+        Some(l) => l.rate,
+        None => {
+            let per_thread: Vec<f64> = peers
+                .iter()
+                .filter_map(|s| {
+                    g.get(&s.id)
+                        .filter(|l| l.rate > 0.0)
+                        .map(|l| l.rate / s.threads.max(1) as f64)
+                })
+                .collect();
+            if per_thread.is_empty() {
+                0.0
+            } else {
+                per_thread.iter().sum::<f64>() / per_thread.len() as f64 * sim.threads.max(1) as f64
+            }
+        }
+    };
+    let base = if rate > 0.0 {
+        Duration::from_secs_f64(
+            (4.0 * points as f64 / rate).clamp(DEADLINE_FLOOR.as_secs_f64(), 3600.0),
+        )
     } else {
         Duration::from_secs(60 + points as u64 / 100_000)
+    };
+    base * (1u32 << misses)
+}
+
+/// The least deadline of a request.
+const DEADLINE_FLOOR: Duration = Duration::from_secs(5);
+
+#[cfg(test)]
+mod deadline_tests {
+    use super::*;
+
+    fn sim(id: &str, threads: usize) -> LiveSim {
+        LiveSim {
+            id: id.into(),
+            version: PROTOCOL_VERSION,
+            threads,
+        }
+    }
+
+    #[test]
+    fn deadlines_follow_measured_rates_with_a_floor_and_grow_only_for_the_last_simulator() {
+        let loads = std::sync::Mutex::new(HashMap::new());
+        let (a, b) = (sim("a", 1), sim("b", 2));
+        let both = [&a, &b];
+        // nothing measured: 60 s, more for big requests
+        assert_eq!(deadline(&loads, &a, &both, 1000), Duration::from_secs(60));
+        assert_eq!(
+            deadline(&loads, &a, &both, 3_000_000),
+            Duration::from_secs(90)
+        );
+        // a answers 1000 points in 0.1 s: 10,000 points per second
+        with_load(&loads, "a", |l| {
+            l.answered(1000, Duration::from_millis(100))
+        });
+        let secs = |d: Duration| (d.as_secs_f64() * 1000.0).round() / 1000.0;
+        assert_eq!(secs(deadline(&loads, &a, &both, 100_000)), 40.0);
+        assert_eq!(deadline(&loads, &a, &both, 1000), DEADLINE_FLOOR);
+        // b, unmeasured, is given a's rate per thread on its two threads
+        assert_eq!(secs(deadline(&loads, &b, &both, 200_000)), 40.0);
+        // misses: next to another simulator the deadline stays; alone it doubles
+        with_load(&loads, "a", |l| l.misses = 2);
+        assert_eq!(secs(deadline(&loads, &a, &both, 100_000)), 40.0);
+        assert_eq!(secs(deadline(&loads, &a, &[&a], 100_000)), 160.0);
     }
 }
 
@@ -913,16 +985,31 @@ async fn successors(
                     continue;
                 }
             }
-            let timeout = deadline(&sh.loads, id, points);
             let started = std::time::Instant::now();
             with_load(&sh.loads, id, |l| l.in_flight += 1);
-            let answer = bus::query(
+            // the deadline follows what is measured meanwhile (the first requests go out before
+            // any simulator has answered)
+            let key = keys::sim(run, &params.model, id);
+            let query = bus::query(
                 &sh.session,
-                &keys::sim(run, &params.model, id),
+                &key,
                 bytes.clone(),
-                timeout,
-            )
-            .await;
+                Duration::from_secs(4 * 3600),
+            );
+            tokio::pin!(query);
+            let mut timeout;
+            let answer = loop {
+                timeout = deadline(&sh.loads, sim, &usable, points);
+                let left = timeout.saturating_sub(started.elapsed());
+                if left.is_zero() {
+                    break Ok(None);
+                }
+                tokio::select! {
+                    a = &mut query => break a,
+                    _ = tokio::time::sleep(left.min(Duration::from_secs(1))) => {}
+                }
+            };
+            let others = usable.len() > 1;
             let missed = with_load(&sh.loads, id, |l| {
                 l.in_flight = l.in_flight.saturating_sub(1);
                 match &answer {
@@ -931,10 +1018,11 @@ async fn successors(
                         None
                     }
                     // no answer within the deadline (an immediate "nobody answered" is a
-                    // simulator that is gone or unreachable for a moment, not a miss)
+                    // simulator that is gone or unreachable for a moment, not a miss); the last
+                    // usable simulator is never set aside for being slow
                     _ if started.elapsed() >= timeout.mul_f64(0.9) => {
                         l.misses += 1;
-                        (l.misses >= MISSES).then_some(l.misses)
+                        (l.misses >= MISSES && others).then_some(l.misses)
                     }
                     _ => None,
                 }
