@@ -217,6 +217,8 @@ struct Shared {
     last_run: std::sync::Mutex<std::time::Instant>,
     /// why the worker gives up (a wait longer than `--connect-timeout`)
     gave_up: std::sync::Mutex<Option<String>>,
+    /// notified when a coordinator's token appears
+    wake: tokio::sync::Notify,
 }
 
 /// How long a run's coordinator token must be missing before the run's recording file is
@@ -328,7 +330,23 @@ pub async fn run_worker(
         missing: std::sync::Mutex::new(HashMap::new()),
         last_run: std::sync::Mutex::new(std::time::Instant::now()),
         gave_up: std::sync::Mutex::new(None),
+        wake: tokio::sync::Notify::new(),
     });
+    let coordinators = session
+        .liveliness()
+        .declare_subscriber(format!("{}/live/coordinator/*", keys::ROOT))
+        .await
+        .map_err(|e| BusError::Zenoh(e.to_string()))?;
+    let waker = {
+        let sh = shared.clone();
+        tokio::spawn(async move {
+            while let Ok(s) = coordinators.recv_async().await {
+                if s.kind() == zenoh::sample::SampleKind::Put {
+                    sh.wake.notify_waiters();
+                }
+            }
+        })
+    };
     let mut slots = Vec::new();
     for _ in 0..opts.slots.max(1) {
         let sh = shared.clone();
@@ -341,6 +359,7 @@ pub async fn run_worker(
         _ = all => None,
         e = watch_waiting(&shared) => Some(e),
     };
+    waker.abort();
     shared.finish_all_recordings();
     tracing::info!(
         id = shared.id,
@@ -471,7 +490,11 @@ async fn slot_loop(sh: Arc<Shared>) {
             }
         }
         if !worked {
-            tokio::time::sleep(idle).await;
+            // a coordinator that appears wakes the idle slots at once
+            tokio::select! {
+                _ = tokio::time::sleep(idle) => {}
+                _ = sh.wake.notified() => {}
+            }
             idle = (idle * 2).min(Duration::from_millis(500));
         } else {
             idle = Duration::from_millis(20);

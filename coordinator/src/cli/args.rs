@@ -327,6 +327,11 @@ pub struct WorkerArgs {
     /// Stop after this many tasks (and close the recording files).
     #[arg(long, value_name = "N")]
     pub max_tasks: Option<u64>,
+    /// Run the built-in simulator MODEL (dcdc, vehicle, power3a3m) inside this worker for the
+    /// runs of that model, instead of asking simulators on the bus (faster; it serves whatever τ
+    /// and options a run asks for).
+    #[arg(long, value_name = "MODEL")]
+    pub in_process_sim: Option<String>,
     /// Corrupt every result (tests of the audit only): offset.
     #[arg(long, hide = true)]
     pub fault: Option<ddabs_worker::node::WorkerFault>,

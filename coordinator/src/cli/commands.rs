@@ -414,9 +414,17 @@ fn worker(a: WorkerArgs) -> Result<()> {
         runs,
         record_dir,
         max_tasks,
+        in_process_sim,
         fault,
         bus,
     } = a;
+    let local_sim = match in_process_sim {
+        Some(model) => Some(std::sync::Arc::new(
+            ddabs_sim_adapters::node::Catalogue::builtin(&model, None, None)
+                .with_context(|| format!("--in-process-sim {model}"))?,
+        )),
+        None => None,
+    };
     if let Some(bad) = runs
         .iter()
         .find(|r| !ddabs_common::protocol::keys::valid_chunk(r))
@@ -434,7 +442,7 @@ fn worker(a: WorkerArgs) -> Result<()> {
         let opts = WorkerOptions {
             threads,
             slots,
-            local_sim: None,
+            local_sim,
             max_tasks,
             samples_from: None,
             runs: (!runs.is_empty()).then_some(runs),
