@@ -524,6 +524,34 @@ fn a_hanging_simulator_is_set_aside_and_the_run_goes_on() {
     same_as_embedded(&d, &cfg, &out);
 }
 
+/// `ddabs worker --in-process-sim dcdc` needs no simulator on the bus, and gives the same outputs.
+#[test]
+fn a_worker_with_the_simulator_inside_needs_none_on_the_bus() {
+    let _turn = serial();
+    let d = tmp("insim");
+    let cfg = example("dcdc-quick.toml");
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let out = d.join("bus");
+    let mut coord = start_coordinator(&cfg, &ep, &out);
+    let _w = spawn(&[
+        "worker",
+        "--connect",
+        &ep,
+        "--threads",
+        "1",
+        "--in-process-sim",
+        "dcdc",
+    ]);
+    assert_ok(&wait(&mut coord, Duration::from_secs(300)), "coordinator");
+    let s = common::summary(&out);
+    let sims: Vec<&String> = s["simulators"].as_object().unwrap().keys().collect();
+    assert!(
+        sims.len() == 1 && sims[0].starts_with("in-process:worker-"),
+        "{sims:?}"
+    );
+    same_as_embedded(&d, &cfg, &out);
+}
+
 fn run_with_sim(tag: &str, sims: &[&[&str]]) -> (Output, PathBuf, Tmp) {
     run_config_with_sim(tag, |_| example("dcdc-quick.toml"), sims)
 }
