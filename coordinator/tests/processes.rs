@@ -63,6 +63,15 @@ fn spawn_logging(args: &[&str], rust_log: &str) -> Proc {
 /// Starts `ddabs ARGS` with `RUST_LOG=rust_log` in the working directory `cwd` (default: a
 /// fresh folder of its own).
 fn spawn_with(args: &[&str], rust_log: &str, cwd: Option<&Path>) -> Proc {
+    spawn_cmd(Command::new(bin()), args, rust_log, cwd)
+}
+
+/// [`spawn`] inside network namespace `ns`.
+fn spawn_ns(ns: &str, args: &[&str]) -> Proc {
+    spawn_cmd(common::net::Net::command(ns, bin()), args, "warn", None)
+}
+
+fn spawn_cmd(mut cmd: Command, args: &[&str], rust_log: &str, cwd: Option<&Path>) -> Proc {
     static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let logs = std::env::temp_dir().join(format!("ddabs-proc-logs-{}", std::process::id()));
@@ -76,8 +85,7 @@ fn spawn_with(args: &[&str], rust_log: &str, cwd: Option<&Path>) -> Proc {
         .unwrap_or_else(|| base.with_extension("d"));
     std::fs::create_dir_all(&cwd).unwrap();
     Proc(
-        Command::new(bin())
-            .current_dir(cwd)
+        cmd.current_dir(cwd)
             .args(args)
             .env("RUST_LOG", rust_log)
             .stdin(Stdio::null())
@@ -522,6 +530,229 @@ fn a_hanging_simulator_is_set_aside_and_the_run_goes_on() {
         s["simulators"]
     );
     same_as_embedded(&d, &cfg, &out);
+}
+
+/// The network the tests build, or why not (said on stderr: the test is skipped, not passed
+/// silently).
+fn real_network(tag: &str, hosts: usize, coordinator_port: u16) -> Option<common::net::Net> {
+    match common::net::Net::new(tag, hosts, free_port(), coordinator_port) {
+        Ok(n) => Some(n),
+        Err(why) => {
+            // straight to the process's stderr: the test harness hides what a passing test
+            // prints with eprintln!
+            use std::io::Write;
+            let _ = writeln!(
+                std::io::stderr(),
+                "SKIPPED {tag}: no real network on this machine ({why})"
+            );
+            None
+        }
+    }
+}
+
+/// Coordinator, worker and simulator on three hosts (network namespaces) joined by links of
+/// 100 Mbit/s with 1 % packet loss and 20 ms of delay each way: the outputs are loopback's.
+#[test]
+fn over_a_lossy_slow_network_the_outputs_are_those_of_loopback() {
+    let _turn = serial();
+    let port = free_port();
+    let Some(net) = real_network("lossy", 2, port) else {
+        return;
+    };
+    let d = tmp("lossy");
+    let cfg = example("dcdc-quick.toml");
+    let out = d.join("bus");
+    let mut coord = spawn_ns(
+        &net.hub,
+        &[
+            "coordinator",
+            &cfg,
+            "--listen",
+            &format!("tcp/127.0.0.1:{port}"),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
+    let _w = spawn_ns(
+        &net.hosts[0],
+        &["worker", "--connect", &net.endpoint(0), "--threads", "1"],
+    );
+    let _s = spawn_ns(
+        &net.hosts[1],
+        &[
+            "sim",
+            "dcdc",
+            "--connect",
+            &net.endpoint(1),
+            "--threads",
+            "1",
+        ],
+    );
+    assert_ok(&wait(&mut coord, Duration::from_secs(600)), "coordinator");
+    let s = common::summary(&out);
+    assert!(
+        s["simulators"]
+            .as_object()
+            .unwrap()
+            .keys()
+            .all(|k| k.starts_with("sim-")),
+        "every successor came across the network from the simulator host: {}",
+        s["simulators"]
+    );
+    same_as_embedded(&d, &cfg, &out);
+}
+
+/// A worker's and a simulator's traffic cut for three times the Zenoh lease (2 s in this test)
+/// and restored: their sessions drop, they re-join, are used again, and the run finishes with
+/// the outputs of an undisturbed one.
+#[test]
+fn a_worker_and_a_simulator_cut_off_longer_than_the_lease_rejoin() {
+    let _turn = serial();
+    let port = free_port();
+    let Some(net) = real_network("rejoin", 2, port) else {
+        return;
+    };
+    let d = tmp("rejoin");
+    // 50 x 50 cells: about 110 tasks, the first 40 of the estimation
+    let cfg = quick_variant(&d, "rejoin.toml", |t| {
+        t.replace("eta = [0.05, 0.05]", "eta = [0.02, 0.02]")
+    });
+    let zc = d.join("short-lease.json5");
+    std::fs::write(
+        &zc,
+        "{ transport: { link: { tx: { lease: 2000, keep_alive: 4 } } } }\n",
+    )
+    .unwrap();
+    let zc = zc.to_str().unwrap();
+    let out = d.join("bus");
+    let mut coord = spawn_ns(
+        &net.hub,
+        &[
+            "coordinator",
+            &cfg,
+            "--listen",
+            &format!("tcp/127.0.0.1:{port}"),
+            "--zenoh-config",
+            zc,
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
+    let mut w = spawn_ns(
+        &net.hosts[0],
+        &[
+            "worker",
+            "--connect",
+            &net.endpoint(0),
+            "--zenoh-config",
+            zc,
+            "--threads",
+            "1",
+        ],
+    );
+    let _s = spawn_ns(
+        &net.hosts[1],
+        &[
+            "sim",
+            "dcdc",
+            "--connect",
+            &net.endpoint(1),
+            "--zenoh-config",
+            zc,
+            "--threads",
+            "1",
+        ],
+    );
+    // part of the run done (the journal says how much), then the cut
+    let results = || {
+        ddabs_coordinator::bus::journal::Journal::read(&out)
+            .map(|c| c.results.len())
+            .unwrap_or(0)
+    };
+    let start = Instant::now();
+    while results() < 45 {
+        assert!(start.elapsed() < Duration::from_secs(300), "no progress");
+        assert!(
+            coord.0.try_wait().unwrap().is_none(),
+            "the coordinator ended"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    net.cut(0, true);
+    net.cut(1, true);
+    std::thread::sleep(Duration::from_secs(6));
+    assert!(
+        coord.0.try_wait().unwrap().is_none(),
+        "the run finished in spite of the cut"
+    );
+    net.cut(0, false);
+    net.cut(1, false);
+    assert_ok(&wait(&mut coord, Duration::from_secs(600)), "coordinator");
+    unsafe { libc::kill(w.0.id() as i32, libc::SIGINT) };
+    let wo = wait(&mut w, Duration::from_secs(30));
+    let clog = std::fs::read_to_string(coord.1.with_extension("err")).unwrap_or_default();
+    assert!(
+        clog.contains("worker lost"),
+        "the cut should have cost the worker its session: {clog}\nworker: {}",
+        String::from_utf8_lossy(&wo.stderr)
+    );
+    same_as_embedded(&d, &cfg, &out);
+}
+
+/// Benchmark (not a test; `cargo test --release -p ddabs-coordinator --test processes --
+/// --ignored --nocapture benchmark_dcdc_with_the_simulator_across_the_link`): examples/dcdc.toml
+/// with coordinator and worker on one host and the simulator on another, across a link of
+/// 100 Mbit/s, 1 % loss and 20 ms each way; prints the summary's seconds (docs/benchmarks.md).
+#[test]
+#[ignore = "a benchmark of several minutes"]
+fn benchmark_dcdc_with_the_simulator_across_the_link() {
+    let port = free_port();
+    let net = real_network("bench", 1, port).expect("a real network");
+    let d = tmp("netbench");
+    let out = d.join("bus");
+    let t0 = Instant::now();
+    let mut coord = spawn_ns(
+        &net.hub,
+        &[
+            "coordinator",
+            &example("dcdc.toml"),
+            "--listen",
+            &format!("tcp/127.0.0.1:{port}"),
+            "--out",
+            out.to_str().unwrap(),
+            "--record",
+            "none",
+        ],
+    );
+    let _w = spawn_ns(
+        &net.hub,
+        &[
+            "worker",
+            "--connect",
+            &format!("tcp/127.0.0.1:{port}"),
+            "--threads",
+            "1",
+        ],
+    );
+    let _s = spawn_ns(
+        &net.hosts[0],
+        &[
+            "sim",
+            "dcdc",
+            "--connect",
+            &net.endpoint(0),
+            "--threads",
+            "1",
+        ],
+    );
+    assert_ok(&wait(&mut coord, Duration::from_secs(3600)), "coordinator");
+    let s = common::summary(&out);
+    println!(
+        "wall {:.1} s, seconds {}, simulations {}",
+        t0.elapsed().as_secs_f64(),
+        s["seconds"],
+        s["simulations_done"]
+    );
 }
 
 /// `ddabs worker --in-process-sim dcdc` needs no simulator on the bus, and gives the same outputs.

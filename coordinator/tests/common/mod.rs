@@ -3,6 +3,8 @@
 // each test binary uses some of these helpers
 #![allow(dead_code)]
 
+pub mod net;
+
 use std::path::{Path, PathBuf};
 
 /// A scratch folder, removed when the test passes (kept after a failure, to look at).
