@@ -405,7 +405,7 @@ fn a_coordinator_killed_half_way_is_resumed_with_identical_outputs() {
     let rec_arg = rec.to_str().unwrap();
     let mut coord = start_coordinator(&cfg, &ep, &out);
     let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
-    // half-way without timing: a worker that stops after 60 of the run's 279 tasks, then the
+    // half-way without timing: a worker that stops after 60 of the run's 159 tasks, then the
     // coordinator waits for another one
     let mut first = spawn(&[
         "worker",

@@ -367,7 +367,7 @@ pub fn run_on_bus(
                 let mut stop = stop_rx.clone();
                 let wo = WorkerOptions {
                     threads,
-                    slots: 2,
+                    slots: 4,
                     local_sim: local.clone(),
                     max_tasks: None,
                     samples_from: recorded.clone(),
@@ -404,7 +404,7 @@ pub fn run_on_bus(
     let mut exec = BusExecutor {
         coord,
         rt: &rt,
-        task_pairs: 64,
+        task_pairs: 128,
         task_batches: 50,
         record: opts.record.clone(),
         model: r.config.system.simulator.clone(),

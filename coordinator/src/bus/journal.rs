@@ -300,10 +300,26 @@ impl Journal {
 
     /// Appends `e` and waits until it is on disk.
     pub fn append(&mut self, e: &Entry) -> Result<()> {
+        self.write(e)?;
+        self.file
+            .sync_data()
+            .with_context(|| format!("writing the journal {}", self.path.display()))
+    }
+
+    /// Appends `e` without waiting for the disk: [`Journal::syncer`] makes it durable (several
+    /// writers then share one `fdatasync`).
+    pub fn write(&mut self, e: &Entry) -> Result<()> {
         self.file
             .write_all(&frame(e))
-            .and_then(|_| self.file.sync_data())
             .with_context(|| format!("writing the journal {}", self.path.display()))
+    }
+
+    /// A handle whose `sync_data` makes everything written so far durable, usable outside the
+    /// lock that guards the journal.
+    pub fn syncer(&self) -> Result<std::fs::File> {
+        self.file
+            .try_clone()
+            .with_context(|| format!("opening the journal {}", self.path.display()))
     }
 
     /// The journal's path.

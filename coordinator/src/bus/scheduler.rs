@@ -288,7 +288,8 @@ impl State {
                 body: body.clone(),
             },
         };
-        j.append(&entry).map_err(|e| format!("{e:#}"))
+        // durable before its worker hears `Accepted`: see the result queryable
+        j.write(&entry).map_err(|e| format!("{e:#}"))
     }
 
     /// `res` journaled, or, when the journal cannot be written, a failure that stops the run.
@@ -539,7 +540,7 @@ impl BusCoordinator {
                         .payload()
                         .map(|p| p.to_bytes().into_owned())
                         .unwrap_or_default();
-                    let ack = match protocol::decode::<TaskResult>(&bytes, "coordinator", "worker")
+                    let mut ack = match protocol::decode::<TaskResult>(&bytes, "coordinator", "worker")
                     {
                         Ok(res) => accept(&st, res, &tx),
                         Err(e) => {
@@ -547,6 +548,32 @@ impl BusCoordinator {
                             ResultAck::Rejected(e.to_string())
                         }
                     };
+                    // what `accept` journaled is on disk before the worker hears `Accepted`
+                    // (outside the lock: concurrent results share one fdatasync)
+                    let syncer = lock(&st).journal.as_ref().map(|j| (j.syncer(), j.path().display().to_string()));
+                    if let (ResultAck::Accepted, Some((syncer, path))) = (&ack, syncer) {
+                        let synced = match syncer {
+                            Ok(f) => tokio::task::spawn_blocking(move || f.sync_data())
+                                .await
+                                .map_err(|e| e.to_string())
+                                .and_then(|r| r.map_err(|e| e.to_string())),
+                            Err(e) => Err(format!("{e:#}")),
+                        };
+                        if let Err(e) = synced {
+                            let message = format!("writing the journal {path}: {e}; the run stops (no accepted result may be lost)");
+                            tracing::error!("{message}");
+                            let _ = tx.send((0, TaskResult {
+                                task: 0,
+                                lease: [0; 16],
+                                revision: 0,
+                                worker: AUDIT.to_string(),
+                                simulations: 0,
+                                sims: Vec::new(),
+                                body: ResultBody::Failed { message: message.clone(), fatal: true },
+                            }));
+                            ack = ResultAck::Rejected(message);
+                        }
+                    }
                     let _ = q.reply(q.key_expr().clone(), protocol::encode(&ack)).await;
                 }
             }));

@@ -246,22 +246,68 @@ pub fn write_manifest(
     Ok(())
 }
 
-/// Refuses a run whose recording would not fit on its disk, before anything is sampled.
-fn check_disk(r: &Resolved, plan: &Plan, record: Option<&RecordSpec>, skip: bool) -> Result<()> {
-    if let (Some(spec), false) = (record, skip) {
+/// The bytes the journal of a bus run takes: one encoded growth bound and its pair per pair
+/// (the entries' headers add a few bytes per task).
+pub fn journal_bytes(r: &Resolved) -> u64 {
+    use ddabs_common::growth::{GrowthBound, PairStatus};
+    let n = r.n();
+    let theta1 = match r.config.growth.bound_form {
+        ddabs_common::scenario::BoundForm::Affine => n * n,
+        ddabs_common::scenario::BoundForm::Constant => 0,
+    };
+    let one = ddabs_common::task::PairResult {
+        cell: 0,
+        input: 0,
+        bound: GrowthBound {
+            status: PairStatus::Valid,
+            center: vec![0.0; n],
+            radius: vec![0.0; n],
+            theta1: vec![0.0; theta1],
+            theta2: vec![0.0; n],
+            max_slope: 0.0,
+            method: ddabs_common::lp::LpMethod::ClosedForm,
+            detail: None,
+            m_refuted: None,
+        },
+    };
+    // the encoded bound (less its version prefix) and the pair in the entry's task
+    let per_pair = ddabs_common::protocol::encode(&one).len() as u64 - 4 + 8;
+    (r.state_grid.len() * r.input_grid.len()) as u64 * (per_pair + 1)
+}
+
+/// Refuses a run whose recording (and, on the bus, journal) would not fit on its disk, before
+/// anything is sampled.
+fn check_disk(r: &Resolved, plan: &Plan, opts: &RunOptions, skip: bool) -> Result<()> {
+    if skip {
+        return Ok(());
+    }
+    let mut need = 0u64;
+    let mut what = Vec::new();
+    let mut at = None;
+    if let Some(spec) = &opts.record {
         let dir = Path::new(&spec.dir);
-        let need = if spec.samples {
+        need += if spec.samples {
             plan.recording_bytes
         } else {
             (r.state_grid.len() * r.input_grid.len()) as u64 * 400
         };
-        if let Some(free) = free_bytes(dir.parent().unwrap_or(dir)) {
+        what.push("the recording");
+        at = Some(dir.parent().unwrap_or(dir).to_path_buf());
+    }
+    if let Some(dir) = &opts.journal {
+        need += journal_bytes(r);
+        what.push("the journal of the accepted results");
+        at.get_or_insert_with(|| dir.clone());
+    }
+    if let (Some(at), true) = (at, need > 0) {
+        if let Some(free) = free_bytes(&at) {
             if need > free {
                 bail!(
-                    "the recording needs about {need} bytes ({:.2} GB) but {} has {free} bytes ({:.2} GB) free; \
-                     free space, record elsewhere (--out), or use --record bounds or --record none",
+                    "{} need about {need} bytes ({:.2} GB) but {} has {free} bytes ({:.2} GB) free; free space, \
+                     write elsewhere (--out), or use --record bounds or --record none",
+                    what.join(" and "),
                     need as f64 / 1e9,
-                    dir.display(),
+                    at.display(),
                     free as f64 / 1e9
                 );
             }
@@ -284,7 +330,7 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
     seconds.insert("lipschitz".to_string(), prep.lipschitz_seconds);
     let (plan, params, model) = (prep.plan, prep.params, prep.model);
     let skip = !plan.verdict.possible && !opts.force;
-    check_disk(r, &plan, opts.record.as_ref(), skip)?;
+    check_disk(r, &plan, opts, skip)?;
     let t_s = Instant::now();
     let Bounded {
         plan,
@@ -351,4 +397,47 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
             refinement_verdict: refined.verdict,
         },
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_journal_estimate_is_what_a_journaled_task_takes() {
+        // a bounds task of 3 pairs journaled, against 3 pairs' estimate
+        let text = "seed = 1\n[system]\nsimulator = \"dcdc\"\n[state]\nlb = [0.0, 0.0]\nub = [3.0, 1.0]\neta = [1.0, 1.0]\n\
+                    [input]\nlb = [1.0]\nub = [1.0]\neta = [1.0]\n[spec]\nkind = \"safety\"\nsafe = [{ lo = [0.0, 0.0], hi = [3.0, 1.0] }]\n";
+        let r = Resolved::parse(text).unwrap();
+        let est = journal_bytes(&r);
+        let pairs: Vec<(u32, u32)> = (0..3).map(|c| (c, 0)).collect();
+        let n = r.n();
+        let bound = |c: u32| ddabs_common::task::PairResult {
+            cell: c,
+            input: 0,
+            bound: ddabs_common::growth::GrowthBound {
+                status: ddabs_common::growth::PairStatus::Valid,
+                center: vec![0.5; n],
+                radius: vec![0.5; n],
+                theta1: Vec::new(),
+                theta2: vec![1.0; n],
+                max_slope: 1.0,
+                method: ddabs_common::lp::LpMethod::Simplex,
+                detail: None,
+                m_refuted: None,
+            },
+        };
+        let entry = crate::bus::journal::Entry::Result {
+            key: [0; 32],
+            revision: 1,
+            kind: ddabs_common::protocol::TaskKind::Bounds { pairs: pairs.clone() },
+            worker: "worker-1-0-ab".into(),
+            simulations: 1,
+            body: ddabs_common::protocol::ResultBody::Bounds(pairs.iter().map(|p| bound(p.0)).collect()),
+        };
+        let actual = ddabs_common::protocol::encode(&entry).len() as u64;
+        assert_eq!(r.state_grid.len() * r.input_grid.len(), 3);
+        // within the entry's own header (key, revision, worker, counts)
+        assert!(est <= actual && actual <= est + 100, "estimate {est}, actual {actual}");
+    }
 }
