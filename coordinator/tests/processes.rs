@@ -550,6 +550,14 @@ fn real_network(tag: &str, hosts: usize, coordinator_port: u16) -> Option<common
     }
 }
 
+/// `ddabs ROLE ...` with one thread on host `ns`, connected to `ep` (and `extra`).
+fn spawn_role_ns(ns: &str, role: &[&str], ep: &str, extra: &[&str]) -> Proc {
+    let mut args: Vec<&str> = role.to_vec();
+    args.extend(["--connect", ep, "--threads", "1"]);
+    args.extend(extra);
+    spawn_ns(ns, &args)
+}
+
 /// Coordinator, worker and simulator on three hosts (network namespaces) joined by links of
 /// 100 Mbit/s with 1 % packet loss and 20 ms of delay each way: the outputs are loopback's.
 #[test]
@@ -573,21 +581,8 @@ fn over_a_lossy_slow_network_the_outputs_are_those_of_loopback() {
             out.to_str().unwrap(),
         ],
     );
-    let _w = spawn_ns(
-        &net.hosts[0],
-        &["worker", "--connect", &net.endpoint(0), "--threads", "1"],
-    );
-    let _s = spawn_ns(
-        &net.hosts[1],
-        &[
-            "sim",
-            "dcdc",
-            "--connect",
-            &net.endpoint(1),
-            "--threads",
-            "1",
-        ],
-    );
+    let _w = spawn_role_ns(&net.hosts[0], &["worker"], &net.endpoint(0), &[]);
+    let _s = spawn_role_ns(&net.hosts[1], &["sim", "dcdc"], &net.endpoint(1), &[]);
     assert_ok(&wait(&mut coord, Duration::from_secs(600)), "coordinator");
     let s = common::summary(&out);
     assert!(
@@ -638,31 +633,9 @@ fn a_worker_and_a_simulator_cut_off_longer_than_the_lease_rejoin() {
             out.to_str().unwrap(),
         ],
     );
-    let mut w = spawn_ns(
-        &net.hosts[0],
-        &[
-            "worker",
-            "--connect",
-            &net.endpoint(0),
-            "--zenoh-config",
-            zc,
-            "--threads",
-            "1",
-        ],
-    );
-    let _s = spawn_ns(
-        &net.hosts[1],
-        &[
-            "sim",
-            "dcdc",
-            "--connect",
-            &net.endpoint(1),
-            "--zenoh-config",
-            zc,
-            "--threads",
-            "1",
-        ],
-    );
+    let zenoh = ["--zenoh-config", zc];
+    let mut w = spawn_role_ns(&net.hosts[0], &["worker"], &net.endpoint(0), &zenoh);
+    let _s = spawn_role_ns(&net.hosts[1], &["sim", "dcdc"], &net.endpoint(1), &zenoh);
     // part of the run done (the journal says how much), then the cut
     let results = || {
         ddabs_coordinator::bus::journal::Journal::read(&out)
@@ -691,8 +664,9 @@ fn a_worker_and_a_simulator_cut_off_longer_than_the_lease_rejoin() {
     unsafe { libc::kill(w.0.id() as i32, libc::SIGINT) };
     let wo = wait(&mut w, Duration::from_secs(30));
     let clog = std::fs::read_to_string(coord.1.with_extension("err")).unwrap_or_default();
+    // (`worker lost` when it held tasks at that moment)
     assert!(
-        clog.contains("worker lost"),
+        clog.contains("worker lost") || clog.contains("no worker is connected"),
         "the cut should have cost the worker its session: {clog}\nworker: {}",
         String::from_utf8_lossy(&wo.stderr)
     );
@@ -724,27 +698,9 @@ fn benchmark_dcdc_with_the_simulator_across_the_link() {
             "none",
         ],
     );
-    let _w = spawn_ns(
-        &net.hub,
-        &[
-            "worker",
-            "--connect",
-            &format!("tcp/127.0.0.1:{port}"),
-            "--threads",
-            "1",
-        ],
-    );
-    let _s = spawn_ns(
-        &net.hosts[0],
-        &[
-            "sim",
-            "dcdc",
-            "--connect",
-            &net.endpoint(0),
-            "--threads",
-            "1",
-        ],
-    );
+    let local = format!("tcp/127.0.0.1:{port}");
+    let _w = spawn_role_ns(&net.hub, &["worker"], &local, &[]);
+    let _s = spawn_role_ns(&net.hosts[0], &["sim", "dcdc"], &net.endpoint(0), &[]);
     assert_ok(&wait(&mut coord, Duration::from_secs(3600)), "coordinator");
     let s = common::summary(&out);
     println!(

@@ -430,14 +430,21 @@ mod tests {
         let entry = crate::bus::journal::Entry::Result {
             key: [0; 32],
             revision: 1,
-            kind: ddabs_common::protocol::TaskKind::Bounds { pairs: pairs.clone() },
+            kind: ddabs_common::protocol::TaskKind::Bounds {
+                pairs: pairs.clone(),
+            },
             worker: "worker-1-0-ab".into(),
             simulations: 1,
-            body: ddabs_common::protocol::ResultBody::Bounds(pairs.iter().map(|p| bound(p.0)).collect()),
+            body: ddabs_common::protocol::ResultBody::Bounds(
+                pairs.iter().map(|p| bound(p.0)).collect(),
+            ),
         };
         let actual = ddabs_common::protocol::encode(&entry).len() as u64;
         assert_eq!(r.state_grid.len() * r.input_grid.len(), 3);
         // within the entry's own header (key, revision, worker, counts)
-        assert!(est <= actual && actual <= est + 100, "estimate {est}, actual {actual}");
+        assert!(
+            est <= actual && actual <= est + 100,
+            "estimate {est}, actual {actual}"
+        );
     }
 }
