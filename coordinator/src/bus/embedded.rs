@@ -117,7 +117,8 @@ impl JournalPlan {
             if let Ok(c) = Journal::read(&dir) {
                 if !c.finished {
                     tracing::warn!(
-                        "{} held the journal of run {}, which did not finish; this run starts over and replaces                          it (--resume would have continued it)",
+                        "{} held the journal of run {}, which did not finish; this run starts over and replaces \
+                 it (--resume would have continued it)",
                         Journal::path_in(&dir).display(),
                         c.header.run
                     );
@@ -137,7 +138,8 @@ impl JournalPlan {
         let diffs = journal::differences(&c.header, &header);
         if !diffs.is_empty() {
             anyhow::bail!(
-                "--resume: the run in {} differs from this one in {}; resume it with its own configuration, seed and                  --record, or start a new run without --resume",
+                "--resume: the run in {} differs from this one in {}; resume it with its own configuration, seed and \
+                 --record, or start a new run without --resume",
                 dir.display(),
                 diffs.join("; ")
             );

@@ -150,7 +150,8 @@ fn run(a: RunArgs) -> Result<()> {
     } = a;
     if resume && in_process {
         anyhow::bail!(
-            "--resume continues a run on the bus, whose coordinator journals every result; an --in-process run              keeps no journal (run without --in-process to be able to resume)"
+            "--resume continues a run on the bus, whose coordinator journals every result; an --in-process run \
+                 keeps no journal (run without --in-process to be able to resume)"
         );
     }
     let r = load(&config)?;
