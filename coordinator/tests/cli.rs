@@ -1419,48 +1419,34 @@ fn a_finished_run_resumed_reuses_every_result_and_refuses_what_it_cannot_resume(
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(std::fs::read(d.join("replay/controller.scs")).unwrap(), scs);
     // what differs is named; nothing to resume and --in-process are refused with the reason
-    let o = ddabs(&[
-        "run",
-        &example("dcdc-quick.toml"),
-        "--out",
-        out.to_str().unwrap(),
-        "--resume",
-        "--record",
-        "bounds",
-    ]);
-    assert_eq!(o.status.code(), Some(1));
-    assert!(
-        stderr(&o).contains("--record samples in the journal, bounds now"),
-        "{}",
-        stderr(&o)
+    let refused = |args: &[&str], needle: &str| {
+        let o = ddabs(args);
+        assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+        assert!(
+            stderr(&o).contains(needle),
+            "{needle:?} not in {}",
+            stderr(&o)
+        );
+    };
+    let (quick, dcdc) = (example("dcdc-quick.toml"), example("dcdc.toml"));
+    let (out, empty) = (out.to_str().unwrap(), d.join("empty"));
+    let empty = empty.to_str().unwrap();
+    refused(
+        &[
+            "run", &quick, "--out", out, "--resume", "--record", "bounds",
+        ],
+        "--record samples in the journal, bounds now",
     );
-    let o = ddabs(&[
-        "run",
-        &example("dcdc.toml"),
-        "--out",
-        out.to_str().unwrap(),
-        "--resume",
-    ]);
-    assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("the configuration ("), "{}", stderr(&o));
-    let empty = d.join("empty");
-    let o = ddabs(&[
-        "run",
-        &example("dcdc-quick.toml"),
-        "--out",
-        empty.to_str().unwrap(),
-        "--resume",
-    ]);
-    assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("--resume needs it"), "{}", stderr(&o));
-    let o = ddabs(&[
-        "run",
-        &example("dcdc-quick.toml"),
-        "--out",
-        empty.to_str().unwrap(),
-        "--resume",
-        "--in-process",
-    ]);
-    assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("keeps no journal"), "{}", stderr(&o));
+    refused(
+        &["run", &dcdc, "--out", out, "--resume"],
+        "the configuration (",
+    );
+    refused(
+        &["run", &quick, "--out", empty, "--resume"],
+        "--resume needs it",
+    );
+    refused(
+        &["run", &quick, "--out", empty, "--resume", "--in-process"],
+        "keeps no journal",
+    );
 }

@@ -132,6 +132,12 @@ fn wait(p: &mut Proc, limit: Duration) -> Output {
     }
 }
 
+/// Ctrl-C to `p` (a worker then closes its recording files) and what it printed.
+fn interrupt(p: &mut Proc) -> Output {
+    unsafe { libc::kill(p.0.id() as i32, libc::SIGINT) };
+    wait(p, Duration::from_secs(30))
+}
+
 fn start_coordinator(cfg: &str, ep: &str, out: &Path) -> Proc {
     spawn(&[
         "coordinator",
@@ -346,8 +352,7 @@ fn a_worker_killed_half_way_changes_nothing() {
     let o = wait(&mut coord, Duration::from_secs(300));
     assert_ok(&o, "coordinator");
     // Ctrl-C: the worker closes its recording files and exits
-    unsafe { libc::kill(rescuer.0.id() as i32, libc::SIGINT) };
-    let o = wait(&mut rescuer, Duration::from_secs(30));
+    let o = interrupt(&mut rescuer);
     assert_ok(&o, "rescuing worker");
     // as from workers on other machines: their files are copied into the run's recording
     let runs: Vec<_> = std::fs::read_dir(&rec)
@@ -459,8 +464,7 @@ fn a_coordinator_killed_half_way_is_resumed_with_identical_outputs() {
     ]);
     let o = wait(&mut coord, Duration::from_secs(300));
     assert_ok(&o, "resumed coordinator");
-    unsafe { libc::kill(second.0.id() as i32, libc::SIGINT) };
-    assert_ok(&wait(&mut second, Duration::from_secs(30)), "second worker");
+    assert_ok(&interrupt(&mut second), "second worker");
     let s = common::summary(&out);
     let resumed = &s["resumed"];
     let tasks = resumed["tasks"].as_u64().unwrap();
@@ -515,8 +519,7 @@ fn a_hanging_simulator_is_set_aside_and_the_run_goes_on() {
     let mut w = spawn(&["worker", "--connect", &ep, "--threads", "1", "--slots", "2"]);
     let o = wait(&mut coord, Duration::from_secs(600));
     assert_ok(&o, "coordinator");
-    unsafe { libc::kill(w.0.id() as i32, libc::SIGINT) };
-    let wo = wait(&mut w, Duration::from_secs(30));
+    let wo = interrupt(&mut w);
     let wlog = String::from_utf8_lossy(&wo.stderr);
     assert!(
         wlog.contains("missed 3 deadlines in a row") && wlog.contains("set aside for this run"),
@@ -661,8 +664,7 @@ fn a_worker_and_a_simulator_cut_off_longer_than_the_lease_rejoin() {
     net.cut(0, false);
     net.cut(1, false);
     assert_ok(&wait(&mut coord, Duration::from_secs(600)), "coordinator");
-    unsafe { libc::kill(w.0.id() as i32, libc::SIGINT) };
-    let wo = wait(&mut w, Duration::from_secs(30));
+    let wo = interrupt(&mut w);
     let clog = std::fs::read_to_string(coord.1.with_extension("err")).unwrap_or_default();
     // (`worker lost` when it held tasks at that moment)
     assert!(
