@@ -48,6 +48,11 @@ impl Drop for Proc {
     fn drop(&mut self) {
         let _ = self.0.kill();
         let _ = self.0.wait();
+        // the process's own working folder holds what it wrote by default (a worker's
+        // recordings: up to half a gigabyte); kept for a look only when the test failed
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(self.1.with_extension("d"));
+        }
     }
 }
 
