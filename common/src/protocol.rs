@@ -104,6 +104,14 @@ pub fn encode<T: Serialize>(msg: &T) -> Vec<u8> {
     out
 }
 
+/// Appends a message with the version prefix to `out` (the bytes of [`encode`], without a
+/// buffer of its own).
+pub fn encode_into<T: Serialize>(msg: &T, out: &mut Vec<u8>) {
+    out.extend(PROTOCOL_VERSION.to_le_bytes());
+    bincode::serde::encode_into_std_write(msg, out, cfg())
+        .expect("protocol messages always encode");
+}
+
 /// Encodes a message with another version prefix (tests of version handling).
 pub fn encode_with_version<T: Serialize>(msg: &T, version: u32) -> Vec<u8> {
     let mut out = version.to_le_bytes().to_vec();
@@ -575,6 +583,24 @@ pub struct TaskResult {
     pub sims: Vec<String>,
     /// The result.
     pub body: ResultBody,
+}
+
+impl TaskResult {
+    /// Where the body starts in the message's encoding ([`encode`]: version prefix included):
+    /// the body is the last field, so `encode(self)[self.body_offset()..]` is the body's own
+    /// encoding, which the coordinator's journal copies instead of encoding it again.
+    pub fn body_offset(&self) -> usize {
+        // version, task, lease, revision, worker (length + bytes), simulations, sims (length,
+        // then length + bytes each): bincode's fixed-width layout
+        4 + 8
+            + 16
+            + 4
+            + 8
+            + self.worker.len()
+            + 8
+            + 8
+            + self.sims.iter().map(|s| 8 + s.len()).sum::<usize>()
+    }
 }
 
 impl Validate for TaskResult {

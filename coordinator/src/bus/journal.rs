@@ -20,7 +20,7 @@ use std::path::{Path, PathBuf};
 /// The journal's file name in the output folder.
 pub const JOURNAL_FILE: &str = "journal.bin";
 const MAGIC: &[u8; 8] = b"DDABSJNL";
-const FORMAT: u32 = 1;
+const FORMAT: u32 = 2;
 /// The largest entry a reader accepts (a bounds task of 4096 pairs of dimension 7 is about 4 MB).
 const MAX_ENTRY: usize = protocol::MAX_MESSAGE;
 
@@ -165,12 +165,101 @@ pub struct Journal {
     path: PathBuf,
 }
 
-fn frame(e: &Entry) -> Vec<u8> {
-    let bytes = protocol::encode(e);
-    let mut out = Vec::with_capacity(bytes.len() + 12);
-    out.extend((bytes.len() as u32).to_le_bytes());
-    out.extend(&Sha256::digest(&bytes)[..8]);
-    out.extend(bytes);
+/// An entry to write, borrowing what it holds: encoded, it is byte for byte the [`Entry`] it
+/// stands for (the same variants in the same order), without copying a result to journal it.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub enum EntryRef<'a> {
+    /// [`Entry::Header`].
+    Header(&'a Header),
+    /// [`Entry::Result`].
+    Result {
+        /// The task.
+        key: &'a TaskKey,
+        /// Its parameter revision.
+        revision: u32,
+        /// The task itself.
+        kind: &'a TaskKind,
+        /// The worker whose result it is.
+        worker: &'a str,
+        /// Simulations it ran.
+        simulations: u64,
+        /// The result.
+        body: &'a ResultBody,
+    },
+    /// [`Entry::Undo`].
+    Undo {
+        /// The task.
+        key: &'a TaskKey,
+    },
+    /// [`Entry::Finished`].
+    Finished,
+}
+
+impl<'a> From<&'a Entry> for EntryRef<'a> {
+    fn from(e: &'a Entry) -> Self {
+        match e {
+            Entry::Header(h) => EntryRef::Header(h),
+            Entry::Result {
+                key,
+                revision,
+                kind,
+                worker,
+                simulations,
+                body,
+            } => EntryRef::Result {
+                key,
+                revision: *revision,
+                kind,
+                worker,
+                simulations: *simulations,
+                body,
+            },
+            Entry::Undo { key } => EntryRef::Undo { key },
+            Entry::Finished => EntryRef::Finished,
+        }
+    }
+}
+
+/// Bytes before each entry: its length and its CRC-32, little-endian `u32`s.
+const FRAME_HEAD: usize = 8;
+
+/// An entry framed: `[u32 length][u32 CRC-32 of the entry][the entry]`, in one buffer.
+fn frame(e: EntryRef<'_>) -> Vec<u8> {
+    frame_with(e, None)
+}
+
+/// [`frame`]; for a result, `body` may give its body already encoded (the tail of the worker's
+/// message, [`TaskResult::body_offset`]), which is then copied instead of encoded again.
+fn frame_with(e: EntryRef<'_>, body: Option<&[u8]>) -> Vec<u8> {
+    let mut out = vec![0u8; FRAME_HEAD];
+    match (e, body) {
+        (
+            EntryRef::Result {
+                key,
+                revision,
+                kind,
+                worker,
+                simulations,
+                body: _,
+            },
+            Some(encoded),
+        ) => {
+            // the entry's encoding up to its last field, the body: the variant's index, then
+            // the fields in order (bincode's fixed-width layout)
+            let pairs = match kind {
+                TaskKind::Bounds { pairs } => pairs.len(),
+                TaskKind::Lipschitz { .. } => 0,
+            };
+            out.reserve(64 + worker.len() + 8 * pairs + encoded.len());
+            protocol::encode_into(&(1u32, key, revision, kind, worker, simulations), &mut out);
+            out.extend_from_slice(encoded);
+        }
+        (e, _) => protocol::encode_into(&e, &mut out),
+    }
+    let len = (out.len() - FRAME_HEAD) as u32;
+    let crc = crc32fast::hash(&out[FRAME_HEAD..]);
+    out[..4].copy_from_slice(&len.to_le_bytes());
+    out[4..8].copy_from_slice(&crc.to_le_bytes());
     out
 }
 
@@ -188,7 +277,7 @@ impl Journal {
             .with_context(|| format!("creating the journal {}", tmp.display()))?;
         f.write_all(MAGIC)?;
         f.write_all(&FORMAT.to_le_bytes())?;
-        f.write_all(&frame(&Entry::Header(header)))?;
+        f.write_all(&frame(EntryRef::Header(&header)))?;
         f.sync_all()
             .with_context(|| format!("writing the journal {}", tmp.display()))?;
         std::fs::rename(&tmp, &path)
@@ -227,22 +316,23 @@ impl Journal {
         let mut results = HashMap::new();
         let mut finished = false;
         loop {
-            let mut fh = [0u8; 12];
+            let mut fh = [0u8; FRAME_HEAD];
             if pos == len || f.read_exact(&mut fh).is_err() {
                 break;
             }
             let n = u32::from_le_bytes([fh[0], fh[1], fh[2], fh[3]]) as usize;
             // the size comes from the file: checked against the limit and what is left first
-            if n > MAX_ENTRY || pos + 12 + n as u64 > len {
+            if n > MAX_ENTRY || pos + (FRAME_HEAD + n) as u64 > len {
                 break;
             }
             let mut bytes = vec![0u8; n];
-            if f.read_exact(&mut bytes).is_err() || Sha256::digest(&bytes)[..8] != fh[4..] {
+            let crc = u32::from_le_bytes([fh[4], fh[5], fh[6], fh[7]]);
+            if f.read_exact(&mut bytes).is_err() || crc32fast::hash(&bytes) != crc {
                 break;
             }
             let e: Entry = protocol::decode(&bytes, "coordinator", "journal")
                 .map_err(|e| anyhow::anyhow!("{}: entry at byte {pos}: {e}", path.display()))?;
-            pos += 12 + n as u64;
+            pos += (FRAME_HEAD + n) as u64;
             match e {
                 Entry::Header(h) if header.is_none() => header = Some(h),
                 Entry::Header(_) => bail!("{}: a second header at byte {pos}", path.display()),
@@ -299,8 +389,8 @@ impl Journal {
     }
 
     /// Appends `e` and waits until it is on disk.
-    pub fn append(&mut self, e: &Entry) -> Result<()> {
-        self.write(e)?;
+    pub fn append<'a>(&mut self, e: impl Into<EntryRef<'a>>) -> Result<()> {
+        self.write(e.into())?;
         self.file
             .sync_data()
             .with_context(|| format!("writing the journal {}", self.path.display()))
@@ -308,9 +398,15 @@ impl Journal {
 
     /// Appends `e` without waiting for the disk: [`Journal::syncer`] makes it durable (several
     /// writers then share one `fdatasync`).
-    pub fn write(&mut self, e: &Entry) -> Result<()> {
+    pub fn write(&mut self, e: EntryRef<'_>) -> Result<()> {
+        self.write_with(e, None)
+    }
+
+    /// [`Journal::write`]; a result's body may come already encoded: `body` is then the tail of
+    /// the worker's message from [`TaskResult::body_offset`], the encoding of `e`'s body.
+    pub fn write_with(&mut self, e: EntryRef<'_>, body: Option<&[u8]>) -> Result<()> {
         self.file
-            .write_all(&frame(e))
+            .write_all(&frame_with(e, body))
             .with_context(|| format!("writing the journal {}", self.path.display()))
     }
 
@@ -427,6 +523,48 @@ mod tests {
     }
 
     #[test]
+    fn a_borrowed_entry_encodes_as_the_entry_it_stands_for() {
+        for e in [
+            Entry::Header(header()),
+            result(4, 9),
+            Entry::Undo { key: [3; 32] },
+            Entry::Finished,
+        ] {
+            let framed = {
+                let bytes = protocol::encode(&e);
+                let mut out = (bytes.len() as u32).to_le_bytes().to_vec();
+                out.extend(crc32fast::hash(&bytes).to_le_bytes());
+                out.extend(bytes);
+                out
+            };
+            assert_eq!(frame((&e).into()), framed);
+            if let Entry::Result {
+                worker,
+                simulations,
+                body,
+                revision,
+                ..
+            } = &e
+            {
+                // the body copied from the worker's message frames to the same bytes
+                let res = TaskResult {
+                    task: 17,
+                    lease: [9; 16],
+                    revision: *revision,
+                    worker: worker.clone(),
+                    simulations: *simulations,
+                    sims: vec!["sim-a".into(), "in-process:w".into()],
+                    body: body.clone(),
+                };
+                let msg = protocol::encode(&res);
+                let tail = &msg[res.body_offset()..];
+                assert_eq!(tail, &protocol::encode(body)[4..]);
+                assert_eq!(frame_with((&e).into(), Some(tail)), framed);
+            }
+        }
+    }
+
+    #[test]
     fn entries_read_back_undone_ones_are_gone_and_a_torn_end_is_cut() {
         let d = scratch("torn");
         let mut j = Journal::create(&d, header()).unwrap();
@@ -438,7 +576,7 @@ mod tests {
         // a coordinator killed while writing the last entry: half of it reached the disk
         let p = Journal::path_in(&d);
         let full = std::fs::metadata(&p).unwrap().len();
-        let last = frame(&result(3, 5)).len() as u64;
+        let last = frame((&result(3, 5)).into()).len() as u64;
         let f = std::fs::OpenOptions::new().write(true).open(&p).unwrap();
         f.set_len(full - last / 2).unwrap();
         drop(f);
@@ -489,11 +627,11 @@ mod tests {
         // an entry that claims more bytes than the file has is not allocated, just torn
         let mut b = MAGIC.to_vec();
         b.extend(FORMAT.to_le_bytes());
-        b.extend(frame(&Entry::Header(header())));
+        b.extend(frame(EntryRef::Header(&header())));
         b.extend(u32::MAX.to_le_bytes());
-        b.extend([0u8; 8]);
+        b.extend([0u8; 4]);
         std::fs::write(&p, &b).unwrap();
-        assert_eq!(Journal::read(&d).unwrap().torn, 12);
+        assert_eq!(Journal::read(&d).unwrap().torn, FRAME_HEAD as u64);
     }
 
     #[test]

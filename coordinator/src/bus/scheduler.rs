@@ -2,7 +2,7 @@
 //! more often), tracks leases and worker liveliness, re-issues lost tasks, ignores late and
 //! duplicate results, and feeds accepted results to the run in task order-independent form.
 
-use crate::bus::journal::{self, Entry, Journal, Journaled, TaskKey};
+use crate::bus::journal::{self, Entry, EntryRef, Journal, Journaled, TaskKey};
 use crate::pipeline::estimate::Estimation;
 use crate::pipeline::executor::Executor;
 use anyhow::{anyhow, bail, Result};
@@ -269,7 +269,12 @@ impl State {
 impl State {
     /// Journals `res`, the accepted result of task `t` of the running phase (an undo takes back
     /// the task's result); an error when the journal cannot be written.
-    fn journal(&mut self, t: usize, res: &TaskResult) -> Result<(), String> {
+    fn journal(
+        &mut self,
+        t: usize,
+        res: &TaskResult,
+        encoded: Option<&[u8]>,
+    ) -> Result<(), String> {
         let (Some(j), Some(p)) = (self.journal.as_mut(), self.phase.as_ref()) else {
             return Ok(());
         };
@@ -278,23 +283,34 @@ impl State {
         };
         let entry = match (&res.body, res.worker.as_str()) {
             (ResultBody::Failed { .. }, _) | (_, AUDIT) => return Ok(()),
-            (_, UNDO) => Entry::Undo { key: *key },
-            (body, _) => Entry::Result {
-                key: *key,
+            (_, UNDO) => EntryRef::Undo { key },
+            (body, worker) => EntryRef::Result {
+                key,
                 revision: p.revision,
-                kind: p.tasks[t].clone(),
-                worker: res.worker.clone(),
+                kind: &p.tasks[t],
+                worker,
                 simulations: res.simulations,
-                body: body.clone(),
+                body,
             },
         };
         // durable before its worker hears `Accepted`: see the result queryable
-        j.write(&entry).map_err(|e| format!("{e:#}"))
+        j.write_with(entry, encoded).map_err(|e| format!("{e:#}"))
     }
 
     /// `res` journaled, or, when the journal cannot be written, a failure that stops the run.
     fn journaled(&mut self, t: usize, res: TaskResult) -> TaskResult {
-        match self.journal(t, &res) {
+        self.journaled_encoded(t, res, None)
+    }
+
+    /// [`State::journaled`], with the body already encoded (`encoded`: as in
+    /// [`journal::Journal::write_with`]).
+    fn journaled_encoded(
+        &mut self,
+        t: usize,
+        res: TaskResult,
+        encoded: Option<&[u8]>,
+    ) -> TaskResult {
+        match self.journal(t, &res, encoded) {
             Ok(()) => res,
             Err(message) => {
                 tracing::error!("{message}");
@@ -534,19 +550,38 @@ impl BusCoordinator {
         }
         {
             let st = state.clone();
+            // results are decoded, accepted and made durable several at a time (one result's
+            // `fdatasync` does not hold up the next one's decoding, and results written together
+            // share a sync), at most RESULT_HANDLERS at once
+            let handlers = std::sync::Arc::new(tokio::sync::Semaphore::new(RESULT_HANDLERS));
             tasks.push(tokio::spawn(async move {
                 while let Ok(q) = result.recv_async().await {
-                    let bytes = q
-                        .payload()
-                        .map(|p| p.to_bytes().into_owned())
-                        .unwrap_or_default();
-                    let mut ack = match protocol::decode::<TaskResult>(&bytes, "coordinator", "worker")
-                    {
-                        Ok(res) => accept(&st, res, &tx),
-                        Err(e) => {
-                            lock(&st).warn("result", "?", || format!("result refused: {e}"));
-                            ResultAck::Rejected(e.to_string())
-                        }
+                    let Ok(permit) = handlers.clone().acquire_owned().await else {
+                        break;
+                    };
+                    let (st, tx) = (st.clone(), tx.clone());
+                    tokio::spawn(async move {
+                    let _permit = permit;
+                    let decoded = {
+                        let (st, tx) = (st.clone(), tx.clone());
+                        let q = q.clone();
+                        tokio::task::spawn_blocking(move || {
+                            let bytes = q.payload().map(|p| p.to_bytes()).unwrap_or_default();
+                            match protocol::decode::<TaskResult>(&bytes, "coordinator", "worker") {
+                                Ok(res) => {
+                                    let body = bytes.get(res.body_offset()..);
+                                    accept_encoded(&st, res, body, &tx)
+                                }
+                                Err(e) => {
+                                    lock(&st).warn("result", "?", || format!("result refused: {e}"));
+                                    ResultAck::Rejected(e.to_string())
+                                }
+                            }
+                        })
+                        .await
+                    };
+                    let Ok(mut ack) = decoded else {
+                        return;
                     };
                     // what `accept` journaled is on disk before the worker hears `Accepted`
                     // (outside the lock: concurrent results share one fdatasync)
@@ -575,6 +610,7 @@ impl BusCoordinator {
                         }
                     }
                     let _ = q.reply(q.key_expr().clone(), protocol::encode(&ack)).await;
+                    });
                 }
             }));
         }
@@ -1066,9 +1102,21 @@ fn hand_out(st: &Mutex<State>, worker: &str, lease: Duration) -> WorkReply {
 pub const BACKUP_AFTER: Duration = Duration::from_secs(2);
 
 /// Checks a result against its lease and task; `Accepted` ones go to the running phase.
+#[cfg(test)]
 fn accept(
     st: &Mutex<State>,
     res: TaskResult,
+    tx: &mpsc::UnboundedSender<(usize, TaskResult)>,
+) -> ResultAck {
+    accept_encoded(st, res, None, tx)
+}
+
+/// [`accept`], with the body as the worker's message encoded it (its tail from
+/// [`TaskResult::body_offset`]), journaled as it is instead of encoded again.
+fn accept_encoded(
+    st: &Mutex<State>,
+    res: TaskResult,
+    body: Option<&[u8]>,
     tx: &mpsc::UnboundedSender<(usize, TaskResult)>,
 ) -> ResultAck {
     let mut guard = lock(st);
@@ -1120,7 +1168,7 @@ fn accept(
         }
     }
     // on disk before the worker hears `Accepted`
-    let res = g.journaled(t, res);
+    let res = g.journaled_encoded(t, res, body);
     let _ = tx.send((t, res));
     ResultAck::Accepted
 }
@@ -1421,11 +1469,19 @@ fn fits(task: &TaskKind, body: &ResultBody, batch_width: usize) -> bool {
 }
 
 /// Pairs per bounds task: `task_pairs` at 2000 samples per pair and more for cheaper pairs
-/// (about `task_pairs × 2000` simulations per task), between `task_pairs` and 4096.
+/// (about `task_pairs × 2000` simulations per task), between `task_pairs` and
+/// [`MAX_TASK_PAIRS`].
 pub fn task_size(task_pairs: usize, samples: u64) -> usize {
     let sims = task_pairs.max(1) as u64 * 2000;
-    ((sims / (samples + 1)) as usize).clamp(task_pairs.max(1), 4096)
+    ((sims / (samples + 1)) as usize).clamp(task_pairs.max(1), MAX_TASK_PAIRS)
 }
+
+/// The most pairs a bounds task takes: a result of that many pairs is a few megabytes
+/// (about 140 bytes per pair for three states), well inside [`protocol::MAX_MESSAGE`].
+pub const MAX_TASK_PAIRS: usize = 32_768;
+
+/// Results handled at once by the coordinator's result queryable.
+const RESULT_HANDLERS: usize = 8;
 
 /// The executor that hands the work to workers on the bus.
 pub struct BusExecutor<'a> {
@@ -1435,7 +1491,7 @@ pub struct BusExecutor<'a> {
     pub rt: &'a tokio::runtime::Runtime,
     /// Pairs per task for the scenario's thousands of samples per pair; with fewer samples per
     /// pair a task takes more pairs (about `task_pairs × 2000` simulations per task, at most
-    /// 4096 pairs), so that the bus round trips do not dominate cheap pairs.
+    /// [`MAX_TASK_PAIRS`]), so that the bus round trips do not dominate cheap pairs.
     pub task_pairs: usize,
     /// Lipschitz batches per task.
     pub task_batches: u32,
