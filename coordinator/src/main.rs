@@ -12,6 +12,12 @@ use cli::args::Cli;
 use cli::commands::{dispatch, Findings};
 use std::process::ExitCode;
 
+/// mimalloc instead of the system allocator: a run allocates and frees a handful of small
+/// vectors per (cell, input) pair, tens of millions of them on the vehicle example, where
+/// glibc's allocator took a quarter of the CPU time (docs/benchmarks.md).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> ExitCode {
     ddabs_coordinator::progress::init_logging();
     let cli = Cli::parse();
