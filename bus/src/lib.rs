@@ -326,6 +326,19 @@ pub async fn query(
     payload: Vec<u8>,
     timeout: Duration,
 ) -> Result<Option<Vec<u8>>, BusError> {
+    Ok(query_bytes(session, key, payload, timeout)
+        .await?
+        .map(|b| b.to_bytes().into_owned()))
+}
+
+/// [`query`], giving the reply's payload as Zenoh holds it: a large reply is read in place
+/// (`ZBytes::to_bytes` borrows it when it is contiguous) instead of copied first.
+pub async fn query_bytes(
+    session: &zenoh::Session,
+    key: &str,
+    payload: Vec<u8>,
+    timeout: Duration,
+) -> Result<Option<zenoh::bytes::ZBytes>, BusError> {
     let replies = session
         .get(key)
         .payload(payload)
@@ -338,8 +351,8 @@ pub async fn query(
     let Ok(reply) = replies.recv_async().await else {
         return Ok(None);
     };
-    match reply.result() {
-        Ok(sample) => Ok(Some(sample.payload().to_bytes().into_owned())),
+    match reply.into_result() {
+        Ok(sample) => Ok(Some(sample.payload().clone())),
         Err(e) => Err(BusError::Zenoh(format!(
             "error reply: {}",
             String::from_utf8_lossy(&e.payload().to_bytes())

@@ -850,6 +850,64 @@ pub enum SimReply {
     Error(String),
 }
 
+/// The variant index of [`SimReply::Successors`] in the encoding (bincode writes an enum's
+/// variant as a `u32`).
+const SUCCESSORS_VARIANT: u32 = 1;
+
+/// Encodes a simulator's reply with version prefix `version`: the bytes of
+/// [`encode_with_version`], successors written in one pass into a buffer of their exact size.
+pub fn encode_sim_reply(reply: &SimReply, version: u32) -> Vec<u8> {
+    match reply {
+        SimReply::Successors(v) => {
+            let mut out = Vec::with_capacity(16 + 8 * v.len());
+            out.extend(version.to_le_bytes());
+            out.extend(SUCCESSORS_VARIANT.to_le_bytes());
+            out.extend((v.len() as u64).to_le_bytes());
+            for x in v {
+                out.extend_from_slice(&x.to_le_bytes());
+            }
+            out
+        }
+        other => encode_with_version(other, version),
+    }
+}
+
+/// Decodes and validates a simulator's reply ([`decode`]); successors are read in one pass, their
+/// count checked against the message's length before anything is allocated.
+pub fn decode_sim_reply(
+    bytes: &[u8],
+    us: &'static str,
+    peer: &'static str,
+) -> Result<SimReply, ProtocolError> {
+    let word =
+        |at: usize| u32::from_le_bytes([bytes[at], bytes[at + 1], bytes[at + 2], bytes[at + 3]]);
+    if bytes.len() < 16
+        || bytes.len() > MAX_MESSAGE
+        || word(0) != PROTOCOL_VERSION
+        || word(4) != SUCCESSORS_VARIANT
+    {
+        return decode(bytes, us, peer);
+    }
+    let mut count = [0u8; 8];
+    count.copy_from_slice(&bytes[8..16]);
+    let count = u64::from_le_bytes(count);
+    let values = &bytes[16..];
+    if count.checked_mul(8) != Some(values.len() as u64) {
+        return Err(ProtocolError::Malformed {
+            peer,
+            reason: format!(
+                "successors: {count} values announced, {} bytes follow",
+                values.len()
+            ),
+        });
+    }
+    let v = values
+        .chunks_exact(8)
+        .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+        .collect();
+    Ok(SimReply::Successors(v))
+}
+
 impl Validate for SimReply {
     fn validate(&self) -> Result<(), String> {
         match self {
@@ -865,6 +923,60 @@ impl Validate for SimReply {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn successors_in_one_pass_are_the_generic_encoding_and_decode_alike() {
+        let odd = f64::from_bits(0x7ff8_0000_dead_beef); // a NaN with a payload: data, kept
+        for v in [
+            vec![],
+            vec![1.5],
+            vec![0.1, -2.0, f64::INFINITY, odd, -0.0, f64::MIN_POSITIVE],
+        ] {
+            let r = SimReply::Successors(v.clone());
+            let fast = encode_sim_reply(&r, PROTOCOL_VERSION);
+            assert_eq!(fast, encode(&r));
+            let SimReply::Successors(back) =
+                decode_sim_reply(&fast, "worker", "simulator").unwrap()
+            else {
+                panic!("not successors");
+            };
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&back), bits(&v));
+            // the other replies take the generic path, both ways
+            for other in [
+                SimReply::Error("no".into()),
+                SimReply::Info(SimInfo {
+                    model: "m".into(),
+                    state_dim: 2,
+                    input_dim: 1,
+                    dist_dim: 0,
+                    tau: 0.5,
+                    options: "{}".into(),
+                }),
+            ] {
+                let b = encode_sim_reply(&other, PROTOCOL_VERSION);
+                assert_eq!(b, encode(&other));
+                assert_eq!(decode_sim_reply(&b, "worker", "simulator").unwrap(), other);
+            }
+            // another version is refused as such
+            let old = encode_sim_reply(&r, PROTOCOL_VERSION - 1);
+            assert!(matches!(
+                decode_sim_reply(&old, "worker", "simulator"),
+                Err(ProtocolError::Version { .. })
+            ));
+            // a count that does not fit the bytes is refused without allocating it
+            let mut lying = fast.clone();
+            lying[8..16].copy_from_slice(&u64::MAX.to_le_bytes());
+            assert!(matches!(
+                decode_sim_reply(&lying, "worker", "simulator"),
+                Err(ProtocolError::Malformed { .. })
+            ));
+            let mut short = fast.clone();
+            short.pop();
+            assert!(decode_sim_reply(&short, "worker", "simulator").is_err());
+            assert!(decode_sim_reply(&fast[..10], "worker", "simulator").is_err());
+        }
+    }
 
     #[test]
     fn round_trip_and_version_errors() {

@@ -239,7 +239,7 @@ pub async fn serve_with_fault(
                         }
                         _ => {}
                     }
-                    let payload = protocol::encode_with_version(&reply, version);
+                    let payload = protocol::encode_sim_reply(&reply, version);
                     if let Err(e) = query.reply(query.key_expr().clone(), payload).await {
                         tracing::warn!("reply failed: {e}");
                     }

@@ -1013,7 +1013,7 @@ async fn successors(
             // the deadline follows what is measured meanwhile (the first requests go out before
             // any simulator has answered)
             let key = keys::sim(run, &params.model, id);
-            let query = bus::query(
+            let query = bus::query_bytes(
                 &sh.session,
                 &key,
                 bytes.clone(),
@@ -1059,20 +1059,24 @@ async fn successors(
                 sh.bad_sims.lock().await.insert(format!("{run}/{id}"), why);
             }
             match answer {
-                Ok(Some(b)) => match protocol::decode::<SimReply>(&b, "worker", "simulator") {
-                    Ok(SimReply::Successors(v)) if v.len() == expected => {
-                        return Ok((v, id.clone()))
+                Ok(Some(b)) => {
+                    match protocol::decode_sim_reply(&b.to_bytes(), "worker", "simulator") {
+                        Ok(SimReply::Successors(v)) if v.len() == expected => {
+                            return Ok((v, id.clone()))
+                        }
+                        Ok(SimReply::Successors(v)) => errors.push(format!(
+                            "simulator {id} returned {} values, {expected} expected",
+                            v.len()
+                        )),
+                        Ok(SimReply::Error(e)) => {
+                            errors.push(format!("simulator {id} refused: {e}"))
+                        }
+                        Ok(SimReply::Info(_)) => {
+                            errors.push(format!("simulator {id} answered with its description"))
+                        }
+                        Err(e) => errors.push(format!("simulator {id}: {e}")),
                     }
-                    Ok(SimReply::Successors(v)) => errors.push(format!(
-                        "simulator {id} returned {} values, {expected} expected",
-                        v.len()
-                    )),
-                    Ok(SimReply::Error(e)) => errors.push(format!("simulator {id} refused: {e}")),
-                    Ok(SimReply::Info(_)) => {
-                        errors.push(format!("simulator {id} answered with its description"))
-                    }
-                    Err(e) => errors.push(format!("simulator {id}: {e}")),
-                },
+                }
                 Ok(None) => {
                     // gone or timed out: not a protocol error; try the others, then wait
                     tracing::warn!(sim = id, "simulator did not answer");
