@@ -71,6 +71,16 @@ impl Aabb {
             .all(|((a0, a1), (b0, b1))| a0 >= b0 && a1 <= b1)
     }
 
+    /// Whether `self` lies inside `other` widened by `tol[k]` on both faces of dimension `k`.
+    pub fn inside_within(&self, other: &Aabb, tol: &[f64]) -> bool {
+        self.lo
+            .iter()
+            .zip(&self.hi)
+            .zip(other.lo.iter().zip(&other.hi))
+            .zip(tol)
+            .all(|(((a0, a1), (b0, b1)), t)| *a0 >= b0 - t && *a1 <= b1 + t)
+    }
+
     /// Whether the point lies in the closed box.
     pub fn contains(&self, x: &[f64]) -> bool {
         x.iter()
@@ -328,6 +338,25 @@ impl Grid {
         let mut v = vec![0.0; self.dim()];
         self.center(id, &mut v);
         v
+    }
+
+    /// How far a computed cell face may lie from the grid line it stands for, per dimension:
+    /// 4 ulps of the largest coordinate of the grid (a face is `lb + k·eta`, two roundings and
+    /// eta's own representation error, each at most half an ulp of that magnitude). A set's face
+    /// within this distance of a cell face counts as lying on it (docs/method.md, "Sets on the
+    /// grid").
+    pub fn face_tolerance(&self) -> Vec<f64> {
+        (0..self.dim())
+            .map(|k| {
+                let (lo, hi) = (self.lb[k], self.lb[k] + self.n[k] as f64 * self.eta[k]);
+                let far = self.first[k]
+                    .abs()
+                    .max(lo.abs())
+                    .max(hi.abs())
+                    .max(self.ub[k].abs());
+                4.0 * f64::EPSILON * far
+            })
+            .collect()
     }
 
     /// The closed box of cell `id`. For `tile` grids the faces are `lb + k·eta` (so that cells

@@ -121,10 +121,21 @@ impl Region {
         })
     }
 
-    /// Cells wholly inside the region (target, safe set).
+    /// Cells wholly inside the region (target, safe set). A box's face that lies on a grid line
+    /// up to the rounding of the cell faces ([`Grid::face_tolerance`]) counts as on it, so that
+    /// `[-0.3, 0.3]` on a grid from -2 with eta 0.05 gets its 12 cells and not 11 (the top cell's
+    /// face computes as 0.30000000000000027). Polytopes are compared exactly. Never used for
+    /// avoid sets, which [`Region::cells_meeting`] compares exactly.
     pub fn cells_inside(&self, grid: &Grid) -> Vec<bool> {
+        let tol = grid.face_tolerance();
         (0..grid.len())
-            .map(|c| self.contains_box(&grid.cell_box(c)))
+            .map(|c| {
+                let b = grid.cell_box(c);
+                self.shapes.iter().any(|s| match s {
+                    Shape::Box(r) => b.inside_within(r, &tol),
+                    Shape::Polytope(p) => p.contains_box(&b),
+                })
+            })
             .collect()
     }
 
@@ -159,6 +170,62 @@ mod tests {
         let meet = target.cells_meeting(&g);
         // x-cells 0..=2 meet [0,0.6]; y-cells 0..=2 touch [0,0.5] (0.5 is a face of row 2)
         assert_eq!(meet.iter().filter(|&&b| b).count(), 9);
+    }
+
+    fn count(v: &[bool]) -> usize {
+        v.iter().filter(|&&b| b).count()
+    }
+
+    fn boxed(lo: Vec<f64>, hi: Vec<f64>) -> Region {
+        Region {
+            shapes: vec![Shape::Box(Aabb::new(lo, hi))],
+        }
+    }
+
+    #[test]
+    fn a_set_on_grid_lines_gets_the_cells_inside_it_and_an_avoid_set_is_exact() {
+        // the case: from -2 with eta 0.05 the face at 0.3 computes as 0.30000000000000027
+        let g = Grid::new(
+            GridConvention::Tile,
+            &[-2.0, -2.0],
+            &[2.0, 2.0],
+            &[0.05, 0.05],
+        )
+        .unwrap();
+        let face = -2.0 + 46.0 * 0.05;
+        assert!(face > 0.3, "the rounding this test is about");
+        let t = boxed(vec![-0.3, -0.3], vec![0.3, 0.3]);
+        let inside = t.cells_inside(&g);
+        assert_eq!(count(&inside), 12 * 12);
+        // exactly the cells whose centres lie in the box (the oracle: integer arithmetic)
+        for (c, &v) in inside.iter().enumerate() {
+            let (i, j) = ((c % 80) as i64, (c / 80) as i64);
+            let on = |k: i64| (34..46).contains(&k);
+            assert_eq!(v, on(i) && on(j), "cell {c}");
+        }
+        // a face clearly off the grid (1e-9 inside a grid line) is compared exactly: one row less
+        let off = boxed(vec![-0.3, -0.3], vec![0.3 - 1e-9, 0.3]);
+        assert_eq!(count(&off.cells_inside(&g)), 11 * 12);
+        // an avoid set is never widened: a box ending one ulp below a cell's face still meets the
+        // cell of that face, and one ending a tolerance short of the next cell does not meet it
+        let obstacle = boxed(vec![-0.3, -0.3], vec![face - 1e-12, 0.3]);
+        let meets = obstacle.cells_meeting(&g);
+        let row = |v: &[bool], i: usize| (0..80).any(|j| v[j * 80 + i]);
+        assert!(row(&meets, 45) && !row(&meets, 46));
+        // the tolerance is tiny: a few ulps of the grid's magnitude
+        for t in g.face_tolerance() {
+            assert!(t > 0.0 && t < 1e-14, "{t}");
+        }
+    }
+
+    #[test]
+    fn the_tolerance_keeps_faces_off_the_grid_exact_on_a_scots_grid_too() {
+        let g = Grid::new(GridConvention::Scots, &[0.0], &[1.0], &[0.1]).unwrap();
+        // SCOTS cells are centred on multiples of 0.1: faces at 0.05, 0.15, ...
+        let exact = boxed(vec![0.25], vec![0.65]);
+        assert_eq!(count(&exact.cells_inside(&g)), 4);
+        let short = boxed(vec![0.25], vec![0.65 - 1e-12]);
+        assert_eq!(count(&short.cells_inside(&g)), 3);
     }
 
     #[test]

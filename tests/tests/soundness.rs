@@ -798,3 +798,46 @@ fn refinement_under_the_covering_guarantee_contains_exact_hulls() {
     let checked = refined_posts_contain_hulls(&out, &Dcdc::new(0.5, 5));
     assert!(checked > 1000, "{checked}");
 }
+
+/// Every example's target and safe cells are those of the exact comparison, on every
+/// refinement level: none has a face within the grid's face tolerance of a grid line from
+/// outside, so the tolerance (docs/method.md, "Sets on the grid") changes no example's results.
+#[test]
+fn the_face_tolerance_changes_no_example() {
+    use ddabs_common::sets::Region;
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
+    let mut checked = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let path = e.unwrap().path();
+        if path.extension().is_none_or(|x| x != "toml") {
+            continue;
+        }
+        let text = std::fs::read_to_string(&path).unwrap();
+        let r = ddabs_common::config::Resolved::parse(&text)
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let levels = r.config.refinement.as_ref().map_or(1, |f| f.max_levels);
+        let mut grid = r.state_grid.clone();
+        for level in 0..levels {
+            let exact = |set: &Region| -> Vec<bool> {
+                (0..grid.len())
+                    .map(|c| set.contains_box(&grid.cell_box(c)))
+                    .collect()
+            };
+            let sets = [&r.spec.target, &r.spec.safe]
+                .into_iter()
+                .chain(&r.spec.targets);
+            for set in sets {
+                assert!(
+                    set.cells_inside(&grid) == exact(set),
+                    "{} level {level}: the tolerance changed a set's cells",
+                    path.display()
+                );
+            }
+            if level + 1 < levels {
+                grid = grid.refined().unwrap();
+            }
+        }
+        checked += 1;
+    }
+    assert!(checked >= 30, "{checked} examples");
+}
