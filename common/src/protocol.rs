@@ -805,7 +805,8 @@ impl SimInfo {
             ("input dimension", served.input_dim, self.input_dim),
             ("disturbance dimension", served.dist_dim, self.dist_dim),
         ] {
-            if theirs != ours {
+            // a run without disturbance (n_w = 0) can use a model that has one: w = 0
+            if theirs != ours && !(what == "disturbance dimension" && ours == 0) {
                 d.push(format!("{what} {theirs} (the run needs {ours})"));
             }
         }

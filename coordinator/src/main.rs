@@ -2,8 +2,9 @@
 //!
 //! Exit codes: 0 success (a run that ends with "no controller" is a success: the result is
 //! honest), 1 error (bad configuration, simulator failure, a violated Lipschitz bound, I/O),
-//! 2 usage error, 3 `ddabs falsify` found a broken promise or `ddabs simulate`'s closed loop did
-//! not meet the specification, 130 interrupted (Ctrl-C; nothing is written).
+//! 2 usage error, 3 `ddabs falsify` found a broken promise, `ddabs simulate`'s closed loop did
+//! not meet the specification or `ddabs sim-check` found a simulator failing a check,
+//! 130 interrupted (Ctrl-C; nothing is written).
 
 mod cli;
 

@@ -1079,6 +1079,98 @@ fn the_python_simulator_serves_a_run_to_completion() {
     assert!(s["valid_pairs"].as_u64().unwrap() > 0);
 }
 
+/// Runs `ddabs sim-check ARGS` to completion.
+fn sim_check(args: &[&str]) -> Output {
+    let mut p = spawn(&[&["sim-check"], args].concat());
+    wait(&mut p, Duration::from_secs(180))
+}
+
+/// [`sim_check`] that must pass: its standard output.
+fn sim_check_passes(args: &[&str]) -> String {
+    let o = sim_check(args);
+    let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        o.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    stdout
+}
+
+#[test]
+fn sim_check_passes_the_built_in_and_the_python_simulators_and_finds_a_short_reply() {
+    let _turn = serial();
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let _router = spawn(&["router", "--listen", &ep]);
+    let good = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
+    let stdout = sim_check_passes(&[
+        "--connect",
+        &ep,
+        "--model",
+        "dcdc",
+        "--large",
+        "20000",
+        "--json",
+    ]);
+    let reports: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let checks = reports[0]["checks"].as_array().unwrap();
+    // every request kind, with and without disturbance (dcdc has n_w = 2), and the refusals
+    assert!(checks.len() >= 15, "{stdout}");
+    assert!(checks.iter().all(|c| c["ok"] == true), "{stdout}");
+    drop(good);
+    // one value too few in every reply: found, exit code 3
+    let _short = spawn(&[
+        "sim",
+        "dcdc",
+        "--connect",
+        &ep,
+        "--threads",
+        "1",
+        "--fault",
+        "short",
+    ]);
+    let o = sim_check(&["--connect", &ep, "--model", "dcdc", "--large", "2000"]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert_eq!(o.status.code(), Some(3), "{stdout}");
+    assert!(
+        stdout.contains("FAIL Points: 9 values for 5 points"),
+        "{stdout}"
+    );
+    // the Python reference simulator, written from docs/protocol.md
+    let py = Command::new(common::python())
+        .arg(python_dir().join("pendulum_sim.py"))
+        .args(["--connect", &ep])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("running python");
+    let _py = Proc(py, tmp("simcheck-py").join("python"));
+    let stdout = sim_check_passes(&[
+        "--connect",
+        &ep,
+        "--model",
+        "pendulum",
+        "--tau",
+        "0.1",
+        "--large",
+        "5000",
+    ]);
+    assert!(stdout.contains("Keyed without disturbance"), "{stdout}");
+    // a model nobody serves: an error (exit 1) naming it, after the wait
+    let o = sim_check(&[
+        "--connect",
+        &ep,
+        "--model",
+        "nobody",
+        "--tau",
+        "1",
+        "--wait",
+        "1",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no simulator of model `nobody`"));
+}
+
 #[test]
 fn a_simulator_lost_half_way_is_waited_for_and_the_run_goes_on() {
     let _turn = serial();

@@ -46,6 +46,8 @@ def answer(model, tau, payload):
     except (ValueError, OverflowError) as e:
         return proto.encode_error(str(e))
     if req[0] == "info":
+        if req[1]["model"] != model:
+            return proto.encode_error("this simulator serves model `%s`, not `%s`" % (model, req[1]["model"]))
         # answer with what this simulator serves; the worker compares it with what it asked
         return proto.encode_info(model, 2, 1, 1, tau, "{}")
     # this simulator serves one tau and no options: refuse anything else
@@ -56,6 +58,8 @@ def answer(model, tau, payload):
     if req[0] == "points":
         _, _, _, xs, us, ws = req
         k = len(xs) // 2
+        if not ws and k:
+            ws = [0.0] * k  # a run without [disturbance] (n_w = 0): w = 0
         if len(xs) != 2 * k or len(us) != k or len(ws) != k:
             return proto.encode_error("points of the wrong dimensions for the pendulum (n = 2, m = 1, n_w = 1)")
         for i in range(k):
@@ -65,15 +69,17 @@ def answer(model, tau, payload):
     if n != 2:
         return proto.encode_error("the pendulum has 2 state coordinates, not %d" % n)
     for b in blocks:
-        if len(b["lo"]) != 3 or len(b["hi"]) != 3 or len(b["u"]) != 1 or len(b["extra"]) % 3:
+        # d = n + n_w: 3 with the disturbance, 2 for a run without [disturbance] (w = 0)
+        d = len(b["lo"])
+        if d not in (2, 3) or len(b["hi"]) != d or len(b["u"]) != 1 or len(b["extra"]) % d:
             return proto.encode_error("keyed block of the wrong dimensions for the pendulum")
         u = b["u"][0]
         for k in range(b["count"]):
             p = proto.point_in_box(proto.key(seed, b["stream"], b["cell"], b["input"], b["start"] + k), b["lo"], b["hi"])
-            out.extend(step((p[0], p[1]), u, p[2], tau))
+            out.extend(step((p[0], p[1]), u, p[2] if d == 3 else 0.0, tau))
         e = b["extra"]
-        for i in range(0, len(e), 3):
-            out.extend(step((e[i], e[i + 1]), u, e[i + 2], tau))
+        for i in range(0, len(e), d):
+            out.extend(step((e[i], e[i + 1]), u, e[i + 2] if d == 3 else 0.0, tau))
     return proto.encode_successors(out)
 
 

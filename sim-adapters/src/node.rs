@@ -297,6 +297,13 @@ pub fn answer(catalogue: &Catalogue, bytes: &[u8]) -> SimReply {
         }),
         SimRequest::Points { xs, us, ws, .. } => {
             let k = xs.len() / n;
+            // n_w is the run's disturbance dimension: the model's, or 0 for a run without
+            // `[disturbance]`, whose disturbance is zero (docs/protocol.md)
+            let ws = if ws.is_empty() && k > 0 && nw > 0 {
+                vec![0.0; k * nw]
+            } else {
+                ws
+            };
             if xs.len() != k * n || us.len() != k * m || ws.len() != k * nw {
                 return SimReply::Error(format!(
                     "points of the wrong dimensions: {} state, {} input, {} disturbance values for n = {n}, m = {m}, n_w = {nw}",
@@ -330,7 +337,7 @@ pub fn answer(catalogue: &Catalogue, bytes: &[u8]) -> SimReply {
             if kn as usize != n
                 || blocks
                     .iter()
-                    .any(|b| b.lo.len() != n + nw || b.u.len() != m)
+                    .any(|b| (b.lo.len() != n + nw && b.lo.len() != n) || b.u.len() != m)
             {
                 return SimReply::Error(format!(
                     "keyed request of the wrong dimensions for this simulator (n = {n}, m = {m}, n_w = {nw})"
@@ -341,6 +348,12 @@ pub fn answer(catalogue: &Catalogue, bytes: &[u8]) -> SimReply {
                 .map(|b| {
                     let (xs, ws) = keyed_points(seed, b, n);
                     let k = xs.len() / n;
+                    // a block of a run without disturbance: w = 0
+                    let ws = if ws.len() != k * nw {
+                        vec![0.0; k * nw]
+                    } else {
+                        ws
+                    };
                     let us: Vec<f64> = (0..k).flat_map(|_| b.u.iter().copied()).collect();
                     let mut out = vec![0.0; k * n];
                     sim.simulate(&xs, &us, &ws, &mut out)

@@ -63,6 +63,39 @@ pub enum Command {
     Router(RouterArgs),
     /// Serve a built-in simulator on the bus until stopped (Ctrl-C).
     Sim(SimArgs),
+    /// Check every simulator of a model on the bus against the protocol (docs/protocol.md): the
+    /// handshake, every request kind, the sample generator, what must be refused. Prints each
+    /// check; exit code 0 only when all pass, 3 when one fails.
+    SimCheck(SimCheckArgs),
+}
+
+/// The arguments of `ddabs sim-check`.
+#[derive(clap::Args)]
+pub struct SimCheckArgs {
+    /// The model name the simulators serve.
+    #[arg(long)]
+    pub model: String,
+    /// The sampling time to ask for (default: the built-in model's; required for another model).
+    #[arg(long)]
+    pub tau: Option<f64>,
+    /// Model options to ask for, a TOML inline table such as `{ steps = 50 }` (default: none).
+    #[arg(long, default_value = "{}")]
+    pub options: String,
+    /// Check only the simulator with this id (default: every simulator of the model).
+    #[arg(long)]
+    pub sim: Option<String>,
+    /// Points of the large batch.
+    #[arg(long, default_value_t = 100_000)]
+    pub large: usize,
+    /// Seconds to wait for a simulator of the model.
+    #[arg(long, default_value_t = 30)]
+    pub wait: u64,
+    /// Print JSON (`[{sim, checks: [{check, ok, detail}]}]`).
+    #[arg(long)]
+    pub json: bool,
+    /// Where the simulators are (`--connect ENDPOINT`).
+    #[command(flatten)]
+    pub bus: BusArgs,
 }
 
 /// The arguments of `ddabs samples`.

@@ -1,7 +1,7 @@
 //! One function per command: each loads what it needs, calls the library, prints the result.
 
 use super::args::*;
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use ddabs_common::config::Resolved;
 use ddabs_common::scenario::sample_count;
 use ddabs_coordinator::bus::embedded::{run_on_bus, runtime, Embedded};
@@ -92,6 +92,69 @@ pub fn dispatch(cli: Cli) -> Result<()> {
         Command::Worker(a) => worker(a),
         Command::Router(a) => router(a),
         Command::Sim(a) => sim(a),
+        Command::SimCheck(a) => sim_check(a),
+    }
+}
+
+/// `ddabs sim-check`.
+fn sim_check(a: SimCheckArgs) -> Result<()> {
+    use ddabs_coordinator::tools::simcheck::{self, Setup};
+    let options = ddabs_common::protocol::parse_options(&a.options)
+        .map_err(|e| anyhow::anyhow!("--options: {e}"))?;
+    let tau = match a.tau {
+        Some(t) if t.is_finite() && t > 0.0 => t,
+        Some(t) => bail!("--tau {t}: not a positive number"),
+        None => ddabs_sim_adapters::builtin(&a.model, None, &options)
+            .map(|m| m.sim.info().tau)
+            .map_err(|_| {
+                anyhow::anyhow!(
+                    "`{}` is not a built-in model: give the sampling time the run uses with --tau",
+                    a.model
+                )
+            })?,
+    };
+    let setup = Setup {
+        model: a.model.clone(),
+        tau,
+        options: ddabs_common::protocol::canonical_options(&options),
+        sim: a.sim.clone(),
+        wait: std::time::Duration::from_secs(a.wait),
+        large: a.large,
+    };
+    let reports = simcheck::sim_check(&a.bus.options(), &setup)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&reports)?);
+    } else {
+        for r in &reports {
+            println!(
+                "simulator {} (model {}, tau = {tau}, options {}):",
+                r.sim, a.model, setup.options
+            );
+            for c in &r.checks {
+                println!(
+                    "  {} {}: {}",
+                    if c.ok { "ok  " } else { "FAIL" },
+                    c.check,
+                    c.detail
+                );
+            }
+        }
+    }
+    let bad: Vec<&str> = reports
+        .iter()
+        .filter(|r| !r.ok())
+        .map(|r| r.sim.as_str())
+        .collect();
+    if bad.is_empty() {
+        Ok(())
+    } else {
+        Err(Findings(format!(
+            "{} of {} simulators failed a check: {}",
+            bad.len(),
+            reports.len(),
+            bad.join(", ")
+        ))
+        .into())
     }
 }
 

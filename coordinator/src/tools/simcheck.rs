@@ -1,0 +1,515 @@
+//! `ddabs sim-check`: takes every simulator of a model on the bus through each request kind of
+//! docs/protocol.md and says what is wrong. It changes nothing and writes nothing.
+//!
+//! The checks, per simulator: its liveliness token (version, threads); the `Info` handshake (what it
+//! serves, and a refusal of another model); `Points` (length, the same bits when asked twice, an
+//! empty and a large batch, the zero disturbance of a run without `[disturbance]`); `Keyed` with
+//! and without disturbance, whose successors must equal those of the points the sample generator
+//! gives (so a wrong generator is found); requests that must be refused (wrong dimensions, a
+//! disturbance of another dimension, another protocol version, bytes that are no message), and that
+//! the simulator still answers after them.
+
+use anyhow::{bail, Context, Result};
+use ddabs_common::protocol::{self, keys, KeyedBlock, SimInfo, SimReply, SimRequest};
+use serde::Serialize;
+use std::time::Duration;
+
+/// What to check against.
+#[derive(Clone, Debug)]
+pub struct Setup {
+    /// The model name.
+    pub model: String,
+    /// τ the checks ask for.
+    pub tau: f64,
+    /// Model options, canonical form.
+    pub options: String,
+    /// Only this simulator id (default: every simulator of the model).
+    pub sim: Option<String>,
+    /// How long to wait for a simulator of the model to appear.
+    pub wait: Duration,
+    /// Points of the large batch.
+    pub large: usize,
+}
+
+/// One check's outcome.
+#[derive(Clone, Debug, Serialize)]
+pub struct Check {
+    /// What was checked.
+    pub check: String,
+    /// Whether it passed.
+    pub ok: bool,
+    /// What was seen (what is wrong, when it failed).
+    pub detail: String,
+}
+
+/// The checks of one simulator.
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    /// The simulator's id.
+    pub sim: String,
+    /// Its checks, in order.
+    pub checks: Vec<Check>,
+}
+
+impl Report {
+    /// Whether every check passed.
+    pub fn ok(&self) -> bool {
+        self.checks.iter().all(|c| c.ok)
+    }
+}
+
+/// The run id the checker's queries carry (simulators answer on `ddabs/*/sim/<model>/<id>`).
+const RUN: &str = "sim-check";
+
+/// Timeout of one query.
+const QUERY: Duration = Duration::from_secs(60);
+
+/// Checks every live simulator of `setup.model` (or the one `setup.sim` names).
+pub fn sim_check(opts: &ddabs_bus::BusOptions, setup: &Setup) -> Result<Vec<Report>> {
+    let rt = crate::bus::embedded::runtime()?;
+    let session = rt
+        .block_on(ddabs_bus::open(opts))
+        .context("joining the bus")?;
+    let prefix = format!("{}/live/sim/{}", keys::ROOT, setup.model);
+    let start = std::time::Instant::now();
+    let tokens = loop {
+        let mut found: Vec<(String, Vec<String>)> = rt.block_on(async {
+            let mut v = Vec::new();
+            if let Ok(replies) = session
+                .liveliness()
+                .get(format!("{prefix}/**"))
+                .timeout(Duration::from_secs(2))
+                .await
+            {
+                while let Ok(r) = replies.recv_async().await {
+                    if let Ok(s) = r.result() {
+                        let ch = ddabs_bus::key_chunks(s.key_expr().as_str(), &prefix);
+                        if let Some(id) = ch.first().filter(|id| keys::valid_chunk(id)) {
+                            v.push((
+                                id.to_string(),
+                                ch[1..].iter().map(|c| c.to_string()).collect(),
+                            ));
+                        }
+                    }
+                }
+            }
+            v
+        });
+        found.retain(|(id, _)| setup.sim.as_ref().is_none_or(|s| s == id));
+        found.sort();
+        found.dedup();
+        if !found.is_empty() {
+            break found;
+        }
+        if start.elapsed() > setup.wait {
+            bail!(
+                "no simulator of model `{}`{} is on the bus after {} s",
+                setup.model,
+                setup
+                    .sim
+                    .as_ref()
+                    .map(|s| format!(" with id `{s}`"))
+                    .unwrap_or_default(),
+                setup.wait.as_secs()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    Ok(tokens
+        .into_iter()
+        .map(|(id, rest)| {
+            let ask = |bytes: Vec<u8>| -> Result<Vec<u8>, String> {
+                rt.block_on(ddabs_bus::query(
+                    &session,
+                    &keys::sim(RUN, &setup.model, &id),
+                    bytes,
+                    QUERY,
+                ))
+                .map_err(|e| e.to_string())?
+                .ok_or_else(|| format!("no answer within {} s", QUERY.as_secs()))
+            };
+            Report {
+                checks: check_one(setup, &rest, &ask),
+                sim: id,
+            }
+        })
+        .collect())
+}
+
+/// The checks of one simulator whose token ends in `token` (version, threads), asked through `ask`.
+fn check_one(
+    setup: &Setup,
+    token: &[String],
+    ask: &dyn Fn(Vec<u8>) -> Result<Vec<u8>, String>,
+) -> Vec<Check> {
+    let mut out = Vec::new();
+    let mut note = |check: &str, r: Result<String, String>| {
+        let ok = r.is_ok();
+        out.push(Check {
+            check: check.to_string(),
+            ok,
+            detail: r.unwrap_or_else(|e| e),
+        });
+        ok
+    };
+    let version = protocol::PROTOCOL_VERSION.to_string();
+    let token_ok = match token {
+        [v, threads] if *v == version => match threads.parse::<usize>() {
+            Ok(t) if t >= 1 => Ok(format!("protocol version {v}, {t} threads declared")),
+            _ => Err(format!(
+                "declares {threads:?} threads: not a positive count"
+            )),
+        },
+        [v] if *v == version => Ok(format!(
+            "protocol version {v}, no threads declared (counted as 1)"
+        )),
+        [v, ..] => Err(format!(
+            "its token says protocol version {v}; this ddabs speaks version {version}"
+        )),
+        [] => Err("its token carries no protocol version".into()),
+    };
+    if !note("liveliness token", token_ok) {
+        return out;
+    }
+    // the handshake: what the simulator serves (the dimensions asked for are the run's; a
+    // simulator answers with its own)
+    let want = SimInfo {
+        model: setup.model.clone(),
+        state_dim: 1,
+        input_dim: 0,
+        dist_dim: 0,
+        tau: setup.tau,
+        options: setup.options.clone(),
+    };
+    let served = reply(ask, &SimRequest::Info(want.clone())).and_then(|r| match r {
+        SimReply::Info(s) => Ok(s),
+        SimReply::Error(e) => Err(format!("refused the setup: {e}")),
+        SimReply::Successors(_) => Err("answered Info with successors".into()),
+    });
+    let served = match served {
+        Ok(s) => {
+            let mut wrong = Vec::new();
+            if s.model != want.model {
+                wrong.push(format!("model `{}`", s.model));
+            }
+            if s.tau.to_bits() != want.tau.to_bits() {
+                wrong.push(format!("tau = {} (asked tau = {})", s.tau, want.tau));
+            }
+            if s.options != want.options {
+                wrong.push(format!("options {} (asked {})", s.options, want.options));
+            }
+            let detail = format!(
+                "serves n = {}, m = {}, n_w = {}, tau = {}, options {}",
+                s.state_dim, s.input_dim, s.dist_dim, s.tau, s.options
+            );
+            if note(
+                "Info handshake",
+                if wrong.is_empty() {
+                    Ok(detail)
+                } else {
+                    Err(format!(
+                        "{detail}: answers with {} instead of what was asked",
+                        wrong.join(", ")
+                    ))
+                },
+            ) {
+                s
+            } else {
+                return out;
+            }
+        }
+        Err(e) => {
+            note("Info handshake", Err(e));
+            return out;
+        }
+    };
+    let (n, m, nw) = (
+        served.state_dim as usize,
+        served.input_dim as usize,
+        served.dist_dim as usize,
+    );
+    note(
+        "Info of another model is refused",
+        refused(
+            ask,
+            &SimRequest::Info(SimInfo {
+                model: format!("not-{}", setup.model),
+                ..want.clone()
+            }),
+        ),
+    );
+    let points = |k: usize, with_w: bool| -> SimRequest {
+        let d = n + nw;
+        let mut p = vec![0.0; d];
+        let (lo, hi) = (vec![-1.0; d], vec![1.0; d]);
+        let (mut xs, mut ws) = (Vec::new(), Vec::new());
+        for i in 0..k {
+            let key = ddabs_common::rng::key_raw(42, 9, 1, 0, i as u64);
+            ddabs_common::rng::point_in_box(key, &lo, &hi, &mut p);
+            xs.extend_from_slice(&p[..n]);
+            if with_w {
+                ws.extend_from_slice(&p[n..]);
+            }
+        }
+        SimRequest::Points {
+            tau: setup.tau,
+            options: setup.options.clone(),
+            xs,
+            us: vec![0.0; k * m],
+            ws,
+        }
+    };
+    let successors = |req: &SimRequest, k: usize| -> Result<Vec<f64>, String> {
+        match reply(ask, req)? {
+            SimReply::Successors(v) if v.len() == k * n => Ok(v),
+            SimReply::Successors(v) => Err(format!(
+                "{} values for {k} points of dimension {n} ({} expected)",
+                v.len(),
+                k * n
+            )),
+            SimReply::Error(e) => Err(format!("refused: {e}")),
+            SimReply::Info(_) => Err("answered with its description".into()),
+        }
+    };
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let first = successors(&points(5, true), 5);
+    note(
+        "Points",
+        first
+            .as_ref()
+            .map(|v| {
+                let finite = v.iter().filter(|x| x.is_finite()).count();
+                format!(
+                    "5 points in [-1, 1]^{}: {} successor values, {finite} finite",
+                    n + nw,
+                    v.len()
+                )
+            })
+            .map_err(Clone::clone),
+    );
+    if let Ok(a) = &first {
+        note(
+            "Points asked twice give the same bits",
+            successors(&points(5, true), 5).and_then(|b| {
+                if bits(a) == bits(&b) {
+                    Ok("identical".into())
+                } else {
+                    Err("the second answer differs: the simulator is not deterministic".into())
+                }
+            }),
+        );
+    }
+    note(
+        "Points, empty batch",
+        successors(&points(0, true), 0).map(|_| "no successors, as asked".into()),
+    );
+    note(
+        &format!("Points, large batch ({} points)", setup.large),
+        successors(&points(setup.large, true), setup.large)
+            .map(|v| format!("{} successor values", v.len())),
+    );
+    if nw > 0 {
+        // a run without [disturbance] sends no disturbance: w = 0
+        note(
+            "Points without disturbance (n_w = 0: w = 0)",
+            successors(&points(5, false), 5).and_then(|a| {
+                let zero = match points(5, true) {
+                    SimRequest::Points { xs, us, .. } => SimRequest::Points {
+                        tau: setup.tau,
+                        options: setup.options.clone(),
+                        xs,
+                        us,
+                        ws: vec![0.0; 5 * nw],
+                    },
+                    other => other,
+                };
+                let b = successors(&zero, 5)?;
+                if bits(&a) == bits(&b) {
+                    Ok("the successors of w = 0".into())
+                } else {
+                    Err("differ from the successors with w = 0 given explicitly".into())
+                }
+            }),
+        );
+    }
+    // keyed blocks: the successors of the generator's points, checked against Points of the
+    // points this side regenerates
+    let keyed = |dw: usize| -> Check {
+        let d = n + dw;
+        let mut extra = vec![0.25; d];
+        extra[..n].iter_mut().for_each(|v| *v = 0.5);
+        let block = KeyedBlock {
+            stream: 1,
+            cell: 7,
+            input: 1,
+            start: 3,
+            count: 6,
+            lo: vec![-1.0; d],
+            hi: vec![1.0; d],
+            u: vec![0.0; m],
+            extra,
+        };
+        let (xs, ws) = ddabs_sim_adapters::node::keyed_points(42, &block, n);
+        let k = xs.len() / n;
+        let name = if dw > 0 {
+            "Keyed with disturbance"
+        } else {
+            "Keyed without disturbance (n_w = 0)"
+        };
+        let req = SimRequest::Keyed {
+            tau: setup.tau,
+            options: setup.options.clone(),
+            seed: 42,
+            n: n as u32,
+            blocks: vec![block],
+        };
+        let explicit = SimRequest::Points {
+            tau: setup.tau,
+            options: setup.options.clone(),
+            xs,
+            us: vec![0.0; k * m],
+            ws: if dw > 0 { ws } else { vec![0.0; k * nw] },
+        };
+        let r = successors(&req, k).and_then(|a| {
+            let b = successors(&explicit, k)?;
+            if bits(&a) == bits(&b) {
+                Ok(format!(
+                    "{k} successors, those of the generator's points (docs/protocol.md, \"Sample generator\")"
+                ))
+            } else {
+                Err("the successors differ from those of the points the sample generator gives: check mix, key, word and unit against the document's test vectors".into())
+            }
+        });
+        Check {
+            check: name.into(),
+            ok: r.is_ok(),
+            detail: r.unwrap_or_else(|e| e),
+        }
+    };
+    out.push(keyed(0));
+    if nw > 0 {
+        out.push(keyed(nw));
+    }
+    // what must be refused
+    let must_refuse = |what: &str, req: SimRequest| -> Check {
+        let r = refused(ask, &req);
+        Check {
+            check: format!("refuses {what}"),
+            ok: r.is_ok(),
+            detail: r.unwrap_or_else(|e| e),
+        }
+    };
+    let wrong_state = SimRequest::Points {
+        tau: setup.tau,
+        options: setup.options.clone(),
+        xs: vec![0.0; 2 * n + 1],
+        us: vec![0.0; 2 * m],
+        ws: vec![0.0; 2 * nw],
+    };
+    let mut checks = vec![must_refuse(
+        "Points whose states are not a multiple of n",
+        wrong_state,
+    )];
+    checks.push(must_refuse(
+        "Points of another disturbance dimension",
+        SimRequest::Points {
+            tau: setup.tau,
+            options: setup.options.clone(),
+            xs: vec![0.0; 2 * n],
+            us: vec![0.0; 2 * m],
+            ws: vec![0.0; 2 * (nw + 1)],
+        },
+    ));
+    checks.push(must_refuse(
+        "Keyed of another state dimension",
+        SimRequest::Keyed {
+            tau: setup.tau,
+            options: setup.options.clone(),
+            seed: 1,
+            n: n as u32 + 1,
+            blocks: vec![KeyedBlock {
+                stream: 1,
+                cell: 0,
+                input: 0,
+                start: 0,
+                count: 2,
+                lo: vec![-1.0; n + 1 + nw],
+                hi: vec![1.0; n + 1 + nw],
+                u: vec![0.0; m],
+                extra: Vec::new(),
+            }],
+        },
+    ));
+    out.extend(checks);
+    let version = |v: u32| -> Check {
+        let bytes = protocol::encode_with_version(&points(1, true), v);
+        let r = match ask(bytes) {
+            // a reply in our version refusing it, or a Zenoh error reply: both are refusals
+            Err(e) if e.contains("error reply") => Ok(format!("an error reply: {e}")),
+            Err(e) => Err(e),
+            Ok(b) => match protocol::decode::<SimReply>(&b, "sim-check", "simulator") {
+                Ok(SimReply::Error(e)) => Ok(format!("refused: {e}")),
+                Ok(_) => Err(format!("answered a request of protocol version {v}")),
+                Err(e) => Err(format!("answered with {e}")),
+            },
+        };
+        Check {
+            check: format!("refuses a request of protocol version {v}"),
+            ok: r.is_ok(),
+            detail: r.unwrap_or_else(|e| e),
+        }
+    };
+    out.push(version(protocol::PROTOCOL_VERSION + 1));
+    let garbage = match ask(b"not a ddabs message".to_vec()) {
+        Err(e) if e.contains("error reply") => Ok(format!("an error reply: {e}")),
+        Err(e) => Err(e),
+        Ok(b) => match protocol::decode::<SimReply>(&b, "sim-check", "simulator") {
+            Ok(SimReply::Error(e)) => Ok(format!("refused: {e}")),
+            Ok(_) => Err("answered bytes that are no message as if they were one".into()),
+            Err(e) => Err(format!("answered with {e}")),
+        },
+    };
+    out.push(Check {
+        check: "refuses bytes that are no message".into(),
+        ok: garbage.is_ok(),
+        detail: garbage.unwrap_or_else(|e| e),
+    });
+    let after = successors(&points(2, true), 2);
+    out.push(Check {
+        check: "still answers after the refusals".into(),
+        ok: after.is_ok(),
+        detail: after.map(|_| "yes".to_string()).unwrap_or_else(|e| e),
+    });
+    out
+}
+
+/// Sends `req` and decodes the reply (of this protocol version).
+fn reply(
+    ask: &dyn Fn(Vec<u8>) -> Result<Vec<u8>, String>,
+    req: &SimRequest,
+) -> Result<SimReply, String> {
+    let b = ask(protocol::encode(req))?;
+    protocol::decode_sim_reply(&b, "sim-check", "simulator").map_err(|e| e.to_string())
+}
+
+/// `Ok` when the simulator refuses `req` (an `Error` reply, or a Zenoh error reply).
+fn refused(
+    ask: &dyn Fn(Vec<u8>) -> Result<Vec<u8>, String>,
+    req: &SimRequest,
+) -> Result<String, String> {
+    match ask(protocol::encode(req)) {
+        Err(e) if e.contains("error reply") => Ok(format!("an error reply: {e}")),
+        Err(e) => Err(e),
+        Ok(b) => match protocol::decode_sim_reply(&b, "sim-check", "simulator") {
+            Ok(SimReply::Error(e)) => Ok(format!("refused: {e}")),
+            Ok(SimReply::Successors(v)) => Err(format!(
+                "answered with {} successor values instead of refusing",
+                v.len()
+            )),
+            Ok(SimReply::Info(_)) => {
+                Err("answered with its description instead of refusing".into())
+            }
+            Err(e) => Err(format!("answered with {e}")),
+        },
+    }
+}
