@@ -1171,6 +1171,61 @@ fn sim_check_passes_the_built_in_and_the_python_simulators_and_finds_a_short_rep
     assert!(String::from_utf8_lossy(&o.stderr).contains("no simulator of model `nobody`"));
 }
 
+/// Runs `ddabs ARGS` to completion: (exit code, stdout, stderr).
+fn ddabs_output(args: &[&str]) -> (Option<i32>, String, String) {
+    let mut p = spawn(args);
+    let o = wait(&mut p, Duration::from_secs(300));
+    (
+        o.status.code(),
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn plan_and_falsify_through_a_simulator_on_the_bus_equal_the_built_in_ones() {
+    let _turn = serial();
+    let d = tmp("plan-bus");
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let _sim = spawn(&["sim", "power3a3m", "--listen", &ep, "--threads", "1"]);
+    // the plan's estimation (Algorithm 2, and the covering guarantee's M) over the bus
+    for cfg in ["power3a3m-quick.toml", "power3a3m-cover-quick.toml"] {
+        let cfg = example(cfg);
+        let here = ddabs_output(&["plan", &cfg, "--json"]);
+        let bus = ddabs_output(&["plan", &cfg, "--json", "--connect", &ep]);
+        assert_eq!(here.0, Some(0), "{}", here.2);
+        assert_eq!(bus.0, Some(0), "{}", bus.2);
+        assert_eq!(here.1, bus.1, "{cfg}: the plan over the bus differs");
+    }
+    // falsify: the closed loops through the simulator on the bus check the same
+    let out = d.join("run");
+    let out_s = out.display().to_string();
+    let run = ddabs_output(&[
+        "run",
+        &example("power3a3m-cover-quick.toml"),
+        "--out",
+        &out_s,
+        "--in-process",
+        "--record",
+        "none",
+    ]);
+    assert_eq!(run.0, Some(0), "{}", run.2);
+    let args = [
+        "falsify", &out_s, "--trials", "20", "--fresh", "0", "--json",
+    ];
+    let here = ddabs_output(&args);
+    let bus = ddabs_output(&[&args[..], &["--connect", &ep]].concat());
+    assert_eq!(here.0, Some(0), "{}", here.2);
+    assert_eq!(bus.0, Some(0), "{}", bus.2);
+    let rep: serde_json::Value = serde_json::from_str(&bus.1).unwrap();
+    assert_eq!(rep["trials"], 20, "{}", bus.1);
+    assert_eq!(here.1, bus.1);
+    // a model that is not built in needs the bus, and says so
+    let none = ddabs_output(&["plan", &example("pendulum.toml")]);
+    assert_eq!(none.0, Some(1));
+    assert!(none.2.contains("give --connect ENDPOINT"), "{}", none.2);
+}
+
 #[test]
 fn a_simulator_lost_half_way_is_waited_for_and_the_run_goes_on() {
     let _turn = serial();

@@ -126,6 +126,10 @@ pub struct PlanArgs {
     /// Override the configuration's seed.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Estimate through a simulator on the bus (`--connect ENDPOINT`): needed for a model that
+    /// is not built in.
+    #[command(flatten)]
+    pub bus: BusArgs,
 }
 
 /// The arguments of `ddabs run`.
@@ -222,6 +226,10 @@ pub struct FalsifyArgs {
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
+    /// Check through a simulator on the bus (`--connect ENDPOINT`): needed for a model that is
+    /// not built in.
+    #[command(flatten)]
+    pub bus: BusArgs,
 }
 
 /// The arguments of `ddabs recording`.
@@ -437,6 +445,11 @@ pub struct BusArgs {
 }
 
 impl BusArgs {
+    /// Whether any flag asks for the bus (an endpoint or a Zenoh configuration).
+    pub fn on_bus(&self) -> bool {
+        !self.connect.is_empty() || !self.listen.is_empty() || self.zenoh_config.is_some()
+    }
+
     /// The bus options of these flags.
     pub fn options(&self) -> BusOptions {
         BusOptions {

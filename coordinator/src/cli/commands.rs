@@ -172,10 +172,34 @@ fn plan(a: PlanArgs) -> Result<()> {
         json,
         threads,
         seed,
+        bus,
     } = a;
     let r = load(&config)?;
+    let seed = seed.unwrap_or(r.config.seed);
+    let opts = bus.options();
+    let on_bus = bus.on_bus();
     let pool = ddabs_sim_adapters::thread_pool(threads)?;
-    let prep = pool.install(|| plan_in_process(&r, seed.unwrap_or(r.config.seed), threads))?;
+    let prep = if on_bus {
+        // the estimation's simulations go to a simulator of the model on the bus
+        let (_, info, _) = pipeline::model::model_for(&r)?;
+        let sim = ddabs_coordinator::tools::simulate::BusSimulator::connect(
+            &opts,
+            &r.config.system.simulator,
+            info,
+            ddabs_common::protocol::canonical_options(&r.config.system.options),
+            std::time::Duration::from_secs(opts.connect_timeout.map_or(30, |t| t.as_secs())),
+        )?;
+        let exec = pipeline::executor::InProcess::with_simulator(Box::new(sim), threads, None)?;
+        pool.install(|| ddabs_coordinator::pipeline::run::plan_with(&r, seed, exec))?
+    } else {
+        if let (None, _, _) = pipeline::model::model_for(&r)? {
+            bail!(
+                "`{}` is not built in: give --connect ENDPOINT to estimate through a simulator of it on the bus",
+                r.config.system.simulator
+            );
+        }
+        pool.install(|| plan_in_process(&r, seed, threads))?
+    };
     if json {
         println!("{}", serde_json::to_string_pretty(&prep.plan)?);
     } else {
@@ -293,8 +317,18 @@ fn falsify(a: FalsifyArgs) -> Result<()> {
         fresh,
         seed,
         json,
+        bus,
     } = a;
-    let rep = ddabs_coordinator::tools::falsify::falsify(&dir, trials, steps, fresh, seed)?;
+    let opts = bus.options();
+    let on_bus = bus.on_bus();
+    let rep = ddabs_coordinator::tools::falsify::falsify(
+        &dir,
+        trials,
+        steps,
+        fresh,
+        seed,
+        on_bus.then_some(&opts),
+    )?;
     if json {
         println!("{}", serde_json::to_string_pretty(&rep)?);
     } else {
@@ -394,7 +428,7 @@ fn simulate(a: SimulateArgs) -> Result<()> {
         bus,
     } = a;
     let opts = bus.options();
-    let on_bus = !opts.connect.is_empty() || !opts.listen.is_empty() || opts.config_file.is_some();
+    let on_bus = bus.on_bus();
     let cl = ddabs_coordinator::tools::simulate::ClosedLoop {
         x0: &from,
         steps,

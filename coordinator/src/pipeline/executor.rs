@@ -72,6 +72,15 @@ impl InProcess {
                 r.config.system.simulator
             );
         };
+        Self::with_simulator(model.sim, threads, record)
+    }
+
+    /// With any simulator (e.g. one on the bus, [`crate::tools::simulate::BusSimulator`]).
+    pub fn with_simulator(
+        sim: Box<dyn ddabs_sim_adapters::Simulator>,
+        threads: Option<usize>,
+        record: Option<RecordSpec>,
+    ) -> Result<InProcess> {
         let recorder = match &record {
             Some(spec) => Some(ddabs_recordings::Writer::create(
                 Path::new(&spec.dir),
@@ -86,7 +95,7 @@ impl InProcess {
             None => None,
         };
         Ok(InProcess {
-            sim: model.sim,
+            sim,
             pool: ddabs_sim_adapters::thread_pool(threads).context("building the thread pool")?,
             recorder,
             task: 0,

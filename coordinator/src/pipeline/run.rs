@@ -176,7 +176,13 @@ pub fn free_bytes(path: &Path) -> Option<u64> {
 /// Estimates and plans with the built-in simulator in this process (`ddabs plan`), on a pool of
 /// `threads` (default: every core).
 pub fn plan_in_process(r: &Resolved, seed: u64, threads: Option<usize>) -> Result<Prepared> {
-    let mut exec = InProcess::new(r, threads, None)?;
+    let exec = InProcess::new(r, threads, None)?;
+    plan_with(r, seed, exec)
+}
+
+/// The plan with the estimation run through `exec` (e.g. [`InProcess::with_simulator`] with a
+/// simulator on the bus, for a model that is not built in).
+pub fn plan_with(r: &Resolved, seed: u64, mut exec: InProcess) -> Result<Prepared> {
     let system = system(r)?;
     let est = estimate(r, seed, &system.w_bar, &mut exec)?;
     make_plan(r, seed, &est, system)

@@ -78,13 +78,15 @@ fn unit(seed: u64, a: u64, b: u64, c: u64, j: u64) -> f64 {
     rng::unit(rng::word(rng::key(seed, Stream::Falsify, a, b, c), j))
 }
 
-/// Runs the checks on a run folder.
+/// Runs the checks on a run folder, through the built-in simulator or, with `bus`, a simulator
+/// of the run's model on the bus.
 pub fn falsify(
     dir: &std::path::Path,
     trials: u64,
     steps: u64,
     fresh: u64,
     seed: u64,
+    bus: Option<&ddabs_bus::BusOptions>,
 ) -> Result<Report> {
     let text = std::fs::read_to_string(dir.join("config.toml")).with_context(|| {
         format!(
@@ -97,14 +99,22 @@ pub fn falsify(
     let summary: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(dir.join("summary.json")).context("reading summary.json")?,
     )?;
-    let (model, _, w_bar) = crate::pipeline::model::model_for(&r)?;
-    let Some(model) = model else {
-        bail!(
-            "falsify needs a built-in simulator; `{}` is not one",
+    let (model, info, w_bar) = crate::pipeline::model::model_for(&r)?;
+    let sim: Box<dyn Simulator> = match (bus, model) {
+        (Some(opts), _) => Box::new(crate::tools::simulate::BusSimulator::connect(
+            opts,
+            &r.config.system.simulator,
+            info,
+            ddabs_common::protocol::canonical_options(&r.config.system.options),
+            std::time::Duration::from_secs(opts.connect_timeout.map_or(30, |t| t.as_secs())),
+        )?),
+        (None, Some(m)) => m.sim,
+        (None, None) => bail!(
+            "`{}` is not a built-in simulator: serve it on the bus and give --connect ENDPOINT",
             r.config.system.simulator
-        )
+        ),
     };
-    let sim = model.sim.as_ref();
+    let sim = sim.as_ref();
     let mut rep = closed_loops(&r, &f, sim, &w_bar, trials, steps, seed)?;
     // fresh-sample check of the scenario bounds
     let gammas: Vec<f64> = summary["gamma"]
