@@ -32,6 +32,7 @@ pub struct Config {
     /// State space X and its grid.
     pub state: StateSection,
     /// Input space U and its grid.
+    #[serde(default)]
     pub input: InputSection,
     /// Disturbance set W = [-bound, bound].
     #[serde(default)]
@@ -108,7 +109,8 @@ pub struct StateSection {
     pub grid: GridConvention,
 }
 
-/// `[input]`.
+/// `[input]`. Left out (or with empty vectors) for a model without input: the run has one dummy
+/// input point of dimension 0.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct InputSection {
@@ -118,6 +120,17 @@ pub struct InputSection {
     pub ub: Spanned<Vec<f64>>,
     /// Spacing of the input points (SCOTS convention: multiples of eta inside U).
     pub eta: Spanned<Vec<f64>>,
+}
+
+impl Default for InputSection {
+    fn default() -> Self {
+        let none = || Spanned::new(0..0, Vec::new());
+        InputSection {
+            lb: none(),
+            ub: none(),
+            eta: none(),
+        }
+    }
 }
 
 /// `[disturbance]`.
@@ -660,8 +673,13 @@ impl Resolved {
                 ));
             }
         }
-        let input_grid = Grid::input_grid(inp.lb.get_ref(), inp.ub.get_ref(), inp.eta.get_ref())
-            .map_err(|e| err_at(text, inp.eta.span(), format!("input grid: {e}")))?;
+        let input_grid = if m == 0 {
+            // a model without input: one dummy input point of dimension 0
+            Grid::no_input()
+        } else {
+            Grid::input_grid(inp.lb.get_ref(), inp.ub.get_ref(), inp.eta.get_ref())
+                .map_err(|e| err_at(text, inp.eta.span(), format!("input grid: {e}")))?
+        };
         let max_inputs = crate::protocol::revision::MAX_INPUTS;
         if input_grid.len() > max_inputs {
             return Err(err_at(

@@ -241,6 +241,19 @@ impl Grid {
         Grid::new(GridConvention::Scots, lb, ub, eta)
     }
 
+    /// The input grid of a model without input: one point, of dimension 0.
+    pub fn no_input() -> Grid {
+        Grid {
+            convention: GridConvention::Scots,
+            lb: Vec::new(),
+            ub: Vec::new(),
+            eta: Vec::new(),
+            first: Vec::new(),
+            n: Vec::new(),
+            nn: Vec::new(),
+        }
+    }
+
     /// Dimension.
     pub fn dim(&self) -> usize {
         self.n.len()

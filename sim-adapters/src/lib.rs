@@ -377,6 +377,42 @@ impl Simulator for Vehicle {
     }
 }
 
+/// The Van der Pol oscillator `x₀' = x₁`, `x₁' = μ (1 − x₀²) x₁ − x₀` (μ = 1 by default, as the
+/// FMI Reference FMU `VanDerPol`), RK4 over τ (default 0.1) in `steps` steps (default 10). No
+/// input and no disturbance: a run gives it one dummy input point. It has no model-based growth
+/// bound (its Jacobian is unbounded on the plane).
+#[derive(Clone, Debug)]
+pub struct VanDerPol {
+    /// Sampling time.
+    pub tau: f64,
+    /// RK4 steps per τ.
+    pub steps: usize,
+    /// μ.
+    pub mu: f64,
+}
+
+impl Simulator for VanDerPol {
+    fn info(&self) -> SystemInfo {
+        SystemInfo {
+            name: "vanderpol".into(),
+            state_dim: 2,
+            input_dim: 0,
+            dist_dim: 0,
+            tau: self.tau,
+        }
+    }
+
+    fn step(&self, x: &[f64], _u: &[f64], _w: &[f64], out: &mut [f64]) {
+        let mu = self.mu;
+        let mut s = arr::<2>(x);
+        rk4(&mut s, self.tau, self.steps, |s, d| {
+            d[0] = s[1];
+            d[1] = mu * (1.0 - s[0] * s[0]) * s[1] - s[0];
+        });
+        out.copy_from_slice(&s);
+    }
+}
+
 impl ModelBased for Vehicle {
     /// SCOTS's closed form: `r₀ += c r₂ τ`, `r₁ += c r₂ τ`, `c = |u₀| √(tan²(u₁)/4 + 1)`; plus
     /// `w̄ τ` for the additive disturbance.
@@ -525,14 +561,15 @@ impl ModelBased for Power3a3m {
 pub struct Model {
     /// The simulator.
     pub sim: Box<dyn Simulator>,
-    /// Its model-based growth bound.
-    pub model_based: Box<dyn ModelBased + Send + Sync>,
+    /// Its model-based growth bound (`None`: the model has none, e.g. Van der Pol, whose
+    /// Jacobian is unbounded on the plane).
+    pub model_based: Option<Box<dyn ModelBased + Send + Sync>>,
     /// Its exact affine map, for linear models.
     pub linear: Option<Box<dyn Linear + Send + Sync>>,
 }
 
 /// Names of the built-in models.
-pub const BUILTIN: &[&str] = &["dcdc", "vehicle", "power3a3m"];
+pub const BUILTIN: &[&str] = &["dcdc", "vehicle", "power3a3m", "vanderpol"];
 
 /// A simulator that spends a fixed CPU time on every successor (the benchmark option
 /// `cost_us`): it stands in for an expensive simulator; its successors are the inner model's.
@@ -592,7 +629,7 @@ fn builtin_model(name: &str, tau: Option<f64>, options: &toml::Table) -> Result<
             let m = Dcdc::new(tau.unwrap_or(0.5), opt_usize(options, "steps", 5)?);
             Ok(Model {
                 sim: Box::new(m.clone()),
-                model_based: Box::new(m.clone()),
+                model_based: Some(Box::new(m.clone())),
                 linear: Some(Box::new(m)),
             })
         }
@@ -604,7 +641,7 @@ fn builtin_model(name: &str, tau: Option<f64>, options: &toml::Table) -> Result<
             };
             Ok(Model {
                 sim: Box::new(m.clone()),
-                model_based: Box::new(m),
+                model_based: Some(Box::new(m)),
                 linear: None,
             })
         }
@@ -622,8 +659,31 @@ fn builtin_model(name: &str, tau: Option<f64>, options: &toml::Table) -> Result<
             let m = Power3a3m::new(tau.unwrap_or(0.4), disc);
             Ok(Model {
                 sim: Box::new(m.clone()),
-                model_based: Box::new(m.clone()),
+                model_based: Some(Box::new(m.clone())),
                 linear: Some(Box::new(m)),
+            })
+        }
+        "vanderpol" => {
+            check_options(options, name, &["steps", "mu"])?;
+            let mu = match options.get("mu") {
+                None => 1.0,
+                Some(toml::Value::Float(v)) if v.is_finite() => *v,
+                Some(toml::Value::Integer(v)) => *v as f64,
+                Some(v) => {
+                    return Err(SimError::Config(format!(
+                        "option `mu` must be a finite number, got {v}"
+                    )))
+                }
+            };
+            let m = VanDerPol {
+                tau: tau.unwrap_or(0.1),
+                steps: opt_usize(options, "steps", 10)?,
+                mu,
+            };
+            Ok(Model {
+                sim: Box::new(m),
+                model_based: None,
+                linear: None,
             })
         }
         other => Err(SimError::Config(format!(
@@ -636,6 +696,48 @@ fn builtin_model(name: &str, tau: Option<f64>, options: &toml::Table) -> Result<
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn van_der_pol_with_mu_zero_is_the_exact_rotation_and_with_mu_one_converges() {
+        // mu = 0: x'' = -x, whose flow over tau is the rotation by tau (the oracle)
+        let m = VanDerPol {
+            tau: 0.1,
+            steps: 10,
+            mu: 0.0,
+        };
+        let x = [1.5, -0.5];
+        let mut out = [0.0; 2];
+        m.step(&x, &[], &[], &mut out);
+        let (s, c) = 0.1f64.sin_cos();
+        let exact = [c * x[0] + s * x[1], -s * x[0] + c * x[1]];
+        for k in 0..2 {
+            // RK4's local error at h = 0.01, ten steps: far below 1e-10
+            assert!((out[k] - exact[k]).abs() < 1e-10, "{out:?} {exact:?}");
+        }
+        // mu = 1 against the same integration with 100 times the steps
+        let coarse = VanDerPol {
+            tau: 0.1,
+            steps: 10,
+            mu: 1.0,
+        };
+        let fine = VanDerPol {
+            steps: 1000,
+            ..coarse.clone()
+        };
+        let (mut a, mut b) = ([0.0; 2], [0.0; 2]);
+        coarse.step(&[2.0, 0.0], &[], &[], &mut a);
+        fine.step(&[2.0, 0.0], &[], &[], &mut b);
+        assert!(
+            (a[0] - b[0]).abs() < 1e-8 && (a[1] - b[1]).abs() < 1e-8,
+            "{a:?} {b:?}"
+        );
+        let info = coarse.info();
+        assert_eq!((info.state_dim, info.input_dim, info.dist_dim), (2, 0, 0));
+        // built in, with no model-based bound and an option for mu
+        let built = builtin("vanderpol", None, &toml::from_str("mu = 1.0").unwrap()).unwrap();
+        assert!(built.model_based.is_none() && built.linear.is_none());
+        assert!(builtin("vanderpol", None, &toml::from_str("mu = \"x\"").unwrap()).is_err());
+    }
 
     #[test]
     fn dcdc_rk4_matches_matrix_exponential() {

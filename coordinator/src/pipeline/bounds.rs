@@ -473,6 +473,8 @@ impl BaselinePost<'_> {
                 let z: Vec<f64> = self.eta.iter().map(|e| e * 1e-10).collect();
                 let r0: Vec<f64> = r.iter().zip(&z).map(|(a, b)| a + b).collect();
                 m.model_based
+                    .as_ref()
+                    .expect("checked by the plan: a model-based bound needs one")
                     .growth_bound(&r0, u, w_bar)
                     .iter()
                     .zip(&z)

@@ -1649,6 +1649,10 @@ fn check_baseline_model(r: &Resolved, model: Option<&Model>) -> Result<()> {
                 "`growth_bound = \"exact\"` needs a linear model (dcdc, power3a3m); `{}` is not linear",
                 r.config.system.simulator
             ),
+            Some(m) if gb == GrowthBoundKind::Model && m.model_based.is_none() => bail!(
+                "`growth_bound = \"model\"` needs a model-based growth bound; `{}` has none (dcdc, vehicle and power3a3m do)",
+                r.config.system.simulator
+            ),
             _ => {}
         }
     }
