@@ -841,3 +841,84 @@ fn the_face_tolerance_changes_no_example() {
     }
     assert!(checked >= 30, "{checked} examples");
 }
+
+/// Van der Pol under the covering guarantee: the neighbour check refutes the estimated M (a
+/// slope 1.0707603 above M = 1.0707077 in x_0 with respect to x_0, cell 116 on this grid), which
+/// used to stop the run. Now M is raised with the estimate's margin and every pair of the input
+/// padded again: the run finishes, says so, and every valid post contains the successors of a
+/// dense grid of points of its cell (the oracle: the simulator itself, 11 × 11 points per cell,
+/// its faces included).
+#[test]
+fn an_estimated_m_refuted_by_the_data_is_raised_and_the_posts_hold() {
+    let text = r#"
+seed = 1
+[system]
+simulator = "vanderpol"
+[state]
+lb = [-3.0, -4.0]
+ub = [3.0, 4.0]
+eta = [0.05, 0.05]
+[growth]
+guarantee = "cover"
+[cover]
+batches = 100
+pairs_per_batch = 100
+[spec]
+kind = "safety"
+safe = [{ lo = [-3.0, -4.0], hi = [3.0, 4.0] }]
+"#;
+    let r = ddabs_common::config::Resolved::parse(text).unwrap();
+    let out = ddabs_coordinator::pipeline::run::run(&r, &Default::default()).unwrap();
+    let warned: Vec<&String> = out
+        .plan
+        .warnings
+        .iter()
+        .filter(|w| w.contains("M was raised"))
+        .collect();
+    // two rounds: the first raises the entries the refutations reported (M[0][0], M[1][1]); a
+    // refuted pair reports its worst entry only, and re-solved, four pairs refute M[0][1]
+    assert_eq!(warned.len(), 2, "{:?}", out.plan.warnings);
+    assert!(warned[1].contains("as raised before") && warned[1].contains("M[0][1]"));
+    let cover = out.plan.cover.as_ref().unwrap();
+    // raised above what the estimation alone gave
+    assert!(cover.m[0][0][0] > 1.0707603172016584, "{:?}", cover.m);
+    let sim = ddabs_sim_adapters::builtin("vanderpol", None, &Default::default())
+        .unwrap()
+        .sim;
+    let grid = &out.grid;
+    let (n, k_pts) = (2, 11);
+    let mut checked = 0;
+    for c in 0..grid.len() {
+        if out.abstraction.status[c] != ddabs_common::growth::PairStatus::Valid {
+            continue;
+        }
+        let b = grid.cell_box(c);
+        let mut xs = Vec::with_capacity(k_pts * k_pts * n);
+        for i in 0..k_pts {
+            for j in 0..k_pts {
+                let t = |q: usize, d: usize| {
+                    b.lo[d] + (b.hi[d] - b.lo[d]) * q as f64 / (k_pts - 1) as f64
+                };
+                xs.extend([t(i, 0), t(j, 1)]);
+            }
+        }
+        let k = xs.len() / n;
+        let mut succ = vec![0.0; xs.len()];
+        sim.simulate(&xs, &[], &[], &mut succ).unwrap();
+        for i in 0..k {
+            for d in 0..n {
+                let (cc, rr) = (out.bounds.center[c * n + d], out.bounds.radius[c * n + d]);
+                let v = succ[i * n + d];
+                assert!(
+                    v >= cc - rr - 1e-12 && v <= cc + rr + 1e-12,
+                    "cell {c}: successor {v} of {:?} outside the post [{}, {}]",
+                    &xs[i * n..(i + 1) * n],
+                    cc - rr,
+                    cc + rr
+                );
+            }
+        }
+        checked += 1;
+    }
+    assert!(checked > 15_000, "{checked} valid pairs checked");
+}

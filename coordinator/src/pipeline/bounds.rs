@@ -59,6 +59,9 @@ struct Pairs {
     theta: Vec<(PairStatus, Vec<f64>, Vec<f64>)>,
     max_slope: Vec<f64>,
     nonfinite_detail: Option<String>,
+    /// Covering guarantee with an estimated M: per input, the refuted pairs and, per entry of M
+    /// (`n × D`), the largest slope the refutations showed (0 where none).
+    m_refuted: Vec<(Vec<u32>, Vec<f64>)>,
 }
 
 impl Pairs {
@@ -80,6 +83,7 @@ impl Pairs {
             },
             max_slope: vec![0.0f64; n_u],
             nonfinite_detail: None,
+            m_refuted: vec![(Vec::new(), Vec::new()); n_u],
         }
     }
 
@@ -131,6 +135,8 @@ pub fn bound(
     } else {
         simulations += sampled_bounds(r, &plan, &params, exec, &mut pairs)?;
     }
+    let (plan, params, sims) = raise_estimated_m(r, plan, params, exec, &mut pairs)?;
+    simulations += sims;
     let (plan, params, raised, sims) = raise_estimated_l(r, plan, params, exec, &mut pairs)?;
     simulations += sims;
     let plan = state_radius_scale(r.config.growth.radius_scale, plan, &mut pairs.bounds);
@@ -260,10 +266,23 @@ fn sampled_bounds(
         }
         pairs.max_slope[u] = pairs.max_slope[u].max(b.max_slope);
         if let Some(m) = &b.m_refuted {
-            bail!(
-                "{}",
-                m_refuted_message(grid, params, res.cell, u, m, plan.cover.as_ref())
-            );
+            let given = plan
+                .cover
+                .as_ref()
+                .is_none_or(|c| c.m_source == LipschitzSource::Given);
+            let d = params.cover.as_ref().map_or(0, |c| c.counts.len());
+            let e = m.k as usize * d + m.j as usize;
+            if given || e >= n * d {
+                bail!(
+                    "{}",
+                    m_refuted_message(grid, params, res.cell, u, m, plan.cover.as_ref())
+                );
+            }
+            // an estimated M is raised once every bound is in (raise_estimated_m)
+            let (cells, worst) = &mut pairs.m_refuted[u];
+            worst.resize(n * d, 0.0);
+            worst[e] = worst[e].max(m.slope);
+            cells.push(res.cell);
         }
         // L plays no part in the covering guarantee
         if !cover_mode && given && b.max_slope > plan.lipschitz[u] * (1.0 + 1e-9) {
@@ -313,6 +332,131 @@ fn no_data_no_bound(
     }
     Ok(())
 }
+
+/// An estimated M is never left below a slope the data showed: once every bound is in (so that
+/// nothing depends on the order of the results), each refuted entry `M_kj` of input `u` is raised
+/// to the largest slope the refutations showed times the estimate's own margin (its estimate over
+/// the largest slope the estimation observed for that entry, at least 1 + 1e-9), the padding
+/// `Σ_j M_kj c_j` follows, and every pair of the input is padded again: a pair solved in closed
+/// form (`λ_k = max_i e_i + pad_k`) by the padding's increase, every other pair and every pair the
+/// check refuted re-solved with the check run again. A refutation reports a pair's worst entry
+/// only, so a re-solved pair may refute another entry: that is raised in the same way, round after
+/// round (round `r` of input `u` under revision `after_raise(r·n_u + u)`), at most
+/// [`M_RAISE_ROUNDS`] rounds. Takes the plan and parameters and gives their new revision and the
+/// simulations made.
+fn raise_estimated_m(
+    r: &Resolved,
+    plan: Plan,
+    params: SamplingParams,
+    exec: &mut dyn Executor,
+    pairs: &mut Pairs,
+) -> Result<(Plan, SamplingParams, u64)> {
+    let (mut plan, mut params) = (plan, params);
+    let grid = &r.state_grid;
+    let (n, n_x, n_u) = (pairs.n, grid.len(), pairs.n_u);
+    let refuted = std::mem::take(&mut pairs.m_refuted);
+    let mut simulations = 0;
+    for (u, (first_cells, first_worst)) in refuted.into_iter().enumerate() {
+        let (mut cells, mut worst) = (first_cells, first_worst);
+        // in arrival order: sorted, so that nothing depends on it
+        cells.sort_unstable();
+        let mut round = 0usize;
+        while !cells.is_empty() {
+            let slot = round * n_u + u;
+            if round >= M_RAISE_ROUNDS || slot >= ddabs_common::protocol::revision::MAX_INPUTS {
+                bail!(
+                    "input {u}: the estimated M was raised {round} times and the data still refutes it (at cell {}); \
+                     estimate it with more batches or a smaller `cover.delta`, or give `cover.m`",
+                    cells[0]
+                );
+            }
+            let (Some(cp), Some(grid_c)) = (plan.cover.as_mut(), params.cover.as_ref()) else {
+                break;
+            };
+            let Some(terms) = params.growth[u].cover.as_mut() else {
+                break;
+            };
+            let d = grid_c.counts.len();
+            let mut raised = Vec::new();
+            for e in 0..n * d {
+                let (k, j) = (e / d, e % d);
+                let old = terms.m[e];
+                // (written so that a NaN slope raises nothing)
+                let seen = worst.get(e).copied().unwrap_or(0.0);
+                if seen.partial_cmp(&old) != Some(std::cmp::Ordering::Greater) {
+                    continue;
+                }
+                let observed = cp.m_max_observed.get(u).map_or(0.0, |m| m[k][j]);
+                let estimate = cp.m[u][k][j];
+                let margin = if observed > 0.0 && estimate > observed {
+                    estimate / observed
+                } else {
+                    1.0
+                }
+                .max(1.0 + 1e-9);
+                let new = worst[e] * margin;
+                terms.m[e] = new;
+                cp.m[u][k][j] = new;
+                raised.push(format!("M[{k}][{j}] {old} -> {new}"));
+            }
+            let old_pad = terms.padding.clone();
+            for k in 0..n {
+                terms.padding[k] = (0..d)
+                    .map(|j| terms.m[k * d + j] * grid_c.half_spacing[j])
+                    .sum();
+            }
+            let pad = terms.padding.clone();
+            cp.padding[u] = pad.clone();
+            let radius = grid.radius();
+            cp.padding_over_cell_radius[u] = (0..n).map(|k| pad[k] / radius[k]).collect();
+            plan.warnings.push(format!(
+                "input {u}: neighbouring grid samples of {} pairs showed slopes above the estimated M{}; M was \
+                 raised ({}) with the estimate's margin, the padding from {old_pad:?} to {pad:?}, and every pair \
+                 of the input was padded again",
+                cells.len(),
+                if round > 0 { " as raised before" } else { "" },
+                raised.join(", "),
+            ));
+            tracing::warn!("{}", plan.warnings.last().map(String::as_str).unwrap_or(""));
+            let mut redo: Vec<(u32, u32)> = cells.iter().map(|&c| (c, u as u32)).collect();
+            for c in 0..n_x {
+                let p = c * n_u + u;
+                if pairs.method[p] == LpMethod::ClosedForm {
+                    for k in 0..n {
+                        pairs.bounds.radius[p * n + k] += pad[k] - old_pad[k];
+                    }
+                } else {
+                    redo.push((c as u32, u as u32));
+                }
+            }
+            redo.sort_unstable();
+            redo.dedup();
+            let revision = ddabs_common::protocol::revision::after_raise(slot as u32);
+            let (mut next_cells, mut next_worst) = (Vec::new(), vec![0.0f64; n * d]);
+            simulations += exec.bounds(&params, revision, &redo, &mut |res: PairResult| {
+                if let Some(m) = &res.bound.m_refuted {
+                    let e = m.k as usize * d + m.j as usize;
+                    if e >= n * d {
+                        bail!("a refutation of M names entry ({}, {}) outside M", m.k, m.j);
+                    }
+                    next_worst[e] = next_worst[e].max(m.slope);
+                    next_cells.push(res.cell);
+                }
+                pairs.store(&res, false);
+                Ok(())
+            })?;
+            next_cells.sort_unstable();
+            (cells, worst) = (next_cells, next_worst);
+            round += 1;
+        }
+    }
+    plan.confidence = plan.confidence_text();
+    Ok((plan, params, simulations))
+}
+
+/// The most rounds of raising an estimated M (each raises every entry the last round's
+/// refutations showed too low).
+pub const M_RAISE_ROUNDS: usize = 16;
 
 /// An estimated L is never left below a slope the data showed: it is raised, and γ with it, and
 /// the pairs whose radius γ does not simply shift are re-solved under the revision
