@@ -1945,3 +1945,155 @@ fn a_wrong_worker_is_outvoted_set_aside_and_its_tasks_done_again() {
         "{a}"
     );
 }
+
+/// An FMU as a simulator on the bus: the Reference FMU `StateSpace`, built by `ddabs
+/// reference-fmu`, served by `ddabs sim fmu` with the example's map, passes `ddabs sim-check`,
+/// gives `ddabs plan` a verdict and `ddabs run` a controller, identical with one simulator and
+/// two, and `ddabs falsify` finds nothing against it.
+#[test]
+fn an_fmu_serves_sim_check_plan_run_and_falsify_on_the_bus() {
+    let _turn = serial();
+    let d = tmp("fmu");
+    let fmu = d.join("StateSpace.fmu");
+    let fmu_s = fmu.display().to_string();
+    let built = ddabs_output(&["reference-fmu", "StateSpace", "--out", &fmu_s]);
+    assert_eq!(built.0, Some(0), "{}", built.2);
+    assert!(built.1.contains("(FMI 3.0) written to"), "{}", built.1);
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let _router = spawn(&["router", "--listen", &ep]);
+    let map = example("fmu/statespace.map.toml");
+    let sim_args = [
+        "sim",
+        "fmu",
+        &fmu_s,
+        "--map",
+        &map,
+        "--connect",
+        &ep,
+        "--threads",
+        "1",
+    ];
+    let mut sim = spawn_logging(&sim_args, "info");
+    wait_for_log(&mut sim, "simulator serving", Duration::from_secs(60));
+    let stdout = sim_check_passes(&[
+        "--connect",
+        &ep,
+        "--model",
+        "statespace",
+        "--tau",
+        "0.1",
+        "--large",
+        "5000",
+    ]);
+    assert!(stdout.contains("Keyed without disturbance"), "{stdout}");
+    let cfg = example("statespace-fmu.toml");
+    let plan = ddabs_output(&["plan", &cfg, "--json", "--connect", &ep]);
+    assert_eq!(plan.0, Some(0), "{}", plan.2);
+    let p: serde_json::Value = serde_json::from_str(&plan.1).unwrap();
+    assert_eq!(p["verdict"]["possible"], true, "{}", plan.1);
+    let run = |out: &Path, workers: &str| {
+        let o = ddabs_output(&[
+            "run",
+            &cfg,
+            "--connect",
+            &ep,
+            "--out",
+            out.to_str().unwrap(),
+            "--workers",
+            workers,
+            "--record",
+            "none",
+        ]);
+        assert_eq!(o.0, Some(0), "{}", o.2);
+    };
+    let one = d.join("one");
+    run(&one, "1");
+    let s: serde_json::Value = common::summary(&one);
+    assert_eq!(s["simulator"], "statespace");
+    assert!(s["winning_cells"].as_u64().unwrap() > 1000, "{s}");
+    assert_eq!(s["initial_state_winning"], true, "{s}");
+    // a second simulator of the FMU, two workers: the same bytes
+    let mut sim2 = spawn_logging(&sim_args, "info");
+    wait_for_log(&mut sim2, "simulator serving", Duration::from_secs(60));
+    let two = d.join("two");
+    run(&two, "2");
+    same_outputs(&one, &two);
+    let f = ddabs_output(&[
+        "falsify",
+        one.to_str().unwrap(),
+        "--trials",
+        "20",
+        "--fresh",
+        "0",
+        "--json",
+        "--connect",
+        &ep,
+    ]);
+    assert_eq!(f.0, Some(0), "{}\n{}", f.1, f.2);
+    let rep: serde_json::Value = serde_json::from_str(&f.1).unwrap();
+    assert_eq!(rep["trials"], 20, "{}", f.1);
+}
+
+/// The FMU adapter against an independent FMU runner: FMPy (the tests' Python environment) steps
+/// the Reference FMU `VanDerPol`, FMI 2.0 and 3.0 co-simulation, by one communication step of τ
+/// from each of 25 states; the adapter's successors are the same bits.
+#[test]
+fn fmpy_steps_the_vanderpol_fmu_to_the_adapters_successors() {
+    use ddabs_sim_adapters::fmu::{build, desc::Version, Fmu, FmuSimulator};
+    use ddabs_sim_adapters::Simulator;
+    let d = tmp("fmpy");
+    let mut xs = Vec::new();
+    for i in 0..5 {
+        for j in 0..5 {
+            xs.extend([-2.5 + 1.25 * i as f64, -3.0 + 1.5 * j as f64]);
+        }
+    }
+    let tau = 0.1;
+    let map = example("fmu/vanderpol.map.toml");
+    for (version, tag) in [(Version::V2, "2"), (Version::V3, "3")] {
+        let path =
+            build::reference_fmu("VanDerPol", version, &d.join(format!("VanDerPol{tag}.fmu")))
+                .unwrap();
+        let fmu = Fmu::open(&path, Path::new(&map)).unwrap();
+        let sim = FmuSimulator::new(std::sync::Arc::new(fmu), tau).unwrap();
+        let mut ours = vec![0.0; xs.len()];
+        sim.simulate(&xs, &[], &[], &mut ours).unwrap();
+        let script = format!(
+            "import fmpy, sys\n\
+             xs = [float(v) for v in sys.argv[1].split(',')]\n\
+             for k in range(0, len(xs), 2):\n\
+             \x20   r = fmpy.simulate_fmu(sys.argv[2], start_time=0, stop_time={tau}, output_interval={tau},\n\
+             \x20       start_values={{'x0': xs[k], 'x1': xs[k + 1], 'mu': 1.0}}, fmi_type='CoSimulation')\n\
+             \x20   print(repr(float(r[-1]['x0'])), repr(float(r[-1]['x1'])))\n"
+        );
+        let arg: Vec<String> = xs.iter().map(|v| format!("{v:?}")).collect();
+        let o = Command::new(common::python())
+            .args(["-c", &script, &arg.join(","), path.to_str().unwrap()])
+            .output()
+            .expect("running python");
+        assert!(
+            o.status.success(),
+            "fmpy: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let theirs: Vec<f64> = String::from_utf8_lossy(&o.stdout)
+            .split_whitespace()
+            .map(|v| v.parse().unwrap())
+            .collect();
+        assert_eq!(
+            theirs.len(),
+            xs.len(),
+            "{}",
+            String::from_utf8_lossy(&o.stdout)
+        );
+        for (k, (a, b)) in ours.iter().zip(&theirs).enumerate() {
+            assert_eq!(
+                a.to_bits(),
+                b.to_bits(),
+                "FMI {tag}, value {k}: the adapter {a}, fmpy {b}"
+            );
+        }
+        // and the step did something
+        assert!(ours.iter().zip(&xs).any(|(a, b)| (a - b).abs() > 0.01));
+    }
+}

@@ -25,6 +25,7 @@ pub fn thread_pool(
         .build()
 }
 
+pub mod fmu;
 pub mod node;
 
 use nalgebra::{DMatrix, DVector};
@@ -54,6 +55,36 @@ pub enum SimError {
     /// Unknown model or bad option.
     #[error("{0}")]
     Config(String),
+    /// The simulator could not compute a batch (e.g. an FMU call failed).
+    #[error("{0}")]
+    Failed(String),
+}
+
+/// Checks a batch's lengths against a simulator's dimensions; returns the number of points.
+pub fn check_batch(
+    info: &SystemInfo,
+    xs: &[f64],
+    us: &[f64],
+    ws: &[f64],
+    out: &[f64],
+) -> Result<usize, SimError> {
+    let (n, m, nw) = (info.state_dim, info.input_dim, info.dist_dim);
+    if n == 0 || !xs.len().is_multiple_of(n) {
+        return Err(SimError::Shape(format!(
+            "{} state values for dimension {n}",
+            xs.len()
+        )));
+    }
+    let k = xs.len() / n;
+    if us.len() != k * m || ws.len() != k * nw || out.len() != k * n {
+        return Err(SimError::Shape(format!(
+            "{k} states but {} inputs, {} disturbances and {} outputs (dimensions {m}, {nw}, {n})",
+            us.len(),
+            ws.len(),
+            out.len()
+        )));
+    }
+    Ok(k)
 }
 
 /// The simulator contract: a batch of `(x, u, w)` in, successors out.
@@ -72,21 +103,7 @@ pub trait Simulator: Send + Sync {
     ) -> Result<(), SimError> {
         let info = self.info();
         let (n, m, nw) = (info.state_dim, info.input_dim, info.dist_dim);
-        if n == 0 || !xs.len().is_multiple_of(n) {
-            return Err(SimError::Shape(format!(
-                "{} state values for dimension {n}",
-                xs.len()
-            )));
-        }
-        let k = xs.len() / n;
-        if us.len() != k * m || ws.len() != k * nw || out.len() != k * n {
-            return Err(SimError::Shape(format!(
-                "{k} states but {} inputs, {} disturbances and {} outputs (dimensions {m}, {nw}, {n})",
-                us.len(),
-                ws.len(),
-                out.len()
-            )));
-        }
+        let k = check_batch(&info, xs, us, ws, out)?;
         for i in 0..k {
             self.step(
                 &xs[i * n..(i + 1) * n],

@@ -143,6 +143,36 @@ impl Catalogue {
         ))
     }
 
+    /// An FMU that serves whatever τ a run asks for (unless pinned to `tau`) and no options (its
+    /// parameters are in its map file).
+    pub fn fmu(fmu: Arc<crate::fmu::Fmu>, tau: Option<f64>) -> Result<Catalogue, crate::SimError> {
+        if let Some(t) = tau {
+            crate::fmu::FmuSimulator::new(fmu.clone(), t)?;
+        }
+        let name = fmu.name().to_string();
+        Ok(Catalogue::new(
+            name.clone(),
+            Box::new(move |t, opts| {
+                if let Some(p) = tau {
+                    if p.to_bits() != t.to_bits() {
+                        return Err(format!(
+                            "this simulator of `{name}` was started with --tau {p} and serves tau = {p} only; the run asks for tau = {t}"
+                        ));
+                    }
+                }
+                if !opts.is_empty() {
+                    return Err(format!(
+                        "this simulator of `{name}` is an FMU: it takes its parameters from its map file, not from options; the run asks for {}",
+                        protocol::canonical_options(opts)
+                    ));
+                }
+                let sim =
+                    crate::fmu::FmuSimulator::new(fmu.clone(), t).map_err(|e| e.to_string())?;
+                Ok(Arc::new(sim) as Arc<dyn Simulator>)
+            }),
+        ))
+    }
+
     /// The model's name.
     pub fn model(&self) -> &str {
         &self.model

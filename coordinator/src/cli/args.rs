@@ -61,8 +61,12 @@ pub enum Command {
     /// A plain Zenoh router for a deployment, until stopped (Ctrl-C): coordinators, workers and
     /// simulators connect to it, and it outlives any one run.
     Router(RouterArgs),
-    /// Serve a built-in simulator on the bus until stopped (Ctrl-C).
+    /// Serve a built-in simulator, or an FMU (`ddabs sim fmu MODEL.fmu --map MAP.toml`), on the
+    /// bus until stopped (Ctrl-C).
     Sim(SimArgs),
+    /// Build one of the FMI standard's Reference FMUs (compiled into ddabs) with the C compiler
+    /// (`cc`, or `$CC`): StateSpace (FMI 3), VanDerPol, Dahlquist, BouncingBall (FMI 2 and 3).
+    ReferenceFmu(ReferenceFmuArgs),
     /// Check every simulator of a model on the bus against the protocol (docs/protocol.md): the
     /// handshake, every request kind, the sample generator, what must be refused. Prints each
     /// check; exit code 0 only when all pass, 3 when one fails.
@@ -390,11 +394,30 @@ pub struct RouterArgs {
     pub bus: BusArgs,
 }
 
+/// The arguments of `ddabs reference-fmu`.
+#[derive(clap::Args)]
+pub struct ReferenceFmuArgs {
+    /// The model: StateSpace, VanDerPol, Dahlquist, BouncingBall.
+    pub model: String,
+    /// FMI version: 2 or 3.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u8).range(2..=3))]
+    pub fmi: u8,
+    /// The FMU file to write (default: MODEL.fmu).
+    #[arg(long, short)]
+    pub out: Option<PathBuf>,
+}
+
 /// The arguments of `ddabs sim`.
 #[derive(clap::Args)]
 pub struct SimArgs {
-    /// Model: dcdc, vehicle, power3a3m.
+    /// Model: dcdc, vehicle, power3a3m, vanderpol; or `fmu` followed by the FMU's path.
     pub model: String,
+    /// With `fmu`: the FMU (a .fmu archive or its unpacked folder), FMI 2.0 or 3.0.
+    pub fmu: Option<PathBuf>,
+    /// With `fmu`: the map file naming the FMU variables of the state, the input, the
+    /// disturbance and the fixed parameters (docs/fmu.md).
+    #[arg(long, value_name = "MAP.toml")]
+    pub map: Option<PathBuf>,
     /// Simulation threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,

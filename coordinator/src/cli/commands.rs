@@ -92,6 +92,7 @@ pub fn dispatch(cli: Cli) -> Result<()> {
         Command::Worker(a) => worker(a),
         Command::Router(a) => router(a),
         Command::Sim(a) => sim(a),
+        Command::ReferenceFmu(a) => reference_fmu(a),
         Command::SimCheck(a) => sim_check(a),
     }
 }
@@ -584,22 +585,46 @@ fn router(a: RouterArgs) -> Result<()> {
 fn sim(a: SimArgs) -> Result<()> {
     let SimArgs {
         model,
+        fmu,
+        map,
         threads,
         tau,
         options,
         fault,
         bus,
     } = a;
-    let options = options
-        .map(|o| {
-            ddabs_common::protocol::parse_options(&o).map_err(|e| {
-                anyhow::anyhow!("--options: {e} (write e.g. --options '{{ steps = 50 }}')")
-            })
-        })
-        .transpose()?;
-    let catalogue = std::sync::Arc::new(ddabs_sim_adapters::node::Catalogue::builtin(
-        &model, tau, options,
-    )?);
+    let catalogue = if model == "fmu" {
+        let Some(path) = fmu else {
+            bail!("`ddabs sim fmu` needs the FMU: ddabs sim fmu MODEL.fmu --map MAP.toml");
+        };
+        let Some(map) = map else {
+            bail!(
+                "`ddabs sim fmu {}` needs --map MAP.toml: which FMU variables are the state, the input and the disturbance (docs/fmu.md)",
+                path.display()
+            );
+        };
+        if options.is_some() {
+            bail!(
+                "an FMU takes its parameters from the map file ([parameters]), not from --options"
+            );
+        }
+        let f = ddabs_sim_adapters::fmu::Fmu::open(&path, &map)
+            .with_context(|| format!("FMU {} with map {}", path.display(), map.display()))?;
+        tracing::info!(model = f.name(), "{}: {}", path.display(), f.describe());
+        eprintln!(
+            "serving {} as model `{}`: {}",
+            path.display(),
+            f.name(),
+            f.describe()
+        );
+        ddabs_sim_adapters::node::Catalogue::fmu(std::sync::Arc::new(f), tau)?
+    } else {
+        if fmu.is_some() || map.is_some() {
+            bail!("an FMU path and --map go with `ddabs sim fmu MODEL.fmu --map MAP.toml`, not with the built-in `{model}`");
+        }
+        sim_builtin(&model, tau, options)?
+    };
+    let catalogue = std::sync::Arc::new(catalogue);
     let rt = runtime()?;
     rt.block_on(async {
         let session = ddabs_bus::open(&bus.options()).await?;
@@ -609,6 +634,50 @@ fn sim(a: SimArgs) -> Result<()> {
         .await?;
         Ok::<(), anyhow::Error>(())
     })
+}
+
+/// `ddabs reference-fmu`.
+fn reference_fmu(a: ReferenceFmuArgs) -> Result<()> {
+    use ddabs_sim_adapters::fmu::{build, desc::Version};
+    let version = if a.fmi == 2 { Version::V2 } else { Version::V3 };
+    let Some((name, _)) = build::models()
+        .into_iter()
+        .find(|(m, _)| m.eq_ignore_ascii_case(&a.model))
+    else {
+        bail!(
+            "no Reference FMU {:?} (there are {})",
+            a.model,
+            build::models()
+                .iter()
+                .map(|(m, _)| *m)
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    };
+    let out = a
+        .out
+        .unwrap_or_else(|| std::path::PathBuf::from(format!("{name}.fmu")));
+    build::reference_fmu(name, version, &out)?;
+    println!("{} ({version}) written to {}", name, out.display());
+    Ok(())
+}
+
+/// The catalogue of a built-in model for `ddabs sim`.
+fn sim_builtin(
+    model: &str,
+    tau: Option<f64>,
+    options: Option<String>,
+) -> Result<ddabs_sim_adapters::node::Catalogue> {
+    let options = options
+        .map(|o| {
+            ddabs_common::protocol::parse_options(&o).map_err(|e| {
+                anyhow::anyhow!("--options: {e} (write e.g. --options '{{ steps = 50 }}')")
+            })
+        })
+        .transpose()?;
+    Ok(ddabs_sim_adapters::node::Catalogue::builtin(
+        model, tau, options,
+    )?)
 }
 
 fn finish_run(
