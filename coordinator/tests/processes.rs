@@ -1023,24 +1023,64 @@ fn python_dir() -> PathBuf {
         .join("python")
 }
 
+/// The Python package's own tests (sim-adapters/python/tests): the sample generator against the
+/// test vectors of common/src/rng.rs, and every answer and refusal of its server.
 #[test]
-fn the_python_generator_matches_the_test_vectors() {
-    let _turn = serial();
-    // the same vectors as common/src/rng.rs, from the Python implementation of docs/protocol.md
+fn the_python_package_passes_its_tests() {
     let o = Command::new(common::python())
         .current_dir(python_dir())
+        .args(["-m", "unittest", "discover", "-s", "tests", "-v"])
+        .output()
+        .expect("running python");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("Ran 8 tests") && err.contains("OK"), "{err}");
+}
+
+/// `pip install ./sim-adapters/python` installs the package (from a copy, so the checkout gets
+/// no build folder), and the installed one imports and answers.
+#[test]
+fn the_python_package_installs_with_pip() {
+    let d = tmp("pip");
+    let src = d.join("src");
+    for f in [
+        "pyproject.toml",
+        "README.md",
+        "ddabs_sim/__init__.py",
+        "ddabs_sim/protocol.py",
+    ] {
+        std::fs::create_dir_all(src.join(f).parent().unwrap()).unwrap();
+        std::fs::copy(python_dir().join(f), src.join(f)).unwrap();
+    }
+    let target = d.join("site");
+    let o = Command::new(common::python())
+        .args(["-m", "pip", "install", "-q", "--no-deps", "--target"])
+        .arg(&target)
+        .arg(&src)
+        .output()
+        .expect("running pip");
+    assert!(
+        o.status.success(),
+        "pip: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let o = Command::new(common::python())
+        .current_dir(&d)
+        .env("PYTHONPATH", &target)
         .args([
             "-c",
-            "import ddabs_protocol as p\n\
-             k = p.key(42, 1, 7, 1, 0)\n\
-             assert p.mix(0) == 0xE220A8397B1DCDAF\n\
-             assert k == 0x571392CA9DB519A4, hex(k)\n\
-             assert p.word(k, 0) == 0x6A8513E5B70A8A5D\n\
-             assert p.point_in_box(k, [0.0, -1.0], [1.0, 1.0]) == [0.4160931049182556, -0.2741940348930354]\n",
+            "import sys, ddabs_sim\n\
+             assert ddabs_sim.__file__.startswith(sys.argv[1]), ddabs_sim.__file__\n\
+             s = ddabs_sim.Server(lambda x, u, w: x, 'm', 1, 0, 0, 0.5)\n\
+             r = s.answer(b'\\x03\\x00\\x00\\x00')\n\
+             assert b'shorter' in r or b'message too short' in r, r\n\
+             print('installed', ddabs_sim.PROTOCOL_VERSION)\n",
         ])
+        .arg(&target)
         .output()
         .expect("running python");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(String::from_utf8_lossy(&o.stdout).trim(), "installed 3");
 }
 
 #[test]
@@ -1051,7 +1091,7 @@ fn the_python_simulator_serves_a_run_to_completion() {
     let out = d.join("out");
     let mut coord = start_coordinator(&example("pendulum.toml"), &ep, &out);
     let py = Command::new(common::python())
-        .arg(python_dir().join("pendulum_sim.py"))
+        .arg(python_dir().join("examples").join("pendulum_sim.py"))
         .args(["--connect", &ep])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
@@ -1138,7 +1178,7 @@ fn sim_check_passes_the_built_in_and_the_python_simulators_and_finds_a_short_rep
     );
     // the Python reference simulator, written from docs/protocol.md
     let py = Command::new(common::python())
-        .arg(python_dir().join("pendulum_sim.py"))
+        .arg(python_dir().join("examples").join("pendulum_sim.py"))
         .args(["--connect", &ep])
         .stdout(Stdio::null())
         .stderr(Stdio::null())

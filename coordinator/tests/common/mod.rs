@@ -48,7 +48,7 @@ pub fn summary(dir: &Path) -> serde_json::Value {
 
 /// The Python packages the interoperability tests need, pinned (the Zenoh package has the
 /// crate's version).
-pub const PYTHON_PACKAGES: &[&str] = &["eclipse-zenoh==1.10.2", "mcap", "fmpy==0.3.32"];
+pub const PYTHON_PACKAGES: &[&str] = &["eclipse-zenoh==1.10.2", "mcap", "fmpy==0.3.32", "numpy"];
 
 /// A Python 3 interpreter with [`PYTHON_PACKAGES`]: `DDABS_PYTHON` if set, else `python3` when it
 /// has them, else a virtual environment that the tests make once and keep in the target folder
@@ -65,7 +65,7 @@ fn has_packages(py: &Path) -> bool {
     let check = "import importlib.metadata as m, sys\n\
                  ok = m.version('eclipse-zenoh') == '1.10.2' and m.version('mcap')\n\
                  ok = ok and m.version('fmpy') == '0.3.32'\n\
-                 import zenoh, mcap, fmpy\n\
+                 import zenoh, mcap, fmpy, numpy\n\
                  sys.exit(0 if ok else 1)\n";
     std::process::Command::new(py)
         .args(["-c", check])

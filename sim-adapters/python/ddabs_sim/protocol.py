@@ -3,6 +3,8 @@ the project's sample generator, written from docs/protocol.md alone (no Rust cod
 
 import struct
 
+import numpy as np
+
 PROTOCOL_VERSION = 3
 M64 = (1 << 64) - 1
 
@@ -29,6 +31,36 @@ def unit(w):
 
 def point_in_box(k, lo, hi):
     return [lo[j] + unit(word(k, j)) * (hi[j] - lo[j]) for j in range(len(lo))]
+
+
+# the generator on numpy arrays (uint64 arithmetic wraps modulo 2^64, as the document's)
+_C1, _C2, _C3 = np.uint64(0x9E3779B97F4A7C15), np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
+_S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
+_W = 0xD1B54A32D192ED03
+
+
+def mix_array(z):
+    """`mix` of every element of a uint64 array."""
+    z = z + _C1
+    z = (z ^ (z >> _S30)) * _C2
+    z = (z ^ (z >> _S27)) * _C3
+    return z ^ (z >> _S31)
+
+
+def block_points(seed, stream, cell, inp, start, count, lo, hi):
+    """The `count` points of a keyed block, samples start .. start + count - 1: a (count, d) array,
+    bit for bit the points of `point_in_box(key(...))`."""
+    base = np.uint64(mix(mix(mix(mix(seed) ^ stream) ^ cell) ^ inp))
+    idx = np.arange(start, start + count, dtype=np.uint64)
+    keys = mix_array(base ^ idx)
+    lo = np.asarray(lo, dtype=np.float64)
+    hi = np.asarray(hi, dtype=np.float64)
+    out = np.empty((count, len(lo)), dtype=np.float64)
+    for j in range(len(lo)):
+        w = mix_array(keys ^ np.uint64(((j + 1) * _W) & M64))
+        u = (w >> _S11).astype(np.float64) * (1.0 / (1 << 53))
+        out[:, j] = lo[j] + u * (hi[j] - lo[j])
+    return out
 
 
 class Reader:
@@ -62,11 +94,12 @@ class Reader:
         n = self.u64()
         if n > (len(self.data) - self.pos) // 8:
             raise ValueError("vector longer than the message")
-        return list(struct.unpack("<%dd" % n, self.take(8 * n)))
+        return np.frombuffer(self.take(8 * n), dtype="<f8").astype(np.float64)
 
 
 def f64s(values):
-    return struct.pack("<Q", len(values)) + struct.pack("<%dd" % len(values), *values)
+    a = np.ascontiguousarray(values, dtype="<f8").ravel()
+    return struct.pack("<Q", a.size) + a.tobytes()
 
 
 def string(s):
@@ -76,7 +109,9 @@ def string(s):
 
 def decode_request(payload):
     """SimRequest: ("info", setup) | ("points", tau, options, xs, us, ws)
-    | ("keyed", tau, options, seed, n, blocks); setup is a dict of the SimInfo fields."""
+    | ("keyed", tau, options, seed, n, blocks); setup is a dict of the SimInfo fields, vectors
+    are float64 numpy arrays. Raises ValueError on anything malformed (never reads past the end,
+    never allocates more than the message holds)."""
     if len(payload) < 4:
         raise ValueError("shorter than the version prefix")
     version = struct.unpack("<I", payload[:4])[0]
