@@ -1692,7 +1692,10 @@ impl<'a> Deployment<'a> {
 
     /// Starts the simulator and the worker with their configurations; the run must end with the
     /// loopback outputs.
-    fn finish(mut self, simulator: &str, worker: &str) {
+    /// Runs the simulator and the worker, checks the run's outputs against the embedded run's,
+    /// and with `client` (a client configuration), while the simulator still serves, `ddabs
+    /// plan` and `ddabs falsify` through it under the access control, against the built-in ones.
+    fn finish(mut self, simulator: &str, worker: &str, client: Option<&str>) {
         let ep = self.ep.clone();
         let _sim = spawn_in(
             self.dir,
@@ -1724,12 +1727,35 @@ impl<'a> Deployment<'a> {
         let emb = self.dir.join("embedded");
         embedded(&self.cfg, &emb);
         same_outputs(&self.out, &emb);
+        let Some(client) = client else { return };
+        let out = self.out.to_str().unwrap();
+        let falsify = ["falsify", out, "--trials", "10", "--fresh", "0", "--json"];
+        for args in [&["plan", self.cfg.as_str(), "--json"][..], &falsify[..]] {
+            let here = wait(&mut spawn_in(self.dir, args), Duration::from_secs(300));
+            let bus_args = [
+                args,
+                &[
+                    "--connect",
+                    &ep,
+                    "--zenoh-config",
+                    client,
+                    "--connect-timeout",
+                    "60",
+                ],
+            ]
+            .concat();
+            let bus = wait(&mut spawn_in(self.dir, &bus_args), Duration::from_secs(300));
+            assert_ok(&here, args[0]);
+            assert_ok(&bus, &format!("{} through the ACL", args[0]));
+            assert_eq!(here.stdout, bus.stdout, "{} under the ACL differs", args[0]);
+        }
     }
 }
 
 /// The mutual-TLS deployment of docs/security.md with the shipped configurations and ACL: a
 /// router, a coordinator, a simulator and a worker, each with its own certificate, give the
-/// loopback run's outputs; a client without a certificate cannot connect; a client with a valid
+/// loopback run's outputs, and `ddabs plan` and `ddabs falsify` with the client certificate give
+/// the built-in ones through the simulator; a client without a certificate cannot connect; a client with a valid
 /// certificate that the ACL does not enrol sees no run and reaches no `work` (while an enrolled
 /// one, on the same path, does: denials are silent, so the probe is checked to work).
 #[test]
@@ -1787,6 +1813,7 @@ fn an_mtls_deployment_with_access_control_gives_the_loopback_outputs() {
     dep.finish(
         &zenoh_example("simulator-mtls.json5"),
         &zenoh_example("worker-mtls.json5"),
+        Some(&zenoh_example("client-mtls.json5")),
     );
 }
 
@@ -1837,7 +1864,7 @@ fn a_user_password_deployment_with_access_control_gives_the_loopback_outputs() {
         }
         assert!(zenoh::open(c).await.is_err(), "a wrong password connected");
     });
-    dep.finish(&conf("simulator"), &conf("worker"));
+    dep.finish(&conf("simulator"), &conf("worker"), None);
 }
 
 /// A node that declares a worker token, takes every task it can and never answers (it used to
