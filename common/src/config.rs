@@ -415,6 +415,9 @@ pub enum SpecKind {
     ReachAndStay,
     /// Visit every set of `targets` infinitely often, never `avoid`.
     Recurrence,
+    /// An LTL formula over the propositions of `[spec.labels]` (the syntactically safe and
+    /// co-safe fragments so far).
+    Ltl,
 }
 
 /// `[spec]`.
@@ -441,6 +444,11 @@ pub struct SpecSection {
     /// classified: more cells become obstacles, never fewer (SCOTS's examples use 1e-10).
     #[serde(default)]
     pub avoid_margin: f64,
+    /// The LTL formula (`kind = "ltl"`).
+    pub formula: Option<Spanned<String>>,
+    /// The propositions of the formula, each a union of boxes or half-spaces (`kind = "ltl"`).
+    #[serde(default)]
+    pub labels: std::collections::BTreeMap<String, Vec<Spanned<SetEntry>>>,
 }
 
 /// The resolved specification, checked.
@@ -458,6 +466,19 @@ pub struct Spec {
     pub safe: Region,
     /// Recurrence targets.
     pub targets: Vec<Region>,
+    /// The LTL specification (`kind = "ltl"`).
+    pub ltl: Option<LtlSpec>,
+}
+
+/// An LTL specification, checked and translated.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LtlSpec {
+    /// The formula as written.
+    pub formula: String,
+    /// Its minimal deterministic automaton (propositions in order of first appearance).
+    pub dfa: crate::ltl::Dfa,
+    /// The set of each proposition, in the automaton's order.
+    pub labels: Vec<Region>,
 }
 
 /// A checked configuration with its grids built.
@@ -509,6 +530,78 @@ fn finite(text: &str, key: &str, v: &Spanned<Vec<f64>>) -> Result<(), ConfigErro
         ));
     }
     Ok(())
+}
+
+/// `[spec] formula` and `[spec.labels]`: parsed (errors at the formula's line and column),
+/// every proposition labelled, translated.
+fn ltl_spec(text: &str, sp: &SpecSection, n: usize) -> Result<Option<LtlSpec>, ConfigError> {
+    let Some(f) = &sp.formula else {
+        if sp.kind == SpecKind::Ltl {
+            return Err(ConfigError {
+                line: None,
+                message:
+                    "an ltl spec needs `spec.formula`, e.g. formula = \"G !obstacle & F goal\""
+                        .into(),
+            });
+        }
+        if let Some((k, v)) = sp.labels.iter().next() {
+            let at = v.first().map_or(0, |e| e.span().start);
+            return Err(err_at(
+                text,
+                at..at,
+                format!("`spec.labels.{k}` needs kind = \"ltl\""),
+            ));
+        }
+        return Ok(None);
+    };
+    if sp.kind != SpecKind::Ltl {
+        return Err(err_at(
+            text,
+            f.span(),
+            "`spec.formula` needs kind = \"ltl\"",
+        ));
+    }
+    let formula = crate::ltl::parse(f.get_ref()).map_err(|e| {
+        err_at(
+            text,
+            f.span(),
+            format!("`spec.formula` {e} (in {:?})", f.get_ref()),
+        )
+    })?;
+    let mut labels = Vec::new();
+    for p in &formula.props {
+        let Some(entries) = sp.labels.get(p) else {
+            return Err(err_at(
+                text,
+                f.span(),
+                format!(
+                    "`spec.formula`: proposition `{p}` has no set in [spec.labels] (give e.g. {p} = [{{ lo = [...], hi = [...] }}])"
+                ),
+            ));
+        };
+        labels.push(region(text, &format!("spec.labels.{p}"), entries, n)?);
+    }
+    if let Some(k) = sp.labels.keys().find(|k| !formula.props.contains(k)) {
+        return Err(err_at(
+            text,
+            f.span(),
+            format!("`spec.labels.{k}` is not a proposition of the formula"),
+        ));
+    }
+    let dfa = crate::ltl::translate(&formula).map_err(|e| {
+        err_at(
+            text,
+            f.span(),
+            format!(
+                "`spec.formula`: {e}. Supported so far: the syntactically safe formulas (G, R, W, X over Boolean parts) and the syntactically co-safe ones (F, U, M, X); recurrence (G F) and persistence (F G) parts and automata from other translators (HOA files) are not yet"
+            ),
+        )
+    })?;
+    Ok(Some(LtlSpec {
+        formula: f.get_ref().clone(),
+        dfa,
+        labels,
+    }))
 }
 
 fn region(
@@ -942,6 +1035,7 @@ impl Resolved {
                 .iter()
                 .map(|t| region(text, "spec.targets", t, n))
                 .collect::<Result<_, _>>()?,
+            ltl: ltl_spec(text, sp, n)?,
         };
         let need = |ok: bool, msg: &str| {
             if ok {
@@ -961,6 +1055,13 @@ impl Resolved {
             SpecKind::Recurrence => need(
                 !spec.targets.is_empty(),
                 "a recurrence spec needs `spec.targets`",
+            )?,
+            SpecKind::Ltl => need(
+                spec.target.is_empty()
+                    && spec.safe.is_empty()
+                    && spec.avoid.is_empty()
+                    && spec.targets.is_empty(),
+                "an ltl spec names its sets in `spec.labels` (and the formula), not in target, avoid, safe or targets",
             )?,
         }
         Ok(Resolved {

@@ -233,6 +233,23 @@ impl Controller {
         }
     }
 
+    /// The controller of a product game: one mode per automaton state, `allowed[(c * modes + q)
+    /// * n_u + u]`; the mode is the automaton's state, updated by the labels (no `advance`).
+    pub fn from_product(n_x: usize, n_u: usize, modes: usize, allowed: &[bool]) -> Controller {
+        let mut ctl = Controller::new(n_x, n_u, modes);
+        ctl.advance = Vec::new();
+        for c in 0..n_x {
+            for q in 0..modes {
+                for u in 0..n_u {
+                    if allowed[(c * modes + q) * n_u + u] {
+                        ctl.allow(q, c * n_u + u);
+                    }
+                }
+            }
+        }
+        ctl
+    }
+
     fn allow(&mut self, mode: usize, p: usize) {
         self.allowed[mode][p / 64] |= 1 << (p % 64);
     }
@@ -538,13 +555,13 @@ pub fn recurrence(abs: &Abstraction, targets: &[Vec<bool>], avoid: &[bool]) -> G
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::grid::{Grid, GridConvention};
     use crate::growth::PairStatus;
 
     /// A random abstraction on a small 2-D grid with posts of size 1..3 per dimension.
-    fn random_abs(seed: u64, nx: u32, ny: u32, n_u: usize) -> Abstraction {
+    pub(crate) fn random_abs(seed: u64, nx: u32, ny: u32, n_u: usize) -> Abstraction {
         let g = Grid::new(
             GridConvention::Tile,
             &[0.0, 0.0],
@@ -574,7 +591,7 @@ mod tests {
         a
     }
 
-    fn posts(a: &Abstraction, p: usize) -> Vec<usize> {
+    pub(crate) fn posts(a: &Abstraction, p: usize) -> Vec<usize> {
         let mut v = vec![];
         a.for_each_post_cell(p, &strides(&a.n), |c| v.push(c));
         v

@@ -13,6 +13,8 @@ pub mod grid;
 pub mod growth;
 pub mod lipschitz;
 pub mod lp;
+pub mod ltl;
+pub mod product;
 pub mod protocol;
 pub mod rng;
 pub mod scenario;

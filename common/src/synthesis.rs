@@ -112,6 +112,7 @@ impl Classified {
                 minus_avoid(spec.target.cells_inside(grid)),
                 Vec::new(),
             ),
+            SpecKind::Ltl => (none(), none(), Vec::new()),
             SpecKind::Recurrence => (
                 none(),
                 none(),
@@ -141,6 +142,48 @@ impl Classified {
     }
 }
 
+/// The letters each cell may carry under an LTL specification's labels: a proposition holds
+/// for sure in a cell inside its set, may hold in a cell that meets it (the adversary chooses),
+/// and does not hold elsewhere (docs/method.md, "LTL specifications").
+pub fn cell_labels(ltl: &crate::config::LtlSpec, grid: &Grid) -> crate::product::Labels {
+    let n_x = grid.len();
+    let mut sure = vec![0u64; n_x];
+    let mut maybe = vec![0u64; n_x];
+    for (i, set) in ltl.labels.iter().enumerate() {
+        for c in 0..n_x {
+            let b = grid.cell_box(c);
+            if set.contains_box(&b) {
+                sure[c] |= 1 << i;
+            } else if set.may_meet_box(&b) {
+                maybe[c] |= 1 << i;
+            }
+        }
+    }
+    let mut index: std::collections::HashMap<Vec<u64>, u32> = Default::default();
+    let mut sets = Vec::new();
+    let cell = (0..n_x)
+        .map(|c| {
+            // every subset of the undecided propositions, on top of the sure ones
+            let m = maybe[c];
+            let mut letters = Vec::new();
+            let mut sub = m;
+            loop {
+                letters.push(sure[c] | sub);
+                if sub == 0 {
+                    break;
+                }
+                sub = (sub - 1) & m;
+            }
+            letters.sort_unstable();
+            *index.entry(letters.clone()).or_insert_with(|| {
+                sets.push(letters);
+                (sets.len() - 1) as u32
+            })
+        })
+        .collect();
+    crate::product::Labels { cell, sets }
+}
+
 /// Classifies the specification's sets on `grid` and solves the game on `abs`.
 pub fn solve_game(r: &Resolved, grid: &Grid, abs: &Abstraction) -> Solved {
     let n_x = grid.len();
@@ -150,6 +193,32 @@ pub fn solve_game(r: &Resolved, grid: &Grid, abs: &Abstraction) -> Solved {
     cells.insert("obstacle".to_string(), count(&sets.avoid));
     let target_set = sets.target_set();
     let (game, met_cells) = match r.spec.kind {
+        SpecKind::Ltl => {
+            let ltl = r
+                .spec
+                .ltl
+                .as_ref()
+                .expect("an ltl spec is translated when parsed");
+            let labels = cell_labels(ltl, grid);
+            for (name, set) in ltl.dfa.props.iter().zip(&ltl.labels) {
+                cells.insert(format!("label_{name}"), count(&set.cells_meeting(grid)));
+            }
+            let prod = crate::product::solve(abs, &ltl.dfa, &labels);
+            let nq = prod.states;
+            let met: Vec<bool> = (0..n_x)
+                .map(|c| !prod.value.is_empty() && prod.value[c * nq] == 0)
+                .collect();
+            let game = GameResult {
+                winning: (0..n_x).map(|c| prod.wins_from_start(c)).collect(),
+                value: if prod.value.is_empty() {
+                    Vec::new()
+                } else {
+                    (0..n_x).map(|c| prod.value[c * nq]).collect()
+                },
+                controller: games::Controller::from_product(n_x, abs.n_u, nq, &prod.allowed),
+            };
+            (game, met)
+        }
         SpecKind::Safety => {
             cells.insert("safe".into(), count(&sets.safe));
             (games::safety(abs, &sets.safe), vec![false; n_x])

@@ -114,6 +114,70 @@ pub fn controller_scs(state: &Grid, input: &Grid, game: &GameResult, target: &[b
     s
 }
 
+/// Whether an LTL specification's controller needs memory: it does unless the automaton has a
+/// single live state (`Dfa::live`), the start.
+pub fn ltl_needs_memory(ltl: &ddabs_common::config::LtlSpec) -> bool {
+    ltl.dfa.live().iter().filter(|&&l| l).count() > 1
+}
+
+/// `controller.json` of an LTL specification (format in the README, "Outputs"): the automaton,
+/// and per automaton state the winning cells with their allowed inputs. The controller reads
+/// the label of the current state, moves the automaton (`next[q][letter]`), and applies an
+/// allowed input of (cell, new state).
+pub fn controller_json(
+    ltl: &ddabs_common::config::LtlSpec,
+    state: &Grid,
+    input: &Grid,
+    game: &GameResult,
+) -> String {
+    let d = &ltl.dfa;
+    let letters = d.letters();
+    let next: Vec<Vec<u32>> = (0..d.states)
+        .map(|q| d.next[q * letters..(q + 1) * letters].to_vec())
+        .collect();
+    let goal: Vec<usize> = (0..d.states).filter(|&q| d.goal[q]).collect();
+    let live = d.live();
+    let modes: Vec<serde_json::Value> = (0..d.states)
+        .filter(|&q| live[q])
+        .map(|q| {
+            let cells: Vec<serde_json::Value> = (0..state.len())
+                .filter_map(|c| {
+                    let ins = game.controller.inputs(q, c);
+                    (!ins.is_empty()).then(|| serde_json::json!([c, ins]))
+                })
+                .collect();
+            serde_json::json!({ "state": q, "cells": cells })
+        })
+        .collect();
+    let (ll, _) = corners(state);
+    let inputs: Vec<Vec<f64>> = (0..input.len()).map(|u| input.center_vec(u)).collect();
+    let v = serde_json::json!({
+        "format": "ddabs-controller",
+        "version": 1,
+        "spec": {
+            "kind": "ltl",
+            "formula": ltl.formula,
+            "fragment": d.fragment,
+        },
+        "propositions": d.props,
+        "automaton": {
+            "states": d.states,
+            "start": 0,
+            "letters": letters,
+            "next": next,
+            match d.fragment {
+                ddabs_common::ltl::Fragment::CoSafety => "accepting",
+                ddabs_common::ltl::Fragment::Safety => "rejecting",
+            }: goal,
+        },
+        "needs_memory": ltl_needs_memory(ltl),
+        "state_grid": { "first_center": ll, "eta": state.eta, "cells": state.n },
+        "inputs": inputs,
+        "modes": modes,
+    });
+    serde_json::to_string_pretty(&v).expect("plain JSON") + "\n"
+}
+
 /// Magic of `abstraction.bin`.
 pub const ABSTRACTION_MAGIC: &[u8; 8] = b"DDABSABS";
 /// Format version of `abstraction.bin`.

@@ -304,7 +304,9 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
     }
 }
 
-/// Writes a run's outputs into `dir`: `summary.json`, `controller.scs`, `abstraction.bin`.
+/// Writes a run's outputs into `dir`: `summary.json`, `controller.scs` (not for an LTL
+/// specification whose controller needs memory), `controller.json` (LTL specifications),
+/// `abstraction.bin`.
 /// Each file is written to a temporary name and renamed, so a reader never sees half a file.
 pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -312,8 +314,34 @@ pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
     output::write_atomic(&dir.join("config.toml"), r.text.as_bytes())?;
     let summary = serde_json::to_string_pretty(&out.summary)? + "\n";
     output::write_atomic(&dir.join("summary.json"), summary.as_bytes())?;
-    let scs = output::controller_scs(&out.grid, &r.input_grid, &out.game, &out.met_cells);
-    output::write_atomic(&dir.join("controller.scs"), scs.as_bytes())?;
+    let scs_path = dir.join("controller.scs");
+    let json_path = dir.join("controller.json");
+    match &r.spec.ltl {
+        Some(ltl) => {
+            let json = output::controller_json(ltl, &out.grid, &r.input_grid, &out.game);
+            output::write_atomic(&json_path, json.as_bytes())?;
+            if output::ltl_needs_memory(ltl) {
+                // a controller with memory has no SCOTS form: no stale one from an earlier run
+                match std::fs::remove_file(&scs_path) {
+                    Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                        return Err(e).with_context(|| format!("removing {}", scs_path.display()))
+                    }
+                    _ => {}
+                }
+            }
+        }
+        None => {
+            let _ = std::fs::remove_file(&json_path);
+        }
+    }
+    if r.spec
+        .ltl
+        .as_ref()
+        .is_none_or(|l| !output::ltl_needs_memory(l))
+    {
+        let scs = output::controller_scs(&out.grid, &r.input_grid, &out.game, &out.met_cells);
+        output::write_atomic(&scs_path, scs.as_bytes())?;
+    }
     let file = output::AbstractionRef {
         state_grid: &out.grid,
         input_grid: &r.input_grid,

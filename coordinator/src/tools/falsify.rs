@@ -169,6 +169,10 @@ fn closed_loops(
             format!("reach the target and stay in it, horizon {steps} steps")
         }
         SpecKind::Recurrence => "visit every target again and again".to_string(),
+        SpecKind::Ltl => format!(
+            "the LTL formula {:?}",
+            r.spec.ltl.as_ref().map_or("", |l| l.formula.as_str())
+        ),
     };
     // reach-avoid trials start outside the target (inside it the specification already holds)
     let start_cells: Vec<usize> = (0..g.len())
@@ -194,7 +198,7 @@ fn closed_loops(
     };
     if f.game.controller.allowed.len() != 1 {
         rep.skipped = Some(
-            "the controller has memory (one mode per target); closed loops are not checked for it yet".into(),
+            "the controller has memory (one mode per recurrence target or automaton state); closed loops are not checked for it yet".into(),
         );
         return Ok(rep);
     }
@@ -415,7 +419,7 @@ impl Report {
                     ", {} reached the target, {} of them inside it at the horizon",
                     self.reached, self.in_target_at_end
                 )),
-                SpecKind::Recurrence => {}
+                SpecKind::Recurrence | SpecKind::Ltl => {}
             }
             s.push_str(&format!(", {} violations\n", self.violations.len()));
         }

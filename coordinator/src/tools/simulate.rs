@@ -151,7 +151,7 @@ pub fn simulate(
         }
     }
     if f.game.controller.allowed.len() != 1 {
-        bail!("a recurrence controller has memory; simulate runs memoryless controllers only");
+        bail!("this controller has memory (a recurrence game, or an LTL specification's automaton); simulate runs memoryless controllers only, so far");
     }
     let spec = &r.spec;
     let target_set = match spec.kind {
@@ -269,6 +269,7 @@ fn verdict(kind: SpecKind, o: &Outcome, tau: f64) -> (bool, String) {
             _ => (false, "left the safe set".to_string()),
         },
         SpecKind::Recurrence => (false, "not checked for recurrence".into()),
+        SpecKind::Ltl => (false, "not checked for LTL specifications yet".into()),
     }
 }
 

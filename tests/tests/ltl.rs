@@ -1,0 +1,144 @@
+//! LTL specifications against the built-in games: each quick example's reach-avoid or safety
+//! specification, written as an LTL formula over `[spec.labels]`, gives the same winning cells
+//! (and the same verdict on the initial state) as the built-in game on the same abstraction.
+
+use ddabs_common::config::Resolved;
+use ddabs_coordinator::pipeline::run::run;
+use std::path::Path;
+
+fn example(name: &str) -> String {
+    std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../examples")
+            .join(name),
+    )
+    .unwrap()
+}
+
+/// The example with its `[spec]` rewritten as `kind = "ltl"`, `formula`, and its sets moved to
+/// `[spec.labels]`.
+fn as_ltl(text: &str, formula: &str) -> String {
+    let mut out = String::new();
+    let mut in_spec = false;
+    for line in text.lines() {
+        if line.starts_with('[') {
+            in_spec = line.trim() == "[spec]";
+        }
+        let l = if !in_spec {
+            line.to_string()
+        } else if line.starts_with("kind") {
+            format!("kind = \"ltl\"\nformula = \"{formula}\"")
+        } else if let Some(rest) = ["target", "avoid", "safe"]
+            .iter()
+            .find_map(|k| line.strip_prefix(&format!("{k} =")).map(|r| (k, r)))
+        {
+            format!("labels.{} ={}", rest.0, rest.1)
+        } else {
+            line.to_string()
+        };
+        out.push_str(&l);
+        out.push('\n');
+    }
+    out
+}
+
+#[test]
+fn reach_avoid_and_safety_written_in_ltl_win_the_same_cells() {
+    let cases = [
+        ("power3a3m-exact-quick.toml", "!avoid U (target & !avoid)"),
+        ("power3a3m-cover-quick.toml", "!avoid U (target & !avoid)"),
+        ("vanderpol-quick.toml", "G safe"),
+        ("dcdc-scots-model-quick.toml", "G safe"),
+    ];
+    for (name, formula) in cases {
+        let text = example(name);
+        let built_in = run(&Resolved::parse(&text).unwrap(), &Default::default()).unwrap();
+        let ltl_text = as_ltl(&text, formula);
+        let r = Resolved::parse(&ltl_text).unwrap_or_else(|e| panic!("{name}: {e}\n{ltl_text}"));
+        assert!(r.spec.ltl.is_some(), "{name}");
+        let ltl = run(&r, &Default::default()).unwrap();
+        let wins = built_in.game.winning.iter().filter(|&&w| w).count();
+        assert!(
+            wins > 0,
+            "{name}: the built-in game wins nowhere, the test would prove little"
+        );
+        assert_eq!(ltl.game.winning, built_in.game.winning, "{name}: {formula}");
+        assert_eq!(
+            ltl.summary.initial_state_winning, built_in.summary.initial_state_winning,
+            "{name}"
+        );
+        println!("{name}: `{formula}` wins the built-in game's {wins} cells");
+    }
+}
+
+#[test]
+fn ltl_configuration_errors_name_the_line_and_column() {
+    let base = example("vanderpol-quick.toml");
+    let cases = [
+        (
+            "G (safe",
+            "column 8: expected `)` to close the `(` at column 3",
+        ),
+        (
+            "G safe & F home",
+            "proposition `home` has no set in [spec.labels]",
+        ),
+        ("G F safe", "neither syntactically safe"),
+    ];
+    for (formula, want) in cases {
+        let e = Resolved::parse(&as_ltl(&base, formula))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(want), "{formula}: {e}");
+        assert!(e.contains("line"), "{formula}: {e}");
+    }
+    // a label the formula does not use
+    let text = as_ltl(&base, "G safe").replace(
+        "labels.safe =",
+        "labels.other = [{ lo = [0.0, 0.0], hi = [1.0, 1.0] }]\nlabels.safe =",
+    );
+    let e = Resolved::parse(&text).unwrap_err().to_string();
+    assert!(
+        e.contains("`spec.labels.other` is not a proposition of the formula"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_specification_with_memory_writes_controller_json_only() {
+    let r = Resolved::parse(&example("dcdc-ltl.toml")).unwrap();
+    let out = run(&r, &Default::default()).unwrap();
+    assert_eq!(
+        out.summary.initial_state_winning,
+        Some(true),
+        "{}",
+        out.summary.result
+    );
+    let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("ltl-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    // a stale controller.scs of an earlier run into the same folder goes
+    std::fs::write(dir.join("controller.scs"), "stale").unwrap();
+    ddabs_coordinator::pipeline::report::write_outputs(&r, &out, &dir).unwrap();
+    assert!(!dir.join("controller.scs").exists());
+    let c: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("controller.json")).unwrap())
+            .unwrap();
+    assert_eq!(c["needs_memory"], true);
+    assert_eq!(c["automaton"]["states"], 4);
+    let modes = c["modes"].as_array().unwrap();
+    assert_eq!(modes.len(), 2, "{c}");
+    // every listed input is allowed by the game's controller in that mode
+    let n_u = r.input_grid.len();
+    for m in modes {
+        let q = m["state"].as_u64().unwrap() as usize;
+        for cell in m["cells"].as_array().unwrap() {
+            let c = cell[0].as_u64().unwrap() as usize;
+            for u in cell[1].as_array().unwrap() {
+                let u = u.as_u64().unwrap() as usize;
+                assert!(u < n_u && out.game.controller.is_allowed(q, c, u));
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
