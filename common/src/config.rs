@@ -593,7 +593,7 @@ fn ltl_spec(text: &str, sp: &SpecSection, n: usize) -> Result<Option<LtlSpec>, C
             text,
             f.span(),
             format!(
-                "`spec.formula`: {e}. Supported so far: the syntactically safe formulas (G, R, W, X over Boolean parts) and the syntactically co-safe ones (F, U, M, X); recurrence (G F) and persistence (F G) parts and automata from other translators (HOA files) are not yet"
+                "`spec.formula`: {e}. Supported: conjunctions of syntactically safe parts (G, R, W, X), co-safe parts (F, U, M, X), recurrence parts G F ψ (ψ co-safe) and persistence parts F G φ (φ Boolean); automata from other translators (HOA files) are not yet"
             ),
         )
     })?;

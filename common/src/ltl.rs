@@ -1,6 +1,8 @@
 //! LTL formulas over named propositions: the parser (errors name the position), negation normal
-//! form, the syntactic safety and co-safety fragments, and their translation to a minimal
-//! deterministic automaton by formula progression (issue 15; not yet wired to `[spec]`).
+//! form, and the translation to deterministic automata: syntactically safe and co-safe formulas
+//! by formula progression to minimal automata; conjunctions of such parts with recurrence
+//! (`G F ψ`, ψ co-safe) and persistence (`F G φ`, φ Boolean) parts to a parity automaton with
+//! the priorities 1, 2, 3 on its transitions (`[spec] kind = "ltl"`).
 //!
 //! Syntax (Spot's, mostly): `true` `false` `1` `0`, propositions `[a-z_][A-Za-z0-9_]*`, `!`,
 //! `&` `&&`, `|` `||`, `->` `=>`, `<->` `<=>`, unary `X` `F` `G`, binary `U` `R` `W` `M`, and
@@ -424,6 +426,11 @@ pub enum Fragment {
     CoSafety,
     /// Syntactic safety: the word must never reach the rejecting sink (no bad prefix).
     Safety,
+    /// A conjunction of safe and co-safe parts with recurrence (`G F ψ`, ψ co-safe) and
+    /// persistence (`F G φ`, φ Boolean) parts: a parity condition on the transitions, min-even
+    /// over the priorities 1 (bad: may occur only finitely often), 2 (good: must occur infinitely
+    /// often) and 3 (neither).
+    Parity,
 }
 
 /// A complete deterministic automaton over the letters `0 .. 2^props`.
@@ -435,8 +442,13 @@ pub struct Dfa {
     pub states: usize,
     /// `next[s * letters + letter]`.
     pub next: Vec<u32>,
-    /// Co-safety: the accepting (absorbing `true`) states; safety: the rejecting (`false`) ones.
+    /// Co-safety: the accepting (absorbing `true`) states; safety: the rejecting (`false`) ones;
+    /// parity: none.
     pub goal: Vec<bool>,
+    /// The priority of each transition, `priority[s * letters + letter]` (parity; for the other
+    /// fragments their parity view: 1 into a non-accepting (co-safety) or the rejecting (safety)
+    /// state, 2 otherwise).
+    pub priority: Vec<u8>,
     /// The fragment.
     pub fragment: Fragment,
 }
@@ -450,6 +462,9 @@ impl Dfa {
     /// The live states: neither accepting nor rejecting, and (co-safety) able to reach an
     /// accepting one. A controller needs memory when more than one state is live.
     pub fn live(&self) -> Vec<bool> {
+        if self.fragment == Fragment::Parity {
+            return vec![true; self.states];
+        }
         let l = self.letters();
         let mut live: Vec<bool> = self.goal.iter().map(|&g| !g).collect();
         if self.fragment == Fragment::CoSafety {
@@ -615,16 +630,19 @@ pub fn translate(f: &Formula) -> Result<Dfa, TranslateError> {
     } else if nnf.is_safe() {
         Fragment::Safety
     } else {
-        return Err(TranslateError::Unsupported(
-            "the formula is neither syntactically safe (no F, U, M) nor co-safe (no G, R, W) after pushing negations inward".into(),
-        ));
+        return parity(f, &nnf);
     };
+    progression(f, &nnf, fragment)
+}
+
+/// The progression automaton of a co-safe or safe NNF formula.
+fn progression(f: &Formula, nnf: &Ltl, fragment: Fragment) -> Result<Dfa, TranslateError> {
     let letters = 1u64 << f.props.len();
     let mut cl = Closure {
         elems: Vec::new(),
         index: HashMap::new(),
     };
-    let start = cl.of(&nnf);
+    let start = cl.of(nnf);
     let mut ids: HashMap<Obligation, usize> = HashMap::from([(start.clone(), 0)]);
     let mut states = vec![start];
     let mut next = Vec::new();
@@ -654,7 +672,14 @@ pub fn translate(f: &Formula) -> Result<Dfa, TranslateError> {
         .iter()
         .map(|o| match fragment {
             Fragment::CoSafety => o.contains(&BTreeSet::new()),
-            Fragment::Safety => o.is_empty(),
+            _ => o.is_empty(),
+        })
+        .collect();
+    let priority = next
+        .iter()
+        .map(|&t| match (fragment, goal[t as usize]) {
+            (Fragment::CoSafety, true) | (Fragment::Safety, false) => 2,
+            _ => 1,
         })
         .collect();
     Ok(minimise(Dfa {
@@ -662,8 +687,164 @@ pub fn translate(f: &Formula) -> Result<Dfa, TranslateError> {
         states: states.len(),
         next,
         goal,
+        priority,
         fragment,
     }))
+}
+
+fn conjuncts(f: &Ltl, out: &mut Vec<Ltl>) {
+    match f {
+        Ltl::And(a, b) => {
+            conjuncts(a, out);
+            conjuncts(b, out);
+        }
+        other => out.push(other.clone()),
+    }
+}
+
+fn and_all(parts: &[Ltl]) -> Ltl {
+    parts
+        .iter()
+        .cloned()
+        .reduce(|a, b| Ltl::And(Box::new(a), Box::new(b)))
+        .unwrap_or(Ltl::True)
+}
+
+/// A conjunction of safe, co-safe, `G F ψ` (ψ co-safe) and `F G φ` (φ Boolean) parts as one
+/// deterministic parity automaton: the product of the safe part's automaton (its rejection is
+/// bad for ever), the co-safe part's (bad until it accepts), one `F ψ` automaton per recurrence
+/// part (reset to its start when it accepts: a visit) with a round-robin counter over them (a
+/// transition that completes the round is good), and `φ` (a letter that breaks it is bad).
+fn parity(f: &Formula, nnf: &Ltl) -> Result<Dfa, TranslateError> {
+    let mut parts = Vec::new();
+    conjuncts(nnf, &mut parts);
+    let (mut safe, mut cosafe, mut rec, mut pers) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for p in parts {
+        match &p {
+            _ if p.is_safe() => safe.push(p),
+            _ if p.is_cosafe() => cosafe.push(p),
+            // G F ψ = false R (true U ψ)
+            Ltl::Release(a, b) if **a == Ltl::False => match &**b {
+                Ltl::Until(t, psi) if **t == Ltl::True && psi.is_cosafe() => {
+                    rec.push(Ltl::Until(Box::new(Ltl::True), psi.clone()))
+                }
+                _ => return Err(unsupported()),
+            },
+            // F G φ = true U (false R φ)
+            Ltl::Until(t, b) if **t == Ltl::True => match &**b {
+                Ltl::Release(fa, phi) if **fa == Ltl::False && phi.is_boolean() => {
+                    pers.push((**phi).clone())
+                }
+                _ => return Err(unsupported()),
+            },
+            _ => return Err(unsupported()),
+        }
+    }
+    let sub = |l: Ltl, fr: Fragment| {
+        progression(
+            &Formula {
+                ltl: l.clone(),
+                props: f.props.clone(),
+            },
+            &l,
+            fr,
+        )
+    };
+    let s_dfa = if safe.is_empty() {
+        None
+    } else {
+        Some(sub(and_all(&safe), Fragment::Safety)?)
+    };
+    let c_dfa = if cosafe.is_empty() {
+        None
+    } else {
+        Some(sub(and_all(&cosafe), Fragment::CoSafety)?)
+    };
+    let r_dfas = rec
+        .into_iter()
+        .map(|r| sub(r, Fragment::CoSafety))
+        .collect::<Result<Vec<_>, _>>()?;
+    let phi = and_all(&pers);
+    let letters = 1u64 << f.props.len();
+    // a state: (safe state, co-safe state, recurrence states..., counter)
+    let start: Vec<u32> = std::iter::repeat_n(0, 2 + r_dfas.len() + 1).collect();
+    let mut ids: HashMap<Vec<u32>, usize> = HashMap::from([(start.clone(), 0)]);
+    let mut states = vec![start];
+    let (mut next, mut priority) = (Vec::new(), Vec::new());
+    let k = r_dfas.len();
+    let mut s = 0;
+    while s < states.len() {
+        let cur = states[s].clone();
+        for a in 0..letters {
+            let mut t = cur.clone();
+            let mut bad = false;
+            if let Some(d) = &s_dfa {
+                t[0] = d.step(cur[0] as usize, a) as u32;
+                bad |= d.goal[t[0] as usize];
+            }
+            if let Some(d) = &c_dfa {
+                t[1] = d.step(cur[1] as usize, a) as u32;
+                bad |= !d.goal[t[1] as usize];
+            }
+            bad |= !phi.eval(a);
+            let mut visited = vec![false; k];
+            for (i, d) in r_dfas.iter().enumerate() {
+                let q = d.step(cur[2 + i] as usize, a);
+                visited[i] = d.goal[q];
+                t[2 + i] = if d.goal[q] { 0 } else { q as u32 };
+            }
+            let mut good = k == 0;
+            if k > 0 {
+                let mut j = cur[2 + k] as usize;
+                while visited[j] {
+                    j += 1;
+                    if j == k {
+                        good = true;
+                        j = 0;
+                        break;
+                    }
+                }
+                t[2 + k] = j as u32;
+            }
+            let id = match ids.get(&t) {
+                Some(&i) => i,
+                None => {
+                    if states.len() >= MAX_STATES {
+                        return Err(TranslateError::TooLarge(format!(
+                            "more than {MAX_STATES} automaton states"
+                        )));
+                    }
+                    states.push(t.clone());
+                    ids.insert(t, states.len() - 1);
+                    states.len() - 1
+                }
+            };
+            next.push(id as u32);
+            priority.push(if bad {
+                1
+            } else if good {
+                2
+            } else {
+                3
+            });
+        }
+        s += 1;
+    }
+    Ok(minimise(Dfa {
+        props: f.props.clone(),
+        states: states.len(),
+        next,
+        goal: vec![false; states.len()],
+        priority,
+        fragment: Fragment::Parity,
+    }))
+}
+
+fn unsupported() -> TranslateError {
+    TranslateError::Unsupported(
+        "the formula is not a conjunction of safe parts (G, R, W, X), co-safe parts (F, U, M, X), recurrence parts G F ψ (ψ co-safe) and persistence parts F G φ (φ Boolean), after pushing negations inward".into(),
+    )
 }
 
 /// Moore's partition refinement; the start state stays 0, the others in order of first
@@ -672,12 +853,14 @@ pub fn minimise(d: Dfa) -> Dfa {
     let l = d.letters();
     let mut class: Vec<usize> = d.goal.iter().map(|&g| g as usize).collect();
     loop {
-        let mut sig: HashMap<(usize, Vec<usize>), usize> = HashMap::new();
+        let mut sig: HashMap<(usize, Vec<(usize, u8)>), usize> = HashMap::new();
         let mut new = vec![0; d.states];
         for s in 0..d.states {
             let key = (
                 class[s],
-                (0..l).map(|a| class[d.next[s * l + a] as usize]).collect(),
+                (0..l)
+                    .map(|a| (class[d.next[s * l + a] as usize], d.priority[s * l + a]))
+                    .collect(),
             );
             let n = sig.len();
             new[s] = *sig.entry(key).or_insert(n);
@@ -706,9 +889,11 @@ pub fn minimise(d: Dfa) -> Dfa {
     }
     let n = rep.len();
     let mut next = Vec::with_capacity(n * l);
+    let mut priority = Vec::with_capacity(n * l);
     for &s in &rep {
         for a in 0..l {
             next.push(order[&class[d.next[s * l + a] as usize]] as u32);
+            priority.push(d.priority[s * l + a]);
         }
     }
     Dfa {
@@ -716,6 +901,7 @@ pub fn minimise(d: Dfa) -> Dfa {
         states: n,
         next,
         goal: rep.iter().map(|&s| d.goal[s]).collect(),
+        priority,
         fragment: d.fragment,
     }
 }
@@ -768,23 +954,38 @@ mod tests {
     }
 
     /// Whether the automaton accepts `u v^ω`: co-safety, some prefix reaches a goal state;
-    /// safety, none does. The run is followed until (state, position in v) repeats.
+    /// safety, none does; and, for every fragment, the parity view: the smallest priority on
+    /// the run's cycle is even (the two must agree).
     fn accepts(d: &Dfa, u: &[u64], v: &[u64]) -> bool {
+        let l = d.letters();
         let mut s = 0;
         let mut reached = d.goal[s];
         for &a in u {
             s = d.step(s, a);
             reached |= d.goal[s];
         }
-        for _ in 0..=d.states {
+        // follow v until the state at its start repeats; the cycle's priorities decide
+        let mut starts = vec![s];
+        let mut prios: Vec<Vec<u8>> = Vec::new();
+        loop {
+            let mut p = Vec::new();
             for &a in v {
+                p.push(d.priority[s * l + a as usize]);
                 s = d.step(s, a);
                 reached |= d.goal[s];
             }
-        }
-        match d.fragment {
-            Fragment::CoSafety => reached,
-            Fragment::Safety => !reached,
+            prios.push(p);
+            if let Some(i) = starts.iter().position(|&t| t == s) {
+                let min = prios[i..].iter().flatten().min().copied().unwrap();
+                let parity = min % 2 == 0;
+                match d.fragment {
+                    Fragment::CoSafety => assert_eq!(parity, reached),
+                    Fragment::Safety => assert_eq!(parity, !reached),
+                    Fragment::Parity => {}
+                }
+                return parity;
+            }
+            starts.push(s);
         }
     }
 
@@ -820,7 +1021,7 @@ mod tests {
     #[test]
     fn progression_automata_agree_with_the_lasso_semantics() {
         let mut rng = 7u64;
-        let (mut checked, mut cosafe, mut safe) = (0, 0, 0);
+        let (mut checked, mut cosafe, mut safe, mut par) = (0, 0, 0, 0);
         for _ in 0..400 {
             let text = random_formula(&mut rng, 3, 2);
             let f = parse(&text).unwrap();
@@ -828,6 +1029,7 @@ mod tests {
             match d.fragment {
                 Fragment::CoSafety => cosafe += 1,
                 Fragment::Safety => safe += 1,
+                Fragment::Parity => par += 1,
             }
             let nl = 1u64 << f.props.len();
             // every lasso with |u| <= 2, 1 <= |v| <= 2
@@ -849,8 +1051,8 @@ mod tests {
             }
         }
         assert!(
-            cosafe > 50 && safe > 50,
-            "{cosafe} co-safe, {safe} safe formulas"
+            cosafe > 50 && safe > 50 && par > 20,
+            "{cosafe} co-safe, {safe} safe, {par} parity formulas"
         );
         assert!(checked > 10_000);
     }
@@ -876,7 +1078,9 @@ mod tests {
         let b = translate(&parse("F (a & X F b) | F (a & b)").unwrap()).unwrap();
         assert_eq!(a.states, b.states);
         assert_eq!(a.next, b.next);
-        let r = translate(&parse("G F a").unwrap());
+        let r = translate(&parse("G F a").unwrap()).unwrap();
+        assert_eq!((r.fragment, r.states), (Fragment::Parity, 1));
+        let r = translate(&parse("F (G a | G b)").unwrap());
         assert!(matches!(r, Err(TranslateError::Unsupported(_))), "{r:?}");
     }
 

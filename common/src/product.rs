@@ -1,6 +1,6 @@
-//! Games on the product of an abstraction and a deterministic automaton (issue 15; not yet wired
-//! to `[spec]`): co-safety (reach an accepting automaton state) and safety (never reach the
-//! rejecting one), with sound labels.
+//! Games on the product of an abstraction and a deterministic automaton (`[spec] kind = "ltl"`):
+//! co-safety (reach an accepting automaton state), safety (never reach the rejecting one) and
+//! parity (priorities 1, 2, 3 on the automaton's transitions), with sound labels.
 //!
 //! A product state is (cell c, automaton state q), q being the state before c's label is read.
 //! From (c, q) the controller picks an input u whose pair is valid; the adversary picks the label
@@ -91,6 +91,139 @@ pub fn solve(abs: &Abstraction, dfa: &Dfa, labels: &Labels) -> ProductResult {
     match dfa.fragment {
         Fragment::CoSafety => reach(abs, dfa, labels),
         Fragment::Safety => safe(abs, dfa, labels),
+        Fragment::Parity => parity(abs, dfa, labels),
+    }
+}
+
+/// Per label set and automaton state, the distinct (successor state, priority) of its letters.
+fn transitions(dfa: &Dfa, labels: &Labels) -> Vec<Vec<(u32, u8)>> {
+    let nq = dfa.states;
+    let l = dfa.letters();
+    let mut out = Vec::with_capacity(labels.sets.len() * nq);
+    for set in &labels.sets {
+        for q in 0..nq {
+            let mut t: Vec<(u32, u8)> = set
+                .iter()
+                .map(|&a| {
+                    (
+                        dfa.next[q * l + a as usize],
+                        dfa.priority[q * l + a as usize],
+                    )
+                })
+                .collect();
+            t.sort_unstable();
+            t.dedup();
+            out.push(t);
+        }
+    }
+    out
+}
+
+fn strides(n: &[u32]) -> Vec<u64> {
+    let mut s = vec![1u64; n.len()];
+    for k in 1..n.len() {
+        s[k] = s[k - 1] * n[k - 1] as u64;
+    }
+    s
+}
+
+/// The parity game (priorities 1, 2, 3 on the automaton's transitions, min even wins) by the
+/// nested fixed point `μX1. νX2. μX3. CPre`, where a move whose transition has priority i must
+/// land in X_i. The controller is the strategy of the ranks: at a state first won in outer
+/// round k with inner rank r (in that round's last pass), an input is allowed when its moves of
+/// priority 1 land in round k - 1's set, those of priority 2 in round k's, and those of
+/// priority 3 at inner ranks below r: priority 1 then occurs finitely often, and priority 3 not
+/// for ever without a 2 in between.
+fn parity(abs: &Abstraction, dfa: &Dfa, labels: &Labels) -> ProductResult {
+    let (nq, n_u, n_x) = (dfa.states, abs.n_u, abs.n_x);
+    let n = n_x * nq;
+    let tr = transitions(dfa, labels);
+    let st = strides(&abs.n);
+    // whether every move of (c, q, u) lands where `ok(successor, priority)` says
+    let moves_ok = |c: usize, q: usize, u: usize, ok: &dyn Fn(usize, u8) -> bool| -> bool {
+        let p = c * n_u + u;
+        if !abs.valid(p) {
+            return false;
+        }
+        let t = &tr[labels.cell[c] as usize * nq + q];
+        let mut all = true;
+        abs.for_each_post_cell(p, &st, |c2| {
+            if all {
+                all = t.iter().all(|&(q2, pr)| ok(c2 * nq + q2 as usize, pr));
+            }
+        });
+        all
+    };
+    let mut x1 = vec![false; n];
+    let mut outer = vec![u32::MAX; n];
+    let mut allowed = vec![false; n * n_u];
+    let mut round = 0u32;
+    loop {
+        // νX2 over μX3 with X1 fixed; inner ranks of the last pass
+        let mut x2 = vec![true; n];
+        let mut rank3;
+        loop {
+            let mut x3 = vec![false; n];
+            rank3 = vec![u32::MAX; n];
+            let mut r = 0u32;
+            loop {
+                let prev = x3.clone();
+                let mut changed = false;
+                for s in 0..n {
+                    if prev[s] {
+                        continue;
+                    }
+                    let (c, q) = (s / nq, s % nq);
+                    let ok = |s2: usize, pr: u8| match pr {
+                        1 => x1[s2],
+                        2 => x2[s2],
+                        _ => prev[s2],
+                    };
+                    if (0..n_u).any(|u| moves_ok(c, q, u, &ok)) {
+                        x3[s] = true;
+                        rank3[s] = r;
+                        changed = true;
+                    }
+                }
+                r += 1;
+                if !changed {
+                    break;
+                }
+            }
+            if x3 == x2 {
+                break;
+            }
+            x2 = x3;
+        }
+        // x2 is round `round`'s set; the states it adds get the strategy of this round
+        let mut grew = false;
+        for s in 0..n {
+            if !x2[s] || outer[s] != u32::MAX {
+                continue;
+            }
+            grew = true;
+            outer[s] = round;
+            let (c, q) = (s / nq, s % nq);
+            let ok = |s2: usize, pr: u8| match pr {
+                1 => x1[s2],
+                2 => x2[s2],
+                _ => rank3[s2] < rank3[s],
+            };
+            for u in 0..n_u {
+                allowed[s * n_u + u] = moves_ok(c, q, u, &ok);
+            }
+        }
+        if !grew {
+            break;
+        }
+        x1 = x2;
+        round += 1;
+    }
+    ProductResult {
+        states: nq,
+        winning: x1,
+        value: Vec::new(),
+        allowed,
     }
 }
 
@@ -302,6 +435,7 @@ mod tests {
                     z = nz;
                 }
             }
+            Fragment::Parity => unreachable!("the explicit product here is for the DFA fragments"),
         }
     }
 
@@ -345,6 +479,179 @@ mod tests {
             won > 100,
             "{won} winning product states: the test would not notice much"
         );
+    }
+
+    /// Checks a parity strategy independently: from every winning state, the allowed inputs
+    /// keep the play among winning states, and the graph of all plays they allow has no cycle
+    /// whose smallest priority is odd (SCCs of the edges of priority >= p hold no edge of
+    /// priority p, for p = 1 and 3).
+    fn strategy_wins(abs: &Abstraction, dfa: &Dfa, labels: &Labels, r: &ProductResult) -> bool {
+        let (nq, n_u) = (dfa.states, abs.n_u);
+        let n = abs.n_x * nq;
+        let l = dfa.letters();
+        let mut edges: Vec<(usize, usize, u8)> = Vec::new();
+        for s in 0..n {
+            if !r.winning[s] {
+                continue;
+            }
+            let (c, q) = (s / nq, s % nq);
+            let us: Vec<usize> = (0..n_u).filter(|&u| r.allowed[s * n_u + u]).collect();
+            if us.is_empty() {
+                return false;
+            }
+            for u in us {
+                for &a in &labels.sets[labels.cell[c] as usize] {
+                    let (q2, pr) = (
+                        dfa.next[q * l + a as usize] as usize,
+                        dfa.priority[q * l + a as usize],
+                    );
+                    for c2 in posts(abs, c * n_u + u) {
+                        if !r.winning[c2 * nq + q2] {
+                            return false;
+                        }
+                        edges.push((s, c2 * nq + q2, pr));
+                    }
+                }
+            }
+        }
+        for p in [1u8, 3] {
+            let sub: Vec<&(usize, usize, u8)> = edges.iter().filter(|e| e.2 >= p).collect();
+            let comp = scc(n, &sub);
+            if sub.iter().any(|e| e.2 == p && comp[e.0] == comp[e.1]) {
+                return false;
+            }
+        }
+        true
+    }
+
+    /// Strongly connected components (Kosaraju), component id per node.
+    fn scc(n: usize, edges: &[&(usize, usize, u8)]) -> Vec<usize> {
+        let mut fwd = vec![Vec::new(); n];
+        let mut back = vec![Vec::new(); n];
+        for e in edges {
+            fwd[e.0].push(e.1);
+            back[e.1].push(e.0);
+        }
+        let mut order = Vec::new();
+        let mut seen = vec![false; n];
+        for s in 0..n {
+            if seen[s] {
+                continue;
+            }
+            // iterative DFS, post-order
+            let mut stack = vec![(s, 0usize)];
+            seen[s] = true;
+            while let Some((v, i)) = stack.pop() {
+                if i < fwd[v].len() {
+                    stack.push((v, i + 1));
+                    let w = fwd[v][i];
+                    if !seen[w] {
+                        seen[w] = true;
+                        stack.push((w, 0));
+                    }
+                } else {
+                    order.push(v);
+                }
+            }
+        }
+        let mut comp = vec![usize::MAX; n];
+        let mut k = 0;
+        for &s in order.iter().rev() {
+            if comp[s] != usize::MAX {
+                continue;
+            }
+            let mut stack = vec![s];
+            comp[s] = k;
+            while let Some(v) = stack.pop() {
+                for &w in &back[v] {
+                    if comp[w] == usize::MAX {
+                        comp[w] = k;
+                        stack.push(w);
+                    }
+                }
+            }
+            k += 1;
+        }
+        comp
+    }
+
+    #[test]
+    fn parity_games_have_winning_strategies_and_recurrence_matches_the_built_in_game() {
+        let mut s = 3u64;
+        let mut won = 0;
+        for trial in 0..20 {
+            let seed = draw(&mut s);
+            let abs = random_abs(seed, 8, 7, 3 + trial % 2);
+            let mut r = seed;
+            let t0: Vec<bool> = (0..abs.n_x)
+                .map(|_| draw(&mut r).is_multiple_of(2))
+                .collect();
+            let t1: Vec<bool> = (0..abs.n_x)
+                .map(|_| draw(&mut r).is_multiple_of(2))
+                .collect();
+            let avoid: Vec<bool> = (0..abs.n_x)
+                .map(|_| draw(&mut r).is_multiple_of(17))
+                .collect();
+            let dfa = translate(&parse("G !avoid & G F t0 & G F t1").unwrap()).unwrap();
+            assert_eq!(dfa.fragment, Fragment::Parity);
+            let bit = |name: &str| 1u64 << dfa.props.iter().position(|p| p == name).unwrap();
+            let mut sets: Vec<Vec<u64>> = Vec::new();
+            let cell = (0..abs.n_x)
+                .map(|c| {
+                    let l = vec![
+                        if t0[c] { bit("t0") } else { 0 }
+                            | if t1[c] { bit("t1") } else { 0 }
+                            | if avoid[c] { bit("avoid") } else { 0 },
+                    ];
+                    let i = sets.iter().position(|x| *x == l).unwrap_or_else(|| {
+                        sets.push(l.clone());
+                        sets.len() - 1
+                    });
+                    i as u32
+                })
+                .collect();
+            let labels = Labels { cell, sets };
+            let got = solve(&abs, &dfa, &labels);
+            assert!(strategy_wins(&abs, &dfa, &labels, &got), "trial {trial}");
+            // the built-in recurrence game's targets lie outside the avoid set
+            let minus =
+                |t: &[bool]| -> Vec<bool> { t.iter().zip(&avoid).map(|(a, b)| *a && !b).collect() };
+            let built_in = crate::games::recurrence(&abs, &[minus(&t0), minus(&t1)], &avoid);
+            let cells: Vec<bool> = (0..abs.n_x).map(|c| got.wins_from_start(c)).collect();
+            assert_eq!(cells, built_in.winning, "recurrence, trial {trial}");
+            won += cells.iter().filter(|&&w| w).count();
+        }
+        assert!(won > 50, "{won}");
+        // other parity formulas, with straddling labels: the strategies win
+        for (k, text) in [
+            "F a & G !b",
+            "G F a & F G !b",
+            "G F (a & X b)",
+            "F G a & G F b & G !c",
+            "G (a -> F b)",
+        ]
+        .iter()
+        .enumerate()
+        {
+            let dfa = match translate(&parse(text).unwrap()) {
+                Ok(d) => d,
+                Err(e) => {
+                    // a response formula is not a conjunction of the fragment's parts
+                    assert_eq!(*text, "G (a -> F b)", "{e}");
+                    continue;
+                }
+            };
+            for trial in 0..5 {
+                let seed = draw(&mut s);
+                let abs = random_abs(seed, 7, 6, 2);
+                let labels = random_labels(seed ^ k as u64, abs.n_x, dfa.props.len());
+                let got = solve(&abs, &dfa, &labels);
+                assert!(
+                    strategy_wins(&abs, &dfa, &labels, &got),
+                    "{text}, trial {trial}"
+                );
+            }
+        }
     }
 
     #[test]

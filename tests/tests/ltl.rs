@@ -83,7 +83,7 @@ fn ltl_configuration_errors_name_the_line_and_column() {
             "G safe & F home",
             "proposition `home` has no set in [spec.labels]",
         ),
-        ("G F safe", "neither syntactically safe"),
+        ("G (safe -> F safe)", "is not a conjunction of safe parts"),
     ];
     for (formula, want) in cases {
         let e = Resolved::parse(&as_ltl(&base, formula))
@@ -141,4 +141,42 @@ fn a_specification_with_memory_writes_controller_json_only() {
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_patrol_in_ltl_wins_the_cells_of_the_built_in_recurrence_game() {
+    let text = example("dcdc-patrol.toml");
+    let ltl = run(&Resolved::parse(&text).unwrap(), &Default::default()).unwrap();
+    // the same sets as kind = "recurrence": targets a and b, avoid low
+    let mut built_in = String::new();
+    for line in text.lines() {
+        let l = if line.starts_with("kind") {
+            "kind = \"recurrence\"".to_string()
+        } else if line.starts_with("formula") {
+            continue;
+        } else if let Some(rest) = line.strip_prefix("labels.a = ") {
+            format!("targets = [{rest}, ")
+        } else if let Some(rest) = line.strip_prefix("labels.b = ") {
+            format!("{rest}]")
+        } else if let Some(rest) = line.strip_prefix("labels.low = ") {
+            format!("avoid = {rest}")
+        } else {
+            line.to_string()
+        };
+        built_in.push_str(&l);
+        built_in.push('\n');
+    }
+    let built_in = built_in.replace(", \n", ", ");
+    let r = Resolved::parse(&built_in).unwrap_or_else(|e| panic!("{e}\n{built_in}"));
+    let rec = run(&r, &Default::default()).unwrap();
+    let wins = rec.game.winning.iter().filter(|&&w| w).count();
+    assert!(wins > 0, "the built-in recurrence game wins nowhere");
+    assert_eq!(ltl.game.winning, rec.game.winning);
+    assert_eq!(
+        ltl.summary.initial_state_winning,
+        Some(true),
+        "{}",
+        ltl.summary.result
+    );
+    println!("G F a & G F b & G !low wins the built-in recurrence game's {wins} cells");
 }

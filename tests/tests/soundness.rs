@@ -801,7 +801,9 @@ fn refinement_under_the_covering_guarantee_contains_exact_hulls() {
 
 /// Every example's target and safe cells are those of the exact comparison, on every
 /// refinement level: none has a face within the grid's face tolerance of a grid line from
-/// outside, so the tolerance (docs/method.md, "Sets on the grid") changes no example's results.
+/// outside, so the tolerance (docs/method.md, "Sets on the grid") changes no example's results
+/// — but statespace-fmu.toml, whose target is on grid lines on purpose and gets the cells a
+/// person expects.
 #[test]
 fn the_face_tolerance_changes_no_example() {
     use ddabs_common::sets::Region;
@@ -827,6 +829,15 @@ fn the_face_tolerance_changes_no_example() {
                 .into_iter()
                 .chain(&r.spec.targets);
             for set in sets {
+                if path.ends_with("statespace-fmu.toml") && !set.is_empty() {
+                    // its target [-0.3, 0.3]² lies on grid lines on purpose (from -2, eta 0.05,
+                    // with faces a few ulps off): the tolerance gives it its 12 × 12 cells, the
+                    // exact comparison fewer
+                    let count = |v: Vec<bool>| v.into_iter().filter(|&b| b).count();
+                    assert_eq!(count(set.cells_inside(&grid)), 144);
+                    assert!(count(exact(set)) < 144);
+                    continue;
+                }
                 assert!(
                     set.cells_inside(&grid) == exact(set),
                     "{} level {level}: the tolerance changed a set's cells",

@@ -136,6 +136,9 @@ pub fn controller_json(
         .map(|q| d.next[q * letters..(q + 1) * letters].to_vec())
         .collect();
     let goal: Vec<usize> = (0..d.states).filter(|&q| d.goal[q]).collect();
+    let priorities: Vec<Vec<u8>> = (0..d.states)
+        .map(|q| d.priority[q * letters..(q + 1) * letters].to_vec())
+        .collect();
     let live = d.live();
     let modes: Vec<serde_json::Value> = (0..d.states)
         .filter(|&q| live[q])
@@ -168,7 +171,9 @@ pub fn controller_json(
             match d.fragment {
                 ddabs_common::ltl::Fragment::CoSafety => "accepting",
                 ddabs_common::ltl::Fragment::Safety => "rejecting",
+                ddabs_common::ltl::Fragment::Parity => "unused",
             }: goal,
+            "priorities": priorities,
         },
         "needs_memory": ltl_needs_memory(ltl),
         "state_grid": { "first_center": ll, "eta": state.eta, "cells": state.n },
