@@ -446,6 +446,9 @@ pub struct SpecSection {
     pub avoid_margin: f64,
     /// The LTL formula (`kind = "ltl"`).
     pub formula: Option<Spanned<String>>,
+    /// A deterministic ω-automaton in the HOA format, a file relative to the configuration's
+    /// folder (`kind = "ltl"`, instead of `formula`).
+    pub automaton: Option<Spanned<String>>,
     /// The propositions of the formula, each a union of boxes or half-spaces (`kind = "ltl"`).
     #[serde(default)]
     pub labels: std::collections::BTreeMap<String, Vec<Spanned<SetEntry>>>,
@@ -473,8 +476,10 @@ pub struct Spec {
 /// An LTL specification, checked and translated.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LtlSpec {
-    /// The formula as written.
+    /// The formula as written (or `automaton FILE`).
     pub formula: String,
+    /// The automaton file (`[spec] automaton`) and its text, when it came from one.
+    pub automaton: Option<(String, String)>,
     /// Its minimal deterministic automaton (propositions in order of first appearance).
     pub dfa: crate::ltl::Dfa,
     /// The set of each proposition, in the automaton's order.
@@ -534,14 +539,72 @@ fn finite(text: &str, key: &str, v: &Spanned<Vec<f64>>) -> Result<(), ConfigErro
 
 /// `[spec] formula` and `[spec.labels]`: parsed (errors at the formula's line and column),
 /// every proposition labelled, translated.
-fn ltl_spec(text: &str, sp: &SpecSection, n: usize) -> Result<Option<LtlSpec>, ConfigError> {
+fn ltl_spec(
+    text: &str,
+    sp: &SpecSection,
+    n: usize,
+    base: &std::path::Path,
+) -> Result<Option<LtlSpec>, ConfigError> {
+    if let Some(a) = &sp.automaton {
+        if sp.kind != SpecKind::Ltl {
+            return Err(err_at(
+                text,
+                a.span(),
+                "`spec.automaton` needs kind = \"ltl\"",
+            ));
+        }
+        if let Some(f) = &sp.formula {
+            return Err(err_at(
+                text,
+                f.span(),
+                "give `spec.formula` or `spec.automaton`, not both",
+            ));
+        }
+        let path = base.join(a.get_ref());
+        let hoa = std::fs::read_to_string(&path).map_err(|e| {
+            err_at(
+                text,
+                a.span(),
+                format!("`spec.automaton`: cannot read {}: {e}", path.display()),
+            )
+        })?;
+        let dfa = crate::hoa::parse(&hoa).map_err(|e| {
+            err_at(
+                text,
+                a.span(),
+                format!("`spec.automaton` {}: {e}", path.display()),
+            )
+        })?;
+        let mut labels = Vec::new();
+        for p in &dfa.props {
+            let Some(entries) = sp.labels.get(p) else {
+                return Err(err_at(
+                    text,
+                    a.span(),
+                    format!("`spec.automaton`: proposition `{p}` has no set in [spec.labels]"),
+                ));
+            };
+            labels.push(region(text, &format!("spec.labels.{p}"), entries, n)?);
+        }
+        if let Some(k) = sp.labels.keys().find(|k| !dfa.props.contains(k)) {
+            return Err(err_at(
+                text,
+                a.span(),
+                format!("`spec.labels.{k}` is not a proposition of the automaton"),
+            ));
+        }
+        return Ok(Some(LtlSpec {
+            formula: format!("automaton {}", a.get_ref()),
+            automaton: Some((a.get_ref().clone(), hoa)),
+            dfa,
+            labels,
+        }));
+    }
     let Some(f) = &sp.formula else {
         if sp.kind == SpecKind::Ltl {
             return Err(ConfigError {
                 line: None,
-                message:
-                    "an ltl spec needs `spec.formula`, e.g. formula = \"G !obstacle & F goal\""
-                        .into(),
+                message: "an ltl spec needs `spec.formula` (e.g. formula = \"G !obstacle & F goal\") or `spec.automaton` (a HOA file)".into(),
             });
         }
         if let Some((k, v)) = sp.labels.iter().next() {
@@ -599,6 +662,7 @@ fn ltl_spec(text: &str, sp: &SpecSection, n: usize) -> Result<Option<LtlSpec>, C
     })?;
     Ok(Some(LtlSpec {
         formula: f.get_ref().clone(),
+        automaton: None,
         dfa,
         labels,
     }))
@@ -690,8 +754,14 @@ fn widened(mut region: Region, margin: f64) -> Result<Region, ConfigError> {
 }
 
 impl Resolved {
-    /// Parses and checks a configuration.
+    /// Parses and checks a configuration; files it names (`[spec] automaton`) are relative to
+    /// the current folder.
     pub fn parse(text: &str) -> Result<Resolved, ConfigError> {
+        Self::parse_in(text, std::path::Path::new(""))
+    }
+
+    /// Parses and checks a configuration whose files are relative to `base` (its folder).
+    pub fn parse_in(text: &str, base: &std::path::Path) -> Result<Resolved, ConfigError> {
         let config: Config = toml::from_str(text).map_err(|e| {
             let message = e.message().trim().to_string();
             let mut line = e.span().map(|s| line_of(text, s.start));
@@ -1035,7 +1105,7 @@ impl Resolved {
                 .iter()
                 .map(|t| region(text, "spec.targets", t, n))
                 .collect::<Result<_, _>>()?,
-            ltl: ltl_spec(text, sp, n)?,
+            ltl: ltl_spec(text, sp, n, base)?,
         };
         let need = |ok: bool, msg: &str| {
             if ok {

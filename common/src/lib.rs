@@ -11,6 +11,7 @@ pub mod cover;
 pub mod games;
 pub mod grid;
 pub mod growth;
+pub mod hoa;
 pub mod lipschitz;
 pub mod lp;
 pub mod ltl;

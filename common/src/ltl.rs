@@ -488,6 +488,33 @@ impl Dfa {
         live
     }
 
+    /// The states from which every word is accepted whatever comes (parity: every transition
+    /// from them stays among them with priority 2): reaching one meets the specification, as
+    /// reaching the target does in a reach game, and the controller needs to do nothing more.
+    pub fn accepts_all(&self) -> Vec<bool> {
+        let l = self.letters();
+        let mut s: Vec<bool> = match self.fragment {
+            Fragment::CoSafety => return self.goal.clone(),
+            Fragment::Safety => return vec![false; self.states],
+            Fragment::Parity => vec![true; self.states],
+        };
+        loop {
+            let mut changed = false;
+            for q in 0..self.states {
+                if s[q]
+                    && (0..l)
+                        .any(|a| self.priority[q * l + a] != 2 || !s[self.next[q * l + a] as usize])
+                {
+                    s[q] = false;
+                    changed = true;
+                }
+            }
+            if !changed {
+                return s;
+            }
+        }
+    }
+
     /// The successor of state `s` under `letter`.
     pub fn step(&self, s: usize, letter: u64) -> usize {
         self.next[s * self.letters() + letter as usize] as usize

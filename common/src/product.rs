@@ -139,6 +139,19 @@ fn parity(abs: &Abstraction, dfa: &Dfa, labels: &Labels) -> ProductResult {
     let n = n_x * nq;
     let tr = transitions(dfa, labels);
     let st = strides(&abs.n);
+    // reaching an automaton state that accepts everything meets the specification; a state
+    // whose every possible letter leads there has met it already (no input needed, as in the
+    // target of a reach game)
+    let done = dfa.accepts_all();
+    let met: Vec<bool> = (0..n)
+        .map(|s| {
+            let (c, q) = (s / nq, s % nq);
+            done[q]
+                || tr[labels.cell[c] as usize * nq + q]
+                    .iter()
+                    .all(|&(q2, _)| done[q2 as usize])
+        })
+        .collect();
     // whether every move of (c, q, u) lands where `ok(successor, priority)` says
     let moves_ok = |c: usize, q: usize, u: usize, ok: &dyn Fn(usize, u8) -> bool| -> bool {
         let p = c * n_u + u;
@@ -174,10 +187,19 @@ fn parity(abs: &Abstraction, dfa: &Dfa, labels: &Labels) -> ProductResult {
                         continue;
                     }
                     let (c, q) = (s / nq, s % nq);
-                    let ok = |s2: usize, pr: u8| match pr {
-                        1 => x1[s2],
-                        2 => x2[s2],
-                        _ => prev[s2],
+                    if met[s] {
+                        x3[s] = true;
+                        rank3[s] = 0;
+                        changed = true;
+                        continue;
+                    }
+                    let ok = |s2: usize, pr: u8| {
+                        done[s2 % nq]
+                            || match pr {
+                                1 => x1[s2],
+                                2 => x2[s2],
+                                _ => prev[s2],
+                            }
                     };
                     if (0..n_u).any(|u| moves_ok(c, q, u, &ok)) {
                         x3[s] = true;
@@ -204,10 +226,16 @@ fn parity(abs: &Abstraction, dfa: &Dfa, labels: &Labels) -> ProductResult {
             grew = true;
             outer[s] = round;
             let (c, q) = (s / nq, s % nq);
-            let ok = |s2: usize, pr: u8| match pr {
-                1 => x1[s2],
-                2 => x2[s2],
-                _ => rank3[s2] < rank3[s],
+            if met[s] {
+                continue;
+            }
+            let ok = |s2: usize, pr: u8| {
+                done[s2 % nq]
+                    || match pr {
+                        1 => x1[s2],
+                        2 => x2[s2],
+                        _ => rank3[s2] < rank3[s],
+                    }
             };
             for u in 0..n_u {
                 allowed[s * n_u + u] = moves_ok(c, q, u, &ok);
@@ -488,10 +516,15 @@ mod tests {
     fn strategy_wins(abs: &Abstraction, dfa: &Dfa, labels: &Labels, r: &ProductResult) -> bool {
         let (nq, n_u) = (dfa.states, abs.n_u);
         let n = abs.n_x * nq;
-        let l = dfa.letters();
         let mut edges: Vec<(usize, usize, u8)> = Vec::new();
+        let done = dfa.accepts_all();
+        let l = dfa.letters();
         for s in 0..n {
-            if !r.winning[s] {
+            let (c, q) = (s / nq, s % nq);
+            let met = labels.sets[labels.cell[c] as usize]
+                .iter()
+                .all(|&a| done[dfa.next[q * l + a as usize] as usize]);
+            if !r.winning[s] || done[q] || met {
                 continue;
             }
             let (c, q) = (s / nq, s % nq);

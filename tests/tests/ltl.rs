@@ -42,33 +42,97 @@ fn as_ltl(text: &str, formula: &str) -> String {
     out
 }
 
+fn examples_dir() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples")
+}
+
+/// The winning cells of the specification of `text` (a configuration on the same grid as
+/// `built_in`'s run) on `built_in`'s abstraction.
+fn wins_on(built_in: &ddabs_coordinator::pipeline::report::RunOutput, text: &str) -> Vec<bool> {
+    let r = Resolved::parse_in(text, &examples_dir()).unwrap_or_else(|e| panic!("{e}\n{text}"));
+    assert!(r.spec.ltl.is_some());
+    ddabs_common::synthesis::solve_game(&r, &built_in.grid, &built_in.abstraction)
+        .game
+        .winning
+}
+
 #[test]
-fn reach_avoid_and_safety_written_in_ltl_win_the_same_cells() {
+fn the_built_in_games_written_as_formulas_and_as_hoa_automata_win_the_same_cells() {
+    // (example, formula, hand-written HOA automaton of examples/hoa/)
     let cases = [
-        ("power3a3m-exact-quick.toml", "!avoid U (target & !avoid)"),
-        ("power3a3m-cover-quick.toml", "!avoid U (target & !avoid)"),
-        ("vanderpol-quick.toml", "G safe"),
-        ("dcdc-scots-model-quick.toml", "G safe"),
+        (
+            "power3a3m-exact-quick.toml",
+            "!avoid U (target & !avoid)",
+            "hoa/reach-avoid.hoa",
+        ),
+        (
+            "power3a3m-cover-quick.toml",
+            "!avoid U (target & !avoid)",
+            "hoa/reach-avoid.hoa",
+        ),
+        ("vanderpol-quick.toml", "G safe", "hoa/safety.hoa"),
+        ("dcdc-scots-model-quick.toml", "G safe", "hoa/safety.hoa"),
     ];
-    for (name, formula) in cases {
+    for (name, formula, hoa) in cases {
         let text = example(name);
         let built_in = run(&Resolved::parse(&text).unwrap(), &Default::default()).unwrap();
-        let ltl_text = as_ltl(&text, formula);
-        let r = Resolved::parse(&ltl_text).unwrap_or_else(|e| panic!("{name}: {e}\n{ltl_text}"));
-        assert!(r.spec.ltl.is_some(), "{name}");
-        let ltl = run(&r, &Default::default()).unwrap();
         let wins = built_in.game.winning.iter().filter(|&&w| w).count();
         assert!(
             wins > 0,
             "{name}: the built-in game wins nowhere, the test would prove little"
         );
-        assert_eq!(ltl.game.winning, built_in.game.winning, "{name}: {formula}");
+        let ltl_text = as_ltl(&text, formula);
+        assert_eq!(
+            wins_on(&built_in, &ltl_text),
+            built_in.game.winning,
+            "{name}: {formula}"
+        );
+        let hoa_text = ltl_text.replace(
+            &format!("formula = \"{formula}\""),
+            &format!("automaton = \"{hoa}\""),
+        );
+        assert_eq!(
+            wins_on(&built_in, &hoa_text),
+            built_in.game.winning,
+            "{name}: {hoa}"
+        );
+        // and the whole pipeline with the formula gives the same verdict on the initial state
+        let ltl = run(&Resolved::parse(&ltl_text).unwrap(), &Default::default()).unwrap();
+        assert_eq!(ltl.game.winning, built_in.game.winning);
         assert_eq!(
             ltl.summary.initial_state_winning, built_in.summary.initial_state_winning,
             "{name}"
         );
-        println!("{name}: `{formula}` wins the built-in game's {wins} cells");
+        println!("{name}: `{formula}` and {hoa} win the built-in game's {wins} cells");
     }
+}
+
+#[test]
+fn reach_and_stay_written_as_a_formula_and_as_a_hoa_automaton_wins_the_same_cells() {
+    let text = example("dcdc.toml");
+    let built_in = run(&Resolved::parse(&text).unwrap(), &Default::default()).unwrap();
+    let wins = built_in.game.winning.iter().filter(|&&w| w).count();
+    assert!(wins > 1000, "{wins}");
+    // dcdc.toml has no avoid set: give the formula one that meets no cell
+    let ltl = as_ltl(&text, "F G target & G !avoid").replace(
+        "labels.target =",
+        "labels.avoid = [{ lo = [9.0, 9.0], hi = [9.5, 9.5] }]\nlabels.target =",
+    );
+    assert_eq!(
+        wins_on(&built_in, &ltl),
+        built_in.game.winning,
+        "F G target & G !avoid"
+    );
+    let hoa = ltl.replace(
+        "formula = \"F G target & G !avoid\"",
+        "automaton = \"hoa/reach-and-stay.hoa\"",
+    );
+    assert_eq!(
+        wins_on(&built_in, &hoa),
+        built_in.game.winning,
+        "hoa/reach-and-stay.hoa"
+    );
+    println!("dcdc.toml: F G target & G !avoid and hoa/reach-and-stay.hoa win the built-in game's {wins} cells");
 }
 
 #[test]
@@ -146,7 +210,6 @@ fn a_specification_with_memory_writes_controller_json_only() {
 #[test]
 fn a_patrol_in_ltl_wins_the_cells_of_the_built_in_recurrence_game() {
     let text = example("dcdc-patrol.toml");
-    let ltl = run(&Resolved::parse(&text).unwrap(), &Default::default()).unwrap();
     // the same sets as kind = "recurrence": targets a and b, avoid low
     let mut built_in = String::new();
     for line in text.lines() {
@@ -170,7 +233,18 @@ fn a_patrol_in_ltl_wins_the_cells_of_the_built_in_recurrence_game() {
     let r = Resolved::parse(&built_in).unwrap_or_else(|e| panic!("{e}\n{built_in}"));
     let rec = run(&r, &Default::default()).unwrap();
     let wins = rec.game.winning.iter().filter(|&&w| w).count();
-    assert!(wins > 0, "the built-in recurrence game wins nowhere");
+    assert!(
+        wins > 1000,
+        "the built-in recurrence game wins {wins} cells"
+    );
+    assert_eq!(wins_on(&rec, &text), rec.game.winning, "the formula");
+    let hoa = text.replace(
+        "formula = \"G F a & G F b & G !low\"",
+        "automaton = \"hoa/patrol.hoa\"",
+    );
+    assert_eq!(wins_on(&rec, &hoa), rec.game.winning, "hoa/patrol.hoa");
+    // the example itself, through the whole pipeline
+    let ltl = run(&Resolved::parse(&text).unwrap(), &Default::default()).unwrap();
     assert_eq!(ltl.game.winning, rec.game.winning);
     assert_eq!(
         ltl.summary.initial_state_winning,
@@ -178,5 +252,7 @@ fn a_patrol_in_ltl_wins_the_cells_of_the_built_in_recurrence_game() {
         "{}",
         ltl.summary.result
     );
-    println!("G F a & G F b & G !low wins the built-in recurrence game's {wins} cells");
+    println!(
+        "G F a & G F b & G !low and hoa/patrol.hoa win the built-in recurrence game's {wins} cells"
+    );
 }

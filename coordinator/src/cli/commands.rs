@@ -59,7 +59,8 @@ fn same_file(a: &Path, b: &Path) -> bool {
 fn load(path: &Path) -> Result<Resolved> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    Resolved::parse(&text).with_context(|| format!("in {}", path.display()))
+    let base = path.parent().unwrap_or(Path::new(""));
+    Resolved::parse_in(&text, base).with_context(|| format!("in {}", path.display()))
 }
 
 /// `ddabs falsify` found broken promises, or `ddabs simulate`'s closed loop missed the

@@ -314,6 +314,21 @@ pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
     output::write_atomic(&dir.join("config.toml"), r.text.as_bytes())?;
     let summary = serde_json::to_string_pretty(&out.summary)? + "\n";
     output::write_atomic(&dir.join("summary.json"), summary.as_bytes())?;
+    // a HOA automaton next to the copy, where its relative path finds it again
+    if let Some((file, hoa)) = r.spec.ltl.as_ref().and_then(|l| l.automaton.as_ref()) {
+        let rel = Path::new(file);
+        if rel.is_relative()
+            && rel
+                .components()
+                .all(|c| matches!(c, std::path::Component::Normal(_)))
+        {
+            let target = dir.join(rel);
+            if let Some(p) = target.parent() {
+                std::fs::create_dir_all(p).with_context(|| format!("creating {}", p.display()))?;
+            }
+            output::write_atomic(&target, hoa.as_bytes())?;
+        }
+    }
     let scs_path = dir.join("controller.scs");
     let json_path = dir.join("controller.json");
     match &r.spec.ltl {
