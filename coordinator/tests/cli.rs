@@ -1450,3 +1450,113 @@ fn a_finished_run_resumed_reuses_every_result_and_refuses_what_it_cannot_resume(
         "keeps no journal",
     );
 }
+
+/// An LTL specification with memory end to end: `ddabs run` writes controller.json and no
+/// controller.scs; `ddabs simulate` tracks the automaton from the states' labels, uses the
+/// controller's mode of each automaton state, and meets the specification; `ddabs falsify` says
+/// it does not check controllers with memory yet; a HOA automaton is copied next to the run's
+/// configuration, so the run folder is self-contained.
+#[test]
+fn an_ltl_controller_with_memory_is_simulated_through_its_automaton() {
+    let d = tmp("ltl");
+    let out = d.join("out");
+    let o = ddabs(&[
+        "run",
+        &example("dcdc-ltl.toml"),
+        "--in-process",
+        "--record",
+        "none",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(out.join("controller.json").exists());
+    assert!(!out.join("controller.scs").exists());
+    let trace = d.join("trace.csv");
+    let o = ddabs(&[
+        "simulate",
+        out.to_str().unwrap(),
+        "--from",
+        "0.7,5.7",
+        "--steps",
+        "200",
+        "--out",
+        trace.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(v["met"], true, "{v}");
+    assert!(v["ltl"]["met_at"].as_u64().is_some(), "{v}");
+    assert_eq!(v["ltl"]["broken_at"], serde_json::Value::Null);
+    let csv = std::fs::read_to_string(&trace).unwrap();
+    assert!(
+        csv.lines().next().unwrap().ends_with(",automaton_state"),
+        "{csv}"
+    );
+    // from a cell outside the winning domain the closed loop has no input: not met, exit 3
+    let o = ddabs(&[
+        "simulate",
+        out.to_str().unwrap(),
+        "--from",
+        "1.6,4.97",
+        "--steps",
+        "50",
+        "--out",
+        trace.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(3), "{}\n{}", stdout(&o), stderr(&o));
+    // falsify: honest about what it does not check
+    let o = ddabs(&[
+        "falsify",
+        out.to_str().unwrap(),
+        "--trials",
+        "5",
+        "--fresh",
+        "0",
+    ]);
+    assert!(
+        stdout(&o).contains("not run: the controller has memory"),
+        "{}",
+        stdout(&o)
+    );
+    // a HOA automaton travels with the run
+    let cfg = std::fs::read_to_string(example("dcdc-patrol.toml"))
+        .unwrap()
+        .replace(
+            "formula = \"G F a & G F b & G !low\"",
+            "automaton = \"hoa/patrol.hoa\"",
+        )
+        .replace("eta = [0.005, 0.005]", "eta = [0.05, 0.05]");
+    std::fs::create_dir_all(d.join("cfg/hoa")).unwrap();
+    std::fs::copy(
+        root().join("examples/hoa/patrol.hoa"),
+        d.join("cfg/hoa/patrol.hoa"),
+    )
+    .unwrap();
+    std::fs::write(d.join("cfg/patrol.toml"), cfg).unwrap();
+    let out2 = d.join("out2");
+    let o = ddabs(&[
+        "run",
+        d.join("cfg/patrol.toml").to_str().unwrap(),
+        "--in-process",
+        "--record",
+        "none",
+        "--out",
+        out2.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(out2.join("hoa/patrol.hoa").exists());
+    let o = ddabs(&[
+        "simulate",
+        out2.to_str().unwrap(),
+        "--from",
+        "1.2,5.6",
+        "--steps",
+        "5",
+        "--out",
+        trace.to_str().unwrap(),
+    ]);
+    // the coarse grid wins nowhere: not met (exit 3), but the run folder parses
+    assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
+}

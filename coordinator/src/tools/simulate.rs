@@ -47,6 +47,28 @@ pub struct Outcome {
     pub left_winning_at: Option<u64>,
     /// Whether the state was in the target at the last step.
     pub ends_in_target: bool,
+    /// LTL: the automaton's transitions of priority 1 (bad) and 2 (good) over the trace, and
+    /// the step of the last good one; the step at which the specification was met (an
+    /// accept-all automaton state reached) or broken (the rejecting one).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ltl: Option<LtlTrace>,
+}
+
+/// What an LTL specification's automaton did along a closed loop.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct LtlTrace {
+    /// Transitions of priority 1 (may occur only finitely often).
+    pub bad: u64,
+    /// Transitions of priority 2 (must occur infinitely often).
+    pub good: u64,
+    /// The step of the last good transition.
+    pub last_good_at: Option<u64>,
+    /// The step at which the specification was met for good.
+    pub met_at: Option<u64>,
+    /// The step at which it was broken for good.
+    pub broken_at: Option<u64>,
+    /// The automaton's state at the end.
+    pub state: usize,
 }
 
 /// Among the inputs `listed` for cell `c`, the one whose post's worst value (steps to the target)
@@ -150,9 +172,23 @@ pub fn simulate(
             );
         }
     }
-    if f.game.controller.allowed.len() != 1 {
-        bail!("this controller has memory (a recurrence game, or an LTL specification's automaton); simulate runs memoryless controllers only, so far");
+    let ltl = r.spec.ltl.as_ref();
+    if f.game.controller.allowed.len() != 1 && ltl.is_none() {
+        bail!("this controller has memory (a recurrence game); simulate runs memoryless and LTL controllers only, so far");
     }
+    // LTL: the letter of a state is its membership in the labels' sets; the automaton's state
+    // selects the controller's mode
+    let letter = |x: &[f64]| -> u64 {
+        ltl.map_or(0, |l| {
+            l.labels
+                .iter()
+                .enumerate()
+                .filter(|(_, set)| set.contains(x))
+                .fold(0, |a, (i, _)| a | 1 << i)
+        })
+    };
+    let done = ltl.map(|l| l.dfa.accepts_all()).unwrap_or_default();
+    let mut q = 0usize;
     let spec = &r.spec;
     let target_set = match spec.kind {
         SpecKind::Safety => &spec.safe,
@@ -166,6 +202,9 @@ pub fn simulate(
     head.extend((0..f.input_grid.dim()).map(|k| format!("u_{k}")));
     head.extend((0..w_bar.len()).map(|k| format!("w_{k}")));
     head.extend(["cell", "winning", "in_target", "in_avoid"].map(String::from));
+    if ltl.is_some() {
+        head.push("automaton_state".into());
+    }
     writeln!(w_file, "{}", head.join(","))?;
     let mut x = x0.to_vec();
     let mut last_u: Option<Vec<f64>> = hold_input.map(|u| u.to_vec());
@@ -178,13 +217,24 @@ pub fn simulate(
         avoided_failed_at: None,
         left_winning_at: None,
         ends_in_target: false,
+        ltl: ltl.map(|_| LtlTrace::default()),
     };
     let mut stuck = None;
     for s in 0..=steps {
         let cell = g.cell_of(&x);
-        let in_t = target_set.contains(&x);
+        let sigma = letter(&x);
+        // LTL: "in the target" is "the specification is met once this letter is read"
+        let q_next = ltl.map(|l| l.dfa.step(q, sigma));
+        let in_t = match (ltl, q_next) {
+            (Some(_), Some(t)) => done[t],
+            _ => target_set.contains(&x),
+        };
         let in_a = !spec.avoid.is_empty() && spec.avoid.contains(&x);
-        let winning = cell.map(|c| f.game.winning[c]).unwrap_or(false);
+        let winning = match ltl {
+            // a winning product state has inputs in its mode (or has met the specification)
+            Some(_) => cell.is_some_and(|c| in_t || !f.game.controller.inputs(q, c).is_empty()),
+            None => cell.map(|c| f.game.winning[c]).unwrap_or(false),
+        };
         if in_t && o.reached_at.is_none() {
             o.reached_at = Some(s);
         }
@@ -198,9 +248,17 @@ pub fn simulate(
         // the input: the controller's where it has one; inside the target with --hold-input the
         // last one applied
         let listed = cell
-            .map(|c| f.game.controller.inputs(0, c))
+            .map(|c| {
+                f.game
+                    .controller
+                    .inputs(if ltl.is_some() { q } else { 0 }, c)
+            })
             .unwrap_or_default();
-        let best = cell.and_then(|c| fastest(&f, c, &listed));
+        let best = if ltl.is_some() {
+            listed.first().copied()
+        } else {
+            cell.and_then(|c| fastest(&f, c, &listed))
+        };
         let u: Option<Vec<f64>> = match (best.as_ref(), in_t, &last_u) {
             (_, true, Some(h)) if hold_input.is_some() => Some(h.clone()),
             (Some(&ui), _, _) => Some(f.input_grid.center_vec(ui)),
@@ -217,8 +275,36 @@ pub fn simulate(
         row.extend(w.iter().map(|v| format!("{v}")));
         row.push(cell.map(|c| c.to_string()).unwrap_or_default());
         row.extend([winning, in_t, in_a].map(|b| (b as u8).to_string()));
+        if ltl.is_some() {
+            row.push(q.to_string());
+        }
         writeln!(w_file, "{}", row.join(","))?;
         o.steps = s;
+        if let (Some(l), Some(t), Some(tr)) = (ltl, q_next, o.ltl.as_mut()) {
+            let letters = l.dfa.letters();
+            let pr = l.dfa.priority[q * letters + sigma as usize];
+            if pr == 1 {
+                tr.bad += 1;
+            } else if pr == 2 {
+                tr.good += 1;
+                tr.last_good_at = Some(s);
+            }
+            if done[t] && tr.met_at.is_none() {
+                tr.met_at = Some(s);
+            }
+            let rejecting = match l.dfa.fragment {
+                ddabs_common::ltl::Fragment::Safety => l.dfa.goal[t],
+                ddabs_common::ltl::Fragment::CoSafety => !l.dfa.live()[t] && !l.dfa.goal[t],
+                ddabs_common::ltl::Fragment::Parity => false,
+            };
+            if rejecting && tr.broken_at.is_none() {
+                tr.broken_at = Some(s);
+            }
+            tr.state = t;
+            if tr.met_at.is_some() || tr.broken_at.is_some() {
+                break;
+            }
+        }
         if s == steps {
             break;
         }
@@ -228,6 +314,9 @@ pub fn simulate(
             }
             break; // reach-avoid met (no input needed), or no controller here
         };
+        if let Some(t) = q_next {
+            q = t;
+        }
         let mut y = vec![0.0f64; n];
         sim.simulate(&x, &u, &w, &mut y)?;
         if y.iter().any(|v| !v.is_finite()) {
@@ -269,7 +358,33 @@ fn verdict(kind: SpecKind, o: &Outcome, tau: f64) -> (bool, String) {
             _ => (false, "left the safe set".to_string()),
         },
         SpecKind::Recurrence => (false, "not checked for recurrence".into()),
-        SpecKind::Ltl => (false, "not checked for LTL specifications yet".into()),
+        SpecKind::Ltl => {
+            let Some(tr) = &o.ltl else {
+                return (false, "no automaton".into());
+            };
+            if let Some(k) = tr.broken_at {
+                (false, format!("broke the specification at step {k} (t = {})", t(k)))
+            } else if let Some(k) = tr.met_at {
+                (true, format!("met the specification at step {k} (t = {}): every continuation satisfies it", t(k)))
+            } else if o.left_winning_at.is_some() {
+                (false, "left the controller's winning domain".to_string())
+            } else {
+                // an ω-objective over a finite horizon: what the automaton saw
+                let late_bad = false;
+                let recent = tr.last_good_at.is_some_and(|g| g * 2 >= o.steps);
+                let met = !late_bad && (recent || tr.good == 0 && tr.bad == 0);
+                (
+                    met,
+                    format!(
+                        "followed the controller for {} steps: {} good automaton transitions (priority 2; the last at step {}), {} bad ones (priority 1); an ω-objective is judged here by a good transition in the second half of the horizon",
+                        o.steps,
+                        tr.good,
+                        tr.last_good_at.map_or("none".to_string(), |g| g.to_string()),
+                        tr.bad
+                    ),
+                )
+            }
+        }
     }
 }
 
