@@ -1453,8 +1453,8 @@ fn a_finished_run_resumed_reuses_every_result_and_refuses_what_it_cannot_resume(
 
 /// An LTL specification with memory end to end: `ddabs run` writes controller.json and no
 /// controller.scs; `ddabs simulate` tracks the automaton from the states' labels, uses the
-/// controller's mode of each automaton state, and meets the specification; `ddabs falsify` says
-/// it does not check controllers with memory yet; a HOA automaton is copied next to the run's
+/// controller's mode of each automaton state, and meets the specification; `ddabs falsify` runs
+/// closed loops through the automaton; a HOA automaton is copied next to the run's
 /// configuration, so the run folder is self-contained.
 #[test]
 fn an_ltl_controller_with_memory_is_simulated_through_its_automaton() {
@@ -1506,17 +1506,19 @@ fn an_ltl_controller_with_memory_is_simulated_through_its_automaton() {
         trace.to_str().unwrap(),
     ]);
     assert_eq!(o.status.code(), Some(3), "{}\n{}", stdout(&o), stderr(&o));
-    // falsify: honest about what it does not check
+    // falsify: closed loops from random winning states through the automaton, every step in
+    // its promised post, each meeting the specification
     let o = ddabs(&[
         "falsify",
         out.to_str().unwrap(),
         "--trials",
-        "5",
+        "20",
         "--fresh",
         "0",
     ]);
+    assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
     assert!(
-        stdout(&o).contains("not run: the controller has memory"),
+        stdout(&o).contains("20 met the specification") && stdout(&o).contains(", 0 violations"),
         "{}",
         stdout(&o)
     );

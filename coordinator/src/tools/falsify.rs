@@ -196,12 +196,35 @@ fn closed_loops(
         rows_refuting: 0,
         epsilon: 0.0,
     };
-    if f.game.controller.allowed.len() != 1 {
+    let ltl = r.spec.ltl.as_ref();
+    if f.game.controller.allowed.len() != 1 && ltl.is_none() {
         rep.skipped = Some(
-            "the controller has memory (one mode per recurrence target or automaton state); closed loops are not checked for it yet".into(),
+            "the controller has memory (one mode per recurrence target); closed loops are not checked for it yet".into(),
         );
         return Ok(rep);
     }
+    // LTL: a state's letter is its membership in the labels' sets; the automaton's state picks
+    // the controller's mode; met = an accept-all automaton state reached, broken = rejected
+    let letter = |x: &[f64]| -> u64 {
+        ltl.map_or(0, |l| {
+            l.labels
+                .iter()
+                .enumerate()
+                .filter(|(_, set)| set.contains(x))
+                .fold(0, |a, (i, _)| a | 1 << i)
+        })
+    };
+    let done = ltl.map(|l| l.dfa.accepts_all()).unwrap_or_default();
+    let rejecting: Vec<bool> = ltl.map_or(Vec::new(), |l| match l.dfa.fragment {
+        ddabs_common::ltl::Fragment::Safety => l.dfa.goal.clone(),
+        ddabs_common::ltl::Fragment::CoSafety => {
+            let live = l.dfa.live();
+            (0..l.dfa.states)
+                .map(|q| !live[q] && !l.dfa.goal[q])
+                .collect()
+        }
+        ddabs_common::ltl::Fragment::Parity => vec![false; l.dfa.states],
+    });
     if start_cells.is_empty() {
         rep.skipped = Some(if f.game.winning.iter().any(|&w| w) {
             "only target cells win, where the specification already holds: nothing to check".into()
@@ -218,22 +241,34 @@ fn closed_loops(
             let mut x: Vec<f64> = (0..n).map(|k| b.lo[k] + unit(seed, t, 1, 0, k as u64) * (b.hi[k] - b.lo[k])).collect();
             let extreme = t % 2 == 1;
             let mut tr = Trial { steps: 0, reached: false, in_target_at_end: false, completed: false, violations: Vec::new() };
+            let mut q = 0usize;
             for s in 0..steps {
                 let Some(c) = g.cell_of(&x) else {
                     tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: None, input: None, what: "left the state space".into() });
                     return tr;
                 };
-                if target[c] {
+                let q_next = ltl.map(|l| l.dfa.step(q, letter(&x)));
+                if let Some(t2) = q_next {
+                    if rejecting[t2] {
+                        tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: None, what: format!("broke the LTL specification (automaton state {q} to the rejecting {t2})") });
+                        return tr;
+                    }
+                    if done[t2] {
+                        tr.reached = true;
+                        return tr;
+                    }
+                } else if target[c] {
                     tr.reached = true;
                     if kind == SpecKind::ReachAvoid {
                         return tr;
                     }
                 }
-                if !f.game.winning[c] {
-                    tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: None, what: "left the winning domain".into() });
+                let mode = if ltl.is_some() { q } else { 0 };
+                let ins = f.game.controller.inputs(mode, c);
+                if ltl.is_none() && !f.game.winning[c] || ltl.is_some() && ins.is_empty() {
+                    tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: None, what: if ltl.is_some() { format!("left the winning domain (no input in automaton state {q})") } else { "left the winning domain".into() } });
                     return tr;
                 }
-                let ins = f.game.controller.inputs(0, c);
                 if ins.is_empty() {
                     tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: None, what: "the controller allows no input in a winning cell".into() });
                     return tr;
@@ -269,6 +304,9 @@ fn closed_loops(
                     return tr;
                 }
                 x = y;
+                if let Some(t2) = q_next {
+                    q = t2;
+                }
             }
             tr.completed = true;
             tr.in_target_at_end = g.cell_of(&x).is_some_and(|c| target[c]);
@@ -280,7 +318,8 @@ fn closed_loops(
         rep.steps += tr.steps;
         rep.reached += tr.reached as u64;
         rep.in_target_at_end += (tr.completed && tr.in_target_at_end) as u64;
-        rep.stayed_safe += (kind == SpecKind::Safety && tr.completed) as u64;
+        rep.stayed_safe +=
+            (matches!(kind, SpecKind::Safety | SpecKind::Ltl) && tr.completed) as u64;
         rep.violations.extend(tr.violations);
     }
     Ok(rep)
@@ -419,7 +458,11 @@ impl Report {
                     ", {} reached the target, {} of them inside it at the horizon",
                     self.reached, self.in_target_at_end
                 )),
-                SpecKind::Recurrence | SpecKind::Ltl => {}
+                SpecKind::Ltl => s.push_str(&format!(
+                    ", {} met the specification, {} followed the controller to the horizon",
+                    self.reached, self.stayed_safe
+                )),
+                SpecKind::Recurrence => {}
             }
             s.push_str(&format!(", {} violations\n", self.violations.len()));
         }
