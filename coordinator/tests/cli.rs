@@ -1562,3 +1562,73 @@ fn an_ltl_controller_with_memory_is_simulated_through_its_automaton() {
     // the coarse grid wins nowhere: not met (exit 3), but the run folder parses
     assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
 }
+
+/// The built-in recurrence game has memory (one mode per target): its controller goes to
+/// controller.json (modes with their cells and where the mode advances), not controller.scs, and
+/// `ddabs simulate` follows the modes, completing round after round through the targets.
+#[test]
+fn a_recurrence_controller_goes_to_controller_json_and_is_simulated_round_after_round() {
+    let d = tmp("recurrence");
+    // examples/dcdc-patrol.toml's sets as a built-in recurrence game
+    let mut cfg = String::new();
+    for line in std::fs::read_to_string(example("dcdc-patrol.toml"))
+        .unwrap()
+        .lines()
+    {
+        if line.starts_with("kind") {
+            cfg.push_str("kind = \"recurrence\"\n");
+        } else if line.starts_with("formula") {
+        } else if let Some(rest) = line.strip_prefix("labels.a = ") {
+            cfg.push_str(&format!("targets = [{rest}, "));
+        } else if let Some(rest) = line.strip_prefix("labels.b = ") {
+            cfg.push_str(&format!("{rest}]\n"));
+        } else if let Some(rest) = line.strip_prefix("labels.low = ") {
+            cfg.push_str(&format!("avoid = {rest}\n"));
+        } else {
+            cfg.push_str(line);
+            cfg.push('\n');
+        }
+    }
+    std::fs::write(d.join("rec.toml"), cfg).unwrap();
+    let out = d.join("out");
+    let o = ddabs(&[
+        "run",
+        d.join("rec.toml").to_str().unwrap(),
+        "--in-process",
+        "--record",
+        "none",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!out.join("controller.scs").exists());
+    let c: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("controller.json")).unwrap())
+            .unwrap();
+    assert_eq!(c["spec"]["kind"], "recurrence");
+    assert_eq!(c["modes"].as_array().unwrap().len(), 2);
+    assert!(!c["modes"][0]["advance"].as_array().unwrap().is_empty());
+    let o = ddabs(&[
+        "simulate",
+        out.to_str().unwrap(),
+        "--from",
+        "1.2,5.6",
+        "--steps",
+        "200",
+        "--out",
+        d.join("trace.csv").to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(v["met"], true, "{v}");
+    let rounds: u64 = v["verdict"]
+        .as_str()
+        .unwrap()
+        .split_whitespace()
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(rounds >= 5, "{v}");
+}

@@ -183,6 +183,41 @@ pub fn controller_json(
     serde_json::to_string_pretty(&v).expect("plain JSON") + "\n"
 }
 
+/// `controller.json` of a recurrence game with several targets (README, "Outputs"): per mode i
+/// (steering towards target i), the cells with their allowed inputs and the cells where, after the
+/// step, the mode advances to i + 1 (mod the number of targets).
+pub fn controller_json_recurrence(state: &Grid, input: &Grid, game: &GameResult) -> String {
+    let modes: Vec<serde_json::Value> = (0..game.controller.allowed.len())
+        .map(|i| {
+            let cells: Vec<serde_json::Value> = (0..state.len())
+                .filter_map(|c| {
+                    let ins = game.controller.inputs(i, c);
+                    (!ins.is_empty()).then(|| serde_json::json!([c, ins]))
+                })
+                .collect();
+            let advance: Vec<usize> = game
+                .controller
+                .advance
+                .get(i)
+                .map(|a| (0..state.len()).filter(|&c| a[c]).collect())
+                .unwrap_or_default();
+            serde_json::json!({ "mode": i, "cells": cells, "advance": advance })
+        })
+        .collect();
+    let (ll, _) = corners(state);
+    let inputs: Vec<Vec<f64>> = (0..input.len()).map(|u| input.center_vec(u)).collect();
+    let v = serde_json::json!({
+        "format": "ddabs-controller",
+        "version": 1,
+        "spec": { "kind": "recurrence", "targets": modes.len() },
+        "needs_memory": true,
+        "state_grid": { "first_center": ll, "eta": state.eta, "cells": state.n },
+        "inputs": inputs,
+        "modes": modes,
+    });
+    serde_json::to_string_pretty(&v).expect("plain JSON") + "\n"
+}
+
 /// Magic of `abstraction.bin`.
 pub const ABSTRACTION_MAGIC: &[u8; 8] = b"DDABSABS";
 /// Format version of `abstraction.bin`.

@@ -331,7 +331,18 @@ pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
     }
     let scs_path = dir.join("controller.scs");
     let json_path = dir.join("controller.json");
+    let recurrence_memory = out.game.controller.allowed.len() > 1 && r.spec.ltl.is_none();
     match &r.spec.ltl {
+        None if recurrence_memory => {
+            let json = output::controller_json_recurrence(&out.grid, &r.input_grid, &out.game);
+            output::write_atomic(&json_path, json.as_bytes())?;
+            match std::fs::remove_file(&scs_path) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                    return Err(e).with_context(|| format!("removing {}", scs_path.display()))
+                }
+                _ => {}
+            }
+        }
         Some(ltl) => {
             let json = output::controller_json(ltl, &out.grid, &r.input_grid, &out.game);
             output::write_atomic(&json_path, json.as_bytes())?;
@@ -349,10 +360,11 @@ pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
             let _ = std::fs::remove_file(&json_path);
         }
     }
-    if r.spec
-        .ltl
-        .as_ref()
-        .is_none_or(|l| !output::ltl_needs_memory(l))
+    if !recurrence_memory
+        && r.spec
+            .ltl
+            .as_ref()
+            .is_none_or(|l| !output::ltl_needs_memory(l))
     {
         let scs = output::controller_scs(&out.grid, &r.input_grid, &out.game, &out.met_cells);
         output::write_atomic(&scs_path, scs.as_bytes())?;

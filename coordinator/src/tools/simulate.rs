@@ -173,9 +173,11 @@ pub fn simulate(
         }
     }
     let ltl = r.spec.ltl.as_ref();
-    if f.game.controller.allowed.len() != 1 && ltl.is_none() {
-        bail!("this controller has memory (a recurrence game); simulate runs memoryless and LTL controllers only, so far");
-    }
+    // a recurrence game with several targets: one mode per target, advanced where the
+    // controller says (controller.json)
+    let modes = f.game.controller.allowed.len();
+    let mut mode = 0usize;
+    let mut rounds: Vec<u64> = Vec::new();
     // LTL: the letter of a state is its membership in the labels' sets; the automaton's state
     // selects the controller's mode
     let letter = |x: &[f64]| -> u64 {
@@ -251,7 +253,7 @@ pub fn simulate(
             .map(|c| {
                 f.game
                     .controller
-                    .inputs(if ltl.is_some() { q } else { 0 }, c)
+                    .inputs(if ltl.is_some() { q } else { mode }, c)
             })
             .unwrap_or_default();
         let best = if ltl.is_some() {
@@ -317,6 +319,16 @@ pub fn simulate(
         if let Some(t) = q_next {
             q = t;
         }
+        if ltl.is_none() && modes > 1 {
+            if let Some(c) = cell {
+                if f.game.controller.advance.get(mode).is_some_and(|a| a[c]) {
+                    mode = (mode + 1) % modes;
+                    if mode == 0 {
+                        rounds.push(s);
+                    }
+                }
+            }
+        }
         let mut y = vec![0.0f64; n];
         sim.simulate(&x, &u, &w, &mut y)?;
         if y.iter().any(|v| !v.is_finite()) {
@@ -327,6 +339,23 @@ pub fn simulate(
     }
     w_file.flush()?;
     (o.met, o.verdict) = verdict(spec.kind, &o, info.tau);
+    if spec.kind == SpecKind::Recurrence {
+        // an ω-objective over a finite horizon: the rounds through every target
+        let recent = rounds.last().is_some_and(|&r| r * 2 >= o.steps);
+        o.met = stuck.is_none() && o.left_winning_at.is_none() && (recent || modes == 1);
+        o.verdict = format!(
+            "{} rounds through all {} targets in {} steps (the last at step {}){}",
+            rounds.len(),
+            modes,
+            o.steps,
+            rounds.last().map_or("none".to_string(), |r| r.to_string()),
+            if modes == 1 {
+                "; one target: the mode never changes"
+            } else {
+                ""
+            }
+        );
+    }
     if let Some(s) = stuck {
         o.met = false;
         o.verdict = format!(
