@@ -543,7 +543,7 @@ fn ltl_spec(
     text: &str,
     sp: &SpecSection,
     n: usize,
-    base: &std::path::Path,
+    read: &dyn Fn(&str) -> Result<String, String>,
 ) -> Result<Option<LtlSpec>, ConfigError> {
     if let Some(a) = &sp.automaton {
         if sp.kind != SpecKind::Ltl {
@@ -560,21 +560,16 @@ fn ltl_spec(
                 "give `spec.formula` or `spec.automaton`, not both",
             ));
         }
-        let path = base.join(a.get_ref());
-        let hoa = std::fs::read_to_string(&path).map_err(|e| {
+        let path = a.get_ref();
+        let hoa = read(path).map_err(|e| {
             err_at(
                 text,
                 a.span(),
-                format!("`spec.automaton`: cannot read {}: {e}", path.display()),
+                format!("`spec.automaton`: cannot read {path}: {e}"),
             )
         })?;
-        let dfa = crate::hoa::parse(&hoa).map_err(|e| {
-            err_at(
-                text,
-                a.span(),
-                format!("`spec.automaton` {}: {e}", path.display()),
-            )
-        })?;
+        let dfa = crate::hoa::parse(&hoa)
+            .map_err(|e| err_at(text, a.span(), format!("`spec.automaton` {path}: {e}")))?;
         let mut labels = Vec::new();
         for p in &dfa.props {
             let Some(entries) = sp.labels.get(p) else {
@@ -754,14 +749,22 @@ fn widened(mut region: Region, margin: f64) -> Result<Region, ConfigError> {
 }
 
 impl Resolved {
-    /// Parses and checks a configuration; files it names (`[spec] automaton`) are relative to
-    /// the current folder.
+    /// Parses and checks a configuration that names no file (`[spec] automaton` needs
+    /// [`Resolved::parse_with`]).
     pub fn parse(text: &str) -> Result<Resolved, ConfigError> {
-        Self::parse_in(text, std::path::Path::new(""))
+        Self::parse_with(text, &|p: &str| {
+            Err(format!(
+                "this configuration is read without its folder, so {p} cannot be found"
+            ))
+        })
     }
 
-    /// Parses and checks a configuration whose files are relative to `base` (its folder).
-    pub fn parse_in(text: &str, base: &std::path::Path) -> Result<Resolved, ConfigError> {
+    /// Parses and checks a configuration; `read` gives the text of a file it names (`[spec]
+    /// automaton`, a path relative to the configuration's folder): `common` reads no file.
+    pub fn parse_with(
+        text: &str,
+        read: &dyn Fn(&str) -> Result<String, String>,
+    ) -> Result<Resolved, ConfigError> {
         let config: Config = toml::from_str(text).map_err(|e| {
             let message = e.message().trim().to_string();
             let mut line = e.span().map(|s| line_of(text, s.start));
@@ -1105,7 +1108,7 @@ impl Resolved {
                 .iter()
                 .map(|t| region(text, "spec.targets", t, n))
                 .collect::<Result<_, _>>()?,
-            ltl: ltl_spec(text, sp, n, base)?,
+            ltl: ltl_spec(text, sp, n, read)?,
         };
         let need = |ok: bool, msg: &str| {
             if ok {

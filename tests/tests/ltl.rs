@@ -49,7 +49,8 @@ fn examples_dir() -> std::path::PathBuf {
 /// The winning cells of the specification of `text` (a configuration on the same grid as
 /// `built_in`'s run) on `built_in`'s abstraction.
 fn wins_on(built_in: &ddabs_coordinator::pipeline::report::RunOutput, text: &str) -> Vec<bool> {
-    let r = Resolved::parse_in(text, &examples_dir()).unwrap_or_else(|e| panic!("{e}\n{text}"));
+    let r = ddabs_coordinator::pipeline::model::parse_in(text, &examples_dir())
+        .unwrap_or_else(|e| panic!("{e}\n{text}"));
     assert!(r.spec.ltl.is_some());
     ddabs_common::synthesis::solve_game(&r, &built_in.grid, &built_in.abstraction)
         .game

@@ -60,7 +60,8 @@ fn load(path: &Path) -> Result<Resolved> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let base = path.parent().unwrap_or(Path::new(""));
-    Resolved::parse_in(&text, base).with_context(|| format!("in {}", path.display()))
+    ddabs_coordinator::pipeline::model::parse_in(&text, base)
+        .with_context(|| format!("in {}", path.display()))
 }
 
 /// `ddabs falsify` found broken promises, or `ddabs simulate`'s closed loop missed the

@@ -6,6 +6,17 @@ use ddabs_common::config::Resolved;
 use ddabs_common::protocol;
 use ddabs_sim_adapters::{builtin, Model, SystemInfo, BUILTIN};
 
+/// Parses and checks a configuration whose files (`[spec] automaton`) are relative to `dir`,
+/// the configuration's folder (or a run's output folder, where they are copied).
+pub fn parse_in(
+    text: &str,
+    dir: &std::path::Path,
+) -> Result<Resolved, ddabs_common::config::ConfigError> {
+    Resolved::parse_with(text, &|p: &str| {
+        std::fs::read_to_string(dir.join(p)).map_err(|e| format!("{}: {e}", dir.join(p).display()))
+    })
+}
+
 /// The run's simulator as the stages need it.
 pub struct System {
     /// The built-in model (`None` for an external simulator that serves the bus).

@@ -94,7 +94,7 @@ pub fn falsify(
             dir.join("config.toml").display()
         )
     })?;
-    let r = Resolved::parse_in(&text, dir).context("the run's configuration")?;
+    let r = crate::pipeline::model::parse_in(&text, dir).context("the run's configuration")?;
     let f = crate::pipeline::output::read_abstraction(&dir.join("abstraction.bin"))?;
     let summary: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(dir.join("summary.json")).context("reading summary.json")?,

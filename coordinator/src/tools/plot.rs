@@ -87,7 +87,7 @@ pub fn plot(
 ) -> Result<()> {
     let text = std::fs::read_to_string(dir.join("config.toml"))
         .with_context(|| format!("reading {}", dir.join("config.toml").display()))?;
-    let r = Resolved::parse_in(&text, dir).context("the run's configuration")?;
+    let r = crate::pipeline::model::parse_in(&text, dir).context("the run's configuration")?;
     let f = read_abstraction(&dir.join("abstraction.bin"))?;
     let n = f.state_grid.dim();
     if dims.0 >= n || dims.1 >= n || dims.0 == dims.1 {

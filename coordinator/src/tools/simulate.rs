@@ -9,7 +9,7 @@
 
 use crate::pipeline::output::read_abstraction;
 use anyhow::{bail, Context, Result};
-use ddabs_common::config::{Resolved, SpecKind};
+use ddabs_common::config::SpecKind;
 use ddabs_common::rng::{self, Stream};
 use serde::Serialize;
 use std::io::Write;
@@ -141,7 +141,7 @@ pub fn simulate(
     } = *cl;
     let text = std::fs::read_to_string(dir.join("config.toml"))
         .with_context(|| format!("reading {}", dir.join("config.toml").display()))?;
-    let r = Resolved::parse_in(&text, dir).context("the run's configuration")?;
+    let r = crate::pipeline::model::parse_in(&text, dir).context("the run's configuration")?;
     let f = read_abstraction(&dir.join("abstraction.bin"))?;
     let (model, info, w_bar) = crate::pipeline::model::model_for(&r)?;
     let sim: Box<dyn ddabs_sim_adapters::Simulator> = match (bus, model) {
