@@ -486,6 +486,18 @@ pub struct LtlSpec {
     pub labels: Vec<Region>,
 }
 
+impl LtlSpec {
+    /// The letter of a state: bit i when it lies in proposition i's set (closed loops read
+    /// the labels of actual states, not of cells).
+    pub fn letter(&self, x: &[f64]) -> u64 {
+        self.labels
+            .iter()
+            .enumerate()
+            .filter(|(_, set)| set.contains(x))
+            .fold(0, |a, (i, _)| a | 1 << i)
+    }
+}
+
 /// A checked configuration with its grids built.
 #[derive(Clone, Debug)]
 pub struct Resolved {

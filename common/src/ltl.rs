@@ -515,6 +515,21 @@ impl Dfa {
         }
     }
 
+    /// The states from which the specification is broken for good: the rejecting one
+    /// (safety) or a non-accepting one that cannot reach acceptance (co-safety); none for parity.
+    pub fn rejecting(&self) -> Vec<bool> {
+        match self.fragment {
+            Fragment::Safety => self.goal.clone(),
+            Fragment::CoSafety => {
+                let live = self.live();
+                (0..self.states)
+                    .map(|q| !live[q] && !self.goal[q])
+                    .collect()
+            }
+            Fragment::Parity => vec![false; self.states],
+        }
+    }
+
     /// The successor of state `s` under `letter`.
     pub fn step(&self, s: usize, letter: u64) -> usize {
         self.next[s * self.letters() + letter as usize] as usize

@@ -413,6 +413,27 @@ mod tests {
         Labels { cell, sets }
     }
 
+    /// Exact labels (one letter per cell) from each named proposition's cells.
+    fn exact_labels(dfa: &Dfa, props: &[(&str, &[bool])]) -> Labels {
+        let n_x = props[0].1.len();
+        let mut sets: Vec<Vec<u64>> = Vec::new();
+        let cell = (0..n_x)
+            .map(|c| {
+                let l = vec![props
+                    .iter()
+                    .filter(|(_, cells)| cells[c])
+                    .map(|(name, _)| 1u64 << dfa.props.iter().position(|p| p == name).unwrap())
+                    .fold(0, |a, b| a | b)];
+                let i = sets.iter().position(|x| *x == l).unwrap_or_else(|| {
+                    sets.push(l.clone());
+                    sets.len() - 1
+                });
+                i as u32
+            })
+            .collect();
+        Labels { cell, sets }
+    }
+
     /// The explicit product, fixed points computed naively.
     fn brute(abs: &Abstraction, dfa: &Dfa, labels: &Labels) -> Vec<bool> {
         let (nq, n_u) = (dfa.states, abs.n_u);
@@ -627,23 +648,7 @@ mod tests {
                 .collect();
             let dfa = translate(&parse("G !avoid & G F t0 & G F t1").unwrap()).unwrap();
             assert_eq!(dfa.fragment, Fragment::Parity);
-            let bit = |name: &str| 1u64 << dfa.props.iter().position(|p| p == name).unwrap();
-            let mut sets: Vec<Vec<u64>> = Vec::new();
-            let cell = (0..abs.n_x)
-                .map(|c| {
-                    let l = vec![
-                        if t0[c] { bit("t0") } else { 0 }
-                            | if t1[c] { bit("t1") } else { 0 }
-                            | if avoid[c] { bit("avoid") } else { 0 },
-                    ];
-                    let i = sets.iter().position(|x| *x == l).unwrap_or_else(|| {
-                        sets.push(l.clone());
-                        sets.len() - 1
-                    });
-                    i as u32
-                })
-                .collect();
-            let labels = Labels { cell, sets };
+            let labels = exact_labels(&dfa, &[("t0", &t0), ("t1", &t1), ("avoid", &avoid)]);
             let got = solve(&abs, &dfa, &labels);
             assert!(strategy_wins(&abs, &dfa, &labels, &got), "trial {trial}");
             // the built-in recurrence game's targets lie outside the avoid set
@@ -702,22 +707,7 @@ mod tests {
                 .collect();
             // exact labels, by the propositions' names
             let dfa = translate(&parse("!avoid U (target & !avoid)").unwrap()).unwrap();
-            let bit = |name: &str| 1u64 << dfa.props.iter().position(|p| p == name).unwrap();
-            let mut sets: Vec<Vec<u64>> = Vec::new();
-            let cell = (0..abs.n_x)
-                .map(|c| {
-                    let l = vec![
-                        if target[c] { bit("target") } else { 0 }
-                            | if avoid[c] { bit("avoid") } else { 0 },
-                    ];
-                    let i = sets.iter().position(|x| *x == l).unwrap_or_else(|| {
-                        sets.push(l.clone());
-                        sets.len() - 1
-                    });
-                    i as u32
-                })
-                .collect();
-            let labels = Labels { cell, sets };
+            let labels = exact_labels(&dfa, &[("target", &target), ("avoid", &avoid)]);
             let got = solve(&abs, &dfa, &labels);
             let built_in = crate::games::reach_avoid(&abs, &target, &avoid);
             let cells: Vec<bool> = (0..abs.n_x).map(|c| got.wins_from_start(c)).collect();

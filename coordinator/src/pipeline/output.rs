@@ -142,15 +142,7 @@ pub fn controller_json(
     let live = d.live();
     let modes: Vec<serde_json::Value> = (0..d.states)
         .filter(|&q| live[q])
-        .map(|q| {
-            let cells: Vec<serde_json::Value> = (0..state.len())
-                .filter_map(|c| {
-                    let ins = game.controller.inputs(q, c);
-                    (!ins.is_empty()).then(|| serde_json::json!([c, ins]))
-                })
-                .collect();
-            serde_json::json!({ "state": q, "cells": cells })
-        })
+        .map(|q| serde_json::json!({ "state": q, "cells": mode_cells(state, game, q) }))
         .collect();
     let (ll, _) = corners(state);
     let inputs: Vec<Vec<f64>> = (0..input.len()).map(|u| input.center_vec(u)).collect();
@@ -183,18 +175,23 @@ pub fn controller_json(
     serde_json::to_string_pretty(&v).expect("plain JSON") + "\n"
 }
 
+/// The cells with inputs in a controller's mode, as `[cell, [inputs...]]`.
+fn mode_cells(state: &Grid, game: &GameResult, mode: usize) -> Vec<serde_json::Value> {
+    (0..state.len())
+        .filter_map(|c| {
+            let ins = game.controller.inputs(mode, c);
+            (!ins.is_empty()).then(|| serde_json::json!([c, ins]))
+        })
+        .collect()
+}
+
 /// `controller.json` of a recurrence game with several targets (README, "Outputs"): per mode i
 /// (steering towards target i), the cells with their allowed inputs and the cells where, after the
 /// step, the mode advances to i + 1 (mod the number of targets).
 pub fn controller_json_recurrence(state: &Grid, input: &Grid, game: &GameResult) -> String {
     let modes: Vec<serde_json::Value> = (0..game.controller.allowed.len())
         .map(|i| {
-            let cells: Vec<serde_json::Value> = (0..state.len())
-                .filter_map(|c| {
-                    let ins = game.controller.inputs(i, c);
-                    (!ins.is_empty()).then(|| serde_json::json!([c, ins]))
-                })
-                .collect();
+            let cells = mode_cells(state, game, i);
             let advance: Vec<usize> = game
                 .controller
                 .advance

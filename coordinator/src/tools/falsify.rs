@@ -205,26 +205,9 @@ fn closed_loops(
     }
     // LTL: a state's letter is its membership in the labels' sets; the automaton's state picks
     // the controller's mode; met = an accept-all automaton state reached, broken = rejected
-    let letter = |x: &[f64]| -> u64 {
-        ltl.map_or(0, |l| {
-            l.labels
-                .iter()
-                .enumerate()
-                .filter(|(_, set)| set.contains(x))
-                .fold(0, |a, (i, _)| a | 1 << i)
-        })
-    };
+    let letter = |x: &[f64]| ltl.map_or(0, |l| l.letter(x));
     let done = ltl.map(|l| l.dfa.accepts_all()).unwrap_or_default();
-    let rejecting: Vec<bool> = ltl.map_or(Vec::new(), |l| match l.dfa.fragment {
-        ddabs_common::ltl::Fragment::Safety => l.dfa.goal.clone(),
-        ddabs_common::ltl::Fragment::CoSafety => {
-            let live = l.dfa.live();
-            (0..l.dfa.states)
-                .map(|q| !live[q] && !l.dfa.goal[q])
-                .collect()
-        }
-        ddabs_common::ltl::Fragment::Parity => vec![false; l.dfa.states],
-    });
+    let rejecting = ltl.map(|l| l.dfa.rejecting()).unwrap_or_default();
     if start_cells.is_empty() {
         rep.skipped = Some(if f.game.winning.iter().any(|&w| w) {
             "only target cells win, where the specification already holds: nothing to check".into()

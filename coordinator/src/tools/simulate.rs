@@ -180,15 +180,8 @@ pub fn simulate(
     let mut rounds: Vec<u64> = Vec::new();
     // LTL: the letter of a state is its membership in the labels' sets; the automaton's state
     // selects the controller's mode
-    let letter = |x: &[f64]| -> u64 {
-        ltl.map_or(0, |l| {
-            l.labels
-                .iter()
-                .enumerate()
-                .filter(|(_, set)| set.contains(x))
-                .fold(0, |a, (i, _)| a | 1 << i)
-        })
-    };
+    let letter = |x: &[f64]| ltl.map_or(0, |l| l.letter(x));
+    let rejecting = ltl.map(|l| l.dfa.rejecting()).unwrap_or_default();
     let done = ltl.map(|l| l.dfa.accepts_all()).unwrap_or_default();
     let mut q = 0usize;
     let spec = &r.spec;
@@ -294,12 +287,7 @@ pub fn simulate(
             if done[t] && tr.met_at.is_none() {
                 tr.met_at = Some(s);
             }
-            let rejecting = match l.dfa.fragment {
-                ddabs_common::ltl::Fragment::Safety => l.dfa.goal[t],
-                ddabs_common::ltl::Fragment::CoSafety => !l.dfa.live()[t] && !l.dfa.goal[t],
-                ddabs_common::ltl::Fragment::Parity => false,
-            };
-            if rejecting && tr.broken_at.is_none() {
+            if rejecting[t] && tr.broken_at.is_none() {
                 tr.broken_at = Some(s);
             }
             tr.state = t;
