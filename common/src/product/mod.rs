@@ -14,6 +14,8 @@ use crate::games::{ReverseIndex, INF};
 use crate::ltl::{Dfa, Fragment};
 use std::collections::VecDeque;
 
+mod parity;
+
 /// The labels of the cells: per cell an index into `sets`, the distinct sets of letters a cell
 /// may carry (bit i of a letter: proposition i holds).
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -91,7 +93,7 @@ pub fn solve(abs: &Abstraction, dfa: &Dfa, labels: &Labels) -> ProductResult {
     match dfa.fragment {
         Fragment::CoSafety => reach(abs, dfa, labels),
         Fragment::Safety => safe(abs, dfa, labels),
-        Fragment::Parity => parity(abs, dfa, labels),
+        Fragment::Parity => parity::solve(abs, dfa, labels),
     }
 }
 
@@ -125,134 +127,6 @@ fn strides(n: &[u32]) -> Vec<u64> {
         s[k] = s[k - 1] * n[k - 1] as u64;
     }
     s
-}
-
-/// The parity game (priorities 1, 2, 3 on the automaton's transitions, min even wins) by the
-/// nested fixed point `μX1. νX2. μX3. CPre`, where a move whose transition has priority i must
-/// land in X_i. The controller is the strategy of the ranks: at a state first won in outer
-/// round k with inner rank r (in that round's last pass), an input is allowed when its moves of
-/// priority 1 land in round k - 1's set, those of priority 2 in round k's, and those of
-/// priority 3 at inner ranks below r: priority 1 then occurs finitely often, and priority 3 not
-/// for ever without a 2 in between.
-fn parity(abs: &Abstraction, dfa: &Dfa, labels: &Labels) -> ProductResult {
-    let (nq, n_u, n_x) = (dfa.states, abs.n_u, abs.n_x);
-    let n = n_x * nq;
-    let tr = transitions(dfa, labels);
-    let st = strides(&abs.n);
-    // reaching an automaton state that accepts everything meets the specification; a state
-    // whose every possible letter leads there has met it already (no input needed, as in the
-    // target of a reach game)
-    let done = dfa.accepts_all();
-    let met: Vec<bool> = (0..n)
-        .map(|s| {
-            let (c, q) = (s / nq, s % nq);
-            done[q]
-                || tr[labels.cell[c] as usize * nq + q]
-                    .iter()
-                    .all(|&(q2, _)| done[q2 as usize])
-        })
-        .collect();
-    // whether every move of (c, q, u) lands where `ok(successor, priority)` says
-    let moves_ok = |c: usize, q: usize, u: usize, ok: &dyn Fn(usize, u8) -> bool| -> bool {
-        let p = c * n_u + u;
-        if !abs.valid(p) {
-            return false;
-        }
-        let t = &tr[labels.cell[c] as usize * nq + q];
-        let mut all = true;
-        abs.for_each_post_cell(p, &st, |c2| {
-            if all {
-                all = t.iter().all(|&(q2, pr)| ok(c2 * nq + q2 as usize, pr));
-            }
-        });
-        all
-    };
-    let mut x1 = vec![false; n];
-    let mut outer = vec![u32::MAX; n];
-    let mut allowed = vec![false; n * n_u];
-    let mut round = 0u32;
-    loop {
-        // νX2 over μX3 with X1 fixed; inner ranks of the last pass
-        let mut x2 = vec![true; n];
-        let mut rank3;
-        loop {
-            let mut x3 = vec![false; n];
-            rank3 = vec![u32::MAX; n];
-            let mut r = 0u32;
-            loop {
-                let prev = x3.clone();
-                let mut changed = false;
-                for s in 0..n {
-                    if prev[s] {
-                        continue;
-                    }
-                    let (c, q) = (s / nq, s % nq);
-                    if met[s] {
-                        x3[s] = true;
-                        rank3[s] = 0;
-                        changed = true;
-                        continue;
-                    }
-                    let ok = |s2: usize, pr: u8| {
-                        done[s2 % nq]
-                            || match pr {
-                                1 => x1[s2],
-                                2 => x2[s2],
-                                _ => prev[s2],
-                            }
-                    };
-                    if (0..n_u).any(|u| moves_ok(c, q, u, &ok)) {
-                        x3[s] = true;
-                        rank3[s] = r;
-                        changed = true;
-                    }
-                }
-                r += 1;
-                if !changed {
-                    break;
-                }
-            }
-            if x3 == x2 {
-                break;
-            }
-            x2 = x3;
-        }
-        // x2 is round `round`'s set; the states it adds get the strategy of this round
-        let mut grew = false;
-        for s in 0..n {
-            if !x2[s] || outer[s] != u32::MAX {
-                continue;
-            }
-            grew = true;
-            outer[s] = round;
-            let (c, q) = (s / nq, s % nq);
-            if met[s] {
-                continue;
-            }
-            let ok = |s2: usize, pr: u8| {
-                done[s2 % nq]
-                    || match pr {
-                        1 => x1[s2],
-                        2 => x2[s2],
-                        _ => rank3[s2] < rank3[s],
-                    }
-            };
-            for u in 0..n_u {
-                allowed[s * n_u + u] = moves_ok(c, q, u, &ok);
-            }
-        }
-        if !grew {
-            break;
-        }
-        x1 = x2;
-        round += 1;
-    }
-    ProductResult {
-        states: nq,
-        winning: x1,
-        value: Vec::new(),
-        allowed,
-    }
 }
 
 fn reach(abs: &Abstraction, dfa: &Dfa, labels: &Labels) -> ProductResult {
@@ -484,7 +358,57 @@ mod tests {
                     z = nz;
                 }
             }
-            Fragment::Parity => unreachable!("the explicit product here is for the DFA fragments"),
+            Fragment::Parity => brute_parity(abs, dfa, labels),
+        }
+    }
+
+    /// The parity game on the explicit product, letter by letter, by the nested fixed point
+    /// `μX1. νX2. μX3. CPre` computed naively (whole passes until nothing changes), where a move
+    /// of priority i must land in X_i (or on an automaton state that accepts everything).
+    fn brute_parity(abs: &Abstraction, dfa: &Dfa, labels: &Labels) -> Vec<bool> {
+        let (nq, n_u) = (dfa.states, abs.n_u);
+        let n = abs.n_x * nq;
+        let l = dfa.letters();
+        let done = dfa.accepts_all();
+        let cpre = |x: [&[bool]; 3], s: usize| -> bool {
+            let (c, q) = (s / nq, s % nq);
+            let set = &labels.sets[labels.cell[c] as usize];
+            let to = |g: u64| dfa.next[q * l + g as usize] as usize;
+            if done[q] || set.iter().all(|&g| done[to(g)]) {
+                return true;
+            }
+            (0..n_u).any(|u| {
+                abs.valid(c * n_u + u)
+                    && set.iter().all(|&g| {
+                        let (t, pr) = (to(g), dfa.priority[q * l + g as usize]);
+                        done[t]
+                            || posts(abs, c * n_u + u)
+                                .iter()
+                                .all(|&c2| x[pr as usize - 1][c2 * nq + t])
+                    })
+            })
+        };
+        let mut x1 = vec![false; n];
+        loop {
+            let mut x2 = vec![true; n];
+            loop {
+                let mut x3 = vec![false; n];
+                loop {
+                    let nx: Vec<bool> = (0..n).map(|s| cpre([&x1, &x2, &x3], s)).collect();
+                    if nx == x3 {
+                        break;
+                    }
+                    x3 = nx;
+                }
+                if x3 == x2 {
+                    break;
+                }
+                x2 = x3;
+            }
+            if x2 == x1 {
+                return x1;
+            }
+            x1 = x2;
         }
     }
 
@@ -660,12 +584,19 @@ mod tests {
             won += cells.iter().filter(|&&w| w).count();
         }
         assert!(won > 50, "{won}");
-        // other parity formulas, with straddling labels: the strategies win
+        // other parity formulas, with straddling labels: the same winning states as the
+        // explicit product's naive fixed point, and the strategies win; between them, the
+        // automata have components of every kind (only odd priorities: a reach game; only 2:
+        // a safety game; mixed: the nested fixed point)
+        let mut won = 0;
         for (k, text) in [
             "F a & G !b",
+            "G !c & F (a & F b)",
             "G F a & F G !b",
             "G F (a & X b)",
+            "F G a",
             "F G a & G F b & G !c",
+            "G F a & G !b & F c",
             "G (a -> F b)",
         ]
         .iter()
@@ -679,17 +610,24 @@ mod tests {
                     continue;
                 }
             };
-            for trial in 0..5 {
+            for trial in 0..8 {
                 let seed = draw(&mut s);
-                let abs = random_abs(seed, 7, 6, 2);
+                let abs = random_abs(seed, 7, 6, 1 + trial % 3);
                 let labels = random_labels(seed ^ k as u64, abs.n_x, dfa.props.len());
                 let got = solve(&abs, &dfa, &labels);
+                assert_eq!(
+                    got.winning,
+                    brute(&abs, &dfa, &labels),
+                    "{text}, trial {trial}"
+                );
                 assert!(
                     strategy_wins(&abs, &dfa, &labels, &got),
                     "{text}, trial {trial}"
                 );
+                won += got.winning.iter().filter(|&&w| w).count();
             }
         }
+        assert!(won > 100, "{won} winning product states");
     }
 
     #[test]
