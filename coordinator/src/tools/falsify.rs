@@ -45,12 +45,15 @@ pub struct Report {
     pub kind: SpecKind,
     /// What the closed loops are checked against, in words.
     pub objective: String,
-    /// Trials that reached the target (reach-avoid, reach-and-stay).
+    /// Trials that reached the target (reach-avoid, reach-and-stay), met the specification
+    /// (LTL), or went round every target at least once (recurrence).
     pub reached: u64,
+    /// Recurrence: rounds through every target, summed over the trials.
+    pub rounds: u64,
     /// Reach-and-stay: trials that were inside the target at the end of the horizon.
     pub in_target_at_end: u64,
-    /// Safety: trials that stayed in the winning domain, and so in the safe set, for every step
-    /// of the horizon.
+    /// Safety, LTL, recurrence: trials that stayed in the winning domain (followed the
+    /// controller) for every step of the horizon.
     pub stayed_safe: u64,
     /// Why the closed loops were not run, when they were not.
     pub skipped: Option<String>,
@@ -143,6 +146,7 @@ pub fn falsify(
 struct Trial {
     steps: u64,
     reached: bool,
+    rounds: u64,
     in_target_at_end: bool,
     completed: bool,
     violations: Vec<Violation>,
@@ -184,6 +188,7 @@ fn closed_loops(
         trials: 0,
         steps: 0,
         reached: 0,
+        rounds: 0,
         in_target_at_end: 0,
         stayed_safe: 0,
         skipped: None,
@@ -197,12 +202,10 @@ fn closed_loops(
         epsilon: 0.0,
     };
     let ltl = r.spec.ltl.as_ref();
-    if f.game.controller.allowed.len() != 1 && ltl.is_none() {
-        rep.skipped = Some(
-            "the controller has memory (one mode per recurrence target); closed loops are not checked for it yet".into(),
-        );
-        return Ok(rep);
-    }
+    // a recurrence game with several targets: one mode per target, advanced after a step from
+    // the mode's `advance` cells; a round is complete when the mode comes back to 0
+    let modes = f.game.controller.allowed.len();
+    let recurrence = ltl.is_none() && modes > 1;
     // LTL: a state's letter is its membership in the labels' sets; the automaton's state picks
     // the controller's mode; met = an accept-all automaton state reached, broken = rejected
     let letter = |x: &[f64]| ltl.map_or(0, |l| l.letter(x));
@@ -223,8 +226,9 @@ fn closed_loops(
             let b = g.cell_box(c0);
             let mut x: Vec<f64> = (0..n).map(|k| b.lo[k] + unit(seed, t, 1, 0, k as u64) * (b.hi[k] - b.lo[k])).collect();
             let extreme = t % 2 == 1;
-            let mut tr = Trial { steps: 0, reached: false, in_target_at_end: false, completed: false, violations: Vec::new() };
+            let mut tr = Trial { steps: 0, reached: false, rounds: 0, in_target_at_end: false, completed: false, violations: Vec::new() };
             let mut q = 0usize;
+            let mut mode = 0usize;
             for s in 0..steps {
                 let Some(c) = g.cell_of(&x) else {
                     tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: None, input: None, what: "left the state space".into() });
@@ -240,16 +244,21 @@ fn closed_loops(
                         tr.reached = true;
                         return tr;
                     }
-                } else if target[c] {
+                } else if target[c] && kind != SpecKind::Recurrence {
                     tr.reached = true;
                     if kind == SpecKind::ReachAvoid {
                         return tr;
                     }
                 }
-                let mode = if ltl.is_some() { q } else { 0 };
-                let ins = f.game.controller.inputs(mode, c);
-                if ltl.is_none() && !f.game.winning[c] || ltl.is_some() && ins.is_empty() {
-                    tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: None, what: if ltl.is_some() { format!("left the winning domain (no input in automaton state {q})") } else { "left the winning domain".into() } });
+                let ins = f.game.controller.inputs(if ltl.is_some() { q } else { mode }, c);
+                let memory = ltl.is_some() || recurrence;
+                if !memory && !f.game.winning[c] || memory && ins.is_empty() {
+                    let what = match ltl {
+                        Some(_) => format!("left the winning domain (no input in automaton state {q})"),
+                        None if recurrence => format!("left the winning domain (no input in mode {mode})"),
+                        None => "left the winning domain".into(),
+                    };
+                    tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: None, what });
                     return tr;
                 }
                 if ins.is_empty() {
@@ -290,6 +299,13 @@ fn closed_loops(
                 if let Some(t2) = q_next {
                     q = t2;
                 }
+                if recurrence && f.game.controller.advance.get(mode).is_some_and(|a| a[c]) {
+                    mode = (mode + 1) % modes;
+                    if mode == 0 {
+                        tr.rounds += 1;
+                        tr.reached = true;
+                    }
+                }
             }
             tr.completed = true;
             tr.in_target_at_end = g.cell_of(&x).is_some_and(|c| target[c]);
@@ -300,9 +316,12 @@ fn closed_loops(
         rep.trials += 1;
         rep.steps += tr.steps;
         rep.reached += tr.reached as u64;
+        rep.rounds += tr.rounds;
         rep.in_target_at_end += (tr.completed && tr.in_target_at_end) as u64;
-        rep.stayed_safe +=
-            (matches!(kind, SpecKind::Safety | SpecKind::Ltl) && tr.completed) as u64;
+        rep.stayed_safe += (matches!(
+            kind,
+            SpecKind::Safety | SpecKind::Ltl | SpecKind::Recurrence
+        ) && tr.completed) as u64;
         rep.violations.extend(tr.violations);
     }
     Ok(rep)
@@ -445,7 +464,11 @@ impl Report {
                     ", {} met the specification, {} followed the controller to the horizon",
                     self.reached, self.stayed_safe
                 )),
-                SpecKind::Recurrence => {}
+                SpecKind::Recurrence => s.push_str(&format!(
+                    ", {} went round every target at least once ({} rounds in all), {} followed \
+                     the controller to the horizon",
+                    self.reached, self.rounds, self.stayed_safe
+                )),
             }
             s.push_str(&format!(", {} violations\n", self.violations.len()));
         }
