@@ -693,6 +693,31 @@ fn falsify_finds_nothing_on_dcdc_and_the_planted_violation_on_a_shrunk_post() {
     );
 }
 
+/// Copies run folder `src` to `dst` with every post radius in `abstraction.bin` scaled by
+/// `factor` (the controller unchanged): closed loops then leave the promised posts.
+fn plant_shrunk_posts(src: &Path, dst: &Path, factor: f64) {
+    std::fs::create_dir_all(dst).unwrap();
+    for e in std::fs::read_dir(src).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_file() {
+            std::fs::copy(e.path(), dst.join(e.file_name())).unwrap();
+        }
+    }
+    use ddabs_coordinator::pipeline::output;
+    let mut f = output::read_abstraction(&dst.join("abstraction.bin")).unwrap();
+    f.radius.iter_mut().for_each(|r| *r *= factor);
+    let r = output::AbstractionRef {
+        state_grid: &f.state_grid,
+        input_grid: &f.input_grid,
+        abstraction: &f.abstraction,
+        center: &f.center,
+        radius: &f.radius,
+        game: &f.game,
+        target: &f.target,
+    };
+    output::write_abstraction(&dst.join("abstraction.bin"), &r).unwrap();
+}
+
 /// `ddabs run CONFIG --in-process --record none --out DIR`, which must succeed.
 fn run_in_process(config: &str, out: &Path) {
     run_in_process_with(config, out, &[]);
@@ -1494,6 +1519,116 @@ fn an_ltl_controller_with_memory_is_simulated_through_its_automaton() {
         csv.lines().next().unwrap().ends_with(",automaton_state"),
         "{csv}"
     );
+    // export: the controller with a `mode` column, the same (mode, cell, inputs) as
+    // controller.json; the labels against an independent classification of the cells
+    let o = ddabs(&["export", out.to_str().unwrap(), "controller"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert!(text.starts_with("mode,cell,input,x_0,x_1,u_0\n"), "{text}");
+    let mut exported: Vec<(u64, u64, u64)> = text
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<u64> = l.split(',').take(3).map(|v| v.parse().unwrap()).collect();
+            (f[0], f[1], f[2])
+        })
+        .collect();
+    let cj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("controller.json")).unwrap())
+            .unwrap();
+    let mut listed = Vec::new();
+    for m in cj["modes"].as_array().unwrap() {
+        let q = m["state"].as_u64().unwrap();
+        for cell in m["cells"].as_array().unwrap() {
+            for u in cell[1].as_array().unwrap() {
+                listed.push((q, cell[0].as_u64().unwrap(), u.as_u64().unwrap()));
+            }
+        }
+    }
+    exported.sort_unstable();
+    listed.sort_unstable();
+    assert!(!listed.is_empty());
+    assert_eq!(exported, listed);
+    assert!(
+        exported.iter().any(|e| e.0 != 0),
+        "the controller uses its memory"
+    );
+    let o = ddabs(&[
+        "export",
+        out.to_str().unwrap(),
+        "labels",
+        "--format",
+        "json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rows: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 20 * 20);
+    // the sets of dcdc-ltl.toml; cells of radius 0.025
+    let sets = [
+        ("high", [1.3, 4.95], [1.6, 5.95]),
+        ("settle", [1.1, 5.4], [1.6, 5.9]),
+        ("low", [0.65, 4.95], [1.65, 5.0]),
+    ];
+    let mut seen = std::collections::BTreeMap::new();
+    for row in rows {
+        let x = [row["x_0"].as_f64().unwrap(), row["x_1"].as_f64().unwrap()];
+        for (name, lo, hi) in &sets {
+            let (r, tol) = (0.025, 1e-9);
+            let inside = (0..2).all(|k| x[k] - r >= lo[k] - tol && x[k] + r <= hi[k] + tol);
+            let apart = (0..2).any(|k| x[k] + r < lo[k] - tol || x[k] - r > hi[k] + tol);
+            let want = if inside {
+                "1"
+            } else if apart {
+                "0"
+            } else {
+                "?"
+            };
+            // a face on a grid line is for the implementation's own rule; skip such cells
+            let on_face = (0..2).any(|k| {
+                [lo[k], hi[k]]
+                    .iter()
+                    .any(|f| ((x[k] - r) - f).abs() < tol || ((x[k] + r) - f).abs() < tol)
+            });
+            let got = row[name].to_string().trim_matches('"').to_string();
+            if !on_face {
+                assert_eq!(got, want, "{name} at {x:?}");
+            }
+            *seen.entry((name.to_string(), got)).or_insert(0) += 1;
+        }
+    }
+    assert!(
+        seen.keys().any(|k| k.1 == "1") && seen.keys().any(|k| k.1 == "0"),
+        "{seen:?}"
+    );
+    // plot: every proposition in the caption, the domain of another automaton state, and a
+    // mode the controller does not have refused
+    let svg = d.join("plot.svg");
+    let o = ddabs(&[
+        "plot",
+        out.to_str().unwrap(),
+        "--trajectory",
+        trace.to_str().unwrap(),
+        "--mode",
+        "2",
+        "--out",
+        svg.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let pic = std::fs::read_to_string(&svg).unwrap();
+    for name in ["high (", "settle (", "low (", "automaton state 2"] {
+        assert!(pic.contains(name), "{name} not in the plot");
+    }
+    let o = ddabs(&[
+        "plot",
+        out.to_str().unwrap(),
+        "--mode",
+        "99",
+        "--out",
+        svg.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--mode 99"), "{}", stderr(&o));
     // from a cell outside the winning domain the closed loop has no input: not met, exit 3
     let o = ddabs(&[
         "simulate",
@@ -1519,6 +1654,23 @@ fn an_ltl_controller_with_memory_is_simulated_through_its_automaton() {
     assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
     assert!(
         stdout(&o).contains("20 met the specification") && stdout(&o).contains(", 0 violations"),
+        "{}",
+        stdout(&o)
+    );
+    // and catch posts shrunk after synthesis
+    let bad = d.join("bad");
+    plant_shrunk_posts(&out, &bad, 0.5);
+    let o = ddabs(&[
+        "falsify",
+        bad.to_str().unwrap(),
+        "--trials",
+        "20",
+        "--fresh",
+        "0",
+    ]);
+    assert_eq!(o.status.code(), Some(3), "{}\n{}", stdout(&o), stderr(&o));
+    assert!(
+        stdout(&o).contains("outside the promised post"),
         "{}",
         stdout(&o)
     );
@@ -1631,4 +1783,42 @@ fn a_recurrence_controller_goes_to_controller_json_and_is_simulated_round_after_
         .parse()
         .unwrap();
     assert!(rounds >= 5, "{v}");
+    // falsify follows the modes too: every step in its promised post, rounds completed
+    let o = ddabs(&[
+        "falsify",
+        out.to_str().unwrap(),
+        "--trials",
+        "20",
+        "--steps",
+        "200",
+        "--fresh",
+        "0",
+        "--json",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}\n{}", stdout(&o), stderr(&o));
+    let rep: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert!(rep["skipped"].is_null(), "{rep}");
+    assert_eq!(rep["violations"].as_array().unwrap().len(), 0, "{rep}");
+    assert_eq!(rep["stayed_safe"], 20, "{rep}");
+    assert_eq!(rep["reached"], 20, "{rep}");
+    assert!(rep["rounds"].as_u64().unwrap() >= 20 * 5, "{rep}");
+    // the same closed loops catch a post shrunk after synthesis (a planted violation)
+    let bad = d.join("bad");
+    plant_shrunk_posts(&out, &bad, 0.5);
+    let o = ddabs(&[
+        "falsify",
+        bad.to_str().unwrap(),
+        "--trials",
+        "20",
+        "--steps",
+        "200",
+        "--fresh",
+        "0",
+    ]);
+    assert_eq!(o.status.code(), Some(3), "{}\n{}", stdout(&o), stderr(&o));
+    assert!(
+        stdout(&o).contains("outside the promised post"),
+        "{}",
+        stdout(&o)
+    );
 }

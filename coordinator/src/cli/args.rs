@@ -273,6 +273,10 @@ pub struct PlotArgs {
     /// The figure: FILE.svg (with labels) or FILE.png (without text).
     #[arg(long)]
     pub out: PathBuf,
+    /// A controller with memory: the automaton state (LTL) or mode (recurrence) whose domain is
+    /// drawn (the cells where the controller has an input in it; 0, the start, by default).
+    #[arg(long, default_value_t = 0)]
+    pub mode: usize,
 }
 
 /// The arguments of `ddabs compare`.

@@ -378,13 +378,25 @@ fn export(a: ExportArgs) -> Result<()> {
         out,
     } = a;
     let f = ddabs_coordinator::pipeline::output::read_abstraction(&dir.join("abstraction.bin"))?;
+    // the labels are the configuration's (copied into the run's folder)
+    let spec = if what == ddabs_coordinator::pipeline::output::ExportWhat::Labels {
+        let path = dir.join("config.toml");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        Some(
+            ddabs_coordinator::pipeline::model::parse_in(&text, &dir)
+                .with_context(|| format!("{}", path.display()))?,
+        )
+    } else {
+        None
+    };
     let mut w: Box<dyn std::io::Write> = match &out {
         Some(p) => Box::new(std::io::BufWriter::new(
             std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?,
         )),
         None => Box::new(std::io::BufWriter::new(std::io::stdout().lock())),
     };
-    ddabs_coordinator::pipeline::output::export(&f, what, format, &mut w)?;
+    ddabs_coordinator::pipeline::output::export(&f, spec.as_ref(), what, format, &mut w)?;
     w.flush()?;
     Ok(())
 }
@@ -396,11 +408,12 @@ fn plot(a: PlotArgs) -> Result<()> {
         trajectory,
         dims,
         out,
+        mode,
     } = a;
     if dims.len() != 2 {
         anyhow::bail!("--dims takes two coordinates, e.g. 0,1");
     }
-    ddabs_coordinator::tools::plot::plot(&dir, &trajectory, (dims[0], dims[1]), &out)?;
+    ddabs_coordinator::tools::plot::plot(&dir, &trajectory, (dims[0], dims[1]), mode, &out)?;
     println!("wrote {}", out.display());
     Ok(())
 }

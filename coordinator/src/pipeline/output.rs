@@ -327,10 +327,17 @@ pub fn read_abstraction(path: &Path) -> Result<AbstractionFile> {
 pub enum ExportWhat {
     /// One row per (cell, input): `cell,input,status,x_0..,u_0..,center_0..,radius_0..`.
     Bounds,
-    /// One row per allowed (cell, input) of the controller: `cell,input,x_0..,u_0..`.
+    /// One row per allowed (cell, input) of the controller: `cell,input,x_0..,u_0..`; a
+    /// controller with memory (LTL, recurrence with several targets) gets a first column `mode`
+    /// (the automaton state, or the recurrence mode) and a row per allowed (mode, cell, input).
     Controller,
-    /// One row per winning cell: `cell,value,x_0..`.
+    /// One row per winning cell (from the automaton's start state, for LTL):
+    /// `cell,value,x_0..`.
     Winning,
+    /// LTL runs: one row per cell, `cell,x_0..,` then a column per proposition: `1` when it
+    /// holds in the whole cell, `0` when nowhere in it, `?` when the cell straddles its set
+    /// (the game lets the adversary choose).
+    Labels,
 }
 
 /// Output format of `ddabs export`.
@@ -342,9 +349,10 @@ pub enum ExportFormat {
     Json,
 }
 
-/// Writes an export to `w`.
+/// Writes an export to `w`; `spec` is the run's configuration (needed for `labels` only).
 pub fn export(
     f: &AbstractionFile,
+    spec: Option<&ddabs_common::config::Resolved>,
     what: ExportWhat,
     format: ExportFormat,
     w: &mut dyn std::io::Write,
@@ -381,20 +389,61 @@ pub fn export(
             }
         }
         ExportWhat::Controller => {
+            let modes = f.game.controller.allowed.len();
+            if modes > 1 {
+                header.push("mode".into());
+            }
             header.extend(["cell", "input"].map(String::from));
             header.extend(names("x", n));
             header.extend(names("u", m));
+            for mode in 0..modes {
+                for c in 0..f.abstraction.n_x {
+                    if modes == 1 && !f.game.winning[c] {
+                        continue;
+                    }
+                    let ins = f.game.controller.inputs(mode, c);
+                    if ins.is_empty() {
+                        continue;
+                    }
+                    let x = f.state_grid.center_vec(c);
+                    for u in ins {
+                        let mut r = if modes > 1 {
+                            vec![mode.to_string()]
+                        } else {
+                            vec![]
+                        };
+                        r.extend([c.to_string(), u.to_string()]);
+                        r.extend(x.iter().map(|v| num(*v)));
+                        r.extend(f.input_grid.center_vec(u).iter().map(|v| num(*v)));
+                        rows.push(r);
+                    }
+                }
+            }
+        }
+        ExportWhat::Labels => {
+            let ltl = match spec.and_then(|r| r.spec.ltl.as_ref()) {
+                Some(l) => l,
+                None => anyhow::bail!(
+                    "`labels` exports the propositions of an LTL specification; this run has none"
+                ),
+            };
+            header.push("cell".into());
+            header.extend(names("x", n));
+            header.extend(ltl.dfa.props.iter().cloned());
+            let labels = ddabs_common::synthesis::cell_labels(ltl, &f.state_grid);
             for c in 0..f.abstraction.n_x {
-                if !f.game.winning[c] {
-                    continue;
+                let set = &labels.sets[labels.cell[c] as usize];
+                let mut r = vec![c.to_string()];
+                r.extend(f.state_grid.center_vec(c).iter().map(|v| num(*v)));
+                for i in 0..ltl.dfa.props.len() {
+                    let holds = set.iter().filter(|&&a| (a >> i) & 1 == 1).count();
+                    r.push(match holds {
+                        0 => "0".into(),
+                        k if k == set.len() => "1".into(),
+                        _ => "?".into(),
+                    });
                 }
-                let x = f.state_grid.center_vec(c);
-                for u in f.game.controller.inputs(0, c) {
-                    let mut r = vec![c.to_string(), u.to_string()];
-                    r.extend(x.iter().map(|v| num(*v)));
-                    r.extend(f.input_grid.center_vec(u).iter().map(|v| num(*v)));
-                    rows.push(r);
-                }
+                rows.push(r);
             }
         }
         ExportWhat::Winning => {

@@ -1,5 +1,7 @@
 //! `ddabs plot`: the winning domain, target and obstacles of a run (projected on two state
-//! coordinates), with closed-loop trajectories from `ddabs simulate`, as in the paper's figures;
+//! coordinates), with closed-loop trajectories from `ddabs simulate`, as in the paper's figures
+//! (an LTL run: the domain of one automaton state and every proposition's set, named in the
+//! caption; a controller with memory: the domain of one of its modes);
 //! for the power system also the frequency `60·(1 + y)` over time with the 59.1 Hz limit and the
 //! 59.52–60.48 Hz band. Both formats carry their labels in DejaVu Sans, which is compiled into
 //! the binary (the `dejavu` crate), so a picture does not depend on the machine's fonts.
@@ -65,6 +67,22 @@ pub fn read_trajectory(path: &Path) -> Result<Trajectory> {
     Ok(tr)
 }
 
+/// The colours of an LTL run's propositions, in their order, with the names the caption gives.
+const PALETTE: [(&str, RGBColor); 8] = [
+    ("orange", RGBColor(240, 150, 40)),
+    ("purple", RGBColor(150, 80, 200)),
+    ("green", RGBColor(60, 170, 80)),
+    ("grey", RGBColor(90, 90, 90)),
+    ("brown", RGBColor(150, 90, 40)),
+    ("teal", RGBColor(40, 150, 150)),
+    ("pink", RGBColor(230, 120, 170)),
+    ("olive", RGBColor(130, 130, 40)),
+];
+
+fn modes_of(f: &crate::pipeline::output::AbstractionFile) -> usize {
+    f.game.controller.allowed.len()
+}
+
 /// Registers the embedded DejaVu Sans as plotters' `sans-serif` (once per process).
 fn register_font() -> Result<()> {
     static DONE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
@@ -83,6 +101,7 @@ pub fn plot(
     dir: &Path,
     trajectories: &[std::path::PathBuf],
     dims: (usize, usize),
+    mode: usize,
     out: &Path,
 ) -> Result<()> {
     let text = std::fs::read_to_string(dir.join("config.toml"))
@@ -110,6 +129,18 @@ pub fn plot(
             );
         }
     }
+    let modes = f.game.controller.allowed.len();
+    if mode >= modes {
+        bail!(
+            "--mode {mode}: the controller has {modes} mode{}{}",
+            if modes == 1 { "" } else { "s" },
+            if r.spec.ltl.is_some() {
+                " (one per automaton state)"
+            } else {
+                ""
+            }
+        );
+    }
     let power = r.config.system.simulator == "power3a3m" && !trs.is_empty();
     let size = if power { (900, 1000) } else { (900, 800) };
     let ext = out
@@ -121,12 +152,12 @@ pub fn plot(
     match ext.as_str() {
         "svg" => {
             let root = SVGBackend::new(out, size).into_drawing_area();
-            draw(&root, &r, &f, &trs, dims, power)?;
+            draw(&root, &r, &f, &trs, dims, mode, power)?;
             root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
         }
         "png" => {
             let root = BitMapBackend::new(out, size).into_drawing_area();
-            draw(&root, &r, &f, &trs, dims, power)?;
+            draw(&root, &r, &f, &trs, dims, mode, power)?;
             root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
         }
         _ => bail!("--out {}: give a .svg or .png file", out.display()),
@@ -140,6 +171,7 @@ fn draw<DB: DrawingBackend>(
     f: &crate::pipeline::output::AbstractionFile,
     trs: &[Trajectory],
     (a, b): (usize, usize),
+    mode: usize,
     power: bool,
 ) -> Result<()>
 where
@@ -177,6 +209,15 @@ where
         }
         _ => r.spec.target.cells_inside(g),
     };
+    // the domain drawn: the winning cells (from the start), or those of another mode
+    let winning = |c: usize| {
+        if mode == 0 {
+            f.game.winning[c]
+        } else {
+            !f.game.controller.inputs(mode, c).is_empty()
+        }
+    };
+    let ltl = r.spec.ltl.as_ref();
     let mut idx = vec![0u32; g.dim()];
     for c in 0..g.len() {
         g.index(c, &mut idx);
@@ -185,18 +226,47 @@ where
             3
         } else if target[c] {
             2
-        } else if f.game.winning[c] {
+        } else if winning(c) {
             1
         } else {
             0
         };
         cls[q] = cls[q].max(v);
     }
+    // LTL: each proposition's set (the cells meeting it, projected) in a colour of its own
+    let mut props: Vec<(String, RGBColor, Vec<bool>)> = Vec::new();
+    if let Some(l) = ltl {
+        for (i, (name, set)) in l.dfa.props.iter().zip(&l.labels).enumerate() {
+            let (cname, col) = PALETTE[i % PALETTE.len()];
+            let mut on = vec![false; na * nb];
+            for (c, meets) in set.cells_meeting(g).into_iter().enumerate() {
+                if meets {
+                    g.index(c, &mut idx);
+                    on[idx[a] as usize + na * idx[b] as usize] = true;
+                }
+            }
+            props.push((format!("{name} ({cname})"), col, on));
+        }
+    }
+    let domain = match (ltl, modes_of(f)) {
+        (Some(_), _) => format!("winning in automaton state {mode} (blue)"),
+        (None, m) if m > 1 => format!("the domain of mode {mode} (blue)"),
+        _ => "winning (blue)".to_string(),
+    };
+    let sets = if ltl.is_some() {
+        props
+            .iter()
+            .map(|p| p.0.as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
+    } else {
+        "target or safe set (green), obstacles (grey)".to_string()
+    };
     let mut cb = ChartBuilder::on(&top);
     cb.margin(12);
     cb.caption(
         format!(
-            "{}: winning (blue), target or safe set (green), obstacles (grey){}",
+            "{}: {domain}, {sets}{}",
             r.config.system.simulator,
             if trs.is_empty() {
                 ""
@@ -204,7 +274,7 @@ where
                 ", trajectories (red)"
             }
         ),
-        ("sans-serif", 18),
+        ("sans-serif", if ltl.is_some() { 14 } else { 18 }),
     )
     .x_label_area_size(35)
     .y_label_area_size(50);
@@ -245,6 +315,20 @@ where
                 }),
         )
         .map_err(e)?;
+    for (_, col, on) in &props {
+        chart
+            .draw_series(on.iter().enumerate().filter(|(_, &v)| v).map(|(q, _)| {
+                let (i, j) = ((q % na) as f64, (q / na) as f64);
+                Rectangle::new(
+                    [
+                        (fa + i * ea, fb + j * eb),
+                        (fa + (i + 1.0) * ea, fb + (j + 1.0) * eb),
+                    ],
+                    col.mix(0.7).filled(),
+                )
+            }))
+            .map_err(e)?;
+    }
     for t in trs {
         chart
             .draw_series(LineSeries::new(
