@@ -257,3 +257,67 @@ fn a_patrol_in_ltl_wins_the_cells_of_the_built_in_recurrence_game() {
         "G F a & G F b & G !low and hoa/patrol.hoa win the built-in recurrence game's {wins} cells"
     );
 }
+
+/// examples/vehicle-ltl.toml, the whole example (710,000 cells under the covering guarantee):
+/// the closed loop from (0, 1.2, 0) through the built-in vehicle, driven by the controller with
+/// memory (its mode the automaton's state), visits `a`, then `b`, then the target, never meets
+/// an obstacle, and every successor lies in the post the abstraction promised. The visits and
+/// the obstacles are checked on the real states against the configuration's boxes, not through
+/// the automaton.
+#[test]
+fn the_vehicle_visits_a_then_b_then_the_target_and_never_an_obstacle() {
+    let text = example("vehicle-ltl.toml");
+    let r = Resolved::parse(&text).unwrap();
+    let out = run(&r, &Default::default()).unwrap();
+    assert_eq!(
+        out.summary.initial_state_winning,
+        Some(true),
+        "{}",
+        out.summary.result
+    );
+    let ltl = r.spec.ltl.as_ref().unwrap();
+    let (model, _, _) = ddabs_coordinator::pipeline::model::model_for(&r).unwrap();
+    let sim = model.unwrap().sim;
+    let w = vec![0.0; sim.info().dist_dim];
+    let set = |name: &str| &ltl.labels[ltl.dfa.props.iter().position(|p| p == name).unwrap()];
+    let (a, b, target, obstacle) = (set("a"), set("b"), set("target"), set("obstacle"));
+    let (g, n_u) = (&out.grid, out.abstraction.n_u);
+    let mut x = vec![0.0, 1.2, 0.0];
+    let mut q = 0usize;
+    // the step of the first visit to a, to b after it, and to the target after that
+    let mut visits: Vec<usize> = Vec::new();
+    for s in 0..800 {
+        assert!(!obstacle.contains(&x), "step {s}: {x:?} is in an obstacle");
+        let order = [a, b, target];
+        if order.get(visits.len()).is_some_and(|set| set.contains(&x)) {
+            visits.push(s);
+        }
+        let c = g
+            .cell_of(&x)
+            .unwrap_or_else(|| panic!("step {s}: {x:?} left the domain"));
+        let ins = out.game.controller.inputs(q, c);
+        assert!(
+            !ins.is_empty(),
+            "step {s}: no input in automaton state {q} at {x:?}"
+        );
+        let u = ins[0];
+        let mut y = vec![0.0; 3];
+        sim.simulate(&x, &r.input_grid.center_vec(u), &w, &mut y)
+            .unwrap();
+        let p = c * n_u + u;
+        for k in 0..3 {
+            let (cc, rr) = (out.bounds.center[p * 3 + k], out.bounds.radius[p * 3 + k]);
+            assert!(
+                (y[k] - cc).abs() <= rr,
+                "step {s}: successor {y:?} outside the post (coordinate {k})"
+            );
+        }
+        q = ltl.dfa.step(q, ltl.letter(&x));
+        x = y;
+    }
+    assert_eq!(visits.len(), 3, "visited {visits:?} of a, b, target");
+    println!(
+        "vehicle-ltl: a at step {}, b at {}, the target at {}",
+        visits[0], visits[1], visits[2]
+    );
+}

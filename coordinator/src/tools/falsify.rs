@@ -46,7 +46,9 @@ pub struct Report {
     /// What the closed loops are checked against, in words.
     pub objective: String,
     /// Trials that reached the target (reach-avoid, reach-and-stay), met the specification
-    /// (LTL), or went round every target at least once (recurrence).
+    /// (LTL: reached an automaton state that accepts everything; an ω-objective over the finite
+    /// horizon: took a good transition, priority 2, in its second half, as `ddabs simulate`
+    /// judges), or went round every target at least once (recurrence).
     pub reached: u64,
     /// Recurrence: rounds through every target, summed over the trials.
     pub rounds: u64,
@@ -278,6 +280,11 @@ fn closed_loops(
                     return tr;
                 }
                 tr.steps += 1;
+                if let Some(l) = ltl {
+                    if l.dfa.priority[q * l.dfa.letters() + letter(&x) as usize] == 2 && 2 * (s + 1) >= steps {
+                        tr.reached = true;
+                    }
+                }
                 let p = c * n_u + u;
                 let inside = (0..n).all(|k| {
                     let (cc, rr) = (f.center[p * n + k], f.radius[p * n + k]);
@@ -461,7 +468,8 @@ impl Report {
                     self.reached, self.in_target_at_end
                 )),
                 SpecKind::Ltl => s.push_str(&format!(
-                    ", {} met the specification, {} followed the controller to the horizon",
+                    ", {} met the specification (an ω-objective: a good transition in the second \
+                     half of the horizon), {} followed the controller to the horizon",
                     self.reached, self.stayed_safe
                 )),
                 SpecKind::Recurrence => s.push_str(&format!(
