@@ -718,6 +718,29 @@ fn plant_shrunk_posts(src: &Path, dst: &Path, factor: f64) {
     output::write_abstraction(&dst.join("abstraction.bin"), &r).unwrap();
 }
 
+/// Plants posts shrunk to half ([`plant_shrunk_posts`]) into a copy `bad` of run folder `out`
+/// and requires `ddabs falsify` (20 closed loops, no fresh samples, `extra` flags) to find a
+/// successor outside its promised post (exit code 3).
+fn falsify_catches_shrunk_posts(out: &Path, bad: &Path, extra: &[&str]) {
+    plant_shrunk_posts(out, bad, 0.5);
+    let mut args = vec![
+        "falsify",
+        bad.to_str().unwrap(),
+        "--trials",
+        "20",
+        "--fresh",
+        "0",
+    ];
+    args.extend_from_slice(extra);
+    let o = ddabs(&args);
+    assert_eq!(o.status.code(), Some(3), "{}\n{}", stdout(&o), stderr(&o));
+    assert!(
+        stdout(&o).contains("outside the promised post"),
+        "{}",
+        stdout(&o)
+    );
+}
+
 /// `ddabs run CONFIG --in-process --record none --out DIR`, which must succeed.
 fn run_in_process(config: &str, out: &Path) {
     run_in_process_with(config, out, &[]);
@@ -1658,22 +1681,7 @@ fn an_ltl_controller_with_memory_is_simulated_through_its_automaton() {
         stdout(&o)
     );
     // and catch posts shrunk after synthesis
-    let bad = d.join("bad");
-    plant_shrunk_posts(&out, &bad, 0.5);
-    let o = ddabs(&[
-        "falsify",
-        bad.to_str().unwrap(),
-        "--trials",
-        "20",
-        "--fresh",
-        "0",
-    ]);
-    assert_eq!(o.status.code(), Some(3), "{}\n{}", stdout(&o), stderr(&o));
-    assert!(
-        stdout(&o).contains("outside the promised post"),
-        "{}",
-        stdout(&o)
-    );
+    falsify_catches_shrunk_posts(&out, &d.join("bad"), &[]);
     // a HOA automaton travels with the run
     let cfg = std::fs::read_to_string(example("dcdc-patrol.toml"))
         .unwrap()
@@ -1803,22 +1811,5 @@ fn a_recurrence_controller_goes_to_controller_json_and_is_simulated_round_after_
     assert_eq!(rep["reached"], 20, "{rep}");
     assert!(rep["rounds"].as_u64().unwrap() >= 20 * 5, "{rep}");
     // the same closed loops catch a post shrunk after synthesis (a planted violation)
-    let bad = d.join("bad");
-    plant_shrunk_posts(&out, &bad, 0.5);
-    let o = ddabs(&[
-        "falsify",
-        bad.to_str().unwrap(),
-        "--trials",
-        "20",
-        "--steps",
-        "200",
-        "--fresh",
-        "0",
-    ]);
-    assert_eq!(o.status.code(), Some(3), "{}\n{}", stdout(&o), stderr(&o));
-    assert!(
-        stdout(&o).contains("outside the promised post"),
-        "{}",
-        stdout(&o)
-    );
+    falsify_catches_shrunk_posts(&out, &d.join("bad"), &["--steps", "200"]);
 }

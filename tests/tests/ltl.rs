@@ -169,9 +169,11 @@ fn ltl_configuration_errors_name_the_line_and_column() {
     );
 }
 
-#[test]
-fn a_specification_with_memory_writes_controller_json_only() {
-    let r = Resolved::parse(&example("dcdc-ltl.toml")).unwrap();
+/// Runs the configuration `text` in this process; its initial state must win.
+fn run_where_the_initial_state_wins(
+    text: &str,
+) -> (Resolved, ddabs_coordinator::pipeline::report::RunOutput) {
+    let r = Resolved::parse(text).unwrap();
     let out = run(&r, &Default::default()).unwrap();
     assert_eq!(
         out.summary.initial_state_winning,
@@ -179,6 +181,12 @@ fn a_specification_with_memory_writes_controller_json_only() {
         "{}",
         out.summary.result
     );
+    (r, out)
+}
+
+#[test]
+fn a_specification_with_memory_writes_controller_json_only() {
+    let (r, out) = run_where_the_initial_state_wins(&example("dcdc-ltl.toml"));
     let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
         .join(format!("ltl-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -266,15 +274,7 @@ fn a_patrol_in_ltl_wins_the_cells_of_the_built_in_recurrence_game() {
 /// the automaton.
 #[test]
 fn the_vehicle_visits_a_then_b_then_the_target_and_never_an_obstacle() {
-    let text = example("vehicle-ltl.toml");
-    let r = Resolved::parse(&text).unwrap();
-    let out = run(&r, &Default::default()).unwrap();
-    assert_eq!(
-        out.summary.initial_state_winning,
-        Some(true),
-        "{}",
-        out.summary.result
-    );
+    let (r, out) = run_where_the_initial_state_wins(&example("vehicle-ltl.toml"));
     let ltl = r.spec.ltl.as_ref().unwrap();
     let (model, _, _) = ddabs_coordinator::pipeline::model::model_for(&r).unwrap();
     let sim = model.unwrap().sim;
