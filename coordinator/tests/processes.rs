@@ -939,11 +939,13 @@ fn two_simulators_both_serve_a_run() {
     let s = common::summary(&out);
     let sims = s["simulators"].as_object().unwrap();
     let counts: Vec<u64> = sims.values().map(|n| n.as_u64().unwrap()).collect();
-    let total: u64 = counts.iter().sum();
-    // two requests in flight (the worker's two slots) go to the two simulators
+    // a simulator never asked is asked first, so both serve whatever the timing; the rest is
+    // shared by measured rates, which depend on the machine's load (a share asserted here
+    // failed once on a loaded machine: 1 of 44 tasks), so only "both serve" is the property,
+    // and the outputs must not depend on who served what
     assert!(
-        counts.len() == 2 && counts.iter().all(|&c| c * 5 >= total),
-        "each simulator should serve at least a fifth of the tasks: {sims:?}"
+        counts.len() == 2 && counts.iter().all(|&c| c >= 1),
+        "each simulator should serve at least one task: {sims:?}"
     );
     same_as_embedded(&d, &example("dcdc-quick.toml"), &out);
 }

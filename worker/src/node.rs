@@ -659,6 +659,8 @@ struct SimLoad {
     rate: f64,
     /// Deadlines missed in a row.
     misses: u32,
+    /// Requests sent to it so far.
+    sent: u64,
 }
 
 impl SimLoad {
@@ -689,7 +691,8 @@ fn with_load<T>(
     f(g.entry(id.to_string()).or_default())
 }
 
-/// The simulators to try, least loaded for their capacity first (capacity: the measured rate
+/// The simulators to try: one never asked yet first (so every simulator is tried and measured,
+/// whatever the timing), then the least loaded for their capacity (capacity: the measured rate
 /// where there is one, else the declared threads at the mean measured rate per thread); those at
 /// their bound of requests in flight are left out.
 fn rank<'a>(
@@ -710,7 +713,7 @@ fn rank<'a>(
     } else {
         measured.iter().sum::<f64>() / measured.len() as f64
     };
-    let mut scored: Vec<(f64, &'a LiveSim)> = usable
+    let mut scored: Vec<(bool, f64, &'a LiveSim)> = usable
         .iter()
         .filter_map(|s| {
             let l = g.get(&s.id);
@@ -722,11 +725,16 @@ fn rank<'a>(
                 Some(l) if l.rate > 0.0 => l.rate,
                 _ => per_thread * s.threads as f64,
             };
-            Some(((in_flight + 1) as f64 / cap, *s))
+            let asked = l.is_some_and(|l| l.sent > 0);
+            Some((asked, (in_flight + 1) as f64 / cap, *s))
         })
         .collect();
-    scored.sort_by(|a, b| a.0.total_cmp(&b.0).then_with(|| a.1.id.cmp(&b.1.id)));
-    scored.into_iter().map(|(_, s)| s).collect()
+    scored.sort_by(|a, b| {
+        a.0.cmp(&b.0)
+            .then_with(|| a.1.total_cmp(&b.1))
+            .then_with(|| a.2.id.cmp(&b.2.id))
+    });
+    scored.into_iter().map(|(_, _, s)| s).collect()
 }
 
 /// How long to wait for `points` successors from simulator `sim`: four times what its measured
@@ -817,6 +825,32 @@ mod deadline_tests {
         with_load(&loads, "a", |l| l.misses = 2);
         assert_eq!(secs(deadline(&loads, &a, &both, 100_000)), 40.0);
         assert_eq!(secs(deadline(&loads, &a, &[&a], 100_000)), 160.0);
+    }
+
+    #[test]
+    fn a_simulator_never_asked_is_asked_first_then_the_least_loaded_for_its_rate() {
+        let loads = std::sync::Mutex::new(HashMap::new());
+        let (a, b, c) = (sim("a", 1), sim("b", 1), sim("c", 1));
+        let ids = |v: Vec<&LiveSim>| v.iter().map(|s| s.id.clone()).collect::<Vec<_>>();
+        // nothing asked: by id
+        assert_eq!(ids(rank(&loads, &[&a, &b, &c])), ["a", "b", "c"]);
+        // a asked and fast, idle again: b and c, never asked, still come first
+        with_load(&loads, "a", |l| {
+            l.sent = 1;
+            l.answered(1_000_000, Duration::from_millis(1));
+        });
+        assert_eq!(ids(rank(&loads, &[&a, &b, &c])), ["b", "c", "a"]);
+        // all asked: the least loaded for its measured rate first, one at its bound left out
+        with_load(&loads, "b", |l| {
+            l.sent = 1;
+            l.answered(1000, Duration::from_secs(1));
+        });
+        with_load(&loads, "c", |l| {
+            l.sent = 1;
+            l.answered(1000, Duration::from_secs(1));
+            l.in_flight = PER_THREAD;
+        });
+        assert_eq!(ids(rank(&loads, &[&a, &b, &c])), ["a", "b"]);
     }
 }
 
@@ -1009,7 +1043,10 @@ async fn successors(
                 }
             }
             let started = std::time::Instant::now();
-            with_load(&sh.loads, id, |l| l.in_flight += 1);
+            with_load(&sh.loads, id, |l| {
+                l.in_flight += 1;
+                l.sent += 1;
+            });
             // the deadline follows what is measured meanwhile (the first requests go out before
             // any simulator has answered)
             let key = keys::sim(run, &params.model, id);
