@@ -1508,16 +1508,7 @@ fn a_finished_run_resumed_reuses_every_result_and_refuses_what_it_cannot_resume(
 fn an_ltl_controller_with_memory_is_simulated_through_its_automaton() {
     let d = tmp("ltl");
     let out = d.join("out");
-    let o = ddabs(&[
-        "run",
-        &example("dcdc-ltl.toml"),
-        "--in-process",
-        "--record",
-        "none",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    run_in_process(&example("dcdc-ltl.toml"), &out);
     assert!(out.join("controller.json").exists());
     assert!(!out.join("controller.scs").exists());
     let trace = d.join("trace.csv");
@@ -1698,16 +1689,7 @@ fn an_ltl_controller_with_memory_is_simulated_through_its_automaton() {
     .unwrap();
     std::fs::write(d.join("cfg/patrol.toml"), cfg).unwrap();
     let out2 = d.join("out2");
-    let o = ddabs(&[
-        "run",
-        d.join("cfg/patrol.toml").to_str().unwrap(),
-        "--in-process",
-        "--record",
-        "none",
-        "--out",
-        out2.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    run_in_process(d.join("cfg/patrol.toml").to_str().unwrap(), &out2);
     assert!(out2.join("hoa/patrol.hoa").exists());
     let o = ddabs(&[
         "simulate",
@@ -1751,16 +1733,7 @@ fn a_recurrence_controller_goes_to_controller_json_and_is_simulated_round_after_
     }
     std::fs::write(d.join("rec.toml"), cfg).unwrap();
     let out = d.join("out");
-    let o = ddabs(&[
-        "run",
-        d.join("rec.toml").to_str().unwrap(),
-        "--in-process",
-        "--record",
-        "none",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    run_in_process(d.join("rec.toml").to_str().unwrap(), &out);
     assert!(!out.join("controller.scs").exists());
     let c: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("controller.json")).unwrap())
