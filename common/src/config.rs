@@ -107,6 +107,12 @@ pub struct StateSection {
     /// Grid convention.
     #[serde(default)]
     pub grid: GridConvention,
+    /// Names of the state coordinates, for plots and exports (default `x_0`, `x_1`, ...).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub names: Option<Spanned<Vec<String>>>,
+    /// Units of the state coordinates, for plots (default none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub units: Option<Spanned<Vec<String>>>,
 }
 
 /// `[input]`. Left out (or with empty vectors) for a model without input: the run has one dummy
@@ -120,6 +126,12 @@ pub struct InputSection {
     pub ub: Spanned<Vec<f64>>,
     /// Spacing of the input points (SCOTS convention: multiples of eta inside U).
     pub eta: Spanned<Vec<f64>>,
+    /// Names of the input coordinates (default `u_0`, `u_1`, ...).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub names: Option<Spanned<Vec<String>>>,
+    /// Units of the input coordinates (default none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub units: Option<Spanned<Vec<String>>>,
 }
 
 impl Default for InputSection {
@@ -129,6 +141,8 @@ impl Default for InputSection {
             lb: none(),
             ub: none(),
             eta: none(),
+            names: None,
+            units: None,
         }
     }
 }
@@ -760,7 +774,80 @@ fn widened(mut region: Region, margin: f64) -> Result<Region, ConfigError> {
     Ok(region)
 }
 
+/// `[state]` and `[input]` `names` and `units`: one per coordinate, not empty, and nothing that
+/// would break a CSV header (no comma, quote or line break).
+fn check_names(text: &str, config: &Config, n: usize, m: usize) -> Result<(), ConfigError> {
+    let (st, inp) = (&config.state, &config.input);
+    for (key, v, dim) in [
+        ("state.names", &st.names, n),
+        ("state.units", &st.units, n),
+        ("input.names", &inp.names, m),
+        ("input.units", &inp.units, m),
+    ] {
+        let Some(v) = v else { continue };
+        if v.get_ref().len() != dim {
+            return Err(err_at(
+                text,
+                v.span(),
+                format!(
+                    "`{key}` has {} entries for {dim} coordinates",
+                    v.get_ref().len()
+                ),
+            ));
+        }
+        let names = key.ends_with("names");
+        if let Some(bad) = v
+            .get_ref()
+            .iter()
+            .find(|s| (names && s.trim().is_empty()) || s.contains([',', '"', '\n', '\r']))
+        {
+            return Err(err_at(
+                text,
+                v.span(),
+                format!(
+                    "`{key}` entry {bad:?}: {}without a comma, quote or line break",
+                    if names {
+                        "give a name that is not empty, "
+                    } else {
+                        ""
+                    }
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// `name (unit)`, or the name alone.
+fn label(
+    names: &Option<Spanned<Vec<String>>>,
+    units: &Option<Spanned<Vec<String>>>,
+    default: String,
+    k: usize,
+) -> String {
+    let name = names
+        .as_ref()
+        .and_then(|v| v.get_ref().get(k).cloned())
+        .unwrap_or(default);
+    match units.as_ref().and_then(|v| v.get_ref().get(k)) {
+        Some(u) if !u.is_empty() => format!("{name} ({u})"),
+        _ => name,
+    }
+}
+
 impl Resolved {
+    /// State coordinate `k` for people: its `[state] names` entry (default `x_k`) with its unit.
+    pub fn state_label(&self, k: usize) -> String {
+        let st = &self.config.state;
+        label(&st.names, &st.units, format!("x_{k}"), k)
+    }
+
+    /// Input coordinate `k` for people: its `[input] names` entry (default `u_k`) with its unit.
+    pub fn input_label(&self, k: usize) -> String {
+        let inp = &self.config.input;
+        label(&inp.names, &inp.units, format!("u_{k}"), k)
+    }
+
     /// Parses and checks a configuration that names no file (`[spec] automaton` needs
     /// [`Resolved::parse_with`]).
     pub fn parse(text: &str) -> Result<Resolved, ConfigError> {
@@ -858,6 +945,7 @@ impl Resolved {
             Grid::input_grid(inp.lb.get_ref(), inp.ub.get_ref(), inp.eta.get_ref())
                 .map_err(|e| err_at(text, inp.eta.span(), format!("input grid: {e}")))?
         };
+        check_names(text, &config, n, m)?;
         let max_inputs = crate::protocol::revision::MAX_INPUTS;
         if input_grid.len() > max_inputs {
             return Err(err_at(

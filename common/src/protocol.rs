@@ -805,8 +805,18 @@ impl SimInfo {
             ("input dimension", served.input_dim, self.input_dim),
             ("disturbance dimension", served.dist_dim, self.dist_dim),
         ] {
-            // a run without disturbance (n_w = 0) can use a model that has one: w = 0
-            if theirs != ours && !(what == "disturbance dimension" && ours == 0) {
+            if theirs == ours {
+                continue;
+            }
+            if what == "disturbance dimension" && ours == 0 {
+                // never a silent w = 0: the run must say so (docs/protocol.md, "Info")
+                d.push(format!(
+                    "disturbance dimension {theirs} (the run has none: its configuration has no \
+                     [disturbance]; give `[disturbance] bound = [...]` with {theirs} entries, or \
+                     `bound = [{}]` to run with w = 0 on purpose)",
+                    vec!["0.0"; theirs as usize].join(", ")
+                ));
+            } else {
                 d.push(format!("{what} {theirs} (the run needs {ours})"));
             }
         }

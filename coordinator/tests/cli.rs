@@ -1084,7 +1084,9 @@ fn a_closed_loop_of_the_disturbed_dcdc_reaches_and_stays() {
         let bytes = std::fs::read(&fig).unwrap();
         if ext == "svg" {
             let t = String::from_utf8_lossy(&bytes);
-            assert!(t.contains("<svg") && t.contains("<polyline") && t.contains("winning (blue)"));
+            assert!(
+                t.contains("<svg") && t.contains("<polyline") && t.contains("losing: no guarantee")
+            );
         } else {
             assert_eq!(&bytes[1..4], b"PNG");
             // the caption's glyphs: near-black pixels in the band above the chart, where only
@@ -1785,4 +1787,208 @@ fn a_recurrence_controller_goes_to_controller_json_and_is_simulated_round_after_
     assert!(rep["rounds"].as_u64().unwrap() >= 20 * 5, "{rep}");
     // the same closed loops catch a post shrunk after synthesis (a planted violation)
     falsify_catches_shrunk_posts(&out, &d.join("bad"), &["--steps", "200"]);
+}
+
+/// The plots as pictures: PNGs checked by their pixels at known points. A winning cell inside
+/// the safe set shows as winning (the set is an outline, not a fill over the result), a losing
+/// target cell as losing, a projected cell that wins for some of the hidden coordinates as
+/// partly winning; the sets' outlines lie on their faces; a trajectory that leaves the axes is
+/// clipped to them, and starts at its marker.
+#[test]
+fn plots_show_the_result_at_known_points() {
+    use ddabs_coordinator::pipeline::output::read_abstraction;
+    use ddabs_coordinator::tools::plot::{self, GOAL, LOSING, PARTLY, WINNING};
+    let d = tmp("pictures");
+    let colour = |img: &image::RgbImage, (x, y): (i32, i32)| img.get_pixel(x as u32, y as u32).0;
+    let rgb = |c: plotters::style::RGBColor| [c.0, c.1, c.2];
+    // Van der Pol (safety, the safe set is X): winning and losing cells at their centres
+    let vdp = d.join("vdp");
+    run_in_process(&example("vanderpol-quick.toml"), &vdp);
+    let png = d.join("vdp.png");
+    let layout = plot::plot(&vdp, &[], (0, 1), 0, &png).unwrap();
+    let img = image::open(&png).unwrap().to_rgb8();
+    let f = read_abstraction(&vdp.join("abstraction.bin")).unwrap();
+    let g = &f.state_grid;
+    let (mut won, mut lost) = (0, 0);
+    for c in (0..g.len()).step_by(37) {
+        let b = g.cell_box(c);
+        let centre = (0.5 * (b.lo[0] + b.hi[0]), 0.5 * (b.lo[1] + b.hi[1]));
+        let px = layout.pixel(centre.0, centre.1);
+        let want = if f.game.winning[c] { WINNING } else { LOSING };
+        // away from the safe set's outline (the faces of X)
+        let (x0, y0) = layout.px_lo;
+        let (x1, y1) = layout.px_hi;
+        if (px.0 - x0).abs() < 6
+            || (px.0 - x1).abs() < 6
+            || (px.1 - y0).abs() < 6
+            || (px.1 - y1).abs() < 6
+        {
+            continue;
+        }
+        assert_eq!(
+            colour(&img, px),
+            rgb(want),
+            "cell {c} at {centre:?}, pixel {px:?}"
+        );
+        if f.game.winning[c] {
+            won += 1
+        } else {
+            lost += 1
+        }
+    }
+    assert!(
+        won > 50 && lost > 20,
+        "{won} winning and {lost} losing cells checked"
+    );
+    // the safe set's outline on X's left face
+    let mid = layout.pixel(g.lb[0], 0.0);
+    assert_eq!(colour(&img, (mid.0 + 1, mid.1)), rgb(GOAL));
+    // DC-DC quick: nothing wins, so the target's cells show as losing, inside its outline; a
+    // trajectory far outside X is clipped to the axes
+    let dcdc = d.join("dcdc");
+    run_in_process(&example("dcdc-quick.toml"), &dcdc);
+    let trace = d.join("far.csv");
+    std::fs::write(
+        &trace,
+        "step,t,x_0,x_1\n0,0,1.2,5.5\n1,0.5,1.3,5.7\n2,1,9.0,15.0\n3,1.5,1.25,5.6\n",
+    )
+    .unwrap();
+    let png = d.join("dcdc.png");
+    let layout = plot::plot(&dcdc, &[trace], (0, 1), 0, &png).unwrap();
+    let img = image::open(&png).unwrap().to_rgb8();
+    // target [1.1, 1.6] x [5.4, 5.9]: a cell well inside it, and its left face
+    assert_eq!(colour(&img, layout.pixel(1.45, 5.8)), rgb(LOSING));
+    let face = layout.pixel(1.1, 5.55);
+    assert!(
+        (-1..=1).any(|dx| colour(&img, (face.0 + dx, face.1)) == rgb(GOAL)),
+        "the target's outline at {face:?}"
+    );
+    // the start marker in the trajectory's colour; nothing red outside the chart
+    let red = colour(&img, layout.pixel(1.2, 5.5));
+    assert!(red[0] > 180 && red[1] < 60 && red[2] < 60, "{red:?}");
+    let (x0, y1) = layout.px_lo;
+    let (x1, y0) = layout.px_hi;
+    let outside_red = img
+        .enumerate_pixels()
+        .filter(|(x, y, p)| {
+            let (x, y) = (*x as i32, *y as i32);
+            let out = x < x0 - 2 || x > x1 + 2 || y < y0 - 2 || y > y1 + 2;
+            // the legend's swatch of the trajectory lies right of the chart: leave it out
+            out && x < x1 + 10 && p.0[0] > 180 && p.0[1] < 60 && p.0[2] < 60
+        })
+        .count();
+    assert_eq!(outside_red, 0, "trajectory pixels outside the axes");
+    // the power system (3 coordinates) on (x_0, x_1): a column that wins for every x_2, one
+    // that wins for some only, as the abstraction says
+    let power = d.join("power");
+    run_in_process(&example("power3a3m-quick.toml"), &power);
+    let png = d.join("power.png");
+    let layout = plot::plot(&power, &[], (0, 1), 0, &png).unwrap();
+    let img = image::open(&png).unwrap().to_rgb8();
+    let f = read_abstraction(&power.join("abstraction.bin")).unwrap();
+    let g = &f.state_grid;
+    let (na, nb, nc) = (g.n[0] as usize, g.n[1] as usize, g.n[2] as usize);
+    let mut idx = vec![0u32; 3];
+    let mut count = vec![0usize; na * nb];
+    for c in 0..g.len() {
+        g.index(c, &mut idx);
+        count[idx[0] as usize + na * idx[1] as usize] += f.game.winning[c] as usize;
+    }
+    let mut seen = [false; 3];
+    for (q, &k) in count.iter().enumerate() {
+        let (i, j) = (q % na, q / na);
+        // away from the outlines: the inner columns only
+        if i < 2 || j < 2 || i + 2 >= na || j + 2 >= nb {
+            continue;
+        }
+        let x = g.first[0] + i as f64 * g.eta[0];
+        let y = g.first[1] + j as f64 * g.eta[1];
+        let (want, slot) = match k {
+            0 => (LOSING, 0),
+            k if k == nc => (WINNING, 1),
+            _ => (PARTLY, 2),
+        };
+        let got = colour(&img, layout.pixel(x, y));
+        if got == rgb(GOAL) || got[0] < 60 && got[1] < 60 {
+            continue; // an outline passes here
+        }
+        assert_eq!(got, rgb(want), "column ({i}, {j}): {k} of {nc} cells win");
+        seen[slot] = true;
+    }
+    assert!(
+        seen[1] && seen[2],
+        "winning and partly winning columns checked: {seen:?}"
+    );
+}
+
+/// `ddabs replay --set lipschitz=…` re-solves a scenario recording with another L (the recorded
+/// estimation's batches are not needed and not read): it succeeds, γ scales with L (γ = L_d
+/// h⁻¹(ε) is linear in L), the winning domain under a larger L lies inside the recorded one,
+/// and the outputs equal a fresh run with that `lipschitz.value` (the same samples, drawn from
+/// the same keys). Both spellings of the key.
+#[test]
+fn a_replay_with_another_lipschitz_constant_re_solves_and_equals_a_fresh_run() {
+    use ddabs_coordinator::pipeline::output::read_abstraction;
+    let d = tmp("replay-l");
+    let rec_run = d.join("recorded");
+    let o = ddabs(&[
+        "run",
+        &example("vanderpol-quick.toml"),
+        "--in-process",
+        "--out",
+        rec_run.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s0 = common::summary(&rec_run);
+    let l0 = s0["lipschitz"][0].as_f64().unwrap();
+    let g0 = s0["gamma"][0].as_f64().unwrap();
+    let w0 = s0["winning_cells"].as_u64().unwrap();
+    assert!(w0 > 0);
+    let l1 = (1.25 * l0 * 1e6).round() / 1e6;
+    for key in ["lipschitz", "lipschitz.value"] {
+        let out = d.join(format!("replay-{key}"));
+        let o = ddabs(&[
+            "replay",
+            rec_run.join("recording").to_str().unwrap(),
+            "--set",
+            &format!("{key}={l1}"),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{key}: {}", stderr(&o));
+        let s1 = common::summary(&out);
+        assert_eq!(s1["lipschitz"][0].as_f64().unwrap(), l1, "{key}");
+        assert_eq!(s1["lipschitz_source"], "given", "{key}");
+        let g1 = s1["gamma"][0].as_f64().unwrap();
+        assert!(
+            (g1 / g0 - l1 / l0).abs() < 1e-9,
+            "{key}: gamma {g0} -> {g1} for L {l0} -> {l1}"
+        );
+        assert_eq!(s1["diagnostics"][0]["gamma"].as_f64().unwrap(), g1);
+        let (a, b) = (
+            read_abstraction(&rec_run.join("abstraction.bin")).unwrap(),
+            read_abstraction(&out.join("abstraction.bin")).unwrap(),
+        );
+        let w1 = s1["winning_cells"].as_u64().unwrap();
+        assert!(w1 < w0, "{key}: a larger L wins from {w1} cells, the recorded {w0}");
+        assert!(
+            (0..a.game.winning.len()).all(|c| !b.game.winning[c] || a.game.winning[c]),
+            "{key}: a cell wins under the larger L only"
+        );
+    }
+    // a fresh run with that L gives the same outputs
+    let text = std::fs::read_to_string(example("vanderpol-quick.toml"))
+        .unwrap()
+        .replace("[lipschitz]\n", &format!("[lipschitz]\nvalue = {l1}\n"));
+    let cfg = d.join("given.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let fresh = d.join("fresh");
+    run_in_process(cfg.to_str().unwrap(), &fresh);
+    for f in ["controller.scs", "abstraction.bin"] {
+        assert_eq!(
+            std::fs::read(fresh.join(f)).unwrap(),
+            std::fs::read(d.join("replay-lipschitz").join(f)).unwrap(),
+            "{f}"
+        );
+    }
 }

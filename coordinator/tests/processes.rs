@@ -2166,3 +2166,151 @@ fn fmpy_steps_the_vanderpol_fmu_to_the_adapters_successors() {
         assert!(ours.iter().zip(&xs).any(|(a, b)| (a - b).abs() > 0.01));
     }
 }
+
+/// A disturbance the simulator has and the run leaves out is never silently zero: a run without
+/// `[disturbance]` stops at the handshake naming both dimensions and how to ask for w = 0, and
+/// with `bound = [0.0]` (w = 0 on purpose) the same run goes through. For an FMU whose map makes
+/// StateSpace's force a disturbance (no input), and for the Python pendulum (`dist_dim = 1`).
+#[test]
+fn a_disturbance_the_run_leaves_out_is_refused_for_an_fmu_and_a_python_simulator() {
+    let _turn = serial();
+    let d = tmp("no-dist");
+    let fmu = d.join("StateSpace.fmu");
+    let fmu_s = fmu.display().to_string();
+    let built = ddabs_output(&["reference-fmu", "StateSpace", "--out", &fmu_s]);
+    assert_eq!(built.0, Some(0), "{}", built.2);
+    let map = std::fs::read_to_string(example("fmu/statespace.map.toml"))
+        .unwrap()
+        .replace("model = \"statespace\"", "model = \"statespace-w\"")
+        .replace("[input]", "[disturbance]");
+    let map_path = d.join("w.map.toml");
+    std::fs::write(&map_path, map).unwrap();
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let _router = spawn(&["router", "--listen", &ep]);
+    let mut sim = spawn_logging(
+        &[
+            "sim",
+            "fmu",
+            &fmu_s,
+            "--map",
+            map_path.to_str().unwrap(),
+            "--connect",
+            &ep,
+            "--threads",
+            "1",
+        ],
+        "info",
+    );
+    wait_for_log(&mut sim, "simulator serving", Duration::from_secs(60));
+    let cfg = |name: &str, dist: &str| {
+        let text = format!(
+            "seed = 1\n[system]\nsimulator = \"statespace-w\"\ntau = 0.1\n\
+             [state]\nlb = [-2.0, -2.0]\nub = [2.0, 2.0]\neta = [0.5, 0.5]\n{dist}\
+             [growth]\nguarantee = \"cover\"\n[cover]\nbatches = 10\npairs_per_batch = 10\n\
+             [spec]\nkind = \"safety\"\nsafe = [{{ lo = [-2.0, -2.0], hi = [2.0, 2.0] }}]\n"
+        );
+        let p = d.join(name);
+        std::fs::write(&p, text).unwrap();
+        p.display().to_string()
+    };
+    let run = |cfg: &str, out: &str| {
+        let out = d.join(out);
+        let o = ddabs_output(&[
+            "run",
+            cfg,
+            "--connect",
+            &ep,
+            "--out",
+            out.to_str().unwrap(),
+            "--record",
+            "none",
+        ]);
+        (o, out)
+    };
+    let ((code, _, err), out) = run(&cfg("none.toml", ""), "none");
+    assert_eq!(code, Some(1), "{err}");
+    for needle in ["disturbance dimension 1", "bound = [0.0]", "[disturbance]"] {
+        assert!(err.contains(needle), "{needle:?} in {err}");
+    }
+    assert!(!out.join("summary.json").exists(), "no result is written");
+    let ((code, _, err), out) = run(&cfg("zero.toml", "[disturbance]\nbound = [0.0]\n"), "zero");
+    assert_eq!(code, Some(0), "{err}");
+    assert_eq!(common::summary(&out)["disturbance"], "given");
+    drop(sim);
+    // the Python pendulum declares dist_dim = 1
+    let text = std::fs::read_to_string(example("pendulum.toml")).unwrap();
+    let cut = text.replace("[disturbance]\nbound = [0.05]\n", "");
+    assert_ne!(cut, text, "pendulum.toml has its disturbance section");
+    let p = d.join("pendulum-none.toml");
+    std::fs::write(&p, cut).unwrap();
+    let py = Command::new(common::python())
+        .arg(python_dir().join("examples").join("pendulum_sim.py"))
+        .args(["--connect", &ep])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("running python");
+    let _py = Proc(py, d.join("python"));
+    let ((code, _, err), out) = run(p.to_str().unwrap(), "pendulum");
+    assert_eq!(code, Some(1), "{err}");
+    for needle in ["disturbance dimension 1", "bound = [0.0]"] {
+        assert!(err.contains(needle), "{needle:?} in {err}");
+    }
+    assert!(!out.join("summary.json").exists());
+}
+
+/// A simulator answering NaN for every fresh sample is caught by `falsify`'s fresh-sample check
+/// (NaN compares false with every bound, so it used to pass as inside): exit 3, each non-finite
+/// successor counted, and every checked row refuted.
+#[test]
+fn falsify_counts_non_finite_fresh_successors_as_violations() {
+    let _turn = serial();
+    let d = tmp("falsify-nan");
+    let out = d.join("run");
+    let out_s = out.display().to_string();
+    let run = ddabs_output(&[
+        "run",
+        &example("dcdc-quick.toml"),
+        "--out",
+        &out_s,
+        "--in-process",
+        "--record",
+        "none",
+    ]);
+    assert_eq!(run.0, Some(0), "{}", run.2);
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let mut sim = spawn_logging(
+        &[
+            "sim",
+            "dcdc",
+            "--listen",
+            &ep,
+            "--threads",
+            "1",
+            "--fault",
+            "all-nan",
+        ],
+        "info",
+    );
+    wait_for_log(&mut sim, "simulator serving", Duration::from_secs(60));
+    let args = [
+        "falsify",
+        &out_s,
+        "--trials",
+        "0",
+        "--fresh",
+        "50",
+        "--json",
+        "--connect",
+        &ep,
+    ];
+    let (code, stdout, stderr) = ddabs_output(&args);
+    assert_eq!(code, Some(3), "{stdout}\n{stderr}");
+    let rep: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let pairs = rep["pairs_checked"].as_u64().unwrap();
+    assert!(pairs > 100, "{stdout}");
+    assert_eq!(rep["non_finite_successors"], pairs * 50, "{stdout}");
+    assert_eq!(rep["max_violation_share"], 1.0, "{stdout}");
+    assert_eq!(rep["rows_refuting"], pairs * 2, "{stdout}");
+    assert!(stderr.contains("non-finite successors"), "{stderr}");
+}

@@ -270,7 +270,7 @@ pub struct PlotArgs {
     /// The two state coordinates to draw.
     #[arg(long, value_delimiter = ',', default_value = "0,1")]
     pub dims: Vec<usize>,
-    /// The figure: FILE.svg (with labels) or FILE.png (without text).
+    /// The figure: FILE.svg or FILE.png (both with their text: caption, axis names, legend).
     #[arg(long)]
     pub out: PathBuf,
     /// A controller with memory: the automaton state (LTL) or mode (recurrence) whose domain is

@@ -337,11 +337,13 @@ fn falsify(a: FalsifyArgs) -> Result<()> {
     } else {
         print!("{}", rep.render());
     }
-    if !rep.violations.is_empty() || rep.rows_refuting > 0 {
+    if !rep.violations.is_empty() || rep.rows_refuting > 0 || rep.non_finite_successors > 0 {
         return Err(anyhow::Error::new(Findings(format!(
-            "falsification found {} closed-loop violations, {} bound rows refuted by fresh samples",
+            "falsification found {} closed-loop violations, {} bound rows refuted by fresh samples, \
+             {} non-finite successors of valid pairs",
             rep.violations.len(),
-            rep.rows_refuting
+            rep.rows_refuting,
+            rep.non_finite_successors
         ))));
     }
     Ok(())

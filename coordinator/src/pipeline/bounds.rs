@@ -519,6 +519,10 @@ fn raise_estimated_l(
         plan.lipschitz[u] = slope;
         plan.gamma[u] = bias.gamma;
         plan.gamma_closed_form[u] = bias.gamma_closed_form;
+        // the diagnosis states the γ the posts have (its post floors stay lower bounds)
+        if let Some(d) = plan.diagnostics.iter_mut().find(|d| d.input == u) {
+            d.gamma = bias.gamma;
+        }
         params.growth[u].lipschitz = slope;
         params.growth[u].gamma = bias.gamma;
         let shift = (bias.gamma - old_gamma)

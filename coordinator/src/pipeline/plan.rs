@@ -27,6 +27,9 @@ pub enum LipschitzSource {
     NotUsed,
 }
 
+/// [`Plan::disturbance`] of a built-in model's disturbance left out by the configuration.
+pub const HELD_AT_ZERO: &str = "held at zero";
+
 /// The plan of a run; every key of `ddabs plan --json`.
 #[derive(Clone, Debug, Serialize)]
 pub struct Plan {
@@ -50,6 +53,10 @@ pub struct Plan {
     pub inputs: Vec<Vec<f64>>,
     /// Disturbance bound w̄.
     pub w_bar: Vec<f64>,
+    /// Where W comes from: `"given"` (`[disturbance] bound`), `"none"` (the model has no
+    /// disturbance) or `"held at zero"` (a built-in model with a disturbance, run without
+    /// `[disturbance]`: w = 0, the guarantee is for the undisturbed system).
+    pub disturbance: String,
     /// Sampling time.
     pub tau: f64,
     /// Run seed.
@@ -337,6 +344,60 @@ pub fn target_widths(
             .map(|k| if hi[k] >= lo[k] { hi[k] - lo[k] } else { 0.0 })
             .collect(),
     )
+}
+
+/// The verdict's reason and suggestions when the specification's goal (the target of a reach
+/// game, the safe set of a safety game) holds no cell of `grid`: no bias, epsilon or sample count
+/// can change that, only the set or the grid.
+fn empty_goal(r: &Resolved, grid: &ddabs_common::grid::Grid) -> Option<(String, Vec<String>)> {
+    use ddabs_common::config::SpecKind;
+    let (what, key) = match r.spec.kind {
+        SpecKind::ReachAvoid | SpecKind::ReachAndStay => ("target", "spec.target"),
+        SpecKind::Safety => ("safe set", "spec.safe"),
+        SpecKind::Recurrence | SpecKind::Ltl => return None,
+    };
+    let classified = ddabs_common::synthesis::Classified::new(r, grid);
+    let cells = match r.spec.kind {
+        SpecKind::Safety => classified.safe.iter().filter(|&&c| c).count(),
+        _ => classified.target_set().iter().filter(|&&c| c).count(),
+    };
+    if cells > 0 {
+        return None;
+    }
+    let set = match r.spec.kind {
+        SpecKind::Safety => &r.spec.safe,
+        _ => &r.spec.target,
+    };
+    let ext = grid.extent();
+    let outside = set.shapes.iter().all(|s| match s {
+        ddabs_common::sets::Shape::Box(b) => {
+            (0..grid.dim()).any(|k| b.lo[k].max(ext.lo[k]) >= b.hi[k].min(ext.hi[k]))
+        }
+        ddabs_common::sets::Shape::Polytope(_) => false,
+    });
+    let reason = if outside {
+        format!(
+            "no controller can come out: the {what} (`{key}`) lies outside the state space X ({:?} .. {:?}), so it \
+             holds no cell of the grid",
+            ext.lo, ext.hi
+        )
+    } else {
+        format!(
+            "no controller can come out: the {what} (`{key}`) holds no whole cell of the grid (cells {:?} wide), and \
+             only cells wholly inside it count as in it",
+            grid.eta
+        )
+    };
+    let suggestions = if outside {
+        vec![format!(
+            "a {what} inside X, or an X (`state.lb`, `state.ub`) that contains it"
+        )]
+    } else {
+        vec![format!(
+            "a finer state grid (`state.eta` smaller than the {what}'s widths) or a larger {what}"
+        )]
+    };
+    Some((reason, suggestions))
 }
 
 /// Whether a post of radius `lam` can lie inside a target of bounding widths `widths` (rounding
@@ -757,6 +818,15 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate, system: System) -> Result<P
     if pairwise && g.bound_form == BoundForm::Affine && cover_plan.is_none() {
         verdict.reason = affine_pairwise_reason(&verdict, refining);
     }
+    if let Some(why) = empty_goal(r, level_grids.last().unwrap_or(&r.state_grid)) {
+        // before any bias: no grid and no epsilon can help a goal that holds no cell
+        verdict = Verdict {
+            possible: false,
+            reason: why.0,
+            dominant: Vec::new(),
+            suggestions: why.1,
+        };
+    }
     let samples_per_pair = match &cover_plan {
         Some(c) => c.points_per_pair,
         None if gb.sample_free() => 0,
@@ -795,6 +865,13 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate, system: System) -> Result<P
         cell_radius: radius.clone(),
         inputs: inputs.clone(),
         w_bar: w_bar.clone(),
+        disturbance: if !r.w_bar.is_empty() {
+            "given".to_string()
+        } else if w_bar.is_empty() {
+            "none".to_string()
+        } else {
+            HELD_AT_ZERO.to_string()
+        },
         tau: info.tau,
         seed,
         guarantee: g.guarantee,
@@ -1010,8 +1087,21 @@ fn sci(v: &[f64]) -> String {
 }
 
 impl Plan {
-    /// The confidence statement in words, from the plan's numbers.
+    /// The confidence statement in words, from the plan's numbers, with what it says of W.
     pub fn confidence_text(&self) -> String {
+        let text = self.confidence_body();
+        if self.disturbance == HELD_AT_ZERO {
+            format!(
+                "{text} The model's {} disturbance coordinates are held at w = 0 (the configuration has no \
+                 [disturbance]): the guarantee is for the undisturbed system.",
+                self.w_bar.len()
+            )
+        } else {
+            text
+        }
+    }
+
+    fn confidence_body(&self) -> String {
         if let Some(c) = &self.cover {
             return format!(
                 "Covering guarantee: every growth bound of the abstraction holds at every point of its cell and every \
@@ -1141,7 +1231,18 @@ impl Plan {
             ),
         );
         line("inputs", format!("{} {:?}", self.n_u, self.inputs));
-        line("disturbance w_bar", format!("{:?}", self.w_bar));
+        line(
+            "disturbance w_bar",
+            match self.disturbance.as_str() {
+                HELD_AT_ZERO => format!(
+                    "{:?} (held at w = 0: the model has {} disturbance coordinates and the configuration \
+                     no [disturbance]; the guarantee is for the undisturbed system)",
+                    self.w_bar,
+                    self.w_bar.len()
+                ),
+                _ => format!("{:?}", self.w_bar),
+            },
+        );
         line(
             "bound form",
             format!("{:?}", self.bound_form).to_lowercase(),
@@ -1683,6 +1784,15 @@ fn grid_warnings(r: &Resolved) -> Vec<String> {
             "eta does not divide X: the last cell of some dimension reaches past ub (grid extent {:?})",
             r.state_grid.extent().hi
         ));
+    }
+    if let Some(x0) = &r.spec.initial {
+        if r.state_grid.cell_of(x0).is_none() {
+            warnings.push(format!(
+                "the initial state {x0:?} lies outside the state space X ({:?} .. {:?}): no controller can promise \
+                 anything from there",
+                r.state_grid.lb, r.state_grid.ub
+            ));
+        }
     }
     if g.sample_bound == SampleBound::PaperCode {
         warnings.push(

@@ -61,6 +61,11 @@ impl ReplayExecutor {
 impl Executor for ReplayExecutor {
     fn lipschitz(&mut self, _r: &Resolved, est: &Estimation) -> Result<Vec<Vec<f64>>> {
         let jobs = &est.jobs;
+        if jobs.is_empty() {
+            // every constant is given (`--set lipschitz=…`, `cover.m`): the recorded batches
+            // are not needed, and not read
+            return Ok(Vec::new());
+        }
         let mut succ: Vec<Vec<Option<Vec<f64>>>> =
             jobs.iter().map(|j| vec![None; j.batches]).collect();
         self.completed(|kind, recs| {

@@ -216,6 +216,10 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
         .as_ref()
         .and_then(|x0| grid.cell_of(x0))
         .is_some_and(|c| target_set[c]);
+    let initial_outside = spec
+        .initial
+        .as_ref()
+        .is_some_and(|x0| grid.cell_of(x0).is_none());
     let result = match (winning_cells, initial_state_winning) {
         _ if skip => format!(
             "No controller can come out, so nothing was sampled (--force samples anyway): {}.",
@@ -238,6 +242,11 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
              target already."
         ),
         (w, Some(true)) => format!("A controller wins from {w} cells, the initial state's cell among them."),
+        (w, Some(false)) if initial_outside => format!(
+            "A controller wins from {w} cells, but the initial state {:?} lies outside the state space X (no cell of \
+             the grid holds it): no guarantee from there.",
+            spec.initial.as_deref().unwrap_or_default()
+        ),
         (w, Some(false)) => format!(
             "A controller wins from {w} cells, but not from the initial state's cell: no guarantee from there."
         ),

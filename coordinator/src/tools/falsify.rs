@@ -50,6 +50,9 @@ pub struct Report {
     /// horizon: took a good transition, priority 2, in its second half, as `ddabs simulate`
     /// judges), or went round every target at least once (recurrence).
     pub reached: u64,
+    /// LTL: trials that met the specification at an automaton state that accepts everything
+    /// (a co-safe formula's acceptance: every continuation satisfies it), a part of `reached`.
+    pub met_at_accepting: u64,
     /// Recurrence: rounds through every target, summed over the trials.
     pub rounds: u64,
     /// Reach-and-stay: trials that were inside the target at the end of the horizon.
@@ -72,6 +75,9 @@ pub struct Report {
     /// Rows (pair, coordinate) whose share exceeded ε (expected now and then: the theorem bounds
     /// the probability, not the share of a finite sample).
     pub rows_above_epsilon: u64,
+    /// Fresh samples of valid pairs whose successor is not finite (NaN or infinite): each one a
+    /// violation, since the abstraction calls the pair's successors bounded.
+    pub non_finite_successors: u64,
     /// Rows whose share exceeds ε significantly: a one-sided binomial test against ε at level
     /// 0.01 / rows checked (Bonferroni). Any such row refutes the bound.
     pub rows_refuting: u64,
@@ -148,6 +154,7 @@ pub fn falsify(
 struct Trial {
     steps: u64,
     reached: bool,
+    met_at_accepting: bool,
     rounds: u64,
     in_target_at_end: bool,
     completed: bool,
@@ -190,6 +197,7 @@ fn closed_loops(
         trials: 0,
         steps: 0,
         reached: 0,
+        met_at_accepting: 0,
         rounds: 0,
         in_target_at_end: 0,
         stayed_safe: 0,
@@ -200,6 +208,7 @@ fn closed_loops(
         max_violation_share: 0.0,
         mean_violation_share: 0.0,
         rows_above_epsilon: 0,
+        non_finite_successors: 0,
         rows_refuting: 0,
         epsilon: 0.0,
     };
@@ -228,7 +237,7 @@ fn closed_loops(
             let b = g.cell_box(c0);
             let mut x: Vec<f64> = (0..n).map(|k| b.lo[k] + unit(seed, t, 1, 0, k as u64) * (b.hi[k] - b.lo[k])).collect();
             let extreme = t % 2 == 1;
-            let mut tr = Trial { steps: 0, reached: false, rounds: 0, in_target_at_end: false, completed: false, violations: Vec::new() };
+            let mut tr = Trial { steps: 0, reached: false, met_at_accepting: false, rounds: 0, in_target_at_end: false, completed: false, violations: Vec::new() };
             let mut q = 0usize;
             let mut mode = 0usize;
             for s in 0..steps {
@@ -244,6 +253,7 @@ fn closed_loops(
                     }
                     if done[t2] {
                         tr.reached = true;
+                        tr.met_at_accepting = true;
                         return tr;
                     }
                 } else if target[c] && kind != SpecKind::Recurrence {
@@ -323,12 +333,15 @@ fn closed_loops(
         rep.trials += 1;
         rep.steps += tr.steps;
         rep.reached += tr.reached as u64;
+        rep.met_at_accepting += tr.met_at_accepting as u64;
         rep.rounds += tr.rounds;
         rep.in_target_at_end += (tr.completed && tr.in_target_at_end) as u64;
+        // an LTL loop that met the specification at an accepting state has nothing left to
+        // follow: it counts as having followed the controller
         rep.stayed_safe += (matches!(
             kind,
             SpecKind::Safety | SpecKind::Ltl | SpecKind::Recurrence
-        ) && tr.completed) as u64;
+        ) && (tr.completed || tr.met_at_accepting)) as u64;
         rep.violations.extend(tr.violations);
     }
     Ok(rep)
@@ -365,7 +378,7 @@ fn fresh_check(
     // at most 2,000 pairs, spread evenly
     let step = pairs.len().div_ceil(2000).max(1);
     let chosen: Vec<usize> = pairs.iter().step_by(step).copied().collect();
-    let shares: Vec<Vec<f64>> = chosen
+    let shares: Vec<(Vec<f64>, u64)> = chosen
         .par_iter()
         .map(|&p| {
             let (c, u) = (p / n_u, p % n_u);
@@ -391,21 +404,31 @@ fn fresh_check(
             let us: Vec<f64> = (0..fresh).flat_map(|_| uvec.iter().copied()).collect();
             let mut ys = vec![0.0; xs.len()];
             if sim.simulate(&xs, &us, &ws, &mut ys).is_err() {
-                return vec![1.0; n];
+                return (vec![1.0; n], fresh);
             }
-            (0..n)
+            // a successor that is not finite is outside every bound (NaN compares false, so the
+            // test is written as "not inside")
+            let non_finite = (0..fresh as usize)
+                .filter(|&i| ys[i * n..(i + 1) * n].iter().any(|y| !y.is_finite()))
+                .count() as u64;
+            let share = (0..n)
                 .map(|k| {
                     let bound = f.radius[p * n + k] - mult * gammas[u];
                     let cc = f.center[p * n + k];
                     let bad = (0..fresh as usize)
-                        .filter(|&i| (ys[i * n + k] - cc).abs() > bound)
+                        .filter(|&i| {
+                            let d = (ys[i * n + k] - cc).abs();
+                            d.is_nan() || d > bound
+                        })
                         .count();
                     bad as f64 / fresh as f64
                 })
-                .collect()
+                .collect();
+            (share, non_finite)
         })
         .collect();
-    let all: Vec<f64> = shares.iter().flatten().copied().collect();
+    rep.non_finite_successors = shares.iter().map(|(_, k)| k).sum();
+    let all: Vec<f64> = shares.iter().flat_map(|(s, _)| s).copied().collect();
     rep.pairs_checked = chosen.len() as u64;
     rep.fresh_samples = fresh;
     rep.max_violation_share = all.iter().copied().fold(0.0, f64::max);
@@ -467,11 +490,27 @@ impl Report {
                     ", {} reached the target, {} of them inside it at the horizon",
                     self.reached, self.in_target_at_end
                 )),
-                SpecKind::Ltl => s.push_str(&format!(
-                    ", {} met the specification (an ω-objective: a good transition in the second \
-                     half of the horizon), {} followed the controller to the horizon",
-                    self.reached, self.stayed_safe
-                )),
+                SpecKind::Ltl => {
+                    let (acc, good) = (self.met_at_accepting, self.reached - self.met_at_accepting);
+                    let mut how = Vec::new();
+                    if acc > 0 || good == 0 {
+                        how.push(format!(
+                            "{acc} at an accepting automaton state, after which every continuation satisfies it"
+                        ));
+                    }
+                    if good > 0 {
+                        how.push(format!(
+                            "{good} by a good transition in the second half of the horizon, the finite-horizon \
+                             reading of an ω-objective"
+                        ));
+                    }
+                    s.push_str(&format!(
+                        ", {} met the specification ({}), {} followed the controller to the horizon or to acceptance",
+                        self.reached,
+                        how.join("; "),
+                        self.stayed_safe
+                    ))
+                }
                 SpecKind::Recurrence => s.push_str(&format!(
                     ", {} went round every target at least once ({} rounds in all), {} followed \
                      the controller to the horizon",
@@ -489,14 +528,15 @@ impl Report {
         if self.pairs_checked > 0 {
             s.push_str(&format!(
                 "fresh samples: {} pairs x {} samples; share violating the bound without gamma: max {:.4}, mean {:.5}, \
-                 rows above epsilon = {}: {} (significantly above, refuting the bound: {})\n",
+                 rows above epsilon = {}: {} (significantly above, refuting the bound: {}); non-finite successors: {}\n",
                 self.pairs_checked,
                 self.fresh_samples,
                 self.max_violation_share,
                 self.mean_violation_share,
                 self.epsilon,
                 self.rows_above_epsilon,
-                self.rows_refuting
+                self.rows_refuting,
+                self.non_finite_successors
             ));
         }
         s
