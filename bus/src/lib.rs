@@ -114,8 +114,20 @@ fn json_list(v: &[String]) -> String {
 pub fn config(opts: &BusOptions) -> Result<zenoh::Config, BusError> {
     let set = |c: &mut zenoh::Config, k: &str, v: &str| {
         c.insert_json5(k, v)
-            .map_err(|e| BusError::Config(format!("{k}: {e}")))
+            .map_err(|e| BusError::Config(format!("{k}: {}", clean(&e.to_string()))))
     };
+    for (flag, list) in [("--connect", &opts.connect), ("--listen", &opts.listen)] {
+        for e in list {
+            check_endpoint(e).map_err(|why| BusError::Config(format!("{flag} {e}: {why}")))?;
+        }
+    }
+    if opts.connect.is_empty() && opts.listen.is_empty() && opts.config_file.is_none() {
+        return Err(BusError::Config(
+            "no endpoint: give --connect tcp/HOST:PORT, the router or listening coordinator to join (`ddabs router \
+             --listen tcp/0.0.0.0:7447` starts a router), or --zenoh-config FILE with connect/endpoints"
+                .into(),
+        ));
+    }
     let ours = if opts.listen.is_empty() {
         "client"
     } else {
@@ -127,8 +139,22 @@ pub fn config(opts: &BusOptions) -> Result<zenoh::Config, BusError> {
                 .map_err(|e| BusError::Config(format!("reading {}: {e}", p.display())))?;
             let file: FileSettings =
                 check_file(&text).map_err(|e| BusError::Config(format!("{}: {e}", p.display())))?;
-            let mut c = zenoh::Config::from_file(p)
-                .map_err(|e| BusError::Config(format!("{}: {e}", p.display())))?;
+            // Zenoh takes relative paths from the working folder
+            for (key, f) in &file.files {
+                if !std::path::Path::new(f).is_file() {
+                    let here = std::env::current_dir()
+                        .map(|d| d.display().to_string())
+                        .unwrap_or_default();
+                    return Err(BusError::Config(format!(
+                        "{}: {key} names {f:?}, which is not a file (relative paths are taken from the working \
+                         folder, {here}); give the file, or run from the folder that holds it",
+                        p.display()
+                    )));
+                }
+            }
+            let mut c = zenoh::Config::from_file(p).map_err(|e| {
+                BusError::Config(format!("{}: {}", p.display(), clean(&e.to_string())))
+            })?;
             if file.mode.is_none() {
                 set(&mut c, "mode", &format!("{ours:?}"))?;
             }
@@ -163,6 +189,45 @@ pub fn config(opts: &BusOptions) -> Result<zenoh::Config, BusError> {
     Ok(c)
 }
 
+/// An endpoint as ddabs takes it: `tcp/`, `tls/` or `quic/`, then `HOST:PORT` (Zenoh's own
+/// `?metadata` and `#config` suffixes allowed), so that a typo gets a plain answer instead of
+/// Zenoh's nested parse error.
+pub fn check_endpoint(e: &str) -> Result<(), String> {
+    const FORM: &str =
+        "an endpoint is PROTOCOL/HOST:PORT with PROTOCOL tcp, tls or quic, e.g. tcp/127.0.0.1:7447";
+    let Some((proto, rest)) = e.split_once('/') else {
+        return Err(FORM.to_string());
+    };
+    if !["tcp", "tls", "quic"].contains(&proto) {
+        return Err(format!("{FORM} (this build has no transport {proto:?})"));
+    }
+    let addr = rest.split(['?', '#']).next().unwrap_or("");
+    let port = addr.rsplit_once(':');
+    match port {
+        Some((host, p)) if !host.is_empty() && p.parse::<u16>().is_ok() => Ok(()),
+        _ => Err(FORM.to_string()),
+    }
+}
+
+/// A Zenoh error message without the source locations it carries (` at /…/file.rs:123.`, paths
+/// of the build machine's cargo registry that say nothing to a user).
+pub fn clean(message: &str) -> String {
+    let mut s = message.to_string();
+    while let Some(i) = s.find(" at /") {
+        let rest = &s[i + 4..];
+        let Some(rs) = rest.find(".rs:") else { break };
+        let digits = rest[rs + 4..]
+            .find(|c: char| !c.is_ascii_digit())
+            .unwrap_or(rest.len() - rs - 4);
+        let mut end = i + 4 + rs + 4 + digits;
+        if s[end..].starts_with('.') {
+            end += 1;
+        }
+        s.replace_range(i..end, "");
+    }
+    s.trim().to_string()
+}
+
 /// What ddabs needs to know of a `--zenoh-config` file.
 #[derive(Debug, Default, PartialEq)]
 pub struct FileSettings {
@@ -172,6 +237,13 @@ pub struct FileSettings {
     pub multicast: bool,
     /// Whether the file sets `connect/timeout_ms` itself.
     pub connect_timeout: bool,
+    /// The files the configuration names (TLS certificates and keys, the user/password
+    /// dictionary), as `(key, path)`.
+    pub files: Vec<(String, String)>,
+    /// Whether the file sets up TLS, or user/password authentication.
+    pub tls: bool,
+    /// Whether the file sets up user/password authentication.
+    pub usrpwd: bool,
 }
 
 /// Checks a Zenoh JSON5 configuration against ddabs's rules: no `peer` mode, no authentication
@@ -246,10 +318,32 @@ pub fn check_file(text: &str) -> Result<FileSettings, String> {
             }
         }
     }
+    let mut files = Vec::new();
+    if let Some(serde_json::Value::Object(tls)) = at(&["transport", "link", "tls"]) {
+        for (k, v) in tls {
+            if let (true, Some(p)) = (
+                k.ends_with("_certificate") || k.ends_with("_private_key"),
+                v.as_str(),
+            ) {
+                files.push((format!("transport/link/tls/{k}"), p.to_string()));
+            }
+        }
+    }
+    if let Some(p) =
+        at(&["transport", "auth", "usrpwd", "dictionary_file"]).and_then(|v| v.as_str())
+    {
+        files.push((
+            "transport/auth/usrpwd/dictionary_file".into(),
+            p.to_string(),
+        ));
+    }
     Ok(FileSettings {
         mode,
         multicast: at(&["scouting", "multicast", "enabled"]).is_some(),
         connect_timeout: at(&["connect", "timeout_ms"]).is_some(),
+        tls: files.iter().any(|(k, _)| k.contains("/tls/")),
+        usrpwd: at(&["transport", "auth", "usrpwd"]).is_some(),
+        files,
     })
 }
 
@@ -267,6 +361,7 @@ pub async fn open(opts: &BusOptions) -> Result<zenoh::Session, BusError> {
     } else {
         opts.connect.join(", ")
     };
+    let hint = waiting_hint(opts);
     loop {
         let wake = match opts.connect_timeout {
             Some(t) => next.min(t),
@@ -275,7 +370,7 @@ pub async fn open(opts: &BusOptions) -> Result<zenoh::Session, BusError> {
         tokio::select! {
             s = &mut open => {
                 return match s {
-                    Ok(s) => s.map_err(|e| BusError::Open(e.to_string())),
+                    Ok(s) => s.map_err(|e| BusError::Open(clean(&e.to_string()))),
                     Err(e) => Err(BusError::Open(format!("the opening task failed: {e}"))),
                 }
             }
@@ -284,14 +379,13 @@ pub async fn open(opts: &BusOptions) -> Result<zenoh::Session, BusError> {
                 if let Some(t) = opts.connect_timeout.filter(|t| waited >= *t) {
                     open.abort();
                     return Err(BusError::Timeout(format!(
-                        "could not connect to {to} within {} s (--connect-timeout): is a router or coordinator \
-                         listening there (and does it let this node in)?",
+                        "could not connect to {to} within {} s (--connect-timeout): {hint}",
                         t.as_secs()
                     )));
                 }
                 if waited >= next {
                     tracing::warn!(
-                        "still connecting to {to} after {} s: is a router or coordinator listening there (and does it let this node in)?",
+                        "still connecting to {to} after {} s: {hint}",
                         waited.as_secs()
                     );
                     next += Duration::from_secs(10);
@@ -299,6 +393,36 @@ pub async fn open(opts: &BusOptions) -> Result<zenoh::Session, BusError> {
             }
         }
     }
+}
+
+/// What may keep a node from connecting, in words: the listener, and what its configuration's
+/// authentication needs.
+fn waiting_hint(opts: &BusOptions) -> String {
+    let file = opts
+        .config_file
+        .as_ref()
+        .and_then(|p| std::fs::read_to_string(p).ok())
+        .and_then(|t| check_file(&t).ok())
+        .unwrap_or_default();
+    let mut s =
+        "is a router or coordinator listening there (`ddabs router --listen ...`)?".to_string();
+    if file.tls {
+        s.push_str(
+            " With TLS the router refuses a node whose certificate its root CA did not sign (or whose common \
+             name its access control does not enrol), and this node refuses a router whose certificate its \
+             root_ca_certificate did not sign or that does not name the host connected to; the router's log says which.",
+        );
+    }
+    if file.usrpwd {
+        s.push_str(
+            " With user/password the router refuses a user or password its dictionary file does not hold: check \
+             transport/auth/usrpwd user and password.",
+        );
+    }
+    if !file.tls && !file.usrpwd {
+        s.push_str(" (Does it let this node in?)");
+    }
+    s
 }
 
 /// A free TCP port on loopback (bound and released; the embedded run listens on it).

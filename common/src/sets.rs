@@ -129,14 +129,17 @@ impl Region {
     pub fn cells_inside(&self, grid: &Grid) -> Vec<bool> {
         let tol = grid.face_tolerance();
         (0..grid.len())
-            .map(|c| {
-                let b = grid.cell_box(c);
-                self.shapes.iter().any(|s| match s {
-                    Shape::Box(r) => b.inside_within(r, &tol),
-                    Shape::Polytope(p) => p.contains_box(&b),
-                })
-            })
+            .map(|c| self.contains_box_within(&grid.cell_box(c), &tol))
             .collect()
+    }
+
+    /// Whether the box lies wholly inside one member, a box member's faces widened by `tol`
+    /// per coordinate (the rounding of cell faces, [`Grid::face_tolerance`]); polytopes exactly.
+    pub fn contains_box_within(&self, b: &Aabb, tol: &[f64]) -> bool {
+        self.shapes.iter().any(|s| match s {
+            Shape::Box(r) => b.inside_within(r, tol),
+            Shape::Polytope(p) => p.contains_box(b),
+        })
     }
 
     /// Cells that may meet the region (obstacles).

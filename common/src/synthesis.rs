@@ -144,15 +144,19 @@ impl Classified {
 
 /// The letters each cell may carry under an LTL specification's labels: a proposition holds
 /// for sure in a cell inside its set, may hold in a cell that meets it (the adversary chooses),
-/// and does not hold elsewhere (docs/method.md, "LTL specifications").
+/// and does not hold elsewhere (docs/method.md, "LTL specifications"). A label box's face that
+/// lies on a grid line up to the rounding of the cell faces counts as on it, as a target's does
+/// ([`crate::sets::Region::cells_inside`]); meeting is decided exactly (a cell that may meet a
+/// set stays undecided).
 pub fn cell_labels(ltl: &crate::config::LtlSpec, grid: &Grid) -> crate::product::Labels {
     let n_x = grid.len();
     let mut sure = vec![0u64; n_x];
     let mut maybe = vec![0u64; n_x];
+    let tol = grid.face_tolerance();
     for (i, set) in ltl.labels.iter().enumerate() {
         for c in 0..n_x {
             let b = grid.cell_box(c);
-            if set.contains_box(&b) {
+            if set.contains_box_within(&b, &tol) {
                 sure[c] |= 1 << i;
             } else if set.may_meet_box(&b) {
                 maybe[c] |= 1 << i;
@@ -252,5 +256,60 @@ pub fn solve_game(r: &Resolved, grid: &Grid, abs: &Abstraction) -> Solved {
         met_cells,
         target_set,
         cells,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A label box whose faces lie on grid lines keeps every cell inside it, although the cell
+    /// faces round off the lines: [-1.2, -0.9] on a grid from -5 with eta 0.05 has its top cell
+    /// face at -5 + 82·0.05 = -0.8999999999999995. Counted against the cells' index ranges.
+    #[test]
+    fn label_faces_on_grid_lines_keep_their_cells() {
+        let text = r#"
+[system]
+simulator = "dcdc"
+[state]
+lb = [-5.0, -5.0]
+ub = [5.0, 5.0]
+eta = [0.05, 0.05]
+[input]
+lb = [0.0]
+ub = [1.0]
+eta = [1.0]
+[spec]
+kind = "ltl"
+formula = "F a"
+labels.a = [{ lo = [-1.2, 0.0], hi = [-0.9, 0.9] }]
+"#;
+        let r = Resolved::parse(text).unwrap();
+        let g = &r.state_grid;
+        assert!(-5.0 + 82.0 * 0.05 > -0.9, "the rounding this test is about");
+        let ltl = r.spec.ltl.as_ref().unwrap();
+        let labels = cell_labels(ltl, g);
+        let a = 1u64; // the only proposition
+        let mut idx = vec![0u32; 2];
+        let (mut sure, mut expected) = (0, 0);
+        for c in 0..g.len() {
+            g.index(c, &mut idx);
+            // columns 76..82 (x from -1.2 to -0.9), rows 100..118 (y from 0 to 0.9)
+            let inside = (76..82).contains(&idx[0]) && (100..118).contains(&idx[1]);
+            expected += inside as usize;
+            let letters = &labels.sets[labels.cell[c] as usize];
+            let always = letters.iter().all(|l| l & a != 0);
+            assert_eq!(always, inside, "cell {idx:?}");
+            sure += always as usize;
+            // outside the box's cells the label is never sure; cells touching its faces may
+            // meet it and stay undecided, the others never carry it
+            if !inside {
+                let next_to = (75..=82).contains(&idx[0]) && (99..=118).contains(&idx[1]);
+                if !next_to {
+                    assert!(letters.iter().all(|l| l & a == 0), "cell {idx:?}");
+                }
+            }
+        }
+        assert_eq!((sure, expected), (108, 108));
     }
 }

@@ -25,15 +25,25 @@ pub fn colour() -> bool {
     drawn() && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty())
 }
 
+/// The Zenoh module whose session-close noise is silenced (see [`init_logging`]).
+const QUIET_TOKEN_LOG: &str = "zenoh::net::routing::hat::client::token";
+
 /// Installs the `tracing` subscriber of the `ddabs` binary: `RUST_LOG` (default `info`, Zenoh's
 /// own logs from `warn`), to stderr, written around the progress bars.
 pub fn init_logging() {
+    let given = std::env::var("RUST_LOG").unwrap_or_default();
+    let mut filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| "info,zenoh=warn,zenoh_transport=warn,zenoh_link_tcp=warn".into());
+    // Zenoh's client routing logs `ERROR Unknown token id=…` whenever a session closes while a
+    // liveliness token's undeclaration is in flight (every bus run, at its end): upstream noise,
+    // not an error of the run. Off unless RUST_LOG names that module itself.
+    if !given.contains(QUIET_TOKEN_LOG) {
+        if let Ok(d) = format!("{QUIET_TOKEN_LOG}=off").parse() {
+            filter = filter.add_directive(d);
+        }
+    }
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
-                "info,zenoh=warn,zenoh_transport=warn,zenoh_link_tcp=warn".into()
-            }),
-        )
+        .with_env_filter(filter)
         .with_ansi(colour())
         .with_writer(|| LogWriter)
         .init();

@@ -1531,9 +1531,33 @@ fn an_ltl_controller_with_memory_is_simulated_through_its_automaton() {
     assert!(v["ltl"]["met_at"].as_u64().is_some(), "{v}");
     assert_eq!(v["ltl"]["broken_at"], serde_json::Value::Null);
     let csv = std::fs::read_to_string(&trace).unwrap();
+    let head: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    assert!(head.contains(&"automaton_state"), "{csv}");
+    // a column per proposition, against the configuration's boxes
+    let boxes = [
+        ("high", [1.3, 4.95], [1.6, 5.95]),
+        ("settle", [1.1, 5.4], [1.6, 5.9]),
+        ("low", [0.65, 4.95], [1.65, 5.0]),
+    ];
+    let col = |name: &str| head.iter().position(|h| *h == name).unwrap();
+    let (x0, x1) = (col("x_0"), col("x_1"));
+    let mut seen = [0usize; 3];
+    for line in csv.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let x = [f[x0].parse::<f64>().unwrap(), f[x1].parse::<f64>().unwrap()];
+        for (k, (name, lo, hi)) in boxes.iter().enumerate() {
+            let inside = (0..2).all(|d| lo[d] <= x[d] && x[d] <= hi[d]);
+            assert_eq!(
+                f[col(&format!("in_{name}"))],
+                if inside { "1" } else { "0" },
+                "{name} at {x:?}"
+            );
+            seen[k] += inside as usize;
+        }
+    }
     assert!(
-        csv.lines().next().unwrap().ends_with(",automaton_state"),
-        "{csv}"
+        seen[0] > 0 && seen[1] > 0,
+        "the trace visits high and settle: {seen:?}"
     );
     // export: the controller with a `mode` column, the same (mode, cell, inputs) as
     // controller.json; the labels against an independent classification of the cells
@@ -1970,7 +1994,10 @@ fn a_replay_with_another_lipschitz_constant_re_solves_and_equals_a_fresh_run() {
             read_abstraction(&out.join("abstraction.bin")).unwrap(),
         );
         let w1 = s1["winning_cells"].as_u64().unwrap();
-        assert!(w1 < w0, "{key}: a larger L wins from {w1} cells, the recorded {w0}");
+        assert!(
+            w1 < w0,
+            "{key}: a larger L wins from {w1} cells, the recorded {w0}"
+        );
         assert!(
             (0..a.game.winning.len()).all(|c| !b.game.winning[c] || a.game.winning[c]),
             "{key}: a cell wins under the larger L only"
@@ -1991,4 +2018,63 @@ fn a_replay_with_another_lipschitz_constant_re_solves_and_equals_a_fresh_run() {
             "{f}"
         );
     }
+}
+
+/// An LTL controller with inputs in one automaton state only needs no memory: `G F a & G !low`
+/// is a parity automaton whose other state is the rejecting sink, so `controller.json` says
+/// `needs_memory: false` and `controller.scs` is written, that state's controller, the same
+/// cells and inputs as the only mode of `controller.json`.
+#[test]
+fn an_ltl_controller_of_one_live_state_is_written_as_controller_scs() {
+    let d = tmp("ltl-one-state");
+    let text = std::fs::read_to_string(example("dcdc-patrol.toml"))
+        .unwrap()
+        .replace("G F a & G F b & G !low", "G F a & G !low")
+        .replace("eta = [0.005, 0.005]", "eta = [0.01, 0.01]");
+    let cfg = d.join("one.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let out = d.join("out");
+    run_in_process(cfg.to_str().unwrap(), &out);
+    let cj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("controller.json")).unwrap())
+            .unwrap();
+    assert_eq!(cj["needs_memory"], false, "{}", cj["automaton"]);
+    assert!(cj["automaton"]["states"].as_u64().unwrap() >= 2);
+    let with_inputs: Vec<&serde_json::Value> = cj["modes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|m| !m["cells"].as_array().unwrap().is_empty())
+        .collect();
+    assert_eq!(with_inputs.len(), 1, "{}", cj["modes"]);
+    let scs = std::fs::read_to_string(out.join("controller.scs")).expect("controller.scs");
+    // SCOTS's layout: after #MATRIX:DATA and #BEGIN:<n_x> <n_u> one line per cell, "<cell> <inputs...>" where it wins
+    let listed: Vec<(u64, Vec<u64>)> = scs
+        .lines()
+        .skip_while(|l| *l != "#MATRIX:DATA")
+        .skip(2)
+        .take_while(|l| !l.starts_with("#END"))
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| {
+            let mut f = l.split_whitespace().map(|v| v.parse::<u64>().unwrap());
+            (f.next().unwrap(), f.collect())
+        })
+        .collect();
+    let mode: Vec<(u64, Vec<u64>)> = with_inputs[0]["cells"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| {
+            (
+                c[0].as_u64().unwrap(),
+                c[1].as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|u| u.as_u64().unwrap())
+                    .collect(),
+            )
+        })
+        .collect();
+    assert!(!mode.is_empty());
+    assert_eq!(listed, mode);
 }

@@ -1083,6 +1083,18 @@ fn the_python_package_installs_with_pip() {
         .expect("running python");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(String::from_utf8_lossy(&o.stdout).trim(), "installed 3");
+    // and the source tree is as it was: no build/, no *.egg-info
+    let mut left: Vec<String> = std::fs::read_dir(&src)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    left.sort();
+    assert_eq!(
+        left,
+        ["README.md", "ddabs_sim", "pyproject.toml"],
+        "pip wrote into the sources"
+    );
 }
 
 #[test]
@@ -1262,10 +1274,19 @@ fn plan_and_falsify_through_a_simulator_on_the_bus_equal_the_built_in_ones() {
     let rep: serde_json::Value = serde_json::from_str(&bus.1).unwrap();
     assert_eq!(rep["trials"], 20, "{}", bus.1);
     assert_eq!(here.1, bus.1);
-    // a model that is not built in needs the bus, and says so
-    let none = ddabs_output(&["plan", &example("pendulum.toml")]);
+    // a model that is not built in needs the bus when its plan simulates, and says so; with
+    // its constants given (the pendulum's L) it needs none
+    let none = ddabs_output(&["plan", &example("statespace-fmu.toml")]);
     assert_eq!(none.0, Some(1));
-    assert!(none.2.contains("give --connect ENDPOINT"), "{}", none.2);
+    assert!(
+        none.2.contains("give --connect ENDPOINT") && none.2.contains("ddabs router --listen"),
+        "{}",
+        none.2
+    );
+    let given = ddabs_output(&["plan", &example("pendulum.toml"), "--json"]);
+    assert_eq!(given.0, Some(0), "{}", given.2);
+    let p: serde_json::Value = serde_json::from_str(&given.1).unwrap();
+    assert_eq!(p["lipschitz_source"], "given", "{}", given.1);
 }
 
 #[test]
@@ -2313,4 +2334,50 @@ fn falsify_counts_non_finite_fresh_successors_as_violations() {
     assert_eq!(rep["max_violation_share"], 1.0, "{stdout}");
     assert_eq!(rep["rows_refuting"], pairs * 2, "{stdout}");
     assert!(stderr.contains("non-finite successors"), "{stderr}");
+}
+
+/// `ddabs sim fmu` stopped by SIGTERM (`kill`, `timeout`, systemd, containers) or SIGHUP (a
+/// closed terminal) removes the folder it unpacked the FMU into, as Ctrl-C does, and exits 0.
+#[test]
+fn an_fmu_simulator_removes_its_unpacked_folder_on_sigterm_and_sighup() {
+    let _turn = serial();
+    let d = tmp("fmu-signals");
+    let fmu = d.join("StateSpace.fmu");
+    let fmu_s = fmu.display().to_string();
+    let built = ddabs_output(&["reference-fmu", "StateSpace", "--out", &fmu_s]);
+    assert_eq!(built.0, Some(0), "{}", built.2);
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let _router = spawn(&["router", "--listen", &ep]);
+    let map = example("fmu/statespace.map.toml");
+    for sig in [libc::SIGTERM, libc::SIGHUP, libc::SIGINT] {
+        let tmpdir = d.join(format!("tmp-{sig}"));
+        std::fs::create_dir_all(&tmpdir).unwrap();
+        let mut cmd = Command::new(bin());
+        cmd.env("TMPDIR", &tmpdir);
+        let mut sim = spawn_cmd(
+            cmd,
+            &["sim", "fmu", &fmu_s, "--map", &map, "--connect", &ep],
+            "info",
+            None,
+        );
+        wait_for_log(&mut sim, "simulator serving", Duration::from_secs(60));
+        let unpacked: Vec<_> = std::fs::read_dir(&tmpdir)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().starts_with("ddabs-fmu-"))
+            .collect();
+        assert_eq!(unpacked.len(), 1, "the FMU is unpacked under TMPDIR");
+        unsafe { libc::kill(sim.0.id() as i32, sig) };
+        let o = wait(&mut sim, Duration::from_secs(30));
+        assert!(
+            o.status.success(),
+            "signal {sig}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(
+            !unpacked[0].path().exists(),
+            "signal {sig}: {} is left behind",
+            unpacked[0].path().display()
+        );
+    }
 }

@@ -355,9 +355,18 @@ pub fn run_on_bus(
                 .await;
             }));
         } else if have_sims == 0 && !builtin {
-            tracing::info!(
-                "waiting for a simulator of model `{model}` to connect ({})",
-                endpoint.join(", ")
+            // the endpoint may be a free port picked for this run: say where, and what to start
+            let ep = endpoint
+                .iter()
+                .find(|e| e.starts_with("tcp/") || e.starts_with("tls/") || e.starts_with("quic/"))
+                .cloned()
+                .unwrap_or_else(|| endpoint.join(", "));
+            let ep = ep.replace("0.0.0.0", "127.0.0.1");
+            tracing::warn!(
+                "waiting for a simulator of model `{model}`: start one that connects to {ep}, e.g. \
+                 `ddabs sim fmu MODEL.fmu --map MAP.toml --connect {ep}` (a map whose `model` is \
+                 \"{model}\") or a Python simulator with `ddabs_sim.serve(step, model=\"{model}\", ..., \
+                 connect=\"{ep}\")`; give `--listen tcp/HOST:PORT` to choose the endpoint"
             );
         }
         if have_workers == 0 || recorded.is_some() {

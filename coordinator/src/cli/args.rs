@@ -128,7 +128,7 @@ pub struct PlanArgs {
     #[arg(long)]
     pub threads: Option<usize>,
     /// Override the configuration's seed.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true, value_parser = seed)]
     pub seed: Option<u64>,
     /// Estimate through a simulator on the bus (`--connect ENDPOINT`): needed for a model that
     /// is not built in.
@@ -151,7 +151,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub threads: Option<usize>,
     /// Override the configuration's seed.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true, value_parser = seed)]
     pub seed: Option<u64>,
     /// Serve the built-in simulator as its own node and query it over the bus (by default the
     /// embedded workers call a built-in simulator in-process, which is faster; external
@@ -225,7 +225,7 @@ pub struct FalsifyArgs {
     #[arg(long, default_value_t = 1000)]
     pub fresh: u64,
     /// Seed of the trials (independent of the run's).
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, allow_negative_numbers = true, value_parser = seed, default_value_t = 2)]
     pub seed: u64,
     /// Print JSON.
     #[arg(long)]
@@ -299,7 +299,7 @@ pub struct SimulateArgs {
     #[arg(
         long,
         value_delimiter = ',',
-        allow_negative_numbers = true,
+        allow_hyphen_values = true,
         required = true
     )]
     pub from: Vec<f64>,
@@ -310,11 +310,11 @@ pub struct SimulateArgs {
     #[arg(long, value_enum, default_value = "zero")]
     pub disturbance: ddabs_coordinator::tools::simulate::Disturbance,
     /// Seed of a random disturbance.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, allow_negative_numbers = true, value_parser = seed, default_value_t = 1)]
     pub seed: u64,
     /// Inside the target keep the last input applied (this one before any), the paper's
     /// power-system protocol; comma-separated.
-    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub hold_input: Option<Vec<f64>>,
     /// The CSV trace.
     #[arg(long)]
@@ -337,7 +337,7 @@ pub struct CoordinatorArgs {
     #[arg(long, default_value = "out")]
     pub out: PathBuf,
     /// Override the configuration's seed.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true, value_parser = seed)]
     pub seed: Option<u64>,
     /// What to record in DIR/recording.
     #[arg(long, value_enum, default_value = "samples")]
@@ -486,4 +486,15 @@ impl BusArgs {
             connect_timeout: self.connect_timeout.map(std::time::Duration::from_secs),
         }
     }
+}
+
+/// A seed: an integer from 0 to 2^64 - 1 (a negative one gets this message, not clap's "unexpected
+/// argument").
+fn seed(v: &str) -> Result<u64, String> {
+    v.parse::<u64>().map_err(|_| {
+        format!(
+            "{v:?} is not a seed: give an integer from 0 to {}",
+            u64::MAX
+        )
+    })
 }

@@ -195,13 +195,41 @@ fn plan(a: PlanArgs) -> Result<()> {
         let exec = pipeline::executor::InProcess::with_simulator(Box::new(sim), threads, None)?;
         pool.install(|| ddabs_coordinator::pipeline::run::plan_with(&r, seed, exec))?
     } else {
-        if let (None, _, _) = pipeline::model::model_for(&r)? {
-            bail!(
-                "`{}` is not built in: give --connect ENDPOINT to estimate through a simulator of it on the bus",
-                r.config.system.simulator
-            );
+        match pipeline::model::model_for(&r)? {
+            (None, info, w_bar) => {
+                // an external model: a plan that simulates nothing (the constants given) needs
+                // no simulator
+                let est = pipeline::estimate::estimation(&r, seed, &w_bar)?;
+                if !est.jobs.is_empty() {
+                    bail!(
+                        "`{}` is not built in, and its plan estimates {} ({} batches per input): give --connect \
+                         ENDPOINT, a router or listening coordinator with a simulator of `{}` attached (`ddabs router \
+                         --listen tcp/127.0.0.1:7447` starts a router; the simulator then connects to it), or give the \
+                         constants in the configuration ({})",
+                        r.config.system.simulator,
+                        if r.config.growth.guarantee == ddabs_common::config::Guarantee::Cover {
+                            "the Lipschitz matrices M"
+                        } else {
+                            "the Lipschitz constants L"
+                        },
+                        est.jobs[0].batches,
+                        r.config.system.simulator,
+                        if r.config.growth.guarantee == ddabs_common::config::Guarantee::Cover {
+                            "`cover.m`"
+                        } else {
+                            "`lipschitz.value`"
+                        },
+                    );
+                }
+                let exec = pipeline::executor::InProcess::with_simulator(
+                    Box::new(NoSimulator(info)),
+                    threads,
+                    None,
+                )?;
+                pool.install(|| ddabs_coordinator::pipeline::run::plan_with(&r, seed, exec))?
+            }
+            _ => pool.install(|| plan_in_process(&r, seed, threads))?,
         }
-        pool.install(|| plan_in_process(&r, seed, threads))?
     };
     if json {
         println!("{}", serde_json::to_string_pretty(&prep.plan)?);
@@ -209,6 +237,31 @@ fn plan(a: PlanArgs) -> Result<()> {
         print!("{}", prep.plan.render());
     }
     Ok(())
+}
+
+/// The simulator of a plan that simulates nothing: an external model's dimensions, and a clear
+/// error should anything ask it for a successor.
+struct NoSimulator(ddabs_sim_adapters::SystemInfo);
+
+impl ddabs_sim_adapters::Simulator for NoSimulator {
+    fn info(&self) -> ddabs_sim_adapters::SystemInfo {
+        self.0.clone()
+    }
+    fn simulate(
+        &self,
+        _: &[f64],
+        _: &[f64],
+        _: &[f64],
+        _: &mut [f64],
+    ) -> Result<(), ddabs_sim_adapters::SimError> {
+        Err(ddabs_sim_adapters::SimError::Failed(format!(
+            "this plan of `{}` needs simulations: give --connect ENDPOINT with a simulator of it on the bus",
+            self.0.name
+        )))
+    }
+    fn step(&self, _: &[f64], _: &[f64], _: &[f64], out: &mut [f64]) {
+        out.fill(f64::NAN);
+    }
 }
 
 /// What a run does with an earlier recording in its output folder.
@@ -568,7 +621,7 @@ fn worker(a: WorkerArgs) -> Result<()> {
             endpoint: bus.options().where_(),
         };
         run_worker(session, opts, async {
-            let _ = tokio::signal::ctrl_c().await;
+            let _ = stop_signal().await;
         })
         .await?;
         Ok::<(), anyhow::Error>(())
@@ -589,7 +642,7 @@ fn router(a: RouterArgs) -> Result<()> {
             id = %session.zid(),
             "router ready"
         );
-        let _ = tokio::signal::ctrl_c().await;
+        let _ = stop_signal().await;
         session
             .close()
             .await
@@ -646,7 +699,7 @@ fn sim(a: SimArgs) -> Result<()> {
     rt.block_on(async {
         let session = ddabs_bus::open(&bus.options()).await?;
         ddabs_sim_adapters::node::serve_with_fault(session, catalogue, threads, fault, async {
-            let _ = tokio::signal::ctrl_c().await;
+            let _ = stop_signal().await;
         })
         .await?;
         Ok::<(), anyhow::Error>(())
@@ -735,4 +788,33 @@ fn finish_run(
     );
     println!("{}", s.plan.confidence);
     Ok(())
+}
+
+/// Ctrl-C, SIGTERM (`kill`, `timeout`, systemd, containers) or SIGHUP (a closed terminal): a
+/// serving role stops cleanly on any of them, so that what it holds is released (an FMU's
+/// unpacked folder, its Zenoh session).
+async fn stop_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        let (mut term, mut hup) = match (
+            signal(SignalKind::terminate()),
+            signal(SignalKind::hangup()),
+        ) {
+            (Ok(t), Ok(h)) => (t, h),
+            _ => {
+                let _ = tokio::signal::ctrl_c().await;
+                return;
+            }
+        };
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+            _ = hup.recv() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
 }

@@ -114,10 +114,24 @@ pub fn controller_scs(state: &Grid, input: &Grid, game: &GameResult, target: &[b
     s
 }
 
-/// Whether an LTL specification's controller needs memory: it does unless the automaton has a
-/// single live state (`Dfa::live`), the start.
-pub fn ltl_needs_memory(ltl: &ddabs_common::config::LtlSpec) -> bool {
-    ltl.dfa.live().iter().filter(|&&l| l).count() > 1
+/// Whether an LTL specification's controller needs memory: it does when the solved game has
+/// inputs in more than one automaton state (a live state of `Dfa::live` with no winning cell, a
+/// rejecting sink or an accepting state never needs an input). With inputs in one state only, a
+/// closed loop that leaves that state has met the specification or lost already, so the
+/// controller of that state alone (`controller.scs`) is the whole controller.
+pub fn ltl_needs_memory(ltl: &ddabs_common::config::LtlSpec, game: &GameResult) -> bool {
+    let live = ltl.dfa.live();
+    (0..ltl.dfa.states)
+        .filter(|&q| {
+            live[q]
+                && game
+                    .controller
+                    .allowed
+                    .get(q)
+                    .is_some_and(|bits| bits.iter().any(|w| *w != 0))
+        })
+        .count()
+        > 1
 }
 
 /// `controller.json` of an LTL specification (format in the README, "Outputs"): the automaton,
@@ -167,7 +181,7 @@ pub fn controller_json(
             }: goal,
             "priorities": priorities,
         },
-        "needs_memory": ltl_needs_memory(ltl),
+        "needs_memory": ltl_needs_memory(ltl, game),
         "state_grid": { "first_center": ll, "eta": state.eta, "cells": state.n },
         "inputs": inputs,
         "modes": modes,

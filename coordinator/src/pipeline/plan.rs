@@ -1315,7 +1315,14 @@ impl Plan {
             );
         }
         line("simulations", self.simulations.to_string());
-        line("recording bytes", self.recording_bytes.to_string());
+        line(
+            "recording size",
+            format!(
+                "{} ({} bytes, with --record samples)",
+                human_bytes(self.recording_bytes as f64),
+                self.recording_bytes
+            ),
+        );
         self.render_verdict(&mut line);
         s.push_str(&format!("\n{}\n", self.confidence));
         for w in &self.warnings {
@@ -1421,11 +1428,28 @@ impl Plan {
                 self.verdict.reason
             ),
         );
-        if !self.verdict.possible {
-            for sg in &self.verdict.suggestions {
-                line("  would help", sg.clone());
-            }
+        if !self.verdict.dominant.is_empty() {
+            line("  posts set by", self.verdict.dominant.join(", "));
         }
+        let label = if self.verdict.possible {
+            "  for tighter posts"
+        } else {
+            "  would help"
+        };
+        for sg in &self.verdict.suggestions {
+            line(label, sg.clone());
+        }
+    }
+}
+
+/// A size for people: `2.1 GB`, `340 MB`, `12 kB`, `512 bytes` (decimal units).
+pub fn human_bytes(b: f64) -> String {
+    match b {
+        b if b >= 1e12 => format!("{:.1} TB", b / 1e12),
+        b if b >= 1e9 => format!("{:.1} GB", b / 1e9),
+        b if b >= 1e6 => format!("{:.0} MB", b / 1e6),
+        b if b >= 1e3 => format!("{:.0} kB", b / 1e3),
+        b => format!("{b:.0} bytes"),
     }
 }
 

@@ -355,7 +355,7 @@ pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
         Some(ltl) => {
             let json = output::controller_json(ltl, &out.grid, &r.input_grid, &out.game);
             output::write_atomic(&json_path, json.as_bytes())?;
-            if output::ltl_needs_memory(ltl) {
+            if output::ltl_needs_memory(ltl, &out.game) {
                 // a controller with memory has no SCOTS form: no stale one from an earlier run
                 match std::fs::remove_file(&scs_path) {
                     Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
@@ -373,7 +373,7 @@ pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
         && r.spec
             .ltl
             .as_ref()
-            .is_none_or(|l| !output::ltl_needs_memory(l))
+            .is_none_or(|l| !output::ltl_needs_memory(l, &out.game))
     {
         let scs = output::controller_scs(&out.grid, &r.input_grid, &out.game, &out.met_cells);
         output::write_atomic(&scs_path, scs.as_bytes())?;

@@ -12,6 +12,8 @@ use std::path::{Path, PathBuf};
 pub struct RunEntry {
     /// Its output folder.
     pub dir: String,
+    /// Its label in the table: the folder's name (its path where two names are the same).
+    pub name: String,
     /// Its growth bound and guarantee, from `summary.json` (when there).
     pub method: String,
     /// Winning cells.
@@ -105,12 +107,25 @@ pub fn compare(dirs: &[PathBuf]) -> Result<Comparison> {
         files.push((f, d.clone()));
     }
     let grid = files[0].0.state_grid.clone();
+    let base = |d: &Path| {
+        d.file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| d.display().to_string())
+    };
     let runs = files
         .iter()
-        .map(|(f, d)| RunEntry {
-            dir: d.display().to_string(),
-            method: method_of(d),
-            winning_cells: f.game.winning.iter().filter(|&&w| w).count(),
+        .map(|(f, d)| {
+            let same = files.iter().filter(|(_, e)| base(e) == base(d)).count() > 1;
+            RunEntry {
+                dir: d.display().to_string(),
+                name: if same {
+                    d.display().to_string()
+                } else {
+                    base(d)
+                },
+                method: method_of(d),
+                winning_cells: f.game.winning.iter().filter(|&&w| w).count(),
+            }
         })
         .collect();
     let mut pairs = Vec::new();
@@ -163,8 +178,8 @@ impl Comparison {
         let mut s = format!("{} cells on the common grid\n\n", self.cells);
         for (i, r) in self.runs.iter().enumerate() {
             s.push_str(&format!(
-                "[{i}] {:<10} {:>10} winning cells  {}\n",
-                r.method, r.winning_cells, r.dir
+                "[{i}] {:<20} {:<10} {:>10} winning cells  {}\n",
+                r.name, r.method, r.winning_cells, r.dir
             ));
         }
         // the paper's Table 5: per row R and column C, |R ∩ C| and |R \ C|, then as shares of |R|
@@ -184,26 +199,35 @@ impl Comparison {
                 (p.both, p.only_b)
             }
         };
-        s.push_str(&format!("\n{:<14}", "winning domain"));
+        let label = |i: usize| {
+            let mut l = format!("[{i}] {}", self.runs[i].name);
+            if l.chars().count() > 25 {
+                l = l.chars().take(24).collect::<String>() + "…";
+            }
+            l
+        };
+        let w = (0..k)
+            .map(|i| label(i).chars().count())
+            .max()
+            .unwrap_or(0)
+            .max(14);
+        s.push_str(&format!("\n{:<w$}", "winning domain"));
         for j in 0..k {
-            s.push_str(&format!(
-                " | {:^25}",
-                format!("[{j}] {}", self.runs[j].method)
-            ));
+            s.push_str(&format!(" | {:^25}", label(j)));
         }
-        s.push_str(&format!("\n{:<14}", ""));
+        s.push_str(&format!("\n{:<w$}", ""));
         for _ in 0..k {
             s.push_str(&format!(" | {:>12} {:>12}", "∩", "row \\ col"));
         }
         s.push('\n');
         for i in 0..k {
             let total = self.runs[i].winning_cells;
-            s.push_str(&format!("{:<14}", format!("[{i}] {}", self.runs[i].method)));
+            s.push_str(&format!("{:<w$}", label(i)));
             for j in 0..k {
                 let (b, o) = cell(i, j);
                 s.push_str(&format!(" | {b:>12} {o:>12}"));
             }
-            s.push_str(&format!("\n{:<14}", "  %"));
+            s.push_str(&format!("\n{:<w$}", "  %"));
             for j in 0..k {
                 let (b, o) = cell(i, j);
                 s.push_str(&format!(

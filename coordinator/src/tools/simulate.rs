@@ -125,7 +125,8 @@ pub struct ClosedLoop<'a> {
 
 /// Runs the closed loop `cl` of the run in `dir`, through the built-in simulator or (with
 /// `bus`) a simulator on the bus; writes the trace to `out` (CSV:
-/// `step,t,x_..,u_..,w_..,cell,winning,in_target,in_avoid`).
+/// `step,t,x_..,u_..,w_..,cell,winning,in_target,in_avoid`; an LTL run also `automaton_state` and
+/// one `in_<p>` column per proposition `p`, 1 where the state lies in its set).
 pub fn simulate(
     dir: &Path,
     cl: &ClosedLoop,
@@ -197,8 +198,17 @@ pub fn simulate(
     head.extend((0..f.input_grid.dim()).map(|k| format!("u_{k}")));
     head.extend((0..w_bar.len()).map(|k| format!("w_{k}")));
     head.extend(["cell", "winning", "in_target", "in_avoid"].map(String::from));
-    if ltl.is_some() {
+    if let Some(l) = ltl {
         head.push("automaton_state".into());
+        // one column per proposition: 1 where the state lies in its set
+        for p in &l.dfa.props {
+            let name = format!("in_{p}");
+            head.push(if head.contains(&name) {
+                format!("label_{p}")
+            } else {
+                name
+            });
+        }
     }
     writeln!(w_file, "{}", head.join(","))?;
     let mut x = x0.to_vec();
@@ -270,8 +280,9 @@ pub fn simulate(
         row.extend(w.iter().map(|v| format!("{v}")));
         row.push(cell.map(|c| c.to_string()).unwrap_or_default());
         row.extend([winning, in_t, in_a].map(|b| (b as u8).to_string()));
-        if ltl.is_some() {
+        if let Some(l) = ltl {
             row.push(q.to_string());
+            row.extend((0..l.dfa.props.len()).map(|i| ((sigma >> i) & 1).to_string()));
         }
         writeln!(w_file, "{}", row.join(","))?;
         o.steps = s;

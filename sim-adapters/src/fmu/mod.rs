@@ -191,6 +191,8 @@ struct Setting {
 
 /// An FMU with its map: what [`FmuSimulator`] runs.
 pub struct Fmu {
+    /// Samples the FMU discarded so far (fmi2Discard, fmi3Discard), for the warnings.
+    discards: std::sync::atomic::AtomicU64,
     name: String,
     version: Version,
     interface: Interface,
@@ -764,6 +766,7 @@ impl Fmu {
             resources,
             once_per_process: d.once_per_process,
             pool: Mutex::new(Pool::default()),
+            discards: std::sync::atomic::AtomicU64::new(0),
             freed: Condvar::new(),
             api: Arc::new(api),
             _unpacked: unpacked,
@@ -771,8 +774,12 @@ impl Fmu {
         // a first instance, initialised with the start values: the map's calls are all accepted
         // and the state is taken (the step itself is not tried: τ comes with each run)
         let mut probe = fmu.instance()?;
-        // 0.5, not 0: a state variable the FMU ignores reads back its start value, often 0
-        let x0 = vec![0.5; fmu.state_set.len];
+        // 0.5 + k/16, not 0 and not one value for all: a state variable the FMU ignores reads
+        // back its start value, often 0, and one the map names in the wrong order reads back
+        // another coordinate's value
+        let x0: Vec<f64> = (0..fmu.state_set.len)
+            .map(|k| 0.5 + k as f64 / 16.0)
+            .collect();
         let u0 = vec![0.0; fmu.input.len];
         let w0 = vec![0.0; fmu.disturbance.len];
         probe.sample(
@@ -864,6 +871,32 @@ impl Fmu {
         self.freed.notify_one();
     }
 
+    /// Counts a sample the FMU discarded and says so: on the first, then at every power of ten
+    /// (a model that discards often would otherwise flood the log).
+    fn note_discard(&self, x: &[f64]) {
+        let k = self
+            .discards
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+            + 1;
+        let mut p = 1u64;
+        while p < k {
+            p = p.saturating_mul(10);
+        }
+        if p == k {
+            tracing::warn!(
+                model = %self.name,
+                "the FMU discarded {k} sample{} so far (the last from x = {x:?}): each is answered with a NaN \
+                 successor, so its pair counts as non-finite (summary.json `pair_status`)",
+                if k == 1 { "" } else { "s" }
+            );
+        }
+    }
+
+    /// Samples the FMU discarded so far.
+    pub fn discards(&self) -> u64 {
+        self.discards.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
     /// Instances made so far (for tests of the pool).
     pub fn instances_made(&self) -> u64 {
         self.pool.lock().unwrap_or_else(|p| p.into_inner()).made
@@ -882,6 +915,9 @@ impl Fmu {
         match i.sample(self, Some(tau), x, u, w, out) {
             Ok(done) => {
                 self.give_back(i);
+                if !done {
+                    self.note_discard(x);
+                }
                 Ok(done)
             }
             Err(e) => {
@@ -1769,9 +1805,13 @@ impl Simulator for FmuSimulator {
                 &ws[i * nw..(i + 1) * nw],
                 &mut out[i * n..(i + 1) * n],
             );
-            if let Err(e) = r {
-                f.discard(inst);
-                return Err(e.into());
+            match r {
+                Err(e) => {
+                    f.discard(inst);
+                    return Err(e.into());
+                }
+                Ok(false) => f.note_discard(&xs[i * n..(i + 1) * n]),
+                Ok(true) => {}
             }
         }
         f.give_back(inst);
