@@ -383,20 +383,26 @@ impl Grid {
         let mut rest = id;
         for k in 0..d {
             let c = self.n[k] as usize;
-            let i = (rest % c) as f64;
+            (lo[k], hi[k]) = self.cell_interval(k, (rest % c) as u32);
             rest /= c;
-            match self.convention {
-                GridConvention::Tile => {
-                    lo[k] = self.lb[k] + i * self.eta[k];
-                    hi[k] = self.lb[k] + (i + 1.0) * self.eta[k];
-                }
-                GridConvention::Scots => {
-                    lo[k] = self.first[k] + (i - 0.5) * self.eta[k];
-                    hi[k] = self.first[k] + (i + 0.5) * self.eta[k];
-                }
-            }
         }
         Aabb { lo, hi }
+    }
+
+    /// The faces in dimension `k` of the cells whose index there is `i` (what [`Grid::cell_box`]
+    /// gives, coordinate by coordinate).
+    pub fn cell_interval(&self, k: usize, i: u32) -> (f64, f64) {
+        let i = i as f64;
+        match self.convention {
+            GridConvention::Tile => (
+                self.lb[k] + i * self.eta[k],
+                self.lb[k] + (i + 1.0) * self.eta[k],
+            ),
+            GridConvention::Scots => (
+                self.first[k] + (i - 0.5) * self.eta[k],
+                self.first[k] + (i + 0.5) * self.eta[k],
+            ),
+        }
     }
 
     /// Lower edge of the first cell in dimension `k`.

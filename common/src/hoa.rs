@@ -437,6 +437,8 @@ pub fn parse(text: &str) -> Result<Dfa, HoaError> {
     let mut start: Option<(usize, (usize, usize))> = None;
     let mut aps: Option<Vec<String>> = None;
     let mut acceptance: Option<(u32, Acc)> = None;
+    // where `properties:` claims `complete` (checked against the edges below)
+    let mut claims_complete: Option<(usize, usize)> = None;
     match p.next() {
         Tok::Header(h) if h == "HOA" => match p.next() {
             Tok::Ident(v) if v == "v1" => {}
@@ -499,8 +501,19 @@ pub fn parse(text: &str) -> Result<Dfa, HoaError> {
                     let a = p.acc_or()?;
                     acceptance = Some((k, a));
                 }
+                "properties" => {
+                    while matches!(
+                        p.peek(),
+                        Tok::Int(_) | Tok::Str(_) | Tok::Ident(_) | Tok::Sym(_)
+                    ) {
+                        if matches!(p.peek(), Tok::Ident(v) if v == "complete") {
+                            claims_complete = Some(p.here());
+                        }
+                        p.at += 1;
+                    }
+                }
                 _ => {
-                    // acc-name, name, properties, tool, controllable-AP, ...: skipped
+                    // acc-name, name, tool, controllable-AP, ...: skipped
                     while matches!(
                         p.peek(),
                         Tok::Int(_) | Tok::Str(_) | Tok::Ident(_) | Tok::Sym(_)
@@ -611,6 +624,21 @@ pub fn parse(text: &str) -> Result<Dfa, HoaError> {
                 p.at -= 1;
                 return p.err("expected State: or --END--");
             }
+        }
+    }
+    // a file that says it is complete has an edge for every letter from every state
+    if let Some((line, col)) = claims_complete {
+        if let Some(i) = table.iter().position(|e| e.is_none()) {
+            return Err(HoaError {
+                line,
+                col,
+                msg: format!(
+                    "properties: complete, but from state {} letter {} has no edge (remove `complete`, or add the \
+                     edge; without it that letter rejects)",
+                    i / letters,
+                    letter_text((i % letters) as u64, &aps)
+                ),
+            });
         }
     }
     // to ddabs's automaton: state 0 is the start; a letter no edge takes goes to a sink
@@ -893,6 +921,11 @@ State: 0
             (
                 base.replace("Start: 0\n", "Start: 0\nStart: 0\n"),
                 "line 5, column 1: several Start: lines",
+            ),
+            (
+                base.replace("deterministic", "deterministic complete")
+                    .replace("[0&1] 0 {0 1}\n", ""),
+                "line 8, column 66: properties: complete, but from state 0 letter {a b} has no edge",
             ),
             (
                 base.replace("[0&1] 0 {0 1}", "[0&1] 0 {0 1}\n[0] 0"),

@@ -133,6 +133,35 @@ impl Region {
             .collect()
     }
 
+    /// How many cells of `grid` lie wholly inside some box member (as [`Region::cells_inside`]
+    /// decides it, face tolerance included), counted per coordinate without visiting the cells:
+    /// `O(sum of n_k)` per box, whatever the grid's size. `None` when the region has a polytope
+    /// member and no box holds a cell (the count is not known then). Cells inside several boxes
+    /// are counted once per box, so the figure is exact only for disjoint boxes; zero is exact.
+    pub fn cells_inside_boxes(&self, grid: &Grid) -> Option<u64> {
+        let tol = grid.face_tolerance();
+        let mut total = 0u64;
+        let mut polytope = false;
+        for s in &self.shapes {
+            let Shape::Box(b) = s else {
+                polytope = true;
+                continue;
+            };
+            let mut count = 1u64;
+            for k in 0..grid.dim() {
+                let along = (0..grid.n[k])
+                    .filter(|&i| {
+                        let (lo, hi) = grid.cell_interval(k, i);
+                        lo >= b.lo[k] - tol[k] && hi <= b.hi[k] + tol[k]
+                    })
+                    .count() as u64;
+                count = count.saturating_mul(along);
+            }
+            total = total.saturating_add(count);
+        }
+        (total > 0 || !polytope).then_some(total)
+    }
+
     /// Whether the box lies wholly inside one member, a box member's faces widened by `tol`
     /// per coordinate (the rounding of cell faces, [`Grid::face_tolerance`]); polytopes exactly.
     pub fn contains_box_within(&self, b: &Aabb, tol: &[f64]) -> bool {
@@ -154,6 +183,38 @@ impl Region {
 mod tests {
     use super::*;
     use crate::grid::GridConvention;
+
+    /// The count per coordinate against the cells visited one by one, on boxes whose faces lie
+    /// on grid lines (rounding included), between them and outside the grid, for both
+    /// conventions.
+    #[test]
+    fn cells_inside_boxes_counts_what_cells_inside_finds() {
+        for conv in [GridConvention::Tile, GridConvention::Scots] {
+            let g = Grid::new(conv, &[-5.0, 0.0], &[5.0, 3.0], &[0.05, 0.1]).unwrap();
+            let boxes = [
+                ([-1.2, 0.0], [-0.9, 0.9]),
+                ([-1.23, 0.05], [-0.91, 0.88]),
+                ([4.0, 1.0], [9.0, 2.0]),
+                ([6.0, 1.0], [9.0, 2.0]),
+                ([0.0, 0.0], [0.04, 3.0]),
+                ([-5.0, 0.0], [5.0, 3.0]),
+            ];
+            for (lo, hi) in boxes {
+                let r = Region {
+                    shapes: vec![Shape::Box(Aabb {
+                        lo: lo.to_vec(),
+                        hi: hi.to_vec(),
+                    })],
+                };
+                let visited = r.cells_inside(&g).iter().filter(|&&c| c).count() as u64;
+                assert_eq!(
+                    r.cells_inside_boxes(&g),
+                    Some(visited),
+                    "{conv:?} {lo:?}..{hi:?}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn classification_is_sound() {

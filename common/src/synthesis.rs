@@ -286,7 +286,9 @@ labels.a = [{ lo = [-1.2, 0.0], hi = [-0.9, 0.9] }]
 "#;
         let r = Resolved::parse(text).unwrap();
         let g = &r.state_grid;
-        assert!(-5.0 + 82.0 * 0.05 > -0.9, "the rounding this test is about");
+        // the rounding this test is about: the cell face the grid computes lies above -0.9
+        let top = g.cell_box(81 + 100 * 200).hi[0];
+        assert!(top > -0.9 && top - -0.9 < 1e-12, "{top}");
         let ltl = r.spec.ltl.as_ref().unwrap();
         let labels = cell_labels(ltl, g);
         let a = 1u64; // the only proposition

@@ -1656,7 +1656,12 @@ fn an_ltl_controller_with_memory_is_simulated_through_its_automaton() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let pic = std::fs::read_to_string(&svg).unwrap();
-    for name in ["high (", "settle (", "low (", "automaton state 2"] {
+    for name in [
+        "proposition high",
+        "proposition settle",
+        "proposition low",
+        "automaton state 2",
+    ] {
         assert!(pic.contains(name), "{name} not in the plot");
     }
     let o = ddabs(&[
@@ -2030,6 +2035,7 @@ fn an_ltl_controller_of_one_live_state_is_written_as_controller_scs() {
     let text = std::fs::read_to_string(example("dcdc-patrol.toml"))
         .unwrap()
         .replace("G F a & G F b & G !low", "G F a & G !low")
+        .replace("labels.b = [{ lo = [1.35, 5.4], hi = [1.6, 5.9] }]\n", "")
         .replace("eta = [0.005, 0.005]", "eta = [0.01, 0.01]");
     let cfg = d.join("one.toml");
     std::fs::write(&cfg, text).unwrap();

@@ -356,18 +356,14 @@ fn empty_goal(r: &Resolved, grid: &ddabs_common::grid::Grid) -> Option<(String, 
         SpecKind::Safety => ("safe set", "spec.safe"),
         SpecKind::Recurrence | SpecKind::Ltl => return None,
     };
-    let classified = ddabs_common::synthesis::Classified::new(r, grid);
-    let cells = match r.spec.kind {
-        SpecKind::Safety => classified.safe.iter().filter(|&&c| c).count(),
-        _ => classified.target_set().iter().filter(|&&c| c).count(),
-    };
-    if cells > 0 {
-        return None;
-    }
     let set = match r.spec.kind {
         SpecKind::Safety => &r.spec.safe,
         _ => &r.spec.target,
     };
+    // counted per coordinate, not cell by cell: the plan runs before the grid's size is checked
+    if set.cells_inside_boxes(grid) != Some(0) {
+        return None;
+    }
     let ext = grid.extent();
     let outside = set.shapes.iter().all(|s| match s {
         ddabs_common::sets::Shape::Box(b) => {
@@ -819,12 +815,25 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate, system: System) -> Result<P
         verdict.reason = affine_pairwise_reason(&verdict, refining);
     }
     if let Some(why) = empty_goal(r, level_grids.last().unwrap_or(&r.state_grid)) {
-        // before any bias: no grid and no epsilon can help a goal that holds no cell
+        // first: no epsilon and no sample count can help a goal that holds no cell; what the
+        // bias does besides is said after it
+        let reason = if verdict.possible {
+            why.0
+        } else {
+            let old = verdict
+                .reason
+                .trim_start_matches("no controller can come out: ");
+            format!("{}; besides, {old}", why.0)
+        };
+        let mut suggestions = why.1;
+        if !verdict.possible {
+            suggestions.append(&mut verdict.suggestions);
+        }
         verdict = Verdict {
             possible: false,
-            reason: why.0,
-            dominant: Vec::new(),
-            suggestions: why.1,
+            reason,
+            dominant: std::mem::take(&mut verdict.dominant),
+            suggestions,
         };
     }
     let samples_per_pair = match &cover_plan {

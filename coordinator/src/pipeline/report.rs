@@ -230,8 +230,10 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
             hopeless.as_deref().unwrap_or_default()
         ),
         (0, _) => "No controller: no cell wins on this abstraction. This is an honest result, not a failure: \
-                   the growth bounds that hold under the stated guarantee are too wide for the specification on \
-                   this grid."
+                   either the growth bounds that hold under the stated guarantee are too wide for the specification \
+                   on this grid (a finer grid, the covering guarantee or a smaller epsilon may then win), or no \
+                   controller can meet the specification from any cell, which no grid changes (the plan's verdict \
+                   and `summary.json` `diagnostics` say which widths the posts have)."
             .to_string(),
         (w, Some(true)) if initial_in_target && winning_outside == 0 => format!(
             "No controller outside the target: only the {w} target cells win (the specification already holds \

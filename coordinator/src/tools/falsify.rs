@@ -81,8 +81,9 @@ pub struct Report {
     /// Rows whose share exceeds ε significantly: a one-sided binomial test against ε at level
     /// 0.01 / rows checked (Bonferroni). Any such row refutes the bound.
     pub rows_refuting: u64,
-    /// ε of the run.
-    pub epsilon: f64,
+    /// ε of the run (scenario runs; `null` under the covering guarantee, where it does not
+    /// apply and every fresh sample outside its bound refutes it).
+    pub epsilon: Option<f64>,
 }
 
 fn unit(seed: u64, a: u64, b: u64, c: u64, j: u64) -> f64 {
@@ -137,7 +138,8 @@ pub fn falsify(
     } else {
         1.0
     };
-    rep.epsilon = r.config.growth.epsilon;
+    let cover = r.config.growth.guarantee == ddabs_common::config::Guarantee::Cover;
+    rep.epsilon = (!cover).then_some(r.config.growth.epsilon);
     if gammas.len() == f.input_grid.len() && fresh > 0 {
         let check = Fresh {
             gammas: &gammas,
@@ -210,7 +212,7 @@ fn closed_loops(
         rows_above_epsilon: 0,
         non_finite_successors: 0,
         rows_refuting: 0,
-        epsilon: 0.0,
+        epsilon: None,
     };
     let ltl = r.spec.ltl.as_ref();
     // a recurrence game with several targets: one mode per target, advanced after a step from
@@ -437,13 +439,18 @@ fn fresh_check(
     } else {
         all.iter().sum::<f64>() / all.len() as f64
     };
-    rep.rows_above_epsilon = all.iter().filter(|s| **s > rep.epsilon).count() as u64;
+    let Some(eps) = rep.epsilon else {
+        // the covering guarantee has no epsilon: every sample outside its bound refutes it
+        rep.rows_refuting = all.iter().filter(|s| **s > 0.0).count() as u64;
+        return Ok(());
+    };
+    rep.rows_above_epsilon = all.iter().filter(|s| **s > eps).count() as u64;
     let level = (0.01 / all.len().max(1) as f64).ln();
     rep.rows_refuting = all
         .iter()
         .filter(|s| {
             let k = (**s * fresh as f64).round() as u64;
-            **s > rep.epsilon && log_upper_tail(fresh, rep.epsilon, k) < level
+            **s > eps && log_upper_tail(fresh, eps, k) < level
         })
         .count() as u64;
     Ok(())
@@ -526,18 +533,30 @@ impl Report {
             ));
         }
         if self.pairs_checked > 0 {
-            s.push_str(&format!(
-                "fresh samples: {} pairs x {} samples; share violating the bound without gamma: max {:.4}, mean {:.5}, \
-                 rows above epsilon = {}: {} (significantly above, refuting the bound: {}); non-finite successors: {}\n",
-                self.pairs_checked,
-                self.fresh_samples,
-                self.max_violation_share,
-                self.mean_violation_share,
-                self.epsilon,
-                self.rows_above_epsilon,
-                self.rows_refuting,
-                self.non_finite_successors
-            ));
+            match self.epsilon {
+                Some(eps) => s.push_str(&format!(
+                    "fresh samples: {} pairs x {} samples; share violating the bound without gamma: max {:.4}, mean \
+                     {:.5}, rows above epsilon = {eps}: {} (significantly above, refuting the bound: {}); non-finite \
+                     successors: {}\n",
+                    self.pairs_checked,
+                    self.fresh_samples,
+                    self.max_violation_share,
+                    self.mean_violation_share,
+                    self.rows_above_epsilon,
+                    self.rows_refuting,
+                    self.non_finite_successors
+                )),
+                None => s.push_str(&format!(
+                    "fresh samples: {} pairs x {} samples against bounds that hold at every point (covering guarantee: \
+                     no epsilon); rows with a sample outside, each refuting its bound: {}; largest share outside {:.4}; \
+                     non-finite successors: {}\n",
+                    self.pairs_checked,
+                    self.fresh_samples,
+                    self.rows_refuting,
+                    self.max_violation_share,
+                    self.non_finite_successors
+                )),
+            }
         }
         s
     }
