@@ -497,6 +497,55 @@ mod tests {
     use super::*;
 
     #[test]
+    fn endpoints_are_checked_with_a_plain_answer() {
+        for ok in [
+            "tcp/127.0.0.1:7447",
+            "tls/router.example:7447",
+            "quic/[::1]:7447",
+            "tcp/0.0.0.0:7447#iface=lo",
+        ] {
+            assert_eq!(check_endpoint(ok), Ok(()), "{ok}");
+        }
+        for bad in [
+            "127.0.0.1:7447",
+            "udp/127.0.0.1:7447",
+            "tcp/127.0.0.1",
+            "tcp/:7447",
+            "tcp/host:port",
+        ] {
+            let e = check_endpoint(bad).unwrap_err();
+            assert!(e.contains("PROTOCOL/HOST:PORT"), "{bad}: {e}");
+        }
+        let opts = BusOptions {
+            connect: vec!["127.0.0.1:7447".into()],
+            ..Default::default()
+        };
+        let e = config(&opts).unwrap_err().to_string();
+        assert!(
+            e.contains("--connect 127.0.0.1:7447") && !e.contains("Json5"),
+            "{e}"
+        );
+        // no endpoint at all: what to give, not Zenoh's scouting message
+        let e = config(&BusOptions::default()).unwrap_err().to_string();
+        assert!(e.contains("give --connect tcp/HOST:PORT"), "{e}");
+    }
+
+    #[test]
+    fn zenoh_messages_lose_their_source_locations() {
+        let raw = "No peer specified and multicast scouting deactivated! at /root/.cargo/registry/src/index.crates.io-1949cf8c6b5b557f/zenoh-1.10.2/src/net/runtime/orchestrator.rs:241.";
+        assert_eq!(
+            clean(raw),
+            "No peer specified and multicast scouting deactivated!"
+        );
+        let nested = "Json5Err(Message { msg: \"bad at /x/y/endpoint.rs:615.\", location: None }) at /a/b/config.rs:86.";
+        assert_eq!(
+            clean(nested),
+            "Json5Err(Message { msg: \"bad\", location: None })"
+        );
+        assert_eq!(clean("nothing to cut at all"), "nothing to cut at all");
+    }
+
+    #[test]
     fn configuration_files_that_ddabs_cannot_enforce_are_refused() {
         assert_eq!(check_file("{}").unwrap(), FileSettings::default());
         let e = check_file(r#"{ mode: "peer" }"#).unwrap_err();

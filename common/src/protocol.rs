@@ -215,6 +215,10 @@ pub mod keys {
             super::PROTOCOL_VERSION
         )
     }
+    /// A worker's queryable for its recording files of a run (`run` may be `*`).
+    pub fn files(run: &str, worker: &str) -> String {
+        format!("{ROOT}/{run}/files/{worker}")
+    }
     /// Checks that an id or model name is a single safe key chunk.
     pub fn valid_chunk(s: &str) -> bool {
         !s.is_empty()
@@ -1091,6 +1095,122 @@ mod tests {
             let _ = decode::<TaskResult>(&bytes, "coordinator", "worker");
             let _ = decode::<RunParams>(&bytes, "worker", "coordinator");
             let _ = decode::<SimRequest>(&bytes, "simulator", "worker");
+        }
+    }
+}
+
+/// The most bytes one [`FileRequest::Chunk`] asks for.
+pub const MAX_FILE_CHUNK: u32 = 4 << 20;
+
+/// The most files one [`FileReply::List`] names.
+pub const MAX_FILES: usize = 10_000;
+
+/// Coordinator (or `ddabs recording gather`) -> worker (`ddabs/<run>/files/<worker>`): the
+/// worker's recording files of the run, so that every sample ends up in the run's folder.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum FileRequest {
+    /// The files this worker recorded for the run, with their sizes and SHA-256; `close`: the
+    /// run is over, so the worker first finishes (closes) its file of the run.
+    List {
+        /// Finish the run's file first.
+        close: bool,
+    },
+    /// `len` bytes of file `name` (a name of the list) from `offset`.
+    Chunk {
+        /// The file's name.
+        name: String,
+        /// Where the chunk starts.
+        offset: u64,
+        /// Bytes asked for, at most [`MAX_FILE_CHUNK`].
+        len: u32,
+    },
+}
+
+/// One recording file a worker holds.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FileEntry {
+    /// The file's name in the worker's folder of the run (`<worker id>.mcap`, ...).
+    pub name: String,
+    /// Its size in bytes.
+    pub size: u64,
+    /// SHA-256 of its bytes, 64 lowercase hex digits.
+    pub sha256: String,
+}
+
+/// Worker -> coordinator: the answer to a [`FileRequest`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum FileReply {
+    /// The worker's files of the run and the folder they are in (for messages).
+    List {
+        /// The folder on the worker's machine.
+        folder: String,
+        /// The files.
+        files: Vec<FileEntry>,
+    },
+    /// The bytes asked for (fewer at the end of the file).
+    Chunk(Vec<u8>),
+    /// Refused, with the reason.
+    Error(String),
+}
+
+/// Whether `name` is a recording file's plain name: a safe key chunk ending in `.mcap`.
+pub fn valid_file_name(name: &str) -> bool {
+    keys::valid_chunk(name) && name.ends_with(".mcap") && !name.starts_with('.')
+}
+
+impl Validate for FileRequest {
+    fn validate(&self) -> Result<(), String> {
+        match self {
+            FileRequest::List { .. } => Ok(()),
+            FileRequest::Chunk { name, len, offset } => {
+                if !valid_file_name(name) {
+                    return Err(format!("{name:?} is not a recording file's name"));
+                }
+                if *len == 0 || *len > MAX_FILE_CHUNK {
+                    return Err(format!("a chunk of {len} bytes (1 to {MAX_FILE_CHUNK})"));
+                }
+                offset
+                    .checked_add(*len as u64)
+                    .map(|_| ())
+                    .ok_or_else(|| "offset + len overflows".to_string())
+            }
+        }
+    }
+}
+
+impl Validate for FileReply {
+    fn validate(&self) -> Result<(), String> {
+        match self {
+            FileReply::List { files, folder } => {
+                if files.len() > MAX_FILES {
+                    return Err(format!("{} files (at most {MAX_FILES})", files.len()));
+                }
+                if folder.len() > 4096 {
+                    return Err("a folder name above 4096 bytes".into());
+                }
+                for f in files {
+                    if !valid_file_name(&f.name) {
+                        return Err(format!("{:?} is not a recording file's name", f.name));
+                    }
+                    if f.sha256.len() != 64
+                        || !f
+                            .sha256
+                            .bytes()
+                            .all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
+                    {
+                        return Err(format!(
+                            "{}: {:?} is not a SHA-256 in hex",
+                            f.name, f.sha256
+                        ));
+                    }
+                }
+                Ok(())
+            }
+            FileReply::Chunk(b) if b.len() > MAX_FILE_CHUNK as usize => Err(format!(
+                "a chunk of {} bytes (at most {MAX_FILE_CHUNK})",
+                b.len()
+            )),
+            FileReply::Chunk(_) | FileReply::Error(_) => Ok(()),
         }
     }
 }

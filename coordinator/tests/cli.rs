@@ -2084,3 +2084,88 @@ fn an_ltl_controller_of_one_live_state_is_written_as_controller_scs() {
     assert!(!mode.is_empty());
     assert_eq!(listed, mode);
 }
+
+/// Diagnoses point the right way: a target outside X is "the target holds no cell", not advice
+/// on epsilon; one narrower than a cell says so; an initial state outside X is named as outside
+/// X, not as a losing cell.
+#[test]
+fn a_target_or_initial_state_outside_x_is_diagnosed_as_such() {
+    let d = tmp("outside-x");
+    let base = std::fs::read_to_string(example("dcdc-quick.toml")).unwrap();
+    let plan = |name: &str, text: String| {
+        let cfg = d.join(name);
+        std::fs::write(&cfg, text).unwrap();
+        let o = ddabs(&["plan", cfg.to_str().unwrap(), "--json"]);
+        assert!(o.status.success(), "{name}: {}", stderr(&o));
+        let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+        (cfg, v)
+    };
+    let (cfg, v) = plan(
+        "far.toml",
+        base.replace(
+            "target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]",
+            "target = [{ lo = [3.0, 7.0], hi = [3.5, 7.5] }]",
+        ),
+    );
+    assert_eq!(v["verdict"]["possible"], false, "{}", v["verdict"]);
+    let reason = v["verdict"]["reason"].as_str().unwrap();
+    assert!(
+        reason.contains("lies outside the state space X"),
+        "{reason}"
+    );
+    let advice = v["verdict"]["suggestions"].to_string();
+    assert!(
+        !advice.contains("epsilon") && advice.contains("inside X"),
+        "{advice}"
+    );
+    // the run stops before sampling with that reason
+    let out = d.join("far-run");
+    run_in_process(cfg.to_str().unwrap(), &out);
+    let s = common::summary(&out);
+    assert!(
+        s["result"]
+            .as_str()
+            .unwrap()
+            .contains("lies outside the state space X"),
+        "{}",
+        s["result"]
+    );
+    // narrower than a cell (cells are 0.05 wide)
+    let (_, v) = plan(
+        "narrow.toml",
+        base.replace(
+            "target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]",
+            "target = [{ lo = [1.11, 5.41], hi = [1.13, 5.43] }]",
+        ),
+    );
+    assert_eq!(v["verdict"]["possible"], false);
+    assert!(
+        v["verdict"]["reason"]
+            .as_str()
+            .unwrap()
+            .contains("holds no whole cell"),
+        "{}",
+        v["verdict"]
+    );
+    // an initial state outside X, on a run that wins (Van der Pol)
+    let vdp = std::fs::read_to_string(example("vanderpol-quick.toml")).unwrap();
+    let moved = vdp.replace("initial = [2.0, 0.0]", "initial = [5.0, 0.0]");
+    assert_ne!(moved, vdp);
+    let (cfg, v) = plan("init.toml", moved);
+    assert!(
+        v["warnings"]
+            .to_string()
+            .contains("lies outside the state space X"),
+        "{}",
+        v["warnings"]
+    );
+    let out = d.join("init-run");
+    run_in_process(cfg.to_str().unwrap(), &out);
+    let s = common::summary(&out);
+    let result = s["result"].as_str().unwrap();
+    assert!(
+        result.contains("the initial state [5.0, 0.0] lies outside the state space X"),
+        "{result}"
+    );
+    assert_eq!(s["initial_state_winning"], false);
+}

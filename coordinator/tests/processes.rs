@@ -2381,3 +2381,133 @@ fn an_fmu_simulator_removes_its_unpacked_folder_on_sigterm_and_sighup() {
         );
     }
 }
+
+/// Distributed recordings end up in one place: a coordinator, a simulator and two workers with
+/// their own record folders, all attached to a router; when the run ends the coordinator brings
+/// both workers' files into `DIR/recording` (SHA-256 checked, listed in the manifest), and the
+/// folder replays to the run's outputs byte for byte. Files lost from it are brought back by
+/// `ddabs recording gather` while the workers run; a worker that is gone is named.
+#[test]
+fn a_distributed_runs_recording_is_gathered_in_one_place_and_replays_identically() {
+    let _turn = serial();
+    let d = tmp("gather");
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let _router = spawn(&["router", "--listen", &ep]);
+    let out = d.join("out");
+    let cfg = example("dcdc-quick.toml");
+    let mut coord = spawn(&[
+        "coordinator",
+        &cfg,
+        "--connect",
+        &ep,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
+    let (w1, w2) = (d.join("w1"), d.join("w2"));
+    let mut workers: Vec<Proc> = [&w1, &w2]
+        .iter()
+        .map(|w| {
+            spawn(&[
+                "worker",
+                "--connect",
+                &ep,
+                "--threads",
+                "1",
+                "--record-dir",
+                w.to_str().unwrap(),
+            ])
+        })
+        .collect();
+    let o = wait(&mut coord, Duration::from_secs(300));
+    assert_ok(&o, "coordinator");
+    let rec = out.join("recording");
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rec.join("manifest.json")).unwrap()).unwrap();
+    let run = manifest["run"].as_str().unwrap().to_string();
+    let took_part = manifest["workers"].as_object().unwrap().len();
+    let mcaps = |dir: &Path| -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(dir)
+            .map(|es| {
+                es.flatten()
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .filter(|n| n.ends_with(".mcap"))
+                    .collect()
+            })
+            .unwrap_or_default();
+        v.sort();
+        v
+    };
+    let here = mcaps(&rec);
+    assert_eq!(
+        here.len(),
+        took_part,
+        "one file per worker that took part: {here:?}"
+    );
+    let mut theirs: Vec<String> = [&w1, &w2]
+        .iter()
+        .flat_map(|w| mcaps(&w.join(&run)))
+        .collect();
+    theirs.sort();
+    assert_eq!(here, theirs, "the workers' files, by name");
+    let replay = |to: &Path| {
+        let o = ddabs_output(&[
+            "replay",
+            rec.to_str().unwrap(),
+            "--out",
+            to.to_str().unwrap(),
+        ]);
+        assert_eq!(o.0, Some(0), "replay: {}", o.2);
+    };
+    let first = d.join("replay");
+    replay(&first);
+    for f in ["controller.scs", "abstraction.bin"] {
+        assert_eq!(
+            std::fs::read(out.join(f)).unwrap(),
+            std::fs::read(first.join(f)).unwrap(),
+            "{f}"
+        );
+    }
+    // lost from the folder: recording info names the workers and the command; gather fetches
+    for f in &here {
+        std::fs::remove_file(rec.join(f)).unwrap();
+    }
+    let info = ddabs_output(&["recording", "info", rec.to_str().unwrap()]);
+    assert_eq!(info.0, Some(1));
+    assert!(info.1.contains("ddabs recording gather"), "{}", info.1);
+    let g = ddabs_output(&[
+        "recording",
+        "gather",
+        &run,
+        rec.to_str().unwrap(),
+        "--connect",
+        &ep,
+    ]);
+    assert_eq!(g.0, Some(0), "gather: {}\n{}", g.1, g.2);
+    assert_eq!(mcaps(&rec), here);
+    let second = d.join("replay2");
+    replay(&second);
+    assert_eq!(
+        std::fs::read(out.join("abstraction.bin")).unwrap(),
+        std::fs::read(second.join("abstraction.bin")).unwrap()
+    );
+    // a worker that is gone is named, with where its files are
+    // (one that took part: under load one worker may have done every task)
+    let k = [&w1, &w2]
+        .iter()
+        .position(|w| !mcaps(&w.join(&run)).is_empty())
+        .unwrap();
+    let its = mcaps(&[&w1, &w2][k].join(&run));
+    drop(workers.remove(k));
+    std::fs::remove_file(rec.join(&its[0])).unwrap();
+    let g = ddabs_output(&[
+        "recording",
+        "gather",
+        &run,
+        rec.to_str().unwrap(),
+        "--connect",
+        &ep,
+    ]);
+    assert_eq!(g.0, Some(1), "{}\n{}", g.1, g.2);
+    assert!(g.2.contains("no answer") && g.2.contains(&run), "{}", g.2);
+}

@@ -546,6 +546,11 @@ pub struct Manifest {
     /// recordings made before they existed, and while a run is under way).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub digest: Option<Digest>,
+    /// The workers that did the run's tasks, with their task counts (a bus run): each records
+    /// its samples in `<its --record-dir>/<run id>/` on its own machine, so `recording info` can
+    /// name the ones whose files are not in the folder.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub workers: BTreeMap<String, u64>,
 }
 
 /// SHA-256 digests of a recording: they catch accidents and edits (a changed seed or

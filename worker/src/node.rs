@@ -332,6 +332,44 @@ pub async fn run_worker(
         gave_up: std::sync::Mutex::new(None),
         wake: tokio::sync::Notify::new(),
     });
+    // the recording files of a run, for its coordinator (or `ddabs recording gather`) to bring
+    // into the run's folder
+    let files = session
+        .declare_queryable(keys::files("*", &shared.id))
+        .await
+        .map_err(|e| BusError::Zenoh(e.to_string()))?;
+    let file_server = {
+        let sh = shared.clone();
+        tokio::spawn(async move {
+            while let Ok(q) = files.recv_async().await {
+                let bytes = q
+                    .payload()
+                    .map(|p| p.to_bytes().into_owned())
+                    .unwrap_or_default();
+                // ddabs/<run>/files/<worker>
+                let run = q
+                    .key_expr()
+                    .as_str()
+                    .split('/')
+                    .nth(1)
+                    .unwrap_or("")
+                    .to_string();
+                let reply =
+                    match protocol::decode::<protocol::FileRequest>(&bytes, "worker", "gatherer") {
+                        Ok(req) => {
+                            let sh = sh.clone();
+                            tokio::task::spawn_blocking(move || serve_files(&sh, &run, req))
+                                .await
+                                .unwrap_or_else(|e| protocol::FileReply::Error(e.to_string()))
+                        }
+                        Err(e) => protocol::FileReply::Error(e.to_string()),
+                    };
+                let _ = q
+                    .reply(q.key_expr().clone(), protocol::encode(&reply))
+                    .await;
+            }
+        })
+    };
     let coordinators = session
         .liveliness()
         .declare_subscriber(format!("{}/live/coordinator/*", keys::ROOT))
@@ -360,6 +398,7 @@ pub async fn run_worker(
         e = watch_waiting(&shared) => Some(e),
     };
     waker.abort();
+    file_server.abort();
     shared.finish_all_recordings();
     tracing::info!(
         id = shared.id,
@@ -369,6 +408,93 @@ pub async fn run_worker(
     match why {
         Some(e) => Err(e),
         None => Ok(()),
+    }
+}
+
+/// The answer to a [`protocol::FileRequest`] for `run`: this worker's own files of the run
+/// (named after its id) in its folder of the run, nothing else of the folder or outside it.
+fn serve_files(sh: &Shared, run: &str, req: protocol::FileRequest) -> protocol::FileReply {
+    use protocol::{FileEntry, FileReply, FileRequest};
+    if !keys::valid_chunk(run) {
+        return FileReply::Error(format!("{run:?} is not a run id"));
+    }
+    // the folder the run's coordinator named is the run id (docs/recording.md)
+    let dir = match &sh.opts.record {
+        RecordTarget::Exact(p) => p.clone(),
+        RecordTarget::Under(root) if root.join(run).is_dir() => match sh.opts.record.folder(run) {
+            Ok(d) => d,
+            Err(e) => return FileReply::Error(e),
+        },
+        RecordTarget::Under(root) => {
+            return FileReply::List {
+                folder: root.join(run).display().to_string(),
+                files: Vec::new(),
+            }
+        }
+    };
+    let own = |name: &str| {
+        protocol::valid_file_name(name)
+            && name
+                .strip_prefix(sh.id.as_str())
+                .is_some_and(|r| r == ".mcap" || r.starts_with('-'))
+    };
+    match req {
+        FileRequest::List { close } => {
+            if close {
+                sh.finish_recording(run);
+            }
+            let mut files = Vec::new();
+            let entries = match std::fs::read_dir(&dir) {
+                Ok(e) => e,
+                Err(_) => {
+                    return FileReply::List {
+                        folder: dir.display().to_string(),
+                        files,
+                    }
+                }
+            };
+            for e in entries.flatten() {
+                let name = e.file_name().to_string_lossy().into_owned();
+                if !own(&name) || !e.file_type().is_ok_and(|t| t.is_file()) {
+                    continue;
+                }
+                let path = e.path();
+                let size = match std::fs::metadata(&path) {
+                    Ok(m) => m.len(),
+                    Err(err) => return FileReply::Error(format!("{}: {err}", path.display())),
+                };
+                match ddabs_recordings::file_digest(&path) {
+                    Ok(sha256) => files.push(FileEntry { name, size, sha256 }),
+                    Err(err) => return FileReply::Error(err.to_string()),
+                }
+                if files.len() >= protocol::MAX_FILES {
+                    break;
+                }
+            }
+            files.sort_by(|a, b| a.name.cmp(&b.name));
+            FileReply::List {
+                folder: dir.display().to_string(),
+                files,
+            }
+        }
+        FileRequest::Chunk { name, offset, len } => {
+            if !own(&name) {
+                return FileReply::Error(format!("{name:?} is not a file of this worker"));
+            }
+            use std::io::{Read, Seek};
+            let path = dir.join(&name);
+            let read = || -> std::io::Result<Vec<u8>> {
+                let mut f = std::fs::File::open(&path)?;
+                f.seek(std::io::SeekFrom::Start(offset))?;
+                let mut buf = Vec::with_capacity(len as usize);
+                f.take(len as u64).read_to_end(&mut buf)?;
+                Ok(buf)
+            };
+            match read() {
+                Ok(b) => FileReply::Chunk(b),
+                Err(e) => FileReply::Error(format!("{}: {e}", path.display())),
+            }
+        }
     }
 }
 

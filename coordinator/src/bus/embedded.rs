@@ -438,6 +438,7 @@ pub fn run_on_bus(
         exec.coord.finish_journal()?;
     }
     let BusExecutor { coord, .. } = exec;
+    let session = coord.session();
     rt.block_on(coord.finish());
     let _ = stop_tx.send(true);
     rt.block_on(async {
@@ -445,6 +446,36 @@ pub fn run_on_bus(
             let _ = tokio::time::timeout(Duration::from_secs(5), h).await;
         }
     });
+    // every sample in one place: the files of the workers that recorded elsewhere
+    if let (Ok(o), Some(spec)) = (&out, &opts.record) {
+        let dir = std::path::Path::new(&spec.dir);
+        match rt.block_on(super::gather::gather(
+            &session,
+            &run,
+            &o.summary.workers,
+            dir,
+            true,
+        )) {
+            Ok(g) => {
+                if !g.fetched.is_empty() {
+                    tracing::info!(
+                        files = g.fetched.len(),
+                        "recording files of the workers brought into {}",
+                        dir.display()
+                    );
+                }
+                for (w, why) in &g.missing {
+                    tracing::warn!(
+                        "the recording files of worker {w} are not in {}: {why}; `ddabs recording gather --connect \
+                         ENDPOINT {run} {}` fetches them while the worker runs",
+                        dir.display(),
+                        dir.display()
+                    );
+                }
+            }
+            Err(e) => tracing::warn!("gathering the workers' recording files: {e:#}"),
+        }
+    }
     drop(rt);
     let out = out?;
     write_manifest(r, opts, &run, Some(&out))?;

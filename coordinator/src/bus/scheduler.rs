@@ -940,6 +940,11 @@ impl BusCoordinator {
         Ok(simulations)
     }
 
+    /// The coordinator's Zenoh session (for what comes after the run: gathering recordings).
+    pub fn session(&self) -> zenoh::Session {
+        self.session.clone()
+    }
+
     /// Tells workers the run is over and withdraws from the bus.
     pub async fn finish(self) {
         lock(&self.state).finished = true;

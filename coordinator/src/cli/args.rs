@@ -450,6 +450,18 @@ pub enum RecordingCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Bring the recording files of a finished bus run from its workers into the run's
+    /// recording folder (each file's SHA-256 checked), and list them in its manifest; for
+    /// workers that were not reachable when the run ended.
+    Gather {
+        /// The run id (`manifest.json` `run`).
+        run: String,
+        /// The run's recording folder (`DIR/recording`).
+        dir: PathBuf,
+        /// How to reach the workers.
+        #[command(flatten)]
+        bus: BusArgs,
+    },
 }
 
 /// How a role joins the bus.

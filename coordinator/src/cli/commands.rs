@@ -404,9 +404,10 @@ fn falsify(a: FalsifyArgs) -> Result<()> {
 
 /// `ddabs recording`.
 fn recording(a: RecordingArgs) -> Result<()> {
-    let RecordingArgs {
-        command: RecordingCommand::Info { path, json },
-    } = a;
+    let (path, json) = match a.command {
+        RecordingCommand::Info { path, json } => (path, json),
+        RecordingCommand::Gather { run, dir, bus } => return gather(&run, &dir, &bus),
+    };
     let info = ddabs_coordinator::pipeline::replay::info(&path)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&info)?);
@@ -421,6 +422,86 @@ fn recording(a: RecordingArgs) -> Result<()> {
             info.reason.as_deref().unwrap_or("see the report above")
         );
     }
+    Ok(())
+}
+
+/// `ddabs recording gather RUN DIR --connect E`.
+fn gather(run: &str, dir: &std::path::Path, bus: &BusArgs) -> Result<()> {
+    let mut m = ddabs_recordings::Manifest::read(dir).with_context(|| {
+        format!(
+            "{} is not a recording folder with a manifest",
+            dir.display()
+        )
+    })?;
+    if m.run != run {
+        bail!(
+            "{} is the recording of run {}, not {run}",
+            dir.display(),
+            m.run
+        );
+    }
+    if m.workers.is_empty() {
+        bail!(
+            "the manifest of {} names no workers (a run in one process, or made before ddabs recorded them): \
+             nothing to gather",
+            dir.display()
+        );
+    }
+    if !bus.on_bus() {
+        bail!("give --connect ENDPOINT: the router (or a listening coordinator) the run's workers are connected to");
+    }
+    let mut opts = bus.options();
+    // a command, not a server: it does not wait for ever
+    opts.connect_timeout = opts
+        .connect_timeout
+        .or(Some(std::time::Duration::from_secs(30)));
+    let rt = runtime()?;
+    let g = rt.block_on(async {
+        let session = ddabs_bus::open(&opts).await?;
+        // a run under way is not over: its workers' files are still being written
+        let live = session
+            .liveliness()
+            .get(ddabs_common::protocol::keys::live_coordinator(run))
+            .timeout(std::time::Duration::from_secs(2))
+            .await
+            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        if live.recv_async().await.is_ok() {
+            bail!("run {run} is still under way: its coordinator brings the files in when it ends");
+        }
+        ddabs_coordinator::bus::gather::gather(&session, run, &m.workers, dir, true).await
+    })?;
+    for f in &g.fetched {
+        println!("fetched {f}");
+    }
+    for f in &g.present {
+        println!("already here: {f}");
+    }
+    // the manifest lists every file of the folder, with its digest
+    let files: Vec<String> = ddabs_recordings::files(dir)?
+        .iter()
+        .filter_map(|p| p.file_name().map(|f| f.to_string_lossy().into_owned()))
+        .collect();
+    if m.complete {
+        m.digest = Some(ddabs_recordings::Digest::of(
+            &m.config, m.seed, dir, &files,
+        )?);
+    }
+    m.files = files;
+    m.write(dir)?;
+    for (w, why) in &g.missing {
+        eprintln!("worker {w}: {why}");
+    }
+    if !g.missing.is_empty() {
+        bail!(
+            "the files of {} worker{} could not be gathered (above)",
+            g.missing.len(),
+            if g.missing.len() == 1 { "" } else { "s" }
+        );
+    }
+    println!(
+        "{} now holds the files of every worker of run {run}",
+        dir.display()
+    );
     Ok(())
 }
 

@@ -341,6 +341,38 @@ pub struct Info {
     pub reason: Option<String>,
 }
 
+/// Where the missing samples are: the workers of the manifest none of whose files (named after
+/// the worker, `<id>.mcap` or `<id>-<k>.mcap`) is in the folder.
+fn elsewhere(m: &Manifest, files: &[PathBuf]) -> String {
+    let here: Vec<String> = files
+        .iter()
+        .filter_map(|f| f.file_stem().map(|s| s.to_string_lossy().into_owned()))
+        .collect();
+    let away: Vec<String> = m
+        .workers
+        .iter()
+        .filter(|(id, _)| {
+            !here.iter().any(|h| {
+                h == *id
+                    || h.strip_prefix(id.as_str())
+                        .is_some_and(|r| r.starts_with('-'))
+            })
+        })
+        .map(|(id, tasks)| format!("{id} ({tasks} tasks)"))
+        .collect();
+    if away.is_empty() {
+        return String::new();
+    }
+    format!(
+        "; the files of {} are not in this folder: each worker writes its samples in `<its --record-dir, default \
+         ddabs-recordings>/{}/` on its own machine; `ddabs recording gather {} FOLDER --connect ENDPOINT` brings \
+         them here while the workers run (or copy those .mcap files here)",
+        away.join(", "),
+        m.run,
+        m.run
+    )
+}
+
 /// Inspects a recording folder or one MCAP file.
 pub fn info(path: &Path) -> Result<Info> {
     let (dir, files) = if path.is_dir() {
@@ -396,10 +428,19 @@ pub fn info(path: &Path) -> Result<Info> {
             Some("recorded with --record bounds: no samples".into()),
         ),
         (Some(m), _) if !m.complete => (false, Some("the run did not complete".into())),
-        (Some(_), _) if digest_error.is_some() => (false, digest_error.clone()),
-        (Some(_), Some(e)) if (pairs.len() as u64) < e => (
+        (Some(m), _) if digest_error.is_some() => (
             false,
-            Some(format!("samples of {} of {e} pairs", pairs.len())),
+            digest_error
+                .clone()
+                .map(|e| format!("{e}{}", elsewhere(m, &files))),
+        ),
+        (Some(m), Some(e)) if (pairs.len() as u64) < e => (
+            false,
+            Some(format!(
+                "samples of {} of {e} pairs{}",
+                pairs.len(),
+                elsewhere(m, &files)
+            )),
         ),
         (Some(_), None) => (false, Some("the manifest has no plan".into())),
         _ => (true, None),

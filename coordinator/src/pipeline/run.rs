@@ -247,6 +247,7 @@ pub fn write_manifest(
         },
         files,
         complete: out.is_some(),
+        workers: out.map(|o| o.summary.workers.clone()).unwrap_or_default(),
     };
     m.write(dir)?;
     Ok(())
