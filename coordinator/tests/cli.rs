@@ -1029,6 +1029,16 @@ fn data_driven_winning_domains_lie_inside_the_exact_one() {
     );
     let o = ddabs(&["compare", exact.to_str().unwrap(), cover.to_str().unwrap()]);
     assert!(stdout(&o).contains("row \\ col"), "{}", stdout(&o));
+    assert_eq!(c["runs"][0]["name"], "exact");
+    // two runs of one method are told apart by their folders
+    let cover2 = run(&example("dcdc-cover.toml"), "cover-again");
+    let o = ddabs(&["compare", cover.to_str().unwrap(), cover2.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let table = stdout(&o);
+    assert!(
+        table.contains("[0] cover ") && table.contains("[1] cover-again"),
+        "{table}"
+    );
     // runs on other grids are not compared
     let quick = run(&example("dcdc-cover-quick.toml"), "quick");
     let o = ddabs(&["compare", exact.to_str().unwrap(), quick.to_str().unwrap()]);
@@ -2168,4 +2178,38 @@ fn a_target_or_initial_state_outside_x_is_diagnosed_as_such() {
         "{result}"
     );
     assert_eq!(s["initial_state_winning"], false);
+}
+
+/// Negative numbers are values, not flags: `--from -1.0,-2.5` and `--hold-input -1` reach the
+/// command (here a state outside X, which the closed loop reports), and `--seed -1` is refused
+/// with what a seed is instead of clap's "unexpected argument".
+#[test]
+fn negative_numbers_are_read_as_values() {
+    let d = tmp("negative");
+    let out = d.join("vdp");
+    run_in_process(&example("vanderpol-quick.toml"), &out);
+    let o = ddabs(&[
+        "simulate",
+        out.to_str().unwrap(),
+        "--from",
+        "-1.0,-2.5",
+        "--steps",
+        "5",
+        "--out",
+        d.join("t.csv").to_str().unwrap(),
+    ]);
+    assert_ne!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        !stderr(&o).contains("unexpected argument"),
+        "{}",
+        stderr(&o)
+    );
+    let csv = std::fs::read_to_string(d.join("t.csv")).unwrap();
+    assert!(
+        csv.lines().nth(1).unwrap().starts_with("0,0,-1,-2.5"),
+        "{csv}"
+    );
+    let o = ddabs(&["run", &example("vanderpol-quick.toml"), "--seed", "-1"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("is not a seed"), "{}", stderr(&o));
 }

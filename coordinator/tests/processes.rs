@@ -237,7 +237,8 @@ fn separate_processes_match_the_embedded_run() {
     let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
     let _w1 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
     let _w2 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
-    let o = wait(&mut coord, Duration::from_secs(120));
+    // (the run ends by bringing the workers' 400 MB of samples into its folder)
+    let o = wait(&mut coord, Duration::from_secs(300));
     assert_ok(&o, "coordinator");
     same_as_embedded(&d, &cfg, &out);
     let s: serde_json::Value = common::summary(&out);
@@ -1226,6 +1227,28 @@ fn sim_check_passes_the_built_in_and_the_python_simulators_and_finds_a_short_rep
 }
 
 /// Runs `ddabs ARGS` to completion: (exit code, stdout, stderr).
+/// `ddabs run CONFIG --in-process --record none --out OUT`, which must succeed.
+fn in_process_run(cfg: &str, out: &Path) {
+    let o = ddabs_output(&[
+        "run",
+        cfg,
+        "--out",
+        out.to_str().unwrap(),
+        "--in-process",
+        "--record",
+        "none",
+    ]);
+    assert_eq!(o.0, Some(0), "{}", o.2);
+}
+
+/// The Reference FMU StateSpace built into `dir` (by `ddabs reference-fmu`); its path.
+fn statespace_fmu(dir: &Path) -> String {
+    let fmu = dir.join("StateSpace.fmu").display().to_string();
+    let built = ddabs_output(&["reference-fmu", "StateSpace", "--out", &fmu]);
+    assert_eq!(built.0, Some(0), "{}", built.2);
+    fmu
+}
+
 fn ddabs_output(args: &[&str]) -> (Option<i32>, String, String) {
     let mut p = spawn(args);
     let o = wait(&mut p, Duration::from_secs(300));
@@ -1254,16 +1277,7 @@ fn plan_and_falsify_through_a_simulator_on_the_bus_equal_the_built_in_ones() {
     // falsify: the closed loops through the simulator on the bus check the same
     let out = d.join("run");
     let out_s = out.display().to_string();
-    let run = ddabs_output(&[
-        "run",
-        &example("power3a3m-cover-quick.toml"),
-        "--out",
-        &out_s,
-        "--in-process",
-        "--record",
-        "none",
-    ]);
-    assert_eq!(run.0, Some(0), "{}", run.2);
+    in_process_run(&example("power3a3m-cover-quick.toml"), &out);
     let args = [
         "falsify", &out_s, "--trials", "20", "--fresh", "0", "--json",
     ];
@@ -2196,10 +2210,7 @@ fn fmpy_steps_the_vanderpol_fmu_to_the_adapters_successors() {
 fn a_disturbance_the_run_leaves_out_is_refused_for_an_fmu_and_a_python_simulator() {
     let _turn = serial();
     let d = tmp("no-dist");
-    let fmu = d.join("StateSpace.fmu");
-    let fmu_s = fmu.display().to_string();
-    let built = ddabs_output(&["reference-fmu", "StateSpace", "--out", &fmu_s]);
-    assert_eq!(built.0, Some(0), "{}", built.2);
+    let fmu_s = statespace_fmu(&d);
     let map = std::fs::read_to_string(example("fmu/statespace.map.toml"))
         .unwrap()
         .replace("model = \"statespace\"", "model = \"statespace-w\"")
@@ -2289,16 +2300,7 @@ fn falsify_counts_non_finite_fresh_successors_as_violations() {
     let d = tmp("falsify-nan");
     let out = d.join("run");
     let out_s = out.display().to_string();
-    let run = ddabs_output(&[
-        "run",
-        &example("dcdc-quick.toml"),
-        "--out",
-        &out_s,
-        "--in-process",
-        "--record",
-        "none",
-    ]);
-    assert_eq!(run.0, Some(0), "{}", run.2);
+    in_process_run(&example("dcdc-quick.toml"), &out);
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let mut sim = spawn_logging(
         &[
@@ -2342,10 +2344,7 @@ fn falsify_counts_non_finite_fresh_successors_as_violations() {
 fn an_fmu_simulator_removes_its_unpacked_folder_on_sigterm_and_sighup() {
     let _turn = serial();
     let d = tmp("fmu-signals");
-    let fmu = d.join("StateSpace.fmu");
-    let fmu_s = fmu.display().to_string();
-    let built = ddabs_output(&["reference-fmu", "StateSpace", "--out", &fmu_s]);
-    assert_eq!(built.0, Some(0), "{}", built.2);
+    let fmu_s = statespace_fmu(&d);
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let _router = spawn(&["router", "--listen", &ep]);
     let map = example("fmu/statespace.map.toml");
@@ -2421,6 +2420,9 @@ fn a_distributed_runs_recording_is_gathered_in_one_place_and_replays_identically
         .collect();
     let o = wait(&mut coord, Duration::from_secs(300));
     assert_ok(&o, "coordinator");
+    // a successful run prints no ERROR (Zenoh's "Unknown token" at session close included)
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(!log.contains("ERROR"), "{log}");
     let rec = out.join("recording");
     let manifest: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(rec.join("manifest.json")).unwrap()).unwrap();

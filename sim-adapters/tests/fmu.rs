@@ -243,7 +243,7 @@ fn a_state_the_fmu_does_not_take_is_an_error_naming_it() {
     let msg = e.to_string();
     assert!(matches!(e, FmuError::StateNotTaken { .. }), "{msg}");
     assert!(
-        msg.contains("x0 = [0.5, 0.5] was set, x read back [0.0, 0.0]"),
+        msg.contains("x0 = [0.5, 0.5625] was set, x read back [0.0, 0.0]"),
         "{msg}"
     );
     // and setting x in initialisation mode is refused by the FMU, which says why

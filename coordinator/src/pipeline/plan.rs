@@ -817,16 +817,19 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate, system: System) -> Result<P
     if let Some(why) = empty_goal(r, level_grids.last().unwrap_or(&r.state_grid)) {
         // first: no epsilon and no sample count can help a goal that holds no cell; what the
         // bias does besides is said after it
-        let reason = if verdict.possible {
-            why.0
-        } else {
+        // the old verdict's reason stays when it says something of its own (every post leaves
+        // the domain); one about posts not fitting the target is this one, misread
+        let other = !verdict.possible && !verdict.reason.contains("from outside the target");
+        let reason = if other {
             let old = verdict
                 .reason
                 .trim_start_matches("no controller can come out: ");
             format!("{}; besides, {old}", why.0)
+        } else {
+            why.0
         };
         let mut suggestions = why.1;
-        if !verdict.possible {
+        if other {
             suggestions.append(&mut verdict.suggestions);
         }
         verdict = Verdict {
