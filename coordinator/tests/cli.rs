@@ -1712,6 +1712,15 @@ fn an_ltl_controller_with_memory_is_simulated_through_its_automaton() {
         "{}",
         stdout(&o)
     );
+    // a co-safe formula is met at an accepting state, and such a loop has followed the
+    // controller as far as there was anything to follow
+    assert!(
+        stdout(&o).contains("20 at an accepting automaton state")
+            && stdout(&o).contains("20 followed the controller to the horizon or to acceptance")
+            && !stdout(&o).contains("good transition"),
+        "{}",
+        stdout(&o)
+    );
     // and catch posts shrunk after synthesis
     falsify_catches_shrunk_posts(&out, &d.join("bad"), &[]);
     // a HOA automaton travels with the run
@@ -2212,4 +2221,42 @@ fn negative_numbers_are_read_as_values() {
     let o = ddabs(&["run", &example("vanderpol-quick.toml"), "--seed", "-1"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("is not a seed"), "{}", stderr(&o));
+}
+
+/// `falsify` on a covering run: no epsilon (JSON `null`; the text does not print one), and its
+/// fresh samples, every one of which must lie inside its bound, refute nothing.
+#[test]
+fn falsify_on_a_covering_run_has_no_epsilon() {
+    let d = tmp("falsify-cover");
+    let out = d.join("out");
+    run_in_process(&example("dcdc-cover-quick.toml"), &out);
+    let o = ddabs(&[
+        "falsify",
+        out.to_str().unwrap(),
+        "--trials",
+        "0",
+        "--fresh",
+        "20",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+    let rep: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(rep["epsilon"], serde_json::Value::Null, "{rep}");
+    assert!(rep["pairs_checked"].as_u64().unwrap() > 0, "{rep}");
+    assert_eq!(rep["rows_refuting"], 0, "{rep}");
+    assert_eq!(rep["non_finite_successors"], 0, "{rep}");
+    let o = ddabs(&[
+        "falsify",
+        out.to_str().unwrap(),
+        "--trials",
+        "0",
+        "--fresh",
+        "20",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("covering guarantee: no epsilon") && !stdout(&o).contains("epsilon ="),
+        "{}",
+        stdout(&o)
+    );
 }
