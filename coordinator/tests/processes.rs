@@ -2477,14 +2477,17 @@ fn a_distributed_runs_recording_is_gathered_in_one_place_and_replays_identically
     let info = ddabs_output(&["recording", "info", rec.to_str().unwrap()]);
     assert_eq!(info.0, Some(1));
     assert!(info.1.contains("ddabs recording gather"), "{}", info.1);
-    let g = ddabs_output(&[
-        "recording",
-        "gather",
-        &run,
-        rec.to_str().unwrap(),
-        "--connect",
-        &ep,
-    ]);
+    let gather = || {
+        ddabs_output(&[
+            "recording",
+            "gather",
+            &run,
+            rec.to_str().unwrap(),
+            "--connect",
+            &ep,
+        ])
+    };
+    let g = gather();
     assert_eq!(g.0, Some(0), "gather: {}\n{}", g.1, g.2);
     assert_eq!(mcaps(&rec), here);
     let second = d.join("replay2");
@@ -2502,14 +2505,7 @@ fn a_distributed_runs_recording_is_gathered_in_one_place_and_replays_identically
     let its = mcaps(&[&w1, &w2][k].join(&run));
     drop(workers.remove(k));
     std::fs::remove_file(rec.join(&its[0])).unwrap();
-    let g = ddabs_output(&[
-        "recording",
-        "gather",
-        &run,
-        rec.to_str().unwrap(),
-        "--connect",
-        &ep,
-    ]);
+    let g = gather();
     assert_eq!(g.0, Some(1), "{}\n{}", g.1, g.2);
     assert!(g.2.contains("no answer") && g.2.contains(&run), "{}", g.2);
 }
