@@ -8,6 +8,9 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+pub mod log;
+pub use log::LogLimit;
+
 /// Errors opening or using the bus.
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
@@ -39,9 +42,52 @@ pub struct BusOptions {
     /// bus (a coordinator, a worker, a simulator), is not there within this time; `None` waits
     /// and says so every few seconds.
     pub connect_timeout: Option<Duration>,
+    /// Allow plain `tcp/` endpoints off loopback (`--insecure-tcp`): anyone on that network can
+    /// read every message, lease tokens included, and forge accepted results.
+    pub insecure_tcp: bool,
 }
 
 impl BusOptions {
+    /// The name a router's authentication knows this node by, from its `--zenoh-config`: the
+    /// common name of its TLS certificate (`transport/link/tls/connect_certificate`) or its
+    /// user name (`transport/auth/usrpwd/user`); `None` without either. A worker asks for work
+    /// under it by default (docs/security.md).
+    pub fn authenticated_name(&self) -> Result<Option<String>, BusError> {
+        let Some(p) = &self.config_file else {
+            return Ok(None);
+        };
+        let text = std::fs::read_to_string(p)
+            .map_err(|e| BusError::Config(format!("reading {}: {e}", p.display())))?;
+        let file =
+            check_file(&text).map_err(|e| BusError::Config(format!("{}: {e}", p.display())))?;
+        if let Some((_, cert)) = file
+            .files
+            .iter()
+            .find(|(k, _)| k == "transport/link/tls/connect_certificate")
+        {
+            return common_name(std::path::Path::new(cert)).map(Some);
+        }
+        Ok(file.user)
+    }
+
+    /// The plain-TCP endpoints off loopback among the flags' and the configuration file's
+    /// (what `--insecure-tcp` allows; empty when the node reaches nothing else in plaintext).
+    pub fn plaintext_off_loopback(&self) -> Vec<String> {
+        let mut eps: Vec<String> = self.listen.iter().chain(&self.connect).cloned().collect();
+        if let Some(p) = &self.config_file {
+            if let Some(f) = std::fs::read_to_string(p)
+                .ok()
+                .and_then(|t| check_file(&t).ok())
+            {
+                eps.extend(f.endpoints);
+            }
+        }
+        eps.retain(|e| plaintext_off_loopback(e));
+        eps.sort();
+        eps.dedup();
+        eps
+    }
+
     /// Where this node connects (or listens), for messages.
     pub fn where_(&self) -> String {
         match (self.connect.is_empty(), self.listen.is_empty()) {
@@ -121,6 +167,17 @@ pub fn config(opts: &BusOptions) -> Result<zenoh::Config, BusError> {
             check_endpoint(e).map_err(|why| BusError::Config(format!("{flag} {e}: {why}")))?;
         }
     }
+    let plain = opts.plaintext_off_loopback();
+    if !plain.is_empty() && !opts.insecure_tcp {
+        return Err(BusError::Config(format!(
+            "{} {} plain TCP off this machine: anyone on that network could read every message, lease tokens \
+             included, and forge results the run accepts (docs/security.md). Use tls/ or quic/ with mutual TLS \
+             (--zenoh-config examples/zenoh/*-mtls.json5), or pass --insecure-tcp to accept that risk (the run's \
+             outputs then say so)",
+            plain.join(", "),
+            if plain.len() == 1 { "is" } else { "are" }
+        )));
+    }
     if opts.connect.is_empty() && opts.listen.is_empty() && opts.config_file.is_none() {
         return Err(BusError::Config(
             "no endpoint: give --connect tcp/HOST:PORT, the router or listening coordinator to join (`ddabs router \
@@ -189,6 +246,24 @@ pub fn config(opts: &BusOptions) -> Result<zenoh::Config, BusError> {
     Ok(c)
 }
 
+/// Whether `e` is a `tcp/` endpoint whose host is not a loopback address (`127.0.0.0/8`,
+/// `::1`, `localhost`): plaintext that other machines can read.
+pub fn plaintext_off_loopback(e: &str) -> bool {
+    let Some(rest) = e.strip_prefix("tcp/") else {
+        return false;
+    };
+    let addr = rest.split(['?', '#']).next().unwrap_or("");
+    let host = addr.rsplit_once(':').map_or(addr, |(h, _)| h);
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    if host.eq_ignore_ascii_case("localhost") {
+        return false;
+    }
+    match host.parse::<std::net::IpAddr>() {
+        Ok(ip) => !ip.is_loopback(),
+        Err(_) => true,
+    }
+}
+
 /// An endpoint as ddabs takes it: `tcp/`, `tls/` or `quic/`, then `HOST:PORT` (Zenoh's own
 /// `?metadata` and `#config` suffixes allowed), so that a typo gets a plain answer instead of
 /// Zenoh's nested parse error.
@@ -244,6 +319,28 @@ pub struct FileSettings {
     pub tls: bool,
     /// Whether the file sets up user/password authentication.
     pub usrpwd: bool,
+    /// The endpoints it listens on and connects to.
+    pub endpoints: Vec<String>,
+    /// `transport/auth/usrpwd/user`, when set.
+    pub user: Option<String>,
+}
+
+/// The subject common name of the first certificate in the PEM file `path`.
+fn common_name(path: &std::path::Path) -> Result<String, BusError> {
+    let bad = |why: String| BusError::Config(format!("{}: {why}", path.display()));
+    let bytes = std::fs::read(path).map_err(|e| bad(e.to_string()))?;
+    let (_, pem) = x509_parser::pem::parse_x509_pem(&bytes)
+        .map_err(|e| bad(format!("not a PEM certificate: {e}")))?;
+    let cert = pem
+        .parse_x509()
+        .map_err(|e| bad(format!("not an X.509 certificate: {e}")))?;
+    let cn = cert
+        .subject()
+        .iter_common_name()
+        .next()
+        .and_then(|c| c.as_str().ok())
+        .ok_or_else(|| bad("the certificate's subject has no common name".into()))?;
+    Ok(cn.to_string())
 }
 
 /// Checks a Zenoh JSON5 configuration against ddabs's rules: no `peer` mode, no authentication
@@ -276,6 +373,7 @@ pub fn check_file(text: &str) -> Result<FileSettings, String> {
             return Err("transport/auth/pubkey asks for public-key authentication, which this build of ddabs does not include (it would be ignored, not enforced); use mutual TLS or user/password".into());
         }
     }
+    let mut endpoints = Vec::new();
     for list in [&["listen", "endpoints"][..], &["connect", "endpoints"][..]] {
         let eps: Vec<String> = match at(list) {
             Some(serde_json::Value::Array(a)) => a
@@ -300,6 +398,7 @@ pub fn check_file(text: &str) -> Result<FileSettings, String> {
                 list.join("/")
             ));
         }
+        endpoints.extend(eps);
     }
     if let Some(acl) = at(&["access_control"]) {
         let enabled = acl
@@ -344,6 +443,10 @@ pub fn check_file(text: &str) -> Result<FileSettings, String> {
         tls: files.iter().any(|(k, _)| k.contains("/tls/")),
         usrpwd: at(&["transport", "auth", "usrpwd"]).is_some(),
         files,
+        endpoints,
+        user: at(&["transport", "auth", "usrpwd", "user"])
+            .and_then(|v| v.as_str())
+            .map(String::from),
     })
 }
 

@@ -915,6 +915,20 @@ impl Resolved {
                 ));
             }
         }
+        // a coordinate without width has cells that reach outside X (a tile grid's one cell is
+        // [lb, lb + eta]): refused, not silently widened
+        if let Some(k) = (0..n).find(|&k| st.lb.get_ref()[k] == st.ub.get_ref()[k]) {
+            return Err(err_at(
+                text,
+                st.ub.span(),
+                format!(
+                    "`state.ub[{k}]` equals `state.lb[{k}]` ({}): the state space has no width in coordinate {k}, and \
+                     its cells would reach outside it; give lb < ub (a coordinate the model keeps constant belongs in \
+                     [system] options, not in the state)",
+                    st.lb.get_ref()[k]
+                ),
+            ));
+        }
         let state_grid = Grid::new(st.grid, st.lb.get_ref(), st.ub.get_ref(), st.eta.get_ref())
             .map_err(|e| err_at(text, st.eta.span(), format!("state grid: {e}")))?;
         let inp = &config.input;
@@ -1310,6 +1324,23 @@ target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
         assert_eq!(r.input_grid.len(), 2);
         assert_eq!(r.config.seed, 3);
         assert!(r.w_bar.is_empty());
+    }
+
+    #[test]
+    fn a_state_coordinate_without_width_is_refused_naming_it() {
+        // its one tile cell would be [4.95, 4.955], outside X = {4.95} in that coordinate
+        let bad = BASE.replace("ub = [1.65, 5.95]", "ub = [1.65, 4.95]");
+        let e = Resolved::parse(&bad).unwrap_err();
+        assert!(
+            e.message
+                .contains("`state.ub[1]` equals `state.lb[1]` (4.95)")
+                && e.message.contains("no width"),
+            "{e}"
+        );
+        assert_eq!(e.line, Some(7), "{e:?}");
+        // a single input point is fine
+        let one = BASE.replace("lb = [1]\nub = [2]", "lb = [1]\nub = [1]");
+        assert_eq!(Resolved::parse(&one).unwrap().input_grid.len(), 1);
     }
 
     #[test]

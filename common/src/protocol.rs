@@ -13,7 +13,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 /// The protocol version carried by every message.
-pub const PROTOCOL_VERSION: u32 = 3;
+pub const PROTOCOL_VERSION: u32 = 4;
 
 /// Parameter revisions: which `RunParams` a task needs (docs/protocol.md, "Revisions").
 ///
@@ -181,13 +181,16 @@ fn finite(name: &str, v: &[f64]) -> Result<(), String> {
 pub mod keys {
     /// Root of every key.
     pub const ROOT: &str = "ddabs";
-    /// Coordinator's work queryable.
-    pub fn work(run: &str) -> String {
-        format!("{ROOT}/{run}/work")
+    /// Coordinator's work queryable, as a worker of `identity` queries it (`identity` may be
+    /// `*`: the coordinator's declaration). The identity chunk is what a router's access control
+    /// binds to a certificate or user name (docs/security.md): shares and limits are counted per
+    /// identity.
+    pub fn work(run: &str, identity: &str) -> String {
+        format!("{ROOT}/{run}/work/{identity}")
     }
-    /// Coordinator's result queryable.
-    pub fn result(run: &str) -> String {
-        format!("{ROOT}/{run}/result")
+    /// Coordinator's result queryable, as a worker of `identity` queries it (`*`: declared).
+    pub fn result(run: &str, identity: &str) -> String {
+        format!("{ROOT}/{run}/result/{identity}")
     }
     /// Coordinator's run-parameters queryable.
     pub fn params(run: &str) -> String {

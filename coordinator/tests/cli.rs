@@ -414,6 +414,7 @@ fn damaged_recordings_give_clear_errors_and_no_panic() {
     let o = ddabs(&[
         "replay",
         cut.to_str().unwrap(),
+        "--allow-no-digest",
         "--out",
         tmp("cut-out").to_str().unwrap(),
     ]);
@@ -436,6 +437,7 @@ fn damaged_recordings_give_clear_errors_and_no_panic() {
     let o = ddabs(&[
         "replay",
         flip.to_str().unwrap(),
+        "--allow-no-digest",
         "--out",
         tmp("flip-out").to_str().unwrap(),
     ]);
@@ -1438,6 +1440,180 @@ fn a_recording_that_does_not_match_its_digests_is_refused() {
     let o = replay(&changed, "digest-file-out");
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     assert!(stderr(&o).contains("inprocess.mcap"), "{}", stderr(&o));
+}
+
+/// A recording replays only what its manifest vouches for (issue 24): an `.mcap` of another
+/// seed's recording copied in under a name that sorts first is refused by `replay` (it used to
+/// replay with exit 0 and other outputs) and makes `recording info` say "not replayable"; with
+/// `--allow-unlisted` it is used and the outputs say so. A manifest with `complete: false`, or
+/// without digests, is refused by both unless the user says otherwise.
+#[test]
+fn a_recording_replays_only_what_its_manifest_vouches_for() {
+    let d = tmp("vouch");
+    run_quick(&d, &["--in-process"]);
+    let rec = d.join("recording");
+    let other = tmp("vouch-other");
+    run_quick(&other, &["--in-process", "--seed", "5"]);
+    let replay = |from: &Path, tag: &str, extra: &[&str]| {
+        let out = tmp(tag);
+        let mut args = vec![
+            "replay",
+            from.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend(extra);
+        (ddabs(&args), out)
+    };
+    let info = |from: &Path| {
+        let o = ddabs(&["recording", "info", from.to_str().unwrap(), "--json"]);
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()
+    };
+    let copy = |tag: &str| {
+        let c = tmp(tag);
+        for f in ["manifest.json", "inprocess.mcap"] {
+            std::fs::copy(rec.join(f), c.join(f)).unwrap();
+        }
+        c
+    };
+    // an unlisted file
+    let mixed = copy("vouch-mixed");
+    std::fs::copy(
+        other.join("recording/inprocess.mcap"),
+        mixed.join("aaa-first.mcap"),
+    )
+    .unwrap();
+    let (o, _) = replay(&mixed, "vouch-mixed-out", &[]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("aaa-first.mcap") && stderr(&o).contains("--allow-unlisted"),
+        "{}",
+        stderr(&o)
+    );
+    let i = info(&mixed);
+    assert_eq!(i["replayable"], false, "{i}");
+    assert!(
+        i["reason"].as_str().unwrap().contains("aaa-first.mcap"),
+        "{i}"
+    );
+    let (o, out) = replay(&mixed, "vouch-mixed-allowed", &["--allow-unlisted"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = common::summary(&out);
+    assert!(
+        s["caveats"][0].as_str().unwrap().contains("aaa-first.mcap")
+            && s["result"].as_str().unwrap().contains("--allow-unlisted"),
+        "{s}"
+    );
+    // the untouched recording replays with no caveat
+    let (o, out) = replay(&rec, "vouch-ok", &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(common::summary(&out)["caveats"], serde_json::json!([]));
+    // complete: false
+    let open = copy("vouch-incomplete");
+    let text = std::fs::read_to_string(open.join("manifest.json")).unwrap();
+    assert!(text.contains("\"complete\": true"));
+    std::fs::write(
+        open.join("manifest.json"),
+        text.replace("\"complete\": true", "\"complete\": false"),
+    )
+    .unwrap();
+    let (o, _) = replay(&open, "vouch-incomplete-out", &[]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("did not complete"), "{}", stderr(&o));
+    assert_eq!(info(&open)["replayable"], false);
+    let (o, out) = replay(&open, "vouch-incomplete-allowed", &["--allow-incomplete"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(common::summary(&out)["caveats"][0]
+        .as_str()
+        .unwrap()
+        .contains("did not complete"));
+    // no digests
+    let bare = copy("vouch-bare");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(bare.join("manifest.json")).unwrap())
+            .unwrap();
+    m.as_object_mut().unwrap().remove("digest");
+    std::fs::write(bare.join("manifest.json"), m.to_string()).unwrap();
+    let (o, _) = replay(&bare, "vouch-bare-out", &[]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("no digests"), "{}", stderr(&o));
+    assert_eq!(info(&bare)["replayable"], false);
+    let (o, out) = replay(&bare, "vouch-bare-allowed", &["--allow-no-digest"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(common::summary(&out)["caveats"][0]
+        .as_str()
+        .unwrap()
+        .contains("no digests"));
+}
+
+/// Plain TCP off loopback needs `--insecure-tcp` (issue 24: a reader of the wire could forge
+/// accepted results), for every role; with it the run's result and `summary.json` say that
+/// anyone on that network could have changed the result. Loopback needs nothing.
+#[test]
+fn plain_tcp_off_loopback_is_refused_without_insecure_tcp_and_said_with_it() {
+    let port = |_: ()| {
+        std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port()
+    };
+    for args in [
+        &["worker", "--connect", "tcp/192.0.2.1:7447"][..],
+        &["sim", "dcdc", "--connect", "tcp/192.0.2.1:7447"][..],
+        &["router", "--listen", "tcp/0.0.0.0:7447"][..],
+    ] {
+        let o = ddabs(args);
+        assert_eq!(o.status.code(), Some(1), "{args:?}: {}", stderr(&o));
+        assert!(
+            stderr(&o).contains("plain TCP off this machine")
+                && stderr(&o).contains("--insecure-tcp"),
+            "{args:?}: {}",
+            stderr(&o)
+        );
+    }
+    let d = tmp("plaintext");
+    let cfg = example("dcdc-quick.toml");
+    let ep = format!("tcp/0.0.0.0:{}", port(()));
+    let out = d.join("out");
+    let o = ddabs(&["run", &cfg, "--listen", &ep, "--out", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(!out.join("summary.json").exists());
+    let o = ddabs(&[
+        "run",
+        &cfg,
+        "--listen",
+        &ep,
+        "--insecure-tcp",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("Warning: plain TCP off loopback"),
+        "{}",
+        stdout(&o)
+    );
+    let s = common::summary(&out);
+    assert_eq!(
+        s["network"]["plaintext_off_loopback"],
+        serde_json::json!([ep])
+    );
+    assert!(s["result"]
+        .as_str()
+        .unwrap()
+        .contains("could have changed this result"));
+    // loopback: nothing to accept, nothing to say
+    let lo = d.join("lo");
+    let ep = format!("tcp/127.0.0.1:{}", port(()));
+    let o = ddabs(&["run", &cfg, "--listen", &ep, "--out", lo.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = common::summary(&lo);
+    assert_eq!(
+        s["network"]["plaintext_off_loopback"],
+        serde_json::json!([])
+    );
+    assert!(!s["result"].as_str().unwrap().contains("Warning"));
 }
 
 #[test]

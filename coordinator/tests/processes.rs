@@ -371,19 +371,37 @@ fn a_worker_killed_half_way_changes_nothing() {
         std::fs::copy(&f, out.join("recording").join(f.file_name().unwrap())).unwrap();
     }
     same_as_embedded(&d, &cfg, &out);
-    // the killed worker's file is cut short; what it completed still counts, once
+    // the killed worker's file is cut short; what it completed still counts, once. Copied by
+    // hand (the run's end could not gather it from a dead worker), no digest vouches for it:
+    // the replay needs --allow-unlisted and says so
     let rep = d.join("replay");
-    let o = Command::new(bin())
-        .args([
-            "replay",
-            out.join("recording").to_str().unwrap(),
-            "--out",
-            rep.to_str().unwrap(),
-        ])
-        .env("RUST_LOG", "warn")
-        .output()
-        .unwrap();
+    let replay = |extra: &[&str]| {
+        Command::new(bin())
+            .args([
+                "replay",
+                out.join("recording").to_str().unwrap(),
+                "--out",
+                rep.to_str().unwrap(),
+            ])
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .output()
+            .unwrap()
+    };
+    let o = replay(&[]);
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--allow-unlisted"));
+    let o = replay(&["--allow-unlisted"]);
     assert_ok(&o, "replay");
+    assert_eq!(
+        common::summary(&rep)["caveats"].as_array().unwrap().len(),
+        1
+    );
     for f in ["controller.scs", "abstraction.bin"] {
         assert_eq!(
             std::fs::read(out.join(f)).unwrap(),
@@ -496,6 +514,86 @@ fn a_coordinator_killed_half_way_is_resumed_with_identical_outputs() {
     );
 }
 
+/// Resume after resume: the coordinator is killed ten times, in both phases, and resumed each
+/// time (a second `--resume` used to fail about one time in three: a worker waiting for a
+/// simulator just after the coordinator restarted took the run for gone and sent a fatal
+/// failure). Each round's worker starts before its coordinator, does two or three tasks
+/// (`--max-tasks`, no timing) and stops; the simulator lives through every restart. The outputs
+/// are the undisturbed run's.
+#[test]
+fn a_coordinator_killed_ten_times_in_both_phases_is_resumed_with_identical_outputs() {
+    let _turn = serial();
+    let d = tmp("resume-ten");
+    // 18 Lipschitz tasks, then 4 bounds tasks
+    let cfg = quick_variant(&d, "resume.toml", |t| {
+        t.replace("batches = 1000", "batches = 450")
+    });
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let out = d.join("bus");
+    let out_arg = out.to_str().unwrap();
+    let coordinator = |resume: bool| {
+        let mut args = vec![
+            "coordinator",
+            cfg.as_str(),
+            "--listen",
+            &ep,
+            "--out",
+            out_arg,
+        ];
+        args.extend(["--record", "none"]);
+        if resume {
+            args.push("--resume");
+        }
+        spawn(&args)
+    };
+    let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
+    let mut phases = std::collections::BTreeSet::new();
+    for (round, tasks) in [2, 2, 2, 2, 2, 2, 2, 2, 3, 1].iter().enumerate() {
+        let n = tasks.to_string();
+        let mut w = spawn(&[
+            "worker",
+            "--connect",
+            &ep,
+            "--threads",
+            "1",
+            "--slots",
+            "1",
+            "--max-tasks",
+            &n,
+        ]);
+        let mut coord = coordinator(round > 0);
+        let o = wait(&mut w, Duration::from_secs(300));
+        assert_ok(&o, &format!("round {round}: the worker of {tasks} tasks"));
+        assert!(
+            coord.0.try_wait().unwrap().is_none(),
+            "round {round}: the run ended early ({})",
+            String::from_utf8_lossy(&wait(&mut coord, Duration::ZERO).stderr)
+        );
+        coord.0.kill().unwrap(); // SIGKILL
+        let _ = coord.0.wait();
+        let j = ddabs_coordinator::bus::journal::Journal::read(&out).unwrap();
+        eprintln!("round {round}: {} results journaled", j.results.len());
+        assert!(!j.finished, "round {round}: the run finished");
+        phases.extend(j.results.values().map(|r| r.revision));
+    }
+    assert!(
+        phases.len() >= 2,
+        "killed in the phases of revisions {phases:?} only"
+    );
+    let mut coord = coordinator(true);
+    let mut w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    let o = wait(&mut coord, Duration::from_secs(300));
+    assert_ok(&o, "the last resumed coordinator");
+    assert_ok(&interrupt(&mut w), "the last worker");
+    let s = common::summary(&out);
+    assert!(
+        s["resumed"]["tasks"].as_u64().unwrap() >= 15,
+        "{}",
+        s["resumed"]
+    );
+    same_as_embedded(&d, &cfg, &out);
+}
+
 /// A simulator that takes requests and never answers is set aside after three missed deadlines
 /// (derived from the other simulator's measured rate, at least 5 s each), and the run goes on
 /// with the other one; it used to cost 60 s per request, again and again.
@@ -562,7 +660,8 @@ fn real_network(tag: &str, hosts: usize, coordinator_port: u16) -> Option<common
 /// `ddabs ROLE ...` with one thread on host `ns`, connected to `ep` (and `extra`).
 fn spawn_role_ns(ns: &str, role: &[&str], ep: &str, extra: &[&str]) -> Proc {
     let mut args: Vec<&str> = role.to_vec();
-    args.extend(["--connect", ep, "--threads", "1"]);
+    // the hosts reach each other over plain TCP off loopback: allowed, on this test network
+    args.extend(["--connect", ep, "--threads", "1", "--insecure-tcp"]);
     args.extend(extra);
     spawn_ns(ns, &args)
 }
@@ -1075,7 +1174,7 @@ fn the_python_package_installs_with_pip() {
             "import sys, ddabs_sim\n\
              assert ddabs_sim.__file__.startswith(sys.argv[1]), ddabs_sim.__file__\n\
              s = ddabs_sim.Server(lambda x, u, w: x, 'm', 1, 0, 0, 0.5)\n\
-             r = s.answer(b'\\x03\\x00\\x00\\x00')\n\
+             r = s.answer(b'\\x04\\x00\\x00\\x00')\n\
              assert b'shorter' in r or b'message too short' in r, r\n\
              print('installed', ddabs_sim.PROTOCOL_VERSION)\n",
         ])
@@ -1083,7 +1182,10 @@ fn the_python_package_installs_with_pip() {
         .output()
         .expect("running python");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(String::from_utf8_lossy(&o.stdout).trim(), "installed 3");
+    assert_eq!(
+        String::from_utf8_lossy(&o.stdout).trim(),
+        format!("installed {}", ddabs_common::protocol::PROTOCOL_VERSION)
+    );
     // and the source tree is as it was: no build/, no *.egg-info
     let mut left: Vec<String> = std::fs::read_dir(&src)
         .unwrap()
@@ -1501,7 +1603,7 @@ fn forge_results(ep: &str, stop: std::sync::Arc<std::sync::atomic::AtomicBool>) 
                 };
                 if let Ok(Some(b)) = ddabs_bus::query(
                     &session,
-                    &keys::result(&run),
+                    &keys::result(&run, "worker-forger"),
                     protocol::encode(&res),
                     Duration::from_secs(5),
                 )
@@ -1587,6 +1689,7 @@ fn make_certs(dir: &Path) {
         "router",
         "coordinator",
         "worker",
+        "worker-b",
         "simulator",
         "client",
         "intruder",
@@ -1603,6 +1706,46 @@ fn make_certs(dir: &Path) {
 
 fn zenoh_example(name: &str) -> String {
     example(&format!("zenoh/{name}"))
+}
+
+/// The shipped mutual-TLS router configuration with a second worker name enrolled as its
+/// comments say: `name` joins the workers and may ask for work only under its own name.
+fn enrol_worker(dir: &Path, name: &str) -> String {
+    let text = std::fs::read_to_string(zenoh_example("router-mtls.json5")).unwrap();
+    let edits = [
+        (
+            r#"{ id: "workers", cert_common_names: ["worker"] },"#,
+            format!(
+                r#"{{ id: "workers", cert_common_names: ["worker", "{name}"] }}, {{ id: "{name}", cert_common_names: ["{name}"] }},"#
+            ),
+        ),
+        (
+            "    ],\n    subjects: [",
+            format!(
+                r#"      {{ id: "{name}-as", permission: "allow", flows: ["ingress"], messages: ["query"], key_exprs: ["ddabs/*/work/{name}", "ddabs/*/result/{name}"] }},
+      {{ id: "{name}-answered", permission: "allow", flows: ["egress"], messages: ["reply"], key_exprs: ["ddabs/*/work/{name}", "ddabs/*/result/{name}"] }},
+    ],
+    subjects: ["#
+            ),
+        ),
+        (
+            "    policies: [",
+            format!(
+                r#"    policies: [ {{ rules: ["{name}-as", "{name}-answered"], subjects: ["{name}"] }},"#
+            ),
+        ),
+    ];
+    let mut text = text;
+    for (from, to) in edits {
+        assert!(
+            text.contains(from),
+            "router-mtls.json5 no longer holds {from}"
+        );
+        text = text.replacen(from, &to, 1);
+    }
+    let p = dir.join(format!("router-{name}.json5"));
+    std::fs::write(&p, text).unwrap();
+    p.display().to_string()
 }
 
 /// [`spawn`] with the working directory `dir` (where `certs/` is).
@@ -1645,8 +1788,8 @@ async fn tls_session(dir: &Path, cert: Option<&str>, ep: &str) -> Result<zenoh::
 }
 
 /// What a session can see of the run: coordinator tokens, and whether `work` and `result`
-/// answer.
-async fn probe(session: &zenoh::Session) -> (Vec<String>, bool) {
+/// answer when asked under `identity`.
+async fn probe(session: &zenoh::Session, identity: &str) -> (Vec<String>, bool) {
     use ddabs_common::protocol::{self, keys, WorkRequest};
     let mut runs = Vec::new();
     if let Ok(r) = session
@@ -1673,8 +1816,8 @@ async fn probe(session: &zenoh::Session) -> (Vec<String>, bool) {
     let mut answered = true;
     // both the work and the result queryable must answer (a malformed result is answered too)
     for (key, payload) in [
-        (keys::work(&run), protocol::encode(&req)),
-        (keys::result(&run), protocol::encode(&req)),
+        (keys::work(&run, identity), protocol::encode(&req)),
+        (keys::result(&run, identity), protocol::encode(&req)),
     ] {
         answered &= matches!(
             ddabs_bus::query(session, &key, payload, Duration::from_secs(3)).await,
@@ -1805,11 +1948,13 @@ fn an_mtls_deployment_with_access_control_gives_the_loopback_outputs() {
     // (eclipse-zenoh/zenoh#2557), QUIC's does not (docs/security.md)
     let listen = format!("quic/127.0.0.1:{port}");
     let ep = format!("quic/localhost:{port}");
+    // a second worker name enrolled as the configuration's comments say
+    let router = enrol_worker(&d, "worker-b");
     let dep = Deployment::start(
         &d,
         &listen,
         &ep,
-        &zenoh_example("router-mtls.json5"),
+        &router,
         &zenoh_example("coordinator-mtls.json5"),
     );
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -1827,7 +1972,7 @@ fn an_mtls_deployment_with_access_control_gives_the_loopback_outputs() {
         let worker = tls_session(&d, Some("worker"), &ep).await.unwrap();
         let start = Instant::now();
         let (runs, answered) = loop {
-            let p = probe(&worker).await;
+            let p = probe(&worker, "worker").await;
             if p.1 || start.elapsed() > Duration::from_secs(60) {
                 break p;
             }
@@ -1839,18 +1984,46 @@ fn an_mtls_deployment_with_access_control_gives_the_loopback_outputs() {
         );
         // a valid certificate the ACL does not enrol: no run, no work
         let intruder = tls_session(&d, Some("intruder"), &ep).await.unwrap();
-        let (runs, answered) = probe(&intruder).await;
+        let (runs, answered) = probe(&intruder, "worker").await;
         assert!(
             runs.is_empty() && !answered,
             "the intruder sees {runs:?}, answered {answered}"
         );
+        // the enrolled worker asks for work only under its own name
+        let (_, answered) = probe(&worker, "worker-b").await;
+        assert!(
+            !answered,
+            "the worker certificate got work under another identity"
+        );
+        let b = tls_session(&d, Some("worker-b"), &ep).await.unwrap();
+        assert!(
+            probe(&b, "worker-b").await.1,
+            "the enrolled worker-b gets no work"
+        );
         let _ = worker.close().await;
         let _ = intruder.close().await;
+        let _ = b.close().await;
     });
+    // 50 worker ids behind the enrolled certificate worker-b take tasks and never answer: they
+    // share one identity's slow start, so the run ends with the loopback outputs, never waiting
+    // for their leases to run out
+    let dd = d.to_path_buf();
+    let e = ep.clone();
+    let (stop, hog) = hoarders(
+        async move { tls_session(&dd, Some("worker-b"), &e).await.unwrap() },
+        50,
+        Some("worker-b"),
+    );
     dep.finish(
         &zenoh_example("simulator-mtls.json5"),
         &zenoh_example("worker-mtls.json5"),
         Some(&zenoh_example("client-mtls.json5")),
+    );
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let taken = hog.join().unwrap();
+    assert!(
+        taken > 0,
+        "the hoarders behind worker-b took no task; the test tests little"
     );
 }
 
@@ -1904,15 +2077,116 @@ fn a_user_password_deployment_with_access_control_gives_the_loopback_outputs() {
     dep.finish(&conf("simulator"), &conf("worker"), None);
 }
 
-/// A node that declares a worker token, takes every task it can and never answers (it used to
-/// stall a run for minutes): the run still ends, well within one lease, with the honest outputs,
-/// because idle workers back up tasks held too long and the hog may hold only a few.
-#[test]
-fn a_worker_that_takes_tasks_and_never_answers_delays_the_run_little() {
+/// `ids` worker ids on `session`, each with a liveliness token, that ask for work under
+/// `identity` (`None`: each under its own id) until `stop`, take what they are given and never
+/// answer; returns the tasks taken.
+async fn hoard(
+    session: zenoh::Session,
+    ids: usize,
+    identity: Option<&str>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> u64 {
     use ddabs_common::protocol::{self, keys, WorkReply, WorkRequest};
+    let names: Vec<String> = (0..ids).map(|k| format!("worker-hog-{k}")).collect();
+    let mut tokens = Vec::new();
+    for id in &names {
+        tokens.push(
+            session
+                .liveliness()
+                .declare_token(keys::live_worker(id, 64))
+                .await
+                .unwrap(),
+        );
+    }
+    let prefix = format!("{}/live/coordinator", keys::ROOT);
+    let mut taken = 0u64;
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        let Ok(replies) = session.liveliness().get(format!("{prefix}/*")).await else {
+            continue;
+        };
+        let mut runs = Vec::new();
+        while let Ok(r) = replies.recv_async().await {
+            if let Ok(s) = r.result() {
+                runs.push(ddabs_bus::key_chunks(s.key_expr().as_str(), &prefix)[0].to_string());
+            }
+        }
+        for run in runs {
+            for id in &names {
+                let req = WorkRequest {
+                    worker: id.clone(),
+                    in_flight: 0,
+                };
+                let key = keys::work(&run, identity.unwrap_or(id));
+                if let Ok(Some(b)) = ddabs_bus::query(
+                    &session,
+                    &key,
+                    protocol::encode(&req),
+                    Duration::from_secs(5),
+                )
+                .await
+                {
+                    if let Ok(WorkReply::Task(_)) =
+                        protocol::decode::<WorkReply>(&b, "hog", "coordinator")
+                    {
+                        taken += 1;
+                    }
+                }
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    drop(tokens);
+    taken
+}
+
+/// Runs [`hoard`] on a thread of its own, with a session `open` makes.
+fn hoarders<F>(
+    open: F,
+    ids: usize,
+    identity: Option<&'static str>,
+) -> (
+    std::sync::Arc<std::sync::atomic::AtomicBool>,
+    std::thread::JoinHandle<u64>,
+)
+where
+    F: std::future::Future<Output = zenoh::Session> + Send + 'static,
+{
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let s = stop.clone();
+    let h = std::thread::spawn(move || {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async move {
+            let session = open.await;
+            hoard(session, ids, identity, s).await
+        })
+    });
+    (stop, h)
+}
+
+/// 50 worker ids that take tasks and never answer (one client declares them all; a run used to
+/// take 697 s instead of 1 s): each holds one task until it answers (slow start), and a worker
+/// that has answered backs up their tasks at once when nothing is pending, so the run ends with
+/// the honest outputs, never waiting for their leases (120 s) to run out. How much slower it is
+/// is measured in docs/security.md, not here.
+#[test]
+fn fifty_worker_ids_that_take_tasks_and_never_answer_delay_the_run_little() {
     let _turn = serial();
     let d = tmp("hog");
     let cfg = example("dcdc-quick.toml");
+    // the same run without them, for the figure this test prints
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let plain = d.join("plain");
+    let mut coord = start_coordinator(&cfg, &ep, &plain);
+    let sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
+    let started = Instant::now();
+    let w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    assert_ok(&wait(&mut coord, Duration::from_secs(100)), "coordinator");
+    let without = started.elapsed().as_secs_f64();
+    drop((sim, w));
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let out = d.join("bus");
     let mut coord = spawn_logging(
@@ -1926,9 +2200,58 @@ fn a_worker_that_takes_tasks_and_never_answers_delays_the_run_little() {
         ],
         "info",
     );
+    let e = ep.clone();
+    let (stop, hog) = hoarders(
+        async move {
+            ddabs_bus::open(&ddabs_bus::BusOptions {
+                connect: vec![e],
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+        },
+        50,
+        None,
+    );
+    // the hoarders have the run to themselves first: they take what they may
+    std::thread::sleep(Duration::from_millis(1500));
+    let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
+    let started = Instant::now();
+    let _w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    let o = wait(&mut coord, Duration::from_secs(100));
+    let with = started.elapsed().as_secs_f64();
+    eprintln!("dcdc-quick from the worker's start: {without:.1} s alone, {with:.1} s with 50 hoarding ids ({:.1}x)", with / without);
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let taken = hog.join().unwrap();
+    assert_ok(&o, "coordinator");
+    assert!(
+        taken >= 50,
+        "the hoarders took {taken} tasks; the test tests little"
+    );
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(!log.contains("lease ran out"), "a lease ran out: {log}");
+    same_as_embedded(&d, &cfg, &out);
+}
+
+/// A flood of 40,000 malformed work and result messages under 20,000 claimed identities, and
+/// 100 simulator tokens nobody serves, during a run: every role's log stays under 50 KB a
+/// minute (the coordinator's used to take about 600 KB a minute, a worker's grew by a line per
+/// failed handshake), each says what it dropped in a summary line, and the outputs are the
+/// honest run's.
+#[test]
+fn a_flood_of_malformed_messages_and_claimed_ids_keeps_every_log_small() {
+    use ddabs_common::protocol::keys;
+    let _turn = serial();
+    let d = tmp("flood");
+    let cfg = example("dcdc-quick.toml");
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let out = d.join("bus");
+    let mut coord = start_coordinator(&cfg, &ep, &out);
+    let started = Instant::now();
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let hog = {
-        let (ep, stop) = (ep.clone(), stop.clone());
+    let flooded = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flood = {
+        let (ep, stop, flooded) = (ep.clone(), stop.clone(), flooded.clone());
         std::thread::spawn(move || {
             let rt = tokio::runtime::Builder::new_multi_thread()
                 .worker_threads(1)
@@ -1937,69 +2260,102 @@ fn a_worker_that_takes_tasks_and_never_answers_delays_the_run_little() {
                 .unwrap();
             rt.block_on(async {
                 let session = ddabs_bus::open(&ddabs_bus::BusOptions {
-                    listen: Vec::new(),
                     connect: vec![ep],
                     ..Default::default()
                 })
                 .await
                 .unwrap();
-                let id = "worker-hog";
-                let _token = session
-                    .liveliness()
-                    .declare_token(keys::live_worker(id, 64))
-                    .await
-                    .unwrap();
+                let mut fakes = Vec::new();
+                for k in 0..100 {
+                    fakes.push(
+                        session
+                            .liveliness()
+                            .declare_token(keys::live_sim("dcdc", &format!("sim-fake-{k}"), 1))
+                            .await
+                            .unwrap(),
+                    );
+                }
                 let prefix = format!("{}/live/coordinator", keys::ROOT);
-                let mut taken = 0u64;
-                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                    let Ok(replies) = session.liveliness().get(format!("{prefix}/*")).await else {
-                        continue;
-                    };
-                    let mut runs = Vec::new();
-                    while let Ok(r) = replies.recv_async().await {
-                        if let Ok(s) = r.result() {
-                            runs.push(
-                                ddabs_bus::key_chunks(s.key_expr().as_str(), &prefix)[0]
-                                    .to_string(),
-                            );
+                let run = loop {
+                    let r = session
+                        .liveliness()
+                        .get(format!("{prefix}/*"))
+                        .await
+                        .unwrap();
+                    if let Ok(x) = r.recv_async().await {
+                        if let Ok(s) = x.result() {
+                            break ddabs_bus::key_chunks(s.key_expr().as_str(), &prefix)[0]
+                                .to_string();
                         }
                     }
-                    for run in runs {
-                        let req = WorkRequest {
-                            worker: id.into(),
-                            in_flight: 0,
-                        };
-                        if let Ok(Some(b)) = ddabs_bus::query(
-                            &session,
-                            &keys::work(&run),
-                            protocol::encode(&req),
-                            Duration::from_secs(5),
-                        )
-                        .await
-                        {
-                            if let Ok(WorkReply::Task(_)) =
-                                protocol::decode::<WorkReply>(&b, "hog", "coordinator")
-                            {
-                                taken += 1;
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                };
+                // eight senders, each waiting for its answers (a flood that never waits for
+                // answers overwhelms the router itself: docs/security.md)
+                let mut senders = Vec::new();
+                for s in 0..8u32 {
+                    let (session, run) = (session.clone(), run.clone());
+                    senders.push(tokio::spawn(async move {
+                        let mut sent = 0u32;
+                        for k in (s..20_000).step_by(8) {
+                            let id = format!("id-{k}");
+                            for key in [keys::work(&run, &id), keys::result(&run, &id)] {
+                                // malformed: a version word and a few bytes
+                                let payload = vec![4u8, 0, 0, 0, (k & 0xff) as u8, 0xff, 0xff];
+                                let r = ddabs_bus::query(
+                                    &session,
+                                    &key,
+                                    payload,
+                                    Duration::from_secs(10),
+                                )
+                                .await;
+                                sent += matches!(r, Ok(Some(_))) as u32;
                             }
                         }
-                    }
-                    tokio::time::sleep(Duration::from_millis(20)).await;
+                        sent
+                    }));
                 }
-                taken
+                let mut sent = 0;
+                for h in senders {
+                    sent += h.await.unwrap();
+                }
+                flooded.store(true, std::sync::atomic::Ordering::Relaxed);
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                }
+                drop(fakes);
+                sent
             })
         })
     };
-    // the hog has the run to itself first: it takes what it may
-    std::thread::sleep(Duration::from_millis(1500));
+    // the run's work starts when the 40,000 are answered (the run would end before them); the
+    // simulator tokens nobody serves stay
+    while !flooded.load(std::sync::atomic::Ordering::Relaxed) && !flood.is_finished() {
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
-    let _w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
-    // well below the 120 s lease: the run cannot have waited for the hog's leases to run out
-    let o = wait(&mut coord, Duration::from_secs(100));
+    let mut w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    let o = wait(&mut coord, Duration::from_secs(300));
+    let minutes = (started.elapsed().as_secs_f64() / 60.0).ceil();
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let taken = hog.join().unwrap();
+    let sent = flood.join().unwrap();
     assert_ok(&o, "coordinator");
-    assert!(taken > 0, "the hog took no task; the test tests nothing");
+    assert_eq!(sent, 40_000, "every malformed message is answered");
+    let wo = interrupt(&mut w);
+    for (who, log) in [("coordinator", &o.stderr), ("worker", &wo.stderr)] {
+        let text = String::from_utf8_lossy(log);
+        assert!(
+            (log.len() as f64) < 50e3 * minutes,
+            "the {who} logged {} bytes in {minutes} minutes:\n{}",
+            log.len(),
+            &text[..text.len().min(3000)]
+        );
+        assert!(
+            text.contains("log lines about peers were dropped"),
+            "the {who} does not say what it dropped:\n{text}"
+        );
+        eprintln!("{who}: {} bytes of log in {minutes} minute(s)", log.len());
+    }
     same_as_embedded(&d, &cfg, &out);
 }
 
@@ -2048,6 +2404,56 @@ fn a_wrong_worker_is_outvoted_set_aside_and_its_tasks_done_again() {
             && a["mismatches"].as_u64().unwrap() >= 1,
         "{a}"
     );
+}
+
+/// A liar that knows everything a worker receives (the seed, every task) and the audit's share,
+/// and lies only on the tasks the seed-keyed draw of earlier versions would not have repeated
+/// (it escaped that audit every time: issue 24), among two honest workers, with half the tasks
+/// audited: the draw from the coordinator's secret catches it (each lie is audited with
+/// probability 1/2; about 15 lies escape together with probability 3e-5), and the run either ends
+/// with the honest outputs, the liar set aside, or stops naming the mismatch; never a quiet
+/// wrong result.
+#[test]
+fn a_liar_that_predicts_the_seeds_audit_draw_is_caught() {
+    let _turn = serial();
+    let d = tmp("liar");
+    let cfg = quick_variant(&d, "audited.toml", |t| t + "\n[run]\naudit = 0.5\n");
+    let cfg = cfg.as_str();
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let out = d.join("out");
+    let mut coord = start_coordinator(cfg, &ep, &out);
+    let mut sim = spawn_logging(&["sim", "dcdc", "--connect", &ep, "--threads", "1"], "info");
+    wait_for_log(&mut sim, "simulator serving", Duration::from_secs(60));
+    let mut liar = spawn_logging(
+        &[
+            "worker",
+            "--connect",
+            &ep,
+            "--threads",
+            "1",
+            "--fault",
+            "offset-unaudited:0.5",
+        ],
+        "info",
+    );
+    wait_for_log(&mut liar, "worker ready", Duration::from_secs(60));
+    let _w1 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    let _w2 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
+    let o = wait(&mut coord, Duration::from_secs(180));
+    let err = String::from_utf8_lossy(&o.stderr);
+    if o.status.success() {
+        same_as_embedded(&d, cfg, &out);
+        let a = &common::summary(&out)["audit"];
+        assert!(
+            a["mismatches"].as_u64().unwrap() >= 1
+                && !a["set_aside"].as_array().unwrap().is_empty(),
+            "{a}"
+        );
+    } else {
+        assert_eq!(o.status.code(), Some(1), "{err}");
+        assert!(err.contains("audit: task"), "{err}");
+        assert!(!out.join("controller.scs").exists());
+    }
 }
 
 /// An FMU as a simulator on the bus: the Reference FMU `StateSpace`, built by `ddabs

@@ -51,13 +51,38 @@ pub struct WorkerOptions {
     pub connect_timeout: Option<Duration>,
     /// Where the worker is connected, for messages about what it waits for.
     pub endpoint: String,
+    /// The identity it asks for work under (`--identity`; default: its id). Under access
+    /// control, the router lets a certificate or user ask only under its own name
+    /// (docs/security.md), and the coordinator's shares and limits count per identity.
+    pub identity: Option<String>,
 }
 
 /// Faults a test worker injects into its results (for tests of the audit).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub enum WorkerFault {
     /// Every growth-bound radius and every Lipschitz maximum is off by +0.001.
     Offset,
+    /// The same, only on the tasks the audit, at this share, would not repeat if it drew from
+    /// the run's seed as it once did (a liar that knows everything a worker receives and the
+    /// configuration: docs/security.md). `offset-unaudited:SHARE`.
+    OffsetUnaudited(f64),
+}
+
+impl WorkerFault {
+    /// Whether this fault corrupts the result of `task` of `params`.
+    fn corrupts(self, params: &RunParams, task: &Task) -> bool {
+        match self {
+            WorkerFault::Offset => true,
+            WorkerFault::OffsetUnaudited(share) => {
+                // the draw of ddabs before the audit's secret: from the seed every worker is sent
+                let mix = ddabs_common::rng::mix;
+                let h = mix(mix(params.sampling.seed ^ 0x6175_6469_7400_0000)
+                    ^ ((task.revision as u64) << 32)
+                    ^ task.id);
+                ddabs_common::rng::unit(h) >= share
+            }
+        }
+    }
 }
 
 impl std::str::FromStr for WorkerFault {
@@ -65,7 +90,12 @@ impl std::str::FromStr for WorkerFault {
     fn from_str(s: &str) -> Result<WorkerFault, String> {
         match s {
             "offset" => Ok(WorkerFault::Offset),
-            _ => Err(format!("unknown worker fault {s:?} (offset)")),
+            _ => match s.strip_prefix("offset-unaudited:").map(str::parse::<f64>) {
+                Some(Ok(a)) if (0.0..=1.0).contains(&a) => Ok(WorkerFault::OffsetUnaudited(a)),
+                _ => Err(format!(
+                    "unknown worker fault {s:?} (offset, offset-unaudited:SHARE)"
+                )),
+            },
         }
     }
 }
@@ -199,6 +229,10 @@ impl RecordedSamples {
 struct Shared {
     session: zenoh::Session,
     id: String,
+    /// the work and result keys' last chunk
+    identity: String,
+    /// log lines that peers (simulators, coordinators) can make repeat, bounded
+    log: bus::LogLimit,
     opts: WorkerOptions,
     pool: rayon::ThreadPool,
     params: Mutex<HashMap<String, Arc<RunParams>>>,
@@ -206,6 +240,10 @@ struct Shared {
     bad_sims: Mutex<HashMap<String, String>>,
     /// simulators whose `Info` answer matched the run's setup, per run (`run/id`)
     checked_sims: Mutex<std::collections::HashSet<String>>,
+    /// simulators whose `Info` handshake went unanswered (`run/id`): when, and how often in a
+    /// row; such a one rests (is not asked) for a while that doubles, so that tokens nobody
+    /// serves cost a request little
+    unanswered: std::sync::Mutex<HashMap<String, (std::time::Instant, u32)>>,
     /// requests in flight, measured rate and missed deadlines per simulator
     loads: std::sync::Mutex<HashMap<String, SimLoad>>,
     done_tasks: std::sync::atomic::AtomicU64,
@@ -308,6 +346,13 @@ pub async fn run_worker(
     stop: impl std::future::Future<Output = ()>,
 ) -> Result<(), BusError> {
     let id = bus::node_id("worker");
+    let identity = opts.identity.clone().unwrap_or_else(|| id.clone());
+    if !keys::valid_chunk(&identity) {
+        return Err(BusError::Config(format!(
+            "the worker's identity {identity:?} (--identity, or its certificate's common name or user name) is not a \
+             key chunk (letters, digits, - _ ., at most 128 bytes): give --identity NAME"
+        )));
+    }
     let pool = ddabs_sim_adapters::thread_pool(Some(opts.threads.max(1)))
         .map_err(|e| BusError::Config(e.to_string()))?;
     let _token = session
@@ -315,15 +360,23 @@ pub async fn run_worker(
         .declare_token(keys::live_worker(&id, opts.threads))
         .await
         .map_err(|e| BusError::Zenoh(e.to_string()))?;
-    tracing::info!(id, threads = opts.threads, "worker ready");
+    tracing::info!(
+        id,
+        identity = opts.identity.as_deref().unwrap_or(&id),
+        threads = opts.threads,
+        "worker ready"
+    );
     let shared = Arc::new(Shared {
         session: session.clone(),
         id,
+        identity,
+        log: bus::LogLimit::new(),
         opts: opts.clone(),
         pool,
         params: Mutex::new(HashMap::new()),
         bad_sims: Mutex::new(HashMap::new()),
         checked_sims: Mutex::new(std::collections::HashSet::new()),
+        unanswered: std::sync::Mutex::new(HashMap::new()),
         loads: std::sync::Mutex::new(HashMap::new()),
         done_tasks: std::sync::atomic::AtomicU64::new(0),
         recorders: std::sync::Mutex::new(HashMap::new()),
@@ -400,6 +453,7 @@ pub async fn run_worker(
     waker.abort();
     file_server.abort();
     shared.finish_all_recordings();
+    shared.log.finish();
     tracing::info!(
         id = shared.id,
         tasks = shared.done_tasks.load(std::sync::atomic::Ordering::Relaxed),
@@ -635,7 +689,7 @@ async fn ask(sh: &Shared, run: &str) -> Option<WorkReply> {
     };
     match bus::query(
         &sh.session,
-        &keys::work(run),
+        &keys::work(run, &sh.identity),
         protocol::encode(&req),
         Duration::from_secs(10),
     )
@@ -644,7 +698,8 @@ async fn ask(sh: &Shared, run: &str) -> Option<WorkReply> {
         Ok(Some(b)) => match protocol::decode::<WorkReply>(&b, "worker", "coordinator") {
             Ok(r) => Some(r),
             Err(e) => {
-                tracing::error!(run, "{e}");
+                sh.log
+                    .error(&format!("work/{run}"), || format!("run {run}: {e}"));
                 None
             }
         },
@@ -676,15 +731,17 @@ async fn params_for(sh: &Shared, run: &str, revision: u32) -> Option<Arc<RunPara
             Some(p)
         }
         Ok(p) => {
-            tracing::warn!(
-                run,
-                "coordinator sent parameters of revision {} for a task of revision {revision}",
-                p.revision
-            );
+            sh.log.warn(&format!("params/{run}"), || {
+                format!(
+                    "run {run}: the coordinator sent parameters of revision {} for a task of revision {revision}",
+                    p.revision
+                )
+            });
             None
         }
         Err(e) => {
-            tracing::error!(run, "{e}");
+            sh.log
+                .error(&format!("params/{run}"), || format!("run {run}: {e}"));
             None
         }
     }
@@ -698,14 +755,16 @@ async fn do_task(sh: &Arc<Shared>, run: &str, task: Task) {
         Ok(x) => x,
         Err(message) => (
             ResultBody::Failed {
+                // a run that only seemed gone (its coordinator restarted with `--resume`, or a
+                // link dropped) issues the task again; nothing else a task meets is passing
+                fatal: message != RUN_SEEMS_GONE,
                 message,
-                fatal: true,
             },
             0,
             Vec::new(),
         ),
     };
-    if sh.opts.fault == Some(WorkerFault::Offset) {
+    if sh.opts.fault.is_some_and(|f| f.corrupts(&params, &task)) {
         match &mut body {
             ResultBody::Bounds(rs) => rs
                 .iter_mut()
@@ -729,7 +788,7 @@ async fn do_task(sh: &Arc<Shared>, run: &str, task: Task) {
     for _ in 0..40 {
         match bus::query(
             &sh.session,
-            &keys::result(run),
+            &keys::result(run, &sh.identity),
             bytes.clone(),
             Duration::from_secs(30),
         )
@@ -738,10 +797,17 @@ async fn do_task(sh: &Arc<Shared>, run: &str, task: Task) {
             Ok(Some(b)) => {
                 match protocol::decode::<ResultAck>(&b, "worker", "coordinator") {
                     Ok(ResultAck::Rejected(why)) => {
-                        tracing::error!(run, task = task.id, "result rejected: {why}")
+                        sh.log.error(&format!("rejected/{run}"), || {
+                            format!(
+                                "run {run}: the result of task {} was rejected: {why}",
+                                task.id
+                            )
+                        })
                     }
                     Ok(_) => {}
-                    Err(e) => tracing::error!(run, "{e}"),
+                    Err(e) => sh
+                        .log
+                        .error(&format!("ack/{run}"), || format!("run {run}: {e}")),
                 }
                 return;
             }
@@ -1023,7 +1089,9 @@ async fn handshake(sh: &Shared, run: &str, params: &RunParams, id: &str) -> Resu
         Ok(Some(b)) => b,
         Ok(None) => return Ok(false),
         Err(e) => {
-            tracing::warn!(sim = id, "query failed: {e}");
+            sh.log.warn(&format!("info/{id}"), || {
+                format!("simulator {id}: query failed: {e}")
+            });
             return Ok(false);
         }
     };
@@ -1083,12 +1151,33 @@ async fn successors(
     loop {
         let sims = live_sims(&sh.session, &params.model).await;
         let bad = sh.bad_sims.lock().await.clone();
-        let mut usable: Vec<&LiveSim> = sims
+        let resting = |id: &str| {
+            let now = std::time::Instant::now();
+            sh.unanswered
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .get(&format!("{run}/{id}"))
+                .is_some_and(|(t, n)| {
+                    now.duration_since(*t) < Duration::from_secs(1 << (*n).min(6))
+                })
+        };
+        let all_usable: Vec<&LiveSim> = sims
             .iter()
             .filter(|s| {
                 !bad.contains_key(&format!("{run}/{}", s.id)) && !task.banned_sims.contains(&s.id)
             })
             .collect();
+        let mut usable: Vec<&LiveSim> = all_usable
+            .iter()
+            .copied()
+            .filter(|s| !resting(&s.id))
+            .collect();
+        if usable.is_empty() && !all_usable.is_empty() {
+            // every one left rests after an unanswered handshake: ask again in a while
+            tokio::time::sleep(wait).await;
+            wait = (wait * 2).min(Duration::from_secs(2));
+            continue;
+        }
         // an audit replica goes through another simulator when there is one
         if usable.iter().any(|s| !task.avoid_sims.contains(&s.id)) {
             usable.retain(|s| !task.avoid_sims.contains(&s.id));
@@ -1129,8 +1218,8 @@ async fn successors(
             }
             tokio::time::sleep(wait).await;
             wait = (wait * 2).min(Duration::from_secs(5));
-            if !live_runs(&sh.session).await.iter().any(|r| r == run) {
-                return Err("the run is gone".into());
+            if run_gone(sh, run).await {
+                return Err(RUN_SEEMS_GONE.into());
             }
             continue;
         }
@@ -1156,13 +1245,31 @@ async fn successors(
                 continue;
             }
             match handshake(sh, run, params, id).await {
-                Ok(true) => {}
+                Ok(true) => {
+                    sh.unanswered
+                        .lock()
+                        .unwrap_or_else(|p| p.into_inner())
+                        .remove(&format!("{run}/{id}"));
+                }
                 Ok(false) => {
-                    tracing::warn!(sim = id, "simulator did not answer the Info handshake");
+                    let n = {
+                        let mut u = sh.unanswered.lock().unwrap_or_else(|p| p.into_inner());
+                        let e = u
+                            .entry(format!("{run}/{id}"))
+                            .or_insert((std::time::Instant::now(), 0));
+                        *e = (std::time::Instant::now(), e.1 + 1);
+                        e.1
+                    };
+                    sh.log.warn(&format!("info/{id}"), || {
+                        format!(
+                            "simulator {id} did not answer the Info handshake ({n} times in a row); it rests for {} s",
+                            1u64 << n.min(6)
+                        )
+                    });
                     continue;
                 }
                 Err(why) => {
-                    tracing::error!(sim = id, "{why}");
+                    sh.log.error(&format!("info/{id}"), || why.clone());
                     errors.push(why.clone());
                     sh.bad_sims.lock().await.insert(format!("{run}/{id}"), why);
                     continue;
@@ -1218,7 +1325,7 @@ async fn successors(
                     "simulator {id} missed {m} deadlines in a row (the last {:.1} s for {points} points); set aside for this run",
                     timeout.as_secs_f64()
                 );
-                tracing::warn!(sim = id, "{why}");
+                sh.log.warn(&format!("deadline/{id}"), || why.clone());
                 sh.bad_sims.lock().await.insert(format!("{run}/{id}"), why);
             }
             match answer {
@@ -1242,19 +1349,21 @@ async fn successors(
                 }
                 Ok(None) => {
                     // gone or timed out: not a protocol error; try the others, then wait
-                    tracing::warn!(sim = id, "simulator did not answer");
+                    sh.log.warn(&format!("answer/{id}"), || {
+                        format!("simulator {id} did not answer")
+                    });
                     continue;
                 }
                 Err(e) => {
-                    tracing::warn!(sim = id, "query failed: {e}");
+                    sh.log.warn(&format!("answer/{id}"), || {
+                        format!("simulator {id}: query failed: {e}")
+                    });
                     continue;
                 }
             }
-            tracing::error!(
-                sim = id,
-                "{}",
-                errors.last().map(String::as_str).unwrap_or("")
-            );
+            sh.log.error(&format!("answer/{id}"), || {
+                errors.last().cloned().unwrap_or_default()
+            });
             sh.bad_sims.lock().await.insert(
                 format!("{run}/{id}"),
                 errors.last().cloned().unwrap_or_default(),
@@ -1305,6 +1414,26 @@ async fn live_sims(session: &zenoh::Session, model: &str) -> Vec<LiveSim> {
     }
     out.sort_by(|a, b| a.id.cmp(&b.id));
     out
+}
+
+/// The failure of a task whose run's coordinator token was missing for [`RUN_GONE`]: not fatal
+/// (a coordinator that is back issues the task again).
+const RUN_SEEMS_GONE: &str =
+    "the run's coordinator was gone while this task waited for a simulator";
+
+/// Whether `run`'s coordinator token stays missing for [`RUN_GONE`] (a coordinator that
+/// restarts, or a link that drops and re-opens, hides it for a moment).
+async fn run_gone(sh: &Shared, run: &str) -> bool {
+    let since = std::time::Instant::now();
+    loop {
+        if live_runs(&sh.session).await.iter().any(|r| r == run) {
+            return false;
+        }
+        if since.elapsed() > RUN_GONE {
+            return true;
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
 }
 
 async fn execute(

@@ -87,7 +87,23 @@ struct JournalPlan {
     filter: Option<ResumeFilter>,
 }
 
+/// A fresh key for the audit's draw, from the operating system's random source.
+fn audit_secret() -> [u8; 32] {
+    let mut k = [0u8; 32];
+    getrandom::fill(&mut k).expect("the operating system's random source");
+    k
+}
+
 impl JournalPlan {
+    /// The audit draw's key: the journal's (a resumed run continues the same draw), or a fresh
+    /// one when the run keeps no journal.
+    fn audit_secret(&self) -> [u8; 32] {
+        self.header
+            .as_ref()
+            .map(|h| h.audit_secret)
+            .unwrap_or_else(audit_secret)
+    }
+
     fn new(r: &Resolved, opts: &RunOptions) -> Result<JournalPlan> {
         let Some(dir) = opts.journal.clone() else {
             if opts.resume {
@@ -112,6 +128,7 @@ impl JournalPlan {
             }
             .to_string(),
             software: format!("ddabs {}", env!("CARGO_PKG_VERSION")),
+            audit_secret: audit_secret(),
         };
         if !opts.resume {
             if let Ok(c) = Journal::read(&dir) {
@@ -135,6 +152,8 @@ impl JournalPlan {
         }
         let c = Journal::read(&dir).context("--resume")?;
         header.run = c.header.run.clone();
+        // the same audit draw as the coordinator that died
+        header.audit_secret = c.header.audit_secret;
         let diffs = journal::differences(&c.header, &header);
         if !diffs.is_empty() {
             anyhow::bail!(
@@ -327,6 +346,7 @@ pub fn run_on_bus(
             } else {
                 bus_opts.config_file.clone()
             },
+            insecure_tcp: bus_opts.insecure_tcp,
         };
         let builtin = BUILTIN.contains(&model.as_str());
         // the embedded simulator and in-process simulators serve whatever τ and options a run
@@ -386,6 +406,7 @@ pub fn run_on_bus(
                     fault: None,
                     connect_timeout: bus_opts.connect_timeout,
                     endpoint: endpoint.join(", "),
+                    identity: None,
                     // nothing is recorded without a spec; the folder is then never made
                     record: RecordTarget::Exact(
                         opts.record
@@ -422,12 +443,13 @@ pub fn run_on_bus(
         tau: crate::pipeline::model::system(r)?.info.tau,
         options: ddabs_common::protocol::canonical_options(&r.config.system.options),
         spec: None,
+        plaintext: bus_opts.plaintext_off_loopback(),
     };
     // the audit checks workers and simulators that are not this process's own
     let trusted = standalone && emb.start_nodes;
     exec.coord.set_audit(
         r.config.run.audit,
-        opts.seed.unwrap_or(r.config.seed),
+        journal.audit_secret(),
         trusted.then(|| "every worker and simulator runs inside this process".to_string()),
     );
     let run = exec.coord.run.clone();

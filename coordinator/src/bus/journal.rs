@@ -4,7 +4,7 @@
 //! "Journal").
 //!
 //! The file is the 8 bytes `DDABSJNL`, a little-endian `u32` format version, then entries, each a
-//! little-endian `u32` length, the first 8 bytes of the SHA-256 of the entry's bytes, and the
+//! little-endian `u32` length, the CRC-32 (IEEE) of the entry's bytes, and the
 //! entry (the protocol's encoding of [`Entry`], version prefix included). The first entry is the
 //! [`Header`]. A reader stops at the first entry that is cut short or does not match its checksum
 //! (a coordinator killed while writing): what precedes it stands.
@@ -20,7 +20,7 @@ use std::path::{Path, PathBuf};
 /// The journal's file name in the output folder.
 pub const JOURNAL_FILE: &str = "journal.bin";
 const MAGIC: &[u8; 8] = b"DDABSJNL";
-const FORMAT: u32 = 2;
+const FORMAT: u32 = 3;
 /// The largest entry a reader accepts (a bounds task of 4096 pairs of dimension 7 is about 4 MB).
 const MAX_ENTRY: usize = protocol::MAX_MESSAGE;
 
@@ -42,6 +42,9 @@ pub struct Header {
     /// The software that wrote it (`ddabs X.Y.Z`): results are compared byte for byte, so a
     /// resume continues only with the same version.
     pub software: String,
+    /// The audit draw's key (from the operating system's random source; never sent to a
+    /// worker): a resumed run continues the same draw. Not compared by [`differences`].
+    pub audit_secret: [u8; 32],
 }
 
 /// One journal entry.
@@ -485,6 +488,7 @@ mod tests {
             seed: 1,
             record: "samples".into(),
             software: "ddabs 0".into(),
+            audit_secret: [7; 32],
         }
     }
 

@@ -30,6 +30,8 @@ type Token = [u8; 16];
 struct Lease {
     task: usize,
     worker: String,
+    /// the holder's identity (the key chunk it asked under: docs/security.md)
+    identity: String,
     issued: Instant,
     deadline: Instant,
 }
@@ -120,49 +122,6 @@ impl Ended {
     }
 }
 
-/// At most one log line per key per minute, saying how many were not logged (a peer can make a
-/// message repeat as fast as it likes).
-#[derive(Default)]
-pub struct RateLimit(HashMap<String, (Instant, u64)>);
-
-impl RateLimit {
-    const PERIOD: Duration = Duration::from_secs(60);
-    const KEYS: usize = 4096;
-
-    /// `Some(suppressed)` when a line for `key` may be logged now (with the number of earlier
-    /// ones that were not), `None` when it is to be suppressed.
-    pub fn allow(&mut self, key: &str) -> Option<u64> {
-        let now = Instant::now();
-        if self.0.len() >= Self::KEYS && !self.0.contains_key(key) {
-            // many distinct senders: one line per minute for all of them
-            self.0
-                .retain(|_, (t, _)| now.duration_since(*t) < Self::PERIOD);
-            if self.0.len() >= Self::KEYS {
-                return self.allow_shared("(many senders)", now);
-            }
-        }
-        self.allow_shared(key, now)
-    }
-
-    fn allow_shared(&mut self, key: &str, now: Instant) -> Option<u64> {
-        match self.0.get_mut(key) {
-            Some((t, n)) if now.duration_since(*t) < Self::PERIOD => {
-                *n += 1;
-                None
-            }
-            Some((t, n)) => {
-                let s = *n;
-                (*t, *n) = (now, 0);
-                Some(s)
-            }
-            None => {
-                self.0.insert(key.to_string(), (now, 0));
-                Some(0)
-            }
-        }
-    }
-}
-
 #[derive(Default)]
 struct State {
     params: HashMap<u32, Vec<u8>>,
@@ -175,10 +134,13 @@ struct State {
     alive: BTreeMap<String, bool>,
     /// threads each worker's token declares
     threads: HashMap<String, usize>,
-    /// workers whose leases ran out unanswered (cleared by their next accepted result)
+    /// identities (the work key's last chunk, which a router's access control binds to a
+    /// certificate or user name) of the workers that asked, and what each identity answered
+    ids: Identities,
+    /// identities whose leases ran out unanswered (cleared by their next accepted result)
     strikes: HashMap<String, u32>,
     ended: Ended,
-    log: RateLimit,
+    log: bus::LogLimit,
     audit: AuditState,
     /// workers and simulators an audit set aside for the run
     banned_workers: std::collections::BTreeSet<String>,
@@ -216,11 +178,59 @@ impl ResumeFilter {
     }
 }
 
+/// Which identity each worker id asked under, and how many results each identity had
+/// accepted: shares, limits and the slow start count per identity, not per claimed id (one
+/// certificate may declare any number of ids).
+#[derive(Default)]
+struct Identities {
+    of: HashMap<String, String>,
+    answered: HashMap<String, u64>,
+}
+
+impl Identities {
+    /// The most worker ids the coordinator tracks (a flood of claimed ids gets `Wait`).
+    const MAX: usize = 1 << 16;
+
+    /// The identity `worker` asked under (its own id when it never asked).
+    fn of<'a>(&'a self, worker: &'a str) -> &'a str {
+        self.of.get(worker).map(String::as_str).unwrap_or(worker)
+    }
+
+    /// Whether two worker ids are of one identity.
+    fn same(&self, a: &str, b: &str) -> bool {
+        self.of(a) == self.of(b)
+    }
+
+    /// Whether `worker`'s identity has had a result accepted in this run.
+    fn proven(&self, worker: &str) -> bool {
+        self.answered.get(self.of(worker)).is_some_and(|n| *n > 0)
+    }
+}
+
+/// Whether a worker is alive that is of none of the identities of `not`, not set aside, and
+/// (with `proven`) of an identity that has answered.
+fn another_alive(
+    alive: &BTreeMap<String, bool>,
+    ids: &Identities,
+    banned: &std::collections::BTreeSet<String>,
+    not: &[&str],
+    proven: bool,
+) -> bool {
+    alive.iter().any(|(w, a)| {
+        *a && !banned.contains(w)
+            && !banned.contains(ids.of(w))
+            && not.iter().all(|n| !ids.same(w, n))
+            && (!proven || ids.proven(w))
+    })
+}
+
 /// The audit's settings and counts (docs/security.md).
 #[derive(Default)]
 struct AuditState {
     share: f64,
-    seed: u64,
+    /// the draw's key: from the operating system's random source, kept by the coordinator
+    /// (and its journal, so that `--resume` continues the same draw), never sent to a worker
+    secret: [u8; 32],
     /// why no task is audited (nothing untrusted on the bus), when so
     off: Option<String>,
     report: crate::pipeline::report::AuditSummary,
@@ -230,18 +240,22 @@ struct AuditState {
 const AUDIT: &str = "(audit)";
 
 /// Which tasks of a phase the audit re-executes: each with probability `share`, drawn from the
-/// run's seed, the revision and the task (so the choice is the same in every run of the
-/// configuration, and unknown to the workers before they have answered), and at least one.
-fn audit_draw(share: f64, seed: u64, revision: u32, tasks: usize) -> Vec<bool> {
+/// coordinator's `secret`, the revision and the task, and at least one. Nothing a worker
+/// receives determines it (the run's seed does not), so a worker cannot tell which of its
+/// tasks will be done again; the outputs do not depend on it.
+fn audit_draw(share: f64, secret: &[u8; 32], revision: u32, tasks: usize) -> Vec<bool> {
+    use sha2::{Digest as _, Sha256};
     if share <= 0.0 || tasks == 0 {
         return vec![false; tasks];
     }
     let h = |t: usize| {
-        ddabs_common::rng::mix(
-            ddabs_common::rng::mix(seed ^ 0x6175_6469_7400_0000)
-                ^ ((revision as u64) << 32)
-                ^ t as u64,
-        )
+        let mut d = Sha256::new();
+        d.update(b"ddabs audit draw");
+        d.update(secret);
+        d.update(revision.to_le_bytes());
+        d.update((t as u64).to_le_bytes());
+        let b: [u8; 32] = d.finalize().into();
+        u64::from_le_bytes(b[..8].try_into().expect("8 bytes"))
     };
     let mut a: Vec<bool> = (0..tasks)
         .map(|t| ddabs_common::rng::unit(h(t)) < share)
@@ -256,13 +270,7 @@ fn audit_draw(share: f64, seed: u64, revision: u32, tasks: usize) -> Vec<bool> {
 impl State {
     /// Logs `msg` about `sender`, at most once per sender and kind per minute.
     fn warn(&mut self, kind: &str, sender: &str, msg: impl FnOnce() -> String) {
-        if let Some(suppressed) = self.log.allow(&format!("{kind}/{sender}")) {
-            if suppressed > 0 {
-                tracing::warn!("{} ({suppressed} more like it in the last minute)", msg());
-            } else {
-                tracing::warn!("{}", msg());
-            }
-        }
+        self.log.warn(&format!("{kind}/{sender}"), msg);
     }
 }
 
@@ -364,22 +372,26 @@ impl State {
         let Some(p) = self.phase.as_mut() else {
             return Vec::new();
         };
-        let alive: Vec<&String> = self
-            .alive
-            .iter()
-            .filter(|(_, a)| **a)
-            .map(|(w, _)| w)
-            .collect();
-        // a replica nobody but the first worker could do, or whose lease has been held too long
-        // (a worker that takes replicas and never answers must not stall the run)
+        let others = |not: &[&str], proven: bool| {
+            another_alive(&self.alive, &self.ids, &self.banned_workers, not, proven)
+        };
+        // a replica nobody but the first worker's identity could do, or whose lease has been
+        // held too long (a worker that takes replicas and never answers must not stall the
+        // run), or that only identities which never answered could do once nothing else is
+        // left to do
         let after = p.backup_after();
         let now = Instant::now();
+        let fresh_work = p
+            .pending
+            .iter()
+            .any(|t| !p.done[*t] && !p.first.contains_key(t) && !p.disputed.contains_key(t));
         let stuck: Vec<usize> = p
             .first
             .iter()
-            .filter(|(t, f)| match p.overdue(**t, now, after * 2) {
-                Some(late) => late,
-                None => alive.iter().all(|w| **w == f.worker),
+            .filter(|(t, f)| {
+                p.overdue(**t, now, after * 2) == Some(true)
+                    || !others(&[&f.worker], false)
+                    || (!fresh_work && !others(&[&f.worker], true))
             })
             .map(|(t, _)| *t)
             .collect();
@@ -391,9 +403,7 @@ impl State {
             .iter()
             .filter(|(t, (a, b))| match p.overdue(**t, now, after * 2) {
                 Some(late) => late,
-                None => !alive.iter().any(|w| {
-                    **w != a.worker && **w != b.worker && !self.banned_workers.contains(*w)
-                }),
+                None => !others(&[&a.worker, &b.worker], false),
             })
             .map(|(t, _)| *t)
             .collect();
@@ -435,6 +445,12 @@ impl State {
             .map(|(t, r)| (t, self.journaled(t, r)))
             .collect()
     }
+}
+
+/// The identity a work or result query came under: its key's last chunk
+/// (`ddabs/<run>/work/<identity>`; Zenoh delivers only keys the queryable's `*` matches).
+fn identity_of(key: &str) -> &str {
+    key.rsplit('/').next().unwrap_or("")
 }
 
 /// A fresh lease token.
@@ -480,11 +496,11 @@ impl BusCoordinator {
         let tx_keep = tx.clone();
         let zerr = |e: zenoh::Error| anyhow!("zenoh: {e}");
         let work = session
-            .declare_queryable(keys::work(&run))
+            .declare_queryable(keys::work(&run, "*"))
             .await
             .map_err(zerr)?;
         let result = session
-            .declare_queryable(keys::result(&run))
+            .declare_queryable(keys::result(&run, "*"))
             .await
             .map_err(zerr)?;
         let params = session
@@ -533,12 +549,25 @@ impl BusCoordinator {
                         .payload()
                         .map(|p| p.to_bytes().into_owned())
                         .unwrap_or_default();
+                    let identity = identity_of(q.key_expr().as_str());
                     let reply =
                         match protocol::decode::<WorkRequest>(&bytes, "coordinator", "worker") {
-                            Ok(req) => hand_out(&st, &req.worker, lease),
+                            Ok(req) if keys::valid_chunk(&req.worker) => {
+                                hand_out_as(&st, identity, &req.worker, lease)
+                            }
+                            Ok(req) => {
+                                lock(&st).warn("work", identity, || {
+                                    format!(
+                                        "work request refused: worker id {:?} is not a key chunk",
+                                        req.worker
+                                    )
+                                });
+                                WorkReply::Wait(1000)
+                            }
                             Err(e) => {
-                                lock(&st)
-                                    .warn("work", "?", || format!("work request refused: {e}"));
+                                lock(&st).warn("work", identity, || {
+                                    format!("work request refused: {e}")
+                                });
                                 WorkReply::Wait(1000)
                             }
                         };
@@ -567,13 +596,14 @@ impl BusCoordinator {
                         let q = q.clone();
                         tokio::task::spawn_blocking(move || {
                             let bytes = q.payload().map(|p| p.to_bytes()).unwrap_or_default();
+                            let identity = identity_of(q.key_expr().as_str());
                             match protocol::decode::<TaskResult>(&bytes, "coordinator", "worker") {
                                 Ok(res) => {
                                     let body = bytes.get(res.body_offset()..);
-                                    accept_encoded(&st, res, body, &tx)
+                                    accept_encoded(&st, identity, res, body, &tx)
                                 }
                                 Err(e) => {
-                                    lock(&st).warn("result", "?", || format!("result refused: {e}"));
+                                    lock(&st).warn("result", identity, || format!("result refused: {e}"));
                                     ResultAck::Rejected(e.to_string())
                                 }
                             }
@@ -657,11 +687,11 @@ impl BusCoordinator {
                     if alive {
                         if let Some(v) = ch.get(1).and_then(|v| v.parse::<u32>().ok()) {
                             if v != protocol::PROTOCOL_VERSION {
-                                tracing::error!(
+                                g.log.error(&format!("version/{id}"), || format!(
                                     "worker {id} speaks protocol version {v}, this coordinator {}; upgrade the {}",
                                     protocol::PROTOCOL_VERSION,
                                     if v < protocol::PROTOCOL_VERSION { "worker" } else { "coordinator" }
-                                );
+                                ));
                             }
                         }
                         tracing::debug!(worker = id, "worker joined");
@@ -675,7 +705,8 @@ impl BusCoordinator {
                             }
                         }
                         if !lost.is_empty() {
-                            tracing::warn!(worker = id, tasks = lost.len(), "worker lost; its tasks are issued again");
+                            let n = lost.len();
+                            g.log.warn(&format!("lost/{id}"), || format!("worker {id} lost; its {n} tasks are issued again"));
                         }
                     }
                 }
@@ -707,12 +738,13 @@ impl BusCoordinator {
             .insert(p.revision, protocol::encode(p));
     }
 
-    /// Sets the audit: `share` of each phase's tasks, drawn from `seed`, are done twice
-    /// (`off`: the reason none is, e.g. nothing untrusted is on the bus).
-    pub fn set_audit(&self, share: f64, seed: u64, off: Option<String>) {
+    /// Sets the audit: `share` of each phase's tasks, drawn with the coordinator's `secret`
+    /// (never sent to a worker), are done twice (`off`: the reason none is, e.g. nothing
+    /// untrusted is on the bus).
+    pub fn set_audit(&self, share: f64, secret: [u8; 32], off: Option<String>) {
         let mut g = lock(&self.state);
         g.audit.share = share;
-        g.audit.seed = seed;
+        g.audit.secret = secret;
         g.audit.report.share = share;
         g.audit.report.note = match (&off, share > 0.0) {
             (Some(why), _) => format!("skipped: {why}"),
@@ -818,7 +850,7 @@ impl BusCoordinator {
                 audited: if g.audit.off.is_some() {
                     vec![false; tasks.len()]
                 } else {
-                    audit_draw(g.audit.share, g.audit.seed, revision, tasks.len())
+                    audit_draw(g.audit.share, &g.audit.secret, revision, tasks.len())
                 },
                 first: HashMap::new(),
                 disputed: HashMap::new(),
@@ -894,6 +926,7 @@ impl BusCoordinator {
                     if let Some(pb) = &pb { pb.set_position(done_units); }
                 }
                 _ = tick.tick() => {
+                    lock(&self.state).log.flush();
                     for (t, res) in lock(&self.state).release_unauditable() {
                         let _ = self.tx.send((t, res));
                     }
@@ -948,6 +981,7 @@ impl BusCoordinator {
     /// Tells workers the run is over and withdraws from the bus.
     pub async fn finish(self) {
         lock(&self.state).finished = true;
+        lock(&self.state).log.finish();
         // let workers that are asking right now hear "done"
         tokio::time::sleep(Duration::from_millis(100)).await;
         for t in self.tasks {
@@ -981,69 +1015,100 @@ fn max_leases(threads: usize) -> usize {
 /// answers again.
 const STRUCK_SLOTS: usize = 1;
 
-/// Hands a task to `worker`: the next pending one, or, when none is pending, a backup lease on
-/// the task leased longest ago (held by another worker for more than twice the mean task time
-/// and at least [`BACKUP_AFTER`]), so that a worker that takes tasks and never answers delays a
-/// run by little while honest workers are idle. Only workers with a liveliness token get tasks;
-/// a worker whose leases ran out unanswered gets at most [`STRUCK_SLOTS`] until it answers.
+/// [`hand_out_as`] for a worker whose identity is its own id.
+#[cfg(test)]
 fn hand_out(st: &Mutex<State>, worker: &str, lease: Duration) -> WorkReply {
+    hand_out_as(st, worker, worker, lease)
+}
+
+/// Hands a task to `worker`, which asked under `identity` (the work key's last chunk): the next
+/// pending one, or, when none is pending, a backup lease on a task leased to another identity
+/// (at once when every holder of the task is of an identity that has not answered yet, so that
+/// workers that take tasks and never answer cost honest ones nothing; otherwise after twice the
+/// mean task time and at least [`BACKUP_AFTER`], and then only to identities that have answered
+/// while one is alive). Only workers with a liveliness token get tasks. Per identity: a *slow
+/// start* (one task held until a result is accepted, then one more per accepted result, up to
+/// each id's share), and at most [`STRUCK_SLOTS`] while a lease of it ran out unanswered.
+fn hand_out_as(st: &Mutex<State>, identity: &str, worker: &str, lease: Duration) -> WorkReply {
     let mut guard = lock(st);
     let g = &mut *guard;
     if g.finished {
         return WorkReply::Done;
     }
-    if g.banned_workers.contains(worker) {
+    if g.banned_workers.contains(worker) || g.banned_workers.contains(identity) {
         return WorkReply::Done;
     }
     if g.alive.get(worker) != Some(&true) {
         // no liveliness token (yet): the subscriber may not have seen it; ask again soon
         return WorkReply::Wait(200);
     }
+    match g.ids.of.get(worker) {
+        Some(known) if known != identity => {
+            let known = known.clone();
+            g.warn("identity", identity, || {
+                format!(
+                    "worker id {worker} asked under identity {identity}, but it asked under {known} before; it gets no                      task under {identity}"
+                )
+            });
+            return WorkReply::Wait(1000);
+        }
+        Some(_) => {}
+        None if g.ids.of.len() >= Identities::MAX => return WorkReply::Wait(1000),
+        None => {
+            g.ids.of.insert(worker.to_string(), identity.to_string());
+        }
+    }
     let Some(p) = g.phase.as_mut() else {
         return WorkReply::Wait(50);
     };
     // leases that ran out: their tasks go back to the queue, their holders are struck
     let now = Instant::now();
-    let expired: Vec<(usize, String)> = p
+    let expired: Vec<(usize, String, String)> = p
         .leases
         .values()
         .filter(|l| l.deadline < now)
-        .map(|l| (l.task, l.worker.clone()))
+        .map(|l| (l.task, l.worker.clone(), l.identity.clone()))
         .collect();
     if !expired.is_empty() {
         let again = p.end_leases(&mut g.ended, |l| l.deadline < now);
         p.pending.extend(again);
-        for (task, w) in expired {
-            *g.strikes.entry(w.clone()).or_default() += 1;
-            if let Some(s) = g.log.allow(&format!("expired/{w}")) {
-                tracing::warn!(
-                    task,
-                    worker = w,
-                    "lease ran out unanswered; the task is issued again and {w} gets at most {STRUCK_SLOTS} task until it answers{}",
-                    if s > 0 { format!(" ({s} more in the last minute)") } else { String::new() }
-                );
-            }
+        for (task, w, id) in expired {
+            *g.strikes.entry(id.clone()).or_default() += 1;
+            g.log.warn(&format!("expired/{id}"), || {
+                format!(
+                    "lease of task {task} ran out unanswered by worker {w}; the task is issued again and identity {id} \
+                     gets at most {STRUCK_SLOTS} task until it answers"
+                )
+            });
         }
     }
     let held = p.leases.values().filter(|l| l.worker == worker).count();
-    if g.strikes.get(worker).is_some_and(|s| *s > 0) && held >= STRUCK_SLOTS {
+    let held_identity = p.leases.values().filter(|l| l.identity == identity).count();
+    let answered = g.ids.answered.get(identity).copied().unwrap_or(0);
+    if g.strikes.get(identity).is_some_and(|s| *s > 0) && held_identity >= STRUCK_SLOTS {
         return WorkReply::Wait(500);
+    }
+    // slow start: one task until the identity has answered, then one more per answer
+    if held_identity as u64 > answered {
+        return WorkReply::Wait(200);
     }
     if held >= max_leases(g.threads.get(worker).copied().unwrap_or(1)) {
         return WorkReply::Wait(200);
     }
+    let ids = &g.ids;
+    let mine = |w: &str| ids.of(w) == identity;
     let mut next = None;
     let mut not_for_this_one = Vec::new();
     while let Some(t) = p.pending.pop_front() {
         if p.done[t] {
             continue;
         }
-        // an audit replica goes to another worker than the first execution's, a referee to a
-        // third one
-        if p.first.get(&t).is_some_and(|f| f.worker == worker)
+        // an audit replica goes to another identity than the first execution's, a referee to
+        // a third one
+        if p.first.get(&t).is_some_and(|f| mine(&f.worker))
             || p.disputed
                 .get(&t)
-                .is_some_and(|(a, b)| a.worker == worker || b.worker == worker)
+                .is_some_and(|(a, b)| mine(&a.worker) || mine(&b.worker))
         {
             not_for_this_one.push(t);
             continue;
@@ -1056,20 +1121,34 @@ fn hand_out(st: &Mutex<State>, worker: &str, lease: Duration) -> WorkReply {
     }
     if next.is_none() {
         let after = p.backup_after();
+        let proven = answered > 0;
+        // backups go first to identities that have answered
+        let proven_alive = g
+            .alive
+            .iter()
+            .any(|(w, a)| *a && ids.proven(w) && !g.banned_workers.contains(w));
+        let unproven = |task: usize| {
+            p.leases
+                .values()
+                .filter(|o| o.task == task)
+                .all(|o| !ids.answered.contains_key(&o.identity))
+        };
         next = p
             .leases
             .values()
             .filter(|l| {
                 !p.done[l.task]
-                    && p.first.get(&l.task).is_none_or(|f| f.worker != worker)
+                    && p.first.get(&l.task).is_none_or(|f| !mine(&f.worker))
                     && p.disputed
                         .get(&l.task)
-                        .is_none_or(|(a, b)| a.worker != worker && b.worker != worker)
-                    && now.duration_since(l.issued) > after
+                        .is_none_or(|(a, b)| !mine(&a.worker) && !mine(&b.worker))
                     && p.leases
                         .values()
-                        .all(|o| o.task != l.task || o.worker != worker)
-                    && p.leases_of(l.task) < 2
+                        .all(|o| o.task != l.task || o.identity != identity)
+                    && ((proven && unproven(l.task))
+                        || (p.leases_of(l.task) < 2
+                            && (proven || !proven_alive)
+                            && now.duration_since(l.issued) > after))
             })
             .min_by_key(|l| (l.issued, l.task))
             .map(|l| l.task);
@@ -1078,6 +1157,8 @@ fn hand_out(st: &Mutex<State>, worker: &str, lease: Duration) -> WorkReply {
         return WorkReply::Wait(100);
     };
     let tok = token();
+    // a replica names the simulators of its first execution to avoid (which tells a worker it
+    // is a replica; that gains a liar nothing: docs/security.md, "What the audit catches")
     let avoid_sims = match (p.first.get(&t), p.disputed.get(&t)) {
         (Some(f), _) => f.sims.clone(),
         (None, Some((a, b))) => a.sims.iter().chain(&b.sims).cloned().collect(),
@@ -1088,6 +1169,7 @@ fn hand_out(st: &Mutex<State>, worker: &str, lease: Duration) -> WorkReply {
         Lease {
             task: t,
             worker: worker.to_string(),
+            identity: identity.to_string(),
             issued: now,
             deadline: now + lease,
         },
@@ -1113,20 +1195,22 @@ fn accept(
     res: TaskResult,
     tx: &mpsc::UnboundedSender<(usize, TaskResult)>,
 ) -> ResultAck {
-    accept_encoded(st, res, None, tx)
+    let identity = lock(st).ids.of(&res.worker).to_string();
+    accept_encoded(st, &identity, res, None, tx)
 }
 
 /// [`accept`], with the body as the worker's message encoded it (its tail from
 /// [`TaskResult::body_offset`]), journaled as it is instead of encoded again.
 fn accept_encoded(
     st: &Mutex<State>,
+    identity: &str,
     res: TaskResult,
     body: Option<&[u8]>,
     tx: &mpsc::UnboundedSender<(usize, TaskResult)>,
 ) -> ResultAck {
     let mut guard = lock(st);
     let g = &mut *guard;
-    let ack = check_result(g, &res);
+    let ack = check_result(g, identity, &res);
     match &ack {
         Ok(()) => {}
         Err(ResultAck::Rejected(why)) => {
@@ -1146,6 +1230,11 @@ fn accept_encoded(
     let lease = p.leases.remove(&res.lease).expect("checked");
     g.ended.insert(res.lease);
     let failed = matches!(res.body, ResultBody::Failed { .. });
+    if !failed {
+        // the slow start: an identity holds one more task per accepted result
+        *g.ids.answered.entry(lease.identity.clone()).or_default() += 1;
+        g.strikes.remove(&lease.identity);
+    }
     if !failed && p.audited.get(t).copied().unwrap_or(false) {
         if let Some(ack) = audit_result(g, t, res.clone(), lease.issued, tx) {
             return ack;
@@ -1164,8 +1253,6 @@ fn accept_encoded(
             *g.simulators.entry(s.clone()).or_default() += 1;
         }
         p.by[t] = Some((res.worker.clone(), res.sims.clone()));
-        // an answer gives a struck worker its full share back
-        g.strikes.remove(&res.worker);
     } else if p.leases_of(t) > 0 {
         // another worker holds the task too: let it finish (a fatal failure still stops the run)
         if !matches!(res.body, ResultBody::Failed { fatal: true, .. }) {
@@ -1194,11 +1281,7 @@ fn audit_result(
         return Some(ResultAck::Accepted);
     }
     let Some(first) = p.first.remove(&t) else {
-        if !g
-            .alive
-            .iter()
-            .any(|(w, a)| *a && *w != res.worker && !g.banned_workers.contains(w))
-        {
+        if !another_alive(&g.alive, &g.ids, &g.banned_workers, &[&res.worker], false) {
             return None;
         }
         // hold it: the task is done again by another worker, then compared
@@ -1214,11 +1297,13 @@ fn audit_result(
     if protocol::encode(&first.body) != protocol::encode(&res.body) {
         g.audit.report.mismatches += 1;
         // a third worker, and a third simulator where the two used different ones, decides
-        let two = [&first.worker, &res.worker];
-        let third_worker = g
-            .alive
-            .iter()
-            .any(|(w, a)| *a && !two.contains(&w) && !g.banned_workers.contains(w));
+        let third_worker = another_alive(
+            &g.alive,
+            &g.ids,
+            &g.banned_workers,
+            &[&first.worker, &res.worker],
+            false,
+        );
         let sims_differ = first.sims != res.sims;
         let third_sim = !sims_differ
             || g.live_sims.iter().any(|s| {
@@ -1267,7 +1352,6 @@ fn audit_result(
     for s in &first.sims {
         *g.simulators.entry(s.clone()).or_default() += 1;
     }
-    g.strikes.remove(&res.worker);
     let first = g.journaled(t, first);
     let _ = tx.send((t, first));
     Some(ResultAck::Accepted)
@@ -1359,15 +1443,18 @@ fn decide(
             g.audit.report.set_aside.push(name.clone());
         }
     }
+    // every id of the odd one's identity
     g.banned_workers.insert(odd.worker.clone());
+    g.banned_workers.insert(g.ids.of(&odd.worker).to_string());
     g.banned_sims.extend(bad_sims.iter().cloned());
     let p = g.phase.as_mut().expect("a phase is running");
     // the odd one's leases end; what it did is done again
-    let odd_worker = odd.worker.clone();
-    let again = p.end_leases(&mut g.ended, |l| l.worker == odd_worker);
+    let odd_identity = g.ids.of(&odd.worker).to_string();
+    let again = p.end_leases(&mut g.ended, |l| l.identity == odd_identity);
     p.pending.extend(again);
+    let ids = &g.ids;
     p.first.retain(|task, f| {
-        let drop = f.worker == odd.worker || f.sims.iter().any(|s| bad_sims.contains(s));
+        let drop = ids.of(&f.worker) == odd_identity || f.sims.iter().any(|s| bad_sims.contains(s));
         if drop && !p.pending.contains(task) {
             p.pending.push_back(*task);
         }
@@ -1376,7 +1463,7 @@ fn decide(
     let redo: Vec<usize> = (0..p.by.len())
         .filter(|&k| {
             p.by[k].as_ref().is_some_and(|(w, sims)| {
-                *w == odd.worker || sims.iter().any(|s| bad_sims.contains(s))
+                ids.of(w) == odd_identity || sims.iter().any(|s| bad_sims.contains(s))
             })
         })
         .collect();
@@ -1415,8 +1502,8 @@ const UNDO: &str = "(undo)";
 
 /// `Ok` when `res` comes with the token of a live lease of its task, from the lease's holder,
 /// and fits the task; otherwise the answer to send.
-fn check_result(g: &State, res: &TaskResult) -> Result<(), ResultAck> {
-    if g.banned_workers.contains(&res.worker) {
+fn check_result(g: &State, identity: &str, res: &TaskResult) -> Result<(), ResultAck> {
+    if g.banned_workers.contains(&res.worker) || g.banned_workers.contains(identity) {
         return Err(ResultAck::Rejected(
             "this worker was set aside by the audit for this run".into(),
         ));
@@ -1430,9 +1517,9 @@ fn check_result(g: &State, res: &TaskResult) -> Result<(), ResultAck> {
         });
     };
     let p = g.phase.as_ref().expect("a lease lives in a phase");
-    if lease.task != t || lease.worker != res.worker {
+    if lease.task != t || lease.worker != res.worker || lease.identity != identity {
         return Err(ResultAck::Rejected(format!(
-            "the lease is not for task {t} of worker {}",
+            "the lease is not for task {t} of worker {} under identity {identity}",
             res.worker
         )));
     }
@@ -1511,6 +1598,8 @@ pub struct BusExecutor<'a> {
     /// The run's estimation spec, part of every parameter revision (learnt from the estimation
     /// stage).
     pub spec: Option<LipschitzSpec>,
+    /// The plain-TCP endpoints off loopback the coordinator uses (`--insecure-tcp`).
+    pub plaintext: Vec<String>,
 }
 
 impl BusExecutor<'_> {
@@ -1662,6 +1751,10 @@ impl Executor for BusExecutor<'_> {
         self.coord.worker_tasks()
     }
 
+    fn network(&self) -> crate::pipeline::report::NetworkSummary {
+        crate::pipeline::report::NetworkSummary::over(self.plaintext.clone())
+    }
+
     fn audit(&self) -> crate::pipeline::report::AuditSummary {
         self.coord.audit_report()
     }
@@ -1679,11 +1772,14 @@ impl Executor for BusExecutor<'_> {
 mod tests {
     use super::*;
 
+    /// A phase of `tasks` tasks and live `workers` (id, threads), each of an identity that has
+    /// answered (past its slow start: see the test of that).
     fn state(tasks: usize, workers: &[(&str, usize)]) -> Mutex<State> {
         let mut g = State::default();
         for (w, t) in workers {
             g.alive.insert(w.to_string(), true);
             g.threads.insert(w.to_string(), *t);
+            g.ids.answered.insert(w.to_string(), 1000);
         }
         g.phase = Some(Phase {
             revision: 1,
@@ -1736,6 +1832,7 @@ mod tests {
             seed: 1,
             record: "none".into(),
             software: "t".into(),
+            audit_secret: [0; 32],
         };
         let setup = [7u8; 32];
         let st = state(4, &[("w1", 4)]);
@@ -1854,6 +1951,78 @@ mod tests {
         assert_eq!(held, max_leases(1));
     }
 
+    /// An identity that has not answered holds one task, however many worker ids it declares,
+    /// then one more per accepted result; a worker that has answered backs up the tasks of
+    /// identities that have not at once (no wait) when nothing is pending, and only those.
+    #[test]
+    fn an_identity_starts_with_one_task_and_answered_workers_back_up_the_others_at_once() {
+        let st = state(4, &[("honest", 1)]);
+        let (tx, mut rx) = mpsc::unbounded_channel();
+        {
+            let mut g = lock(&st);
+            g.ids.answered.clear();
+            for k in 0..50 {
+                g.alive.insert(format!("hog-{k}"), true);
+            }
+            g.alive.insert("fresh".into(), true);
+        }
+        // fifty ids behind one identity: one task between them
+        let held: Vec<Task> = (0..50)
+            .filter_map(
+                |k| match hand_out_as(&st, "one-cert", &format!("hog-{k}"), LEASE) {
+                    WorkReply::Task(t) => Some(t),
+                    _ => None,
+                },
+            )
+            .collect();
+        assert_eq!(
+            held.len(),
+            1,
+            "one task for an identity that never answered"
+        );
+        // an id that asked under one identity gets nothing under another
+        assert!(matches!(
+            hand_out_as(&st, "other", "hog-0", LEASE),
+            WorkReply::Wait(_)
+        ));
+        // slow start: one, then one more per accepted result
+        let a = task(hand_out(&st, "honest", LEASE));
+        assert!(matches!(hand_out(&st, "honest", LEASE), WorkReply::Wait(_)));
+        let ok = |t: &Task| result(t, "honest", ResultBody::Lipschitz(vec![1.0]));
+        assert_eq!(accept(&st, ok(&a), &tx), ResultAck::Accepted);
+        let b = task(hand_out(&st, "honest", LEASE));
+        let c = task(hand_out(&st, "honest", LEASE));
+        assert!(matches!(hand_out(&st, "honest", LEASE), WorkReply::Wait(_)));
+        assert_eq!(accept(&st, ok(&b), &tx), ResultAck::Accepted);
+        assert_eq!(accept(&st, ok(&c), &tx), ResultAck::Accepted);
+        // a second hoarder's backup of that task (taken while nobody had answered) does not keep
+        // the honest worker out
+        let now = Instant::now();
+        lock(&st).phase.as_mut().unwrap().leases.insert(
+            [9; 16],
+            Lease {
+                task: held[0].id as usize,
+                worker: "hog-9".into(),
+                identity: "another-cert".into(),
+                issued: now,
+                deadline: now + LEASE,
+            },
+        );
+        // nothing pending: the honest worker backs up the hoarders' task at once, a worker that
+        // has not answered gets no backup while one that has is alive
+        assert!(matches!(hand_out(&st, "fresh", LEASE), WorkReply::Wait(_)));
+        let backup = task(hand_out(&st, "honest", LEASE));
+        assert_eq!(backup.id, held[0].id);
+        assert_eq!(accept(&st, ok(&backup), &tx), ResultAck::Accepted);
+        let late = result(&held[0], "hog-0", ResultBody::Lipschitz(vec![1.0]));
+        assert!(matches!(accept(&st, late, &tx), ResultAck::Ignored(_)));
+        let mut n = 0;
+        while rx.try_recv().is_ok() {
+            n += 1;
+        }
+        assert_eq!(n, 4, "every task once");
+    }
+
     #[test]
     fn a_worker_that_lets_leases_run_out_gets_one_task_until_it_answers() {
         let st = state(10, &[("slow", 1), ("b", 1)]);
@@ -1921,17 +2090,57 @@ mod tests {
     }
 
     #[test]
-    fn the_audit_draw_is_the_seeds_and_never_empty() {
-        let a = audit_draw(0.02, 7, 1, 1000);
-        assert_eq!(a, audit_draw(0.02, 7, 1, 1000));
-        assert_ne!(a, audit_draw(0.02, 8, 1, 1000));
+    fn the_audit_draw_is_the_secrets_and_never_empty() {
+        let (k7, k8) = ([7u8; 32], [8u8; 32]);
+        let a = audit_draw(0.02, &k7, 1, 1000);
+        assert_eq!(a, audit_draw(0.02, &k7, 1, 1000));
+        assert_ne!(a, audit_draw(0.02, &k8, 1, 1000));
+        assert_ne!(a, audit_draw(0.02, &k7, 2, 1000));
         let k = a.iter().filter(|x| **x).count();
         assert!((5..=40).contains(&k), "{k} of 1000 at 2 %");
         for n in 1..20 {
-            assert_eq!(audit_draw(1e-9, 3, 0, n).iter().filter(|x| **x).count(), 1);
+            assert_eq!(
+                audit_draw(1e-9, &k7, 0, n).iter().filter(|x| **x).count(),
+                1
+            );
         }
-        assert!(!audit_draw(0.0, 3, 0, 10).contains(&true));
-        assert!(audit_draw(1.0, 3, 0, 10).iter().all(|x| *x));
+        assert!(!audit_draw(0.0, &k7, 0, 10).contains(&true));
+        assert!(audit_draw(1.0, &k7, 0, 10).iter().all(|x| *x));
+    }
+
+    /// A liar that knows everything a worker receives (the seed, the revision, the task) and
+    /// computes the draw of the old, seed-keyed audit lies only where that draw says "not
+    /// audited": with the coordinator's secret, each of its lies is still audited with
+    /// probability `share` (measured over 400 secrets: 0.02 ± 5σ), where the old draw caught
+    /// none.
+    #[test]
+    fn a_liar_that_predicts_the_seeds_draw_is_caught_at_the_audit_share() {
+        use sha2::{Digest as _, Sha256};
+        let share = 0.02;
+        let old = |seed: u64, revision: u32, t: usize| {
+            let mix = ddabs_common::rng::mix;
+            let h = mix(mix(seed ^ 0x6175_6469_7400_0000) ^ ((revision as u64) << 32) ^ t as u64);
+            ddabs_common::rng::unit(h) < share
+        };
+        let (mut lies, mut caught) = (0u64, 0u64);
+        for run in 0..400u64 {
+            let secret: [u8; 32] = Sha256::digest(run.to_le_bytes()).into();
+            let drawn = audit_draw(share, &secret, 1, 500);
+            for (t, audited) in drawn.iter().enumerate() {
+                if !old(run, 1, t) {
+                    lies += 1;
+                    caught += *audited as u64;
+                }
+            }
+        }
+        let rate = caught as f64 / lies as f64;
+        let sigma = (share * (1.0 - share) / lies as f64).sqrt();
+        eprintln!("{caught} of {lies} lies audited: {rate:.4} (share {share})");
+        assert!(
+            (rate - share).abs() < 5.0 * sigma,
+            "{caught} of {lies} lies audited ({rate:.4}, expected {share} ± {:.4})",
+            5.0 * sigma
+        );
     }
 
     /// An audited task is done again by another worker, through other simulators, and one
@@ -2061,20 +2270,5 @@ mod tests {
         let released = lock(&st).release_unauditable();
         assert_eq!(released.len(), 1);
         assert_eq!(lock(&st).audit.report.skipped, 1);
-    }
-
-    #[test]
-    fn the_rate_limit_logs_once_per_key_per_minute() {
-        let mut r = RateLimit::default();
-        assert_eq!(r.allow("a"), Some(0));
-        for _ in 0..1000 {
-            assert_eq!(r.allow("a"), None);
-        }
-        assert_eq!(r.allow("b"), Some(0));
-        // many senders share one line
-        let allowed = (0..20_000)
-            .filter(|i| r.allow(&format!("s{i}")).is_some())
-            .count();
-        assert!(allowed <= RateLimit::KEYS + 1, "{allowed}");
     }
 }

@@ -208,6 +208,16 @@ pub struct ReplayArgs {
     /// run did if it was forced).
     #[arg(long)]
     pub force: bool,
+    /// Replay a recording whose manifest says its run did not complete (the outputs say so).
+    #[arg(long)]
+    pub allow_incomplete: bool,
+    /// Replay a recording whose manifest has no digests (the outputs say so).
+    #[arg(long)]
+    pub allow_no_digest: bool,
+    /// Use MCAP files the manifest's digest does not name (the outputs say so and name them);
+    /// without it their presence stops the replay.
+    #[arg(long)]
+    pub allow_unlisted: bool,
 }
 
 /// The arguments of `ddabs falsify`.
@@ -381,9 +391,14 @@ pub struct WorkerArgs {
     /// and options a run asks for).
     #[arg(long, value_name = "MODEL")]
     pub in_process_sim: Option<String>,
-    /// Corrupt every result (tests of the audit only): offset.
+    /// Corrupt results (tests of the audit only): offset, offset-unaudited:SHARE.
     #[arg(long, hide = true)]
     pub fault: Option<ddabs_worker::node::WorkerFault>,
+    /// The identity to ask for work under (default: the worker's own id). Under access control
+    /// give the certificate's common name or the user name the router's ACL lets it use
+    /// (docs/security.md); the coordinator's shares and limits count per identity.
+    #[arg(long, value_name = "NAME")]
+    pub identity: Option<String>,
     /// This worker's recording folder: a run's files go to `DIR/<run id>/`, and nowhere else.
     #[arg(long, value_name = "DIR", default_value = "ddabs-recordings")]
     pub record_dir: PathBuf,
@@ -481,6 +496,12 @@ pub struct BusArgs {
     /// saying so every 10 s).
     #[arg(long, value_name = "SECS")]
     pub connect_timeout: Option<u64>,
+    /// Allow plain TCP to or from another machine. Anyone on that network can then read every
+    /// message, lease tokens included, and forge accepted results; the run's outputs say so.
+    /// Without it, a tcp/ endpoint off loopback is refused: use tls/ or quic/ with mutual TLS
+    /// (docs/security.md).
+    #[arg(long)]
+    pub insecure_tcp: bool,
 }
 
 impl BusArgs {
@@ -496,6 +517,7 @@ impl BusArgs {
             connect: self.connect.clone(),
             config_file: self.zenoh_config.clone(),
             connect_timeout: self.connect_timeout.map(std::time::Duration::from_secs),
+            insecure_tcp: self.insecure_tcp,
         }
     }
 }

@@ -26,26 +26,74 @@ fn writable(out: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Checks a recording against its manifest's digests before it is replayed; says which files the
-/// digest does not cover.
-fn verified(m: &ddabs_recordings::Manifest, dir: &Path) -> Result<()> {
-    let unchecked = m
-        .verify(dir)
-        .with_context(|| format!("{} cannot be replayed", dir.display()))?;
-    if m.digest.is_none() {
-        tracing::warn!(
-            "{} has no digests (made before they existed, or its run did not end): nothing checks that its files \
-             and configuration are the ones recorded",
-            dir.display()
-        );
-    } else if !unchecked.is_empty() {
-        tracing::warn!(
-            "{} holds files its digest does not name (gathered after the run?), used unchecked: {}",
-            dir.display(),
-            unchecked.join(", ")
+/// The MCAP files of the recording `dir` a replay may use, and what the outputs must say about
+/// them: only the files the manifest's digest names and vouches for (same bytes), and only for a
+/// run that completed, unless the user's flags accept more — each acceptance is a caveat that
+/// the replay's `summary.json` and result state.
+fn vouched(
+    m: &ddabs_recordings::Manifest,
+    dir: &Path,
+    accept: &ReplayAccepts,
+) -> Result<(Vec<std::path::PathBuf>, Vec<String>)> {
+    let mut caveats = Vec::new();
+    if !m.complete {
+        if !accept.incomplete {
+            anyhow::bail!(
+                "{} cannot be replayed: its manifest says the run did not complete (complete: false), so nothing \
+                 vouches for its files; --allow-incomplete replays it anyway and says so in the outputs",
+                dir.display()
+            );
+        }
+        caveats.push(
+            "the recording's run did not complete (replayed with --allow-incomplete): no digest vouches for its files"
+                .to_string(),
         );
     }
-    Ok(())
+    let unlisted = m
+        .verify(dir)
+        .with_context(|| format!("{} cannot be replayed", dir.display()))?;
+    let Some(d) = &m.digest else {
+        if !accept.no_digest {
+            anyhow::bail!(
+                "{} cannot be replayed: its manifest has no digests (made before they existed, or its run did not \
+                 end), so nothing checks that its files and configuration are the ones recorded; \
+                 --allow-no-digest replays it anyway and says so in the outputs",
+                dir.display()
+            );
+        }
+        caveats.push(format!(
+            "the recording has no digests (replayed with --allow-no-digest): nothing checked that its files ({}) and \
+             configuration are the ones recorded",
+            unlisted.join(", ")
+        ));
+        return Ok((unlisted.iter().map(|f| dir.join(f)).collect(), caveats));
+    };
+    let mut files: Vec<std::path::PathBuf> = d.files.keys().map(|f| dir.join(f)).collect();
+    if !unlisted.is_empty() {
+        if !accept.unlisted {
+            anyhow::bail!(
+                "{} cannot be replayed as it is: it holds MCAP files its manifest's digest does not name ({}), which \
+                 could change the result; remove them, gather the run's files with `ddabs recording gather` (which \
+                 lists them), or pass --allow-unlisted to use them (the outputs then say so)",
+                dir.display(),
+                unlisted.join(", ")
+            );
+        }
+        caveats.push(format!(
+            "files the manifest's digest does not name were used (--allow-unlisted): {}",
+            unlisted.join(", ")
+        ));
+        files.extend(unlisted.iter().map(|f| dir.join(f)));
+    }
+    files.sort();
+    Ok((files, caveats))
+}
+
+/// What `ddabs replay` accepts beyond a complete recording whose digest vouches for every file.
+struct ReplayAccepts {
+    incomplete: bool,
+    no_digest: bool,
+    unlisted: bool,
 }
 
 /// Whether two existing paths name the same file or folder.
@@ -346,10 +394,21 @@ fn replay(a: ReplayArgs) -> Result<()> {
         spec,
         threads,
         force,
+        allow_incomplete,
+        allow_no_digest,
+        allow_unlisted,
     } = a;
     writable(&out)?;
     let m = ddabs_recordings::Manifest::read(&recording)?;
-    verified(&m, &recording)?;
+    let accepts = ReplayAccepts {
+        incomplete: allow_incomplete,
+        no_digest: allow_no_digest,
+        unlisted: allow_unlisted,
+    };
+    let (files, caveats) = vouched(&m, &recording, &accepts)?;
+    for c in &caveats {
+        tracing::warn!("{c}");
+    }
     let text = ddabs_coordinator::pipeline::replay::modified_config(&m, &sets, spec.as_deref())?;
     let r = Resolved::parse(&text).context("the replayed configuration")?;
     let opts = RunOptions {
@@ -359,7 +418,9 @@ fn replay(a: ReplayArgs) -> Result<()> {
         force,
         ..Default::default()
     };
-    let mut exec = ddabs_coordinator::pipeline::replay::ReplayExecutor::new(&recording, threads)?;
+    let mut exec =
+        ddabs_coordinator::pipeline::replay::ReplayExecutor::of_files(&recording, files, threads)?;
+    exec.caveats = caveats;
     let res = ddabs_coordinator::pipeline::run::run_with(&r, &opts, &mut exec)?;
     finish_run(&r, &res, &out)
 }
@@ -666,6 +727,7 @@ fn worker(a: WorkerArgs) -> Result<()> {
         max_tasks,
         in_process_sim,
         fault,
+        identity,
         bus,
     } = a;
     let local_sim = match in_process_sim {
@@ -700,6 +762,11 @@ fn worker(a: WorkerArgs) -> Result<()> {
             fault,
             connect_timeout: bus.options().connect_timeout,
             endpoint: bus.options().where_(),
+            // the router's access control lets a certificate or user ask only under its name
+            identity: match identity {
+                Some(i) => Some(i),
+                None => bus.options().authenticated_name()?,
+            },
         };
         run_worker(session, opts, async {
             let _ = stop_signal().await;

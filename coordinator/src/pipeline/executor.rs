@@ -40,6 +40,17 @@ pub trait Executor {
         Default::default()
     }
 
+    /// What the outputs must say the result is conditional on, beyond the plan's confidence
+    /// statement (a replay of files no digest vouches for).
+    fn caveats(&self) -> Vec<String> {
+        Vec::new()
+    }
+
+    /// What carried the run's messages (in-process: nothing).
+    fn network(&self) -> crate::pipeline::report::NetworkSummary {
+        crate::pipeline::report::NetworkSummary::over(Vec::new())
+    }
+
     /// What the audit by replication did (in-process: nothing to audit).
     fn audit(&self) -> crate::pipeline::report::AuditSummary {
         crate::pipeline::report::AuditSummary {

@@ -18,15 +18,27 @@ use std::path::{Path, PathBuf};
 /// Replays a recording folder.
 pub struct ReplayExecutor {
     files: Vec<PathBuf>,
+    /// What the outputs must say about the recording (files used that no digest vouches for).
+    pub caveats: Vec<String>,
     pool: rayon::ThreadPool,
     /// The cover grid the recording was made with (from its manifest), if any.
     recorded_cover: Option<Vec<u32>>,
 }
 
 impl ReplayExecutor {
-    /// For a recording folder.
+    /// For a recording folder: every MCAP file in it (what a manifest vouches for is the
+    /// caller's to check: see [`ReplayExecutor::of_files`]).
     pub fn new(dir: &Path, threads: Option<usize>) -> Result<ReplayExecutor> {
-        let files = ddabs_recordings::files(dir)?;
+        Self::of_files(dir, ddabs_recordings::files(dir)?, threads)
+    }
+
+    /// For the MCAP files `files` of the recording folder `dir` (its manifest gives the cover
+    /// grid).
+    pub fn of_files(
+        dir: &Path,
+        files: Vec<PathBuf>,
+        threads: Option<usize>,
+    ) -> Result<ReplayExecutor> {
         if files.is_empty() {
             bail!("{} holds no MCAP files", dir.display());
         }
@@ -38,6 +50,7 @@ impl ReplayExecutor {
         });
         Ok(ReplayExecutor {
             files,
+            caveats: Vec::new(),
             pool: ddabs_sim_adapters::thread_pool(threads)?,
             recorded_cover,
         })
@@ -59,6 +72,10 @@ impl ReplayExecutor {
 }
 
 impl Executor for ReplayExecutor {
+    fn caveats(&self) -> Vec<String> {
+        self.caveats.clone()
+    }
+
     fn lipschitz(&mut self, _r: &Resolved, est: &Estimation) -> Result<Vec<Vec<f64>>> {
         let jobs = &est.jobs;
         if jobs.is_empty() {
@@ -414,9 +431,12 @@ pub fn info(path: &Path) -> Result<Info> {
         Some(p.get("n_x")?.as_u64()? * p.get("n_u")?.as_u64()?)
     });
     // the files and configuration against the digests written when the run ended
-    let digest_error = match (&manifest, &dir) {
-        (Some(m), Some(d)) => m.verify(d).err().map(|e| e.to_string()),
-        _ => None,
+    let (digest_error, unlisted) = match (&manifest, &dir) {
+        (Some(m), Some(d)) => match m.verify(d) {
+            Ok(u) => (None, u),
+            Err(e) => (Some(e.to_string()), Vec::new()),
+        },
+        _ => (None, Vec::new()),
     };
     let (replayable, reason) = match (&manifest, expected) {
         (None, _) => (
@@ -427,12 +447,26 @@ pub fn info(path: &Path) -> Result<Info> {
             false,
             Some("recorded with --record bounds: no samples".into()),
         ),
-        (Some(m), _) if !m.complete => (false, Some("the run did not complete".into())),
+        (Some(m), _) if !m.complete => (
+            false,
+            Some("the run did not complete (ddabs replay refuses it without --allow-incomplete)".into()),
+        ),
+        (Some(m), _) if m.digest.is_none() => (
+            false,
+            Some("the manifest has no digests (ddabs replay refuses it without --allow-no-digest)".into()),
+        ),
         (Some(m), _) if digest_error.is_some() => (
             false,
             digest_error
                 .clone()
                 .map(|e| format!("{e}{}", elsewhere(m, &files))),
+        ),
+        (Some(_), _) if !unlisted.is_empty() => (
+            false,
+            Some(format!(
+                "files the manifest's digest does not name: {} (ddabs replay refuses them without --allow-unlisted)",
+                unlisted.join(", ")
+            )),
         ),
         (Some(m), Some(e)) if (pairs.len() as u64) < e => (
             false,

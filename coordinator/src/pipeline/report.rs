@@ -38,6 +38,36 @@ pub struct AuditSummary {
     pub note: String,
 }
 
+/// What carried the run's messages (`summary.json` key `network`).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct NetworkSummary {
+    /// The plain-TCP endpoints off loopback the coordinator used (`--insecure-tcp`): empty
+    /// when none.
+    pub plaintext_off_loopback: Vec<String>,
+    /// In words: what the result is conditional on.
+    pub note: String,
+}
+
+impl NetworkSummary {
+    /// What a run over `plaintext` (plain-TCP endpoints off loopback) must say.
+    pub fn over(plaintext: Vec<String>) -> NetworkSummary {
+        let note = if plaintext.is_empty() {
+            "no plain TCP off loopback".to_string()
+        } else {
+            format!(
+                "plain TCP off loopback ({}, --insecure-tcp): anyone on that network could read every message, \
+                 lease tokens included, and could have changed this result with forged ones that the audit does not \
+                 see (docs/security.md); the result holds only if nobody on that network did",
+                plaintext.join(", ")
+            )
+        };
+        NetworkSummary {
+            plaintext_off_loopback: plaintext,
+            note,
+        }
+    }
+}
+
 /// What resuming a run whose coordinator died saved (`summary.json` key `resumed`; zeros for a
 /// run that was not resumed).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -72,6 +102,10 @@ pub struct Facts {
     pub audit: AuditSummary,
     /// What resuming saved.
     pub resumed: ResumeSummary,
+    /// What carried the messages.
+    pub network: NetworkSummary,
+    /// What else the result is conditional on.
+    pub caveats: Vec<String>,
     /// Seconds per phase.
     pub seconds: BTreeMap<String, f64>,
     /// Refinement: one entry per level run.
@@ -150,6 +184,11 @@ pub struct Summary {
     pub audit: AuditSummary,
     /// What resuming a run whose coordinator died saved (`--resume`).
     pub resumed: ResumeSummary,
+    /// What carried the run's messages (a warning when it was plain TCP off loopback).
+    pub network: NetworkSummary,
+    /// What else the result is conditional on, beyond the plan's confidence statement (e.g. a
+    /// replay of files no digest vouches for); empty for most runs.
+    pub caveats: Vec<String>,
     /// Refinement: one entry per level run (`null` without `[refinement]`).
     pub levels: Option<Vec<refine::LevelSummary>>,
     /// The first level whose controller wins from the initial state (`null`: none, or no
@@ -175,6 +214,8 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
         simulators,
         audit,
         resumed,
+        network,
+        caveats,
         seconds,
         levels,
         winning_level,
@@ -254,6 +295,13 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
         ),
         (w, None) => format!("A controller wins from {w} cells."),
     };
+    let mut result = result;
+    if !network.plaintext_off_loopback.is_empty() {
+        result = format!("{result}\nWarning: {}.", network.note);
+    }
+    for c in &caveats {
+        result = format!("{result}\nWarning: {c}.");
+    }
     let summary = Summary {
         plan: plan.clone(),
         spec: spec.kind,
@@ -276,6 +324,8 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
         simulators,
         audit,
         resumed,
+        network,
+        caveats,
         post_cells_median: (0..n_u)
             .map(|u| {
                 (0..n)

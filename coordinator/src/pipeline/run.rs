@@ -398,6 +398,8 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
             simulators: exec.simulators(),
             audit: exec.audit(),
             resumed: exec.resumed(),
+            network: exec.network(),
+            caveats: exec.caveats(),
             seconds,
             levels: refined.levels,
             winning_level: refined.winning_level,

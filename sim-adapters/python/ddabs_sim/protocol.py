@@ -5,7 +5,7 @@ import struct
 
 import numpy as np
 
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 M64 = (1 << 64) - 1
 
 
