@@ -1047,7 +1047,7 @@ fn hand_out_as(st: &Mutex<State>, identity: &str, worker: &str, lease: Duration)
             let known = known.clone();
             g.warn("identity", identity, || {
                 format!(
-                    "worker id {worker} asked under identity {identity}, but it asked under {known} before; it gets no                      task under {identity}"
+                    "worker id {worker} asked under identity {identity}, but it asked under {known} before; it gets no task under {identity}"
                 )
             });
             return WorkReply::Wait(1000);
@@ -1058,30 +1058,12 @@ fn hand_out_as(st: &Mutex<State>, identity: &str, worker: &str, lease: Duration)
             g.ids.of.insert(worker.to_string(), identity.to_string());
         }
     }
-    let Some(p) = g.phase.as_mut() else {
+    if g.phase.is_none() {
         return WorkReply::Wait(50);
-    };
-    // leases that ran out: their tasks go back to the queue, their holders are struck
-    let now = Instant::now();
-    let expired: Vec<(usize, String, String)> = p
-        .leases
-        .values()
-        .filter(|l| l.deadline < now)
-        .map(|l| (l.task, l.worker.clone(), l.identity.clone()))
-        .collect();
-    if !expired.is_empty() {
-        let again = p.end_leases(&mut g.ended, |l| l.deadline < now);
-        p.pending.extend(again);
-        for (task, w, id) in expired {
-            *g.strikes.entry(id.clone()).or_default() += 1;
-            g.log.warn(&format!("expired/{id}"), || {
-                format!(
-                    "lease of task {task} ran out unanswered by worker {w}; the task is issued again and identity {id} \
-                     gets at most {STRUCK_SLOTS} task until it answers"
-                )
-            });
-        }
     }
+    let now = Instant::now();
+    end_lapsed(g, now);
+    let p = g.phase.as_mut().expect("checked above");
     let held = p.leases.values().filter(|l| l.worker == worker).count();
     let held_identity = p.leases.values().filter(|l| l.identity == identity).count();
     let answered = g.ids.answered.get(identity).copied().unwrap_or(0);
@@ -1095,64 +1077,13 @@ fn hand_out_as(st: &Mutex<State>, identity: &str, worker: &str, lease: Duration)
     if held >= max_leases(g.threads.get(worker).copied().unwrap_or(1)) {
         return WorkReply::Wait(200);
     }
-    let ids = &g.ids;
-    let mine = |w: &str| ids.of(w) == identity;
-    let mut next = None;
-    let mut not_for_this_one = Vec::new();
-    while let Some(t) = p.pending.pop_front() {
-        if p.done[t] {
-            continue;
-        }
-        // an audit replica goes to another identity than the first execution's, a referee to
-        // a third one
-        if p.first.get(&t).is_some_and(|f| mine(&f.worker))
-            || p.disputed
-                .get(&t)
-                .is_some_and(|(a, b)| mine(&a.worker) || mine(&b.worker))
-        {
-            not_for_this_one.push(t);
-            continue;
-        }
-        next = Some(t);
-        break;
-    }
-    for t in not_for_this_one.into_iter().rev() {
-        p.pending.push_front(t);
-    }
-    if next.is_none() {
-        let after = p.backup_after();
-        let proven = answered > 0;
-        // backups go first to identities that have answered
+    let next = next_pending(p, &g.ids, identity).or_else(|| {
         let proven_alive = g
             .alive
             .iter()
-            .any(|(w, a)| *a && ids.proven(w) && !g.banned_workers.contains(w));
-        let unproven = |task: usize| {
-            p.leases
-                .values()
-                .filter(|o| o.task == task)
-                .all(|o| !ids.answered.contains_key(&o.identity))
-        };
-        next = p
-            .leases
-            .values()
-            .filter(|l| {
-                !p.done[l.task]
-                    && p.first.get(&l.task).is_none_or(|f| !mine(&f.worker))
-                    && p.disputed
-                        .get(&l.task)
-                        .is_none_or(|(a, b)| !mine(&a.worker) && !mine(&b.worker))
-                    && p.leases
-                        .values()
-                        .all(|o| o.task != l.task || o.identity != identity)
-                    && ((proven && unproven(l.task))
-                        || (p.leases_of(l.task) < 2
-                            && (proven || !proven_alive)
-                            && now.duration_since(l.issued) > after))
-            })
-            .min_by_key(|l| (l.issued, l.task))
-            .map(|l| l.task);
-    }
+            .any(|(w, a)| *a && g.ids.proven(w) && !g.banned_workers.contains(w));
+        backup(p, &g.ids, identity, answered > 0, proven_alive, now)
+    });
     let Some(t) = next else {
         return WorkReply::Wait(100);
     };
@@ -1183,6 +1114,100 @@ fn hand_out_as(st: &Mutex<State>, identity: &str, worker: &str, lease: Duration)
         banned_sims: g.banned_sims.iter().cloned().collect(),
         kind: p.tasks[t].clone(),
     })
+}
+
+/// Ends the leases that ran out: their tasks go back to the queue, their holders' identities
+/// are struck (at most [`STRUCK_SLOTS`] until they answer).
+fn end_lapsed(g: &mut State, now: Instant) {
+    let Some(p) = g.phase.as_mut() else { return };
+    let expired: Vec<(usize, String, String)> = p
+        .leases
+        .values()
+        .filter(|l| l.deadline < now)
+        .map(|l| (l.task, l.worker.clone(), l.identity.clone()))
+        .collect();
+    if expired.is_empty() {
+        return;
+    }
+    let again = p.end_leases(&mut g.ended, |l| l.deadline < now);
+    p.pending.extend(again);
+    for (task, w, id) in expired {
+        *g.strikes.entry(id.clone()).or_default() += 1;
+        g.log.warn(&format!("expired/{id}"), || {
+            format!(
+                "lease of task {task} ran out unanswered by worker {w}; the task is issued again and identity {id} \
+                 gets at most {STRUCK_SLOTS} task until it answers"
+            )
+        });
+    }
+}
+
+/// Whether a first or disputed execution of `t` is `identity`'s (its replica or referee must
+/// be another identity's).
+fn did_it(p: &Phase, ids: &Identities, identity: &str, t: usize) -> bool {
+    let mine = |w: &str| ids.of(w) == identity;
+    p.first.get(&t).is_some_and(|f| mine(&f.worker))
+        || p.disputed
+            .get(&t)
+            .is_some_and(|(a, b)| mine(&a.worker) || mine(&b.worker))
+}
+
+/// The next pending task `identity` may do (an audit replica goes to another identity than the
+/// first execution's, a referee to a third one), taken off the queue.
+fn next_pending(p: &mut Phase, ids: &Identities, identity: &str) -> Option<usize> {
+    let mut next = None;
+    let mut not_for_this_one = Vec::new();
+    while let Some(t) = p.pending.pop_front() {
+        if p.done[t] {
+            continue;
+        }
+        if did_it(p, ids, identity, t) {
+            not_for_this_one.push(t);
+            continue;
+        }
+        next = Some(t);
+        break;
+    }
+    for t in not_for_this_one.into_iter().rev() {
+        p.pending.push_front(t);
+    }
+    next
+}
+
+/// A task to back up for `identity` when nothing is pending (see [`hand_out_as`]): at once one
+/// held only by identities that never answered, when `proven` (this identity has answered);
+/// otherwise the one leased longest ago, held for more than the backup time by another identity
+/// with fewer than two leases — for identities that never answered only while no `proven_alive`.
+fn backup(
+    p: &Phase,
+    ids: &Identities,
+    identity: &str,
+    proven: bool,
+    proven_alive: bool,
+    now: Instant,
+) -> Option<usize> {
+    let after = p.backup_after();
+    let unproven = |task: usize| {
+        p.leases
+            .values()
+            .filter(|o| o.task == task)
+            .all(|o| !ids.answered.contains_key(&o.identity))
+    };
+    p.leases
+        .values()
+        .filter(|l| {
+            !p.done[l.task]
+                && !did_it(p, ids, identity, l.task)
+                && p.leases
+                    .values()
+                    .all(|o| o.task != l.task || o.identity != identity)
+                && ((proven && unproven(l.task))
+                    || (p.leases_of(l.task) < 2
+                        && (proven || !proven_alive)
+                        && now.duration_since(l.issued) > after))
+        })
+        .min_by_key(|l| (l.issued, l.task))
+        .map(|l| l.task)
 }
 
 /// The least time a task is leased before a backup lease may be issued for it.
