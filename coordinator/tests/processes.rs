@@ -629,6 +629,14 @@ fn a_hanging_simulator_is_set_aside_and_the_run_goes_on() {
         wlog.contains("missed 3 deadlines in a row") && wlog.contains("set aside for this run"),
         "the worker should set the hanging simulator aside: {wlog}"
     );
+    // busy with tasks that wait for a simulator, it does not claim to wait for a coordinator
+    // (it may once the run is over)
+    let set_aside = wlog.find("set aside for this run").unwrap();
+    assert!(
+        wlog.find("still waiting for a coordinator")
+            .is_none_or(|w| w > set_aside),
+        "a busy worker said it waits for a coordinator: {wlog}"
+    );
     let s = common::summary(&out);
     assert_eq!(
         s["simulators"].as_object().unwrap().len(),

@@ -231,6 +231,8 @@ struct Shared {
     id: String,
     /// the work and result keys' last chunk
     identity: String,
+    /// slots doing a task now
+    busy: std::sync::atomic::AtomicUsize,
     /// log lines that peers (simulators, coordinators) can make repeat, bounded
     log: bus::LogLimit,
     opts: WorkerOptions,
@@ -370,6 +372,7 @@ pub async fn run_worker(
         session: session.clone(),
         id,
         identity,
+        busy: std::sync::atomic::AtomicUsize::new(0),
         log: bus::LogLimit::new(),
         opts: opts.clone(),
         pool,
@@ -567,7 +570,7 @@ async fn watch_waiting(sh: &Shared) -> BusError {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .elapsed();
-        if idle < Duration::from_secs(3) {
+        if idle < Duration::from_secs(3) || sh.busy.load(std::sync::atomic::Ordering::Relaxed) > 0 {
             waiting = None;
             continue;
         }
@@ -660,7 +663,13 @@ async fn slot_loop(sh: Arc<Shared>) {
             match ask(&sh, &run).await {
                 Some(WorkReply::Task(task)) => {
                     worked = true;
+                    // a slot at work is not waiting for a coordinator (a long task, or one that
+                    // waits for a simulator, must not read as "still waiting for a coordinator")
+                    sh.busy.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     do_task(&sh, &run, task).await;
+                    sh.busy.fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
+                    *sh.last_run.lock().unwrap_or_else(|p| p.into_inner()) =
+                        std::time::Instant::now();
                     sh.done_tasks
                         .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 }
