@@ -2367,18 +2367,16 @@ fn a_flood_of_malformed_messages_and_claimed_ids_keeps_every_log_small() {
     same_as_embedded(&d, &cfg, &out);
 }
 
-/// A worker whose every result is slightly wrong, among two honest ones: with every task audited
-/// the first dispute goes to the third worker, the odd one is set aside and what it did is done
-/// again, and the run ends with the honest outputs (the summary names the worker set aside).
-#[test]
-fn a_wrong_worker_is_outvoted_set_aside_and_its_tasks_done_again() {
-    let _turn = serial();
-    let d = tmp("outvoted");
-    let cfg = quick_variant(&d, "audited.toml", |t| t + "\n[run]\naudit = 1\n");
-    let cfg = cfg.as_str();
+/// dcdc-quick with `[run] audit = share` on the bus: a simulator, a worker with `--fault fault`
+/// (started first), two honest workers; the coordinator's output, the configuration, the output
+/// folder and the wrong worker.
+fn run_with_a_wrong_worker(d: &Path, share: f64, fault: &str) -> (Output, String, PathBuf, Proc) {
+    let cfg = quick_variant(d, "audited.toml", |t| {
+        format!("{t}\n[run]\naudit = {share}\n")
+    });
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let out = d.join("out");
-    let mut coord = start_coordinator(cfg, &ep, &out);
+    let mut coord = start_coordinator(&cfg, &ep, &out);
     let mut sim = spawn_logging(&["sim", "dcdc", "--connect", &ep, "--threads", "1"], "info");
     wait_for_log(&mut sim, "simulator serving", Duration::from_secs(60));
     let mut wrong = spawn_logging(
@@ -2389,7 +2387,7 @@ fn a_wrong_worker_is_outvoted_set_aside_and_its_tasks_done_again() {
             "--threads",
             "1",
             "--fault",
-            "offset",
+            fault,
         ],
         "info",
     );
@@ -2397,6 +2395,18 @@ fn a_wrong_worker_is_outvoted_set_aside_and_its_tasks_done_again() {
     let _w1 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
     let _w2 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
     let o = wait(&mut coord, Duration::from_secs(180));
+    (o, cfg, out, wrong)
+}
+
+/// A worker whose every result is slightly wrong, among two honest ones: with every task audited
+/// the first dispute goes to the third worker, the odd one is set aside and what it did is done
+/// again, and the run ends with the honest outputs (the summary names the worker set aside).
+#[test]
+fn a_wrong_worker_is_outvoted_set_aside_and_its_tasks_done_again() {
+    let _turn = serial();
+    let d = tmp("outvoted");
+    let (o, cfg, out, wrong) = run_with_a_wrong_worker(&d, 1.0, "offset");
+    let cfg = cfg.as_str();
     assert_ok(&o, "coordinator");
     same_as_embedded(&d, cfg, &out);
     let s = common::summary(&out);
@@ -2425,29 +2435,8 @@ fn a_wrong_worker_is_outvoted_set_aside_and_its_tasks_done_again() {
 fn a_liar_that_predicts_the_seeds_audit_draw_is_caught() {
     let _turn = serial();
     let d = tmp("liar");
-    let cfg = quick_variant(&d, "audited.toml", |t| t + "\n[run]\naudit = 0.5\n");
+    let (o, cfg, out, _liar) = run_with_a_wrong_worker(&d, 0.5, "offset-unaudited:0.5");
     let cfg = cfg.as_str();
-    let ep = format!("tcp/127.0.0.1:{}", free_port());
-    let out = d.join("out");
-    let mut coord = start_coordinator(cfg, &ep, &out);
-    let mut sim = spawn_logging(&["sim", "dcdc", "--connect", &ep, "--threads", "1"], "info");
-    wait_for_log(&mut sim, "simulator serving", Duration::from_secs(60));
-    let mut liar = spawn_logging(
-        &[
-            "worker",
-            "--connect",
-            &ep,
-            "--threads",
-            "1",
-            "--fault",
-            "offset-unaudited:0.5",
-        ],
-        "info",
-    );
-    wait_for_log(&mut liar, "worker ready", Duration::from_secs(60));
-    let _w1 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
-    let _w2 = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
-    let o = wait(&mut coord, Duration::from_secs(180));
     let err = String::from_utf8_lossy(&o.stderr);
     if o.status.success() {
         same_as_embedded(&d, cfg, &out);
