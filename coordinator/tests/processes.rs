@@ -2017,22 +2017,19 @@ fn an_mtls_deployment_with_access_control_gives_the_loopback_outputs() {
     // for their leases to run out
     let dd = d.to_path_buf();
     let e = ep.clone();
-    let (stop, hog) = hoarders(
+    let hog = hoarders(
         async move { tls_session(&dd, Some("worker-b"), &e).await.unwrap() },
         50,
         Some("worker-b"),
     );
+    // they hold worker-b's first task before the honest ones start
+    hog.wait_for(1);
     dep.finish(
         &zenoh_example("simulator-mtls.json5"),
         &zenoh_example("worker-mtls.json5"),
         Some(&zenoh_example("client-mtls.json5")),
     );
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let taken = hog.join().unwrap();
-    assert!(
-        taken > 0,
-        "the hoarders behind worker-b took no task; the test tests little"
-    );
+    hog.stop();
 }
 
 /// The user/password deployment of docs/security.md with the shipped router configuration and
@@ -2093,7 +2090,8 @@ async fn hoard(
     ids: usize,
     identity: Option<&str>,
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-) -> u64 {
+    taken: std::sync::Arc<std::sync::atomic::AtomicU64>,
+) {
     use ddabs_common::protocol::{self, keys, WorkReply, WorkRequest};
     let names: Vec<String> = (0..ids).map(|k| format!("worker-hog-{k}")).collect();
     let mut tokens = Vec::new();
@@ -2107,7 +2105,6 @@ async fn hoard(
         );
     }
     let prefix = format!("{}/live/coordinator", keys::ROOT);
-    let mut taken = 0u64;
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
         let Ok(replies) = session.liveliness().get(format!("{prefix}/*")).await else {
             continue;
@@ -2136,7 +2133,7 @@ async fn hoard(
                     if let Ok(WorkReply::Task(_)) =
                         protocol::decode::<WorkReply>(&b, "hog", "coordinator")
                     {
-                        taken += 1;
+                        taken.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     }
                 }
             }
@@ -2144,24 +2141,48 @@ async fn hoard(
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     drop(tokens);
-    taken
+}
+
+/// Hoarders running on a thread of their own: how many tasks they took so far, and how to stop
+/// them.
+struct Hoarders {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    taken: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    thread: std::thread::JoinHandle<()>,
+}
+
+impl Hoarders {
+    /// Waits (without a deadline that load could break: up to 5 minutes) until the hoarders
+    /// hold at least `n` tasks, so that what follows is tested with them in the way.
+    fn wait_for(&self, n: u64) {
+        let t = Instant::now();
+        while self.taken.load(std::sync::atomic::Ordering::Relaxed) < n {
+            assert!(
+                t.elapsed() < Duration::from_secs(300),
+                "the hoarders took {} tasks in 5 minutes, not {n}",
+                self.taken.load(std::sync::atomic::Ordering::Relaxed)
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    /// Stops them and gives how many tasks they took in all.
+    fn stop(self) -> u64 {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.thread.join().unwrap();
+        self.taken.load(std::sync::atomic::Ordering::Relaxed)
+    }
 }
 
 /// Runs [`hoard`] on a thread of its own, with a session `open` makes.
-fn hoarders<F>(
-    open: F,
-    ids: usize,
-    identity: Option<&'static str>,
-) -> (
-    std::sync::Arc<std::sync::atomic::AtomicBool>,
-    std::thread::JoinHandle<u64>,
-)
+fn hoarders<F>(open: F, ids: usize, identity: Option<&'static str>) -> Hoarders
 where
     F: std::future::Future<Output = zenoh::Session> + Send + 'static,
 {
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let s = stop.clone();
-    let h = std::thread::spawn(move || {
+    let taken = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let (s, t) = (stop.clone(), taken.clone());
+    let thread = std::thread::spawn(move || {
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .enable_all()
@@ -2169,10 +2190,14 @@ where
             .unwrap();
         rt.block_on(async move {
             let session = open.await;
-            hoard(session, ids, identity, s).await
+            hoard(session, ids, identity, s, t).await
         })
     });
-    (stop, h)
+    Hoarders {
+        stop,
+        taken,
+        thread,
+    }
 }
 
 /// 50 worker ids that take tasks and never answer (one client declares them all; a run used to
@@ -2209,7 +2234,7 @@ fn fifty_worker_ids_that_take_tasks_and_never_answer_delay_the_run_little() {
         "info",
     );
     let e = ep.clone();
-    let (stop, hog) = hoarders(
+    let hog = hoarders(
         async move {
             ddabs_bus::open(&ddabs_bus::BusOptions {
                 connect: vec![e],
@@ -2221,21 +2246,16 @@ fn fifty_worker_ids_that_take_tasks_and_never_answer_delay_the_run_little() {
         50,
         None,
     );
-    // the hoarders have the run to themselves first: they take what they may
-    std::thread::sleep(Duration::from_millis(1500));
+    // the hoarders have the run to themselves first: each of the 50 holds a task
+    hog.wait_for(50);
     let _sim = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
     let started = Instant::now();
     let _w = spawn(&["worker", "--connect", &ep, "--threads", "1"]);
     let o = wait(&mut coord, Duration::from_secs(100));
     let with = started.elapsed().as_secs_f64();
     eprintln!("dcdc-quick from the worker's start: {without:.1} s alone, {with:.1} s with 50 hoarding ids ({:.1}x)", with / without);
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let taken = hog.join().unwrap();
+    hog.stop();
     assert_ok(&o, "coordinator");
-    assert!(
-        taken >= 50,
-        "the hoarders took {taken} tasks; the test tests little"
-    );
     let log = String::from_utf8_lossy(&o.stderr);
     assert!(!log.contains("lease ran out"), "a lease ran out: {log}");
     same_as_embedded(&d, &cfg, &out);
