@@ -4,6 +4,7 @@
 #![warn(missing_docs)]
 
 pub mod bus;
+pub mod compile;
 pub mod pipeline;
 pub mod progress;
 pub mod tools;

@@ -45,6 +45,11 @@ pub enum Command {
     Recording(RecordingArgs),
     /// Write a run's bounds, controller or winning domain for people and other tools.
     Export(ExportArgs),
+    /// Compile a run's controller (or a SCOTS `.scs` file) into a decision tree with its splits on
+    /// cell faces, check it exactly at every (mode, cell), and write it as C99, a `no_std` Rust
+    /// crate, an FMI 2.0 co-simulation FMU or JSON, with the guarantee's certificate
+    /// (docs/compile.md).
+    Compile(CompileArgs),
     /// Draw a run's winning domain, target and obstacles (projected on two state coordinates) and
     /// closed-loop trajectories; for the power system also the frequency over time.
     Plot(PlotArgs),
@@ -267,6 +272,35 @@ pub struct ExportArgs {
     /// Output file (default: stdout).
     #[arg(long)]
     pub out: Option<PathBuf>,
+}
+
+/// The arguments of `ddabs compile`.
+#[derive(clap::Args)]
+pub struct CompileArgs {
+    /// A finished run's output folder, or a SCOTS v0.2 static controller (`FILE.scs`).
+    pub input: PathBuf,
+    /// The target.
+    #[arg(long, value_enum)]
+    pub to: ddabs_coordinator::compile::Target,
+    /// Where to write it: a folder for `c` (NAME.h, NAME.c) and `rust` (a crate), a file for
+    /// `fmu` and `json`.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// `one-input`: one input per cell, chosen to make the tree small; `keep-all`: every allowed
+    /// input (the permissive controller).
+    #[arg(long, value_enum, default_value = "one-input")]
+    pub determinize: ddabs_coordinator::compile::tree::Determinize,
+    /// A controller with memory: one tree per mode, one tree that may split on the mode, or
+    /// whichever is smaller.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub memory: ddabs_coordinator::compile::tree::MemoryLayout,
+    /// The generated identifiers' prefix (C), the crate's name (Rust), the FMU's model
+    /// identifier.
+    #[arg(long, default_value = "ddabs_controller")]
+    pub name: String,
+    /// Write what was compiled as JSON (nodes, leaves, depth, modes, cells, bytes, seconds).
+    #[arg(long)]
+    pub stats: Option<PathBuf>,
 }
 
 /// The arguments of `ddabs plot`.

@@ -135,6 +135,7 @@ pub fn dispatch(cli: Cli) -> Result<()> {
         Command::Falsify(a) => falsify(a),
         Command::Recording(a) => recording(a),
         Command::Export(a) => export(a),
+        Command::Compile(a) => compile(a),
         Command::Plot(a) => plot(a),
         Command::Compare(a) => compare(a),
         Command::Simulate(a) => simulate(a),
@@ -563,6 +564,37 @@ fn gather(run: &str, dir: &std::path::Path, bus: &BusArgs) -> Result<()> {
         "{} now holds the files of every worker of run {run}",
         dir.display()
     );
+    Ok(())
+}
+
+/// `ddabs compile`.
+fn compile(a: CompileArgs) -> Result<()> {
+    let opts = ddabs_coordinator::compile::Options {
+        to: a.to,
+        out: a.out,
+        determinize: a.determinize,
+        memory: a.memory,
+        name: a.name,
+    };
+    let stats = ddabs_coordinator::compile::compile(&a.input, &opts)
+        .with_context(|| format!("compiling {}", a.input.display()))?;
+    println!(
+        "{}: {} nodes ({} leaves, depth {}), {} modes ({}), {} of {} cells controlled, {} bytes, {:.2} s; checked exactly at every (mode, cell)",
+        stats.out,
+        stats.nodes,
+        stats.leaves,
+        stats.depth,
+        stats.modes,
+        stats.memory,
+        stats.cells,
+        stats.grid_cells,
+        stats.bytes,
+        stats.seconds
+    );
+    if let Some(p) = &a.stats {
+        let text = serde_json::to_string_pretty(&stats)? + "\n";
+        ddabs_coordinator::pipeline::output::write_atomic(p, text.as_bytes())?;
+    }
     Ok(())
 }
 

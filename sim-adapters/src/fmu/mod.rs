@@ -315,7 +315,7 @@ fn unpack(path: &Path) -> Result<Unpacked, FmuError> {
 }
 
 /// The platform folder of `binaries/` for this machine.
-fn platform(version: Version) -> &'static str {
+pub fn platform(version: Version) -> &'static str {
     match (version, std::env::consts::ARCH, std::env::consts::OS) {
         (Version::V2, "x86_64", "linux") => "linux64",
         (Version::V2, "x86", "linux") => "linux32",
