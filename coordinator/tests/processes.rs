@@ -2539,6 +2539,7 @@ fn an_fmu_serves_sim_check_plan_run_and_falsify_on_the_bus() {
     assert_eq!(s["simulator"], "statespace");
     assert!(s["winning_cells"].as_u64().unwrap() > 1000, "{s}");
     assert_eq!(s["initial_state_winning"], true, "{s}");
+    fmu_controller_closes_the_loop_without_ddabs(&d, &one, &fmu, &ep);
     // a second simulator of the FMU, two workers: the same bytes
     let mut sim2 = spawn_logging(&sim_args, "info");
     wait_for_log(&mut sim2, "simulator serving", Duration::from_secs(60));
@@ -2559,6 +2560,74 @@ fn an_fmu_serves_sim_check_plan_run_and_falsify_on_the_bus() {
     assert_eq!(f.0, Some(0), "{}\n{}", f.1, f.2);
     let rep: serde_json::Value = serde_json::from_str(&f.1).unwrap();
     assert_eq!(rep["trials"], 20, "{}", f.1);
+}
+
+/// `ddabs compile --to fmu` of the StateSpace run, validated by FMPy and stepped by it together
+/// with the plant FMU — no ddabs in the loop — from the configuration's initial state: the loop
+/// reaches the target (status 1, "met") without entering the obstacle, as `ddabs simulate` says
+/// it does.
+fn fmu_controller_closes_the_loop_without_ddabs(d: &Path, run: &Path, plant: &Path, ep: &str) {
+    let ctl = d.join("controller.fmu");
+    let o = ddabs_output(&[
+        "compile",
+        run.to_str().unwrap(),
+        "--to",
+        "fmu",
+        "--out",
+        ctl.to_str().unwrap(),
+        "--name",
+        "statespace_controller",
+    ]);
+    assert_eq!(o.0, Some(0), "{}", o.2);
+    let sim = ddabs_output(&[
+        "simulate",
+        run.to_str().unwrap(),
+        "--from",
+        "-1.5,1.0",
+        "--steps",
+        "200",
+        "--out",
+        d.join("trace.csv").to_str().unwrap(),
+        "--json",
+        "--connect",
+        ep,
+    ]);
+    assert_eq!(sim.0, Some(0), "{}", sim.2);
+    let v: serde_json::Value = serde_json::from_str(&sim.1).unwrap();
+    assert_eq!(v["met"], true, "{v}");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/common/closed_loop_fmus.py");
+    let o = Command::new(common::python())
+        .arg(&script)
+        .args([
+            plant.to_str().unwrap(),
+            ctl.to_str().unwrap(),
+            "-1.5",
+            "1.0",
+            "200",
+        ])
+        .output()
+        .expect("running python");
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{out}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let rows: Vec<Vec<f64>> = out
+        .lines()
+        .map(|l| l.split_whitespace().map(|t| t.parse().unwrap()).collect())
+        .collect();
+    let last = rows.last().expect("a step");
+    assert_eq!(last[3], 1.0, "the FMU loop did not reach the target: {out}");
+    for r in &rows {
+        let in_obstacle = (-0.9..=-0.5).contains(&r[1]) && (-0.6..=0.6).contains(&r[2]);
+        assert!(!in_obstacle, "the FMU loop entered the obstacle: {out}");
+        assert_eq!(r[4], 1.0, "a step without the guarantee: {out}");
+    }
+    eprintln!(
+        "FMU closed loop: met at step {}; ddabs simulate (its quickest input): step {}",
+        last[0], v["reached_at"]
+    );
 }
 
 /// The FMU adapter against an independent FMU runner: FMPy (the tests' Python environment) steps

@@ -132,7 +132,7 @@ pub fn model_description(s: &Source, name: &str, guid: &str) -> String {
          \x20 <CoSimulation modelIdentifier=\"{name}\" canHandleVariableCommunicationStepSize=\"true\" canNotUseMemoryManagementFunctions=\"false\"/>\n\
          {experiment}\
          \x20 <ModelVariables>\n{v}  </ModelVariables>\n\
-         \x20 <ModelStructure>\n    <Outputs>\n{outs}    </Outputs>\n  </ModelStructure>\n\
+         \x20 <ModelStructure>\n    <Outputs>\n{outs}    </Outputs>\n    <InitialUnknowns>\n{outs}    </InitialUnknowns>\n  </ModelStructure>\n\
          </fmiModelDescription>\n",
         xml_escape(&description),
         s.certificate.ddabs_version
