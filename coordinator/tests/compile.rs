@@ -466,6 +466,37 @@ fn a_controller_without_memory_compiles_to_c_and_rust_that_agree_with_it_everywh
         .as_str()
         .unwrap()
         .contains("confidence"));
+    // the same controller, from a copy of the run elsewhere: the same bytes (nothing depends on
+    // where the run lies or when it was compiled)
+    let copy = d.join("copy");
+    std::fs::create_dir_all(&copy).unwrap();
+    for f in [
+        "config.toml",
+        "summary.json",
+        "controller.scs",
+        "abstraction.bin",
+    ] {
+        std::fs::copy(run.join(f), copy.join(f)).unwrap();
+    }
+    let again = d.join("again");
+    ok(
+        &ddabs(&[
+            "compile",
+            copy.to_str().unwrap(),
+            "--to",
+            "c",
+            "--out",
+            again.to_str().unwrap(),
+        ]),
+        "ddabs compile of the copy",
+    );
+    for f in ["ddabs_controller.c", "ddabs_controller.h"] {
+        assert_eq!(
+            std::fs::read(again.join(f)).unwrap(),
+            std::fs::read(d.join("c-one-input").join(f)).unwrap(),
+            "{f} differs"
+        );
+    }
     // the certificate in the C source: guarantee, epsilon, beta, L, digest, version
     let c = std::fs::read_to_string(d.join("c-one-input/ddabs_controller.c")).unwrap();
     for w in [

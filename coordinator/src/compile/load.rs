@@ -175,7 +175,12 @@ pub fn load(path: &Path) -> Result<Source> {
         let grid = scots_grid(&scs.state)?;
         let input = scots_grid(&scs.input)?;
         let certificate = Certificate {
-            source: format!("SCOTS controller {}", path.display()),
+            source: format!(
+                "the SCOTS controller {}",
+                path.file_name()
+                    .map(|f| f.to_string_lossy().into_owned())
+                    .unwrap_or_default()
+            ),
             ddabs_version: env!("CARGO_PKG_VERSION").to_string(),
             facts: vec![
                 (
@@ -492,11 +497,10 @@ fn load_run(dir: &Path) -> Result<Source> {
     let scs_path = dir.join("controller.scs");
     let certificate = certificate(dir, &r, &summary)?;
     if json_path.exists() {
-        let v: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(&json_path)
-                .with_context(|| format!("reading {}", json_path.display()))?,
-        )
-        .with_context(|| format!("decoding {}", json_path.display()))?;
+        let f = std::fs::File::open(&json_path)
+            .with_context(|| format!("reading {}", json_path.display()))?;
+        let v: JsonController = serde_json::from_reader(std::io::BufReader::new(f))
+            .with_context(|| format!("decoding {}", json_path.display()))?;
         from_json(&v, &r, grids, certificate)
             .with_context(|| format!("reading {}", json_path.display()))
     } else if scs_path.exists() {
@@ -534,40 +538,69 @@ fn pick_grids(grids: Option<(Grid, Grid)>, r: &Resolved, file: &Grid) -> Result<
     Ok((g, u))
 }
 
+/// `controller.json` as the compiler reads it (the README's "Outputs" format), decoded straight
+/// into these types: a controller of millions of (mode, cell) rows is not held as a JSON tree.
+#[derive(serde::Deserialize)]
+struct JsonController {
+    format: String,
+    version: u32,
+    spec: JsonSpec,
+    #[serde(default)]
+    propositions: Option<Vec<String>>,
+    #[serde(default)]
+    automaton: Option<JsonAutomaton>,
+    state_grid: JsonGrid,
+    modes: Vec<JsonMode>,
+}
+
+#[derive(serde::Deserialize)]
+struct JsonSpec {
+    kind: String,
+}
+
+#[derive(serde::Deserialize)]
+struct JsonAutomaton {
+    states: usize,
+}
+
+#[derive(serde::Deserialize)]
+struct JsonGrid {
+    first_center: Vec<f64>,
+    eta: Vec<f64>,
+    cells: Vec<u32>,
+}
+
+#[derive(serde::Deserialize)]
+struct JsonMode {
+    #[serde(default)]
+    state: Option<usize>,
+    #[serde(default)]
+    mode: Option<usize>,
+    cells: Vec<(u64, Vec<u64>)>,
+    #[serde(default)]
+    advance: Option<Vec<u64>>,
+}
+
 fn from_json(
-    v: &serde_json::Value,
+    v: &JsonController,
     r: &Resolved,
     grids: Option<(Grid, Grid)>,
     certificate: Certificate,
 ) -> Result<Source> {
     ensure!(
-        v["format"] == "ddabs-controller" && v["version"] == 1,
+        v.format == "ddabs-controller" && v.version == 1,
         "not a ddabs controller of format version 1"
     );
-    let sg = &v["state_grid"];
-    let nums = |x: &serde_json::Value, what: &str| -> Result<Vec<f64>> {
-        x.as_array()
-            .with_context(|| format!("{what} is not an array"))?
-            .iter()
-            .map(|e| e.as_f64().with_context(|| format!("{what}: not a number")))
-            .collect()
-    };
-    let eta = nums(&sg["eta"], "state_grid.eta")?;
-    let first = nums(&sg["first_center"], "state_grid.first_center")?;
-    let n: Vec<u32> = nums(&sg["cells"], "state_grid.cells")?
-        .iter()
-        .map(|&c| c as u32)
-        .collect();
+    let sg = &v.state_grid;
     let (grid, input) = grids.unwrap_or_else(|| (r.state_grid.clone(), r.input_grid.clone()));
     ensure!(
-        same_grid(&grid, &eta, &first, &n),
+        same_grid(&grid, &sg.eta, &sg.first_center, &sg.cells),
         "its grid is not the run's ({})",
         grid_words(&grid)
     );
     let cells = grid.len();
     let n_u = input.len();
-    let kind = v["spec"]["kind"].as_str().unwrap_or_default();
-    let json_modes = v["modes"].as_array().context("no modes")?;
+    let kind = v.spec.kind.as_str();
     let (modes, memory) = match kind {
         "ltl" => {
             let ltl = r.spec.ltl.as_ref().context(
@@ -576,8 +609,8 @@ fn from_json(
             let d = &ltl.dfa;
             ensure!(d.states <= MAX_MODES, "{} automaton states", d.states);
             ensure!(
-                v["automaton"]["states"] == d.states
-                    && v["propositions"] == serde_json::json!(d.props),
+                v.automaton.as_ref().map(|a| a.states) == Some(d.states)
+                    && v.propositions.as_ref() == Some(&d.props),
                 "its automaton is not the configuration's"
             );
             (
@@ -593,17 +626,9 @@ fn from_json(
             )
         }
         "recurrence" => {
-            ensure!(
-                !json_modes.is_empty() && json_modes.len() <= MAX_MODES,
-                "{} modes",
-                json_modes.len()
-            );
-            (
-                json_modes.len(),
-                Memory::Recurrence {
-                    modes: json_modes.len(),
-                },
-            )
+            let k = v.modes.len();
+            ensure!(k > 0 && k <= MAX_MODES, "{k} modes");
+            (k, Memory::Recurrence { modes: k })
         }
         k => bail!("a controller of kind {k:?} (this ddabs compiles \"ltl\" and \"recurrence\")"),
     };
@@ -615,31 +640,22 @@ fn from_json(
         "{modes} modes of {cells} cells are too many"
     );
     let mut class = vec![none; modes * cells];
-    for (k, m) in json_modes.iter().enumerate() {
+    for (k, m) in v.modes.iter().enumerate() {
         let q = match kind {
-            "ltl" => m["state"].as_u64().context("a mode without its state")? as usize,
-            _ => m["mode"].as_u64().context("a mode without its number")? as usize,
+            "ltl" => m.state.context("a mode without its state")?,
+            _ => m.mode.context("a mode without its number")?,
         };
         ensure!(q < modes, "mode {q} of {modes}");
         ensure!(kind == "ltl" || q == k, "modes out of order");
-        let advance: Vec<bool> = match m.get("advance").and_then(|a| a.as_array()) {
-            Some(a) => {
-                let mut adv = vec![false; cells];
-                for c in a {
-                    let c = c.as_u64().context("an advance cell is not a number")? as usize;
-                    ensure!(c < cells, "advance cell {c} of {cells}");
-                    adv[c] = true;
-                }
-                adv
-            }
-            None => Vec::new(),
-        };
-        for row in m["cells"].as_array().context("a mode without cells")? {
-            let c = row[0].as_u64().context("a cell id is not a number")? as usize;
-            ensure!(c < cells, "cell {c} of {cells}");
-            let mut set = Vec::new();
-            for u in row[1].as_array().context("a cell without inputs")? {
-                let u = u.as_u64().context("an input id is not a number")?;
+        let mut advance = vec![false; if m.advance.is_some() { cells } else { 0 }];
+        for &c in m.advance.iter().flatten() {
+            ensure!(c < cells as u64, "advance cell {c} of {cells}");
+            advance[c as usize] = true;
+        }
+        for (c, ins) in &m.cells {
+            ensure!(*c < cells as u64, "cell {c} of {cells}");
+            let mut set = Vec::with_capacity(ins.len());
+            for &u in ins {
                 ensure!(u < n_u as u64, "input {u} of {n_u}");
                 set.push(u as u32);
             }
@@ -648,6 +664,7 @@ fn from_json(
             if set.is_empty() {
                 continue;
             }
+            let c = *c as usize;
             class[q * cells + c] = classes.id(Class::Inputs {
                 set,
                 advance: advance.get(c).copied().unwrap_or(false),
@@ -759,7 +776,10 @@ fn certificate(dir: &Path, r: &Resolved, s: &serde_json::Value) -> Result<Certif
         facts.push(("network".into(), w.into()));
     }
     Ok(Certificate {
-        source: format!("the ddabs run in {}", dir.display()),
+        source: format!(
+            "a ddabs run of simulator {} (configuration digest below)",
+            text("simulator")
+        ),
         ddabs_version: env!("CARGO_PKG_VERSION").to_string(),
         facts,
         confidence: text("confidence"),

@@ -82,8 +82,9 @@ pub struct Stats {
     pub seconds: f64,
     /// The determinisation.
     pub determinize: Determinize,
-    /// The layout of the modes that was kept.
-    pub memory: &'static str,
+    /// The layout of the modes that was kept: `one mode`, `per-mode`, `mode-split`, or each
+    /// tree's when they differ.
+    pub memory: String,
     /// Whether the exact check passed (always true in a written file: nothing is written
     /// otherwise).
     pub checked: bool,
@@ -193,8 +194,8 @@ pub struct Compiled {
     pub decision: Forest,
     /// The determinisation.
     pub determinize: Determinize,
-    /// The layout kept.
-    pub layout: &'static str,
+    /// The layout kept (as [`Stats::memory`]).
+    pub layout: String,
     /// Nodes of the two ways to lay it out: (domain tree, decision tree) and one tree for both.
     pub alternatives: ((usize, usize), usize),
 }
@@ -308,12 +309,19 @@ pub fn build(input: &Path, determinize: Determinize, layout: MemoryLayout) -> Re
     } else {
         (domain, decision)
     };
-    let layout = if s.modes == 1 {
-        "one mode"
-    } else if decision.roots.iter().all(|&r| r == 0) {
-        "mode-split"
+    let of = |f: &Forest| {
+        if s.modes == 1 {
+            "one mode"
+        } else if f.roots.iter().all(|&r| r == f.roots[0]) {
+            "mode-split"
+        } else {
+            "per-mode"
+        }
+    };
+    let layout = if of(&domain) == of(&decision) {
+        of(&decision).to_string()
     } else {
-        "per-mode"
+        format!("domain {}, decision {}", of(&domain), of(&decision))
     };
     Ok(Compiled {
         source,
@@ -344,7 +352,7 @@ pub fn compile(input: &Path, opts: &Options) -> Result<Stats> {
         bytes,
         seconds: t.elapsed().as_secs_f64(),
         determinize: opts.determinize,
-        memory: c.layout,
+        memory: c.layout.clone(),
         checked: true,
         target: opts.to,
         out: opts.out.display().to_string(),

@@ -258,6 +258,7 @@ pub fn learn(problem: &Problem, how: Determinize, h: Heuristic) -> Vec<Node> {
         left: Vec::new(),
         right: Vec::new(),
         global: None,
+        touched: Vec::new(),
         h,
     };
     let mut nodes: Vec<Node> = Vec::new();
@@ -303,6 +304,8 @@ struct Work {
     right: Vec<u32>,
     /// The root's input frequencies, when MaxFreq is global.
     global: Option<Vec<u32>>,
+    /// The classes whose `hist` entries the last node set.
+    touched: Vec<usize>,
     h: Heuristic,
 }
 
@@ -316,12 +319,25 @@ fn decide(
     ws: &mut Work,
 ) -> Result<Leaf, (usize, u32)> {
     let cls = problem.classes;
-    ws.hist.iter_mut().for_each(|h| *h = 0);
-    for_each(lo, hi, strides, |p| ws.hist[problem.class[p] as usize] += 1);
+    // the classes of the box, counted (only the entries the last node touched are reset: a
+    // controller kept whole can have a hundred thousand classes)
+    for &c in &ws.touched {
+        ws.hist[c] = 0;
+    }
+    ws.touched.clear();
+    {
+        let (hist, touched) = (&mut ws.hist, &mut ws.touched);
+        for_each(lo, hi, strides, |p| {
+            let c = problem.class[p] as usize;
+            if hist[c] == 0 {
+                touched.push(c);
+            }
+            hist[c] += 1;
+        });
+    }
     let care = |c: usize| problem.dont_care.get(c).is_none_or(|d| !d);
-    let present: Vec<usize> = (0..cls.len())
-        .filter(|&c| ws.hist[c] > 0 && care(c))
-        .collect();
+    let mut present: Vec<usize> = ws.touched.iter().copied().filter(|&c| care(c)).collect();
+    present.sort_unstable();
     if present.is_empty() {
         return Ok(Leaf::NoGuarantee);
     }
@@ -365,7 +381,7 @@ fn decide(
     // allowed input with the advance bit
     let labels = match how {
         Determinize::KeepAll => {
-            for c in 0..cls.len() {
+            for &c in &present {
                 ws.rep[c] = c as u32;
             }
             cls.len()
@@ -387,22 +403,28 @@ fn decide(
             2 + 2 * ws.freq.len()
         }
     };
-    ws.left.clear();
-    ws.left.resize(labels, 0);
-    ws.right.clear();
-    ws.right.resize(labels, 0);
+    if ws.left.len() < labels {
+        ws.left.resize(labels, 0);
+        ws.right.resize(labels, 0);
+    }
+    // the labels present, in ascending order (sums over them equal sums over every label)
+    let mut used: Vec<usize> = present.iter().map(|&c| ws.rep[c] as usize).collect();
+    used.sort_unstable();
+    used.dedup();
     let mut best: Option<(f64, usize, u32)> = None;
     let total: u32 = present.iter().map(|&c| ws.hist[c]).sum();
     for axis in 0..lo.len() {
         if lo[axis] == hi[axis] {
             continue;
         }
-        ws.left.iter_mut().for_each(|v| *v = 0);
-        ws.right.iter_mut().for_each(|v| *v = 0);
+        for &l in &used {
+            ws.left[l] = 0;
+            ws.right[l] = 0;
+        }
         for &c in &present {
             ws.right[ws.rep[c] as usize] += ws.hist[c];
         }
-        let mut s_right: f64 = ws.right.iter().map(|&c| f(c)).sum();
+        let mut s_right: f64 = used.iter().map(|&l| f(ws.right[l])).sum();
         let mut s_left = 0.0;
         let mut n_left = 0u32;
         let (mut slo, mut shi) = (lo.to_vec(), hi.to_vec());
