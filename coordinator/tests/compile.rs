@@ -79,6 +79,10 @@ fn patrol(d: &Path, recurrence: bool) -> PathBuf {
             cfg.push_str(&format!("{rest}]\n"));
         } else if let Some(rest) = line.strip_prefix("labels.low = ").filter(|_| recurrence) {
             cfg.push_str(&format!("avoid = {rest}\n"));
+        } else if line.starts_with("labels.low = ") {
+            // the same set as a polytope (v_C <= 5 on X, written with a tilt that vanishes on
+            // it), so that the generated half-space tests are compared too
+            cfg.push_str("labels.low = [{ h = [[0.0, 1.0], [-1.0, 0.0]], rhs = [5.0, 0.0] }]\n");
         } else {
             cfg.push_str(&line);
             cfg.push('\n');

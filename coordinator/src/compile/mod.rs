@@ -232,17 +232,17 @@ impl Compiled {
     /// Checks, then writes the target: nothing is written when the check fails. Returns the
     /// bytes of the generated code.
     pub fn write(&self, opts: &Options) -> Result<u64> {
-        self.check().context(
+        crate::progress::phase("checking", || self.check()).context(
             "the exact check refused the compiled controller (nothing was written); this is a \
              bug in ddabs compile, please report it",
         )?;
         let tables = Tables::new(self)?;
-        match opts.to {
+        crate::progress::phase("writing", || match opts.to {
             Target::C => c::write(self, &tables, &opts.out, &opts.name),
             Target::Rust => rust::write(self, &tables, &opts.out, &opts.name),
             Target::Json => json::write(self, &tables, &opts.out),
             Target::Fmu => fmu::write(self, &tables, &opts.out, &opts.name),
-        }
+        })
     }
 }
 
@@ -250,7 +250,7 @@ impl Compiled {
 /// that may give any leaf outside the domain, or one tree that does both (its domain tree a
 /// single leaf), whichever has fewer nodes in all.
 pub fn build(input: &Path, determinize: Determinize, layout: MemoryLayout) -> Result<Compiled> {
-    let source = load::load(input)?;
+    let source = crate::progress::phase("reading", || load::load(input))?;
     if source.m == 0 {
         bail!("the controller has no input dimension: there is nothing to compile");
     }
@@ -276,25 +276,28 @@ pub fn build(input: &Path, determinize: Determinize, layout: MemoryLayout) -> Re
         .collect();
     let domain_class: Vec<u32> = s.class.iter().map(|&c| kind[c as usize]).collect();
     let outside: Vec<bool> = kind.iter().map(|&k| k != 2).collect();
-    let domain = tree::forest(
-        n,
-        s.modes,
-        &domain_class,
-        &domain_classes,
-        &[],
-        Determinize::KeepAll,
-        layout,
-    );
-    let decision = tree::forest(
-        n,
-        s.modes,
-        &s.class,
-        &s.classes,
-        &outside,
-        determinize,
-        layout,
-    );
-    let whole = tree::forest(n, s.modes, &s.class, &s.classes, &[], determinize, layout);
+    let (domain, decision, whole) = crate::progress::phase("learning", || {
+        let domain = tree::forest(
+            n,
+            s.modes,
+            &domain_class,
+            &domain_classes,
+            &[],
+            Determinize::KeepAll,
+            layout,
+        );
+        let decision = tree::forest(
+            n,
+            s.modes,
+            &s.class,
+            &s.classes,
+            &outside,
+            determinize,
+            layout,
+        );
+        let whole = tree::forest(n, s.modes, &s.class, &s.classes, &[], determinize, layout);
+        (domain, decision, whole)
+    });
     let everywhere = Forest {
         nodes: vec![Node::Leaf(Leaf::Inputs {
             inputs: Vec::new(),
