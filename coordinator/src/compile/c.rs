@@ -102,6 +102,12 @@ fn region_c(s: &mut String, fname: &str, r: &ddabs_common::sets::Region) {
 
 /// The header and the source.
 pub fn generate(c: &Compiled, t: &Tables, p: &str) -> (String, String) {
+    let src = tables(c, t, p) + &step(&c.source, p) + &allowed(&c.source, p);
+    (header(c, p), src)
+}
+
+/// The header.
+fn header(c: &Compiled, p: &str) -> String {
     let s = &c.source;
     let g = &s.grid;
     let n = g.dim();
@@ -148,7 +154,15 @@ pub fn generate(c: &Compiled, t: &Tables, p: &str) -> (String, String) {
         );
     }
     h.push_str("\n#endif\n");
+    h
+}
 
+/// The source up to the step: the certificate, the grid, the tables, the cell and tree lookups.
+fn tables(c: &Compiled, t: &Tables, p: &str) -> String {
+    let s = &c.source;
+    let g = &s.grid;
+    let n = g.dim();
+    let up = p.to_uppercase();
     let mut src = comment(s, c);
     let _ = write!(src, "#include \"{p}.h\"\n\n");
     let edge0: Vec<String> = (0..n).map(|k| lit(g.edge0(k))).collect();
@@ -226,6 +240,13 @@ pub fn generate(c: &Compiled, t: &Tables, p: &str) -> (String, String) {
          \x20   return l;\n}}\n\n\
          void {p}_init({p}_state *s)\n{{\n    s->mode = 0u;\n}}\n\n"
     );
+    src
+}
+
+/// The step: the leaf, then the memory's move (the automaton reads the state's letter).
+fn step(s: &Source, p: &str) -> String {
+    let up = p.to_uppercase();
+    let mut src = String::new();
     // the memory's step: what comes after the leaf
     match &s.memory {
         Memory::Automaton(a) => {
@@ -298,6 +319,13 @@ pub fn generate(c: &Compiled, t: &Tables, p: &str) -> (String, String) {
             );
         }
     }
+    src
+}
+
+/// `NAME_allowed`, and `NAME_control` without memory.
+fn allowed(s: &Source, p: &str) -> String {
+    let up = p.to_uppercase();
+    let mut src = String::new();
     let _ = write!(
         src,
         "int {p}_allowed(const {p}_state *s, const double x[{up}_N], const uint32_t **inputs, int *count)\n{{\n\
@@ -321,5 +349,5 @@ pub fn generate(c: &Compiled, t: &Tables, p: &str) -> (String, String) {
              \x20   return {p}_step(&s, x, u);\n}}\n"
         );
     }
-    (h, src)
+    src
 }

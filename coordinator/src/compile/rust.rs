@@ -2,6 +2,7 @@
 //! same tables and the same step as the C target.
 
 use super::load::Memory;
+use super::load::Source;
 use super::{lit, status, Compiled, Tables};
 use anyhow::{bail, Result};
 use ddabs_common::sets::Shape;
@@ -49,6 +50,19 @@ fn join<T: std::fmt::Display>(v: &[T]) -> String {
 /// `src/lib.rs`.
 pub fn generate(c: &Compiled, t: &Tables) -> String {
     let s = &c.source;
+    let mut o = prelude(c) + &tables(s, t) + &lookups() + &state() + &step(s);
+    if matches!(s.memory, Memory::None) {
+        o.push_str(
+            "\n/// A controller without memory: [`State::step`] without the state.\n\
+             pub fn control(x: &[f64; N], u: &mut [f64; M]) -> Status {\n    State::new().step(x, u)\n}\n",
+        );
+    }
+    o
+}
+
+/// The certificate, the attributes, the dimensions and `Status`.
+fn prelude(c: &Compiled) -> String {
+    let s = &c.source;
     let g = &s.grid;
     let n = g.dim();
     let m = s.m;
@@ -88,6 +102,14 @@ pub fn generate(c: &Compiled, t: &Tables) -> String {
         status::NO_GUARANTEE,
         status::BROKEN
     );
+    o
+}
+
+/// The grid and the tables.
+fn tables(s: &Source, t: &Tables) -> String {
+    let g = &s.grid;
+    let n = g.dim();
+    let mut o = String::new();
     let edge0: Vec<String> = (0..n).map(|k| lit(g.edge0(k))).collect();
     let eta: Vec<String> = g.eta.iter().map(|v| lit(*v)).collect();
     let inputs: Vec<String> = s
@@ -125,6 +147,12 @@ pub fn generate(c: &Compiled, t: &Tables) -> String {
         join(&t.domain_roots),
         join(&t.roots)
     );
+    o
+}
+
+/// The cell of a state, the tree walk, the leaf of a mode and cell.
+fn lookups() -> String {
+    let mut o = String::new();
     o.push_str(
         "fn cell(x: &[f64; N]) -> Option<[u32; N]> {\n\
          \x20   let mut idx = [0u32; N];\n\
@@ -156,7 +184,12 @@ pub fn generate(c: &Compiled, t: &Tables) -> String {
          fn status(code: i32) -> Status {\n\
          \x20   match code {\n        0 => Status::Ok,\n        1 => Status::Met,\n        -1 => Status::Outside,\n        -3 => Status::Broken,\n        _ => Status::NoGuarantee,\n    }\n}\n\n",
     );
-    let memory_fns = match &s.memory {
+    o
+}
+
+/// `State::step`: the leaf, then the memory's move (the automaton reads the state's letter).
+fn step(s: &Source) -> String {
+    match &s.memory {
         Memory::Automaton(a) => {
             let mut f = String::new();
             for (i, r) in a.labels.iter().enumerate() {
@@ -229,7 +262,12 @@ pub fn generate(c: &Compiled, t: &Tables) -> String {
               \x20       if LEAF[l][1] != 0 {\n            self.mode = (q + 1) % MODES as u32;\n        }\n\
               \x20       Status::Ok\n    }\n}\n"
             .to_string(),
-    };
+    }
+}
+
+/// `State` and `State::allowed`.
+fn state() -> String {
+    let mut o = String::new();
     o.push_str(
         "/// The controller's memory: the automaton state or recurrence mode (0 without memory).\n\
          #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]\npub struct State {\n    /// The mode.\n    pub mode: u32,\n}\n\n\
@@ -244,12 +282,5 @@ pub fn generate(c: &Compiled, t: &Tables) -> String {
          \x20       let first = LEAF[l][2] as usize;\n\
          \x20       Ok(&LIST[first..first + LEAF[l][3] as usize])\n    }\n}\n\n",
     );
-    o.push_str(&memory_fns);
-    if matches!(s.memory, Memory::None) {
-        o.push_str(
-            "\n/// A controller without memory: [`State::step`] without the state.\n\
-             pub fn control(x: &[f64; N], u: &mut [f64; M]) -> Status {\n    State::new().step(x, u)\n}\n",
-        );
-    }
     o
 }

@@ -359,6 +359,52 @@ fn decide(
     if let Some(leaf) = pure(cls, &present, how, &ws.freq) {
         return Ok(leaf);
     }
+    let labels = label_points(cls, how, &present, ws);
+    Err(best_split(problem, lo, hi, strides, &present, labels, ws))
+}
+
+/// Sets `ws.rep` for the classes present: each point's label for the impurity — its class, or
+/// (determinising) its most frequent allowed input with the advance bit; returns how many labels
+/// there can be.
+fn label_points(cls: &[Class], how: Determinize, present: &[usize], ws: &mut Work) -> usize {
+    match how {
+        Determinize::KeepAll => {
+            for &c in present {
+                ws.rep[c] = c as u32;
+            }
+            cls.len()
+        }
+        Determinize::OneInput => {
+            for &c in present {
+                ws.rep[c] = match &cls[c] {
+                    Class::NoGuarantee => 0,
+                    Class::Met => 1,
+                    Class::Inputs { set, advance } => {
+                        let u = *set
+                            .iter()
+                            .max_by_key(|&&u| (ws.freq[u as usize], std::cmp::Reverse(u)))
+                            .expect("a non-empty set");
+                        2 + 2 * u + *advance as u32
+                    }
+                };
+            }
+            2 + 2 * ws.freq.len()
+        }
+    }
+}
+
+/// The split `(axis, at)` of the box with the least weighted impurity of the labels of its cared points
+/// (ties: the first axis, the lowest threshold), in one pass per axis.
+fn best_split(
+    problem: &Problem,
+    lo: &[u32],
+    hi: &[u32],
+    strides: &[usize],
+    present: &[usize],
+    labels: usize,
+    ws: &mut Work,
+) -> (usize, u32) {
+    let care = |c: usize| problem.dont_care.get(c).is_none_or(|d| !d);
     let gini = ws.h.gini;
     // the impurity's summand and a side's impurity from its count and summed summands
     let f = |c: u32| {
@@ -375,32 +421,6 @@ fn decide(
             n as f64 - sum / n as f64
         } else {
             xlx(n) - sum
-        }
-    };
-    // each point's label for the entropy: its class, or (determinising) its most frequent
-    // allowed input with the advance bit
-    let labels = match how {
-        Determinize::KeepAll => {
-            for &c in &present {
-                ws.rep[c] = c as u32;
-            }
-            cls.len()
-        }
-        Determinize::OneInput => {
-            for &c in &present {
-                ws.rep[c] = match &cls[c] {
-                    Class::NoGuarantee => 0,
-                    Class::Met => 1,
-                    Class::Inputs { set, advance } => {
-                        let u = *set
-                            .iter()
-                            .max_by_key(|&&u| (ws.freq[u as usize], std::cmp::Reverse(u)))
-                            .expect("a non-empty set");
-                        2 + 2 * u + *advance as u32
-                    }
-                };
-            }
-            2 + 2 * ws.freq.len()
         }
     };
     if ws.left.len() < labels {
@@ -421,7 +441,7 @@ fn decide(
             ws.left[l] = 0;
             ws.right[l] = 0;
         }
-        for &c in &present {
+        for &c in present {
             ws.right[ws.rep[c] as usize] += ws.hist[c];
         }
         let mut s_right: f64 = used.iter().map(|&l| f(ws.right[l])).sum();
@@ -451,7 +471,7 @@ fn decide(
         }
     }
     let (_, axis, at) = best.expect("an impure box has more than one point");
-    Err((axis, at))
+    (axis, at)
 }
 
 /// The one leaf right for every class present, if there is one.
