@@ -37,6 +37,20 @@ fn ok(o: &Output, what: &str) {
     );
 }
 
+/// `ddabs compile INPUT --to TO --out OUT EXTRA...`, which must succeed.
+fn compile(input: &Path, to: &str, out: &Path, extra: &[&str]) {
+    let mut args = vec![
+        "compile",
+        input.to_str().unwrap(),
+        "--to",
+        to,
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    ok(&ddabs(&args), &format!("ddabs compile --to {to}"));
+}
+
 /// Runs `config` into `out` (no recording).
 fn run(config: &Path, out: &Path) {
     let o = ddabs(&[
@@ -311,19 +325,17 @@ fn run_with_input(cmd: &mut Command, input: &str) -> String {
 fn c_target(d: &Path, run: &Path, determinize: &str) -> serde_json::Value {
     let out = d.join(format!("c-{determinize}"));
     let stats = d.join(format!("c-{determinize}.json"));
-    let o = ddabs(&[
-        "compile",
-        run.to_str().unwrap(),
-        "--to",
+    compile(
+        run,
         "c",
-        "--out",
-        out.to_str().unwrap(),
-        "--determinize",
-        determinize,
-        "--stats",
-        stats.to_str().unwrap(),
-    ]);
-    ok(&o, "ddabs compile --to c");
+        &out,
+        &[
+            "--determinize",
+            determinize,
+            "--stats",
+            stats.to_str().unwrap(),
+        ],
+    );
     std::fs::write(out.join("harness.c"), C_HARNESS).unwrap();
     let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
     let o = Command::new(&cc)
@@ -401,17 +413,7 @@ fn main() {
 /// controller.
 fn rust_target(d: &Path, run: &Path) {
     let krate = d.join("ctl");
-    let o = ddabs(&[
-        "compile",
-        run.to_str().unwrap(),
-        "--to",
-        "rust",
-        "--out",
-        krate.to_str().unwrap(),
-        "--name",
-        "ctl",
-    ]);
-    ok(&o, "ddabs compile --to rust");
+    compile(run, "rust", &krate, &["--name", "ctl"]);
     let lib = std::fs::read_to_string(krate.join("src/lib.rs")).unwrap();
     assert!(
         lib.contains("#![no_std]") && !lib.contains("alloc"),
@@ -453,17 +455,7 @@ fn a_controller_without_memory_compiles_to_c_and_rust_that_agree_with_it_everywh
     assert!(one["nodes"].as_u64() <= all["nodes"].as_u64());
     rust_target(&d, &run);
     let j = d.join("tree.json");
-    ok(
-        &ddabs(&[
-            "compile",
-            run.to_str().unwrap(),
-            "--to",
-            "json",
-            "--out",
-            j.to_str().unwrap(),
-        ]),
-        "ddabs compile --to json",
-    );
+    compile(&run, "json", &j, &[]);
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&j).unwrap()).unwrap();
     assert_eq!(v["format"], "ddabs-compiled-controller");
     assert!(v["certificate"]["confidence"]
@@ -483,17 +475,7 @@ fn a_controller_without_memory_compiles_to_c_and_rust_that_agree_with_it_everywh
         std::fs::copy(run.join(f), copy.join(f)).unwrap();
     }
     let again = d.join("again");
-    ok(
-        &ddabs(&[
-            "compile",
-            copy.to_str().unwrap(),
-            "--to",
-            "c",
-            "--out",
-            again.to_str().unwrap(),
-        ]),
-        "ddabs compile of the copy",
-    );
+    compile(&copy, "c", &again, &[]);
     for f in ["ddabs_controller.c", "ddabs_controller.h"] {
         assert_eq!(
             std::fs::read(again.join(f)).unwrap(),
@@ -569,15 +551,7 @@ fn a_scots_file_compiles_on_its_own() {
     let scs = d.join("alone.scs");
     std::fs::copy(run.join("controller.scs"), &scs).unwrap();
     let out = d.join("c");
-    let o = ddabs(&[
-        "compile",
-        scs.to_str().unwrap(),
-        "--to",
-        "c",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    ok(&o, "ddabs compile FILE.scs");
+    compile(&scs, "c", &out, &[]);
     let c = std::fs::read_to_string(out.join("ddabs_controller.c")).unwrap();
     assert!(c.contains("ddabs adds none"));
     // a row naming an input the file does not have is refused with its line

@@ -345,13 +345,14 @@ fn build_in(
     out: &Path,
 ) -> Result<u64> {
     std::fs::create_dir_all(work).with_context(|| format!("creating {}", work.display()))?;
+    let fmu_c = wrapper(s.grid.dim(), s.m);
     let files: Vec<(String, String)> = HEADERS
         .iter()
         .map(|(p, t)| (p.to_string(), t.to_string()))
         .chain([
             ("ctl.h".into(), h.to_string()),
             ("ctl.c".into(), src.to_string()),
-            ("fmu.c".into(), wrapper(s.grid.dim(), s.m)),
+            ("fmu.c".into(), fmu_c.clone()),
         ])
         .collect();
     for (p, text) in &files {
@@ -383,10 +384,7 @@ fn build_in(
         ("resources/certificate.txt".into(), cert.into_bytes()),
         ("sources/ctl.h".into(), h.as_bytes().to_vec()),
         ("sources/ctl.c".into(), src.as_bytes().to_vec()),
-        (
-            "sources/fmu.c".into(),
-            wrapper(s.grid.dim(), s.m).into_bytes(),
-        ),
+        ("sources/fmu.c".into(), fmu_c.into_bytes()),
         (
             "documentation/LICENSE-fmi-headers.txt".into(),
             LICENCE.as_bytes().to_vec(),
