@@ -132,7 +132,7 @@ impl Catalogue {
                     }
                 }
                 crate::builtin(&name, Some(t), opts)
-                    .map(|m| Arc::from(m.sim))
+                    .map(|m| m.sim)
                     .map_err(|e| {
                         format!(
                             "model `{name}` cannot serve tau = {t}, options {}: {e}",

@@ -576,8 +576,8 @@ impl ModelBased for Power3a3m {
 
 /// A built-in model with everything the tools need from it.
 pub struct Model {
-    /// The simulator.
-    pub sim: Box<dyn Simulator>,
+    /// The simulator (shared: the run's executor and its baselines call the same one).
+    pub sim: std::sync::Arc<dyn Simulator>,
     /// Its model-based growth bound (`None`: the model has none, e.g. Van der Pol, whose
     /// Jacobian is unbounded on the plane).
     pub model_based: Option<Box<dyn ModelBased + Send + Sync>>,
@@ -644,7 +644,7 @@ pub fn builtin_info(name: &str) -> Option<&'static Builtin> {
 /// A simulator that spends a fixed CPU time on every successor (the benchmark option
 /// `cost_us`): it stands in for an expensive simulator; its successors are the inner model's.
 pub struct Costly {
-    inner: Box<dyn Simulator>,
+    inner: std::sync::Arc<dyn Simulator>,
     cost: std::time::Duration,
 }
 
@@ -682,7 +682,7 @@ pub fn builtin(name: &str, tau: Option<f64>, options: &toml::Table) -> Result<Mo
     };
     let mut m = builtin_model(name, tau, &options)?;
     if let Some(cost) = cost {
-        m.sim = Box::new(Costly { inner: m.sim, cost });
+        m.sim = std::sync::Arc::new(Costly { inner: m.sim, cost });
     }
     Ok(m)
 }
@@ -705,7 +705,7 @@ fn builtin_model(name: &str, tau: Option<f64>, options: &toml::Table) -> Result<
                 opt_usize(options, "steps", 5)?,
             );
             Ok(Model {
-                sim: Box::new(m.clone()),
+                sim: std::sync::Arc::new(m.clone()),
                 model_based: Some(Box::new(m.clone())),
                 linear: Some(Box::new(m)),
             })
@@ -717,7 +717,7 @@ fn builtin_model(name: &str, tau: Option<f64>, options: &toml::Table) -> Result<
                 steps: opt_usize(options, "steps", 10)?,
             };
             Ok(Model {
-                sim: Box::new(m.clone()),
+                sim: std::sync::Arc::new(m.clone()),
                 model_based: Some(Box::new(m)),
                 linear: None,
             })
@@ -735,7 +735,7 @@ fn builtin_model(name: &str, tau: Option<f64>, options: &toml::Table) -> Result<
             };
             let m = Power3a3m::new(tau.unwrap_or(default_tau("power3a3m")), disc);
             Ok(Model {
-                sim: Box::new(m.clone()),
+                sim: std::sync::Arc::new(m.clone()),
                 model_based: Some(Box::new(m.clone())),
                 linear: Some(Box::new(m)),
             })
@@ -758,7 +758,7 @@ fn builtin_model(name: &str, tau: Option<f64>, options: &toml::Table) -> Result<
                 mu,
             };
             Ok(Model {
-                sim: Box::new(m),
+                sim: std::sync::Arc::new(m),
                 model_based: None,
                 linear: None,
             })

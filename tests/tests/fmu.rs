@@ -29,7 +29,7 @@ fn a_reach_avoid_run_on_the_statespace_fmu_holds_against_the_exact_map() {
     let r = Resolved::parse(&text).unwrap();
     let tau = r.config.system.tau.unwrap();
     let sim = FmuSimulator::new(fmu, tau).unwrap();
-    let mut exec = InProcess::with_simulator(Box::new(sim), None, None).unwrap();
+    let mut exec = InProcess::new(std::sync::Arc::new(sim), None, None).unwrap();
     let out = run_with(&r, &Default::default(), &mut exec).unwrap();
     // the oracle: A, B as the map gives them
     let (a, b) = (

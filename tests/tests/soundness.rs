@@ -8,8 +8,8 @@ use ddabs_common::lipschitz::fit_reverse_weibull;
 use ddabs_common::lipschitz::LipschitzJob;
 use ddabs_common::scenario::{bias_nominal, sample_plan, BoundForm, SampleBound};
 use ddabs_common::task::SamplingParams;
+use ddabs_method::work::{lipschitz_maxima, solve_pairs};
 use ddabs_sim_adapters::{Dcdc, Discretisation, Linear, Power3a3m, Simulator};
-use ddabs_worker::{lipschitz_maxima, solve_pairs};
 
 /// The exact Lipschitz constant of `x' = Phi x + G w` with respect to (x, w) in the infinity
 /// norm: the largest absolute row sum of `[Phi G]` (only the disturbance columns with w̄ > 0).
@@ -342,7 +342,7 @@ fn dcdc_coordinate_lipschitz_matrix_matches_the_exact_one() {
 
 /// The sampling parameters `ddabs plan` gives a configuration (the covering guarantee's grid and
 /// M chosen or estimated exactly as a run does).
-fn planned(text: &str) -> (Box<dyn Simulator>, SamplingParams) {
+fn planned(text: &str) -> (std::sync::Arc<dyn Simulator>, SamplingParams) {
     let r = ddabs_common::config::Resolved::parse(text).unwrap();
     let prep = ddabs_coordinator::pipeline::run::plan_in_process(&r, r.config.seed, None).unwrap();
     (prep.model.expect("a built-in model").sim, prep.params)

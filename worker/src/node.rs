@@ -8,19 +8,15 @@
 //! `ddabs/<run>/result` until the coordinator acknowledges them.
 
 use crate::record;
-use crate::{
-    batch_maxima, bound_from_successors, check_pair, lipschitz_points, pair_points, solve_pairs,
-    solve_pairs_with_successors,
-};
 use ddabs_bus::{self as bus, BusError};
 use ddabs_common::protocol::{
     self, keys, ResultAck, ResultBody, RunParams, SimReply, SimRequest, Task, TaskKind, TaskResult,
     WorkReply, WorkRequest, PROTOCOL_VERSION,
 };
 use ddabs_common::task::PairResult;
+use ddabs_method::work::{self, Done};
 use ddabs_sim_adapters::node::Catalogue;
 use ddabs_sim_adapters::Simulator;
-use rayon::prelude::*;
 use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Duration;
@@ -289,6 +285,42 @@ impl Shared {
             };
             record::bounds_task(w, &meta, &params.sampling, pairs, succ, results)
         })
+    }
+
+    /// Records a task that [`work`] did (its successors in `done`), when the run records.
+    fn record_done(
+        &self,
+        run: &str,
+        params: &RunParams,
+        task: &Task,
+        done: &Done,
+    ) -> Result<(), String> {
+        match (&task.kind, &done.body) {
+            (TaskKind::Bounds { pairs }, ResultBody::Bounds(results)) => self.record_bounds(
+                run,
+                params,
+                (task.id, task.revision),
+                pairs,
+                &done.successors,
+                results,
+            ),
+            (&TaskKind::Lipschitz { input, from, to }, ResultBody::Lipschitz(_)) => {
+                let Some(spec) = &params.record else {
+                    return Ok(());
+                };
+                let job =
+                    work::lipschitz_job(params, input, from, to).map_err(|e| e.to_string())?;
+                self.record(run, spec, |w| {
+                    let meta = record::TaskMeta {
+                        task: task.id,
+                        revision: task.revision,
+                        worker: &self.id,
+                    };
+                    record::lipschitz_task(w, &meta, &job, from..to, &done.successors)
+                })
+            }
+            _ => Err("a task's result is of another kind than the task".into()),
+        }
     }
 
     fn record(
@@ -1056,16 +1088,6 @@ mod deadline_tests {
 }
 
 /// A `Points` request under the run's τ and options.
-fn points_request(params: &RunParams, xs: Vec<f64>, us: Vec<f64>, ws: Vec<f64>) -> SimRequest {
-    SimRequest::Points {
-        tau: params.tau,
-        options: params.options.clone(),
-        xs,
-        us,
-        ws,
-    }
-}
-
 /// What the run needs from a simulator (the `Info` handshake's request).
 fn setup(params: &RunParams) -> protocol::SimInfo {
     protocol::SimInfo {
@@ -1470,45 +1492,18 @@ async fn bounds_task(
 ) -> Result<(ResultBody, u64, Vec<String>), String> {
     let s = &params.sampling;
     for &(c, u) in pairs {
-        check_pair(s, c, u).map_err(|e| e.to_string())?;
+        work::check_pair(s, c, u).map_err(|e| e.to_string())?;
     }
     if let Some(sim) = in_process_sim(sh, params) {
-        return bounds_in_process(sh, run, params, task, pairs, sim).await;
+        return in_process(sh, run, params, task, sim).await;
     }
-    let n = s.n();
-    let req = if s.cover.is_some() {
-        // cover-grid points are not keyed: send them explicitly
-        let (mut xs, mut us, mut ws) = (Vec::new(), Vec::new(), Vec::new());
-        for &(c, u) in pairs {
-            let (x, w) = pair_points(s, c, u);
-            let k = x.len() / n;
-            for _ in 0..k {
-                us.extend_from_slice(&s.inputs[u as usize]);
-            }
-            xs.extend(x);
-            ws.extend(w);
-        }
-        points_request(params, xs, us, ws)
-    } else {
-        let blocks = pairs
-            .iter()
-            .flat_map(|&(c, u)| s.keyed_blocks(c, u))
-            .collect();
-        SimRequest::Keyed {
-            tau: params.tau,
-            options: params.options.clone(),
-            seed: s.seed,
-            n: n as u32,
-            blocks,
-        }
-    };
+    let req = work::bounds_request(params, pairs);
     let (c0, u0) = pairs[0];
     let what = format!(
         "the samples of cell {c0}, input {u0} (and {} more pairs)",
         pairs.len() - 1
     );
     let (succ, sim) = successors(sh, run, params, req, &what, task).await?;
-    let per = (s.samples as usize + 1) * n;
     let sh2 = sh.clone();
     let p2 = params.clone();
     let pairs2 = pairs.to_vec();
@@ -1516,17 +1511,9 @@ async fn bounds_task(
     let (task_id, revision) = (task.id, task.revision);
     let results: Vec<PairResult> =
         tokio::task::spawn_blocking(move || -> Result<Vec<PairResult>, String> {
-            let s = &p2.sampling;
-            let results: Vec<PairResult> = sh2.pool.install(|| {
-                pairs2
-                    .par_iter()
-                    .enumerate()
-                    .map(|(i, &(c, u))| {
-                        let (xs, ws) = pair_points(s, c, u);
-                        bound_from_successors(s, c, u, &xs, &ws, &succ[i * per..(i + 1) * per])
-                    })
-                    .collect()
-            });
+            let results = sh2
+                .pool
+                .install(|| work::bounds_of(&p2.sampling, &pairs2, &succ));
             // recorded before the result is sent: an acknowledged task is a recorded one
             sh2.record_bounds(&run2, &p2, (task_id, revision), &pairs2, &succ, &results)?;
             Ok(results)
@@ -1540,45 +1527,33 @@ async fn bounds_task(
     ))
 }
 
-/// A bounds task with the built-in simulator in this process: draw, simulate and bound each pair
-/// in one pass on the pool, as an in-process run does (no request to encode, points drawn once).
-async fn bounds_in_process(
+/// A task with the built-in simulator in this process: [`work::run_task`] on the pool, as the
+/// in-process executor does (no request to encode, points drawn once), then recorded.
+async fn in_process(
     sh: &Arc<Shared>,
     run: &str,
     params: &Arc<RunParams>,
     task: &Task,
-    pairs: &[(u32, u32)],
     sim: Arc<dyn Simulator>,
 ) -> Result<(ResultBody, u64, Vec<String>), String> {
-    let s = &params.sampling;
-    // the built-in simulator in this process: draw, simulate and bound each pair in
-    // one pass on the pool, as an in-process run does (no request to encode, points
-    // drawn once)
     let sh2 = sh.clone();
     let p2 = params.clone();
-    let pairs2 = pairs.to_vec();
     let run2 = run.to_string();
-    let (task_id, revision) = (task.id, task.revision);
-    let results = tokio::task::spawn_blocking(move || -> Result<Vec<PairResult>, String> {
-        let s = &p2.sampling;
-        let (succ, results) = sh2
+    let task2 = task.clone();
+    let done = tokio::task::spawn_blocking(move || -> Result<Done, String> {
+        let keep = p2.record.is_some();
+        let done = sh2
             .pool
-            .install(|| {
-                if p2.record.is_some() {
-                    solve_pairs_with_successors(s, sim.as_ref(), &pairs2)
-                } else {
-                    solve_pairs(s, sim.as_ref(), &pairs2).map(|r| (Vec::new(), r))
-                }
-            })
-            .map_err(|e| e.to_string())?;
-        sh2.record_bounds(&run2, &p2, (task_id, revision), &pairs2, &succ, &results)?;
-        Ok(results)
+            .install(|| work::run_task(&p2, &task2.kind, sim.as_ref(), keep))
+            .map_err(|e| format!("the local simulator: {e}"))?;
+        sh2.record_done(&run2, &p2, &task2, &done)?;
+        Ok(done)
     })
     .await
     .map_err(|e| e.to_string())??;
     Ok((
-        ResultBody::Bounds(results),
-        pairs.len() as u64 * (s.samples + 1),
+        done.body,
+        done.simulations,
         vec![format!("in-process:{}", sh.id)],
     ))
 }
@@ -1594,84 +1569,21 @@ async fn lipschitz_task(
     from: u32,
     to: u32,
 ) -> Result<(ResultBody, u64, Vec<String>), String> {
-    let s = &params.sampling;
-    if input as usize >= s.inputs.len() || to > params.lipschitz.batches {
-        return Err(format!(
-            "Lipschitz task outside the run: input {input}, batches {from}..{to}"
-        ));
+    let job = work::lipschitz_job(params, input, from, to).map_err(|e| e.to_string())?;
+    if let Some(sim) = in_process_sim(sh, params) {
+        return in_process(sh, run, params, task, sim).await;
     }
-    let job = params
-        .lipschitz
-        .job(s.seed, input as u64, &s.inputs[input as usize], s.n());
-    let per = job.points_per_group() * job.pairs_per_batch * s.n();
-    let sims = (to - from) as u64 * (per / s.n()) as u64;
-    let (maxima, succ, used): (Vec<f64>, Vec<f64>, String) =
-        if let Some(sim) = in_process_sim(sh, params) {
-            // the built-in simulator in this process: every batch drawn, simulated and
-            // reduced on the pool (successors kept only to be recorded)
-            let keep = params.record.is_some();
-            let sh2 = sh.clone();
-            let job2 = job.clone();
-            let (from, to) = (from as usize, to as usize);
-            let parts = tokio::task::spawn_blocking(move || {
-                sh2.pool.install(|| {
-                    (from..to)
-                        .into_par_iter()
-                        .map(|b| {
-                            let (xs, us, ws, pts) = lipschitz_points(&job2, b);
-                            let mut succ = vec![0.0; xs.len()];
-                            sim.simulate(&xs, &us, &ws, &mut succ)?;
-                            let m = batch_maxima(&job2, &pts, &succ);
-                            Ok((m, if keep { succ } else { Vec::new() }))
-                        })
-                        .collect::<Result<Vec<_>, ddabs_sim_adapters::SimError>>()
-                })
-            })
-            .await
-            .map_err(|e| e.to_string())?
-            .map_err(|e| format!("the local simulator: {e}"))?;
-            let (m, v): (Vec<Vec<f64>>, Vec<Vec<f64>>) = parts.into_iter().unzip();
-            (m.concat(), v.concat(), format!("in-process:{}", sh.id))
-        } else {
-            let mut xs = Vec::new();
-            let mut us = Vec::new();
-            let mut ws = Vec::new();
-            let mut pts = Vec::new();
-            for b in from..to {
-                let (x, u, w, p) = lipschitz_points(&job, b as usize);
-                xs.extend(x);
-                us.extend(u);
-                ws.extend(w);
-                pts.push(p);
-            }
-            let what = format!("the Lipschitz batches {from}..{to} of input {input}");
-            let (succ, used) = successors(
-                sh,
-                run,
-                params,
-                points_request(params, xs, us, ws),
-                &what,
-                task,
-            )
-            .await?;
-            let maxima = pts
-                .iter()
-                .enumerate()
-                .flat_map(|(i, p)| batch_maxima(&job, p, &succ[i * per..(i + 1) * per]))
-                .collect();
-            (maxima, succ, used)
-        };
-    if let Some(spec) = &params.record {
-        sh.record(run, spec, |w| {
-            let meta = record::TaskMeta {
-                task: task.id,
-                revision: task.revision,
-                worker: &sh.id,
-            };
-            record::lipschitz_task(w, &meta, &job, from..to, &succ)
-        })?;
-    }
-    Ok((ResultBody::Lipschitz(maxima), sims, vec![used]))
+    let (req, pts) = work::lipschitz_request(params, &job, from, to);
+    let what = format!("the Lipschitz batches {from}..{to} of input {input}");
+    let (succ, used) = successors(sh, run, params, req, &what, task).await?;
+    let maxima = work::lipschitz_of(&job, &pts, &succ, params.sampling.n());
+    let done = Done {
+        body: ResultBody::Lipschitz(maxima),
+        simulations: work::lipschitz_simulations(&job, from, to),
+        successors: succ,
+    };
+    sh.record_done(run, params, task, &done)?;
+    Ok((done.body, done.simulations, vec![used]))
 }
 
 #[cfg(test)]

@@ -10,15 +10,7 @@ use ddabs_recordings::{
 };
 use std::ops::Range;
 
-/// Who did a task, and under which parameter revision.
-pub struct TaskMeta<'a> {
-    /// Task id (unique within the writer's file).
-    pub task: u64,
-    /// Parameter revision.
-    pub revision: u32,
-    /// The writer's worker id.
-    pub worker: &'a str,
-}
+pub use ddabs_method::executor::TaskMeta;
 
 /// Records a bounds task: per pair its sample block (the successors of its samples and of its
 /// nominal point, `(N + 1)·n` values per pair in `succ`) and its growth bound, then the task's
@@ -105,4 +97,42 @@ pub fn lipschitz_task(
         simulations: (batches.end - batches.start) as u64
             * (job.points_per_group() * job.pairs_per_batch) as u64,
     })
+}
+
+/// A recording file as an executor's [`ddabs_method::executor::TaskRecorder`].
+pub struct Recorder(pub Writer);
+
+impl ddabs_method::executor::TaskRecorder for Recorder {
+    fn bounds_task(
+        &mut self,
+        meta: &TaskMeta,
+        params: &SamplingParams,
+        pairs: &[(u32, u32)],
+        succ: &[f64],
+        results: &[PairResult],
+    ) -> anyhow::Result<()> {
+        Ok(bounds_task(
+            &mut self.0,
+            meta,
+            params,
+            pairs,
+            succ,
+            results,
+        )?)
+    }
+
+    fn lipschitz_task(
+        &mut self,
+        meta: &TaskMeta,
+        job: &LipschitzJob,
+        batches: Range<u32>,
+        succ: &[f64],
+    ) -> anyhow::Result<()> {
+        Ok(lipschitz_task(&mut self.0, meta, job, batches, succ)?)
+    }
+
+    fn finish(self: Box<Self>) -> anyhow::Result<()> {
+        self.0.finish()?;
+        Ok(())
+    }
 }

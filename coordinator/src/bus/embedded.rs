@@ -440,7 +440,7 @@ pub fn run_on_bus(
         task_batches: 50,
         record: opts.record.clone(),
         model: r.config.system.simulator.clone(),
-        tau: crate::pipeline::model::system(r)?.info.tau,
+        tau: crate::pipeline::model::tau_of(r)?,
         options: ddabs_common::protocol::canonical_options(&r.config.system.options),
         spec: None,
         plaintext: bus_opts.plaintext_off_loopback(),

@@ -3,12 +3,10 @@
 //! duplicate results, and feeds accepted results to the run in task order-independent form.
 
 use crate::bus::journal::{self, Entry, EntryRef, Journal, Journaled, TaskKey};
-use crate::pipeline::estimate::Estimation;
+use crate::pipeline::executor::Estimation;
 use crate::pipeline::executor::Executor;
 use anyhow::{anyhow, bail, Result};
 use ddabs_bus as bus;
-use ddabs_common::config::Resolved;
-use ddabs_common::growth::GrowthParams;
 use ddabs_common::protocol::LipschitzSpec;
 use ddabs_common::protocol::{
     self, keys, ResultAck, ResultBody, RunParams, Task, TaskKind, TaskResult, WorkReply,
@@ -156,7 +154,7 @@ struct State {
     /// which of them a local recording must also hold
     resume_filter: Option<ResumeFilter>,
     /// what resuming saved
-    resumed: crate::pipeline::report::ResumeSummary,
+    resumed: crate::pipeline::executor::ResumeSummary,
 }
 
 /// The tasks a recording in the output folder holds complete, and the workers that wrote it:
@@ -233,7 +231,7 @@ struct AuditState {
     secret: [u8; 32],
     /// why no task is audited (nothing untrusted on the bus), when so
     off: Option<String>,
-    report: crate::pipeline::report::AuditSummary,
+    report: crate::pipeline::executor::AuditSummary,
 }
 
 /// Worker name of the messages the audit sends to the running phase.
@@ -755,7 +753,7 @@ impl BusCoordinator {
     }
 
     /// What the audit did so far.
-    pub fn audit_report(&self) -> crate::pipeline::report::AuditSummary {
+    pub fn audit_report(&self) -> crate::pipeline::executor::AuditSummary {
         let g = lock(&self.state);
         let mut r = g.audit.report.clone();
         if r.note.is_empty() {
@@ -802,7 +800,7 @@ impl BusCoordinator {
     }
 
     /// What resuming saved.
-    pub fn resume_report(&self) -> crate::pipeline::report::ResumeSummary {
+    pub fn resume_report(&self) -> crate::pipeline::executor::ResumeSummary {
         lock(&self.state).resumed.clone()
     }
 
@@ -1658,37 +1656,13 @@ impl BusExecutor<'_> {
 }
 
 impl Executor for BusExecutor<'_> {
-    fn lipschitz(&mut self, r: &Resolved, est: &Estimation) -> Result<Vec<Vec<f64>>> {
+    fn lipschitz(&mut self, est: &Estimation) -> Result<Vec<Vec<f64>>> {
         self.spec = Some(est.spec.clone());
         let jobs = &est.jobs;
-        let Some(j0) = jobs.first() else {
+        let (Some(j0), Some(sampling)) = (jobs.first(), &est.params) else {
             return Ok(Vec::new());
         };
-        let n = r.n();
-        let w_bar: Vec<f64> = j0.hi[n..].to_vec();
-        // revision 0: only what Algorithm 2 needs (no N, γ or L yet)
-        let placeholder = GrowthParams {
-            form: r.config.growth.bound_form,
-            objective: r.config.growth.objective,
-            radius_mode: r.config.growth.radius,
-            gamma: 0.0,
-            lipschitz: 1.0,
-            theta_max: r.theta_max.clone(),
-            cell_radius: r.state_grid.radius(),
-            weight_radius: r.state_grid.radius(),
-            cover: None,
-        };
-        let sampling = SamplingParams {
-            seed: j0.seed,
-            grid: r.state_grid.clone(),
-            inputs: jobs.iter().map(|j| j.input.clone()).collect(),
-            w_bar,
-            samples: 1,
-            growth: vec![placeholder; jobs.len()],
-            cover: None,
-            pairwise: false,
-        };
-        let setup = self.publish(protocol::revision::ESTIMATION, &sampling);
+        let setup = self.publish(protocol::revision::ESTIMATION, sampling);
         let mut tasks = Vec::new();
         for (u, j) in jobs.iter().enumerate() {
             let mut b = 0u32;
@@ -1776,11 +1750,11 @@ impl Executor for BusExecutor<'_> {
         self.coord.worker_tasks()
     }
 
-    fn network(&self) -> crate::pipeline::report::NetworkSummary {
-        crate::pipeline::report::NetworkSummary::over(self.plaintext.clone())
+    fn network(&self) -> crate::pipeline::executor::NetworkSummary {
+        crate::pipeline::executor::NetworkSummary::over(self.plaintext.clone())
     }
 
-    fn audit(&self) -> crate::pipeline::report::AuditSummary {
+    fn audit(&self) -> crate::pipeline::executor::AuditSummary {
         self.coord.audit_report()
     }
 
@@ -1788,7 +1762,7 @@ impl Executor for BusExecutor<'_> {
         self.coord.simulator_tasks()
     }
 
-    fn resumed(&self) -> crate::pipeline::report::ResumeSummary {
+    fn resumed(&self) -> crate::pipeline::executor::ResumeSummary {
         self.coord.resume_report()
     }
 }

@@ -7,7 +7,6 @@ use ddabs_common::scenario::sample_count;
 use ddabs_coordinator::bus::embedded::{run_on_bus, runtime, Embedded};
 use ddabs_coordinator::pipeline;
 use ddabs_coordinator::pipeline::report::write_outputs;
-use ddabs_coordinator::pipeline::run::plan_in_process;
 use ddabs_coordinator::pipeline::run::{record_spec, Previous, RecordMode, RunOptions};
 use ddabs_worker::node::{run_worker, WorkerOptions};
 use std::io::Write as _;
@@ -231,54 +230,53 @@ fn plan(a: PlanArgs) -> Result<()> {
     let opts = bus.options();
     let on_bus = bus.on_bus();
     let pool = ddabs_sim_adapters::thread_pool(threads)?;
+    // the model is built once: for the estimation and for the plan's baseline checks
+    let system = pipeline::model::system(&r)?;
     let prep = if on_bus {
         // the estimation's simulations go to a simulator of the model on the bus
-        let (_, info, _) = pipeline::model::model_for(&r)?;
         let sim = ddabs_coordinator::tools::simulate::BusSimulator::connect(
             &opts,
             &r.config.system.simulator,
-            info,
+            system.info.clone(),
             ddabs_common::protocol::canonical_options(&r.config.system.options),
             std::time::Duration::from_secs(opts.connect_timeout.map_or(30, |t| t.as_secs())),
         )?;
-        let exec = pipeline::executor::InProcess::with_simulator(Box::new(sim), threads, None)?;
-        pool.install(|| ddabs_coordinator::pipeline::run::plan_with(&r, seed, exec))?
-    } else {
-        match pipeline::model::model_for(&r)? {
-            (None, info, w_bar) => {
-                // an external model: a plan that simulates nothing (the constants given) needs
-                // no simulator
-                let est = pipeline::estimate::estimation(&r, seed, &w_bar)?;
-                if !est.jobs.is_empty() {
-                    bail!(
-                        "`{}` is not built in, and its plan estimates {} ({} batches per input): give --connect \
-                         ENDPOINT, a router or listening coordinator with a simulator of `{}` attached (`ddabs router \
-                         --listen tcp/127.0.0.1:7447` starts a router; the simulator then connects to it), or give the \
-                         constants in the configuration ({})",
-                        r.config.system.simulator,
-                        if r.config.growth.guarantee == ddabs_common::config::Guarantee::Cover {
-                            "the Lipschitz matrices M"
-                        } else {
-                            "the Lipschitz constants L"
-                        },
-                        est.jobs[0].batches,
-                        r.config.system.simulator,
-                        if r.config.growth.guarantee == ddabs_common::config::Guarantee::Cover {
-                            "`cover.m`"
-                        } else {
-                            "`lipschitz.value`"
-                        },
-                    );
-                }
-                let exec = pipeline::executor::InProcess::with_simulator(
-                    Box::new(NoSimulator(info)),
-                    threads,
-                    None,
-                )?;
-                pool.install(|| ddabs_coordinator::pipeline::run::plan_with(&r, seed, exec))?
-            }
-            _ => pool.install(|| plan_in_process(&r, seed, threads))?,
+        let exec = pipeline::executor::InProcess::new(std::sync::Arc::new(sim), threads, None)?;
+        pool.install(|| ddabs_coordinator::pipeline::run::plan_with(&r, seed, system, exec))?
+    } else if system.model.is_none() {
+        // an external model: a plan that simulates nothing (the constants given) needs no
+        // simulator
+        let est = pipeline::estimate::estimation(&r, seed, &system.w_bar)?;
+        if !est.jobs.is_empty() {
+            bail!(
+                "`{}` is not built in, and its plan estimates {} ({} batches per input): give --connect \
+                 ENDPOINT, a router or listening coordinator with a simulator of `{}` attached (`ddabs router \
+                 --listen tcp/127.0.0.1:7447` starts a router; the simulator then connects to it), or give the \
+                 constants in the configuration ({})",
+                r.config.system.simulator,
+                if r.config.growth.guarantee == ddabs_common::config::Guarantee::Cover {
+                    "the Lipschitz matrices M"
+                } else {
+                    "the Lipschitz constants L"
+                },
+                est.jobs[0].batches,
+                r.config.system.simulator,
+                if r.config.growth.guarantee == ddabs_common::config::Guarantee::Cover {
+                    "`cover.m`"
+                } else {
+                    "`lipschitz.value`"
+                },
+            );
         }
+        let exec = pipeline::executor::InProcess::new(
+            std::sync::Arc::new(NoSimulator(system.info.clone())),
+            threads,
+            None,
+        )?;
+        pool.install(|| ddabs_coordinator::pipeline::run::plan_with(&r, seed, system, exec))?
+    } else {
+        let exec = pipeline::executor::InProcess::new(system.simulator()?, threads, None)?;
+        pool.install(|| ddabs_coordinator::pipeline::run::plan_with(&r, seed, system, exec))?
     };
     if json {
         println!("{}", serde_json::to_string_pretty(&prep.plan)?);

@@ -1,16 +1,9 @@
-//! The method as stages: [`estimate`] (the batch maxima of L or M, through the [`executor`]),
-//! [`plan`] (a pure function: grid, N, L, γ, the verdict), [`run`] (sampling and bounds through
-//! the executor, then synthesis and the summary), [`refine`] (the finer levels of
-//! §5, composed of the same stages), [`replay`] (a recording as an executor) and [`output`] (the
-//! files a run writes and reads back).
+//! The method's stages live in `ddabs-method` (re-exported here under their names); this module
+//! adds what needs the recording format or the journal: [`run`] (`run_with`, the stages in
+//! order; recording folders and manifests) and [`replay`] (a recording as an executor).
 
-pub mod bounds;
-pub mod estimate;
-pub mod executor;
-pub mod model;
-pub mod output;
-pub mod plan;
-pub mod refine;
+pub use ddabs_method::{
+    bounds, estimate, executor, level, model, output, plan, refine, report, work,
+};
 pub mod replay;
-pub mod report;
 pub mod run;

@@ -3,10 +3,9 @@
 //! replay runs exactly the pipeline of a live run and, with the recorded configuration, gives
 //! byte-identical outputs. Only samples of completed tasks are used, each pair once.
 
-use crate::pipeline::estimate::Estimation;
+use crate::pipeline::executor::Estimation;
 use crate::pipeline::executor::Executor;
 use anyhow::{bail, Context, Result};
-use ddabs_common::config::Resolved;
 use ddabs_common::protocol::revision;
 use ddabs_common::task::{PairResult, SamplingParams};
 use ddabs_recordings::{FileReport, Manifest, Record, SampleBlock};
@@ -76,7 +75,7 @@ impl Executor for ReplayExecutor {
         self.caveats.clone()
     }
 
-    fn lipschitz(&mut self, _r: &Resolved, est: &Estimation) -> Result<Vec<Vec<f64>>> {
+    fn lipschitz(&mut self, est: &Estimation) -> Result<Vec<Vec<f64>>> {
         let jobs = &est.jobs;
         if jobs.is_empty() {
             // every constant is given (`--set lipschitz=…`, `cover.m`): the recorded batches
@@ -241,8 +240,8 @@ impl Executor for ReplayExecutor {
                 blocks
                     .par_iter()
                     .map(|b| {
-                        let (xs, ws) = ddabs_worker::pair_points(params, b.cell, b.input);
-                        ddabs_worker::bound_from_successors(params, b.cell, b.input, &xs, &ws, &b.successors)
+                        let (xs, ws) = ddabs_method::work::pair_points(params, b.cell, b.input);
+                        ddabs_method::work::bound_from_successors(params, b.cell, b.input, &xs, &ws, &b.successors)
                     })
                     .collect()
             });

@@ -3,15 +3,15 @@
 
 use crate::pipeline::bounds::{bound, Bounded};
 use crate::pipeline::estimate::estimate;
-use crate::pipeline::executor::{Executor, InProcess};
-use crate::pipeline::model::system;
+use crate::pipeline::executor::{Executor, InProcess, TaskRecorder};
+use crate::pipeline::level::synthesize;
+use crate::pipeline::model::{system, System};
 use crate::pipeline::plan::{plan as make_plan, Plan, Prepared};
 use crate::pipeline::refine;
 use crate::pipeline::report::{self, RunOutput};
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::Resolved;
 use ddabs_common::protocol::RecordSpec;
-use ddabs_common::synthesis::{build_abstraction, solve_game};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -176,23 +176,44 @@ pub fn free_bytes(path: &Path) -> Option<u64> {
 /// Estimates and plans with the built-in simulator in this process (`ddabs plan`), on a pool of
 /// `threads` (default: every core).
 pub fn plan_in_process(r: &Resolved, seed: u64, threads: Option<usize>) -> Result<Prepared> {
-    let exec = InProcess::new(r, threads, None)?;
-    plan_with(r, seed, exec)
+    let system = system(r)?;
+    let exec = InProcess::new(system.simulator()?, threads, None)?;
+    plan_with(r, seed, system, exec)
 }
 
-/// The plan with the estimation run through `exec` (e.g. [`InProcess::with_simulator`] with a
+/// The plan of `system` with the estimation run through `exec` (e.g. an [`InProcess`] with a
 /// simulator on the bus, for a model that is not built in).
-pub fn plan_with(r: &Resolved, seed: u64, mut exec: InProcess) -> Result<Prepared> {
-    let system = system(r)?;
+pub fn plan_with(r: &Resolved, seed: u64, system: System, mut exec: InProcess) -> Result<Prepared> {
     let est = estimate(r, seed, &system.w_bar, &mut exec)?;
     make_plan(r, seed, &est, system)
 }
 
-/// Runs a configuration in-process (built-in simulators) and returns its outputs.
+/// The recorder of an in-process run (`None` unless `opts.record`).
+fn recorder(opts: &RunOptions) -> Result<Option<Box<dyn TaskRecorder>>> {
+    let Some(spec) = &opts.record else {
+        return Ok(None);
+    };
+    let compression = if spec.zstd {
+        ddabs_recordings::Compression::Zstd
+    } else {
+        ddabs_recordings::Compression::None
+    };
+    let w = ddabs_recordings::Writer::create(
+        Path::new(&spec.dir),
+        "inprocess",
+        spec.samples,
+        compression,
+    )?;
+    Ok(Some(Box::new(ddabs_worker::record::Recorder(w))))
+}
+
+/// Runs a configuration in-process (built-in simulators) and returns its outputs; the model is
+/// built once, here, and shared by the executor and the stages.
 pub fn run(r: &Resolved, opts: &RunOptions) -> Result<RunOutput> {
-    let mut exec = InProcess::new(r, opts.threads, opts.record.clone())?;
+    let system = system(r)?;
+    let mut exec = InProcess::new(system.simulator()?, opts.threads, recorder(opts)?)?;
     write_manifest(r, opts, "inprocess", None)?;
-    let out = run_with(r, opts, &mut exec);
+    let out = run_system(r, opts, system, &mut exec);
     exec.finish()?;
     let out = out?;
     write_manifest(r, opts, "inprocess", Some(&out))?;
@@ -328,9 +349,18 @@ fn check_disk(r: &Resolved, plan: &Plan, opts: &RunOptions, skip: bool) -> Resul
 /// composes the same stages on finer grids), report. The executor is the only thing that differs
 /// between an in-process, a bus and a replayed run.
 pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Result<RunOutput> {
+    run_system(r, opts, system(r)?, exec)
+}
+
+/// [`run_with`] for the run's [`System`], built once by the caller.
+pub fn run_system(
+    r: &Resolved,
+    opts: &RunOptions,
+    system: System,
+    exec: &mut dyn Executor,
+) -> Result<RunOutput> {
     let t0 = Instant::now();
     let seed = opts.seed.unwrap_or(r.config.seed);
-    let system = system(r)?;
     let est = estimate(r, seed, &system.w_bar, exec)?;
     let prep = make_plan(r, seed, &est, system)?;
     let mut seconds = BTreeMap::new();
@@ -352,21 +382,9 @@ pub fn run_with(r: &Resolved, opts: &RunOptions, exec: &mut dyn Executor) -> Res
         nonfinite_detail,
     } = bound(r, plan, params, model.as_ref(), skip, opts.threads, exec)?;
     let grid = &r.state_grid;
-    let n_u = params.inputs.len();
-    let abs = crate::progress::phase("abstraction", || {
-        build_abstraction(grid, n_u, &status, &bounds)
-    });
-    seconds.insert("sampling".to_string(), t_s.elapsed().as_secs_f64());
-    let t_g = Instant::now();
-    let solved = crate::progress::phase("game", || solve_game(r, grid, &abs));
-    seconds.insert("synthesis".to_string(), t_g.elapsed().as_secs_f64());
-    let level0 = refine::Level {
-        grid: grid.clone(),
-        status,
-        bounds,
-        abs,
-        solved,
-    };
+    let (level0, _, t_game) = synthesize(r, grid, params.inputs.len(), status, bounds);
+    seconds.insert("sampling".to_string(), t_s.elapsed().as_secs_f64() - t_game);
+    seconds.insert("synthesis".to_string(), t_game);
     let start = refine::Start {
         params: &params,
         theta: &theta,

@@ -112,8 +112,8 @@ pub fn falsify(
         &std::fs::read_to_string(dir.join("summary.json")).context("reading summary.json")?,
     )?;
     let (model, info, w_bar) = crate::pipeline::model::model_for(&r)?;
-    let sim: Box<dyn Simulator> = match (bus, model) {
-        (Some(opts), _) => Box::new(crate::tools::simulate::BusSimulator::connect(
+    let sim: std::sync::Arc<dyn Simulator> = match (bus, model) {
+        (Some(opts), _) => std::sync::Arc::new(crate::tools::simulate::BusSimulator::connect(
             opts,
             &r.config.system.simulator,
             info,

@@ -145,8 +145,8 @@ pub fn simulate(
     let r = crate::pipeline::model::parse_in(&text, dir).context("the run's configuration")?;
     let f = read_abstraction(&dir.join("abstraction.bin"))?;
     let (model, info, w_bar) = crate::pipeline::model::model_for(&r)?;
-    let sim: Box<dyn ddabs_sim_adapters::Simulator> = match (bus, model) {
-        (Some(opts), _) => Box::new(BusSimulator::connect(
+    let sim: std::sync::Arc<dyn ddabs_sim_adapters::Simulator> = match (bus, model) {
+        (Some(opts), _) => std::sync::Arc::new(BusSimulator::connect(
             opts,
             &r.config.system.simulator,
             info.clone(),

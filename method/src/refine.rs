@@ -10,88 +10,17 @@
 //!
 //! The run stops at the first level whose controller wins from the initial state.
 
-use crate::pipeline::bounds::m_refuted_message;
-use crate::pipeline::executor::Executor;
+use crate::bounds::m_refuted_message;
+use crate::executor::Executor;
+use crate::level::{initial_wins, won, Level, LevelSummary};
 use anyhow::{bail, Result};
-use ddabs_common::abstraction::Abstraction;
 use ddabs_common::config::Resolved;
 use ddabs_common::cover::{padding, CoverGrid};
 use ddabs_common::grid::Grid;
 use ddabs_common::growth::{PairStatus, RadiusMode};
-use ddabs_common::synthesis::{build_abstraction, solve_game, Bounds, Solved};
+use ddabs_common::synthesis::Bounds;
 use ddabs_common::task::{PairResult, SamplingParams};
-use serde::Serialize;
 use std::time::Instant;
-
-/// One level of a refinement run, as `summary.json` lists it.
-#[derive(Clone, Debug, Serialize)]
-pub struct LevelSummary {
-    /// Level (0 = the starting grid).
-    pub level: u32,
-    /// Cell width.
-    pub eta: Vec<f64>,
-    /// Cells.
-    pub cells: usize,
-    /// Pairs with a valid post.
-    pub valid_pairs: usize,
-    /// Winning cells (target cells included for reach-type games).
-    pub winning_cells: usize,
-    /// Whether the initial state's cell wins.
-    pub initial_state_winning: Option<bool>,
-    /// Pairs whose growth bound came from a coarser level without new samples.
-    pub pairs_reused: u64,
-    /// Pairs solved on this level (sampled and bounded).
-    pub pairs_solved: u64,
-    /// What was reused and what was solved, in words.
-    pub bounds: String,
-    /// Simulations of this level.
-    pub simulations: u64,
-    /// Seconds this level took.
-    pub seconds: f64,
-}
-
-/// A level's abstraction and game.
-pub struct Level {
-    /// The grid.
-    pub grid: Grid,
-    /// Per-pair status as bounded (before the domain check).
-    pub status: Vec<PairStatus>,
-    /// Growth bounds.
-    pub bounds: Bounds,
-    /// The abstraction.
-    pub abs: Abstraction,
-    /// The game solved on it.
-    pub solved: Solved,
-}
-
-/// Whether the initial state's cell wins on `level`.
-pub fn initial_wins(r: &Resolved, level: &Level) -> Option<bool> {
-    r.spec.initial.as_ref().map(|x0| {
-        level
-            .grid
-            .cell_of(x0)
-            .map(|c| level.solved.game.winning[c])
-            .unwrap_or(false)
-    })
-}
-
-/// Whether a level ends the refinement: its controller wins from the initial state, and, when
-/// that state lies in the target already, it wins from some cell outside the target too
-/// (otherwise the "win" is only the specification holding at time 0).
-pub fn won(r: &Resolved, level: &Level) -> bool {
-    if !initial_wins(r, level).unwrap_or(false) {
-        return false;
-    }
-    let in_target = r
-        .spec
-        .initial
-        .as_ref()
-        .and_then(|x0| level.grid.cell_of(x0))
-        .is_some_and(|c| level.solved.target_set[c]);
-    !in_target
-        || (0..level.grid.len())
-            .any(|c| level.solved.game.winning[c] && !level.solved.target_set[c])
-}
 
 /// What a level cost and how its bounds came about.
 pub struct LevelAccount<'a> {
@@ -136,7 +65,7 @@ pub struct Start<'a> {
     /// Scale applied to every post radius (the `radius_scale` test hook).
     pub radius_scale: f64,
     /// The covering guarantee's plan (for error messages).
-    pub cover: Option<&'a crate::pipeline::plan::CoverPlan>,
+    pub cover: Option<&'a crate::plan::CoverPlan>,
 }
 
 /// Pairwise refinement, after the starting level's bounds: why no finer level down to
@@ -165,7 +94,7 @@ pub fn hopeless(r: &Resolved, start: &Start, coarse0: &Grid, max_levels: u32) ->
     let finest = grids.last()?;
     let ext = finest.extent();
     let width: Vec<f64> = (0..n).map(|k| ext.hi[k] - ext.lo[k]).collect();
-    let target = crate::pipeline::plan::target_widths(&r.spec, finest);
+    let target = crate::plan::target_widths(&r.spec, finest);
     let (mut invalid, mut leaves, mut nofit) = (0u64, 0u64, 0u64);
     let mut smallest = vec![f64::INFINITY; n];
     let mut lam = vec![0.0; n];
@@ -188,7 +117,7 @@ pub fn hopeless(r: &Resolved, start: &Start, coarse0: &Grid, max_levels: u32) ->
             let out = (0..n).any(|k| 2.0 * lam[k] > width[k] * (1.0 + 1e-9));
             let fits = target
                 .as_ref()
-                .is_none_or(|t| crate::pipeline::plan::post_can_fit(&lam, t, &width));
+                .is_none_or(|t| crate::plan::post_can_fit(&lam, t, &width));
             if !out && fits {
                 return None;
             }
@@ -255,17 +184,7 @@ pub fn finer_levels(
             simulations: sims,
             words,
         } = fb;
-        let abs = crate::progress::phase("abstraction", || {
-            build_abstraction(&fine, n_u, &status, &bounds)
-        });
-        let game = crate::progress::phase("game", || solve_game(r, &fine, &abs));
-        let level = Level {
-            grid: fine,
-            status,
-            bounds,
-            abs,
-            solved: game,
-        };
+        let (level, _, _) = crate::level::synthesize(r, &fine, n_u, status, bounds);
         simulations += sims;
         let s = summarize(
             r,
@@ -623,10 +542,11 @@ target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
     fn hopeless_knows_which_posts_can_serve() {
         let r = Resolved::parse(DCDC).unwrap();
         let prep = {
-            let mut exec = crate::pipeline::executor::InProcess::new(&r, None, None).unwrap();
-            let system = crate::pipeline::model::system(&r).unwrap();
-            let est = crate::pipeline::estimate::estimate(&r, 3, &system.w_bar, &mut exec).unwrap();
-            crate::pipeline::plan::plan(&r, 3, &est, system).unwrap()
+            let system = crate::model::system(&r).unwrap();
+            let mut exec =
+                crate::executor::InProcess::new(system.simulator().unwrap(), None, None).unwrap();
+            let est = crate::estimate::estimate(&r, 3, &system.w_bar, &mut exec).unwrap();
+            crate::plan::plan(&r, 3, &est, system).unwrap()
         };
         assert!(prep.params.pairwise);
         let n_pairs = r.state_grid.len() * prep.params.inputs.len();

@@ -4,7 +4,7 @@
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::Resolved;
 use ddabs_common::protocol;
-use ddabs_sim_adapters::{builtin, Model, SystemInfo, BUILTIN};
+use ddabs_sim::{builtin, Model, SystemInfo, BUILTIN};
 
 /// Parses and checks a configuration whose files (`[spec] automaton`) are relative to `dir`,
 /// the configuration's folder (or a run's output folder, where they are copied).
@@ -25,6 +25,33 @@ pub struct System {
     pub info: SystemInfo,
     /// The disturbance bound w̄, one entry per disturbance coordinate of the model.
     pub w_bar: Vec<f64>,
+}
+
+impl System {
+    /// The built-in model's simulator, shared (an in-process executor calls it).
+    pub fn simulator(&self) -> Result<std::sync::Arc<dyn ddabs_sim::Simulator>> {
+        match &self.model {
+            Some(m) => Ok(m.sim.clone()),
+            None => bail!(
+                "simulator `{}` is not built in; it can only serve a run on the bus",
+                self.info.name
+            ),
+        }
+    }
+}
+
+/// The τ a run serves, without building its model: `[system] tau`, or the built-in model's
+/// default (from [`ddabs_sim::BUILTIN_TABLE`]).
+pub fn tau_of(r: &Resolved) -> Result<f64> {
+    let sys = &r.config.system;
+    match (sys.tau, ddabs_sim::builtin_info(&sys.simulator)) {
+        (Some(t), _) => Ok(t),
+        (None, Some(b)) => Ok(b.default_tau),
+        (None, None) => bail!(
+            "[system] tau is required for the external simulator `{}`",
+            sys.simulator
+        ),
+    }
 }
 
 /// [`model_for`] as a [`System`].

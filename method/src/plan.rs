@@ -1,8 +1,8 @@
 //! Planning a run: grid sizes, sample counts, Lipschitz constants (given, or estimated by
 //! Algorithm 2 on the workers' code), bias per input, and what the result will be able to claim.
 
-use crate::pipeline::estimate::Estimate;
-use crate::pipeline::model::System;
+use crate::estimate::Estimate;
+use crate::model::System;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::{BiasMode, GrowthBoundKind, Guarantee, Resolved};
 use ddabs_common::cover::{choose_grid, grid_weights, padding, CoverGrid};
@@ -12,7 +12,7 @@ use ddabs_common::scenario::{
     bias_nominal, sample_plan, Bias, BoundForm, InverseKind, SampleBound,
 };
 use ddabs_common::task::SamplingParams;
-use ddabs_sim_adapters::Model;
+use ddabs_sim::Model;
 use serde::Serialize;
 
 /// Where the Lipschitz constants come from.

@@ -337,7 +337,8 @@ pub fn read_abstraction(path: &Path) -> Result<AbstractionFile> {
 }
 
 /// What `ddabs export` writes.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum ExportWhat {
     /// One row per (cell, input): `cell,input,status,x_0..,u_0..,center_0..,radius_0..`.
     Bounds,
@@ -355,7 +356,8 @@ pub enum ExportWhat {
 }
 
 /// Output format of `ddabs export`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum ExportFormat {
     /// Comma-separated values with a header line.
     Csv,

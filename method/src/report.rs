@@ -6,79 +6,19 @@
 //! abstraction, bounds, solved game) and the run's [`Facts`]; gives a [`RunOutput`]. Writes
 //! nothing until [`write_outputs`] is called.
 
-use crate::pipeline::output;
-use crate::pipeline::plan::Plan;
-use crate::pipeline::refine::{self, Level};
+use crate::executor::{AuditSummary, NetworkSummary, ResumeSummary};
+use crate::level::{Level, LevelSummary};
+use crate::output;
+use crate::plan::Plan;
 use anyhow::{Context, Result};
 use ddabs_common::abstraction::Abstraction;
 use ddabs_common::config::{Resolved, SpecKind};
 use ddabs_common::games::GameResult;
 use ddabs_common::growth::PairStatus;
 use ddabs_common::synthesis::{Bounds, Solved};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::Path;
-
-/// What the audit by replication did (`summary.json` key `audit`).
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct AuditSummary {
-    /// `[run] audit`: the share of tasks done twice.
-    pub share: f64,
-    /// Tasks done twice on different workers and compared byte for byte.
-    pub tasks_audited: u64,
-    /// Of those, tasks whose two executions also went through different simulators.
-    pub different_simulators: u64,
-    /// Tasks whose two results differed (the run stops at the first).
-    pub mismatches: u64,
-    /// Audits skipped for want of a second worker, or of its answer in time.
-    pub skipped: u64,
-    /// Workers and simulators a third execution outvoted and the run set aside.
-    pub set_aside: Vec<String>,
-    /// In words.
-    pub note: String,
-}
-
-/// What carried the run's messages (`summary.json` key `network`).
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct NetworkSummary {
-    /// The plain-TCP endpoints off loopback the coordinator used (`--insecure-tcp`): empty
-    /// when none.
-    pub plaintext_off_loopback: Vec<String>,
-    /// In words: what the result is conditional on.
-    pub note: String,
-}
-
-impl NetworkSummary {
-    /// What a run over `plaintext` (plain-TCP endpoints off loopback) must say.
-    pub fn over(plaintext: Vec<String>) -> NetworkSummary {
-        let note = if plaintext.is_empty() {
-            "no plain TCP off loopback".to_string()
-        } else {
-            format!(
-                "plain TCP off loopback ({}, --insecure-tcp): anyone on that network could read every message, \
-                 lease tokens included, and could have changed this result with forged ones that the audit does not \
-                 see (docs/security.md); the result holds only if nobody on that network did",
-                plaintext.join(", ")
-            )
-        };
-        NetworkSummary {
-            plaintext_off_loopback: plaintext,
-            note,
-        }
-    }
-}
-
-/// What resuming a run whose coordinator died saved (`summary.json` key `resumed`; zeros for a
-/// run that was not resumed).
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct ResumeSummary {
-    /// Tasks whose results came from the journal of an earlier coordinator of the run.
-    pub tasks: u64,
-    /// The simulations those tasks had run (not run again; counted in `simulations_done`).
-    pub simulations_saved: u64,
-    /// The journal (empty without one).
-    pub journal: String,
-}
 
 /// What the report needs besides the plan and the last level: what the stages counted.
 pub struct Facts {
@@ -109,7 +49,7 @@ pub struct Facts {
     /// Seconds per phase.
     pub seconds: BTreeMap<String, f64>,
     /// Refinement: one entry per level run.
-    pub levels: Option<Vec<refine::LevelSummary>>,
+    pub levels: Option<Vec<LevelSummary>>,
     /// Refinement: the level that won.
     pub winning_level: Option<u32>,
     /// Refinement: why the finer levels were not run.
@@ -190,7 +130,7 @@ pub struct Summary {
     /// replay of files no digest vouches for); empty for most runs.
     pub caveats: Vec<String>,
     /// Refinement: one entry per level run (`null` without `[refinement]`).
-    pub levels: Option<Vec<refine::LevelSummary>>,
+    pub levels: Option<Vec<LevelSummary>>,
     /// The first level whose controller wins from the initial state (`null`: none, or no
     /// refinement).
     pub winning_level: Option<u32>,

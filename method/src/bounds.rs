@@ -7,15 +7,15 @@
 //! a new parameter revision; the returned plan is that revision (a given L or M the data refute
 //! stops the run instead).
 
-use crate::pipeline::executor::Executor;
-use crate::pipeline::plan::{CoverPlan, LipschitzSource, Plan};
+use crate::executor::Executor;
+use crate::plan::{CoverPlan, LipschitzSource, Plan};
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::{GrowthBoundKind, Resolved};
 use ddabs_common::growth::{PairStatus, RadiusMode};
 use ddabs_common::lp::LpMethod;
 use ddabs_common::synthesis::Bounds;
 use ddabs_common::task::{PairResult, SamplingParams};
-use ddabs_sim_adapters::Model;
+use ddabs_sim::Model;
 use std::collections::BTreeMap;
 
 /// A raise of an estimated L by at most this share of L is floating-point rounding of the same
@@ -199,7 +199,7 @@ fn baseline_bounds(
     let (n, n_u) = (pairs.n, pairs.n_u);
     let kind = plan.growth_bound;
     let radius0 = grid.radius();
-    let pool = ddabs_sim_adapters::thread_pool(threads).context("building the thread pool")?;
+    let pool = ddabs_sim::thread_pool(threads).context("building the thread pool")?;
     let results: Vec<(Vec<f64>, Vec<f64>)> = pool.install(|| {
         (0..pairs.status.len())
             .into_par_iter()
@@ -491,13 +491,7 @@ fn raise_estimated_l(
         raised[u] = true;
         let g = &r.config.growth;
         let old_gamma = plan.gamma[u];
-        let bias = crate::pipeline::plan::bias_for(
-            g,
-            params.pairwise,
-            slope,
-            &grid.radius(),
-            &params.w_bar,
-        );
+        let bias = crate::plan::bias_for(g, params.pairwise, slope, &grid.radius(), &params.w_bar);
         let rel = (slope - plan.lipschitz[u]) / plan.lipschitz[u].abs().max(f64::MIN_POSITIVE);
         if rel > ROUNDING_RAISE {
             plan.warnings.push(format!(

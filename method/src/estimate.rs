@@ -6,22 +6,14 @@
 //! M is given or not used) and their maxima, run through an [`Executor`]. Nothing is fitted here
 //! (the plan does that, purely), and nothing but the executor simulates.
 
-use crate::pipeline::executor::Executor;
+use crate::executor::{Estimation, Executor};
 use anyhow::Result;
 use ddabs_common::config::{GrowthBoundKind, Guarantee, Resolved};
+use ddabs_common::growth::GrowthParams;
 use ddabs_common::lipschitz::{default_delta, LipschitzJob};
 use ddabs_common::protocol::LipschitzSpec;
+use ddabs_common::task::SamplingParams;
 use std::time::Instant;
-
-/// What the estimation stage will run: the spec and its jobs (both pure functions of the
-/// configuration and seed).
-#[derive(Clone, Debug)]
-pub struct Estimation {
-    /// The estimation's domain and settings, as the workers receive them.
-    pub spec: LipschitzSpec,
-    /// One job per input; empty when nothing is estimated.
-    pub jobs: Vec<LipschitzJob>,
-}
 
 /// What the estimation stage gave.
 #[derive(Clone, Debug)]
@@ -92,7 +84,35 @@ pub fn estimation(r: &Resolved, seed: u64, w_bar: &[f64]) -> Result<Estimation> 
     } else {
         Vec::new()
     };
-    Ok(Estimation { spec, jobs })
+    let params = revision_zero(r, &jobs);
+    Ok(Estimation { spec, jobs, params })
+}
+
+/// Revision 0 of the sampling parameters: the grid, the inputs, w̄ and the seed Algorithm 2's
+/// points need; N, γ and L are placeholders the estimation never reads.
+fn revision_zero(r: &Resolved, jobs: &[LipschitzJob]) -> Option<SamplingParams> {
+    let j0 = jobs.first()?;
+    let placeholder = GrowthParams {
+        form: r.config.growth.bound_form,
+        objective: r.config.growth.objective,
+        radius_mode: r.config.growth.radius,
+        gamma: 0.0,
+        lipschitz: 1.0,
+        theta_max: r.theta_max.clone(),
+        cell_radius: r.state_grid.radius(),
+        weight_radius: r.state_grid.radius(),
+        cover: None,
+    };
+    Some(SamplingParams {
+        seed: j0.seed,
+        grid: r.state_grid.clone(),
+        inputs: jobs.iter().map(|j| j.input.clone()).collect(),
+        w_bar: j0.hi[r.n()..].to_vec(),
+        samples: 1,
+        growth: vec![placeholder; jobs.len()],
+        cover: None,
+        pairwise: false,
+    })
 }
 
 /// Runs the estimation of a run through `exec` (`w_bar`: the system's disturbance bound).
@@ -104,7 +124,7 @@ pub fn estimate(
 ) -> Result<Estimate> {
     let started = Instant::now();
     let estimation = estimation(r, seed, w_bar)?;
-    let maxima = exec.lipschitz(r, &estimation)?;
+    let maxima = exec.lipschitz(&estimation)?;
     Ok(Estimate {
         estimation,
         maxima,
