@@ -835,6 +835,474 @@ fn label(
     }
 }
 
+/// The TOML read into [`Config`], an error at the line of the key it is about.
+fn parse_toml(text: &str) -> Result<Config, ConfigError> {
+    toml::from_str(text).map_err(|e| {
+        let message = e.message().trim().to_string();
+        let mut line = e.span().map(|s| line_of(text, s.start));
+        // toml points an unknown field at its table: find the key's own line below it
+        if let (Some(l), Some(key)) = (line, unknown_field(&message)) {
+            if let Some(k) = text.lines().enumerate().skip(l - 1).find(|(_, t)| {
+                t.trim_start()
+                    .strip_prefix(key)
+                    .is_some_and(|r| r.trim_start().starts_with('='))
+            }) {
+                line = Some(k.0 + 1);
+            }
+        }
+        ConfigError { line, message }
+    })
+}
+
+/// `[run]` and `[system]`: the audit's share, and τ positive and finite (a simulator serves
+/// no other).
+fn check_run_and_system(text: &str, config: &Config) -> Result<(), ConfigError> {
+    let audit = config.run.audit;
+    if !(0.0..=1.0).contains(&audit) {
+        return Err(ConfigError {
+            line: text
+                .lines()
+                .position(|l| l.trim_start().starts_with("audit"))
+                .map(|i| i + 1),
+            message: format!(
+                "`run.audit` must be a share of tasks in [0, 1] (0 turns the audit off), got {audit}"
+            ),
+        });
+    }
+    if let Some(tau) = config.system.tau {
+        if !(tau.is_finite() && tau > 0.0) {
+            return Err(ConfigError {
+                line: key_line(text, "system", "tau"),
+                message: format!(
+                    "`system.tau` must be a positive, finite sampling time in seconds, got {tau}"
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The line of `key = ...` inside `[table]` (`None` when it is not found there).
+fn key_line(text: &str, table: &str, key: &str) -> Option<usize> {
+    let header = format!("[{table}]");
+    let mut inside = false;
+    for (i, l) in text.lines().enumerate() {
+        let t = l.trim_start();
+        if t.starts_with('[') {
+            inside = t.starts_with(&header);
+        } else if inside
+            && t.strip_prefix(key)
+                .is_some_and(|r| r.trim_start().starts_with('='))
+        {
+            return Some(i + 1);
+        }
+    }
+    None
+}
+
+/// `[state]`: its dimension and its grid.
+fn state_grid(text: &str, config: &Config) -> Result<(usize, Grid), ConfigError> {
+    let st = &config.state;
+    for (k, v) in [
+        ("state.lb", &st.lb),
+        ("state.ub", &st.ub),
+        ("state.eta", &st.eta),
+    ] {
+        finite(text, k, v)?;
+    }
+    let n = st.lb.get_ref().len();
+    if n == 0 {
+        return Err(err_at(text, st.lb.span(), "`state.lb` is empty"));
+    }
+    for (k, v) in [("state.ub", &st.ub), ("state.eta", &st.eta)] {
+        if v.get_ref().len() != n {
+            return Err(err_at(
+                text,
+                v.span(),
+                format!(
+                    "`{k}` has {} entries but `state.lb` has {n}",
+                    v.get_ref().len()
+                ),
+            ));
+        }
+    }
+    // a coordinate without width has cells that reach outside X (a tile grid's one cell is
+    // [lb, lb + eta]): refused, not silently widened
+    if let Some(k) = (0..n).find(|&k| st.lb.get_ref()[k] == st.ub.get_ref()[k]) {
+        return Err(err_at(
+            text,
+            st.ub.span(),
+            format!(
+                "`state.ub[{k}]` equals `state.lb[{k}]` ({}): the state space has no width in coordinate {k}, and \
+                 its cells would reach outside it; give lb < ub (a coordinate the model keeps constant belongs in \
+                 [system] options, not in the state)",
+                st.lb.get_ref()[k]
+            ),
+        ));
+    }
+    let state_grid = Grid::new(st.grid, st.lb.get_ref(), st.ub.get_ref(), st.eta.get_ref())
+        .map_err(|e| err_at(text, st.eta.span(), format!("state grid: {e}")))?;
+    Ok((n, state_grid))
+}
+
+/// `[input]`: its dimension and its grid (one point of dimension 0 without inputs); the names
+/// of both sets' coordinates checked.
+fn input_grid(text: &str, config: &Config, n: usize) -> Result<(usize, Grid), ConfigError> {
+    let inp = &config.input;
+    for (k, v) in [
+        ("input.lb", &inp.lb),
+        ("input.ub", &inp.ub),
+        ("input.eta", &inp.eta),
+    ] {
+        finite(text, k, v)?;
+    }
+    let m = inp.lb.get_ref().len();
+    for (k, v) in [("input.ub", &inp.ub), ("input.eta", &inp.eta)] {
+        if v.get_ref().len() != m {
+            return Err(err_at(
+                text,
+                v.span(),
+                format!(
+                    "`{k}` has {} entries but `input.lb` has {m}",
+                    v.get_ref().len()
+                ),
+            ));
+        }
+    }
+    let input_grid = if m == 0 {
+        // a model without input: one dummy input point of dimension 0
+        Grid::no_input()
+    } else {
+        Grid::input_grid(inp.lb.get_ref(), inp.ub.get_ref(), inp.eta.get_ref())
+            .map_err(|e| err_at(text, inp.eta.span(), format!("input grid: {e}")))?
+    };
+    check_names(text, config, n, m)?;
+    let max_inputs = crate::protocol::revision::MAX_INPUTS;
+    if input_grid.len() > max_inputs {
+        return Err(err_at(
+            text,
+            inp.eta.span(),
+            format!(
+                "the input grid has {} points; a run may have at most {max_inputs} (the protocol's parameter \
+                 revisions number them per refinement level): choose a larger `input.eta`",
+                input_grid.len()
+            ),
+        ));
+    }
+    Ok((m, input_grid))
+}
+
+/// `[disturbance] bound`: w̄, empty when left out.
+fn disturbance(text: &str, config: &Config) -> Result<Vec<f64>, ConfigError> {
+    Ok(match &config.disturbance.bound {
+        Some(b) => {
+            finite(text, "disturbance.bound", b)?;
+            if let Some(x) = b.get_ref().iter().find(|x| **x < 0.0) {
+                return Err(err_at(
+                    text,
+                    b.span(),
+                    format!("`disturbance.bound` must be >= 0, got {x}"),
+                ));
+            }
+            b.get_ref().clone()
+        }
+        None => Vec::new(),
+    })
+}
+
+/// `[growth]`: ε, β, the radius scale, and θ_max (default: twice the state space's widths).
+fn growth(text: &str, config: &Config, n: usize) -> Result<Vec<f64>, ConfigError> {
+    let st = &config.state;
+    let g = &config.growth;
+    for (k, v) in [("growth.epsilon", g.epsilon), ("growth.beta", g.beta)] {
+        if !(v > 0.0 && v < 1.0) {
+            return Err(ConfigError {
+                line: None,
+                message: format!("`{k}` must lie strictly between 0 and 1, got {v}"),
+            });
+        }
+    }
+    if !(g.radius_scale.is_finite() && g.radius_scale > 0.0) {
+        return Err(ConfigError {
+            line: None,
+            message: format!(
+                "`growth.radius_scale` must be positive, got {}",
+                g.radius_scale
+            ),
+        });
+    }
+    Ok(match &g.theta_max {
+        Some(t) => {
+            if t.get_ref().len() != n || t.get_ref().iter().any(|v| !(v.is_finite() && *v > 0.0)) {
+                return Err(err_at(
+                    text,
+                    t.span(),
+                    format!("`growth.theta_max` needs {n} positive finite entries"),
+                ));
+            }
+            t.get_ref().clone()
+        }
+        None => st
+            .lb
+            .get_ref()
+            .iter()
+            .zip(st.ub.get_ref())
+            .map(|(l, u)| 2.0 * (u - l))
+            .collect(),
+    })
+}
+
+/// `[lipschitz]` and the estimation's sizes.
+fn lipschitz(text: &str, config: &Config, input_grid: &Grid) -> Result<(), ConfigError> {
+    if let Some(v) = &config.lipschitz.value {
+        let bad = match v.get_ref() {
+            LipschitzValue::One(x) => !(x.is_finite() && *x > 0.0),
+            LipschitzValue::PerInput(xs) => {
+                xs.len() != input_grid.len() || xs.iter().any(|x| !(x.is_finite() && *x > 0.0))
+            }
+        };
+        if bad {
+            return Err(err_at(
+                text,
+                v.span(),
+                format!(
+                    "`lipschitz.value` must be one positive number or {} (one per input)",
+                    input_grid.len()
+                ),
+            ));
+        }
+    }
+    for (key, v) in [
+        ("lipschitz.batches", config.lipschitz.batches),
+        (
+            "lipschitz.pairs_per_batch",
+            config.lipschitz.pairs_per_batch,
+        ),
+        ("cover.batches", config.cover.batches),
+        ("cover.pairs_per_batch", config.cover.pairs_per_batch),
+    ] {
+        if v > MAX_ESTIMATION_SIZE {
+            return Err(ConfigError {
+                line: None,
+                message: format!(
+                    "`{key}` = {v} is more than the {MAX_ESTIMATION_SIZE} allowed (a batch's points are held in \
+                     memory, and {v} of them would take {:.1} GB or hours of simulation)",
+                    v as f64 * 2.0 * 8.0 * 8.0 / 1e9
+                ),
+            });
+        }
+    }
+    if config.lipschitz.batches < 3 || config.lipschitz.pairs_per_batch < 1 {
+        return Err(ConfigError {
+            line: None,
+            message: "`lipschitz.batches` must be >= 3 and `lipschitz.pairs_per_batch` >= 1".into(),
+        });
+    }
+    if let Some(d) = config.lipschitz.delta {
+        if !(d.is_finite() && d > 0.0) {
+            return Err(ConfigError {
+                line: None,
+                message: format!("`lipschitz.delta` must be positive, got {d}"),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// `[cover]`, and which growth bounds go with the covering guarantee.
+fn cover(text: &str, config: &Config) -> Result<(), ConfigError> {
+    let cv = &config.cover;
+    if !(cv.pad_ratio.is_finite() && cv.pad_ratio > 0.0) {
+        return Err(ConfigError {
+            line: None,
+            message: format!("`cover.pad_ratio` must be positive, got {}", cv.pad_ratio),
+        });
+    }
+    if cv.max_points == 0 || cv.max_points > 1 << 24 {
+        return Err(ConfigError {
+            line: None,
+            message: format!(
+                "`cover.max_points` must lie in 1..={}, got {}",
+                1u64 << 24,
+                cv.max_points
+            ),
+        });
+    }
+    if let Some(c) = &cv.counts {
+        let pts = c.get_ref().iter().map(|&v| v as u128).product::<u128>();
+        if c.get_ref().contains(&0) || pts > 1 << 24 {
+            return Err(err_at(
+                text,
+                c.span(),
+                "`cover.counts` needs at least one point per coordinate and at most 2^24 points in all",
+            ));
+        }
+    }
+    if let Some(m) = &cv.m {
+        let rows: Vec<&Vec<f64>> = match m.get_ref() {
+            MatrixValue::One(r) => r.iter().collect(),
+            MatrixValue::PerInput(ms) => ms.iter().flatten().collect(),
+        };
+        if rows
+            .iter()
+            .any(|r| r.iter().any(|v| !(v.is_finite() && *v >= 0.0)))
+        {
+            return Err(err_at(
+                text,
+                m.span(),
+                "`cover.m` entries must be finite and >= 0",
+            ));
+        }
+    }
+    if cv.batches < 3 || cv.pairs_per_batch < 1 || !(cv.delta > 0.0 && cv.delta <= 0.5) {
+        return Err(ConfigError {
+            line: None,
+            message: "`cover.batches` must be >= 3, `cover.pairs_per_batch` >= 1 and `cover.delta` in (0, 0.5]"
+                .into(),
+        });
+    }
+    if config.growth.guarantee != Guarantee::Cover && (cv.counts.is_some() || cv.m.is_some()) {
+        return Err(ConfigError {
+            line: cv.counts.as_ref().map(|c| line_of(text, c.span().start)),
+            message: "`[cover]` is set but `growth.guarantee` is not \"cover\"".into(),
+        });
+    }
+    if config.growth.growth_bound != GrowthBoundKind::Scenario
+        && config.growth.guarantee == Guarantee::Cover
+    {
+        return Err(ConfigError {
+            line: None,
+            message: format!(
+                "`growth.growth_bound = {:?}` is its own method; `growth.guarantee = \"cover\"` goes with the \
+                 default `scenario` bound",
+                config.growth.growth_bound
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// `[refinement]`: its bound, factor, levels and grid.
+fn refinement(config: &Config, state_grid: &Grid) -> Result<(), ConfigError> {
+    let st = &config.state;
+    if config.refinement.is_some()
+        && !matches!(
+            config.growth.growth_bound,
+            GrowthBoundKind::Scenario | GrowthBoundKind::Pairwise
+        )
+    {
+        return Err(ConfigError {
+            line: None,
+            message: "`[refinement]` goes with the scenario (pairwise) or cover bounds".into(),
+        });
+    }
+    if let Some(rf) = &config.refinement {
+        if rf.factor != 2 {
+            return Err(ConfigError {
+                line: None,
+                message: format!(
+                    "`refinement.factor` must be 2 (cells halve per level), got {}",
+                    rf.factor
+                ),
+            });
+        }
+        if !(1..=12).contains(&rf.max_levels) {
+            return Err(ConfigError {
+                line: None,
+                message: format!(
+                    "`refinement.max_levels` must lie in 1..=12, got {}",
+                    rf.max_levels
+                ),
+            });
+        }
+        if st.grid != GridConvention::Tile {
+            return Err(ConfigError {
+                line: None,
+                message: "`[refinement]` needs `state.grid = \"tile\"` (levels nest by halving tile cells)".into(),
+            });
+        }
+        let mut g = state_grid.clone();
+        for _ in 1..rf.max_levels {
+            g = g.refined().ok_or_else(|| ConfigError {
+                line: None,
+                message: format!(
+                    "`refinement.max_levels` = {}: the finest grid would have more cells than a 32-bit id can name",
+                    rf.max_levels
+                ),
+            })?;
+        }
+    }
+    Ok(())
+}
+
+/// `[spec]`: the sets of its kind, the initial state, the LTL formula or automaton.
+fn spec(
+    text: &str,
+    config: &Config,
+    n: usize,
+    read: &dyn Fn(&str) -> Result<String, String>,
+) -> Result<Spec, ConfigError> {
+    let sp = &config.spec;
+    let initial = match &sp.initial {
+        Some(x) => {
+            finite(text, "spec.initial", x)?;
+            if x.get_ref().len() != n {
+                return Err(err_at(
+                    text,
+                    x.span(),
+                    format!(
+                        "`spec.initial` has {} entries, the state dimension is {n}",
+                        x.get_ref().len()
+                    ),
+                ));
+            }
+            Some(x.get_ref().clone())
+        }
+        None => None,
+    };
+    let spec = Spec {
+        kind: sp.kind,
+        initial,
+        target: region(text, "spec.target", &sp.target, n)?,
+        avoid: widened(region(text, "spec.avoid", &sp.avoid, n)?, sp.avoid_margin)?,
+        safe: region(text, "spec.safe", &sp.safe, n)?,
+        targets: sp
+            .targets
+            .iter()
+            .map(|t| region(text, "spec.targets", t, n))
+            .collect::<Result<_, _>>()?,
+        ltl: ltl_spec(text, sp, n, read)?,
+    };
+    let need = |ok: bool, msg: &str| {
+        if ok {
+            Ok(())
+        } else {
+            Err(ConfigError {
+                line: None,
+                message: msg.to_string(),
+            })
+        }
+    };
+    match spec.kind {
+        SpecKind::Safety => need(!spec.safe.is_empty(), "a safety spec needs `spec.safe`")?,
+        SpecKind::ReachAvoid | SpecKind::ReachAndStay => {
+            need(!spec.target.is_empty(), "this spec needs `spec.target`")?
+        }
+        SpecKind::Recurrence => need(
+            !spec.targets.is_empty(),
+            "a recurrence spec needs `spec.targets`",
+        )?,
+        SpecKind::Ltl => need(
+            spec.target.is_empty()
+                && spec.safe.is_empty()
+                && spec.avoid.is_empty()
+                && spec.targets.is_empty(),
+            "an ltl spec names its sets in `spec.labels` (and the formula), not in target, avoid, safe or targets",
+        )?,
+    }
+    Ok(spec)
+}
+
 impl Resolved {
     /// State coordinate `k` for people: its `[state] names` entry (default `x_k`) with its unit.
     pub fn state_label(&self, k: usize) -> String {
@@ -864,393 +1332,16 @@ impl Resolved {
         text: &str,
         read: &dyn Fn(&str) -> Result<String, String>,
     ) -> Result<Resolved, ConfigError> {
-        let config: Config = toml::from_str(text).map_err(|e| {
-            let message = e.message().trim().to_string();
-            let mut line = e.span().map(|s| line_of(text, s.start));
-            // toml points an unknown field at its table: find the key's own line below it
-            if let (Some(l), Some(key)) = (line, unknown_field(&message)) {
-                if let Some(k) = text.lines().enumerate().skip(l - 1).find(|(_, t)| {
-                    t.trim_start()
-                        .strip_prefix(key)
-                        .is_some_and(|r| r.trim_start().starts_with('='))
-                }) {
-                    line = Some(k.0 + 1);
-                }
-            }
-            ConfigError { line, message }
-        })?;
-        let audit = config.run.audit;
-        if !(0.0..=1.0).contains(&audit) {
-            return Err(ConfigError {
-                line: text
-                    .lines()
-                    .position(|l| l.trim_start().starts_with("audit"))
-                    .map(|i| i + 1),
-                message: format!(
-                    "`run.audit` must be a share of tasks in [0, 1] (0 turns the audit off), got {audit}"
-                ),
-            });
-        }
-        let st = &config.state;
-        for (k, v) in [
-            ("state.lb", &st.lb),
-            ("state.ub", &st.ub),
-            ("state.eta", &st.eta),
-        ] {
-            finite(text, k, v)?;
-        }
-        let n = st.lb.get_ref().len();
-        if n == 0 {
-            return Err(err_at(text, st.lb.span(), "`state.lb` is empty"));
-        }
-        for (k, v) in [("state.ub", &st.ub), ("state.eta", &st.eta)] {
-            if v.get_ref().len() != n {
-                return Err(err_at(
-                    text,
-                    v.span(),
-                    format!(
-                        "`{k}` has {} entries but `state.lb` has {n}",
-                        v.get_ref().len()
-                    ),
-                ));
-            }
-        }
-        // a coordinate without width has cells that reach outside X (a tile grid's one cell is
-        // [lb, lb + eta]): refused, not silently widened
-        if let Some(k) = (0..n).find(|&k| st.lb.get_ref()[k] == st.ub.get_ref()[k]) {
-            return Err(err_at(
-                text,
-                st.ub.span(),
-                format!(
-                    "`state.ub[{k}]` equals `state.lb[{k}]` ({}): the state space has no width in coordinate {k}, and \
-                     its cells would reach outside it; give lb < ub (a coordinate the model keeps constant belongs in \
-                     [system] options, not in the state)",
-                    st.lb.get_ref()[k]
-                ),
-            ));
-        }
-        let state_grid = Grid::new(st.grid, st.lb.get_ref(), st.ub.get_ref(), st.eta.get_ref())
-            .map_err(|e| err_at(text, st.eta.span(), format!("state grid: {e}")))?;
-        let inp = &config.input;
-        for (k, v) in [
-            ("input.lb", &inp.lb),
-            ("input.ub", &inp.ub),
-            ("input.eta", &inp.eta),
-        ] {
-            finite(text, k, v)?;
-        }
-        let m = inp.lb.get_ref().len();
-        for (k, v) in [("input.ub", &inp.ub), ("input.eta", &inp.eta)] {
-            if v.get_ref().len() != m {
-                return Err(err_at(
-                    text,
-                    v.span(),
-                    format!(
-                        "`{k}` has {} entries but `input.lb` has {m}",
-                        v.get_ref().len()
-                    ),
-                ));
-            }
-        }
-        let input_grid = if m == 0 {
-            // a model without input: one dummy input point of dimension 0
-            Grid::no_input()
-        } else {
-            Grid::input_grid(inp.lb.get_ref(), inp.ub.get_ref(), inp.eta.get_ref())
-                .map_err(|e| err_at(text, inp.eta.span(), format!("input grid: {e}")))?
-        };
-        check_names(text, &config, n, m)?;
-        let max_inputs = crate::protocol::revision::MAX_INPUTS;
-        if input_grid.len() > max_inputs {
-            return Err(err_at(
-                text,
-                inp.eta.span(),
-                format!(
-                    "the input grid has {} points; a run may have at most {max_inputs} (the protocol's parameter \
-                     revisions number them per refinement level): choose a larger `input.eta`",
-                    input_grid.len()
-                ),
-            ));
-        }
-        let w_bar = match &config.disturbance.bound {
-            Some(b) => {
-                finite(text, "disturbance.bound", b)?;
-                if let Some(x) = b.get_ref().iter().find(|x| **x < 0.0) {
-                    return Err(err_at(
-                        text,
-                        b.span(),
-                        format!("`disturbance.bound` must be >= 0, got {x}"),
-                    ));
-                }
-                b.get_ref().clone()
-            }
-            None => Vec::new(),
-        };
-        let g = &config.growth;
-        for (k, v) in [("growth.epsilon", g.epsilon), ("growth.beta", g.beta)] {
-            if !(v > 0.0 && v < 1.0) {
-                return Err(ConfigError {
-                    line: None,
-                    message: format!("`{k}` must lie strictly between 0 and 1, got {v}"),
-                });
-            }
-        }
-        if !(g.radius_scale.is_finite() && g.radius_scale > 0.0) {
-            return Err(ConfigError {
-                line: None,
-                message: format!(
-                    "`growth.radius_scale` must be positive, got {}",
-                    g.radius_scale
-                ),
-            });
-        }
-        let theta_max = match &g.theta_max {
-            Some(t) => {
-                if t.get_ref().len() != n
-                    || t.get_ref().iter().any(|v| !(v.is_finite() && *v > 0.0))
-                {
-                    return Err(err_at(
-                        text,
-                        t.span(),
-                        format!("`growth.theta_max` needs {n} positive finite entries"),
-                    ));
-                }
-                t.get_ref().clone()
-            }
-            None => st
-                .lb
-                .get_ref()
-                .iter()
-                .zip(st.ub.get_ref())
-                .map(|(l, u)| 2.0 * (u - l))
-                .collect(),
-        };
-        if let Some(v) = &config.lipschitz.value {
-            let bad = match v.get_ref() {
-                LipschitzValue::One(x) => !(x.is_finite() && *x > 0.0),
-                LipschitzValue::PerInput(xs) => {
-                    xs.len() != input_grid.len() || xs.iter().any(|x| !(x.is_finite() && *x > 0.0))
-                }
-            };
-            if bad {
-                return Err(err_at(
-                    text,
-                    v.span(),
-                    format!(
-                        "`lipschitz.value` must be one positive number or {} (one per input)",
-                        input_grid.len()
-                    ),
-                ));
-            }
-        }
-        for (key, v) in [
-            ("lipschitz.batches", config.lipschitz.batches),
-            (
-                "lipschitz.pairs_per_batch",
-                config.lipschitz.pairs_per_batch,
-            ),
-            ("cover.batches", config.cover.batches),
-            ("cover.pairs_per_batch", config.cover.pairs_per_batch),
-        ] {
-            if v > MAX_ESTIMATION_SIZE {
-                return Err(ConfigError {
-                    line: None,
-                    message: format!(
-                        "`{key}` = {v} is more than the {MAX_ESTIMATION_SIZE} allowed (a batch's points are held in \
-                         memory, and {v} of them would take {:.1} GB or hours of simulation)",
-                        v as f64 * 2.0 * 8.0 * 8.0 / 1e9
-                    ),
-                });
-            }
-        }
-        if config.lipschitz.batches < 3 || config.lipschitz.pairs_per_batch < 1 {
-            return Err(ConfigError {
-                line: None,
-                message: "`lipschitz.batches` must be >= 3 and `lipschitz.pairs_per_batch` >= 1"
-                    .into(),
-            });
-        }
-        if let Some(d) = config.lipschitz.delta {
-            if !(d.is_finite() && d > 0.0) {
-                return Err(ConfigError {
-                    line: None,
-                    message: format!("`lipschitz.delta` must be positive, got {d}"),
-                });
-            }
-        }
-        let cv = &config.cover;
-        if !(cv.pad_ratio.is_finite() && cv.pad_ratio > 0.0) {
-            return Err(ConfigError {
-                line: None,
-                message: format!("`cover.pad_ratio` must be positive, got {}", cv.pad_ratio),
-            });
-        }
-        if cv.max_points == 0 || cv.max_points > 1 << 24 {
-            return Err(ConfigError {
-                line: None,
-                message: format!(
-                    "`cover.max_points` must lie in 1..={}, got {}",
-                    1u64 << 24,
-                    cv.max_points
-                ),
-            });
-        }
-        if let Some(c) = &cv.counts {
-            let pts = c.get_ref().iter().map(|&v| v as u128).product::<u128>();
-            if c.get_ref().contains(&0) || pts > 1 << 24 {
-                return Err(err_at(
-                    text,
-                    c.span(),
-                    "`cover.counts` needs at least one point per coordinate and at most 2^24 points in all",
-                ));
-            }
-        }
-        if let Some(m) = &cv.m {
-            let rows: Vec<&Vec<f64>> = match m.get_ref() {
-                MatrixValue::One(r) => r.iter().collect(),
-                MatrixValue::PerInput(ms) => ms.iter().flatten().collect(),
-            };
-            if rows
-                .iter()
-                .any(|r| r.iter().any(|v| !(v.is_finite() && *v >= 0.0)))
-            {
-                return Err(err_at(
-                    text,
-                    m.span(),
-                    "`cover.m` entries must be finite and >= 0",
-                ));
-            }
-        }
-        if cv.batches < 3 || cv.pairs_per_batch < 1 || !(cv.delta > 0.0 && cv.delta <= 0.5) {
-            return Err(ConfigError {
-                line: None,
-                message: "`cover.batches` must be >= 3, `cover.pairs_per_batch` >= 1 and `cover.delta` in (0, 0.5]"
-                    .into(),
-            });
-        }
-        if config.growth.guarantee != Guarantee::Cover && (cv.counts.is_some() || cv.m.is_some()) {
-            return Err(ConfigError {
-                line: cv.counts.as_ref().map(|c| line_of(text, c.span().start)),
-                message: "`[cover]` is set but `growth.guarantee` is not \"cover\"".into(),
-            });
-        }
-        if config.growth.growth_bound != GrowthBoundKind::Scenario
-            && config.growth.guarantee == Guarantee::Cover
-        {
-            return Err(ConfigError {
-                line: None,
-                message: format!(
-                    "`growth.growth_bound = {:?}` is its own method; `growth.guarantee = \"cover\"` goes with the \
-                     default `scenario` bound",
-                    config.growth.growth_bound
-                ),
-            });
-        }
-        if config.refinement.is_some()
-            && !matches!(
-                config.growth.growth_bound,
-                GrowthBoundKind::Scenario | GrowthBoundKind::Pairwise
-            )
-        {
-            return Err(ConfigError {
-                line: None,
-                message: "`[refinement]` goes with the scenario (pairwise) or cover bounds".into(),
-            });
-        }
-        if let Some(rf) = &config.refinement {
-            if rf.factor != 2 {
-                return Err(ConfigError {
-                    line: None,
-                    message: format!(
-                        "`refinement.factor` must be 2 (cells halve per level), got {}",
-                        rf.factor
-                    ),
-                });
-            }
-            if !(1..=12).contains(&rf.max_levels) {
-                return Err(ConfigError {
-                    line: None,
-                    message: format!(
-                        "`refinement.max_levels` must lie in 1..=12, got {}",
-                        rf.max_levels
-                    ),
-                });
-            }
-            if st.grid != GridConvention::Tile {
-                return Err(ConfigError {
-                    line: None,
-                    message: "`[refinement]` needs `state.grid = \"tile\"` (levels nest by halving tile cells)".into(),
-                });
-            }
-            let mut g = state_grid.clone();
-            for _ in 1..rf.max_levels {
-                g = g.refined().ok_or_else(|| ConfigError {
-                    line: None,
-                    message: format!(
-                        "`refinement.max_levels` = {}: the finest grid would have more cells than a 32-bit id can name",
-                        rf.max_levels
-                    ),
-                })?;
-            }
-        }
-        let sp = &config.spec;
-        let initial = match &sp.initial {
-            Some(x) => {
-                finite(text, "spec.initial", x)?;
-                if x.get_ref().len() != n {
-                    return Err(err_at(
-                        text,
-                        x.span(),
-                        format!(
-                            "`spec.initial` has {} entries, the state dimension is {n}",
-                            x.get_ref().len()
-                        ),
-                    ));
-                }
-                Some(x.get_ref().clone())
-            }
-            None => None,
-        };
-        let spec = Spec {
-            kind: sp.kind,
-            initial,
-            target: region(text, "spec.target", &sp.target, n)?,
-            avoid: widened(region(text, "spec.avoid", &sp.avoid, n)?, sp.avoid_margin)?,
-            safe: region(text, "spec.safe", &sp.safe, n)?,
-            targets: sp
-                .targets
-                .iter()
-                .map(|t| region(text, "spec.targets", t, n))
-                .collect::<Result<_, _>>()?,
-            ltl: ltl_spec(text, sp, n, read)?,
-        };
-        let need = |ok: bool, msg: &str| {
-            if ok {
-                Ok(())
-            } else {
-                Err(ConfigError {
-                    line: None,
-                    message: msg.to_string(),
-                })
-            }
-        };
-        match spec.kind {
-            SpecKind::Safety => need(!spec.safe.is_empty(), "a safety spec needs `spec.safe`")?,
-            SpecKind::ReachAvoid | SpecKind::ReachAndStay => {
-                need(!spec.target.is_empty(), "this spec needs `spec.target`")?
-            }
-            SpecKind::Recurrence => need(
-                !spec.targets.is_empty(),
-                "a recurrence spec needs `spec.targets`",
-            )?,
-            SpecKind::Ltl => need(
-                spec.target.is_empty()
-                    && spec.safe.is_empty()
-                    && spec.avoid.is_empty()
-                    && spec.targets.is_empty(),
-                "an ltl spec names its sets in `spec.labels` (and the formula), not in target, avoid, safe or targets",
-            )?,
-        }
+        let config = parse_toml(text)?;
+        check_run_and_system(text, &config)?;
+        let (n, state_grid) = state_grid(text, &config)?;
+        let (_, input_grid) = input_grid(text, &config, n)?;
+        let w_bar = disturbance(text, &config)?;
+        let theta_max = growth(text, &config, n)?;
+        lipschitz(text, &config, &input_grid)?;
+        cover(text, &config)?;
+        refinement(&config, &state_grid)?;
+        let spec = spec(text, &config, n, read)?;
         Ok(Resolved {
             text: text.to_string(),
             config,
@@ -1401,5 +1492,23 @@ target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
         assert!(e.message.contains("run.audit") && e.line.is_some(), "{e}");
         let text = BASE.replace("[spec]", "[run]\naudit = 0\n[spec]");
         assert_eq!(Resolved::parse(&text).unwrap().config.run.audit, 0.0);
+    }
+
+    #[test]
+    fn tau_must_be_positive_and_finite_at_parse_time_with_its_line() {
+        for bad in ["-1.0", "0.0", "nan", "inf"] {
+            let text = BASE.replace(
+                "simulator = \"dcdc\"",
+                &format!("simulator = \"an-external-model\"\ntau = {bad}"),
+            );
+            let e = Resolved::parse(&text).unwrap_err();
+            assert!(e.message.contains("system.tau"), "{bad}: {e}");
+            assert_eq!(e.line, Some(5), "{bad}: {e}");
+        }
+        let text = BASE.replace("simulator = \"dcdc\"", "simulator = \"dcdc\"\ntau = 0.25");
+        assert_eq!(
+            Resolved::parse(&text).unwrap().config.system.tau,
+            Some(0.25)
+        );
     }
 }

@@ -8,6 +8,7 @@
 //! trusted before that.
 
 use crate::growth::{GrowthBound, PairStatus};
+pub use crate::task::KeyedBlock;
 use crate::task::{PairResult, SamplingParams};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
@@ -661,29 +662,6 @@ impl Validate for ResultAck {
     fn validate(&self) -> Result<(), String> {
         Ok(())
     }
-}
-
-/// Sample points a simulator regenerates from their keys (docs/protocol.md, "Sample generator").
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct KeyedBlock {
-    /// Generator stream (1 = nominal samples).
-    pub stream: u64,
-    /// Cell id.
-    pub cell: u64,
-    /// Input index.
-    pub input: u64,
-    /// First sample index.
-    pub start: u64,
-    /// Number of samples.
-    pub count: u64,
-    /// Lower corner of the sample space (state coordinates, then disturbance).
-    pub lo: Vec<f64>,
-    /// Upper corner.
-    pub hi: Vec<f64>,
-    /// The input applied.
-    pub u: Vec<f64>,
-    /// Explicit (x, w) points simulated after the keyed ones (e.g. the nominal point).
-    pub extra: Vec<f64>,
 }
 
 /// Worker -> simulator (`ddabs/<run>/sim/<model>/<sim>`).

@@ -4,9 +4,31 @@
 use crate::cover::CoverGrid;
 use crate::grid::Grid;
 use crate::growth::{GrowthBound, GrowthParams};
-use crate::protocol::KeyedBlock;
 use crate::rng::{self, Stream};
 use serde::{Deserialize, Serialize};
+
+/// Sample points a simulator regenerates from their keys (docs/protocol.md, "Sample generator").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct KeyedBlock {
+    /// Generator stream (1 = nominal samples).
+    pub stream: u64,
+    /// Cell id.
+    pub cell: u64,
+    /// Input index.
+    pub input: u64,
+    /// First sample index.
+    pub start: u64,
+    /// Number of samples.
+    pub count: u64,
+    /// Lower corner of the sample space (state coordinates, then disturbance).
+    pub lo: Vec<f64>,
+    /// Upper corner.
+    pub hi: Vec<f64>,
+    /// The input applied.
+    pub u: Vec<f64>,
+    /// Explicit (x, w) points simulated after the keyed ones (e.g. the nominal point).
+    pub extra: Vec<f64>,
+}
 
 /// Everything needed to sample and bound any (cell, input) pair of a run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

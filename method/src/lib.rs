@@ -12,6 +12,7 @@
 pub mod bounds;
 pub mod estimate;
 pub mod executor;
+pub mod host;
 pub mod level;
 pub mod model;
 pub mod output;

@@ -2,6 +2,7 @@
 //! Algorithm 2 on the workers' code), bias per input, and what the result will be able to claim.
 
 use crate::estimate::Estimate;
+use crate::host::Host;
 use crate::model::System;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::{BiasMode, GrowthBoundKind, Guarantee, Resolved};
@@ -632,7 +633,12 @@ fn no_controller_reason(d: &Diagnosis, diags: &[InputDiagnostic], dominant: &[St
 
 /// The memory a run's per-pair arrays need (post boxes, bounds, statuses, of the finest level)
 /// against the machine's, before anything is allocated.
-fn check_memory(r: &Resolved, level_grids: &[ddabs_common::grid::Grid], n_u: usize) -> Result<()> {
+fn check_memory(
+    r: &Resolved,
+    host: &Host,
+    level_grids: &[ddabs_common::grid::Grid],
+    n_u: usize,
+) -> Result<()> {
     let n = r.n() as f64;
     let cells = level_grids
         .iter()
@@ -641,12 +647,7 @@ fn check_memory(r: &Resolved, level_grids: &[ddabs_common::grid::Grid], n_u: usi
     // centre and radius (2n f64), post box corners (2n u32), status and LP method, the game's
     // per-cell arrays
     let need = cells * n_u as f64 * (24.0 * n + 2.0) + cells * 16.0;
-    let total = std::fs::read_to_string("/proc/meminfo").ok().and_then(|m| {
-        m.lines()
-            .find(|l| l.starts_with("MemTotal:"))
-            .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
-            .map(|kib| kib * 1024.0)
-    });
+    let total = host.memory_bytes;
     if let Some(total) = total {
         if need > total {
             bail!(
@@ -697,8 +698,15 @@ pub struct Prepared {
 
 /// Stage 2, *plan*: a pure function of the resolved configuration, the seed and the
 /// [`Estimate`] (fits of L or M from its maxima, N, γ, the cover grid, diagnostics, the verdict,
-/// the confidence statement). No executor, no simulation.
-pub fn plan(r: &Resolved, seed: u64, est: &Estimate, system: System) -> Result<Prepared> {
+/// the confidence statement). No executor, no simulation, no file: the machine's memory comes
+/// in `host`, the estimation's domain from `est`.
+pub fn plan(
+    r: &Resolved,
+    seed: u64,
+    est: &Estimate,
+    system: System,
+    host: &Host,
+) -> Result<Prepared> {
     let System { model, info, w_bar } = system;
     let g = &r.config.growth;
     let n = r.n();
@@ -734,17 +742,9 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate, system: System) -> Result<P
     )?;
     let mut warnings = grid_warnings(r);
     let cover_mode = g.guarantee == Guarantee::Cover;
-    // Lipschitz constants (scenario) or the covering matrices M (cover)
-    let mut lo: Vec<f64> = r.state_grid.lb.clone();
-    let mut hi: Vec<f64> = r.state_grid.ub.clone();
-    if cover_mode {
-        // M must hold on every cell x W, also where a tile cell reaches past X
-        let ext = r.state_grid.extent();
-        lo = ext.lo.clone();
-        hi = ext.hi.clone();
-    }
-    lo.extend(w_bar.iter().map(|w| 0.0 - w));
-    hi.extend(w_bar.iter().copied());
+    // Lipschitz constants (scenario) or the covering matrices M (cover), on the estimation's
+    // domain (X × W, or the grid's extent × W under the covering guarantee)
+    let (lo, hi) = (&est.estimation.spec.lo, &est.estimation.spec.hi);
     let radius = r.state_grid.radius();
     let (lipschitz, source, fits, delta, lip_sims, cover_plan) = if cover_mode {
         let (cp, lip_sims) = plan_cover(r, &inputs, &w_bar, &lo, &hi, est)?;
@@ -846,7 +846,7 @@ pub fn plan(r: &Resolved, seed: u64, est: &Estimate, system: System) -> Result<P
         None if pairwise => 2 * sp.samples_per_pair,
         None => sp.samples_per_pair,
     };
-    check_memory(r, &level_grids, n_u)?;
+    check_memory(r, host, &level_grids, n_u)?;
     check_samples(r, samples_per_pair, w_bar.len())?;
     let pairs = (n_x * n_u) as u64;
     // finer levels: one nominal successor per pair (pairwise), at most a re-solve of every pair

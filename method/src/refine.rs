@@ -546,7 +546,7 @@ target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
             let mut exec =
                 crate::executor::InProcess::new(system.simulator().unwrap(), None, None).unwrap();
             let est = crate::estimate::estimate(&r, 3, &system.w_bar, &mut exec).unwrap();
-            crate::plan::plan(&r, 3, &est, system).unwrap()
+            crate::plan::plan(&r, 3, &est, system, &crate::host::Host::default()).unwrap()
         };
         assert!(prep.params.pairwise);
         let n_pairs = r.state_grid.len() * prep.params.inputs.len();

@@ -3,7 +3,7 @@
 //! order; recording folders and manifests) and [`replay`] (a recording as an executor).
 
 pub use ddabs_method::{
-    bounds, estimate, executor, level, model, output, plan, refine, report, work,
+    bounds, estimate, executor, host, level, model, output, plan, refine, report, work,
 };
 pub mod replay;
 pub mod run;

@@ -4,6 +4,7 @@
 use crate::pipeline::bounds::{bound, Bounded};
 use crate::pipeline::estimate::estimate;
 use crate::pipeline::executor::{Executor, InProcess, TaskRecorder};
+use crate::pipeline::host::Host;
 use crate::pipeline::level::synthesize;
 use crate::pipeline::model::{system, System};
 use crate::pipeline::plan::{plan as make_plan, Plan, Prepared};
@@ -185,7 +186,7 @@ pub fn plan_in_process(r: &Resolved, seed: u64, threads: Option<usize>) -> Resul
 /// simulator on the bus, for a model that is not built in).
 pub fn plan_with(r: &Resolved, seed: u64, system: System, mut exec: InProcess) -> Result<Prepared> {
     let est = estimate(r, seed, &system.w_bar, &mut exec)?;
-    make_plan(r, seed, &est, system)
+    make_plan(r, seed, &est, system, &Host::this_machine())
 }
 
 /// The recorder of an in-process run (`None` unless `opts.record`).
@@ -362,7 +363,7 @@ pub fn run_system(
     let t0 = Instant::now();
     let seed = opts.seed.unwrap_or(r.config.seed);
     let est = estimate(r, seed, &system.w_bar, exec)?;
-    let prep = make_plan(r, seed, &est, system)?;
+    let prep = make_plan(r, seed, &est, system, &Host::this_machine())?;
     let mut seconds = BTreeMap::new();
     seconds.insert("lipschitz".to_string(), prep.lipschitz_seconds);
     let (plan, params, model) = (prep.plan, prep.params, prep.model);
