@@ -747,7 +747,7 @@ pub fn plan(
     let (lo, hi) = (&est.estimation.spec.lo, &est.estimation.spec.hi);
     let radius = r.state_grid.radius();
     let (lipschitz, source, fits, delta, lip_sims, cover_plan) = if cover_mode {
-        let (cp, lip_sims) = plan_cover(r, &inputs, &w_bar, &lo, &hi, est)?;
+        let (cp, lip_sims) = plan_cover(r, &inputs, &w_bar, lo, hi, est)?;
         // theta_1's row-sum bound: the infinity-norm constant M implies
         let ls: Vec<f64> =
             cp.m.iter()
