@@ -433,12 +433,69 @@ pub fn parse(text: &str) -> Result<Dfa, HoaError> {
         at: 0,
         depth: 0,
     };
-    let mut states: Option<usize> = None;
-    let mut start: Option<(usize, (usize, usize))> = None;
-    let mut aps: Option<Vec<String>> = None;
-    let mut acceptance: Option<(u32, Acc)> = None;
-    // where `properties:` claims `complete` (checked against the edges below)
-    let mut claims_complete: Option<(usize, usize)> = None;
+    version(&mut p)?;
+    let h = headers(&mut p)?;
+    let Some(n) = h.states else {
+        return p.err("no States: header");
+    };
+    let Some((s0, s0_at)) = h.start else {
+        return p.err("no Start: header");
+    };
+    if s0 >= n {
+        return Err(HoaError {
+            line: s0_at.0,
+            col: s0_at.1,
+            msg: format!("start state {s0}, but States: {n}"),
+        });
+    }
+    let aps = h.aps.unwrap_or_default();
+    let Some((k, acc)) = h.acceptance else {
+        return p.err("no Acceptance: header");
+    };
+    let kind = classify(&acc, k).ok_or_else(|| HoaError {
+        line: 1,
+        col: 1,
+        msg: "the Acceptance: condition is none of Büchi, generalized Büchi, co-Büchi and parity with at most three priorities (e.g. Rabin or Streett); translate the formula to one of those (Spot: ltl2tgba -D, -P)".into(),
+    })?;
+    let letters = 1usize << aps.len();
+    let table = edges(&mut p, n, k, &aps)?;
+    // a file that says it is complete has an edge for every letter from every state
+    if let Some((line, col)) = h.claims_complete {
+        if let Some(i) = table.iter().position(|e| e.is_none()) {
+            return Err(HoaError {
+                line,
+                col,
+                msg: format!(
+                    "properties: complete, but from state {} letter {} has no edge (remove `complete`, or add the \
+                     edge; without it that letter rejects)",
+                    i / letters,
+                    letter_text((i % letters) as u64, &aps)
+                ),
+            });
+        }
+    }
+    let (total, counter, next, mut priority) = transitions(&table, n, s0, letters, &kind);
+    if let Kind::Parity(..) = kind {
+        squeeze_parity(&mut priority)?;
+    }
+    let states = total * counter;
+    if states > MAX_STATES {
+        return p.err(format!(
+            "more than {MAX_STATES} states after degeneralisation"
+        ));
+    }
+    Ok(minimise(Dfa {
+        props: aps,
+        states,
+        next,
+        goal: vec![false; states],
+        priority,
+        fragment: Fragment::Parity,
+    }))
+}
+
+/// The first header: `HOA: v1`.
+fn version(p: &mut P) -> Result<(), HoaError> {
     match p.next() {
         Tok::Header(h) if h == "HOA" => match p.next() {
             Tok::Ident(v) if v == "v1" => {}
@@ -452,7 +509,30 @@ pub fn parse(text: &str) -> Result<Dfa, HoaError> {
             return p.err("a HOA file starts with `HOA: v1`");
         }
     }
-    // headers
+    Ok(())
+}
+
+/// What the headers say.
+#[derive(Default)]
+struct Headers {
+    states: Option<usize>,
+    /// The start state and where it was written.
+    start: Option<(usize, (usize, usize))>,
+    aps: Option<Vec<String>>,
+    acceptance: Option<(u32, Acc)>,
+    /// Where `properties:` claims `complete` (checked against the edges).
+    claims_complete: Option<(usize, usize)>,
+}
+
+/// The headers up to `--BODY--`.
+fn headers(p: &mut P) -> Result<Headers, HoaError> {
+    let Headers {
+        mut states,
+        mut start,
+        mut aps,
+        mut acceptance,
+        mut claims_complete,
+    } = Headers::default();
     loop {
         let (line, col) = p.here();
         match p.next() {
@@ -529,30 +609,19 @@ pub fn parse(text: &str) -> Result<Dfa, HoaError> {
             }
         }
     }
-    let Some(n) = states else {
-        return p.err("no States: header");
-    };
-    let Some((s0, s0_at)) = start else {
-        return p.err("no Start: header");
-    };
-    if s0 >= n {
-        return Err(HoaError {
-            line: s0_at.0,
-            col: s0_at.1,
-            msg: format!("start state {s0}, but States: {n}"),
-        });
-    }
-    let aps = aps.unwrap_or_default();
-    let Some((k, acc)) = acceptance else {
-        return p.err("no Acceptance: header");
-    };
-    let kind = classify(&acc, k).ok_or_else(|| HoaError {
-        line: 1,
-        col: 1,
-        msg: "the Acceptance: condition is none of Büchi, generalized Büchi, co-Büchi and parity with at most three priorities (e.g. Rabin or Streett); translate the formula to one of those (Spot: ltl2tgba -D, -P)".into(),
-    })?;
+    Ok(Headers {
+        states,
+        start,
+        aps,
+        acceptance,
+        claims_complete,
+    })
+}
+
+/// The body up to `--END--`: per state and letter, the edge that takes it (deterministic: one
+/// at most).
+fn edges(p: &mut P, n: usize, k: u32, aps: &[String]) -> Result<Vec<Option<Edge>>, HoaError> {
     let letters = 1usize << aps.len();
-    // per state and letter: the edge that takes it
     let mut table: Vec<Option<Edge>> = vec![None; n * letters];
     let mut seen_state = vec![false; n];
     loop {
@@ -583,7 +652,7 @@ pub fn parse(text: &str) -> Result<Dfa, HoaError> {
                 if let Tok::Str(_) = p.peek() {
                     p.at += 1;
                 }
-                let state_marks = marks(&mut p, k)?;
+                let state_marks = marks(p, k)?;
                 // edges
                 while *p.peek() == Tok::Sym('[') {
                     let (el, ec) = p.here();
@@ -597,20 +666,20 @@ pub fn parse(text: &str) -> Result<Dfa, HoaError> {
                     if *p.peek() == Tok::Sym('&') {
                         return p.err("universal branching (& in a destination) is not supported");
                     }
-                    let mut m = marks(&mut p, k)?;
+                    let mut m = marks(p, k)?;
                     m.extend(&state_marks);
                     for a in 0..letters {
                         if label.eval(a as u64) {
                             let cell = &mut table[s * letters + a];
                             if let Some((_, _, (l2, c2))) = cell {
                                 return Err(HoaError {
-                                    line: el,
-                                    col: ec,
-                                    msg: format!(
-                                        "not deterministic: from state {s}, letter {} is taken by this edge and by the edge at line {l2}, column {c2}",
-                                        letter_text(a as u64, &aps)
-                                    ),
-                                });
+                                line: el,
+                                col: ec,
+                                msg: format!(
+                                    "not deterministic: from state {s}, letter {} is taken by this edge and by the edge at line {l2}, column {c2}",
+                                    letter_text(a as u64, aps)
+                                ),
+                            });
                             }
                             *cell = Some((d, m.clone(), (el, ec)));
                         }
@@ -626,21 +695,20 @@ pub fn parse(text: &str) -> Result<Dfa, HoaError> {
             }
         }
     }
-    // a file that says it is complete has an edge for every letter from every state
-    if let Some((line, col)) = claims_complete {
-        if let Some(i) = table.iter().position(|e| e.is_none()) {
-            return Err(HoaError {
-                line,
-                col,
-                msg: format!(
-                    "properties: complete, but from state {} letter {} has no edge (remove `complete`, or add the \
-                     edge; without it that letter rejects)",
-                    i / letters,
-                    letter_text((i % letters) as u64, &aps)
-                ),
-            });
-        }
-    }
+    Ok(table)
+}
+
+/// To ddabs's automaton: state 0 is the start, a letter no edge takes goes to a sink, a
+/// generalized Büchi condition degeneralised with a counter. Returns the states before the
+/// counter, the counter's size, and per (state, counter, letter) the successor and priority
+/// (parity ranks raw, as 100 + rank).
+fn transitions(
+    table: &[Option<Edge>],
+    n: usize,
+    s0: usize,
+    letters: usize,
+    kind: &Kind,
+) -> (usize, usize, Vec<u32>, Vec<u8>) {
     // to ddabs's automaton: state 0 is the start; a letter no edge takes goes to a sink
     let sink = n;
     let total = n + 1;
@@ -652,7 +720,7 @@ pub fn parse(text: &str) -> Result<Dfa, HoaError> {
     for (i, &s) in order.iter().enumerate() {
         pos[s] = i;
     }
-    let counter = match &kind {
+    let counter = match kind {
         Kind::Buchi(v) => v.len().max(1),
         _ => 1,
     };
@@ -669,7 +737,7 @@ pub fn parse(text: &str) -> Result<Dfa, HoaError> {
                         None => (sink, None),
                     }
                 };
-                let (pr, j2) = match (&kind, m) {
+                let (pr, j2) = match (kind, m) {
                     (_, None) => (1, 0),
                     (Kind::All(true), _) => (2, 0),
                     (Kind::All(false), _) => (1, 0),
@@ -707,50 +775,41 @@ pub fn parse(text: &str) -> Result<Dfa, HoaError> {
             }
         }
     }
-    if let Kind::Parity(..) = kind {
-        // the ranks the transitions use, squeezed to 1, 2, 3 keeping order and parity; the
-        // sink's transitions (1) are below all and odd
-        let mut used: Vec<u8> = priority.iter().copied().filter(|&p| p >= 100).collect();
-        used.sort_unstable();
-        used.dedup();
-        let mut value = std::collections::HashMap::new();
-        let mut v = 0u8;
-        for (i, &r) in used.iter().enumerate() {
-            let odd = (r - 100) % 2 == 1;
-            if i == 0 {
-                v = if odd { 1 } else { 2 };
-            } else if (r - 100) % 2 != (used[i - 1] - 100) % 2 {
-                v += 1;
-            }
-            value.insert(r, v);
+    (total, counter, next, priority)
+}
+
+/// The parity ranks the transitions use, squeezed to 1, 2, 3 keeping order and parity; the
+/// sink's transitions (1) are below all and odd.
+fn squeeze_parity(priority: &mut [u8]) -> Result<(), HoaError> {
+    // the ranks the transitions use, squeezed to 1, 2, 3 keeping order and parity; the
+    // sink's transitions (1) are below all and odd
+    let mut used: Vec<u8> = priority.iter().copied().filter(|&p| p >= 100).collect();
+    used.sort_unstable();
+    used.dedup();
+    let mut value = std::collections::HashMap::new();
+    let mut v = 0u8;
+    for (i, &r) in used.iter().enumerate() {
+        let odd = (r - 100) % 2 == 1;
+        if i == 0 {
+            v = if odd { 1 } else { 2 };
+        } else if (r - 100) % 2 != (used[i - 1] - 100) % 2 {
+            v += 1;
         }
-        if value.values().any(|&v| v > 3) {
-            return Err(HoaError {
-                line: 1,
-                col: 1,
-                msg: "the parity condition needs more than three priorities on this automaton's transitions; ddabs solves at most three (1, 2, 3) so far".into(),
-            });
-        }
-        for p in priority.iter_mut() {
-            if *p >= 100 {
-                *p = value[p];
-            }
+        value.insert(r, v);
+    }
+    if value.values().any(|&v| v > 3) {
+        return Err(HoaError {
+        line: 1,
+        col: 1,
+        msg: "the parity condition needs more than three priorities on this automaton's transitions; ddabs solves at most three (1, 2, 3) so far".into(),
+    });
+    }
+    for p in priority.iter_mut() {
+        if *p >= 100 {
+            *p = value[p];
         }
     }
-    let states = total * counter;
-    if states > MAX_STATES {
-        return p.err(format!(
-            "more than {MAX_STATES} states after degeneralisation"
-        ));
-    }
-    Ok(minimise(Dfa {
-        props: aps,
-        states,
-        next,
-        goal: vec![false; states],
-        priority,
-        fragment: Fragment::Parity,
-    }))
+    Ok(())
 }
 
 /// An edge for one letter: destination, acceptance marks, and where it was written (line, column).

@@ -1159,20 +1159,7 @@ async fn successors(
     let n = params.sampling.n();
     let expected = req.expected_points(n) * n;
     if let Some(rec) = &sh.opts.samples_from {
-        let v = rec.answer(
-            &task.kind,
-            params.revision,
-            params.sampling.samples,
-            params.sampling.pairwise,
-            n,
-        )?;
-        if v.len() != expected {
-            return Err(format!(
-                "the recording holds {} values for {what}, {expected} expected",
-                v.len()
-            ));
-        }
-        return Ok((v, "recording".to_string()));
+        return from_recording(rec, params, task, what, expected);
     }
     let bytes = protocol::encode(&req);
     let mut wait = Duration::from_millis(100);
@@ -1182,78 +1169,27 @@ async fn successors(
     loop {
         let sims = live_sims(&sh.session, &params.model).await;
         let bad = sh.bad_sims.lock().await.clone();
-        let resting = |id: &str| {
-            let now = std::time::Instant::now();
-            sh.unanswered
-                .lock()
-                .unwrap_or_else(|p| p.into_inner())
-                .get(&format!("{run}/{id}"))
-                .is_some_and(|(t, n)| {
-                    now.duration_since(*t) < Duration::from_secs(1 << (*n).min(6))
-                })
+        let usable = match choose(sh, run, task, &sims, &bad) {
+            Choice::Resting => {
+                // every one left rests after an unanswered handshake: ask again in a while
+                tokio::time::sleep(wait).await;
+                wait = (wait * 2).min(Duration::from_secs(2));
+                continue;
+            }
+            Choice::None => {
+                if !sims.is_empty() || !errors.is_empty() {
+                    return Err(none_answered(run, params, what, &sims, &bad, &errors));
+                }
+                wait_for_a_simulator(sh, params, &mut waiting, &mut said)?;
+                tokio::time::sleep(wait).await;
+                wait = (wait * 2).min(Duration::from_secs(5));
+                if run_gone(sh, run).await {
+                    return Err(RUN_SEEMS_GONE.into());
+                }
+                continue;
+            }
+            Choice::Some(usable) => usable,
         };
-        let all_usable: Vec<&LiveSim> = sims
-            .iter()
-            .filter(|s| {
-                !bad.contains_key(&format!("{run}/{}", s.id)) && !task.banned_sims.contains(&s.id)
-            })
-            .collect();
-        let mut usable: Vec<&LiveSim> = all_usable
-            .iter()
-            .copied()
-            .filter(|s| !resting(&s.id))
-            .collect();
-        if usable.is_empty() && !all_usable.is_empty() {
-            // every one left rests after an unanswered handshake: ask again in a while
-            tokio::time::sleep(wait).await;
-            wait = (wait * 2).min(Duration::from_secs(2));
-            continue;
-        }
-        // an audit replica goes through another simulator when there is one
-        if usable.iter().any(|s| !task.avoid_sims.contains(&s.id)) {
-            usable.retain(|s| !task.avoid_sims.contains(&s.id));
-        }
-        if usable.is_empty() {
-            if !sims.is_empty() || !errors.is_empty() {
-                return Err(format!(
-                    "no simulator of model `{}` answered {what} properly: {}",
-                    params.model,
-                    if errors.is_empty() {
-                        // name why each was set aside, as the task that found out did
-                        let mut why: Vec<String> = sims
-                            .iter()
-                            .filter_map(|s| bad.get(&format!("{run}/{}", s.id)).cloned())
-                            .collect();
-                        why.sort();
-                        format!(
-                            "every live simulator failed earlier in this run ({})",
-                            why.join("; ")
-                        )
-                    } else {
-                        errors.join("; ")
-                    }
-                ));
-            }
-            let what = format!(
-                "a simulator of model `{}` on {}",
-                params.model, sh.opts.endpoint
-            );
-            if !said {
-                said = true;
-                tracing::warn!("waiting for {what}");
-            }
-            if let Err(e) = waiting.tick(&what) {
-                let e = e.to_string();
-                *sh.gave_up.lock().unwrap_or_else(|p| p.into_inner()) = Some(e.clone());
-                return Err(e);
-            }
-            tokio::time::sleep(wait).await;
-            wait = (wait * 2).min(Duration::from_secs(5));
-            if run_gone(sh, run).await {
-                return Err(RUN_SEEMS_GONE.into());
-            }
-            continue;
-        }
         // spread load: the least loaded simulator for its capacity first; those at their bound
         // of requests in flight wait
         let points = expected / n.max(1);
@@ -1263,145 +1199,300 @@ async fn successors(
             continue;
         }
         for sim in order {
-            let (id, version) = (&sim.id, &sim.version);
-            if *version != PROTOCOL_VERSION {
-                errors.push(format!(
-                    "simulator {id} speaks protocol version {version}, this worker {PROTOCOL_VERSION}; upgrade the {}",
-                    if *version < PROTOCOL_VERSION { "simulator" } else { "worker" }
-                ));
-                sh.bad_sims.lock().await.insert(
-                    format!("{run}/{id}"),
-                    errors.last().cloned().unwrap_or_default(),
-                );
+            if !ready(sh, run, params, sim, &mut errors).await {
                 continue;
             }
-            match handshake(sh, run, params, id).await {
-                Ok(true) => {
-                    sh.unanswered
-                        .lock()
-                        .unwrap_or_else(|p| p.into_inner())
-                        .remove(&format!("{run}/{id}"));
-                }
-                Ok(false) => {
-                    let n = {
-                        let mut u = sh.unanswered.lock().unwrap_or_else(|p| p.into_inner());
-                        let e = u
-                            .entry(format!("{run}/{id}"))
-                            .or_insert((std::time::Instant::now(), 0));
-                        *e = (std::time::Instant::now(), e.1 + 1);
-                        e.1
-                    };
-                    sh.log.warn(&format!("info/{id}"), || {
-                        format!(
-                            "simulator {id} did not answer the Info handshake ({n} times in a row); it rests for {} s",
-                            1u64 << n.min(6)
-                        )
-                    });
-                    continue;
-                }
-                Err(why) => {
-                    sh.log.error(&format!("info/{id}"), || why.clone());
-                    errors.push(why.clone());
-                    sh.bad_sims.lock().await.insert(format!("{run}/{id}"), why);
-                    continue;
-                }
-            }
-            let started = std::time::Instant::now();
-            with_load(&sh.loads, id, |l| {
-                l.in_flight += 1;
-                l.sent += 1;
-            });
-            // the deadline follows what is measured meanwhile (the first requests go out before
-            // any simulator has answered)
-            let key = keys::sim(run, &params.model, id);
-            let query = bus::query_bytes(
-                &sh.session,
-                &key,
-                bytes.clone(),
-                Duration::from_secs(4 * 3600),
-            );
-            tokio::pin!(query);
-            let mut timeout;
-            let answer = loop {
-                timeout = deadline(&sh.loads, sim, &usable, points);
-                let left = timeout.saturating_sub(started.elapsed());
-                if left.is_zero() {
-                    break Ok(None);
-                }
-                tokio::select! {
-                    a = &mut query => break a,
-                    _ = tokio::time::sleep(left.min(Duration::from_secs(1))) => {}
-                }
+            let answer = ask_within_deadline(sh, run, params, sim, &usable, points, &bytes).await;
+            let id = &sim.id;
+            let Some(b) = answer else {
+                continue; // gone or timed out: not a protocol error; try the others, then wait
             };
-            let others = usable.len() > 1;
-            let missed = with_load(&sh.loads, id, |l| {
-                l.in_flight = l.in_flight.saturating_sub(1);
-                match &answer {
-                    Ok(Some(_)) => {
-                        l.answered(points, started.elapsed());
-                        None
-                    }
-                    // no answer within the deadline (an immediate "nobody answered" is a
-                    // simulator that is gone or unreachable for a moment, not a miss); the last
-                    // usable simulator is never set aside for being slow
-                    _ if started.elapsed() >= timeout.mul_f64(0.9) => {
-                        l.misses += 1;
-                        (l.misses >= MISSES && others).then_some(l.misses)
-                    }
-                    _ => None,
+            match protocol::decode_sim_reply(&b, "worker", "simulator") {
+                Ok(SimReply::Successors(v)) if v.len() == expected => return Ok((v, id.clone())),
+                Ok(SimReply::Successors(v)) => errors.push(format!(
+                    "simulator {id} returned {} values, {expected} expected",
+                    v.len()
+                )),
+                Ok(SimReply::Error(e)) => errors.push(format!("simulator {id} refused: {e}")),
+                Ok(SimReply::Info(_)) => {
+                    errors.push(format!("simulator {id} answered with its description"))
                 }
-            });
-            if let Some(m) = missed {
-                let why = format!(
-                    "simulator {id} missed {m} deadlines in a row (the last {:.1} s for {points} points); set aside for this run",
-                    timeout.as_secs_f64()
-                );
-                sh.log.warn(&format!("deadline/{id}"), || why.clone());
-                sh.bad_sims.lock().await.insert(format!("{run}/{id}"), why);
+                Err(e) => errors.push(format!("simulator {id}: {e}")),
             }
-            match answer {
-                Ok(Some(b)) => {
-                    match protocol::decode_sim_reply(&b.to_bytes(), "worker", "simulator") {
-                        Ok(SimReply::Successors(v)) if v.len() == expected => {
-                            return Ok((v, id.clone()))
-                        }
-                        Ok(SimReply::Successors(v)) => errors.push(format!(
-                            "simulator {id} returned {} values, {expected} expected",
-                            v.len()
-                        )),
-                        Ok(SimReply::Error(e)) => {
-                            errors.push(format!("simulator {id} refused: {e}"))
-                        }
-                        Ok(SimReply::Info(_)) => {
-                            errors.push(format!("simulator {id} answered with its description"))
-                        }
-                        Err(e) => errors.push(format!("simulator {id}: {e}")),
-                    }
-                }
-                Ok(None) => {
-                    // gone or timed out: not a protocol error; try the others, then wait
-                    sh.log.warn(&format!("answer/{id}"), || {
-                        format!("simulator {id} did not answer")
-                    });
-                    continue;
-                }
-                Err(e) => {
-                    sh.log.warn(&format!("answer/{id}"), || {
-                        format!("simulator {id}: query failed: {e}")
-                    });
-                    continue;
-                }
-            }
-            sh.log.error(&format!("answer/{id}"), || {
-                errors.last().cloned().unwrap_or_default()
-            });
-            sh.bad_sims.lock().await.insert(
-                format!("{run}/{id}"),
-                errors.last().cloned().unwrap_or_default(),
-            );
+            let why = errors.last().cloned().unwrap_or_default();
+            sh.log.error(&format!("answer/{id}"), || why.clone());
+            sh.bad_sims.lock().await.insert(format!("{run}/{id}"), why);
         }
         tokio::time::sleep(wait).await;
         wait = (wait * 2).min(Duration::from_secs(5));
+    }
+}
+
+/// The successors of a task from the recording that stands in for the simulators.
+fn from_recording(
+    rec: &RecordedSamples,
+    params: &RunParams,
+    task: &Task,
+    what: &str,
+    expected: usize,
+) -> Result<(Vec<f64>, String), String> {
+    let v = rec.answer(
+        &task.kind,
+        params.revision,
+        params.sampling.samples,
+        params.sampling.pairwise,
+        params.sampling.n(),
+    )?;
+    if v.len() != expected {
+        return Err(format!(
+            "the recording holds {} values for {what}, {expected} expected",
+            v.len()
+        ));
+    }
+    Ok((v, "recording".to_string()))
+}
+
+/// Which simulators a request may go to now.
+enum Choice<'a> {
+    /// None alive and usable.
+    None,
+    /// Every usable one rests after an unanswered handshake.
+    Resting,
+    /// These (never empty).
+    Some(Vec<&'a LiveSim>),
+}
+
+/// The simulator choice: the live ones not set aside in this run nor banned by the task, not
+/// resting after an unanswered handshake, and, for an audit replica, other than the first
+/// execution's when there is another.
+fn choose<'a>(
+    sh: &Shared,
+    run: &str,
+    task: &Task,
+    sims: &'a [LiveSim],
+    bad: &HashMap<String, String>,
+) -> Choice<'a> {
+    let resting = |id: &str| {
+        let now = std::time::Instant::now();
+        sh.unanswered
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(&format!("{run}/{id}"))
+            .is_some_and(|(t, n)| now.duration_since(*t) < Duration::from_secs(1 << (*n).min(6)))
+    };
+    let all_usable: Vec<&LiveSim> = sims
+        .iter()
+        .filter(|s| {
+            !bad.contains_key(&format!("{run}/{}", s.id)) && !task.banned_sims.contains(&s.id)
+        })
+        .collect();
+    let mut usable: Vec<&LiveSim> = all_usable
+        .iter()
+        .copied()
+        .filter(|s| !resting(&s.id))
+        .collect();
+    if usable.is_empty() && !all_usable.is_empty() {
+        return Choice::Resting;
+    }
+    // an audit replica goes through another simulator when there is one
+    if usable.iter().any(|s| !task.avoid_sims.contains(&s.id)) {
+        usable.retain(|s| !task.avoid_sims.contains(&s.id));
+    }
+    if usable.is_empty() {
+        Choice::None
+    } else {
+        Choice::Some(usable)
+    }
+}
+
+/// Why no simulator answered a request properly, naming each one's failure.
+fn none_answered(
+    run: &str,
+    params: &RunParams,
+    what: &str,
+    sims: &[LiveSim],
+    bad: &HashMap<String, String>,
+    errors: &[String],
+) -> String {
+    format!(
+        "no simulator of model `{}` answered {what} properly: {}",
+        params.model,
+        if errors.is_empty() {
+            // name why each was set aside, as the task that found out did
+            let mut why: Vec<String> = sims
+                .iter()
+                .filter_map(|s| bad.get(&format!("{run}/{}", s.id)).cloned())
+                .collect();
+            why.sort();
+            format!(
+                "every live simulator failed earlier in this run ({})",
+                why.join("; ")
+            )
+        } else {
+            errors.join("; ")
+        }
+    )
+}
+
+/// No simulator of the model is alive: say so once, and give up after `--connect-timeout`.
+fn wait_for_a_simulator(
+    sh: &Shared,
+    params: &RunParams,
+    waiting: &mut bus::Waiting,
+    said: &mut bool,
+) -> Result<(), String> {
+    let what = format!(
+        "a simulator of model `{}` on {}",
+        params.model, sh.opts.endpoint
+    );
+    if !*said {
+        *said = true;
+        tracing::warn!("waiting for {what}");
+    }
+    if let Err(e) = waiting.tick(&what) {
+        let e = e.to_string();
+        *sh.gave_up.lock().unwrap_or_else(|p| p.into_inner()) = Some(e.clone());
+        return Err(e);
+    }
+    Ok(())
+}
+
+/// Whether `sim` may be asked: it speaks this protocol version and answered the run's `Info`
+/// handshake with what the run needs. One that did not answer rests (twice as long each time);
+/// one that answers wrongly is set aside for the run, its reason in `errors`.
+async fn ready(
+    sh: &Shared,
+    run: &str,
+    params: &RunParams,
+    sim: &LiveSim,
+    errors: &mut Vec<String>,
+) -> bool {
+    let (id, version) = (&sim.id, &sim.version);
+    if *version != PROTOCOL_VERSION {
+        errors.push(format!(
+            "simulator {id} speaks protocol version {version}, this worker {PROTOCOL_VERSION}; upgrade the {}",
+            if *version < PROTOCOL_VERSION { "simulator" } else { "worker" }
+        ));
+        sh.bad_sims.lock().await.insert(
+            format!("{run}/{id}"),
+            errors.last().cloned().unwrap_or_default(),
+        );
+        return false;
+    }
+    match handshake(sh, run, params, id).await {
+        Ok(true) => {
+            sh.unanswered
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .remove(&format!("{run}/{id}"));
+            true
+        }
+        Ok(false) => {
+            let n = {
+                let mut u = sh.unanswered.lock().unwrap_or_else(|p| p.into_inner());
+                let e = u
+                    .entry(format!("{run}/{id}"))
+                    .or_insert((std::time::Instant::now(), 0));
+                *e = (std::time::Instant::now(), e.1 + 1);
+                e.1
+            };
+            sh.log.warn(&format!("info/{id}"), || {
+                format!(
+                    "simulator {id} did not answer the Info handshake ({n} times in a row); it rests for {} s",
+                    1u64 << n.min(6)
+                )
+            });
+            false
+        }
+        Err(why) => {
+            sh.log.error(&format!("info/{id}"), || why.clone());
+            errors.push(why.clone());
+            sh.bad_sims.lock().await.insert(format!("{run}/{id}"), why);
+            false
+        }
+    }
+}
+
+/// Sends a request to `sim` and waits for its answer within a deadline that follows the rates
+/// measured meanwhile ([`deadline`]); a simulator that misses [`MISSES`] in a row next to others is
+/// set aside for the run. `None`: no answer (gone, unreachable, or too slow).
+async fn ask_within_deadline(
+    sh: &Shared,
+    run: &str,
+    params: &RunParams,
+    sim: &LiveSim,
+    usable: &[&LiveSim],
+    points: usize,
+    bytes: &[u8],
+) -> Option<Vec<u8>> {
+    let id = &sim.id;
+    let started = std::time::Instant::now();
+    with_load(&sh.loads, id, |l| {
+        l.in_flight += 1;
+        l.sent += 1;
+    });
+    // the deadline follows what is measured meanwhile (the first requests go out before any
+    // simulator has answered)
+    let key = keys::sim(run, &params.model, id);
+    let query = bus::query_bytes(
+        &sh.session,
+        &key,
+        bytes.to_vec(),
+        Duration::from_secs(4 * 3600),
+    );
+    tokio::pin!(query);
+    let mut timeout;
+    let answer = loop {
+        timeout = deadline(&sh.loads, sim, usable, points);
+        let left = timeout.saturating_sub(started.elapsed());
+        if left.is_zero() {
+            break Ok(None);
+        }
+        tokio::select! {
+            a = &mut query => break a,
+            _ = tokio::time::sleep(left.min(Duration::from_secs(1))) => {}
+        }
+    };
+    let others = usable.len() > 1;
+    let missed = with_load(&sh.loads, id, |l| {
+        l.in_flight = l.in_flight.saturating_sub(1);
+        match &answer {
+            Ok(Some(_)) => {
+                l.answered(points, started.elapsed());
+                None
+            }
+            // no answer within the deadline (an immediate "nobody answered" is a simulator that
+            // is gone or unreachable for a moment, not a miss); the last usable simulator is
+            // never set aside for being slow
+            _ if started.elapsed() >= timeout.mul_f64(0.9) => {
+                l.misses += 1;
+                (l.misses >= MISSES && others).then_some(l.misses)
+            }
+            _ => None,
+        }
+    });
+    if let Some(m) = missed {
+        let why = format!(
+            "simulator {id} missed {m} deadlines in a row (the last {:.1} s for {points} points); set aside for this run",
+            timeout.as_secs_f64()
+        );
+        sh.log.warn(&format!("deadline/{id}"), || why.clone());
+        sh.bad_sims.lock().await.insert(format!("{run}/{id}"), why);
+    }
+    match answer {
+        Ok(Some(b)) => Some(b.to_bytes().into_owned()),
+        Ok(None) => {
+            sh.log.warn(&format!("answer/{id}"), || {
+                format!("simulator {id} did not answer")
+            });
+            None
+        }
+        Err(e) => {
+            sh.log.warn(&format!("answer/{id}"), || {
+                format!("simulator {id}: query failed: {e}")
+            });
+            None
+        }
     }
 }
 

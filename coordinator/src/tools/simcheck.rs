@@ -136,24 +136,72 @@ pub fn sim_check(opts: &ddabs_bus::BusOptions, setup: &Setup) -> Result<Vec<Repo
         .collect())
 }
 
-/// The checks of one simulator whose token ends in `token` (version, threads), asked through `ask`.
+/// A check's result as a [`Check`].
+fn check(name: impl Into<String>, r: Result<String, String>) -> Check {
+    Check {
+        check: name.into(),
+        ok: r.is_ok(),
+        detail: r.unwrap_or_else(|e| e),
+    }
+}
+
+/// The checks of one simulator whose token ends in `token` (version, threads), asked through `ask`:
+/// the token, the handshake, then (once the handshake says what it serves) the requests it must
+/// answer and those it must refuse. A failed token or handshake ends the checks.
 fn check_one(
     setup: &Setup,
     token: &[String],
     ask: &dyn Fn(Vec<u8>) -> Result<Vec<u8>, String>,
 ) -> Vec<Check> {
-    let mut out = Vec::new();
-    let mut note = |check: &str, r: Result<String, String>| {
-        let ok = r.is_ok();
-        out.push(Check {
-            check: check.to_string(),
-            ok,
-            detail: r.unwrap_or_else(|e| e),
-        });
-        ok
+    let mut out = vec![check("liveliness token", check_token(token))];
+    if !out[0].ok {
+        return out;
+    }
+    let (handshake, served) = check_info(setup, ask);
+    out.push(handshake);
+    let Some(served) = served else {
+        return out;
     };
+    let p = Probe {
+        setup,
+        ask,
+        n: served.state_dim as usize,
+        m: served.input_dim as usize,
+        nw: served.dist_dim as usize,
+    };
+    out.push(check(
+        "Info of another model is refused",
+        refused(
+            ask,
+            &SimRequest::Info(SimInfo {
+                model: format!("not-{}", setup.model),
+                ..wanted(setup)
+            }),
+        ),
+    ));
+    out.extend(check_points(&p));
+    out.push(check_keyed(&p, 0));
+    if p.nw > 0 {
+        out.push(check_keyed(&p, p.nw));
+    }
+    out.extend(check_refusals(&p));
+    out.push(check_version(&p, protocol::PROTOCOL_VERSION + 1));
+    out.push(check(
+        "refuses bytes that are no message",
+        check_garbage(ask),
+    ));
+    out.push(check(
+        "still answers after the refusals",
+        p.successors(&p.points(2, true), 2)
+            .map(|_| "yes".to_string()),
+    ));
+    out
+}
+
+/// The liveliness token's version and thread count.
+fn check_token(token: &[String]) -> Result<String, String> {
     let version = protocol::PROTOCOL_VERSION.to_string();
-    let token_ok = match token {
+    match token {
         [v, threads] if *v == version => match threads.parse::<usize>() {
             Ok(t) if t >= 1 => Ok(format!("protocol version {v}, {t} threads declared")),
             _ => Err(format!(
@@ -167,79 +215,76 @@ fn check_one(
             "its token says protocol version {v}; this ddabs speaks version {version}"
         )),
         [] => Err("its token carries no protocol version".into()),
-    };
-    if !note("liveliness token", token_ok) {
-        return out;
     }
-    // the handshake: what the simulator serves (the dimensions asked for are the run's; a
-    // simulator answers with its own)
-    let want = SimInfo {
+}
+
+/// The handshake sim-check asks for: the run's model, τ and options (the dimensions asked for
+/// are placeholders; a simulator answers with its own).
+fn wanted(setup: &Setup) -> SimInfo {
+    SimInfo {
         model: setup.model.clone(),
         state_dim: 1,
         input_dim: 0,
         dist_dim: 0,
         tau: setup.tau,
         options: setup.options.clone(),
-    };
+    }
+}
+
+/// The `Info` handshake: what the simulator serves, which must be the model, τ and options
+/// asked for (`None` when it is not).
+fn check_info(
+    setup: &Setup,
+    ask: &dyn Fn(Vec<u8>) -> Result<Vec<u8>, String>,
+) -> (Check, Option<SimInfo>) {
+    let want = wanted(setup);
     let served = reply(ask, &SimRequest::Info(want.clone())).and_then(|r| match r {
         SimReply::Info(s) => Ok(s),
         SimReply::Error(e) => Err(format!("refused the setup: {e}")),
         SimReply::Successors(_) => Err("answered Info with successors".into()),
     });
-    let served = match served {
-        Ok(s) => {
-            let mut wrong = Vec::new();
-            if s.model != want.model {
-                wrong.push(format!("model `{}`", s.model));
-            }
-            if s.tau.to_bits() != want.tau.to_bits() {
-                wrong.push(format!("tau = {} (asked tau = {})", s.tau, want.tau));
-            }
-            if s.options != want.options {
-                wrong.push(format!("options {} (asked {})", s.options, want.options));
-            }
-            let detail = format!(
-                "serves n = {}, m = {}, n_w = {}, tau = {}, options {}",
-                s.state_dim, s.input_dim, s.dist_dim, s.tau, s.options
-            );
-            if note(
-                "Info handshake",
-                if wrong.is_empty() {
-                    Ok(detail)
-                } else {
-                    Err(format!(
-                        "{detail}: answers with {} instead of what was asked",
-                        wrong.join(", ")
-                    ))
-                },
-            ) {
-                s
-            } else {
-                return out;
-            }
-        }
-        Err(e) => {
-            note("Info handshake", Err(e));
-            return out;
-        }
+    let s = match served {
+        Ok(s) => s,
+        Err(e) => return (check("Info handshake", Err(e)), None),
     };
-    let (n, m, nw) = (
-        served.state_dim as usize,
-        served.input_dim as usize,
-        served.dist_dim as usize,
+    let mut wrong = Vec::new();
+    if s.model != want.model {
+        wrong.push(format!("model `{}`", s.model));
+    }
+    if s.tau.to_bits() != want.tau.to_bits() {
+        wrong.push(format!("tau = {} (asked tau = {})", s.tau, want.tau));
+    }
+    if s.options != want.options {
+        wrong.push(format!("options {} (asked {})", s.options, want.options));
+    }
+    let detail = format!(
+        "serves n = {}, m = {}, n_w = {}, tau = {}, options {}",
+        s.state_dim, s.input_dim, s.dist_dim, s.tau, s.options
     );
-    note(
-        "Info of another model is refused",
-        refused(
-            ask,
-            &SimRequest::Info(SimInfo {
-                model: format!("not-{}", setup.model),
-                ..want.clone()
-            }),
-        ),
-    );
-    let points = |k: usize, with_w: bool| -> SimRequest {
-        let d = n + nw;
+    if wrong.is_empty() {
+        (check("Info handshake", Ok(detail)), Some(s))
+    } else {
+        let e = format!(
+            "{detail}: answers with {} instead of what was asked",
+            wrong.join(", ")
+        );
+        (check("Info handshake", Err(e)), None)
+    }
+}
+
+/// A simulator that passed the handshake, with the dimensions it serves.
+struct Probe<'a> {
+    setup: &'a Setup,
+    ask: &'a dyn Fn(Vec<u8>) -> Result<Vec<u8>, String>,
+    n: usize,
+    m: usize,
+    nw: usize,
+}
+
+impl Probe<'_> {
+    /// `k` points of the generator in [-1, 1]^(n + n_w), with or without their disturbance.
+    fn points(&self, k: usize, with_w: bool) -> SimRequest {
+        let (n, d) = (self.n, self.n + self.nw);
         let mut p = vec![0.0; d];
         let (lo, hi) = (vec![-1.0; d], vec![1.0; d]);
         let (mut xs, mut ws) = (Vec::new(), Vec::new());
@@ -251,16 +296,24 @@ fn check_one(
                 ws.extend_from_slice(&p[n..]);
             }
         }
+        self.explicit(xs, vec![0.0; k * self.m], ws)
+    }
+
+    /// A `Points` request under the setup's τ and options.
+    fn explicit(&self, xs: Vec<f64>, us: Vec<f64>, ws: Vec<f64>) -> SimRequest {
         SimRequest::Points {
-            tau: setup.tau,
-            options: setup.options.clone(),
+            tau: self.setup.tau,
+            options: self.setup.options.clone(),
             xs,
-            us: vec![0.0; k * m],
+            us,
             ws,
         }
-    };
-    let successors = |req: &SimRequest, k: usize| -> Result<Vec<f64>, String> {
-        match reply(ask, req)? {
+    }
+
+    /// The successors of `req`, which must be `k` points of dimension n.
+    fn successors(&self, req: &SimRequest, k: usize) -> Result<Vec<f64>, String> {
+        let n = self.n;
+        match reply(self.ask, req)? {
             SimReply::Successors(v) if v.len() == k * n => Ok(v),
             SimReply::Successors(v) => Err(format!(
                 "{} values for {k} points of dimension {n} ({} expected)",
@@ -270,10 +323,19 @@ fn check_one(
             SimReply::Error(e) => Err(format!("refused: {e}")),
             SimReply::Info(_) => Err("answered with its description".into()),
         }
-    };
-    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-    let first = successors(&points(5, true), 5);
-    note(
+    }
+}
+
+fn bits(v: &[f64]) -> Vec<u64> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+/// The `Points` a simulator must answer: a batch, the same batch again (the same bits), an empty
+/// and a large batch, and without disturbance the successors of w = 0.
+fn check_points(p: &Probe) -> Vec<Check> {
+    let mut out = Vec::new();
+    let first = p.successors(&p.points(5, true), 5);
+    out.push(check(
         "Points",
         first
             .as_ref()
@@ -281,186 +343,159 @@ fn check_one(
                 let finite = v.iter().filter(|x| x.is_finite()).count();
                 format!(
                     "5 points in [-1, 1]^{}: {} successor values, {finite} finite",
-                    n + nw,
+                    p.n + p.nw,
                     v.len()
                 )
             })
             .map_err(Clone::clone),
-    );
+    ));
     if let Ok(a) = &first {
-        note(
+        out.push(check(
             "Points asked twice give the same bits",
-            successors(&points(5, true), 5).and_then(|b| {
+            p.successors(&p.points(5, true), 5).and_then(|b| {
                 if bits(a) == bits(&b) {
                     Ok("identical".into())
                 } else {
                     Err("the second answer differs: the simulator is not deterministic".into())
                 }
             }),
-        );
+        ));
     }
-    note(
+    out.push(check(
         "Points, empty batch",
-        successors(&points(0, true), 0).map(|_| "no successors, as asked".into()),
-    );
-    note(
-        &format!("Points, large batch ({} points)", setup.large),
-        successors(&points(setup.large, true), setup.large)
+        p.successors(&p.points(0, true), 0)
+            .map(|_| "no successors, as asked".into()),
+    ));
+    let large = p.setup.large;
+    out.push(check(
+        format!("Points, large batch ({large} points)"),
+        p.successors(&p.points(large, true), large)
             .map(|v| format!("{} successor values", v.len())),
-    );
-    if nw > 0 {
+    ));
+    if p.nw > 0 {
         // a run without [disturbance] sends no disturbance: w = 0
-        note(
+        out.push(check(
             "Points without disturbance (n_w = 0: w = 0)",
-            successors(&points(5, false), 5).and_then(|a| {
-                let zero = match points(5, true) {
-                    SimRequest::Points { xs, us, .. } => SimRequest::Points {
-                        tau: setup.tau,
-                        options: setup.options.clone(),
-                        xs,
-                        us,
-                        ws: vec![0.0; 5 * nw],
-                    },
+            p.successors(&p.points(5, false), 5).and_then(|a| {
+                let zero = match p.points(5, true) {
+                    SimRequest::Points { xs, us, .. } => p.explicit(xs, us, vec![0.0; 5 * p.nw]),
                     other => other,
                 };
-                let b = successors(&zero, 5)?;
+                let b = p.successors(&zero, 5)?;
                 if bits(&a) == bits(&b) {
                     Ok("the successors of w = 0".into())
                 } else {
                     Err("differ from the successors with w = 0 given explicitly".into())
                 }
             }),
-        );
+        ));
     }
-    // keyed blocks: the successors of the generator's points, checked against Points of the
-    // points this side regenerates
-    let keyed = |dw: usize| -> Check {
-        let d = n + dw;
-        let mut extra = vec![0.25; d];
-        extra[..n].iter_mut().for_each(|v| *v = 0.5);
-        let block = KeyedBlock {
-            stream: 1,
-            cell: 7,
-            input: 1,
-            start: 3,
-            count: 6,
-            lo: vec![-1.0; d],
-            hi: vec![1.0; d],
-            u: vec![0.0; m],
-            extra,
-        };
-        let (xs, ws) = ddabs_sim_adapters::node::keyed_points(42, &block, n);
-        let k = xs.len() / n;
-        let name = if dw > 0 {
-            "Keyed with disturbance"
+    out
+}
+
+/// A keyed block (with `dw` disturbance coordinates): the successors of the generator's points,
+/// checked against `Points` of the points this side regenerates.
+fn check_keyed(p: &Probe, dw: usize) -> Check {
+    let (n, m) = (p.n, p.m);
+    let d = n + dw;
+    let mut extra = vec![0.25; d];
+    extra[..n].iter_mut().for_each(|v| *v = 0.5);
+    let block = KeyedBlock {
+        stream: 1,
+        cell: 7,
+        input: 1,
+        start: 3,
+        count: 6,
+        lo: vec![-1.0; d],
+        hi: vec![1.0; d],
+        u: vec![0.0; m],
+        extra,
+    };
+    let (xs, ws) = ddabs_sim_adapters::node::keyed_points(42, &block, n);
+    let k = xs.len() / n;
+    let name = if dw > 0 {
+        "Keyed with disturbance"
+    } else {
+        "Keyed without disturbance (n_w = 0)"
+    };
+    let req = SimRequest::Keyed {
+        tau: p.setup.tau,
+        options: p.setup.options.clone(),
+        seed: 42,
+        n: n as u32,
+        blocks: vec![block],
+    };
+    let ws = if dw > 0 { ws } else { vec![0.0; k * p.nw] };
+    let explicit = p.explicit(xs, vec![0.0; k * m], ws);
+    let r = p.successors(&req, k).and_then(|a| {
+        let b = p.successors(&explicit, k)?;
+        if bits(&a) == bits(&b) {
+            Ok(format!(
+                "{k} successors, those of the generator's points (docs/protocol.md, \"Sample generator\")"
+            ))
         } else {
-            "Keyed without disturbance (n_w = 0)"
-        };
-        let req = SimRequest::Keyed {
-            tau: setup.tau,
-            options: setup.options.clone(),
-            seed: 42,
-            n: n as u32,
-            blocks: vec![block],
-        };
-        let explicit = SimRequest::Points {
-            tau: setup.tau,
-            options: setup.options.clone(),
-            xs,
-            us: vec![0.0; k * m],
-            ws: if dw > 0 { ws } else { vec![0.0; k * nw] },
-        };
-        let r = successors(&req, k).and_then(|a| {
-            let b = successors(&explicit, k)?;
-            if bits(&a) == bits(&b) {
-                Ok(format!(
-                    "{k} successors, those of the generator's points (docs/protocol.md, \"Sample generator\")"
-                ))
-            } else {
-                Err("the successors differ from those of the points the sample generator gives: check mix, key, word and unit against the document's test vectors".into())
-            }
-        });
-        Check {
-            check: name.into(),
-            ok: r.is_ok(),
-            detail: r.unwrap_or_else(|e| e),
+            Err("the successors differ from those of the points the sample generator gives: check mix, key, word and unit against the document's test vectors".into())
         }
-    };
-    out.push(keyed(0));
-    if nw > 0 {
-        out.push(keyed(nw));
-    }
-    // what must be refused
-    let must_refuse = |what: &str, req: SimRequest| -> Check {
-        let r = refused(ask, &req);
-        Check {
-            check: format!("refuses {what}"),
-            ok: r.is_ok(),
-            detail: r.unwrap_or_else(|e| e),
-        }
-    };
-    let wrong_state = SimRequest::Points {
-        tau: setup.tau,
-        options: setup.options.clone(),
-        xs: vec![0.0; 2 * n + 1],
-        us: vec![0.0; 2 * m],
-        ws: vec![0.0; 2 * nw],
-    };
-    let mut checks = vec![must_refuse(
-        "Points whose states are not a multiple of n",
-        wrong_state,
-    )];
-    checks.push(must_refuse(
-        "Points of another disturbance dimension",
-        SimRequest::Points {
-            tau: setup.tau,
-            options: setup.options.clone(),
-            xs: vec![0.0; 2 * n],
-            us: vec![0.0; 2 * m],
-            ws: vec![0.0; 2 * (nw + 1)],
-        },
-    ));
-    checks.push(must_refuse(
-        "Keyed of another state dimension",
-        SimRequest::Keyed {
-            tau: setup.tau,
-            options: setup.options.clone(),
-            seed: 1,
-            n: n as u32 + 1,
-            blocks: vec![KeyedBlock {
-                stream: 1,
-                cell: 0,
-                input: 0,
-                start: 0,
-                count: 2,
-                lo: vec![-1.0; n + 1 + nw],
-                hi: vec![1.0; n + 1 + nw],
-                u: vec![0.0; m],
-                extra: Vec::new(),
-            }],
-        },
-    ));
-    out.extend(checks);
-    let version = |v: u32| -> Check {
-        let bytes = protocol::encode_with_version(&points(1, true), v);
-        let r = match ask(bytes) {
-            // a reply in our version refusing it, or a Zenoh error reply: both are refusals
-            Err(e) if e.contains("error reply") => Ok(format!("an error reply: {e}")),
-            Err(e) => Err(e),
-            Ok(b) => match protocol::decode::<SimReply>(&b, "sim-check", "simulator") {
-                Ok(SimReply::Error(e)) => Ok(format!("refused: {e}")),
-                Ok(_) => Err(format!("answered a request of protocol version {v}")),
-                Err(e) => Err(format!("answered with {e}")),
+    });
+    check(name, r)
+}
+
+/// The requests of wrong dimensions a simulator must refuse.
+fn check_refusals(p: &Probe) -> Vec<Check> {
+    let (n, m, nw) = (p.n, p.m, p.nw);
+    let must_refuse =
+        |what: &str, req: SimRequest| check(format!("refuses {what}"), refused(p.ask, &req));
+    vec![
+        must_refuse(
+            "Points whose states are not a multiple of n",
+            p.explicit(vec![0.0; 2 * n + 1], vec![0.0; 2 * m], vec![0.0; 2 * nw]),
+        ),
+        must_refuse(
+            "Points of another disturbance dimension",
+            p.explicit(vec![0.0; 2 * n], vec![0.0; 2 * m], vec![0.0; 2 * (nw + 1)]),
+        ),
+        must_refuse(
+            "Keyed of another state dimension",
+            SimRequest::Keyed {
+                tau: p.setup.tau,
+                options: p.setup.options.clone(),
+                seed: 1,
+                n: n as u32 + 1,
+                blocks: vec![KeyedBlock {
+                    stream: 1,
+                    cell: 0,
+                    input: 0,
+                    start: 0,
+                    count: 2,
+                    lo: vec![-1.0; n + 1 + nw],
+                    hi: vec![1.0; n + 1 + nw],
+                    u: vec![0.0; m],
+                    extra: Vec::new(),
+                }],
             },
-        };
-        Check {
-            check: format!("refuses a request of protocol version {v}"),
-            ok: r.is_ok(),
-            detail: r.unwrap_or_else(|e| e),
-        }
+        ),
+    ]
+}
+
+/// A request of protocol version `v` must be refused.
+fn check_version(p: &Probe, v: u32) -> Check {
+    let bytes = protocol::encode_with_version(&p.points(1, true), v);
+    let r = match (p.ask)(bytes) {
+        // a reply in our version refusing it, or a Zenoh error reply: both are refusals
+        Err(e) if e.contains("error reply") => Ok(format!("an error reply: {e}")),
+        Err(e) => Err(e),
+        Ok(b) => match protocol::decode::<SimReply>(&b, "sim-check", "simulator") {
+            Ok(SimReply::Error(e)) => Ok(format!("refused: {e}")),
+            Ok(_) => Err(format!("answered a request of protocol version {v}")),
+            Err(e) => Err(format!("answered with {e}")),
+        },
     };
-    out.push(version(protocol::PROTOCOL_VERSION + 1));
-    let garbage = match ask(b"not a ddabs message".to_vec()) {
+    check(format!("refuses a request of protocol version {v}"), r)
+}
+
+/// Bytes that are no message must be refused.
+fn check_garbage(ask: &dyn Fn(Vec<u8>) -> Result<Vec<u8>, String>) -> Result<String, String> {
+    match ask(b"not a ddabs message".to_vec()) {
         Err(e) if e.contains("error reply") => Ok(format!("an error reply: {e}")),
         Err(e) => Err(e),
         Ok(b) => match protocol::decode::<SimReply>(&b, "sim-check", "simulator") {
@@ -468,19 +503,7 @@ fn check_one(
             Ok(_) => Err("answered bytes that are no message as if they were one".into()),
             Err(e) => Err(format!("answered with {e}")),
         },
-    };
-    out.push(Check {
-        check: "refuses bytes that are no message".into(),
-        ok: garbage.is_ok(),
-        detail: garbage.unwrap_or_else(|e| e),
-    });
-    let after = successors(&points(2, true), 2);
-    out.push(Check {
-        check: "still answers after the refusals".into(),
-        ok: after.is_ok(),
-        detail: after.map(|_| "yes".to_string()).unwrap_or_else(|e| e),
-    });
-    out
+    }
 }
 
 /// Sends `req` and decodes the reply (of this protocol version).

@@ -110,6 +110,210 @@ fn flag(node: roxmltree::Node, name: &str) -> bool {
     node.attribute(name) == Some("true")
 }
 
+fn parse_u32(s: &str, what: &str) -> Result<u32, FmuError> {
+    s.trim()
+        .parse::<u32>()
+        .map_err(|_| bad(format!("{what} {s:?} is not an unsigned integer")))
+}
+
+/// The variables, continuous states and event indicators of an FMI 2.0 description.
+fn variables_v2(
+    root: roxmltree::Node,
+    vars: roxmltree::Node,
+    structure: Option<roxmltree::Node>,
+) -> Result<(Vec<Variable>, Vec<usize>, usize), FmuError> {
+    let mut variables = Vec::new();
+    let mut states = Vec::new();
+    let mut index_derivative: Vec<Option<usize>> = Vec::new();
+    for sv in vars.children().filter(|c| c.has_tag_name("ScalarVariable")) {
+        let name = sv
+            .attribute("name")
+            .ok_or_else(|| bad("a <ScalarVariable> without a name"))?;
+        let vr = parse_u32(
+            sv.attribute("valueReference")
+                .ok_or_else(|| bad(format!("variable {name:?} has no valueReference")))?,
+            "valueReference",
+        )?;
+        let t = sv
+            .children()
+            .find(|c| c.is_element())
+            .ok_or_else(|| bad(format!("variable {name:?} has no type element")))?;
+        let type_name = t.tag_name().name().to_string();
+        let ty = match type_name.as_str() {
+            "Real" => VarType::Real,
+            "Integer" | "Enumeration" => VarType::Int32,
+            "Boolean" => VarType::Bool,
+            _ => VarType::Other,
+        };
+        let derivative = match t.attribute("derivative") {
+            Some(d) => Some(parse_u32(d, "derivative")? as usize),
+            None => None,
+        };
+        index_derivative.push(derivative);
+        variables.push(Variable {
+            name: name.to_string(),
+            vr,
+            ty,
+            type_name,
+            causality: sv.attribute("causality").unwrap_or("local").to_string(),
+            variability: sv
+                .attribute("variability")
+                .unwrap_or(if ty == VarType::Real {
+                    "continuous"
+                } else {
+                    "discrete"
+                })
+                .to_string(),
+            start: t.attribute("start").map(str::to_string),
+            dims: Vec::new(),
+            derivative_of: None,
+        });
+    }
+    // derivative="k" names the state by its 1-based index
+    for (i, d) in index_derivative.iter().enumerate() {
+        if let Some(k) = *d {
+            if k == 0 || k > variables.len() {
+                return Err(bad(format!(
+                    "variable {:?} is the derivative of variable index {k}, which does not exist",
+                    variables[i].name
+                )));
+            }
+            variables[i].derivative_of = Some(k - 1);
+        }
+    }
+    let event_indicators = match root.attribute("numberOfEventIndicators") {
+        Some(s) => s
+            .trim()
+            .parse()
+            .map_err(|_| bad(format!("numberOfEventIndicators {s:?}")))?,
+        None => 0,
+    };
+    if let Some(ders) = structure.and_then(|s| s.children().find(|c| c.has_tag_name("Derivatives")))
+    {
+        for u in ders.children().filter(|c| c.has_tag_name("Unknown")) {
+            let k = parse_u32(
+                u.attribute("index")
+                    .ok_or_else(|| bad("a derivative <Unknown> without index"))?,
+                "index",
+            )? as usize;
+            let v = variables.get(k.wrapping_sub(1)).ok_or_else(|| {
+                bad(format!(
+                    "<Derivatives> names variable index {k}, which does not exist"
+                ))
+            })?;
+            states.push(v.derivative_of.ok_or_else(|| {
+                bad(format!(
+                    "<Derivatives> names {:?}, which is no derivative",
+                    v.name
+                ))
+            })?);
+        }
+    }
+    Ok((variables, states, event_indicators))
+}
+
+/// The variables, continuous states and event indicators of an FMI 3.0 description.
+fn variables_v3(
+    vars: roxmltree::Node,
+    structure: Option<roxmltree::Node>,
+) -> Result<(Vec<Variable>, Vec<usize>, usize), FmuError> {
+    let mut variables = Vec::new();
+    let mut states = Vec::new();
+    let mut event_indicators = 0;
+    let mut derivative_vrs = Vec::new();
+    for v in vars.children().filter(|c| c.is_element()) {
+        let type_name = v.tag_name().name().to_string();
+        let name = v
+            .attribute("name")
+            .ok_or_else(|| bad(format!("a <{type_name}> variable without a name")))?;
+        let vr = parse_u32(
+            v.attribute("valueReference")
+                .ok_or_else(|| bad(format!("variable {name:?} has no valueReference")))?,
+            "valueReference",
+        )?;
+        let ty = match type_name.as_str() {
+            "Float64" => VarType::Real,
+            "Int32" => VarType::Int32,
+            "Int64" | "Enumeration" => VarType::Int64,
+            "UInt32" => VarType::UInt32,
+            "UInt64" => VarType::UInt64,
+            "Boolean" => VarType::Bool,
+            _ => VarType::Other,
+        };
+        let mut dims = Vec::new();
+        for d in v.children().filter(|c| c.has_tag_name("Dimension")) {
+            dims.push(match (d.attribute("start"), d.attribute("valueReference")) {
+                (Some(s), None) => Dim::Fixed(s.trim().parse().map_err(|_| {
+                    bad(format!("variable {name:?}: dimension start {s:?}"))
+                })?),
+                (None, Some(r)) => Dim::Ref(parse_u32(r, "dimension valueReference")?),
+                _ => {
+                    return Err(bad(format!(
+                        "variable {name:?}: a <Dimension> needs exactly one of start and valueReference"
+                    )))
+                }
+            });
+        }
+        let derivative_vr = match v.attribute("derivative") {
+            Some(d) => Some(parse_u32(d, "derivative")?),
+            None => None,
+        };
+        derivative_vrs.push(derivative_vr);
+        variables.push(Variable {
+            name: name.to_string(),
+            vr,
+            ty,
+            type_name,
+            causality: v.attribute("causality").unwrap_or("local").to_string(),
+            variability: v
+                .attribute("variability")
+                .unwrap_or(if matches!(ty, VarType::Real) {
+                    "continuous"
+                } else {
+                    "discrete"
+                })
+                .to_string(),
+            start: v.attribute("start").map(str::to_string),
+            dims,
+            derivative_of: None,
+        });
+    }
+    for (i, d) in derivative_vrs.iter().enumerate() {
+        if let Some(r) = *d {
+            let k = variables.iter().position(|v| v.vr == r).ok_or_else(|| {
+                bad(format!(
+                    "variable {:?} is the derivative of value reference {r}, which no variable has",
+                    variables[i].name
+                ))
+            })?;
+            variables[i].derivative_of = Some(k);
+        }
+    }
+    if let Some(s) = structure {
+        for c in s.children().filter(|c| c.is_element()) {
+            match c.tag_name().name() {
+                "ContinuousStateDerivative" => {
+                    let r = parse_u32(
+                        c.attribute("valueReference").ok_or_else(|| {
+                            bad("a <ContinuousStateDerivative> without valueReference")
+                        })?,
+                        "valueReference",
+                    )?;
+                    let v = variables.iter().find(|v| v.vr == r).ok_or_else(|| {
+                        bad(format!("<ContinuousStateDerivative> names value reference {r}, which no variable has"))
+                    })?;
+                    states.push(v.derivative_of.ok_or_else(|| {
+                        bad(format!("<ContinuousStateDerivative> names {:?}, which has no derivative attribute", v.name))
+                    })?);
+                }
+                "EventIndicator" => event_indicators += 1,
+                _ => {}
+            }
+        }
+    }
+    Ok((variables, states, event_indicators))
+}
+
 impl Description {
     /// Parses a model description.
     pub fn parse(text: &str) -> Result<Description, FmuError> {
@@ -171,199 +375,10 @@ impl Description {
         let has_event_mode = child("CoSimulation").is_some_and(|n| flag(n, "hasEventMode"));
         let vars = child("ModelVariables").ok_or_else(|| bad("no <ModelVariables>"))?;
         let structure = child("ModelStructure");
-        let parse_u32 = |s: &str, what: &str| -> Result<u32, FmuError> {
-            s.trim()
-                .parse::<u32>()
-                .map_err(|_| bad(format!("{what} {s:?} is not an unsigned integer")))
+        let (variables, states, event_indicators) = match version {
+            Version::V2 => variables_v2(root, vars, structure)?,
+            Version::V3 => variables_v3(vars, structure)?,
         };
-        let mut variables = Vec::new();
-        let mut states = Vec::new();
-        let mut event_indicators = 0;
-        match version {
-            Version::V2 => {
-                let mut index_derivative: Vec<Option<usize>> = Vec::new();
-                for sv in vars.children().filter(|c| c.has_tag_name("ScalarVariable")) {
-                    let name = sv
-                        .attribute("name")
-                        .ok_or_else(|| bad("a <ScalarVariable> without a name"))?;
-                    let vr = parse_u32(
-                        sv.attribute("valueReference").ok_or_else(|| {
-                            bad(format!("variable {name:?} has no valueReference"))
-                        })?,
-                        "valueReference",
-                    )?;
-                    let t = sv
-                        .children()
-                        .find(|c| c.is_element())
-                        .ok_or_else(|| bad(format!("variable {name:?} has no type element")))?;
-                    let type_name = t.tag_name().name().to_string();
-                    let ty = match type_name.as_str() {
-                        "Real" => VarType::Real,
-                        "Integer" | "Enumeration" => VarType::Int32,
-                        "Boolean" => VarType::Bool,
-                        _ => VarType::Other,
-                    };
-                    let derivative = match t.attribute("derivative") {
-                        Some(d) => Some(parse_u32(d, "derivative")? as usize),
-                        None => None,
-                    };
-                    index_derivative.push(derivative);
-                    variables.push(Variable {
-                        name: name.to_string(),
-                        vr,
-                        ty,
-                        type_name,
-                        causality: sv.attribute("causality").unwrap_or("local").to_string(),
-                        variability: sv
-                            .attribute("variability")
-                            .unwrap_or(if ty == VarType::Real {
-                                "continuous"
-                            } else {
-                                "discrete"
-                            })
-                            .to_string(),
-                        start: t.attribute("start").map(str::to_string),
-                        dims: Vec::new(),
-                        derivative_of: None,
-                    });
-                }
-                // derivative="k" names the state by its 1-based index
-                for (i, d) in index_derivative.iter().enumerate() {
-                    if let Some(k) = *d {
-                        if k == 0 || k > variables.len() {
-                            return Err(bad(format!(
-                                "variable {:?} is the derivative of variable index {k}, which does not exist",
-                                variables[i].name
-                            )));
-                        }
-                        variables[i].derivative_of = Some(k - 1);
-                    }
-                }
-                event_indicators = match root.attribute("numberOfEventIndicators") {
-                    Some(s) => s
-                        .trim()
-                        .parse()
-                        .map_err(|_| bad(format!("numberOfEventIndicators {s:?}")))?,
-                    None => 0,
-                };
-                if let Some(ders) =
-                    structure.and_then(|s| s.children().find(|c| c.has_tag_name("Derivatives")))
-                {
-                    for u in ders.children().filter(|c| c.has_tag_name("Unknown")) {
-                        let k = parse_u32(
-                            u.attribute("index")
-                                .ok_or_else(|| bad("a derivative <Unknown> without index"))?,
-                            "index",
-                        )? as usize;
-                        let v = variables.get(k.wrapping_sub(1)).ok_or_else(|| {
-                            bad(format!(
-                                "<Derivatives> names variable index {k}, which does not exist"
-                            ))
-                        })?;
-                        states.push(v.derivative_of.ok_or_else(|| {
-                            bad(format!(
-                                "<Derivatives> names {:?}, which is no derivative",
-                                v.name
-                            ))
-                        })?);
-                    }
-                }
-            }
-            Version::V3 => {
-                let mut derivative_vrs = Vec::new();
-                for v in vars.children().filter(|c| c.is_element()) {
-                    let type_name = v.tag_name().name().to_string();
-                    let name = v
-                        .attribute("name")
-                        .ok_or_else(|| bad(format!("a <{type_name}> variable without a name")))?;
-                    let vr = parse_u32(
-                        v.attribute("valueReference").ok_or_else(|| {
-                            bad(format!("variable {name:?} has no valueReference"))
-                        })?,
-                        "valueReference",
-                    )?;
-                    let ty = match type_name.as_str() {
-                        "Float64" => VarType::Real,
-                        "Int32" => VarType::Int32,
-                        "Int64" | "Enumeration" => VarType::Int64,
-                        "UInt32" => VarType::UInt32,
-                        "UInt64" => VarType::UInt64,
-                        "Boolean" => VarType::Bool,
-                        _ => VarType::Other,
-                    };
-                    let mut dims = Vec::new();
-                    for d in v.children().filter(|c| c.has_tag_name("Dimension")) {
-                        dims.push(match (d.attribute("start"), d.attribute("valueReference")) {
-                            (Some(s), None) => Dim::Fixed(s.trim().parse().map_err(|_| {
-                                bad(format!("variable {name:?}: dimension start {s:?}"))
-                            })?),
-                            (None, Some(r)) => Dim::Ref(parse_u32(r, "dimension valueReference")?),
-                            _ => {
-                                return Err(bad(format!(
-                                    "variable {name:?}: a <Dimension> needs exactly one of start and valueReference"
-                                )))
-                            }
-                        });
-                    }
-                    let derivative_vr = match v.attribute("derivative") {
-                        Some(d) => Some(parse_u32(d, "derivative")?),
-                        None => None,
-                    };
-                    derivative_vrs.push(derivative_vr);
-                    variables.push(Variable {
-                        name: name.to_string(),
-                        vr,
-                        ty,
-                        type_name,
-                        causality: v.attribute("causality").unwrap_or("local").to_string(),
-                        variability: v
-                            .attribute("variability")
-                            .unwrap_or(if matches!(ty, VarType::Real) {
-                                "continuous"
-                            } else {
-                                "discrete"
-                            })
-                            .to_string(),
-                        start: v.attribute("start").map(str::to_string),
-                        dims,
-                        derivative_of: None,
-                    });
-                }
-                for (i, d) in derivative_vrs.iter().enumerate() {
-                    if let Some(r) = *d {
-                        let k = variables.iter().position(|v| v.vr == r).ok_or_else(|| {
-                            bad(format!(
-                                "variable {:?} is the derivative of value reference {r}, which no variable has",
-                                variables[i].name
-                            ))
-                        })?;
-                        variables[i].derivative_of = Some(k);
-                    }
-                }
-                if let Some(s) = structure {
-                    for c in s.children().filter(|c| c.is_element()) {
-                        match c.tag_name().name() {
-                            "ContinuousStateDerivative" => {
-                                let r = parse_u32(
-                                    c.attribute("valueReference").ok_or_else(|| {
-                                        bad("a <ContinuousStateDerivative> without valueReference")
-                                    })?,
-                                    "valueReference",
-                                )?;
-                                let v = variables.iter().find(|v| v.vr == r).ok_or_else(|| {
-                                    bad(format!("<ContinuousStateDerivative> names value reference {r}, which no variable has"))
-                                })?;
-                                states.push(v.derivative_of.ok_or_else(|| {
-                                    bad(format!("<ContinuousStateDerivative> names {:?}, which has no derivative attribute", v.name))
-                                })?);
-                            }
-                            "EventIndicator" => event_indicators += 1,
-                            _ => {}
-                        }
-                    }
-                }
-            }
-        }
         Ok(Description {
             version,
             model_name,

@@ -357,400 +357,35 @@ impl Fmu {
         Fmu::with_map(fmu, &parsed, &map.display().to_string())
     }
 
-    /// Opens an FMU with a parsed map (`map_name` names it in messages).
+    /// Opens an FMU with a parsed map (`map_name` names it in messages): its description read,
+    /// the map checked against it section by section, its library loaded with every function the
+    /// map needs, and a first instance initialised to show that the map's calls are accepted.
     pub fn with_map(fmu: &Path, map: &MapFile, map_name: &str) -> Result<Fmu, FmuError> {
         let unpacked = unpack(fmu)?;
-        let md = unpacked.dir.join("modelDescription.xml");
-        let size = std::fs::metadata(&md)
-            .map_err(|e| io("the FMU has no readable", &md, e))?
-            .len();
-        if size > desc::MAX_DESCRIPTION_BYTES {
-            return Err(FmuError::Description(format!(
-                "{size} bytes, more than the {} ddabs reads",
-                desc::MAX_DESCRIPTION_BYTES
-            )));
-        }
-        let text = std::fs::read_to_string(&md).map_err(|e| io("cannot read", &md, e))?;
-        let d = Description::parse(&text)?;
-        let err = |msg: String| FmuError::Map {
-            path: map_name.to_string(),
-            msg,
-        };
+        let d = read_description(&unpacked)?;
+        let cx = MapCheck { d: &d, map_name };
         let name = map.model.clone().unwrap_or_else(|| d.model_name.clone());
         if !ddabs_common::protocol::keys::valid_chunk(&name) {
-            return Err(err(format!(
+            return Err(cx.err(format!(
                 "the model name {name:?} is not a valid name on the bus (letters, digits, - _ .); give one with model = \"...\""
             )));
         }
-        let interface = match map.interface.as_deref() {
-            None if d.co_simulation.is_some() => "co-simulation",
-            None => "model-exchange",
-            Some(s) => s,
-        };
-        let (interface, identifier) = match interface {
-            "co-simulation" => (
-                Interface::CoSimulation,
-                d.co_simulation.clone().ok_or_else(|| {
-                    err(
-                        "interface = \"co-simulation\" but the FMU has no co-simulation interface"
-                            .into(),
-                    )
-                })?,
-            ),
-            "model-exchange" => {
-                let steps = map.model_exchange.steps.unwrap_or(10);
-                if steps == 0 || steps > crate::MAX_STEPS {
-                    return Err(err(format!(
-                        "[model_exchange] steps must be from 1 to {}, got {steps}",
-                        crate::MAX_STEPS
-                    )));
-                }
-                if d.event_indicators > 0 {
-                    return Err(FmuError::Unsupported(format!(
-                        "the FMU has {} event indicator(s): under model exchange the adapter's fixed-step RK4 does not locate events; serve its co-simulation interface instead",
-                        d.event_indicators
-                    )));
-                }
-                (
-                    Interface::ModelExchange { steps },
-                    d.model_exchange.clone().ok_or_else(|| {
-                        err("interface = \"model-exchange\" but the FMU has no model-exchange interface".into())
-                    })?,
-                )
-            }
-            other => {
-                return Err(err(format!(
-                    "interface {other:?}: \"co-simulation\" or \"model-exchange\""
-                )))
-            }
-        };
-        let set_in = match map.state.set_in.as_deref() {
-            None | Some("initialization") => SetIn::Initialization,
-            Some("event-mode") => {
-                if d.version != Version::V3
-                    || interface != Interface::CoSimulation
-                    || !d.has_event_mode
-                {
-                    return Err(err(
-                        "set_in = \"event-mode\" needs an FMI 3.0 co-simulation FMU with hasEventMode".into(),
-                    ));
-                }
-                SetIn::EventMode
-            }
-            Some(other) => {
-                return Err(err(format!(
-                    "[state] set_in {other:?}: \"initialization\" or \"event-mode\""
-                )))
-            }
-        };
-        // parameters: the structural ones first (array sizes depend on them)
-        let mut structural = Vec::new();
-        let mut parameters = Vec::new();
-        let mut used: Vec<&str> = Vec::new();
-        let var = |n: &str| -> Result<&Variable, FmuError> {
-            d.variable(n).ok_or_else(|| {
-                err(format!(
-                    "the FMU has no variable {n:?} (its variables: {})",
-                    d.variables
-                        .iter()
-                        .map(|v| v.name.as_str())
-                        .take(40)
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ))
-            })
-        };
-        for (k, v) in &map.parameters {
-            let x = var(k)?;
-            if x.causality == "structuralParameter" {
-                structural.push(setting(x, v, 1).map_err(err)?);
-            }
-        }
-        let size = |v: &Variable| -> Result<usize, FmuError> {
-            let mut n: u64 = 1;
-            for dim in &v.dims {
-                let k = match dim {
-                    Dim::Fixed(k) => *k,
-                    Dim::Ref(r) => {
-                        let i = d.integer_by_vr(*r).ok_or_else(|| {
-                            FmuError::Description(format!(
-                                "variable {:?}: its dimension refers to value reference {r}, which is no integer variable",
-                                v.name
-                            ))
-                        })?;
-                        let p = &d.variables[i];
-                        match structural.iter().find(|s| s.vr == *r) {
-                            Some(s) => match &s.values {
-                                Values::I32(a) => a[0].max(0) as u64,
-                                Values::I64(a) => a[0].max(0) as u64,
-                                Values::U32(a) => a[0] as u64,
-                                Values::U64(a) => a[0],
-                                _ => 0,
-                            },
-                            None => p
-                                .start
-                                .as_deref()
-                                .and_then(|s| s.trim().parse::<u64>().ok())
-                                .ok_or_else(|| {
-                                    err(format!(
-                                        "variable {:?}'s size is the structural parameter {:?}, which has no start value: set it in [parameters]",
-                                        v.name, p.name
-                                    ))
-                                })?,
-                        }
-                    }
-                };
-                n = n.saturating_mul(k);
-            }
-            if n > MAX_ELEMENTS {
-                return Err(err(format!(
-                    "variable {:?} has {n} elements, more than {MAX_ELEMENTS}",
-                    v.name
-                )));
-            }
-            Ok(n as usize)
-        };
-        for (k, v) in &map.parameters {
-            let x = var(k)?;
-            if x.causality == "structuralParameter" {
-                used.push(k);
-                continue;
-            }
-            if !matches!(x.causality.as_str(), "parameter" | "input") {
-                return Err(err(format!(
-                    "[parameters] {k}: variable {k:?} has causality {}, so it cannot be set (parameters and inputs can)",
-                    x.causality
-                )));
-            }
-            parameters.push(setting(x, v, size(x)?).map_err(err)?);
-            used.push(k);
-        }
-        let group = |names: &[String],
-                     what: &str,
-                     settable: bool,
-                     used: &mut Vec<String>|
-         -> Result<Group, FmuError> {
-            let mut g = Group::default();
-            for n in names {
-                let x = var(n)?;
-                if x.ty != VarType::Real {
-                    return Err(err(format!(
-                        "{what}: variable {n:?} is {}, ddabs sets and reads real (Float64) variables",
-                        x.type_name
-                    )));
-                }
-                if settable {
-                    if used.iter().any(|u| u == n) {
-                        return Err(err(format!(
-                            "{what}: variable {n:?} is named twice in the map"
-                        )));
-                    }
-                    if matches!(
-                        x.causality.as_str(),
-                        "independent" | "calculatedParameter" | "structuralParameter"
-                    ) {
-                        return Err(err(format!(
-                            "{what}: variable {n:?} has causality {}, so it cannot be set",
-                            x.causality
-                        )));
-                    }
-                    used.push(n.clone());
-                }
-                g.names.push(n.clone());
-                g.vrs.push(x.vr);
-                g.len += size(x)?;
-            }
-            Ok(g)
-        };
-        let mut used: Vec<String> = used.iter().map(|s| s.to_string()).collect();
-        if map.state.set.is_empty() {
-            return Err(err("[state] set names no variable".into()));
-        }
-        let state_set = group(&map.state.set, "[state] set", true, &mut used)?;
-        let state_read = group(
-            map.state.read.as_ref().unwrap_or(&map.state.set),
-            "[state] read",
-            false,
-            &mut used,
-        )?;
-        if state_read.len != state_set.len {
-            return Err(err(format!(
-                "[state] set has {} values ({}) but read has {} ({})",
-                state_set.len,
-                state_set.label(),
-                state_read.len,
-                state_read.label()
-            )));
-        }
-        let check_io = |g: &[String], what: &str| -> Result<(), FmuError> {
-            for n in g {
-                let x = var(n)?;
-                if !matches!(x.causality.as_str(), "input" | "parameter") {
-                    return Err(err(format!(
-                        "{what}: variable {n:?} has causality {}; inputs and disturbances are input variables or parameters",
-                        x.causality
-                    )));
-                }
-            }
-            Ok(())
-        };
-        check_io(&map.input.variables, "[input] variables")?;
-        check_io(&map.disturbance.variables, "[disturbance] variables")?;
-        let input = group(&map.input.variables, "[input] variables", true, &mut used)?;
-        let disturbance = group(
-            &map.disturbance.variables,
-            "[disturbance] variables",
-            true,
-            &mut used,
-        )?;
+        let (interface, identifier) = cx.interface(map)?;
+        let set_in = cx.set_in(map, interface)?;
+        let (structural, parameters, used) = cx.parameters(map)?;
+        let groups = cx.groups(map, &structural, used)?;
         if let Interface::ModelExchange { .. } = interface {
-            let states: Vec<&str> = d
-                .states
-                .iter()
-                .map(|&i| d.variables[i].name.as_str())
-                .collect();
-            for (g, what) in [(&state_set, "set"), (&state_read, "read")] {
-                if g.names
-                    .iter()
-                    .map(String::as_str)
-                    .ne(states.iter().copied())
-                {
-                    return Err(err(format!(
-                        "[state] {what} = [{}], but under model exchange the state is the FMU's continuous states, in order: [{}]",
-                        g.label(),
-                        states.join(", ")
-                    )));
-                }
-            }
+            cx.model_exchange_states(&groups)?;
         }
-        let lib_path = unpacked
-            .dir
-            .join("binaries")
-            .join(platform(d.version))
-            .join(format!("{identifier}{}", std::env::consts::DLL_SUFFIX));
-        if !lib_path.is_file() {
-            let have: Vec<String> = std::fs::read_dir(unpacked.dir.join("binaries"))
-                .map(|r| {
-                    r.filter_map(|e| e.ok())
-                        .map(|e| e.file_name().to_string_lossy().into_owned())
-                        .collect()
-                })
-                .unwrap_or_default();
-            return Err(FmuError::Unsupported(format!(
-                "the FMU has no binary for this machine ({} missing; its binaries: {})",
-                lib_path.display(),
-                if have.is_empty() {
-                    "none".to_string()
-                } else {
-                    have.join(", ")
-                }
-            )));
-        }
-        // SAFETY: loading a shared library runs its initialisers; an FMU is code the user chose to run
-        let lib = Arc::new(
-            unsafe { libloading::Library::new(&lib_path) }
-                .map_err(|e| io("cannot load", &lib_path, e))?,
-        );
-        let me = matches!(interface, Interface::ModelExchange { .. });
-        let api = match d.version {
-            Version::V2 => {
-                let a = ffi::Fmi2::load(lib);
-                let mut need = vec![
-                    "fmi2Instantiate",
-                    "fmi2FreeInstance",
-                    "fmi2SetupExperiment",
-                    "fmi2EnterInitializationMode",
-                    "fmi2ExitInitializationMode",
-                    "fmi2Reset",
-                    "fmi2SetReal",
-                    "fmi2GetReal",
-                ];
-                if me {
-                    need.extend([
-                        "fmi2NewDiscreteStates",
-                        "fmi2EnterContinuousTimeMode",
-                        "fmi2CompletedIntegratorStep",
-                        "fmi2SetTime",
-                        "fmi2SetContinuousStates",
-                        "fmi2GetDerivatives",
-                    ]);
-                } else {
-                    need.push("fmi2DoStep");
-                }
-                if parameters
-                    .iter()
-                    .any(|p| matches!(p.values, Values::I32(_)))
-                {
-                    need.push("fmi2SetInteger");
-                }
-                if parameters
-                    .iter()
-                    .any(|p| matches!(p.values, Values::Bool(_)))
-                {
-                    need.push("fmi2SetBoolean");
-                }
-                check_missing(a.missing(&need), &lib_path)?;
-                Api::V2(a)
-            }
-            Version::V3 => {
-                let a = ffi::Fmi3::load(lib);
-                let mut need = vec![
-                    "fmi3FreeInstance",
-                    "fmi3EnterInitializationMode",
-                    "fmi3ExitInitializationMode",
-                    "fmi3Reset",
-                    "fmi3SetFloat64",
-                    "fmi3GetFloat64",
-                ];
-                if me {
-                    need.extend([
-                        "fmi3InstantiateModelExchange",
-                        "fmi3UpdateDiscreteStates",
-                        "fmi3EnterContinuousTimeMode",
-                        "fmi3CompletedIntegratorStep",
-                        "fmi3SetTime",
-                        "fmi3SetContinuousStates",
-                        "fmi3GetContinuousStateDerivatives",
-                    ]);
-                } else {
-                    need.extend(["fmi3InstantiateCoSimulation", "fmi3DoStep"]);
-                }
-                if set_in == SetIn::EventMode {
-                    need.push("fmi3EnterStepMode");
-                }
-                if !structural.is_empty() {
-                    need.extend(["fmi3EnterConfigurationMode", "fmi3ExitConfigurationMode"]);
-                }
-                for p in structural.iter().chain(&parameters) {
-                    need.push(match p.values {
-                        Values::Real(_) => "fmi3SetFloat64",
-                        Values::I32(_) => "fmi3SetInt32",
-                        Values::I64(_) => "fmi3SetInt64",
-                        Values::U32(_) => "fmi3SetUInt32",
-                        Values::U64(_) => "fmi3SetUInt64",
-                        Values::Bool(_) => "fmi3SetBoolean",
-                    });
-                }
-                check_missing(a.missing(&need), &lib_path)?;
-                Api::V3(a)
-            }
+        let needs = Needs {
+            interface,
+            set_in,
+            structural: &structural,
+            parameters: &parameters,
         };
-        let res = unpacked.dir.join("resources");
-        let resources = if res.is_dir() {
-            let abs = std::fs::canonicalize(&res).map_err(|e| io("cannot resolve", &res, e))?;
-            let s = abs.to_string_lossy();
-            let s = match d.version {
-                Version::V2 => format!("file://{s}/"),
-                Version::V3 => format!("{s}/"),
-            };
-            Some(CString::new(s).map_err(|_| io("path with a NUL byte", &res, ""))?)
-        } else {
-            None
-        };
-        let cstr = |s: &str, what: &str| {
-            CString::new(s)
-                .map_err(|_| FmuError::Description(format!("{what} contains a NUL byte")))
-        };
+        let api = load_api(&unpacked, &d, &identifier, &needs)?;
+        let resources = resources(&unpacked, &d)?;
+        let [state_set, state_read, input, disturbance] = groups;
         let fmu = Fmu {
             name,
             version: d.version,
@@ -762,7 +397,9 @@ impl Fmu {
             state_read,
             input,
             disturbance,
-            token: cstr(&d.token, "the instantiation token")?,
+            token: CString::new(d.token.as_str()).map_err(|_| {
+                FmuError::Description("the instantiation token contains a NUL byte".into())
+            })?,
             resources,
             once_per_process: d.once_per_process,
             pool: Mutex::new(Pool::default()),
@@ -771,27 +408,32 @@ impl Fmu {
             api: Arc::new(api),
             _unpacked: unpacked,
         };
-        // a first instance, initialised with the start values: the map's calls are all accepted
-        // and the state is taken (the step itself is not tried: τ comes with each run)
-        let mut probe = fmu.instance()?;
+        fmu.probe()?;
+        Ok(fmu)
+    }
+
+    /// A first instance, initialised with the start values: the map's calls are all accepted and
+    /// the state is taken (the step itself is not tried: τ comes with each run).
+    fn probe(&self) -> Result<(), FmuError> {
+        let mut probe = self.instance()?;
         // 0.5 + k/16, not 0 and not one value for all: a state variable the FMU ignores reads
         // back its start value, often 0, and one the map names in the wrong order reads back
         // another coordinate's value
-        let x0: Vec<f64> = (0..fmu.state_set.len)
+        let x0: Vec<f64> = (0..self.state_set.len)
             .map(|k| 0.5 + k as f64 / 16.0)
             .collect();
-        let u0 = vec![0.0; fmu.input.len];
-        let w0 = vec![0.0; fmu.disturbance.len];
+        let u0 = vec![0.0; self.input.len];
+        let w0 = vec![0.0; self.disturbance.len];
         probe.sample(
-            &fmu,
+            self,
             None,
             &x0,
             &u0,
             &w0,
-            &mut vec![0.0; fmu.state_read.len],
+            &mut vec![0.0; self.state_read.len],
         )?;
-        fmu.give_back(probe);
-        Ok(fmu)
+        self.give_back(probe);
+        Ok(())
     }
 
     /// The model name on the bus.
@@ -926,6 +568,503 @@ impl Fmu {
             }
         }
     }
+}
+
+/// `modelDescription.xml` of an unpacked FMU, its size checked before it is read.
+fn read_description(unpacked: &Unpacked) -> Result<Description, FmuError> {
+    let md = unpacked.dir.join("modelDescription.xml");
+    let size = std::fs::metadata(&md)
+        .map_err(|e| io("the FMU has no readable", &md, e))?
+        .len();
+    if size > desc::MAX_DESCRIPTION_BYTES {
+        return Err(FmuError::Description(format!(
+            "{size} bytes, more than the {} ddabs reads",
+            desc::MAX_DESCRIPTION_BYTES
+        )));
+    }
+    let text = std::fs::read_to_string(&md).map_err(|e| io("cannot read", &md, e))?;
+    Description::parse(&text)
+}
+
+/// `[parameters]` as set: the structural ones, the others, and the names used.
+type Parameters = (Vec<Setting>, Vec<Setting>, Vec<String>);
+
+/// The map checked against an FMU's description, one section at a time; errors name the map.
+struct MapCheck<'a> {
+    d: &'a Description,
+    map_name: &'a str,
+}
+
+impl MapCheck<'_> {
+    fn err(&self, msg: String) -> FmuError {
+        FmuError::Map {
+            path: self.map_name.to_string(),
+            msg,
+        }
+    }
+
+    /// The interface served (`interface`, default co-simulation when the FMU has it) and its
+    /// model identifier.
+    fn interface(&self, map: &MapFile) -> Result<(Interface, String), FmuError> {
+        let d = self.d;
+        let err = |m: String| self.err(m);
+        let interface = match map.interface.as_deref() {
+            None if d.co_simulation.is_some() => "co-simulation",
+            None => "model-exchange",
+            Some(s) => s,
+        };
+        Ok(match interface {
+            "co-simulation" => (
+                Interface::CoSimulation,
+                d.co_simulation.clone().ok_or_else(|| {
+                    err(
+                        "interface = \"co-simulation\" but the FMU has no co-simulation interface"
+                            .into(),
+                    )
+                })?,
+            ),
+            "model-exchange" => {
+                let steps = map.model_exchange.steps.unwrap_or(10);
+                if steps == 0 || steps > crate::MAX_STEPS {
+                    return Err(err(format!(
+                        "[model_exchange] steps must be from 1 to {}, got {steps}",
+                        crate::MAX_STEPS
+                    )));
+                }
+                if d.event_indicators > 0 {
+                    return Err(FmuError::Unsupported(format!(
+                    "the FMU has {} event indicator(s): under model exchange the adapter's fixed-step RK4 does not locate events; serve its co-simulation interface instead",
+                    d.event_indicators
+                )));
+                }
+                (
+                Interface::ModelExchange { steps },
+                d.model_exchange.clone().ok_or_else(|| {
+                    err("interface = \"model-exchange\" but the FMU has no model-exchange interface".into())
+                })?,
+            )
+            }
+            other => {
+                return Err(err(format!(
+                    "interface {other:?}: \"co-simulation\" or \"model-exchange\""
+                )))
+            }
+        })
+    }
+
+    /// When the state is set: in initialisation (default) or in FMI 3's event mode.
+    fn set_in(&self, map: &MapFile, interface: Interface) -> Result<SetIn, FmuError> {
+        let d = self.d;
+        let err = |m: String| self.err(m);
+        Ok(match map.state.set_in.as_deref() {
+            None | Some("initialization") => SetIn::Initialization,
+            Some("event-mode") => {
+                if d.version != Version::V3
+                    || interface != Interface::CoSimulation
+                    || !d.has_event_mode
+                {
+                    return Err(err(
+                    "set_in = \"event-mode\" needs an FMI 3.0 co-simulation FMU with hasEventMode".into(),
+                ));
+                }
+                SetIn::EventMode
+            }
+            Some(other) => {
+                return Err(err(format!(
+                    "[state] set_in {other:?}: \"initialization\" or \"event-mode\""
+                )))
+            }
+        })
+    }
+
+    /// A variable of the FMU by name.
+    fn var(&self, n: &str) -> Result<&Variable, FmuError> {
+        self.d.variable(n).ok_or_else(|| {
+            self.err(format!(
+                "the FMU has no variable {n:?} (its variables: {})",
+                self.d
+                    .variables
+                    .iter()
+                    .map(|v| v.name.as_str())
+                    .take(40)
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+        })
+    }
+
+    /// The elements of a variable (an array's dimensions from their fixed sizes, the structural
+    /// parameters set in the map, or their start values).
+    fn size(&self, v: &Variable, structural: &[Setting]) -> Result<usize, FmuError> {
+        let d = self.d;
+        let mut n: u64 = 1;
+        for dim in &v.dims {
+            let k = match dim {
+                Dim::Fixed(k) => *k,
+                Dim::Ref(r) => {
+                    let i = d.integer_by_vr(*r).ok_or_else(|| {
+                        FmuError::Description(format!(
+                            "variable {:?}: its dimension refers to value reference {r}, which is no integer variable",
+                            v.name
+                        ))
+                    })?;
+                    let p = &d.variables[i];
+                    match structural.iter().find(|s| s.vr == *r) {
+                        Some(s) => match &s.values {
+                            Values::I32(a) => a[0].max(0) as u64,
+                            Values::I64(a) => a[0].max(0) as u64,
+                            Values::U32(a) => a[0] as u64,
+                            Values::U64(a) => a[0],
+                            _ => 0,
+                        },
+                        None => p
+                            .start
+                            .as_deref()
+                            .and_then(|s| s.trim().parse::<u64>().ok())
+                            .ok_or_else(|| {
+                                self.err(format!(
+                                    "variable {:?}'s size is the structural parameter {:?}, which has no start value: set it in [parameters]",
+                                    v.name, p.name
+                                ))
+                            })?,
+                    }
+                }
+            };
+            n = n.saturating_mul(k);
+        }
+        if n > MAX_ELEMENTS {
+            return Err(self.err(format!(
+                "variable {:?} has {n} elements, more than {MAX_ELEMENTS}",
+                v.name
+            )));
+        }
+        Ok(n as usize)
+    }
+
+    /// `[parameters]`: the structural ones first (array sizes depend on them), then the others;
+    /// and the names they use.
+    fn parameters(
+        &self,
+        map: &MapFile,
+    ) -> Result<Parameters, FmuError> {
+        let err = |m: String| self.err(m);
+        let mut structural = Vec::new();
+        let mut parameters = Vec::new();
+        let mut used = Vec::new();
+        for (k, v) in &map.parameters {
+            let x = self.var(k)?;
+            if x.causality == "structuralParameter" {
+                structural.push(setting(x, v, 1).map_err(err)?);
+            }
+        }
+        for (k, v) in &map.parameters {
+            let x = self.var(k)?;
+            if x.causality == "structuralParameter" {
+                used.push(k.clone());
+                continue;
+            }
+            if !matches!(x.causality.as_str(), "parameter" | "input") {
+                return Err(self.err(format!(
+                    "[parameters] {k}: variable {k:?} has causality {}, so it cannot be set (parameters and inputs can)",
+                    x.causality
+                )));
+            }
+            parameters.push(setting(x, v, self.size(x, &structural)?).map_err(err)?);
+            used.push(k.clone());
+        }
+        Ok((structural, parameters, used))
+    }
+
+    /// A group of real variables (the state set or read, the inputs, the disturbances); a
+    /// settable group's variables must be settable and named once in the map.
+    fn group(
+        &self,
+        names: &[String],
+        what: &str,
+        settable: bool,
+        structural: &[Setting],
+        used: &mut Vec<String>,
+    ) -> Result<Group, FmuError> {
+        let mut g = Group::default();
+        for n in names {
+            let x = self.var(n)?;
+            if x.ty != VarType::Real {
+                return Err(self.err(format!(
+                    "{what}: variable {n:?} is {}, ddabs sets and reads real (Float64) variables",
+                    x.type_name
+                )));
+            }
+            if settable {
+                if used.iter().any(|u| u == n) {
+                    return Err(
+                        self.err(format!("{what}: variable {n:?} is named twice in the map"))
+                    );
+                }
+                if matches!(
+                    x.causality.as_str(),
+                    "independent" | "calculatedParameter" | "structuralParameter"
+                ) {
+                    return Err(self.err(format!(
+                        "{what}: variable {n:?} has causality {}, so it cannot be set",
+                        x.causality
+                    )));
+                }
+                used.push(n.clone());
+            }
+            g.names.push(n.clone());
+            g.vrs.push(x.vr);
+            g.len += self.size(x, structural)?;
+        }
+        Ok(g)
+    }
+
+    /// Inputs and disturbances are input variables or parameters.
+    fn io_causality(&self, g: &[String], what: &str) -> Result<(), FmuError> {
+        for n in g {
+            let x = self.var(n)?;
+            if !matches!(x.causality.as_str(), "input" | "parameter") {
+                return Err(self.err(format!(
+                    "{what}: variable {n:?} has causality {}; inputs and disturbances are input variables or parameters",
+                    x.causality
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// `[state]`, `[input]` and `[disturbance]` as groups: state set, state read, input,
+    /// disturbance.
+    fn groups(
+        &self,
+        map: &MapFile,
+        structural: &[Setting],
+        mut used: Vec<String>,
+    ) -> Result<[Group; 4], FmuError> {
+        if map.state.set.is_empty() {
+            return Err(self.err("[state] set names no variable".into()));
+        }
+        let state_set = self.group(&map.state.set, "[state] set", true, structural, &mut used)?;
+        let state_read = self.group(
+            map.state.read.as_ref().unwrap_or(&map.state.set),
+            "[state] read",
+            false,
+            structural,
+            &mut used,
+        )?;
+        if state_read.len != state_set.len {
+            return Err(self.err(format!(
+                "[state] set has {} values ({}) but read has {} ({})",
+                state_set.len,
+                state_set.label(),
+                state_read.len,
+                state_read.label()
+            )));
+        }
+        self.io_causality(&map.input.variables, "[input] variables")?;
+        self.io_causality(&map.disturbance.variables, "[disturbance] variables")?;
+        let input = self.group(
+            &map.input.variables,
+            "[input] variables",
+            true,
+            structural,
+            &mut used,
+        )?;
+        let disturbance = self.group(
+            &map.disturbance.variables,
+            "[disturbance] variables",
+            true,
+            structural,
+            &mut used,
+        )?;
+        Ok([state_set, state_read, input, disturbance])
+    }
+
+    /// Under model exchange the state is the FMU's continuous states, in order.
+    fn model_exchange_states(&self, groups: &[Group; 4]) -> Result<(), FmuError> {
+        let d = self.d;
+        let states: Vec<&str> = d
+            .states
+            .iter()
+            .map(|&i| d.variables[i].name.as_str())
+            .collect();
+        for (g, what) in [(&groups[0], "set"), (&groups[1], "read")] {
+            if g.names
+                .iter()
+                .map(String::as_str)
+                .ne(states.iter().copied())
+            {
+                return Err(self.err(format!(
+                    "[state] {what} = [{}], but under model exchange the state is the FMU's continuous states, in order: [{}]",
+                    g.label(),
+                    states.join(", ")
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// What the library must export for a map: its interface, when the state is set, the
+/// parameters' types.
+struct Needs<'a> {
+    interface: Interface,
+    set_in: SetIn,
+    structural: &'a [Setting],
+    parameters: &'a [Setting],
+}
+
+impl Needs<'_> {
+    fn me(&self) -> bool {
+        matches!(self.interface, Interface::ModelExchange { .. })
+    }
+
+    /// The FMI 2.0 functions.
+    fn fmi2(&self) -> Vec<&'static str> {
+        let mut need = vec![
+            "fmi2Instantiate",
+            "fmi2FreeInstance",
+            "fmi2SetupExperiment",
+            "fmi2EnterInitializationMode",
+            "fmi2ExitInitializationMode",
+            "fmi2Reset",
+            "fmi2SetReal",
+            "fmi2GetReal",
+        ];
+        if self.me() {
+            need.extend([
+                "fmi2NewDiscreteStates",
+                "fmi2EnterContinuousTimeMode",
+                "fmi2CompletedIntegratorStep",
+                "fmi2SetTime",
+                "fmi2SetContinuousStates",
+                "fmi2GetDerivatives",
+            ]);
+        } else {
+            need.push("fmi2DoStep");
+        }
+        if self
+            .parameters
+            .iter()
+            .any(|p| matches!(p.values, Values::I32(_)))
+        {
+            need.push("fmi2SetInteger");
+        }
+        if self
+            .parameters
+            .iter()
+            .any(|p| matches!(p.values, Values::Bool(_)))
+        {
+            need.push("fmi2SetBoolean");
+        }
+        need
+    }
+
+    /// The FMI 3.0 functions.
+    fn fmi3(&self) -> Vec<&'static str> {
+        let mut need = vec![
+            "fmi3FreeInstance",
+            "fmi3EnterInitializationMode",
+            "fmi3ExitInitializationMode",
+            "fmi3Reset",
+            "fmi3SetFloat64",
+            "fmi3GetFloat64",
+        ];
+        if self.me() {
+            need.extend([
+                "fmi3InstantiateModelExchange",
+                "fmi3UpdateDiscreteStates",
+                "fmi3EnterContinuousTimeMode",
+                "fmi3CompletedIntegratorStep",
+                "fmi3SetTime",
+                "fmi3SetContinuousStates",
+                "fmi3GetContinuousStateDerivatives",
+            ]);
+        } else {
+            need.extend(["fmi3InstantiateCoSimulation", "fmi3DoStep"]);
+        }
+        if self.set_in == SetIn::EventMode {
+            need.push("fmi3EnterStepMode");
+        }
+        if !self.structural.is_empty() {
+            need.extend(["fmi3EnterConfigurationMode", "fmi3ExitConfigurationMode"]);
+        }
+        for p in self.structural.iter().chain(self.parameters) {
+            need.push(match p.values {
+                Values::Real(_) => "fmi3SetFloat64",
+                Values::I32(_) => "fmi3SetInt32",
+                Values::I64(_) => "fmi3SetInt64",
+                Values::U32(_) => "fmi3SetUInt32",
+                Values::U64(_) => "fmi3SetUInt64",
+                Values::Bool(_) => "fmi3SetBoolean",
+            });
+        }
+        need
+    }
+}
+
+/// The FMU's library for this machine, loaded, with every function `needs` names.
+fn load_api(
+    unpacked: &Unpacked,
+    d: &Description,
+    identifier: &str,
+    needs: &Needs,
+) -> Result<Api, FmuError> {
+    let lib_path = unpacked
+        .dir
+        .join("binaries")
+        .join(platform(d.version))
+        .join(format!("{identifier}{}", std::env::consts::DLL_SUFFIX));
+    if !lib_path.is_file() {
+        let have: Vec<String> = std::fs::read_dir(unpacked.dir.join("binaries"))
+            .map(|r| {
+                r.filter_map(|e| e.ok())
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .collect()
+            })
+            .unwrap_or_default();
+        return Err(FmuError::Unsupported(format!(
+            "the FMU has no binary for this machine ({} missing; its binaries: {})",
+            lib_path.display(),
+            if have.is_empty() {
+                "none".to_string()
+            } else {
+                have.join(", ")
+            }
+        )));
+    }
+    // SAFETY: loading a shared library runs its initialisers; an FMU is code the user chose to run
+    let lib = Arc::new(
+        unsafe { libloading::Library::new(&lib_path) }
+            .map_err(|e| io("cannot load", &lib_path, e))?,
+    );
+    Ok(match d.version {
+        Version::V2 => {
+            let a = ffi::Fmi2::load(lib);
+            check_missing(a.missing(&needs.fmi2()), &lib_path)?;
+            Api::V2(a)
+        }
+        Version::V3 => {
+            let a = ffi::Fmi3::load(lib);
+            check_missing(a.missing(&needs.fmi3()), &lib_path)?;
+            Api::V3(a)
+        }
+    })
+}
+
+/// The FMU's `resources` folder as FMI wants it named (FMI 2: a `file://` URI), if it has one.
+fn resources(unpacked: &Unpacked, d: &Description) -> Result<Option<CString>, FmuError> {
+    let res = unpacked.dir.join("resources");
+    Ok(if res.is_dir() {
+        let abs = std::fs::canonicalize(&res).map_err(|e| io("cannot resolve", &res, e))?;
+        let s = abs.to_string_lossy();
+        let s = match d.version {
+            Version::V2 => format!("file://{s}/"),
+            Version::V3 => format!("{s}/"),
+        };
+        Some(CString::new(s).map_err(|_| io("path with a NUL byte", &res, ""))?)
+    } else {
+        None
+    })
 }
 
 fn check_missing(missing: Vec<String>, lib: &Path) -> Result<(), FmuError> {
