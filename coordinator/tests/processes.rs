@@ -40,8 +40,14 @@ struct Proc(Child, PathBuf);
 /// the processes of CPU until their Zenoh sessions time out. They take turns instead.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|p| p.into_inner())
+/// The test's turn, or `None` when `DDABS_FAST_TESTS=1` leaves the process tests out (a fast
+/// subset while working, docs/testing.md; the README's command and CI never set it).
+fn serial() -> Option<std::sync::MutexGuard<'static, ()>> {
+    if std::env::var_os("DDABS_FAST_TESTS").is_some_and(|v| v == "1") {
+        eprintln!("SKIPPED: DDABS_FAST_TESTS=1 leaves the process tests out");
+        return None;
+    }
+    Some(SERIAL.lock().unwrap_or_else(|p| p.into_inner()))
 }
 
 impl Drop for Proc {
@@ -228,7 +234,7 @@ fn medium_config(dir: &Path) -> String {
 
 #[test]
 fn separate_processes_match_the_embedded_run() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("sep");
     let cfg = medium_config(&d);
     let ep = format!("tcp/127.0.0.1:{}", free_port());
@@ -267,7 +273,7 @@ fn separate_processes_match_the_embedded_run() {
 /// through both and stops the run, naming the task, both workers and both simulators.
 #[test]
 fn a_simulator_off_by_a_little_is_caught_by_the_audit() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("audit");
     let cfg = quick_variant(&d, "audited.toml", |t| t + "\n[run]\naudit = 0.2\n");
     let ep = format!("tcp/127.0.0.1:{}", free_port());
@@ -318,7 +324,7 @@ fn a_simulator_off_by_a_little_is_caught_by_the_audit() {
 
 #[test]
 fn a_worker_killed_half_way_changes_nothing() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("kill");
     let cfg = medium_config(&d);
     let ep = format!("tcp/127.0.0.1:{}", free_port());
@@ -424,7 +430,7 @@ fn a_worker_killed_half_way_changes_nothing() {
 
 #[test]
 fn a_coordinator_killed_half_way_is_resumed_with_identical_outputs() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("resume");
     let cfg = medium_config(&d);
     let ep = format!("tcp/127.0.0.1:{}", free_port());
@@ -522,7 +528,7 @@ fn a_coordinator_killed_half_way_is_resumed_with_identical_outputs() {
 /// are the undisturbed run's.
 #[test]
 fn a_coordinator_killed_ten_times_in_both_phases_is_resumed_with_identical_outputs() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("resume-ten");
     // 18 Lipschitz tasks, then 4 bounds tasks
     let cfg = quick_variant(&d, "resume.toml", |t| {
@@ -599,7 +605,7 @@ fn a_coordinator_killed_ten_times_in_both_phases_is_resumed_with_identical_outpu
 /// with the other one; it used to cost 60 s per request, again and again.
 #[test]
 fn a_hanging_simulator_is_set_aside_and_the_run_goes_on() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("hang");
     // about 30 s of simulation on one thread (1 µs per successor): longer than three deadlines
     let cfg = quick_variant(&d, "hang.toml", |t| {
@@ -678,7 +684,7 @@ fn spawn_role_ns(ns: &str, role: &[&str], ep: &str, extra: &[&str]) -> Proc {
 /// 100 Mbit/s with 1 % packet loss and 20 ms of delay each way: the outputs are loopback's.
 #[test]
 fn over_a_lossy_slow_network_the_outputs_are_those_of_loopback() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let port = free_port();
     let Some(net) = real_network("lossy", 2, port) else {
         return;
@@ -718,7 +724,7 @@ fn over_a_lossy_slow_network_the_outputs_are_those_of_loopback() {
 /// the outputs of an undisturbed one.
 #[test]
 fn a_worker_and_a_simulator_cut_off_longer_than_the_lease_rejoin() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let port = free_port();
     let Some(net) = real_network("rejoin", 2, port) else {
         return;
@@ -829,7 +835,7 @@ fn benchmark_dcdc_with_the_simulator_across_the_link() {
 /// `ddabs worker --in-process-sim dcdc` needs no simulator on the bus, and gives the same outputs.
 #[test]
 fn a_worker_with_the_simulator_inside_needs_none_on_the_bus() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("insim");
     let cfg = example("dcdc-quick.toml");
     let ep = format!("tcp/127.0.0.1:{}", free_port());
@@ -887,7 +893,7 @@ fn run_config_with_sim(
 
 #[test]
 fn a_simulator_answering_nan_makes_pairs_invalid_not_the_run() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let (o, out, _dir) = run_with_sim("nan", &[&["--fault", "nan"]]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let s: serde_json::Value = common::summary(&out);
@@ -902,7 +908,7 @@ fn a_simulator_answering_nan_makes_pairs_invalid_not_the_run() {
 /// No data, no bound: a simulator answering NaN for everything used to give L = γ = 0 and exit 0.
 #[test]
 fn a_simulator_answering_nan_for_everything_stops_the_run_with_a_clear_error() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let (o, out, _dir) = run_with_sim("allnan", &[&["--fault", "all-nan"]]);
     assert_stops_with(
         &o,
@@ -923,7 +929,7 @@ fn assert_stops_with(o: &Output, out: &Path, needles: &[&str]) {
 /// pairs has a finite successor stops the run (it used to end as "no controller", exit 0).
 #[test]
 fn a_simulator_answering_nan_for_every_sample_stops_the_run_at_the_bounds() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let given_l = |d: &Path| {
         quick_variant(d, "given-l.toml", |t| {
             t.replace("# value = 1.1 ", "value = 1.1 ")
@@ -939,7 +945,7 @@ fn a_simulator_answering_nan_for_every_sample_stops_the_run_at_the_bounds() {
 
 #[test]
 fn a_simulator_answering_the_wrong_length_stops_the_run_with_a_clear_error() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let (o, out, _dir) = run_with_sim("short", &[&["--fault", "short"]]);
     assert_eq!(o.status.code(), Some(1));
     let e = String::from_utf8_lossy(&o.stderr);
@@ -955,7 +961,7 @@ fn a_simulator_answering_the_wrong_length_stops_the_run_with_a_clear_error() {
 
 #[test]
 fn a_simulator_of_an_old_protocol_version_is_named() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let (o, out, _dir) = run_with_sim("old", &[&["--fault", "old-version"]]);
     assert_eq!(o.status.code(), Some(1));
     let e = String::from_utf8_lossy(&o.stderr);
@@ -968,7 +974,7 @@ fn a_simulator_of_an_old_protocol_version_is_named() {
 
 #[test]
 fn a_bad_simulator_next_to_a_good_one_is_routed_around() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let (o, out, _dir) = run_with_sim("mixed", &[&["--fault", "short"], &[]]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let emb = out.parent().unwrap().join("embedded");
@@ -990,7 +996,7 @@ fn dcdc_tau_04(dir: &Path) -> String {
 /// defaults, and the run wrote the τ = 0.5 abstraction under a summary saying 0.4).
 #[test]
 fn a_simulator_serves_the_runs_tau_and_options() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let (o, out, d) = run_config_with_sim("tau-served", dcdc_tau_04, &[&[]]);
     assert_ok(&o, "coordinator");
     let local = d.join("in-process");
@@ -1021,7 +1027,7 @@ fn a_simulator_serves_the_runs_tau_and_options() {
 /// no other simulator the run stops with that error.
 #[test]
 fn a_simulator_of_another_tau_is_refused_naming_both_values() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let (o, out, _d) = run_config_with_sim(
         "tau-pinned",
         dcdc_tau_04,
@@ -1041,7 +1047,7 @@ fn a_simulator_of_another_tau_is_refused_naming_both_values() {
 /// with two simulators and one worker both serve, and the outputs are the same.
 #[test]
 fn two_simulators_both_serve_a_run() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let (o, out, d) = run_with_sim("two-sims", &[&[], &[]]);
     assert_ok(&o, "coordinator");
     let s = common::summary(&out);
@@ -1062,7 +1068,7 @@ fn two_simulators_both_serve_a_run() {
 /// says so, naming the endpoint (it used to wait for ever without a line).
 #[test]
 fn connecting_to_nobody_says_so() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let mut w = spawn(&["worker", "--connect", &ep]);
     wait_for_log(
@@ -1091,7 +1097,7 @@ fn connecting_to_nobody_says_so() {
 /// a coordinator, a worker.
 #[test]
 fn connect_timeout_gives_up_naming_what_was_missing() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let gives_up = |p: &mut Proc, needle: &str| {
         let o = wait(p, Duration::from_secs(120));
         let err = String::from_utf8_lossy(&o.stderr);
@@ -1210,7 +1216,7 @@ fn the_python_package_installs_with_pip() {
 
 #[test]
 fn the_python_simulator_serves_a_run_to_completion() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("python");
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let out = d.join("out");
@@ -1264,7 +1270,7 @@ fn sim_check_passes(args: &[&str]) -> String {
 
 #[test]
 fn sim_check_passes_the_built_in_and_the_python_simulators_and_finds_a_short_reply() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let _router = spawn(&["router", "--listen", &ep]);
     let good = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "1"]);
@@ -1371,7 +1377,7 @@ fn ddabs_output(args: &[&str]) -> (Option<i32>, String, String) {
 
 #[test]
 fn plan_and_falsify_through_a_simulator_on_the_bus_equal_the_built_in_ones() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("plan-bus");
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let _sim = spawn(&["sim", "power3a3m", "--listen", &ep, "--threads", "1"]);
@@ -1415,7 +1421,7 @@ fn plan_and_falsify_through_a_simulator_on_the_bus_equal_the_built_in_ones() {
 
 #[test]
 fn a_simulator_lost_half_way_is_waited_for_and_the_run_goes_on() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("simloss");
     let cfg = medium_config(&d);
     let ep = format!("tcp/127.0.0.1:{}", free_port());
@@ -1450,7 +1456,7 @@ fn a_simulator_lost_half_way_is_waited_for_and_the_run_goes_on() {
 
 #[test]
 fn two_runs_share_one_network_without_mixing() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("tworuns");
     let quick = example("dcdc-quick.toml");
     let other = d.join("other.toml");
@@ -1496,7 +1502,7 @@ fn two_runs_share_one_network_without_mixing() {
 
 #[test]
 fn a_closed_loop_through_a_simulator_on_the_bus_equals_the_built_in_one() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("simulate-bus");
     let run = d.join("run");
     let o = Command::new(bin())
@@ -1634,7 +1640,7 @@ fn forge_results(ep: &str, stop: std::sync::Arc<std::sync::atomic::AtomicBool>) 
 /// minute, not per message.
 #[test]
 fn forged_results_are_rejected_and_change_nothing() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("forged");
     let cfg = example("dcdc-quick.toml");
     let ep = format!("tcp/127.0.0.1:{}", free_port());
@@ -1948,7 +1954,7 @@ impl<'a> Deployment<'a> {
 /// one, on the same path, does: denials are silent, so the probe is checked to work).
 #[test]
 fn an_mtls_deployment_with_access_control_gives_the_loopback_outputs() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("mtls");
     make_certs(&d);
     let port = free_port();
@@ -2037,7 +2043,7 @@ fn an_mtls_deployment_with_access_control_gives_the_loopback_outputs() {
 /// connect.
 #[test]
 fn a_user_password_deployment_with_access_control_gives_the_loopback_outputs() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("usrpwd");
     let roles = ["coordinator", "worker", "simulator"];
     let users: String = roles.iter().map(|r| format!("{r}:pw-{r}\n")).collect();
@@ -2207,7 +2213,7 @@ where
 /// is measured in docs/security.md, not here.
 #[test]
 fn fifty_worker_ids_that_take_tasks_and_never_answer_delay_the_run_little() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("hog");
     let cfg = example("dcdc-quick.toml");
     // the same run without them, for the figure this test prints
@@ -2269,7 +2275,7 @@ fn fifty_worker_ids_that_take_tasks_and_never_answer_delay_the_run_little() {
 #[test]
 fn a_flood_of_malformed_messages_and_claimed_ids_keeps_every_log_small() {
     use ddabs_common::protocol::keys;
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("flood");
     let cfg = example("dcdc-quick.toml");
     let ep = format!("tcp/127.0.0.1:{}", free_port());
@@ -2423,7 +2429,7 @@ fn run_with_a_wrong_worker(d: &Path, share: f64, fault: &str) -> (Output, String
 /// again, and the run ends with the honest outputs (the summary names the worker set aside).
 #[test]
 fn a_wrong_worker_is_outvoted_set_aside_and_its_tasks_done_again() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("outvoted");
     let (o, cfg, out, wrong) = run_with_a_wrong_worker(&d, 1.0, "offset");
     let cfg = cfg.as_str();
@@ -2453,7 +2459,7 @@ fn a_wrong_worker_is_outvoted_set_aside_and_its_tasks_done_again() {
 /// wrong result.
 #[test]
 fn a_liar_that_predicts_the_seeds_audit_draw_is_caught() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("liar");
     let (o, cfg, out, _liar) = run_with_a_wrong_worker(&d, 0.5, "offset-unaudited:0.5");
     let cfg = cfg.as_str();
@@ -2479,7 +2485,7 @@ fn a_liar_that_predicts_the_seeds_audit_draw_is_caught() {
 /// two, and `ddabs falsify` finds nothing against it.
 #[test]
 fn an_fmu_serves_sim_check_plan_run_and_falsify_on_the_bus() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("fmu");
     let fmu = d.join("StateSpace.fmu");
     let fmu_s = fmu.display().to_string();
@@ -2700,7 +2706,7 @@ fn fmpy_steps_the_vanderpol_fmu_to_the_adapters_successors() {
 /// StateSpace's force a disturbance (no input), and for the Python pendulum (`dist_dim = 1`).
 #[test]
 fn a_disturbance_the_run_leaves_out_is_refused_for_an_fmu_and_a_python_simulator() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("no-dist");
     let fmu_s = statespace_fmu(&d);
     let map = std::fs::read_to_string(example("fmu/statespace.map.toml"))
@@ -2788,7 +2794,7 @@ fn a_disturbance_the_run_leaves_out_is_refused_for_an_fmu_and_a_python_simulator
 /// successor counted, and every checked row refuted.
 #[test]
 fn falsify_counts_non_finite_fresh_successors_as_violations() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("falsify-nan");
     let out = d.join("run");
     let out_s = out.display().to_string();
@@ -2834,7 +2840,7 @@ fn falsify_counts_non_finite_fresh_successors_as_violations() {
 /// closed terminal) removes the folder it unpacked the FMU into, as Ctrl-C does, and exits 0.
 #[test]
 fn an_fmu_simulator_removes_its_unpacked_folder_on_sigterm_and_sighup() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("fmu-signals");
     let fmu_s = statespace_fmu(&d);
     let ep = format!("tcp/127.0.0.1:{}", free_port());
@@ -2880,7 +2886,7 @@ fn an_fmu_simulator_removes_its_unpacked_folder_on_sigterm_and_sighup() {
 /// `ddabs recording gather` while the workers run; a worker that is gone is named.
 #[test]
 fn a_distributed_runs_recording_is_gathered_in_one_place_and_replays_identically() {
-    let _turn = serial();
+    let Some(_turn) = serial() else { return };
     let d = tmp("gather");
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let _router = spawn(&["router", "--listen", &ep]);

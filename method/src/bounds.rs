@@ -8,9 +8,11 @@
 //! stops the run instead).
 
 use crate::executor::Executor;
-use crate::plan::{CoverPlan, LipschitzSource, Plan};
+use crate::plan::{CoverPlan, LipschitzSource, MRaise, Plan};
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::{GrowthBoundKind, Resolved};
+use ddabs_common::cover::{padding, CoverGrid};
+use ddabs_common::grid::Grid;
 use ddabs_common::growth::{PairStatus, RadiusMode};
 use ddabs_common::lp::LpMethod;
 use ddabs_common::synthesis::Bounds;
@@ -163,6 +165,66 @@ pub fn bound(
     })
 }
 
+/// Bounds `pairs` under `params` (revision `revision`) through `exec`, each result checked for
+/// the state dimension before `on` sees it: the one sink every bounds pass of a run uses (the
+/// starting grid, the raises of L and M, the finer refinement levels). Returns the simulations
+/// made.
+pub fn bound_each(
+    exec: &mut dyn Executor,
+    params: &SamplingParams,
+    revision: u32,
+    pairs: &[(u32, u32)],
+    on: &mut dyn FnMut(&PairResult) -> Result<()>,
+) -> Result<u64> {
+    let n = params.n();
+    exec.bounds(params, revision, pairs, &mut |res: PairResult| {
+        let b = &res.bound;
+        if b.center.len() != n || b.radius.len() != n {
+            bail!(
+                "a growth bound for cell {}, input {} has dimension {}, not {n}",
+                res.cell,
+                res.input,
+                b.center.len()
+            );
+        }
+        on(&res)
+    })
+}
+
+/// The sampling parameters of a finer level `fine` that reuses the starting level's pairwise
+/// bound: one nominal successor per pair, no samples.
+pub fn nominal_params(params: &SamplingParams, fine: &Grid) -> SamplingParams {
+    let mut p = params.clone();
+    p.grid = fine.clone();
+    p.samples = 0;
+    p.pairwise = false;
+    p
+}
+
+/// The sampling parameters of a finer level `fine` under the covering guarantee: the fine cells'
+/// radius, shrink and padding, and the cover grid for their radius.
+pub fn cover_params(params: &SamplingParams, fine: &Grid) -> Result<SamplingParams> {
+    let Some(cg) = &params.cover else {
+        bail!("refinement needs the pairwise bound or the covering guarantee");
+    };
+    let n = params.n();
+    let r_fine = fine.radius();
+    let rho: Vec<f64> = r_fine.iter().chain(&params.w_bar).copied().collect();
+    let grid_f = CoverGrid::new(cg.counts.clone(), &rho);
+    let mut p = params.clone();
+    p.grid = fine.clone();
+    for g in &mut p.growth {
+        g.cell_radius = r_fine.clone();
+        g.weight_radius = r_fine.clone();
+        if let Some(t) = &mut g.cover {
+            t.shrink = grid_f.half_spacing[..n].to_vec();
+            t.padding = padding(&t.m, n, &grid_f.half_spacing);
+        }
+    }
+    p.cover = Some(grid_f);
+    Ok(p)
+}
+
 /// The plan's verdict says no controller can come out: every post provably leaves the domain
 /// (out of domain), or none can lie inside the target (not sampled); no sample is needed.
 fn verdict_statuses(plan: &Plan, pairs: &mut Pairs) {
@@ -251,16 +313,9 @@ fn sampled_bounds(
         .flat_map(|c| (0..n_u as u32).map(move |u| (c, u)))
         .collect();
     let revision = ddabs_common::protocol::revision::SAMPLING;
-    exec.bounds(params, revision, &all, &mut |res: PairResult| {
+    bound_each(exec, params, revision, &all, &mut |res: &PairResult| {
         let b = &res.bound;
         let u = res.input as usize;
-        if b.center.len() != n || b.radius.len() != n {
-            bail!(
-                "a growth bound for cell {}, input {u} has dimension {}, not {n}",
-                res.cell,
-                b.center.len()
-            );
-        }
         if b.status == PairStatus::NonFinite && pairs.nonfinite_detail.is_none() {
             pairs.nonfinite_detail = Some(format!("first at cell {}, input {u}", res.cell));
         }
@@ -298,7 +353,7 @@ fn sampled_bounds(
                 plan.lipschitz[u],
             );
         }
-        pairs.store(&res, true);
+        pairs.store(res, true);
         Ok(())
     })
     .and_then(|sims| {
@@ -370,14 +425,14 @@ fn raise_estimated_m(
                     cells[0]
                 );
             }
-            let (Some(cp), Some(grid_c)) = (plan.cover.as_mut(), params.cover.as_ref()) else {
+            let (Some(cp), Some(grid_c)) = (plan.cover.as_ref(), params.cover.as_ref()) else {
                 break;
             };
             let Some(terms) = params.growth[u].cover.as_mut() else {
                 break;
             };
             let d = grid_c.counts.len();
-            let mut raised = Vec::new();
+            let mut raises = Vec::new();
             for e in 0..n * d {
                 let (k, j) = (e / d, e % d);
                 let old = terms.m[e];
@@ -396,8 +451,7 @@ fn raise_estimated_m(
                 .max(1.0 + 1e-9);
                 let new = worst[e] * margin;
                 terms.m[e] = new;
-                cp.m[u][k][j] = new;
-                raised.push(format!("M[{k}][{j}] {old} -> {new}"));
+                raises.push((k, j, old, new));
             }
             let old_pad = terms.padding.clone();
             for k in 0..n {
@@ -406,18 +460,15 @@ fn raise_estimated_m(
                     .sum();
             }
             let pad = terms.padding.clone();
-            cp.padding[u] = pad.clone();
-            let radius = grid.radius();
-            cp.padding_over_cell_radius[u] = (0..n).map(|k| pad[k] / radius[k]).collect();
-            plan.warnings.push(format!(
-                "input {u}: neighbouring grid samples of {} pairs showed slopes above the estimated M{}; M was \
-                 raised ({}) with the estimate's margin, the padding from {old_pad:?} to {pad:?}, and every pair \
-                 of the input was padded again",
-                cells.len(),
-                if round > 0 { " as raised before" } else { "" },
-                raised.join(", "),
-            ));
-            tracing::warn!("{}", plan.warnings.last().map(String::as_str).unwrap_or(""));
+            plan = plan.with_raised_m(MRaise {
+                input: u,
+                raises: &raises,
+                old_padding: &old_pad,
+                padding: &pad,
+                cell_radius: &grid.radius(),
+                refuted_pairs: cells.len(),
+                again: round > 0,
+            });
             let mut redo: Vec<(u32, u32)> = cells.iter().map(|&c| (c, u as u32)).collect();
             for c in 0..n_x {
                 let p = c * n_u + u;
@@ -433,7 +484,7 @@ fn raise_estimated_m(
             redo.dedup();
             let revision = ddabs_common::protocol::revision::after_raise(slot as u32);
             let (mut next_cells, mut next_worst) = (Vec::new(), vec![0.0f64; n * d]);
-            simulations += exec.bounds(&params, revision, &redo, &mut |res: PairResult| {
+            simulations += bound_each(exec, &params, revision, &redo, &mut |res: &PairResult| {
                 if let Some(m) = &res.bound.m_refuted {
                     let e = m.k as usize * d + m.j as usize;
                     if e >= n * d {
@@ -442,7 +493,7 @@ fn raise_estimated_m(
                     next_worst[e] = next_worst[e].max(m.slope);
                     next_cells.push(res.cell);
                 }
-                pairs.store(&res, false);
+                pairs.store(res, false);
                 Ok(())
             })?;
             next_cells.sort_unstable();
@@ -450,8 +501,7 @@ fn raise_estimated_m(
             round += 1;
         }
     }
-    plan.confidence = plan.confidence_text();
-    Ok((plan, params, simulations))
+    Ok((plan.restated(), params, simulations))
 }
 
 /// The most rounds of raising an estimated M (each raises every entry the last round's
@@ -491,32 +541,9 @@ fn raise_estimated_l(
         raised[u] = true;
         let g = &r.config.growth;
         let old_gamma = plan.gamma[u];
-        let bias = crate::plan::bias_for(g, params.pairwise, slope, &grid.radius(), &params.w_bar);
-        let rel = (slope - plan.lipschitz[u]) / plan.lipschitz[u].abs().max(f64::MIN_POSITIVE);
-        if rel > ROUNDING_RAISE {
-            plan.warnings.push(format!(
-                "input {u}: a sampled slope {slope} exceeded the estimated L {} by {:.3e} ({rel:.2e} of L); L was \
-                 raised to it and gamma from {old_gamma} to {}",
-                plan.lipschitz[u],
-                slope - plan.lipschitz[u],
-                bias.gamma
-            ));
-        } else {
-            // the same maximum, rounded differently: raised (the summary has the exact figures),
-            // but nothing a user needs to act on
-            tracing::debug!(
-                input = u,
-                "L raised by rounding only: {} -> {slope}",
-                plan.lipschitz[u]
-            );
-        }
-        plan.lipschitz[u] = slope;
-        plan.gamma[u] = bias.gamma;
-        plan.gamma_closed_form[u] = bias.gamma_closed_form;
-        // the diagnosis states the γ the posts have (its post floors stay lower bounds)
-        if let Some(d) = plan.diagnostics.iter_mut().find(|d| d.input == u) {
-            d.gamma = bias.gamma;
-        }
+        let bias;
+        (plan, bias) =
+            plan.with_raised_l(g, params.pairwise, u, slope, &grid.radius(), &params.w_bar);
         params.growth[u].lipschitz = slope;
         params.growth[u].gamma = bias.gamma;
         let shift = (bias.gamma - old_gamma)
@@ -544,39 +571,25 @@ fn raise_estimated_l(
         }
         if !redo.is_empty() {
             let revision = ddabs_common::protocol::revision::after_raise(u as u32);
-            simulations += exec.bounds(&params, revision, &redo, &mut |res: PairResult| {
-                pairs.store(&res, false);
+            simulations += bound_each(exec, &params, revision, &redo, &mut |res: &PairResult| {
+                pairs.store(res, false);
                 Ok(())
             })?;
         }
     }
-    plan.confidence = plan.confidence_text();
-    Ok((plan, params, raised, simulations))
+    Ok((plan.restated(), params, raised, simulations))
 }
 
 /// `growth.radius_scale` (a test hook for `ddabs falsify`): every post radius scaled, and the
-/// plan's revision that says so (NOT VALID below 1).
+/// plan's revision that says so ([`Plan::radius_scaled`]).
 fn state_radius_scale(scale: f64, plan: Plan, bounds: &mut Bounds) -> Plan {
-    let mut plan = plan;
     if scale == 1.0 {
         return plan;
     }
     for v in &mut bounds.radius {
         *v *= scale;
     }
-    let w = format!(
-        "growth.radius_scale = {scale}: every post radius was scaled; {}",
-        if scale < 1.0 {
-            "THE GUARANTEE DOES NOT HOLD (a test hook for ddabs falsify)"
-        } else {
-            "posts are wider than the method's"
-        }
-    );
-    if scale < 1.0 {
-        plan.confidence = format!("NOT VALID: {w}. {}", plan.confidence);
-    }
-    plan.warnings.push(w);
-    plan
+    plan.radius_scaled(scale)
 }
 
 /// A sample-free baseline's posts for cells of radius `r`:

@@ -1098,6 +1098,128 @@ fn sci(v: &[f64]) -> String {
     )
 }
 
+/// A raise of an estimated M for one input, as the bounds stage found it necessary.
+pub struct MRaise<'a> {
+    /// The input.
+    pub input: usize,
+    /// The entries raised: (row, column, old, new).
+    pub raises: &'a [(usize, usize, f64, f64)],
+    /// The padding before.
+    pub old_padding: &'a [f64],
+    /// The padding after.
+    pub padding: &'a [f64],
+    /// The cell radius (the padding's ratio to it is stated).
+    pub cell_radius: &'a [f64],
+    /// The pairs whose neighbouring samples refuted M.
+    pub refuted_pairs: usize,
+    /// Whether M had been raised before for this input.
+    pub again: bool,
+}
+
+impl Plan {
+    /// The plan's next revision after the data showed a slope above the estimated L of input
+    /// `u`: L raised to `slope` and γ to what it gives ([`bias_for`]), the diagnosis's γ with it,
+    /// a warning unless the raise is only rounding ([`crate::bounds::ROUNDING_RAISE`]). Returns
+    /// the revision and the new bias. The confidence statement is restated by [`Plan::restated`].
+    pub fn with_raised_l(
+        mut self,
+        g: &ddabs_common::config::GrowthSection,
+        pairwise: bool,
+        u: usize,
+        slope: f64,
+        cell_radius: &[f64],
+        w_bar: &[f64],
+    ) -> (Plan, Bias) {
+        let old_gamma = self.gamma[u];
+        let bias = bias_for(g, pairwise, slope, cell_radius, w_bar);
+        let rel = (slope - self.lipschitz[u]) / self.lipschitz[u].abs().max(f64::MIN_POSITIVE);
+        if rel > crate::bounds::ROUNDING_RAISE {
+            self.warnings.push(format!(
+                "input {u}: a sampled slope {slope} exceeded the estimated L {} by {:.3e} ({rel:.2e} of L); L was \
+                 raised to it and gamma from {old_gamma} to {}",
+                self.lipschitz[u],
+                slope - self.lipschitz[u],
+                bias.gamma
+            ));
+        } else {
+            // the same maximum, rounded differently: raised (the summary has the exact figures),
+            // but nothing a user needs to act on
+            tracing::debug!(
+                input = u,
+                "L raised by rounding only: {} -> {slope}",
+                self.lipschitz[u]
+            );
+        }
+        self.lipschitz[u] = slope;
+        self.gamma[u] = bias.gamma;
+        self.gamma_closed_form[u] = bias.gamma_closed_form;
+        // the diagnosis states the γ the posts have (its post floors stay lower bounds)
+        if let Some(d) = self.diagnostics.iter_mut().find(|d| d.input == u) {
+            d.gamma = bias.gamma;
+        }
+        (self, bias)
+    }
+
+    /// The plan's next revision after neighbouring grid samples refuted an estimated M: the
+    /// raised entries, the padding and its ratio to the cell radius, and a warning that says so.
+    pub fn with_raised_m(mut self, m: MRaise) -> Plan {
+        let u = m.input;
+        if let Some(cp) = self.cover.as_mut() {
+            for &(k, j, _, new) in m.raises {
+                cp.m[u][k][j] = new;
+            }
+            cp.padding[u] = m.padding.to_vec();
+            cp.padding_over_cell_radius[u] = m
+                .padding
+                .iter()
+                .zip(m.cell_radius)
+                .map(|(p, r)| p / r)
+                .collect();
+        }
+        let raised: Vec<String> = m
+            .raises
+            .iter()
+            .map(|(k, j, old, new)| format!("M[{k}][{j}] {old} -> {new}"))
+            .collect();
+        self.warnings.push(format!(
+            "input {u}: neighbouring grid samples of {} pairs showed slopes above the estimated M{}; M was \
+             raised ({}) with the estimate's margin, the padding from {:?} to {:?}, and every pair \
+             of the input was padded again",
+            m.refuted_pairs,
+            if m.again { " as raised before" } else { "" },
+            raised.join(", "),
+            m.old_padding,
+            m.padding,
+        ));
+        tracing::warn!("{}", self.warnings.last().map(String::as_str).unwrap_or(""));
+        self
+    }
+
+    /// The revision whose posts were all scaled by `growth.radius_scale` (NOT VALID below 1).
+    pub fn radius_scaled(mut self, scale: f64) -> Plan {
+        let w = format!(
+            "growth.radius_scale = {scale}: every post radius was scaled; {}",
+            if scale < 1.0 {
+                "THE GUARANTEE DOES NOT HOLD (a test hook for ddabs falsify)"
+            } else {
+                "posts are wider than the method's"
+            }
+        );
+        if scale < 1.0 {
+            self.confidence = format!("NOT VALID: {w}. {}", self.confidence);
+        }
+        self.warnings.push(w);
+        self
+    }
+
+    /// The same plan with its confidence statement written again from what it now holds (after
+    /// the raises of the bounds stage).
+    pub fn restated(mut self) -> Plan {
+        self.confidence = self.confidence_text();
+        self
+    }
+}
+
 impl Plan {
     /// The confidence statement in words, from the plan's numbers, with what it says of W.
     pub fn confidence_text(&self) -> String {

@@ -10,12 +10,11 @@
 //!
 //! The run stops at the first level whose controller wins from the initial state.
 
-use crate::bounds::m_refuted_message;
+use crate::bounds::{bound_each, cover_params, m_refuted_message, nominal_params};
 use crate::executor::Executor;
 use crate::level::{initial_wins, won, Level, LevelSummary};
 use anyhow::{bail, Result};
 use ddabs_common::config::Resolved;
-use ddabs_common::cover::{padding, CoverGrid};
 use ddabs_common::grid::Grid;
 use ddabs_common::growth::{PairStatus, RadiusMode};
 use ddabs_common::synthesis::Bounds;
@@ -252,26 +251,17 @@ fn pairwise_level(
     let mut fb = FineBounds::new(n, n_x, n_u);
     let (status, bounds) = (&mut fb.status, &mut fb.bounds);
     // one nominal successor per fine pair; theta of the level-0 ancestor
-    let mut p = params.clone();
-    p.grid = fine.clone();
-    p.samples = 0;
-    p.pairwise = false;
+    let p = nominal_params(params, fine);
     let pairs: Vec<(u32, u32)> = (0..n_x as u32)
         .flat_map(|c| (0..n_u as u32).map(move |u| (c, u)))
         .collect();
     let level0: Vec<usize> = (0..n_x).map(|c| ancestor(fine, coarse0, c)).collect();
-    fb.simulations = exec.bounds(&p, revision, &pairs, &mut |res: PairResult| {
+    fb.simulations = bound_each(exec, &p, revision, &pairs, &mut |res: &PairResult| {
         let c = res.cell as usize;
         let u = res.input as usize;
         let q = c * n_u + u;
         let parent = level0[c] * n_u + u;
         let b = &res.bound;
-        if b.center.len() != n {
-            bail!(
-                "a nominal successor of dimension {}, not {n}",
-                b.center.len()
-            );
-        }
         let (st0, th1, th2) = &start.theta[parent];
         bounds.center[q * n..(q + 1) * n].copy_from_slice(&b.center);
         fine_radius(
@@ -315,22 +305,7 @@ fn cover_level(
     let mut fb = FineBounds::new(n, n_x, n_u);
     let (status, bounds) = (&mut fb.status, &mut fb.bounds);
     // covering guarantee: re-solve the pairs of cells not yet winning
-    let Some(cg) = &params.cover else {
-        bail!("refinement needs the pairwise bound or the covering guarantee");
-    };
-    let rho: Vec<f64> = r_fine.iter().chain(&params.w_bar).copied().collect();
-    let grid_f = CoverGrid::new(cg.counts.clone(), &rho);
-    let mut p = params.clone();
-    p.grid = fine.clone();
-    for g in &mut p.growth {
-        g.cell_radius = r_fine.clone();
-        g.weight_radius = r_fine.clone();
-        if let Some(t) = &mut g.cover {
-            t.shrink = grid_f.half_spacing[..n].to_vec();
-            t.padding = padding(&t.m, n, &grid_f.half_spacing);
-        }
-    }
-    p.cover = Some(grid_f);
+    let p = cover_params(params, fine)?;
     let mut redo = Vec::new();
     let mut kept = 0u64;
     for c in 0..n_x {
@@ -350,12 +325,9 @@ fn cover_level(
             }
         }
     }
-    fb.simulations = exec.bounds(&p, revision, &redo, &mut |res: PairResult| {
+    fb.simulations = bound_each(exec, &p, revision, &redo, &mut |res: &PairResult| {
         let q = res.cell as usize * n_u + res.input as usize;
         let b = &res.bound;
-        if b.center.len() != n || b.radius.len() != n {
-            bail!("a growth bound of dimension {}, not {n}", b.center.len());
-        }
         if let Some(m) = &b.m_refuted {
             bail!(
                 "refinement level {l}: {}",

@@ -743,10 +743,7 @@ impl MapCheck<'_> {
 
     /// `[parameters]`: the structural ones first (array sizes depend on them), then the others;
     /// and the names they use.
-    fn parameters(
-        &self,
-        map: &MapFile,
-    ) -> Result<Parameters, FmuError> {
+    fn parameters(&self, map: &MapFile) -> Result<Parameters, FmuError> {
         let err = |m: String| self.err(m);
         let mut structural = Vec::new();
         let mut parameters = Vec::new();
