@@ -319,8 +319,12 @@ pub fn target_widths(
 ) -> Option<Vec<f64>> {
     use ddabs_common::config::SpecKind;
     use ddabs_common::sets::Shape;
-    if !matches!(spec.kind, SpecKind::ReachAvoid | SpecKind::ReachAndStay) || spec.target.is_empty()
-    {
+    // every kind named: a new game kind must say here whether it has a target
+    let has_target = match spec.kind {
+        SpecKind::ReachAvoid | SpecKind::ReachAndStay => true,
+        SpecKind::Safety | SpecKind::Recurrence | SpecKind::Ltl => false,
+    };
+    if !has_target || spec.target.is_empty() {
         return None;
     }
     let ext = grid.extent();
