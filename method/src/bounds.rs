@@ -20,11 +20,6 @@ use ddabs_common::task::{PairResult, SamplingParams};
 use ddabs_sim::Model;
 use std::collections::BTreeMap;
 
-/// A raise of an estimated L by at most this share of L is floating-point rounding of the same
-/// maximum (the estimate and the sampled slope are computed in different orders): it is still made,
-/// and `summary.json` has the exact figures, but no warning is given.
-pub const ROUNDING_RAISE: f64 = 1e-6;
-
 /// What the bounds stage gives.
 pub struct Bounded {
     /// The plan's revision after the data (L and γ raised where sampled slopes exceeded an

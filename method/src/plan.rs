@@ -717,19 +717,12 @@ pub fn plan(
     let n_x = r.state_grid.len();
     let n_u = r.input_grid.len();
     let inputs = r.inputs();
-    let has_dist = w_bar.iter().any(|w| *w > 0.0);
-    let levels = r
-        .config
-        .refinement
-        .as_ref()
-        .map(|x| x.max_levels)
-        .unwrap_or(1);
+    let levels = r.config.refinement.as_ref().map_or(1, |x| x.max_levels);
     let refining = r.config.refinement.is_some();
     // the paper's refinement reuses a pairwise bound of the coarse cells at every level; under
     // the covering guarantee every level is re-solved where it is not yet winning
-    let gb = g.growth_bound;
-    let pairwise =
-        (refining && g.guarantee == Guarantee::Scenario) || gb == GrowthBoundKind::Pairwise;
+    let pairwise = (refining && g.guarantee == Guarantee::Scenario)
+        || g.growth_bound == GrowthBoundKind::Pairwise;
     check_baseline_model(r, model.as_ref())?;
     let level_grids = level_grids(r, levels)?;
     let finest_radius = level_grids.last().map(|g| g.radius()).unwrap_or_default();
@@ -737,7 +730,7 @@ pub fn plan(
         g.sample_bound,
         g.bound_form,
         n,
-        has_dist,
+        w_bar.iter().any(|w| *w > 0.0),
         pairwise,
         n_x,
         n_u,
@@ -746,29 +739,16 @@ pub fn plan(
     )?;
     let mut warnings = grid_warnings(r);
     let cover_mode = g.guarantee == Guarantee::Cover;
-    // Lipschitz constants (scenario) or the covering matrices M (cover), on the estimation's
-    // domain (X × W, or the grid's extent × W under the covering guarantee)
-    let (lo, hi) = (&est.estimation.spec.lo, &est.estimation.spec.hi);
+    // Lipschitz constants (scenario) or the covering matrices M (cover)
     let radius = r.state_grid.radius();
-    let (lipschitz, source, fits, delta, lip_sims, cover_plan) = if cover_mode {
-        let (cp, lip_sims) = plan_cover(r, &inputs, &w_bar, lo, hi, est)?;
-        // theta_1's row-sum bound: the infinity-norm constant M implies
-        let ls: Vec<f64> =
-            cp.m.iter()
-                .map(|m| {
-                    m.iter()
-                        .map(|row| row.iter().sum::<f64>())
-                        .fold(0.0, f64::max)
-                        .max(1e-12)
-                })
-                .collect();
-        let source = cp.m_source;
-        let delta = cp.m_delta;
-        (ls, source, Vec::new(), delta, lip_sims, Some(cp))
-    } else {
-        let (l, source, fits, delta, sims) = lipschitz_constants(r, est, &inputs)?;
-        (l, source, fits, delta, sims, None)
-    };
+    let Constants {
+        lipschitz,
+        source,
+        fits,
+        delta,
+        lip_sims,
+        cover_plan,
+    } = constants(r, est, &inputs, &w_bar)?;
     let lipschitz_seconds = est.seconds;
     let (biases, gamma_inverse) = biases(r, pairwise, &lipschitz, &w_bar, &mut warnings);
     let growth = growth_params(
@@ -779,46 +759,202 @@ pub fn plan(
         &finest_radius,
         cover_plan.as_ref(),
     );
-    let lams = post_floors(
-        &Floors {
-            r,
-            seed,
-            cover: cover_plan.as_ref(),
-            lipschitz: &lipschitz,
-            biases: &biases,
-            growth: &growth,
-            inputs: &inputs,
-            w_bar: &w_bar,
-            samples_per_pair: sp.samples_per_pair,
-            pairwise,
-            finest_radius: &finest_radius,
-        },
-        &mut warnings,
-    );
-    // every post is scaled by the `radius_scale` test hook, its floor with it
-    let lams: Vec<Vec<f64>> = lams
-        .into_iter()
-        .map(|l| l.into_iter().map(|v| v * g.radius_scale).collect())
-        .collect();
-    let widths = target_widths(&r.spec, level_grids.last().unwrap_or(&r.state_grid));
+    let floors = Floors {
+        r,
+        seed,
+        cover: cover_plan.as_ref(),
+        lipschitz: &lipschitz,
+        biases: &biases,
+        growth: &growth,
+        inputs: &inputs,
+        w_bar: &w_bar,
+        samples_per_pair: sp.samples_per_pair,
+        pairwise,
+        finest_radius: &finest_radius,
+    };
+    let finest = level_grids.last().unwrap_or(&r.state_grid);
+    let (diagnostics, verdict) = diagnosed(&floors, finest, &sp, refining, &mut warnings);
+    let samples_per_pair = samples_per_pair(g, cover_plan.as_ref(), &sp, pairwise);
+    check_memory(r, host, &level_grids, n_u)?;
+    check_samples(r, samples_per_pair, w_bar.len())?;
+    let pairs = (n_x * n_u) as u64;
+    let simulations = simulations(&level_grids, n_u, samples_per_pair, pairwise) + lip_sims;
+    let refinement =
+        refining.then(|| refinement_plan(levels, pairwise, &level_grids, &finest_radius, &radius));
+    if pairwise {
+        warnings.push(pairwise_warning(&biases));
+    }
+    let recording_bytes = recording_bytes(pairs, n, samples_per_pair, lip_sims);
+    let plan = Plan {
+        simulator: info.name.clone(),
+        n,
+        n_x,
+        n_u,
+        cells_per_dim: r.state_grid.n.clone(),
+        grid: format!("{:?}", r.state_grid.convention).to_lowercase(),
+        grid_tiles_exactly: r.state_grid.tiles_exactly(),
+        cell_radius: radius.clone(),
+        inputs: inputs.clone(),
+        w_bar: w_bar.clone(),
+        disturbance: disturbance_words(r, &w_bar),
+        tau: info.tau,
+        seed,
+        guarantee: g.guarantee,
+        growth_bound: g.growth_bound,
+        bias: g.bias,
+        cover: cover_plan.clone(),
+        refinement,
+        bound_form: g.bound_form,
+        sample_bound: g.sample_bound,
+        objective: g.objective,
+        radius: g.radius,
+        q: if cover_mode { 0 } else { sp.q },
+        beta_program: if cover_mode { 0.0 } else { sp.beta_program },
+        samples_per_pair,
+        epsilon: g.epsilon,
+        beta: g.beta,
+        gamma: (0..n_u)
+            .map(|u| biases.get(u).map_or(0.0, |b| b.gamma))
+            .collect(),
+        gamma_closed_form: (0..n_u)
+            .map(|u| biases.get(u).map_or(0.0, |b| b.gamma_closed_form))
+            .collect(),
+        gamma_inverse,
+        lipschitz: lipschitz.clone(),
+        lipschitz_source: source,
+        lipschitz_fit: fits,
+        lipschitz_delta: delta,
+        theta_max: r.theta_max.clone(),
+        simulations,
+        lipschitz_simulations: lip_sims,
+        recording_bytes,
+        confidence: String::new(),
+        warnings,
+        diagnostics,
+        verdict,
+    };
+    let plan = plan.restated();
+    let cover_grid = cover_plan
+        .as_ref()
+        .map(|c| CoverGrid::new(c.counts.clone(), &half_widths(&radius, &w_bar)));
+    let params = SamplingParams {
+        seed,
+        grid: r.state_grid.clone(),
+        inputs,
+        w_bar,
+        samples: samples_per_pair,
+        growth,
+        cover: cover_grid,
+        pairwise,
+    };
+    Ok(Prepared {
+        plan,
+        params,
+        model,
+        lipschitz_seconds,
+    })
+}
+
+/// The constants the posts rest on: L per input (scenario), or the covering matrices M and the
+/// row-sum constants they imply (cover).
+struct Constants {
+    lipschitz: Vec<f64>,
+    source: LipschitzSource,
+    fits: Vec<WeibullFit>,
+    delta: Option<f64>,
+    lip_sims: u64,
+    cover_plan: Option<CoverPlan>,
+}
+
+/// [`Constants`] from the estimate (or the configuration's given values).
+fn constants(
+    r: &Resolved,
+    est: &Estimate,
+    inputs: &[Vec<f64>],
+    w_bar: &[f64],
+) -> Result<Constants> {
+    // on the estimation's domain (X × W, or the grid's extent × W under the covering guarantee)
+    let (lo, hi) = (&est.estimation.spec.lo, &est.estimation.spec.hi);
+    if r.config.growth.guarantee == Guarantee::Cover {
+        let (cp, lip_sims) = plan_cover(r, inputs, w_bar, lo, hi, est)?;
+        // theta_1's row-sum bound: the infinity-norm constant M implies
+        let lipschitz: Vec<f64> =
+            cp.m.iter()
+                .map(|m| {
+                    m.iter()
+                        .map(|row| row.iter().sum::<f64>())
+                        .fold(0.0, f64::max)
+                        .max(1e-12)
+                })
+                .collect();
+        Ok(Constants {
+            lipschitz,
+            source: cp.m_source,
+            fits: Vec::new(),
+            delta: cp.m_delta,
+            lip_sims,
+            cover_plan: Some(cp),
+        })
+    } else {
+        let (lipschitz, source, fits, delta, lip_sims) = lipschitz_constants(r, est, inputs)?;
+        Ok(Constants {
+            lipschitz,
+            source,
+            fits,
+            delta,
+            lip_sims,
+            cover_plan: None,
+        })
+    }
+}
+
+/// The diagnosis per input and the verdict: the post floors against the domain and the target
+/// of the finest grid, the affine pairwise bound's and an empty goal's reasons said.
+fn diagnosed(
+    f: &Floors,
+    finest: &ddabs_common::grid::Grid,
+    sp: &ddabs_common::scenario::SamplePlan,
+    refining: bool,
+    warnings: &mut Vec<String>,
+) -> (Vec<InputDiagnostic>, Verdict) {
+    let r = f.r;
+    let g = &r.config.growth;
+    let lams = scaled_post_floors(f, warnings);
+    let widths = target_widths(&r.spec, finest);
     let (diagnostics, mut verdict) = diagnose(
         &Diagnosis {
             grid: &r.state_grid,
-            w_bar: &w_bar,
-            biases: &biases,
+            w_bar: f.w_bar,
+            biases: f.biases,
             lams: &lams,
-            cover: cover_plan.as_ref(),
+            cover: f.cover,
             target: widths.as_deref(),
             epsilon: g.epsilon,
             beta_program: sp.beta_program,
             q: sp.q,
         },
-        &mut warnings,
+        warnings,
     );
-    if pairwise && g.bound_form == BoundForm::Affine && cover_plan.is_none() {
+    if f.pairwise && g.bound_form == BoundForm::Affine && f.cover.is_none() {
         verdict.reason = affine_pairwise_reason(&verdict, refining);
     }
-    if let Some(why) = empty_goal(r, level_grids.last().unwrap_or(&r.state_grid)) {
+    (diagnostics, with_empty_goal(r, finest, verdict))
+}
+
+/// The post floors, each scaled by the `radius_scale` test hook as every post is.
+fn scaled_post_floors(f: &Floors, warnings: &mut Vec<String>) -> Vec<Vec<f64>> {
+    let scale = f.r.config.growth.radius_scale;
+    post_floors(f, warnings)
+        .into_iter()
+        .map(|l| l.into_iter().map(|v| v * scale).collect())
+        .collect()
+}
+
+/// The verdict when the goal holds no cell of `grid`: said first (no ε and no sample count can
+/// help it), what the verdict said of its own after it.
+fn with_empty_goal(r: &Resolved, grid: &ddabs_common::grid::Grid, verdict: Verdict) -> Verdict {
+    let mut verdict = verdict;
+    if let Some(why) = empty_goal(r, grid) {
         // first: no epsilon and no sample count can help a goal that holds no cell; what the
         // bias does besides is said after it
         // the old verdict's reason stays when it says something of its own (every post leaves
@@ -843,108 +979,68 @@ pub fn plan(
             suggestions,
         };
     }
-    let samples_per_pair = match &cover_plan {
+    verdict
+}
+
+/// Samples per pair: the cover grid's points, none for a sample-free bound, the PAC count, or the
+/// scenario count (twice for the pairwise bound, which draws pairs).
+fn samples_per_pair(
+    g: &ddabs_common::config::GrowthSection,
+    cover: Option<&CoverPlan>,
+    sp: &ddabs_common::scenario::SamplePlan,
+    pairwise: bool,
+) -> u64 {
+    let gb = g.growth_bound;
+    match cover {
         Some(c) => c.points_per_pair,
         None if gb.sample_free() => 0,
         None if gb == GrowthBoundKind::Pac => pac_samples(g.epsilon, sp.beta_program, sp.q),
         None if pairwise => 2 * sp.samples_per_pair,
         None => sp.samples_per_pair,
-    };
-    check_memory(r, host, &level_grids, n_u)?;
-    check_samples(r, samples_per_pair, w_bar.len())?;
-    let pairs = (n_x * n_u) as u64;
-    // finer levels: one nominal successor per pair (pairwise), at most a re-solve of every pair
-    // (cover)
-    let finer: u64 = level_grids[1..]
-        .iter()
-        .map(|lg| (lg.len() * n_u) as u64 * if pairwise { 1 } else { samples_per_pair + 1 })
-        .sum();
-    let simulations = pairs * (samples_per_pair + 1) + lip_sims + finer;
-    let refinement =
-        refining.then(|| refinement_plan(levels, pairwise, &level_grids, &finest_radius, &radius));
-    if pairwise {
-        warnings.push(format!(
-            "refinement reuses the pairwise bound: two draws may differ by the whole disturbance range, so a valid \
-             theta_2 is at least the spread of the successors over cell x W (gamma_e = {:?})",
-            biases.iter().map(|b| b.gamma).collect::<Vec<_>>()
-        ));
     }
-    let recording_bytes = recording_bytes(pairs, n, samples_per_pair, lip_sims);
-    let plan = Plan {
-        simulator: info.name.clone(),
-        n,
-        n_x,
-        n_u,
-        cells_per_dim: r.state_grid.n.clone(),
-        grid: format!("{:?}", r.state_grid.convention).to_lowercase(),
-        grid_tiles_exactly: r.state_grid.tiles_exactly(),
-        cell_radius: radius.clone(),
-        inputs: inputs.clone(),
-        w_bar: w_bar.clone(),
-        disturbance: if !r.w_bar.is_empty() {
-            "given".to_string()
-        } else if w_bar.is_empty() {
-            "none".to_string()
+}
+
+/// The simulations of the sampling on every level (the estimation's not included): each pair's
+/// samples and nominal point on the starting grid; on finer levels one nominal successor per pair
+/// (pairwise), at most a re-solve of every pair (cover).
+fn simulations(
+    level_grids: &[ddabs_common::grid::Grid],
+    n_u: usize,
+    samples_per_pair: u64,
+    pairwise: bool,
+) -> u64 {
+    let per_pair = |level: usize| {
+        if level > 0 && pairwise {
+            1
         } else {
-            HELD_AT_ZERO.to_string()
-        },
-        tau: info.tau,
-        seed,
-        guarantee: g.guarantee,
-        growth_bound: gb,
-        bias: g.bias,
-        cover: cover_plan.clone(),
-        refinement,
-        bound_form: g.bound_form,
-        sample_bound: g.sample_bound,
-        objective: g.objective,
-        radius: g.radius,
-        q: if cover_mode { 0 } else { sp.q },
-        beta_program: if cover_mode { 0.0 } else { sp.beta_program },
-        samples_per_pair,
-        epsilon: g.epsilon,
-        beta: g.beta,
-        gamma: (0..n_u)
-            .map(|u| biases.get(u).map(|b| b.gamma).unwrap_or(0.0))
-            .collect(),
-        gamma_closed_form: (0..n_u)
-            .map(|u| biases.get(u).map(|b| b.gamma_closed_form).unwrap_or(0.0))
-            .collect(),
-        gamma_inverse,
-        lipschitz: lipschitz.clone(),
-        lipschitz_source: source,
-        lipschitz_fit: fits,
-        lipschitz_delta: delta,
-        theta_max: r.theta_max.clone(),
-        simulations,
-        lipschitz_simulations: lip_sims,
-        recording_bytes,
-        confidence: String::new(),
-        warnings,
-        diagnostics,
-        verdict,
+            samples_per_pair + 1
+        }
     };
-    let mut plan = plan;
-    plan.confidence = plan.confidence_text();
-    let cover_grid = cover_plan
-        .as_ref()
-        .map(|c| CoverGrid::new(c.counts.clone(), &half_widths(&radius, &w_bar)));
-    let params = SamplingParams {
-        seed,
-        grid: r.state_grid.clone(),
-        inputs,
-        w_bar,
-        samples: samples_per_pair,
-        growth,
-        cover: cover_grid,
-        pairwise,
-    };
-    Ok(Prepared {
-        plan,
-        params,
-        model,
-        lipschitz_seconds,
-    })
+    level_grids
+        .iter()
+        .enumerate()
+        .map(|(l, lg)| (lg.len() * n_u) as u64 * per_pair(l))
+        .sum()
+}
+
+/// What the pairwise bound's θ₂ must cover, said with the biases.
+fn pairwise_warning(biases: &[Bias]) -> String {
+    format!(
+        "refinement reuses the pairwise bound: two draws may differ by the whole disturbance range, so a valid \
+         theta_2 is at least the spread of the successors over cell x W (gamma_e = {:?})",
+        biases.iter().map(|b| b.gamma).collect::<Vec<_>>()
+    )
+}
+
+/// `plan.disturbance`: given, none, or held at zero (the model has one, the configuration none).
+fn disturbance_words(r: &Resolved, w_bar: &[f64]) -> String {
+    if !r.w_bar.is_empty() {
+        "given".to_string()
+    } else if w_bar.is_empty() {
+        "none".to_string()
+    } else {
+        HELD_AT_ZERO.to_string()
+    }
 }
 
 /// Half-widths of `cell × W`.
@@ -1102,6 +1198,11 @@ fn sci(v: &[f64]) -> String {
     )
 }
 
+/// A raise of an estimated L by at most this share of L is floating-point rounding of the same
+/// maximum (the estimate and the sampled slope are computed in different orders): it is still made,
+/// and `summary.json` has the exact figures, but no warning is given.
+pub const ROUNDING_RAISE: f64 = 1e-6;
+
 /// A raise of an estimated M for one input, as the bounds stage found it necessary.
 pub struct MRaise<'a> {
     /// The input.
@@ -1123,7 +1224,7 @@ pub struct MRaise<'a> {
 impl Plan {
     /// The plan's next revision after the data showed a slope above the estimated L of input
     /// `u`: L raised to `slope` and γ to what it gives ([`bias_for`]), the diagnosis's γ with it,
-    /// a warning unless the raise is only rounding ([`crate::bounds::ROUNDING_RAISE`]). Returns
+    /// a warning unless the raise is only rounding ([`ROUNDING_RAISE`]). Returns
     /// the revision and the new bias. The confidence statement is restated by [`Plan::restated`].
     pub fn with_raised_l(
         mut self,
@@ -1137,7 +1238,7 @@ impl Plan {
         let old_gamma = self.gamma[u];
         let bias = bias_for(g, pairwise, slope, cell_radius, w_bar);
         let rel = (slope - self.lipschitz[u]) / self.lipschitz[u].abs().max(f64::MIN_POSITIVE);
-        if rel > crate::bounds::ROUNDING_RAISE {
+        if rel > ROUNDING_RAISE {
             self.warnings.push(format!(
                 "input {u}: a sampled slope {slope} exceeded the estimated L {} by {:.3e} ({rel:.2e} of L); L was \
                  raised to it and gamma from {old_gamma} to {}",

@@ -192,50 +192,24 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
         *pair_status.entry(s.name().to_string()).or_default() += 1;
     }
     let valid_pairs = abs.valid_pairs();
-    let initial_in_target = spec
-        .initial
-        .as_ref()
-        .and_then(|x0| grid.cell_of(x0))
-        .is_some_and(|c| target_set[c]);
-    let initial_outside = spec
-        .initial
-        .as_ref()
-        .is_some_and(|x0| grid.cell_of(x0).is_none());
-    let result = match (winning_cells, initial_state_winning) {
-        _ if skip => format!(
+    let outcome = Outcome {
+        spec,
+        grid,
+        target_set: &target_set,
+        winning_cells,
+        winning_outside,
+        initial_state_winning,
+    };
+    let mut result = if skip {
+        format!(
             "No controller can come out, so nothing was sampled (--force samples anyway): {}.",
             plan.verdict.reason
-        ),
-        _ if hopeless.is_some() => format!(
-            "No controller from outside the target at any refinement level: {}.",
-            hopeless.as_deref().unwrap_or_default()
-        ),
-        (0, _) => "No controller: no cell wins on this abstraction. This is an honest result, not a failure: \
-                   either the growth bounds that hold under the stated guarantee are too wide for the specification \
-                   on this grid (a finer grid, the covering guarantee or a smaller epsilon may then win), or no \
-                   controller can meet the specification from any cell, which no grid changes (the plan's verdict \
-                   and `summary.json` `diagnostics` say which widths the posts have)."
-            .to_string(),
-        (w, Some(true)) if initial_in_target && winning_outside == 0 => format!(
-            "No controller outside the target: only the {w} target cells win (the specification already holds \
-             there), the initial state's among them."
-        ),
-        (w, Some(true)) if initial_in_target => format!(
-            "A controller wins from {w} cells ({winning_outside} outside the target); the initial state lies in the \
-             target already."
-        ),
-        (w, Some(true)) => format!("A controller wins from {w} cells, the initial state's cell among them."),
-        (w, Some(false)) if initial_outside => format!(
-            "A controller wins from {w} cells, but the initial state {:?} lies outside the state space X (no cell of \
-             the grid holds it): no guarantee from there.",
-            spec.initial.as_deref().unwrap_or_default()
-        ),
-        (w, Some(false)) => format!(
-            "A controller wins from {w} cells, but not from the initial state's cell: no guarantee from there."
-        ),
-        (w, None) => format!("A controller wins from {w} cells."),
+        )
+    } else if let Some(h) = &hopeless {
+        format!("No controller from outside the target at any refinement level: {h}.")
+    } else {
+        outcome.words()
     };
-    let mut result = result;
     if !network.plaintext_off_loopback.is_empty() {
         result = format!("{result}\nWarning: {}.", network.note);
     }
@@ -266,25 +240,7 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
         resumed,
         network,
         caveats,
-        post_cells_median: (0..n_u)
-            .map(|u| {
-                (0..n)
-                    .map(|k| {
-                        let mut w: Vec<u32> = (0..n_x)
-                            .map(|c| c * n_u + u)
-                            .filter(|&p| abs.valid(p))
-                            .map(|p| {
-                                let (lo, hi) = abs.post(p);
-                                hi[k] - lo[k] + 1
-                            })
-                            .collect();
-                        w.sort_unstable();
-                        w.get(w.len() / 2).copied()
-                    })
-                    .collect::<Option<Vec<u32>>>()
-                    .unwrap_or_default()
-            })
-            .collect(),
+        post_cells_median: post_cells_median(&abs, n, n_x, n_u),
         transitions: abs.transitions(),
         cells,
         seconds,
@@ -303,6 +259,83 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
         summary,
         grid: final_grid,
     }
+}
+
+/// What the game gave, for the result in words.
+struct Outcome<'a> {
+    spec: &'a ddabs_common::config::Spec,
+    grid: &'a ddabs_common::grid::Grid,
+    target_set: &'a [bool],
+    winning_cells: usize,
+    winning_outside: usize,
+    initial_state_winning: Option<bool>,
+}
+
+impl Outcome<'_> {
+    /// The result in words (`summary.json` `result`), "No controller" said as an honest result.
+    fn words(&self) -> String {
+        let (spec, grid) = (self.spec, self.grid);
+        let winning_outside = self.winning_outside;
+        let initial_in_target = spec
+            .initial
+            .as_ref()
+            .and_then(|x0| grid.cell_of(x0))
+            .is_some_and(|c| self.target_set[c]);
+        let initial_outside = spec
+            .initial
+            .as_ref()
+            .is_some_and(|x0| grid.cell_of(x0).is_none());
+        match (self.winning_cells, self.initial_state_winning) {
+            (0, _) => "No controller: no cell wins on this abstraction. This is an honest result, not a failure: \
+                       either the growth bounds that hold under the stated guarantee are too wide for the specification \
+                       on this grid (a finer grid, the covering guarantee or a smaller epsilon may then win), or no \
+                       controller can meet the specification from any cell, which no grid changes (the plan's verdict \
+                       and `summary.json` `diagnostics` say which widths the posts have)."
+                .to_string(),
+            (w, Some(true)) if initial_in_target && winning_outside == 0 => format!(
+                "No controller outside the target: only the {w} target cells win (the specification already holds \
+                 there), the initial state's among them."
+            ),
+            (w, Some(true)) if initial_in_target => format!(
+                "A controller wins from {w} cells ({winning_outside} outside the target); the initial state lies in the \
+                 target already."
+            ),
+            (w, Some(true)) => format!("A controller wins from {w} cells, the initial state's cell among them."),
+            (w, Some(false)) if initial_outside => format!(
+                "A controller wins from {w} cells, but the initial state {:?} lies outside the state space X (no cell of \
+                 the grid holds it): no guarantee from there.",
+                spec.initial.as_deref().unwrap_or_default()
+            ),
+            (w, Some(false)) => format!(
+                "A controller wins from {w} cells, but not from the initial state's cell: no guarantee from there."
+            ),
+            (w, None) => format!("A controller wins from {w} cells."),
+        }
+    }
+}
+
+/// Per input and coordinate, the median width of the valid posts in cells (`summary.json`
+/// `post_cells_median`; empty for an input without a valid post).
+fn post_cells_median(abs: &Abstraction, n: usize, n_x: usize, n_u: usize) -> Vec<Vec<u32>> {
+    (0..n_u)
+        .map(|u| {
+            (0..n)
+                .map(|k| {
+                    let mut w: Vec<u32> = (0..n_x)
+                        .map(|c| c * n_u + u)
+                        .filter(|&p| abs.valid(p))
+                        .map(|p| {
+                            let (lo, hi) = abs.post(p);
+                            hi[k] - lo[k] + 1
+                        })
+                        .collect();
+                    w.sort_unstable();
+                    w.get(w.len() / 2).copied()
+                })
+                .collect::<Option<Vec<u32>>>()
+                .unwrap_or_default()
+        })
+        .collect()
 }
 
 /// Writes a run's outputs into `dir`: `summary.json`, `controller.scs` (not for an LTL

@@ -345,15 +345,7 @@ const MAX_FN_LINES: usize = 150;
 
 /// Functions allowed to be longer, each with its reason (file relative to the workspace, name).
 const LONG_FUNCTIONS: &[(&str, &str, &str)] = &[
-    ("method/src/plan.rs", "plan", "not split yet: the plan's steps in order"),
-    ("method/src/report.rs", "report", "not split yet: the summary's fields in order"),
-    ("sim-adapters/src/fmu/mod.rs", "run_sample", "not split yet: one sample's FMI calls in the order the standard prescribes"),
-    ("coordinator/src/bus/embedded.rs", "run_on_bus", "not split yet: the roles of a bus run assembled in order"),
-    ("coordinator/src/bus/scheduler.rs", "start", "not split yet: the coordinator's queryables declared in order"),
     ("coordinator/src/compile/fmu.rs", "wrapper", "one C source file written as a single format string: splitting it splits the C text, not the logic"),
-    ("coordinator/src/tools/falsify.rs", "closed_loops", "not split yet: the closed-loop trials"),
-    ("coordinator/src/tools/plot.rs", "draw", "not split yet: one figure's layers in drawing order"),
-    ("coordinator/src/tools/simulate.rs", "simulate", "not split yet: one closed loop's steps"),
 ];
 
 /// Every function (free, in an impl or a trait, nested too) of `path` outside `#[cfg(test)]`

@@ -279,6 +279,159 @@ fn run_id() -> String {
     )
 }
 
+/// What starting the embedded roles of a bus run needs.
+struct Nodes<'a> {
+    rt: &'a tokio::runtime::Runtime,
+    session: &'a zenoh::Session,
+    bus_opts: &'a BusOptions,
+    standalone: bool,
+    endpoint: &'a [String],
+    run: &'a str,
+    stop: &'a watch::Receiver<bool>,
+    recorded: Option<Arc<ddabs_worker::node::RecordedSamples>>,
+}
+
+impl Nodes<'_> {
+    /// Starts what the bus lacks: a simulator of a built-in model (unless the workers call it
+    /// in-process or a recording stands in for it) and the embedded workers; for a model that is
+    /// not built in, says where a simulator must connect. Returns their tasks.
+    fn start(
+        &self,
+        r: &Resolved,
+        opts: &RunOptions,
+        emb: &Embedded,
+    ) -> Result<Vec<tokio::task::JoinHandle<()>>> {
+        let mut handles = Vec::new();
+        let model = r.config.system.simulator.clone();
+        let (have_workers, have_sims) = self.rt.block_on(async {
+            (
+                live(self.session, &format!("{}/live/worker/**", keys::ROOT)).await,
+                live(self.session, &format!("{}/live/sim/{model}/**", keys::ROOT)).await,
+            )
+        });
+        let node_opts = BusOptions {
+            listen: Vec::new(),
+            connect: self.endpoint.to_vec(),
+            connect_timeout: self.bus_opts.connect_timeout,
+            config_file: if self.standalone {
+                None
+            } else {
+                self.bus_opts.config_file.clone()
+            },
+            insecure_tcp: self.bus_opts.insecure_tcp,
+        };
+        let builtin = BUILTIN.contains(&model.as_str());
+        // the embedded simulator and in-process simulators serve whatever τ and options a run
+        // asks for (each request names them), like `ddabs sim MODEL`
+        let catalogue = if builtin {
+            Some(Arc::new(ddabs_sim_adapters::node::Catalogue::builtin(
+                &model, None, None,
+            )?))
+        } else {
+            None
+        };
+        let cores = std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(2);
+        if self.recorded.is_some() {
+            tracing::info!("samples come from the recording; no simulator is started");
+        } else if have_sims == 0 && builtin && !emb.local_sim {
+            let sess = self.rt.block_on(bus::open(&node_opts))?;
+            let mut stop = self.stop.clone();
+            let cat = catalogue.clone().expect("built-in");
+            let threads = emb.threads.unwrap_or(cores);
+            handles.push(self.rt.spawn(async move {
+                let _ = ddabs_sim_adapters::node::serve(sess, cat, Some(threads), async move {
+                    let _ = stop.wait_for(|s| *s).await;
+                })
+                .await;
+            }));
+        } else if have_sims == 0 && !builtin {
+            // the endpoint may be a free port picked for this run: say where, and what to start
+            let ep = self
+                .endpoint
+                .iter()
+                .find(|e| e.starts_with("tcp/") || e.starts_with("tls/") || e.starts_with("quic/"))
+                .cloned()
+                .unwrap_or_else(|| self.endpoint.join(", "));
+            let ep = ep.replace("0.0.0.0", "127.0.0.1");
+            tracing::warn!(
+                "waiting for a simulator of model `{model}`: start one that connects to {ep}, e.g. \
+                 `ddabs sim fmu MODEL.fmu --map MAP.toml --connect {ep}` (a map whose `model` is \
+                 \"{model}\") or a Python simulator with `ddabs_sim.serve(step, model=\"{model}\", ..., \
+                 connect=\"{ep}\")`; give `--listen tcp/HOST:PORT` to choose the endpoint"
+            );
+        }
+        if have_workers == 0 || self.recorded.is_some() {
+            let k = emb.workers.max(1);
+            let threads = emb.threads.unwrap_or((cores / k).max(1));
+            let local = if emb.local_sim { catalogue } else { None };
+            for _ in 0..k {
+                let sess = self.rt.block_on(bus::open(&node_opts))?;
+                let mut stop = self.stop.clone();
+                let wo = WorkerOptions {
+                    threads,
+                    slots: 4,
+                    local_sim: local.clone(),
+                    max_tasks: None,
+                    samples_from: self.recorded.clone(),
+                    runs: Some(vec![self.run.to_string()]),
+                    fault: None,
+                    connect_timeout: self.bus_opts.connect_timeout,
+                    endpoint: self.endpoint.join(", "),
+                    identity: None,
+                    // nothing is recorded without a spec; the folder is then never made
+                    record: RecordTarget::Exact(
+                        opts.record
+                            .as_ref()
+                            .map(|r| r.dir.clone())
+                            .unwrap_or_default()
+                            .into(),
+                    ),
+                };
+                handles.push(self.rt.spawn(async move {
+                    let _ = run_worker(sess, wo, async move {
+                        let _ = stop.wait_for(|s| *s).await;
+                    })
+                    .await;
+                }));
+            }
+        }
+        Ok(handles)
+    }
+}
+
+/// Brings the recording files of the workers that recorded elsewhere into `dir`, saying which it
+/// cannot reach and how to fetch them later.
+fn gather_recording(
+    rt: &tokio::runtime::Runtime,
+    session: &zenoh::Session,
+    run: &str,
+    workers: &std::collections::BTreeMap<String, u64>,
+    dir: &std::path::Path,
+) {
+    match rt.block_on(super::gather::gather(session, run, workers, dir, true)) {
+        Ok(g) => {
+            if !g.fetched.is_empty() {
+                tracing::info!(
+                    files = g.fetched.len(),
+                    "recording files of the workers brought into {}",
+                    dir.display()
+                );
+            }
+            for (w, why) in &g.missing {
+                tracing::warn!(
+                    "the recording files of worker {w} are not in {}: {why}; `ddabs recording gather --connect \
+                     ENDPOINT {run} {}` fetches them while the worker runs",
+                    dir.display(),
+                    dir.display()
+                );
+            }
+        }
+        Err(e) => tracing::warn!("gathering the workers' recording files: {e:#}"),
+    }
+}
+
 async fn live(session: &zenoh::Session, key: &str) -> usize {
     let Ok(r) = session
         .liveliness()
@@ -330,100 +483,17 @@ pub fn run_on_bus(
         None => None,
     };
     if emb.start_nodes {
-        let model = r.config.system.simulator.clone();
-        let (have_workers, have_sims) = rt.block_on(async {
-            (
-                live(&session, &format!("{}/live/worker/**", keys::ROOT)).await,
-                live(&session, &format!("{}/live/sim/{model}/**", keys::ROOT)).await,
-            )
-        });
-        let node_opts = BusOptions {
-            listen: Vec::new(),
-            connect: endpoint.clone(),
-            connect_timeout: bus_opts.connect_timeout,
-            config_file: if standalone {
-                None
-            } else {
-                bus_opts.config_file.clone()
-            },
-            insecure_tcp: bus_opts.insecure_tcp,
+        let nodes = Nodes {
+            rt: &rt,
+            session: &session,
+            bus_opts: &bus_opts,
+            standalone,
+            endpoint: &endpoint,
+            run: &run,
+            stop: &stop_rx,
+            recorded,
         };
-        let builtin = BUILTIN.contains(&model.as_str());
-        // the embedded simulator and in-process simulators serve whatever τ and options a run
-        // asks for (each request names them), like `ddabs sim MODEL`
-        let catalogue = if builtin {
-            Some(Arc::new(ddabs_sim_adapters::node::Catalogue::builtin(
-                &model, None, None,
-            )?))
-        } else {
-            None
-        };
-        let cores = std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(2);
-        if recorded.is_some() {
-            tracing::info!("samples come from the recording; no simulator is started");
-        } else if have_sims == 0 && builtin && !emb.local_sim {
-            let sess = rt.block_on(bus::open(&node_opts))?;
-            let mut stop = stop_rx.clone();
-            let cat = catalogue.clone().expect("built-in");
-            let threads = emb.threads.unwrap_or(cores);
-            handles.push(rt.spawn(async move {
-                let _ = ddabs_sim_adapters::node::serve(sess, cat, Some(threads), async move {
-                    let _ = stop.wait_for(|s| *s).await;
-                })
-                .await;
-            }));
-        } else if have_sims == 0 && !builtin {
-            // the endpoint may be a free port picked for this run: say where, and what to start
-            let ep = endpoint
-                .iter()
-                .find(|e| e.starts_with("tcp/") || e.starts_with("tls/") || e.starts_with("quic/"))
-                .cloned()
-                .unwrap_or_else(|| endpoint.join(", "));
-            let ep = ep.replace("0.0.0.0", "127.0.0.1");
-            tracing::warn!(
-                "waiting for a simulator of model `{model}`: start one that connects to {ep}, e.g. \
-                 `ddabs sim fmu MODEL.fmu --map MAP.toml --connect {ep}` (a map whose `model` is \
-                 \"{model}\") or a Python simulator with `ddabs_sim.serve(step, model=\"{model}\", ..., \
-                 connect=\"{ep}\")`; give `--listen tcp/HOST:PORT` to choose the endpoint"
-            );
-        }
-        if have_workers == 0 || recorded.is_some() {
-            let k = emb.workers.max(1);
-            let threads = emb.threads.unwrap_or((cores / k).max(1));
-            let local = if emb.local_sim { catalogue } else { None };
-            for _ in 0..k {
-                let sess = rt.block_on(bus::open(&node_opts))?;
-                let mut stop = stop_rx.clone();
-                let wo = WorkerOptions {
-                    threads,
-                    slots: 4,
-                    local_sim: local.clone(),
-                    max_tasks: None,
-                    samples_from: recorded.clone(),
-                    runs: Some(vec![run.clone()]),
-                    fault: None,
-                    connect_timeout: bus_opts.connect_timeout,
-                    endpoint: endpoint.join(", "),
-                    identity: None,
-                    // nothing is recorded without a spec; the folder is then never made
-                    record: RecordTarget::Exact(
-                        opts.record
-                            .as_ref()
-                            .map(|r| r.dir.clone())
-                            .unwrap_or_default()
-                            .into(),
-                    ),
-                };
-                handles.push(rt.spawn(async move {
-                    let _ = run_worker(sess, wo, async move {
-                        let _ = stop.wait_for(|s| *s).await;
-                    })
-                    .await;
-                }));
-            }
-        }
+        handles = nodes.start(r, opts, &emb)?;
     }
     let mut coord = rt.block_on(BusCoordinator::start(session, run, DEFAULT_LEASE))?;
     coord.connect_timeout = bus_opts.connect_timeout;
@@ -470,33 +540,13 @@ pub fn run_on_bus(
     });
     // every sample in one place: the files of the workers that recorded elsewhere
     if let (Ok(o), Some(spec)) = (&out, &opts.record) {
-        let dir = std::path::Path::new(&spec.dir);
-        match rt.block_on(super::gather::gather(
+        gather_recording(
+            &rt,
             &session,
             &run,
             &o.summary.workers,
-            dir,
-            true,
-        )) {
-            Ok(g) => {
-                if !g.fetched.is_empty() {
-                    tracing::info!(
-                        files = g.fetched.len(),
-                        "recording files of the workers brought into {}",
-                        dir.display()
-                    );
-                }
-                for (w, why) in &g.missing {
-                    tracing::warn!(
-                        "the recording files of worker {w} are not in {}: {why}; `ddabs recording gather --connect \
-                         ENDPOINT {run} {}` fetches them while the worker runs",
-                        dir.display(),
-                        dir.display()
-                    );
-                }
-            }
-            Err(e) => tracing::warn!("gathering the workers' recording files: {e:#}"),
-        }
+            std::path::Path::new(&spec.dir),
+        );
     }
     drop(rt);
     let out = out?;

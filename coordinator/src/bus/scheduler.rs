@@ -475,6 +475,211 @@ pub struct BusCoordinator {
     pub endpoint: String,
 }
 
+/// A queryable's queries.
+type Queries = zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>;
+/// A liveliness subscriber's samples.
+type Samples =
+    zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+
+/// Keeps the set of live simulators (a dispute needs a third one when two disagree).
+async fn watch_sims(st: Arc<Mutex<State>>, sims: Samples) {
+    // simulators alive (a dispute needs a third one when two simulators disagree)
+    let prefix = format!("{}/live/sim", keys::ROOT);
+    while let Ok(s) = sims.recv_async().await {
+        let ch = bus::key_chunks(s.key_expr().as_str(), &prefix);
+        let Some(id) = ch.get(1).map(|s| s.to_string()) else {
+            continue;
+        };
+        let mut g = lock(&st);
+        if s.kind() == zenoh::sample::SampleKind::Put {
+            if g.live_sims.len() < 4096 {
+                g.live_sims.insert(id);
+            }
+        } else {
+            g.live_sims.remove(&id);
+        }
+    }
+}
+
+/// Answers work requests: a lease of a task to the identity that asks, or "wait".
+async fn serve_work(st: Arc<Mutex<State>>, work: Queries, lease: Duration) {
+    while let Ok(q) = work.recv_async().await {
+        let bytes = q
+            .payload()
+            .map(|p| p.to_bytes().into_owned())
+            .unwrap_or_default();
+        let identity = identity_of(q.key_expr().as_str());
+        let reply = match protocol::decode::<WorkRequest>(&bytes, "coordinator", "worker") {
+            Ok(req) if keys::valid_chunk(&req.worker) => {
+                hand_out_as(&st, identity, &req.worker, lease)
+            }
+            Ok(req) => {
+                lock(&st).warn("work", identity, || {
+                    format!(
+                        "work request refused: worker id {:?} is not a key chunk",
+                        req.worker
+                    )
+                });
+                WorkReply::Wait(1000)
+            }
+            Err(e) => {
+                lock(&st).warn("work", identity, || format!("work request refused: {e}"));
+                WorkReply::Wait(1000)
+            }
+        };
+        let _ = q
+            .reply(q.key_expr().clone(), protocol::encode(&reply))
+            .await;
+    }
+}
+
+/// Takes results: decoded, accepted and made durable several at a time (one result's
+/// `fdatasync` does not hold up the next one's decoding, and results written together share a
+/// sync), at most [`RESULT_HANDLERS`] at once; `Accepted` only once the journal is on disk.
+async fn serve_results(
+    st: Arc<Mutex<State>>,
+    result: Queries,
+    tx: mpsc::UnboundedSender<(usize, TaskResult)>,
+) {
+    // results are decoded, accepted and made durable several at a time (one result's
+    // `fdatasync` does not hold up the next one's decoding, and results written together
+    // share a sync), at most RESULT_HANDLERS at once
+    let handlers = std::sync::Arc::new(tokio::sync::Semaphore::new(RESULT_HANDLERS));
+    while let Ok(q) = result.recv_async().await {
+        let Ok(permit) = handlers.clone().acquire_owned().await else {
+            break;
+        };
+        let (st, tx) = (st.clone(), tx.clone());
+        tokio::spawn(async move {
+            let _permit = permit;
+            let decoded = {
+                let (st, tx) = (st.clone(), tx.clone());
+                let q = q.clone();
+                tokio::task::spawn_blocking(move || {
+                    let bytes = q.payload().map(|p| p.to_bytes()).unwrap_or_default();
+                    let identity = identity_of(q.key_expr().as_str());
+                    match protocol::decode::<TaskResult>(&bytes, "coordinator", "worker") {
+                        Ok(res) => {
+                            let body = bytes.get(res.body_offset()..);
+                            accept_encoded(&st, identity, res, body, &tx)
+                        }
+                        Err(e) => {
+                            lock(&st).warn("result", identity, || format!("result refused: {e}"));
+                            ResultAck::Rejected(e.to_string())
+                        }
+                    }
+                })
+                .await
+            };
+            let Ok(mut ack) = decoded else {
+                return;
+            };
+            // what `accept` journaled is on disk before the worker hears `Accepted`
+            // (outside the lock: concurrent results share one fdatasync)
+            let syncer = lock(&st)
+                .journal
+                .as_ref()
+                .map(|j| (j.syncer(), j.path().display().to_string()));
+            if let (ResultAck::Accepted, Some((syncer, path))) = (&ack, syncer) {
+                let synced = match syncer {
+                    Ok(f) => tokio::task::spawn_blocking(move || f.sync_data())
+                        .await
+                        .map_err(|e| e.to_string())
+                        .and_then(|r| r.map_err(|e| e.to_string())),
+                    Err(e) => Err(format!("{e:#}")),
+                };
+                if let Err(e) = synced {
+                    let message = format!("writing the journal {path}: {e}; the run stops (no accepted result may be lost)");
+                    tracing::error!("{message}");
+                    let _ = tx.send((
+                        0,
+                        TaskResult {
+                            task: 0,
+                            lease: [0; 16],
+                            revision: 0,
+                            worker: AUDIT.to_string(),
+                            simulations: 0,
+                            sims: Vec::new(),
+                            body: ResultBody::Failed {
+                                message: message.clone(),
+                                fatal: true,
+                            },
+                        },
+                    ));
+                    ack = ResultAck::Rejected(message);
+                }
+            }
+            let _ = q.reply(q.key_expr().clone(), protocol::encode(&ack)).await;
+        });
+    }
+}
+
+/// Answers parameter requests with the encoded revision asked for.
+async fn serve_params(st: Arc<Mutex<State>>, params: Queries) {
+    while let Ok(q) = params.recv_async().await {
+        let bytes = q
+            .payload()
+            .map(|p| p.to_bytes().into_owned())
+            .unwrap_or_default();
+        let rev = protocol::decode::<protocol::ParamsRequest>(&bytes, "coordinator", "worker")
+            .ok()
+            .map(|r| r.revision);
+        let payload = rev.and_then(|r| lock(&st).params.get(&r).cloned());
+        match payload {
+            Some(p) => {
+                let _ = q.reply(q.key_expr().clone(), p).await;
+            }
+            None => {
+                let _ = q.reply_err(b"unknown parameter revision".to_vec()).await;
+            }
+        }
+    }
+}
+
+/// Keeps the live workers and their threads; a worker lost gives its leased tasks back.
+async fn watch_workers(st: Arc<Mutex<State>>, workers: Samples) {
+    let prefix = format!("{}/live/worker", keys::ROOT);
+    while let Ok(s) = workers.recv_async().await {
+        let ch = bus::key_chunks(s.key_expr().as_str(), &prefix);
+        let Some(id) = ch.first().map(|s| s.to_string()) else {
+            continue;
+        };
+        let alive = s.kind() == zenoh::sample::SampleKind::Put;
+        let mut g = lock(&st);
+        g.alive.insert(id.clone(), alive);
+        if let Some(t) = ch.get(2).and_then(|t| t.parse::<usize>().ok()) {
+            g.threads.insert(id.clone(), t);
+        }
+        if alive {
+            if let Some(v) = ch.get(1).and_then(|v| v.parse::<u32>().ok()) {
+                if v != protocol::PROTOCOL_VERSION {
+                    g.log.error(&format!("version/{id}"), || format!(
+                            "worker {id} speaks protocol version {v}, this coordinator {}; upgrade the {}",
+                            protocol::PROTOCOL_VERSION,
+                            if v < protocol::PROTOCOL_VERSION { "worker" } else { "coordinator" }
+                        ));
+                }
+            }
+            tracing::debug!(worker = id, "worker joined");
+        } else {
+            let g = &mut *g;
+            let mut lost = Vec::new();
+            if let Some(p) = g.phase.as_mut() {
+                lost = p.end_leases(&mut g.ended, |l| l.worker == id);
+                for t in lost.iter().rev() {
+                    p.pending.push_front(*t);
+                }
+            }
+            if !lost.is_empty() {
+                let n = lost.len();
+                g.log.warn(&format!("lost/{id}"), || {
+                    format!("worker {id} lost; its {n} tasks are issued again")
+                });
+            }
+        }
+    }
+}
+
 fn lock(s: &Mutex<State>) -> std::sync::MutexGuard<'_, State> {
     s.lock().unwrap_or_else(|p| p.into_inner())
 }
@@ -517,199 +722,13 @@ impl BusCoordinator {
             .history(true)
             .await
             .map_err(zerr)?;
-        let mut tasks = Vec::new();
-        {
-            // simulators alive (a dispute needs a third one when two simulators disagree)
-            let st = state.clone();
-            let prefix = format!("{}/live/sim", keys::ROOT);
-            tasks.push(tokio::spawn(async move {
-                while let Ok(s) = sims.recv_async().await {
-                    let ch = bus::key_chunks(s.key_expr().as_str(), &prefix);
-                    let Some(id) = ch.get(1).map(|s| s.to_string()) else {
-                        continue;
-                    };
-                    let mut g = lock(&st);
-                    if s.kind() == zenoh::sample::SampleKind::Put {
-                        if g.live_sims.len() < 4096 {
-                            g.live_sims.insert(id);
-                        }
-                    } else {
-                        g.live_sims.remove(&id);
-                    }
-                }
-            }));
-        }
-        {
-            let st = state.clone();
-            tasks.push(tokio::spawn(async move {
-                while let Ok(q) = work.recv_async().await {
-                    let bytes = q
-                        .payload()
-                        .map(|p| p.to_bytes().into_owned())
-                        .unwrap_or_default();
-                    let identity = identity_of(q.key_expr().as_str());
-                    let reply =
-                        match protocol::decode::<WorkRequest>(&bytes, "coordinator", "worker") {
-                            Ok(req) if keys::valid_chunk(&req.worker) => {
-                                hand_out_as(&st, identity, &req.worker, lease)
-                            }
-                            Ok(req) => {
-                                lock(&st).warn("work", identity, || {
-                                    format!(
-                                        "work request refused: worker id {:?} is not a key chunk",
-                                        req.worker
-                                    )
-                                });
-                                WorkReply::Wait(1000)
-                            }
-                            Err(e) => {
-                                lock(&st).warn("work", identity, || {
-                                    format!("work request refused: {e}")
-                                });
-                                WorkReply::Wait(1000)
-                            }
-                        };
-                    let _ = q
-                        .reply(q.key_expr().clone(), protocol::encode(&reply))
-                        .await;
-                }
-            }));
-        }
-        {
-            let st = state.clone();
-            // results are decoded, accepted and made durable several at a time (one result's
-            // `fdatasync` does not hold up the next one's decoding, and results written together
-            // share a sync), at most RESULT_HANDLERS at once
-            let handlers = std::sync::Arc::new(tokio::sync::Semaphore::new(RESULT_HANDLERS));
-            tasks.push(tokio::spawn(async move {
-                while let Ok(q) = result.recv_async().await {
-                    let Ok(permit) = handlers.clone().acquire_owned().await else {
-                        break;
-                    };
-                    let (st, tx) = (st.clone(), tx.clone());
-                    tokio::spawn(async move {
-                    let _permit = permit;
-                    let decoded = {
-                        let (st, tx) = (st.clone(), tx.clone());
-                        let q = q.clone();
-                        tokio::task::spawn_blocking(move || {
-                            let bytes = q.payload().map(|p| p.to_bytes()).unwrap_or_default();
-                            let identity = identity_of(q.key_expr().as_str());
-                            match protocol::decode::<TaskResult>(&bytes, "coordinator", "worker") {
-                                Ok(res) => {
-                                    let body = bytes.get(res.body_offset()..);
-                                    accept_encoded(&st, identity, res, body, &tx)
-                                }
-                                Err(e) => {
-                                    lock(&st).warn("result", identity, || format!("result refused: {e}"));
-                                    ResultAck::Rejected(e.to_string())
-                                }
-                            }
-                        })
-                        .await
-                    };
-                    let Ok(mut ack) = decoded else {
-                        return;
-                    };
-                    // what `accept` journaled is on disk before the worker hears `Accepted`
-                    // (outside the lock: concurrent results share one fdatasync)
-                    let syncer = lock(&st).journal.as_ref().map(|j| (j.syncer(), j.path().display().to_string()));
-                    if let (ResultAck::Accepted, Some((syncer, path))) = (&ack, syncer) {
-                        let synced = match syncer {
-                            Ok(f) => tokio::task::spawn_blocking(move || f.sync_data())
-                                .await
-                                .map_err(|e| e.to_string())
-                                .and_then(|r| r.map_err(|e| e.to_string())),
-                            Err(e) => Err(format!("{e:#}")),
-                        };
-                        if let Err(e) = synced {
-                            let message = format!("writing the journal {path}: {e}; the run stops (no accepted result may be lost)");
-                            tracing::error!("{message}");
-                            let _ = tx.send((0, TaskResult {
-                                task: 0,
-                                lease: [0; 16],
-                                revision: 0,
-                                worker: AUDIT.to_string(),
-                                simulations: 0,
-                                sims: Vec::new(),
-                                body: ResultBody::Failed { message: message.clone(), fatal: true },
-                            }));
-                            ack = ResultAck::Rejected(message);
-                        }
-                    }
-                    let _ = q.reply(q.key_expr().clone(), protocol::encode(&ack)).await;
-                    });
-                }
-            }));
-        }
-        {
-            let st = state.clone();
-            tasks.push(tokio::spawn(async move {
-                while let Ok(q) = params.recv_async().await {
-                    let bytes = q
-                        .payload()
-                        .map(|p| p.to_bytes().into_owned())
-                        .unwrap_or_default();
-                    let rev = protocol::decode::<protocol::ParamsRequest>(
-                        &bytes,
-                        "coordinator",
-                        "worker",
-                    )
-                    .ok()
-                    .map(|r| r.revision);
-                    let payload = rev.and_then(|r| lock(&st).params.get(&r).cloned());
-                    match payload {
-                        Some(p) => {
-                            let _ = q.reply(q.key_expr().clone(), p).await;
-                        }
-                        None => {
-                            let _ = q.reply_err(b"unknown parameter revision".to_vec()).await;
-                        }
-                    }
-                }
-            }));
-        }
-        {
-            let st = state.clone();
-            let prefix = format!("{}/live/worker", keys::ROOT);
-            tasks.push(tokio::spawn(async move {
-                while let Ok(s) = workers.recv_async().await {
-                    let ch = bus::key_chunks(s.key_expr().as_str(), &prefix);
-                    let Some(id) = ch.first().map(|s| s.to_string()) else { continue };
-                    let alive = s.kind() == zenoh::sample::SampleKind::Put;
-                    let mut g = lock(&st);
-                    g.alive.insert(id.clone(), alive);
-                    if let Some(t) = ch.get(2).and_then(|t| t.parse::<usize>().ok()) {
-                        g.threads.insert(id.clone(), t);
-                    }
-                    if alive {
-                        if let Some(v) = ch.get(1).and_then(|v| v.parse::<u32>().ok()) {
-                            if v != protocol::PROTOCOL_VERSION {
-                                g.log.error(&format!("version/{id}"), || format!(
-                                    "worker {id} speaks protocol version {v}, this coordinator {}; upgrade the {}",
-                                    protocol::PROTOCOL_VERSION,
-                                    if v < protocol::PROTOCOL_VERSION { "worker" } else { "coordinator" }
-                                ));
-                            }
-                        }
-                        tracing::debug!(worker = id, "worker joined");
-                    } else {
-                        let g = &mut *g;
-                        let mut lost = Vec::new();
-                        if let Some(p) = g.phase.as_mut() {
-                            lost = p.end_leases(&mut g.ended, |l| l.worker == id);
-                            for t in lost.iter().rev() {
-                                p.pending.push_front(*t);
-                            }
-                        }
-                        if !lost.is_empty() {
-                            let n = lost.len();
-                            g.log.warn(&format!("lost/{id}"), || format!("worker {id} lost; its {n} tasks are issued again"));
-                        }
-                    }
-                }
-            }));
-        }
+        let tasks = vec![
+            tokio::spawn(watch_sims(state.clone(), sims)),
+            tokio::spawn(serve_work(state.clone(), work, lease)),
+            tokio::spawn(serve_results(state.clone(), result, tx.clone())),
+            tokio::spawn(serve_params(state.clone(), params)),
+            tokio::spawn(watch_workers(state.clone(), workers)),
+        ];
         let token = session
             .liveliness()
             .declare_token(keys::live_coordinator(&run))

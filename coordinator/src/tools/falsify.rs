@@ -173,57 +173,12 @@ fn closed_loops(
     seed: u64,
 ) -> Result<Report> {
     let g = &f.state_grid;
-    let n = g.dim();
-    let n_u = f.abstraction.n_u;
     let kind = r.spec.kind;
-    let target = ddabs_common::synthesis::Classified::new(r, g).target_set();
-    let objective = match kind {
-        SpecKind::Safety => format!("stay in the safe set for {steps} steps"),
-        SpecKind::ReachAvoid => "reach the target without meeting an obstacle".to_string(),
-        SpecKind::ReachAndStay => {
-            format!("reach the target and stay in it, horizon {steps} steps")
-        }
-        SpecKind::Recurrence => "visit every target again and again".to_string(),
-        SpecKind::Ltl => format!(
-            "the LTL formula {:?}",
-            r.spec.ltl.as_ref().map_or("", |l| l.formula.as_str())
-        ),
-    };
+    let mut rep = Report::empty(kind, objective_words(r, steps));
     // reach-avoid trials start outside the target (inside it the specification already holds)
     let start_cells: Vec<usize> = (0..g.len())
         .filter(|&c| f.game.winning[c] && !f.target[c])
         .collect();
-    let mut rep = Report {
-        kind,
-        objective,
-        trials: 0,
-        steps: 0,
-        reached: 0,
-        met_at_accepting: 0,
-        rounds: 0,
-        in_target_at_end: 0,
-        stayed_safe: 0,
-        skipped: None,
-        violations: Vec::new(),
-        pairs_checked: 0,
-        fresh_samples: 0,
-        max_violation_share: 0.0,
-        mean_violation_share: 0.0,
-        rows_above_epsilon: 0,
-        non_finite_successors: 0,
-        rows_refuting: 0,
-        epsilon: None,
-    };
-    let ltl = r.spec.ltl.as_ref();
-    // a recurrence game with several targets: one mode per target, advanced after a step from
-    // the mode's `advance` cells; a round is complete when the mode comes back to 0
-    let modes = f.game.controller.allowed.len();
-    let recurrence = ltl.is_none() && modes > 1;
-    // LTL: a state's letter is its membership in the labels' sets; the automaton's state picks
-    // the controller's mode; met = an accept-all automaton state reached, broken = rejected
-    let letter = |x: &[f64]| ltl.map_or(0, |l| l.letter(x));
-    let done = ltl.map(|l| l.dfa.accepts_all()).unwrap_or_default();
-    let rejecting = ltl.map(|l| l.dfa.rejecting()).unwrap_or_default();
     if start_cells.is_empty() {
         rep.skipped = Some(if f.game.winning.iter().any(|&w| w) {
             "only target cells win, where the specification already holds: nothing to check".into()
@@ -232,104 +187,23 @@ fn closed_loops(
         });
         return Ok(rep);
     }
+    let ltl = r.spec.ltl.as_ref();
+    let loops = Loops {
+        f,
+        sim,
+        w_bar,
+        steps,
+        seed,
+        kind,
+        target: ddabs_common::synthesis::Classified::new(r, g).target_set(),
+        start_cells,
+        ltl,
+        done: ltl.map(|l| l.dfa.accepts_all()).unwrap_or_default(),
+        rejecting: ltl.map(|l| l.dfa.rejecting()).unwrap_or_default(),
+    };
     let results: Vec<Trial> = (0..trials)
         .into_par_iter()
-        .map(|t| {
-            let c0 = start_cells[(unit(seed, t, 0, 0, 0) * start_cells.len() as f64) as usize % start_cells.len()];
-            let b = g.cell_box(c0);
-            let mut x: Vec<f64> = (0..n).map(|k| b.lo[k] + unit(seed, t, 1, 0, k as u64) * (b.hi[k] - b.lo[k])).collect();
-            let extreme = t % 2 == 1;
-            let mut tr = Trial { steps: 0, reached: false, met_at_accepting: false, rounds: 0, in_target_at_end: false, completed: false, violations: Vec::new() };
-            let mut q = 0usize;
-            let mut mode = 0usize;
-            for s in 0..steps {
-                let Some(c) = g.cell_of(&x) else {
-                    tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: None, input: None, what: "left the state space".into() });
-                    return tr;
-                };
-                let q_next = ltl.map(|l| l.dfa.step(q, letter(&x)));
-                if let Some(t2) = q_next {
-                    if rejecting[t2] {
-                        tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: None, what: format!("broke the LTL specification (automaton state {q} to the rejecting {t2})") });
-                        return tr;
-                    }
-                    if done[t2] {
-                        tr.reached = true;
-                        tr.met_at_accepting = true;
-                        return tr;
-                    }
-                } else if target[c] && kind != SpecKind::Recurrence {
-                    tr.reached = true;
-                    if kind == SpecKind::ReachAvoid {
-                        return tr;
-                    }
-                }
-                let ins = f.game.controller.inputs(if ltl.is_some() { q } else { mode }, c);
-                let memory = ltl.is_some() || recurrence;
-                if !memory && !f.game.winning[c] || memory && ins.is_empty() {
-                    let what = match ltl {
-                        Some(_) => format!("left the winning domain (no input in automaton state {q})"),
-                        None if recurrence => format!("left the winning domain (no input in mode {mode})"),
-                        None => "left the winning domain".into(),
-                    };
-                    tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: None, what });
-                    return tr;
-                }
-                if ins.is_empty() {
-                    tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: None, what: "the controller allows no input in a winning cell".into() });
-                    return tr;
-                }
-                let u = ins[(unit(seed, t, 2, s, 0) * ins.len() as f64) as usize % ins.len()];
-                let w: Vec<f64> = (0..w_bar.len())
-                    .map(|j| {
-                        let v = unit(seed, t, 3, s, j as u64);
-                        if extreme { if v < 0.5 { -w_bar[j] } else { w_bar[j] } } else { (2.0 * v - 1.0) * w_bar[j] }
-                    })
-                    .collect();
-                let mut y = vec![0.0; n];
-                if let Err(e) = sim.simulate(&x, &f.input_grid.center_vec(u), &w, &mut y) {
-                    tr.violations.push(Violation { trial: t, step: s, state: x.clone(), cell: Some(c), input: Some(u), what: format!("simulator: {e}") });
-                    return tr;
-                }
-                tr.steps += 1;
-                if let Some(l) = ltl {
-                    if l.dfa.priority[q * l.dfa.letters() + letter(&x) as usize] == 2 && 2 * (s + 1) >= steps {
-                        tr.reached = true;
-                    }
-                }
-                let p = c * n_u + u;
-                let inside = (0..n).all(|k| {
-                    let (cc, rr) = (f.center[p * n + k], f.radius[p * n + k]);
-                    y[k] >= cc - rr && y[k] <= cc + rr
-                });
-                if !inside {
-                    tr.violations.push(Violation {
-                        trial: t,
-                        step: s,
-                        state: x.clone(),
-                        cell: Some(c),
-                        input: Some(u),
-                        what: format!("the successor {y:?} lies outside the promised post (centre {:?}, radius {:?})",
-                            &f.center[p * n..(p + 1) * n], &f.radius[p * n..(p + 1) * n]),
-                    });
-                    return tr;
-                }
-                x = y;
-                if let Some(t2) = q_next {
-                    q = t2;
-                }
-                if recurrence && f.game.controller.advance.get(mode).is_some_and(|a| a[c]) {
-                    mode = (mode + 1) % modes;
-                    if mode == 0 {
-                        tr.rounds += 1;
-                        tr.reached = true;
-                    }
-                }
-            }
-            tr.completed = true;
-            tr.in_target_at_end = g.cell_of(&x).is_some_and(|c| target[c]);
-            tr
-        })
+        .map(|t| loops.trial(t))
         .collect();
     for tr in results {
         rep.trials += 1;
@@ -347,6 +221,231 @@ fn closed_loops(
         rep.violations.extend(tr.violations);
     }
     Ok(rep)
+}
+
+/// What the closed loop must do, in words.
+fn objective_words(r: &Resolved, steps: u64) -> String {
+    match r.spec.kind {
+        SpecKind::Safety => format!("stay in the safe set for {steps} steps"),
+        SpecKind::ReachAvoid => "reach the target without meeting an obstacle".to_string(),
+        SpecKind::ReachAndStay => {
+            format!("reach the target and stay in it, horizon {steps} steps")
+        }
+        SpecKind::Recurrence => "visit every target again and again".to_string(),
+        SpecKind::Ltl => format!(
+            "the LTL formula {:?}",
+            r.spec.ltl.as_ref().map_or("", |l| l.formula.as_str())
+        ),
+    }
+}
+
+impl Report {
+    /// Nothing checked yet.
+    fn empty(kind: SpecKind, objective: String) -> Report {
+        Report {
+            kind,
+            objective,
+            trials: 0,
+            steps: 0,
+            reached: 0,
+            met_at_accepting: 0,
+            rounds: 0,
+            in_target_at_end: 0,
+            stayed_safe: 0,
+            skipped: None,
+            violations: Vec::new(),
+            pairs_checked: 0,
+            fresh_samples: 0,
+            max_violation_share: 0.0,
+            mean_violation_share: 0.0,
+            rows_above_epsilon: 0,
+            non_finite_successors: 0,
+            rows_refuting: 0,
+            epsilon: None,
+        }
+    }
+}
+
+/// A violation at step `s` of trial `t` from state `x`.
+fn violation(
+    (t, s): (u64, u64),
+    x: &[f64],
+    cell: Option<usize>,
+    input: Option<usize>,
+    what: impl Into<String>,
+) -> Violation {
+    Violation {
+        trial: t,
+        step: s,
+        state: x.to_vec(),
+        cell,
+        input,
+        what: what.into(),
+    }
+}
+
+/// The closed loops' shared setup: the run, its simulator, the trials' start cells, and for LTL
+/// the automaton's accept-all and rejecting states.
+struct Loops<'a> {
+    f: &'a AbstractionFile,
+    sim: &'a dyn Simulator,
+    w_bar: &'a [f64],
+    steps: u64,
+    seed: u64,
+    kind: SpecKind,
+    target: Vec<bool>,
+    start_cells: Vec<usize>,
+    ltl: Option<&'a ddabs_common::config::LtlSpec>,
+    done: Vec<bool>,
+    rejecting: Vec<bool>,
+}
+
+impl Loops<'_> {
+    /// Trial `t`: a start drawn in a winning cell, inputs drawn among the controller's, the
+    /// disturbance random or extreme (odd trials), every successor checked against the post the
+    /// abstraction promised. A recurrence game with several targets has one mode per target,
+    /// advanced after a step from the mode's `advance` cells; LTL's automaton state picks the
+    /// mode, and an accept-all state meets the specification, a rejecting one breaks it.
+    fn trial(&self, t: u64) -> Trial {
+        let (f, sim, w_bar, steps, seed, kind) = (
+            self.f, self.sim, self.w_bar, self.steps, self.seed, self.kind,
+        );
+        let (target, ltl, done, rejecting) = (&self.target, self.ltl, &self.done, &self.rejecting);
+        let g = &f.state_grid;
+        let n = g.dim();
+        let n_u = f.abstraction.n_u;
+        let modes = f.game.controller.allowed.len();
+        let recurrence = ltl.is_none() && modes > 1;
+        let letter = |x: &[f64]| ltl.map_or(0, |l| l.letter(x));
+        let c0 = self.start_cells[(unit(seed, t, 0, 0, 0) * self.start_cells.len() as f64)
+            as usize
+            % self.start_cells.len()];
+        let b = g.cell_box(c0);
+        let mut x: Vec<f64> = (0..n)
+            .map(|k| b.lo[k] + unit(seed, t, 1, 0, k as u64) * (b.hi[k] - b.lo[k]))
+            .collect();
+        let extreme = t % 2 == 1;
+        let mut tr = Trial {
+            steps: 0,
+            reached: false,
+            met_at_accepting: false,
+            rounds: 0,
+            in_target_at_end: false,
+            completed: false,
+            violations: Vec::new(),
+        };
+        let mut q = 0usize;
+        let mut mode = 0usize;
+        for s in 0..steps {
+            let Some(c) = g.cell_of(&x) else {
+                tr.violations
+                    .push(violation((t, s), &x, None, None, "left the state space"));
+                return tr;
+            };
+            let q_next = ltl.map(|l| l.dfa.step(q, letter(&x)));
+            if let Some(t2) = q_next {
+                if rejecting[t2] {
+                    tr.violations.push(violation((t, s), &x, Some(c), None, format!("broke the LTL specification (automaton state {q} to the rejecting {t2})")));
+                    return tr;
+                }
+                if done[t2] {
+                    tr.reached = true;
+                    tr.met_at_accepting = true;
+                    return tr;
+                }
+            } else if target[c] && kind != SpecKind::Recurrence {
+                tr.reached = true;
+                if kind == SpecKind::ReachAvoid {
+                    return tr;
+                }
+            }
+            let ins = f
+                .game
+                .controller
+                .inputs(if ltl.is_some() { q } else { mode }, c);
+            let memory = ltl.is_some() || recurrence;
+            if !memory && !f.game.winning[c] || memory && ins.is_empty() {
+                let what = match ltl {
+                    Some(_) => format!("left the winning domain (no input in automaton state {q})"),
+                    None if recurrence => {
+                        format!("left the winning domain (no input in mode {mode})")
+                    }
+                    None => "left the winning domain".into(),
+                };
+                tr.violations
+                    .push(violation((t, s), &x, Some(c), None, what));
+                return tr;
+            }
+            if ins.is_empty() {
+                tr.violations.push(violation(
+                    (t, s),
+                    &x,
+                    Some(c),
+                    None,
+                    "the controller allows no input in a winning cell",
+                ));
+                return tr;
+            }
+            let u = ins[(unit(seed, t, 2, s, 0) * ins.len() as f64) as usize % ins.len()];
+            let w: Vec<f64> = (0..w_bar.len())
+                .map(|j| {
+                    let v = unit(seed, t, 3, s, j as u64);
+                    if extreme {
+                        if v < 0.5 {
+                            -w_bar[j]
+                        } else {
+                            w_bar[j]
+                        }
+                    } else {
+                        (2.0 * v - 1.0) * w_bar[j]
+                    }
+                })
+                .collect();
+            let mut y = vec![0.0; n];
+            if let Err(e) = sim.simulate(&x, &f.input_grid.center_vec(u), &w, &mut y) {
+                tr.violations.push(violation(
+                    (t, s),
+                    &x,
+                    Some(c),
+                    Some(u),
+                    format!("simulator: {e}"),
+                ));
+                return tr;
+            }
+            tr.steps += 1;
+            if let Some(l) = ltl {
+                if l.dfa.priority[q * l.dfa.letters() + letter(&x) as usize] == 2
+                    && 2 * (s + 1) >= steps
+                {
+                    tr.reached = true;
+                }
+            }
+            let p = c * n_u + u;
+            let inside = (0..n).all(|k| {
+                let (cc, rr) = (f.center[p * n + k], f.radius[p * n + k]);
+                y[k] >= cc - rr && y[k] <= cc + rr
+            });
+            if !inside {
+                tr.violations.push(violation((t, s), &x, Some(c), Some(u), format!("the successor {y:?} lies outside the promised post (centre {:?}, radius {:?})",
+                    &f.center[p * n..(p + 1) * n], &f.radius[p * n..(p + 1) * n])));
+                return tr;
+            }
+            x = y;
+            if let Some(t2) = q_next {
+                q = t2;
+            }
+            if recurrence && f.game.controller.advance.get(mode).is_some_and(|a| a[c]) {
+                mode = (mode + 1) % modes;
+                if mode == 0 {
+                    tr.rounds += 1;
+                    tr.reached = true;
+                }
+            }
+        }
+        tr.completed = true;
+        tr.in_target_at_end = g.cell_of(&x).is_some_and(|c| target[c]);
+        tr
+    }
 }
 
 /// The fresh-sample check of a scenario run's bounds: its γ per input, counted `mult` times

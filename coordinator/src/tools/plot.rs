@@ -436,15 +436,28 @@ impl Picture<'_> {
             px_hi: chart.backend_coord(&hi),
         };
         // the legend, beside the chart (never over a cell)
+        let entries = self.legend(&what, &outlines);
+        draw_legend(&legend_area, &entries).map_err(e)?;
+        if let Some(area) = bottom {
+            self.frequency(&area).map_err(e)?;
+        }
+        Ok(layout)
+    }
+
+    /// The legend's entries: the fills (with the hidden coordinates named), the outlines, the
+    /// traces and their ends.
+    fn legend(&self, what: &str, outlines: &[Outline]) -> Vec<(Swatch, String)> {
         let mut entries: Vec<(Swatch, String)> = Vec::new();
+        let g = &self.f.state_grid;
+        let (a, b) = self.dims;
         let hidden: Vec<String> = (0..g.dim())
             .filter(|&k| k != a && k != b)
-            .map(|k| r.state_label(k))
+            .map(|k| self.r.state_label(k))
             .collect();
         entries.push((
             Swatch::Fill(WINNING),
             if hidden.is_empty() {
-                what.clone()
+                what.to_string()
             } else {
                 format!("{what} for every {}", hidden.join(", "))
             },
@@ -456,7 +469,7 @@ impl Picture<'_> {
             ));
         }
         entries.push((Swatch::Fill(LOSING), "losing: no guarantee".to_string()));
-        for o in &outlines {
+        for o in outlines {
             entries.push((Swatch::Outline(o.colour), o.name.clone()));
         }
         for (k, name) in self.names.iter().enumerate().take(self.trs.len()) {
@@ -466,11 +479,7 @@ impl Picture<'_> {
             entries.push((Swatch::Start, "start".to_string()));
             entries.push((Swatch::End, "end".to_string()));
         }
-        draw_legend(&legend_area, &entries).map_err(e)?;
-        if let Some(area) = bottom {
-            self.frequency(&area).map_err(e)?;
-        }
-        Ok(layout)
+        entries
     }
 
     /// Whether cell `c` is in the drawn domain: winning (from the start), or the cells where

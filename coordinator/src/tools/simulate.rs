@@ -144,35 +144,10 @@ pub fn simulate(
         .with_context(|| format!("reading {}", dir.join("config.toml").display()))?;
     let r = crate::pipeline::model::parse_in(&text, dir).context("the run's configuration")?;
     let f = read_abstraction(&dir.join("abstraction.bin"))?;
-    let (model, info, w_bar) = crate::pipeline::model::model_for(&r)?;
-    let sim: std::sync::Arc<dyn ddabs_sim_adapters::Simulator> = match (bus, model) {
-        (Some(opts), _) => std::sync::Arc::new(BusSimulator::connect(
-            opts,
-            &r.config.system.simulator,
-            info.clone(),
-            ddabs_common::protocol::canonical_options(&r.config.system.options),
-            std::time::Duration::from_secs(30),
-        )?),
-        (None, Some(m)) => m.sim,
-        (None, None) => bail!(
-            "`{}` is not a built-in simulator: serve it on the bus and give --connect",
-            r.config.system.simulator
-        ),
-    };
+    let (sim, info, w_bar) = simulator_of(&r, bus)?;
     let g = &f.state_grid;
     let n = g.dim();
-    if x0.len() != n {
-        bail!("--from has {} coordinates, the state has {n}", x0.len());
-    }
-    if let Some(u) = hold_input {
-        if u.len() != f.input_grid.dim() {
-            bail!(
-                "--hold-input has {} coordinates, the input has {}",
-                u.len(),
-                f.input_grid.dim()
-            );
-        }
-    }
+    check_args(x0, hold_input, &f)?;
     let ltl = r.spec.ltl.as_ref();
     // a recurrence game with several targets: one mode per target, advanced where the
     // controller says (controller.json)
@@ -193,37 +168,11 @@ pub fn simulate(
     let mut w_file = std::io::BufWriter::new(
         std::fs::File::create(out).with_context(|| format!("creating {}", out.display()))?,
     );
-    let mut head = vec!["step".to_string(), "t".to_string()];
-    head.extend((0..n).map(|k| format!("x_{k}")));
-    head.extend((0..f.input_grid.dim()).map(|k| format!("u_{k}")));
-    head.extend((0..w_bar.len()).map(|k| format!("w_{k}")));
-    head.extend(["cell", "winning", "in_target", "in_avoid"].map(String::from));
-    if let Some(l) = ltl {
-        head.push("automaton_state".into());
-        // one column per proposition: 1 where the state lies in its set
-        for p in &l.dfa.props {
-            let name = format!("in_{p}");
-            head.push(if head.contains(&name) {
-                format!("label_{p}")
-            } else {
-                name
-            });
-        }
-    }
+    let head = header(n, f.input_grid.dim(), w_bar.len(), ltl);
     writeln!(w_file, "{}", head.join(","))?;
     let mut x = x0.to_vec();
     let mut last_u: Option<Vec<f64>> = hold_input.map(|u| u.to_vec());
-    let mut o = Outcome {
-        steps: 0,
-        tau: info.tau,
-        met: false,
-        verdict: String::new(),
-        reached_at: None,
-        avoided_failed_at: None,
-        left_winning_at: None,
-        ends_in_target: false,
-        ltl: ltl.map(|_| LtlTrace::default()),
-    };
+    let mut o = Outcome::start(info.tau, ltl.is_some());
     let mut stuck = None;
     for s in 0..=steps {
         let cell = g.cell_of(&x);
@@ -252,57 +201,33 @@ pub fn simulate(
         o.ends_in_target = in_t;
         // the input: the controller's where it has one; inside the target with --hold-input the
         // last one applied
-        let listed = cell
-            .map(|c| {
-                f.game
-                    .controller
-                    .inputs(if ltl.is_some() { q } else { mode }, c)
-            })
-            .unwrap_or_default();
-        let best = if ltl.is_some() {
-            listed.first().copied()
-        } else {
-            cell.and_then(|c| fastest(&f, c, &listed))
-        };
-        let u: Option<Vec<f64>> = match (best.as_ref(), in_t, &last_u) {
-            (_, true, Some(h)) if hold_input.is_some() => Some(h.clone()),
-            (Some(&ui), _, _) => Some(f.input_grid.center_vec(ui)),
-            (None, _, Some(h)) if hold_input.is_some() => Some(h.clone()),
-            _ => None,
-        };
+        let mode_now = if ltl.is_some() { q } else { mode };
+        let u = input_at(
+            &f,
+            cell,
+            mode_now,
+            ltl.is_some(),
+            in_t,
+            hold_input.is_some(),
+            &last_u,
+        );
         let w = disturbance_at(disturbance, &w_bar, seed, s);
-        let mut row = vec![s.to_string(), format!("{}", s as f64 * info.tau)];
-        row.extend(x.iter().map(|v| format!("{v}")));
-        match &u {
-            Some(u) => row.extend(u.iter().map(|v| format!("{v}"))),
-            None => row.extend((0..f.input_grid.dim()).map(|_| String::new())),
-        }
-        row.extend(w.iter().map(|v| format!("{v}")));
-        row.push(cell.map(|c| c.to_string()).unwrap_or_default());
-        row.extend([winning, in_t, in_a].map(|b| (b as u8).to_string()));
-        if let Some(l) = ltl {
-            row.push(q.to_string());
-            row.extend((0..l.dfa.props.len()).map(|i| ((sigma >> i) & 1).to_string()));
-        }
+        let flags = [winning, in_t, in_a];
+        let row = row(
+            s,
+            info.tau,
+            &x,
+            u.as_deref(),
+            f.input_grid.dim(),
+            &w,
+            cell,
+            flags,
+            ltl.map(|l| (q, sigma, l.dfa.props.len())),
+        );
         writeln!(w_file, "{}", row.join(","))?;
         o.steps = s;
         if let (Some(l), Some(t), Some(tr)) = (ltl, q_next, o.ltl.as_mut()) {
-            let letters = l.dfa.letters();
-            let pr = l.dfa.priority[q * letters + sigma as usize];
-            if pr == 1 {
-                tr.bad += 1;
-            } else if pr == 2 {
-                tr.good += 1;
-                tr.last_good_at = Some(s);
-            }
-            if done[t] && tr.met_at.is_none() {
-                tr.met_at = Some(s);
-            }
-            if rejecting[t] && tr.broken_at.is_none() {
-                tr.broken_at = Some(s);
-            }
-            tr.state = t;
-            if tr.met_at.is_some() || tr.broken_at.is_some() {
+            if trace_ltl(tr, l, (q, sigma, t), s, (&done, &rejecting)) {
                 break;
             }
         }
@@ -339,21 +264,7 @@ pub fn simulate(
     w_file.flush()?;
     (o.met, o.verdict) = verdict(spec.kind, &o, info.tau);
     if spec.kind == SpecKind::Recurrence {
-        // an ω-objective over a finite horizon: the rounds through every target
-        let recent = rounds.last().is_some_and(|&r| r * 2 >= o.steps);
-        o.met = stuck.is_none() && o.left_winning_at.is_none() && (recent || modes == 1);
-        o.verdict = format!(
-            "{} rounds through all {} targets in {} steps (the last at step {}){}",
-            rounds.len(),
-            modes,
-            o.steps,
-            rounds.last().map_or("none".to_string(), |r| r.to_string()),
-            if modes == 1 {
-                "; one target: the mode never changes"
-            } else {
-                ""
-            }
-        );
+        (o.met, o.verdict) = recurrence_verdict(&rounds, modes, &o, stuck);
     }
     if let Some(s) = stuck {
         o.met = false;
@@ -363,6 +274,212 @@ pub fn simulate(
         );
     }
     Ok(o)
+}
+
+/// The input of a step: the controller's for `cell` in `mode` (the first listed for LTL, the
+/// quickest for reach-type games), or, with `--hold-input`, the last one applied inside the
+/// target or where the controller has none; `None`: no input here.
+fn input_at(
+    f: &crate::pipeline::output::AbstractionFile,
+    cell: Option<usize>,
+    mode: usize,
+    ltl: bool,
+    in_target: bool,
+    hold: bool,
+    last_u: &Option<Vec<f64>>,
+) -> Option<Vec<f64>> {
+    let listed = cell
+        .map(|c| f.game.controller.inputs(mode, c))
+        .unwrap_or_default();
+    let best = if ltl {
+        listed.first().copied()
+    } else {
+        cell.and_then(|c| fastest(f, c, &listed))
+    };
+    match (best.as_ref(), in_target, last_u) {
+        (_, true, Some(h)) if hold => Some(h.clone()),
+        (Some(&ui), _, _) => Some(f.input_grid.center_vec(ui)),
+        (None, _, Some(h)) if hold => Some(h.clone()),
+        _ => None,
+    }
+}
+
+impl Outcome {
+    /// Before the first step.
+    fn start(tau: f64, ltl: bool) -> Outcome {
+        Outcome {
+            steps: 0,
+            tau,
+            met: false,
+            verdict: String::new(),
+            reached_at: None,
+            avoided_failed_at: None,
+            left_winning_at: None,
+            ends_in_target: false,
+            ltl: ltl.then(LtlTrace::default),
+        }
+    }
+}
+
+/// One line of the trajectory file (as [`header`]): an empty input where the controller has
+/// none; for LTL the automaton's state `q` and the letter's `props` bits.
+#[allow(clippy::too_many_arguments)]
+fn row(
+    s: u64,
+    tau: f64,
+    x: &[f64],
+    u: Option<&[f64]>,
+    m: usize,
+    w: &[f64],
+    cell: Option<usize>,
+    flags: [bool; 3],
+    ltl: Option<(usize, u64, usize)>,
+) -> Vec<String> {
+    let mut row = vec![s.to_string(), format!("{}", s as f64 * tau)];
+    row.extend(x.iter().map(|v| format!("{v}")));
+    match u {
+        Some(u) => row.extend(u.iter().map(|v| format!("{v}"))),
+        None => row.extend((0..m).map(|_| String::new())),
+    }
+    row.extend(w.iter().map(|v| format!("{v}")));
+    row.push(cell.map(|c| c.to_string()).unwrap_or_default());
+    row.extend(flags.map(|b| (b as u8).to_string()));
+    if let Some((q, sigma, props)) = ltl {
+        row.push(q.to_string());
+        row.extend((0..props).map(|i| ((sigma >> i) & 1).to_string()));
+    }
+    row
+}
+
+/// The run's simulator: on the bus when `bus` is given, else its built-in model; with what it is
+/// and w̄.
+fn simulator_of(
+    r: &ddabs_common::config::Resolved,
+    bus: Option<&ddabs_bus::BusOptions>,
+) -> Result<(
+    std::sync::Arc<dyn ddabs_sim_adapters::Simulator>,
+    ddabs_sim_adapters::SystemInfo,
+    Vec<f64>,
+)> {
+    let (model, info, w_bar) = crate::pipeline::model::model_for(r)?;
+    let sim: std::sync::Arc<dyn ddabs_sim_adapters::Simulator> = match (bus, model) {
+        (Some(opts), _) => std::sync::Arc::new(BusSimulator::connect(
+            opts,
+            &r.config.system.simulator,
+            info.clone(),
+            ddabs_common::protocol::canonical_options(&r.config.system.options),
+            std::time::Duration::from_secs(30),
+        )?),
+        (None, Some(m)) => m.sim,
+        (None, None) => bail!(
+            "`{}` is not a built-in simulator: serve it on the bus and give --connect",
+            r.config.system.simulator
+        ),
+    };
+    Ok((sim, info, w_bar))
+}
+
+/// `--from` and `--hold-input` against the run's dimensions.
+fn check_args(
+    x0: &[f64],
+    hold_input: Option<&[f64]>,
+    f: &crate::pipeline::output::AbstractionFile,
+) -> Result<()> {
+    let n = f.state_grid.dim();
+    if x0.len() != n {
+        bail!("--from has {} coordinates, the state has {n}", x0.len());
+    }
+    if let Some(u) = hold_input {
+        if u.len() != f.input_grid.dim() {
+            bail!(
+                "--hold-input has {} coordinates, the input has {}",
+                u.len(),
+                f.input_grid.dim()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// The trajectory file's header: step, time, state, input, disturbance, the cell and its flags,
+/// and for LTL the automaton's state and one column per proposition.
+fn header(
+    n: usize,
+    m: usize,
+    n_w: usize,
+    ltl: Option<&ddabs_common::config::LtlSpec>,
+) -> Vec<String> {
+    let mut head = vec!["step".to_string(), "t".to_string()];
+    head.extend((0..n).map(|k| format!("x_{k}")));
+    head.extend((0..m).map(|k| format!("u_{k}")));
+    head.extend((0..n_w).map(|k| format!("w_{k}")));
+    head.extend(["cell", "winning", "in_target", "in_avoid"].map(String::from));
+    if let Some(l) = ltl {
+        head.push("automaton_state".into());
+        // one column per proposition: 1 where the state lies in its set
+        for p in &l.dfa.props {
+            let name = format!("in_{p}");
+            head.push(if head.contains(&name) {
+                format!("label_{p}")
+            } else {
+                name
+            });
+        }
+    }
+    head
+}
+
+/// One step of the LTL trace: the transition `(q, sigma, t)`'s priority counted, when the
+/// specification was met or broken for good. Returns whether the closed loop is decided.
+fn trace_ltl(
+    tr: &mut LtlTrace,
+    l: &ddabs_common::config::LtlSpec,
+    (q, sigma, t): (usize, u64, usize),
+    s: u64,
+    (done, rejecting): (&[bool], &[bool]),
+) -> bool {
+    let letters = l.dfa.letters();
+    let pr = l.dfa.priority[q * letters + sigma as usize];
+    if pr == 1 {
+        tr.bad += 1;
+    } else if pr == 2 {
+        tr.good += 1;
+        tr.last_good_at = Some(s);
+    }
+    if done[t] && tr.met_at.is_none() {
+        tr.met_at = Some(s);
+    }
+    if rejecting[t] && tr.broken_at.is_none() {
+        tr.broken_at = Some(s);
+    }
+    tr.state = t;
+    tr.met_at.is_some() || tr.broken_at.is_some()
+}
+
+/// A recurrence objective over a finite horizon: met when the closed loop stayed winning and
+/// went through every target recently enough (the last round in the second half of the steps),
+/// with the rounds in words.
+fn recurrence_verdict(
+    rounds: &[u64],
+    modes: usize,
+    o: &Outcome,
+    stuck: Option<u64>,
+) -> (bool, String) {
+    let recent = rounds.last().is_some_and(|&r| r * 2 >= o.steps);
+    let met = stuck.is_none() && o.left_winning_at.is_none() && (recent || modes == 1);
+    let verdict = format!(
+        "{} rounds through all {} targets in {} steps (the last at step {}){}",
+        rounds.len(),
+        modes,
+        o.steps,
+        rounds.last().map_or("none".to_string(), |r| r.to_string()),
+        if modes == 1 {
+            "; one target: the mode never changes"
+        } else {
+            ""
+        }
+    );
+    (met, verdict)
 }
 
 /// Whether a closed loop met the specification of kind `kind`, and the verdict in words.

@@ -1181,6 +1181,16 @@ impl Drop for Instance {
 }
 
 /// Calls an FMI function that must exist (checked when the FMU was opened).
+/// `ok!(call)`: a call that failed (`false`) ends the sample with `Ok(false)` (the FMU
+/// refused; the instance is discarded), an error ends it with the error.
+macro_rules! ok {
+    ($e:expr) => {
+        if !$e {
+            return Ok(false);
+        }
+    };
+}
+
 macro_rules! call {
     ($self:ident, $api:ident . $f:ident, $name:literal, $what:expr $(, $arg:expr)*) => {{
         let f = $api.$f.expect(concat!($name, " was checked when the FMU was opened"));
@@ -1514,13 +1524,31 @@ impl Instance {
         out: &mut [f64],
         buf: &mut Vec<f64>,
     ) -> Result<bool, FmuError> {
-        macro_rules! ok {
-            ($e:expr) => {
-                if !$e {
-                    return Ok(false);
-                }
-            };
+        ok!(self.initialise(f, fresh, x, u, w)?);
+        match f.interface {
+            Interface::CoSimulation => self.co_simulation_step(f, tau, x, out, buf),
+            Interface::ModelExchange { steps } => {
+                ok!(self.initial_events(tau)?);
+                let Some(tau) = tau else {
+                    ok!(self.derivatives(0.0, x, out)?);
+                    return Ok(true);
+                };
+                self.rk4(steps, tau, x, out)
+            }
         }
+    }
+
+    /// Reset (unless `fresh`), configuration (FMI 3's structural parameters), initialisation
+    /// with the parameters, and the state (co-simulation, set in initialisation), input and
+    /// disturbance set.
+    fn initialise(
+        &self,
+        f: &Fmu,
+        fresh: bool,
+        x: &[f64],
+        u: &[f64],
+        w: &[f64],
+    ) -> Result<bool, FmuError> {
         let api = &*self.api;
         if !fresh {
             match api {
@@ -1602,154 +1630,168 @@ impl Instance {
                 ""
             )),
         }
-        match f.interface {
-            Interface::CoSimulation => {
-                if f.set_in == SetIn::EventMode {
-                    ok!(self.set_reals(&f.state_set, x, "the state")?);
-                    if let Api::V3(a) = api {
-                        ok!(call!(self, a.enter_step_mode, "fmi3EnterStepMode", ""));
-                    }
-                }
-                buf.resize(f.state_read.len, 0.0);
-                ok!(self.get_reals(&f.state_read, buf)?);
-                if buf.iter().zip(x).any(|(a, b)| a.to_bits() != b.to_bits()) {
-                    return Err(FmuError::StateNotTaken {
-                        set: f.state_set.label(),
-                        read: f.state_read.label(),
-                        given: x.to_vec(),
-                        got: buf.clone(),
-                    });
-                }
-                let Some(tau) = tau else { return Ok(true) };
-                match api {
-                    Api::V2(a) => ok!(call!(self, a.do_step, "fmi2DoStep", "", 0.0, tau, 1)),
-                    Api::V3(a) => {
-                        let (mut event, mut terminate, mut early, mut last) =
-                            (false, false, false, 0.0);
-                        ok!(call!(
-                            self,
-                            a.do_step,
-                            "fmi3DoStep",
-                            "",
-                            0.0,
-                            tau,
-                            true,
-                            &mut event,
-                            &mut terminate,
-                            &mut early,
-                            &mut last
-                        ));
-                        if event || terminate || early {
-                            return Err(FmuError::Unsupported(format!(
-                                "fmi3DoStep of {tau} ended at {last} asking for {}: the adapter steps tau at once without events",
-                                if terminate { "the end of the simulation" } else if event { "event handling" } else { "an early return" }
-                            )));
-                        }
-                    }
-                }
-                ok!(self.get_reals(&f.state_read, out)?);
-                Ok(true)
-            }
-            Interface::ModelExchange { steps } => {
-                // event iteration at the start, then continuous time only
-                for _ in 0..=100 {
-                    let (need, terminate, next_defined, next) = match api {
-                        Api::V2(a) => {
-                            let mut e = ffi::EventInfo2::default();
-                            ok!(call!(
-                                self,
-                                a.new_discrete_states,
-                                "fmi2NewDiscreteStates",
-                                "",
-                                &mut e
-                            ));
-                            (
-                                e.new_discrete_states_needed != 0,
-                                e.terminate_simulation != 0,
-                                e.next_event_time_defined != 0,
-                                e.next_event_time,
-                            )
-                        }
-                        Api::V3(a) => {
-                            let (mut need, mut term, mut nom, mut val, mut def, mut next) =
-                                (false, false, false, false, false, 0.0);
-                            ok!(call!(
-                                self,
-                                a.update_discrete_states,
-                                "fmi3UpdateDiscreteStates",
-                                "",
-                                &mut need,
-                                &mut term,
-                                &mut nom,
-                                &mut val,
-                                &mut def,
-                                &mut next
-                            ));
-                            (need, term, def, next)
-                        }
-                    };
-                    if terminate {
-                        return Err(FmuError::Unsupported(
-                            "the FMU asked to terminate during its initial event iteration".into(),
-                        ));
-                    }
-                    if next_defined && tau.is_some_and(|t| next <= t) {
-                        return Err(FmuError::Unsupported(format!(
-                            "the FMU has a time event at {next}, within tau: the adapter's RK4 does not handle events; serve its co-simulation interface"
-                        )));
-                    }
-                    if !need {
-                        break;
-                    }
-                }
-                match api {
-                    Api::V2(a) => ok!(call!(
-                        self,
-                        a.enter_continuous_time_mode,
-                        "fmi2EnterContinuousTimeMode",
-                        ""
-                    )),
-                    Api::V3(a) => ok!(call!(
-                        self,
-                        a.enter_continuous_time_mode,
-                        "fmi3EnterContinuousTimeMode",
-                        ""
-                    )),
-                }
-                let Some(tau) = tau else {
-                    ok!(self.derivatives(0.0, x, out)?);
-                    return Ok(true);
-                };
-                let n = x.len();
-                let h = tau / steps as f64;
-                let mut s = x.to_vec();
-                let (mut k1, mut k2, mut k3, mut k4) =
-                    (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-                let mut t = vec![0.0; n];
-                for step in 0..steps {
-                    let t0 = step as f64 * h;
-                    ok!(self.derivatives(t0, &s, &mut k1)?);
-                    for i in 0..n {
-                        t[i] = s[i] + 0.5 * h * k1[i];
-                    }
-                    ok!(self.derivatives(t0 + 0.5 * h, &t, &mut k2)?);
-                    for i in 0..n {
-                        t[i] = s[i] + 0.5 * h * k2[i];
-                    }
-                    ok!(self.derivatives(t0 + 0.5 * h, &t, &mut k3)?);
-                    for i in 0..n {
-                        t[i] = s[i] + h * k3[i];
-                    }
-                    ok!(self.derivatives(t0 + h, &t, &mut k4)?);
-                    for i in 0..n {
-                        s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
-                    }
-                    ok!(self.completed(t0 + h, &s)?);
-                }
-                out.copy_from_slice(&s);
-                Ok(true)
+        Ok(true)
+    }
+
+    /// Co-simulation: the state set in event mode if so mapped, read back and compared with what
+    /// was set, then one `doStep` of τ (none when `tau` is `None`: the probe) and the state read.
+    fn co_simulation_step(
+        &self,
+        f: &Fmu,
+        tau: Option<f64>,
+        x: &[f64],
+        out: &mut [f64],
+        buf: &mut Vec<f64>,
+    ) -> Result<bool, FmuError> {
+        let api = &*self.api;
+        if f.set_in == SetIn::EventMode {
+            ok!(self.set_reals(&f.state_set, x, "the state")?);
+            if let Api::V3(a) = api {
+                ok!(call!(self, a.enter_step_mode, "fmi3EnterStepMode", ""));
             }
         }
+        buf.resize(f.state_read.len, 0.0);
+        ok!(self.get_reals(&f.state_read, buf)?);
+        if buf.iter().zip(x).any(|(a, b)| a.to_bits() != b.to_bits()) {
+            return Err(FmuError::StateNotTaken {
+                set: f.state_set.label(),
+                read: f.state_read.label(),
+                given: x.to_vec(),
+                got: buf.clone(),
+            });
+        }
+        let Some(tau) = tau else { return Ok(true) };
+        match api {
+            Api::V2(a) => ok!(call!(self, a.do_step, "fmi2DoStep", "", 0.0, tau, 1)),
+            Api::V3(a) => {
+                let (mut event, mut terminate, mut early, mut last) = (false, false, false, 0.0);
+                ok!(call!(
+                    self,
+                    a.do_step,
+                    "fmi3DoStep",
+                    "",
+                    0.0,
+                    tau,
+                    true,
+                    &mut event,
+                    &mut terminate,
+                    &mut early,
+                    &mut last
+                ));
+                if event || terminate || early {
+                    return Err(FmuError::Unsupported(format!(
+                        "fmi3DoStep of {tau} ended at {last} asking for {}: the adapter steps tau at once without events",
+                        if terminate { "the end of the simulation" } else if event { "event handling" } else { "an early return" }
+                    )));
+                }
+            }
+        }
+        ok!(self.get_reals(&f.state_read, out)?);
+        Ok(true)
+    }
+
+    /// Model exchange: the event iteration at the start (a time event within τ refused), then
+    /// continuous time mode.
+    fn initial_events(&self, tau: Option<f64>) -> Result<bool, FmuError> {
+        let api = &*self.api;
+        // event iteration at the start, then continuous time only
+        for _ in 0..=100 {
+            let (need, terminate, next_defined, next) = match api {
+                Api::V2(a) => {
+                    let mut e = ffi::EventInfo2::default();
+                    ok!(call!(
+                        self,
+                        a.new_discrete_states,
+                        "fmi2NewDiscreteStates",
+                        "",
+                        &mut e
+                    ));
+                    (
+                        e.new_discrete_states_needed != 0,
+                        e.terminate_simulation != 0,
+                        e.next_event_time_defined != 0,
+                        e.next_event_time,
+                    )
+                }
+                Api::V3(a) => {
+                    let (mut need, mut term, mut nom, mut val, mut def, mut next) =
+                        (false, false, false, false, false, 0.0);
+                    ok!(call!(
+                        self,
+                        a.update_discrete_states,
+                        "fmi3UpdateDiscreteStates",
+                        "",
+                        &mut need,
+                        &mut term,
+                        &mut nom,
+                        &mut val,
+                        &mut def,
+                        &mut next
+                    ));
+                    (need, term, def, next)
+                }
+            };
+            if terminate {
+                return Err(FmuError::Unsupported(
+                    "the FMU asked to terminate during its initial event iteration".into(),
+                ));
+            }
+            if next_defined && tau.is_some_and(|t| next <= t) {
+                return Err(FmuError::Unsupported(format!(
+                    "the FMU has a time event at {next}, within tau: the adapter's RK4 does not handle events; serve its co-simulation interface"
+                )));
+            }
+            if !need {
+                break;
+            }
+        }
+        match api {
+            Api::V2(a) => ok!(call!(
+                self,
+                a.enter_continuous_time_mode,
+                "fmi2EnterContinuousTimeMode",
+                ""
+            )),
+            Api::V3(a) => ok!(call!(
+                self,
+                a.enter_continuous_time_mode,
+                "fmi3EnterContinuousTimeMode",
+                ""
+            )),
+        }
+        Ok(true)
+    }
+
+    /// Model exchange: the adapter's RK4 over τ in `steps` steps from `x`, each step completed.
+    fn rk4(&self, steps: usize, tau: f64, x: &[f64], out: &mut [f64]) -> Result<bool, FmuError> {
+        let n = x.len();
+        let h = tau / steps as f64;
+        let mut s = x.to_vec();
+        let (mut k1, mut k2, mut k3, mut k4) =
+            (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        let mut t = vec![0.0; n];
+        for step in 0..steps {
+            let t0 = step as f64 * h;
+            ok!(self.derivatives(t0, &s, &mut k1)?);
+            for i in 0..n {
+                t[i] = s[i] + 0.5 * h * k1[i];
+            }
+            ok!(self.derivatives(t0 + 0.5 * h, &t, &mut k2)?);
+            for i in 0..n {
+                t[i] = s[i] + 0.5 * h * k2[i];
+            }
+            ok!(self.derivatives(t0 + 0.5 * h, &t, &mut k3)?);
+            for i in 0..n {
+                t[i] = s[i] + h * k3[i];
+            }
+            ok!(self.derivatives(t0 + h, &t, &mut k4)?);
+            for i in 0..n {
+                s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+            }
+            ok!(self.completed(t0 + h, &s)?);
+        }
+        out.copy_from_slice(&s);
+        Ok(true)
     }
 
     /// `dx = f(t, x)` under model exchange.
