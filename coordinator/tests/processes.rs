@@ -132,14 +132,20 @@ fn wait(p: &mut Proc, limit: Duration) -> Output {
         }
         std::thread::sleep(Duration::from_millis(50));
     }
-    if p.0.try_wait().unwrap().is_none() {
+    let killed = p.0.try_wait().unwrap().is_none();
+    if killed {
         let _ = p.0.kill();
     }
     let status = p.0.wait().unwrap();
+    let mut stderr = std::fs::read(p.1.with_extension("err")).unwrap_or_default();
+    if killed {
+        // said, so that a process that hung is not mistaken for one that failed quietly
+        stderr.extend(format!("\n[the test killed it: still running after {limit:?}]").bytes());
+    }
     Output {
         status,
         stdout: std::fs::read(p.1.with_extension("out")).unwrap_or_default(),
-        stderr: std::fs::read(p.1.with_extension("err")).unwrap_or_default(),
+        stderr,
     }
 }
 
@@ -1442,7 +1448,8 @@ fn a_simulator_lost_half_way_is_waited_for_and_the_run_goes_on() {
         "the run must wait for a simulator"
     );
     let _sim2 = spawn(&["sim", "dcdc", "--connect", &ep, "--threads", "2"]);
-    let o = wait(&mut coord, Duration::from_secs(300));
+    // a bound on a hang only: the run takes about 2 minutes alone, far longer on a loaded machine
+    let o = wait(&mut coord, Duration::from_secs(1800));
     assert_ok(&o, "coordinator");
     let _ = w.0.kill();
     let wo = wait(&mut w, Duration::from_secs(5));
