@@ -3,22 +3,15 @@
 //! Unknown keys are errors naming the key and its line; dimensions are checked against each
 //! other here and against the simulator by the coordinator.
 
-use crate::grid::{Aabb, Grid, GridConvention};
+use crate::grid::{Grid, GridConvention};
 use crate::growth::{Objective, RadiusMode};
 use crate::scenario::{BoundForm, SampleBound};
-use crate::sets::{Polytope, Region, Shape};
 use serde::{Deserialize, Serialize};
 use toml::Spanned;
 
-/// A configuration error with its location.
-#[derive(Debug, thiserror::Error, PartialEq)]
-#[error("{}{message}", line.map(|l| format!("line {l}: ")).unwrap_or_default())]
-pub struct ConfigError {
-    /// 1-based line, when known.
-    pub line: Option<usize>,
-    /// What is wrong (names the key).
-    pub message: String,
-}
+use crate::located::err_at;
+pub use crate::located::{line_of, ConfigError};
+pub use crate::spec::{LtlSpec, SetEntry, Spec, SpecKind, SpecSection};
 
 /// The whole configuration as written.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
@@ -397,120 +390,8 @@ fn two() -> u32 {
     2
 }
 
-/// One set member: a box `lo`/`hi`, or half-spaces `h x <= rhs` (`< rhs` when `strict`).
-#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct SetEntry {
-    /// Box lower corner.
-    pub lo: Option<Vec<f64>>,
-    /// Box upper corner.
-    pub hi: Option<Vec<f64>>,
-    /// Half-space normals (rows).
-    pub h: Option<Vec<Vec<f64>>>,
-    /// Half-space offsets.
-    pub rhs: Option<Vec<f64>>,
-    /// Strict inequalities (open set).
-    #[serde(default)]
-    pub strict: bool,
-}
-
 /// The most batches, or pairs per batch, an estimation of L or M may have.
 pub const MAX_ESTIMATION_SIZE: usize = 1_000_000;
-
-/// The game to solve.
-#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
-#[serde(rename_all = "kebab-case")]
-pub enum SpecKind {
-    /// Stay in `safe` forever.
-    Safety,
-    /// Reach `target` while avoiding `avoid`.
-    ReachAvoid,
-    /// Eventually always `target`, never `avoid`.
-    ReachAndStay,
-    /// Visit every set of `targets` infinitely often, never `avoid`.
-    Recurrence,
-    /// An LTL formula over the propositions of `[spec.labels]` (the syntactically safe and
-    /// co-safe fragments so far).
-    Ltl,
-}
-
-/// `[spec]`.
-#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct SpecSection {
-    /// The game.
-    pub kind: SpecKind,
-    /// Initial state (reported: does the controller win from it?).
-    pub initial: Option<Spanned<Vec<f64>>>,
-    /// Target (reach-avoid, reach-and-stay).
-    #[serde(default)]
-    pub target: Vec<Spanned<SetEntry>>,
-    /// Avoid set.
-    #[serde(default)]
-    pub avoid: Vec<Spanned<SetEntry>>,
-    /// Safe set (safety).
-    #[serde(default)]
-    pub safe: Vec<Spanned<SetEntry>>,
-    /// Targets (recurrence): each a list of set members.
-    #[serde(default)]
-    pub targets: Vec<Vec<Spanned<SetEntry>>>,
-    /// Widens every avoid member by this much in every coordinate (∞-norm) before cells are
-    /// classified: more cells become obstacles, never fewer (SCOTS's examples use 1e-10).
-    #[serde(default)]
-    pub avoid_margin: f64,
-    /// The LTL formula (`kind = "ltl"`).
-    pub formula: Option<Spanned<String>>,
-    /// A deterministic ω-automaton in the HOA format, a file relative to the configuration's
-    /// folder (`kind = "ltl"`, instead of `formula`).
-    pub automaton: Option<Spanned<String>>,
-    /// The propositions of the formula, each a union of boxes or half-spaces (`kind = "ltl"`).
-    #[serde(default)]
-    pub labels: std::collections::BTreeMap<String, Vec<Spanned<SetEntry>>>,
-}
-
-/// The resolved specification, checked.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Spec {
-    /// The game.
-    pub kind: SpecKind,
-    /// Initial state.
-    pub initial: Option<Vec<f64>>,
-    /// Target region.
-    pub target: Region,
-    /// Avoid region.
-    pub avoid: Region,
-    /// Safe region.
-    pub safe: Region,
-    /// Recurrence targets.
-    pub targets: Vec<Region>,
-    /// The LTL specification (`kind = "ltl"`).
-    pub ltl: Option<LtlSpec>,
-}
-
-/// An LTL specification, checked and translated.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct LtlSpec {
-    /// The formula as written (or `automaton FILE`).
-    pub formula: String,
-    /// The automaton file (`[spec] automaton`) and its text, when it came from one.
-    pub automaton: Option<(String, String)>,
-    /// Its minimal deterministic automaton (propositions in order of first appearance).
-    pub dfa: crate::ltl::Dfa,
-    /// The set of each proposition, in the automaton's order.
-    pub labels: Vec<Region>,
-}
-
-impl LtlSpec {
-    /// The letter of a state: bit i when it lies in proposition i's set (closed loops read
-    /// the labels of actual states, not of cells).
-    pub fn letter(&self, x: &[f64]) -> u64 {
-        self.labels
-            .iter()
-            .enumerate()
-            .filter(|(_, set)| set.contains(x))
-            .fold(0, |a, (i, _)| a | 1 << i)
-    }
-}
 
 /// A checked configuration with its grids built.
 #[derive(Clone, Debug)]
@@ -527,6 +408,8 @@ pub struct Resolved {
     pub w_bar: Vec<f64>,
     /// The specification.
     pub spec: Spec,
+    /// `[spec] initial`: the state the report says whether the controller wins from.
+    pub initial: Option<Vec<f64>>,
     /// θ̄ per coordinate.
     pub theta_max: Vec<f64>,
 }
@@ -534,22 +417,6 @@ pub struct Resolved {
 fn unknown_field(message: &str) -> Option<&str> {
     let rest = message.strip_prefix("unknown field `")?;
     rest.split('`').next()
-}
-
-/// Maps a byte offset to its 1-based line.
-pub fn line_of(text: &str, offset: usize) -> usize {
-    text[..offset.min(text.len())]
-        .bytes()
-        .filter(|&b| b == b'\n')
-        .count()
-        + 1
-}
-
-fn err_at(text: &str, span: std::ops::Range<usize>, message: impl Into<String>) -> ConfigError {
-    ConfigError {
-        line: Some(line_of(text, span.start)),
-        message: message.into(),
-    }
 }
 
 fn finite(text: &str, key: &str, v: &Spanned<Vec<f64>>) -> Result<(), ConfigError> {
@@ -561,217 +428,6 @@ fn finite(text: &str, key: &str, v: &Spanned<Vec<f64>>) -> Result<(), ConfigErro
         ));
     }
     Ok(())
-}
-
-/// `[spec] formula` and `[spec.labels]`: parsed (errors at the formula's line and column),
-/// every proposition labelled, translated.
-fn ltl_spec(
-    text: &str,
-    sp: &SpecSection,
-    n: usize,
-    read: &dyn Fn(&str) -> Result<String, String>,
-) -> Result<Option<LtlSpec>, ConfigError> {
-    if let Some(a) = &sp.automaton {
-        if sp.kind != SpecKind::Ltl {
-            return Err(err_at(
-                text,
-                a.span(),
-                "`spec.automaton` needs kind = \"ltl\"",
-            ));
-        }
-        if let Some(f) = &sp.formula {
-            return Err(err_at(
-                text,
-                f.span(),
-                "give `spec.formula` or `spec.automaton`, not both",
-            ));
-        }
-        let path = a.get_ref();
-        let hoa = read(path).map_err(|e| {
-            err_at(
-                text,
-                a.span(),
-                format!("`spec.automaton`: cannot read {path}: {e}"),
-            )
-        })?;
-        let dfa = crate::hoa::parse(&hoa)
-            .map_err(|e| err_at(text, a.span(), format!("`spec.automaton` {path}: {e}")))?;
-        let mut labels = Vec::new();
-        for p in &dfa.props {
-            let Some(entries) = sp.labels.get(p) else {
-                return Err(err_at(
-                    text,
-                    a.span(),
-                    format!("`spec.automaton`: proposition `{p}` has no set in [spec.labels]"),
-                ));
-            };
-            labels.push(region(text, &format!("spec.labels.{p}"), entries, n)?);
-        }
-        if let Some(k) = sp.labels.keys().find(|k| !dfa.props.contains(k)) {
-            return Err(err_at(
-                text,
-                a.span(),
-                format!("`spec.labels.{k}` is not a proposition of the automaton"),
-            ));
-        }
-        return Ok(Some(LtlSpec {
-            formula: format!("automaton {}", a.get_ref()),
-            automaton: Some((a.get_ref().clone(), hoa)),
-            dfa,
-            labels,
-        }));
-    }
-    let Some(f) = &sp.formula else {
-        if sp.kind == SpecKind::Ltl {
-            return Err(ConfigError {
-                line: None,
-                message: "an ltl spec needs `spec.formula` (e.g. formula = \"G !obstacle & F goal\") or `spec.automaton` (a HOA file)".into(),
-            });
-        }
-        if let Some((k, v)) = sp.labels.iter().next() {
-            let at = v.first().map_or(0, |e| e.span().start);
-            return Err(err_at(
-                text,
-                at..at,
-                format!("`spec.labels.{k}` needs kind = \"ltl\""),
-            ));
-        }
-        return Ok(None);
-    };
-    if sp.kind != SpecKind::Ltl {
-        return Err(err_at(
-            text,
-            f.span(),
-            "`spec.formula` needs kind = \"ltl\"",
-        ));
-    }
-    let formula = crate::ltl::parse(f.get_ref()).map_err(|e| {
-        err_at(
-            text,
-            f.span(),
-            format!("`spec.formula` {e} (in {:?})", f.get_ref()),
-        )
-    })?;
-    let mut labels = Vec::new();
-    for p in &formula.props {
-        let Some(entries) = sp.labels.get(p) else {
-            return Err(err_at(
-                text,
-                f.span(),
-                format!(
-                    "`spec.formula`: proposition `{p}` has no set in [spec.labels] (give e.g. {p} = [{{ lo = [...], hi = [...] }}])"
-                ),
-            ));
-        };
-        labels.push(region(text, &format!("spec.labels.{p}"), entries, n)?);
-    }
-    if let Some(k) = sp.labels.keys().find(|k| !formula.props.contains(k)) {
-        return Err(err_at(
-            text,
-            f.span(),
-            format!("`spec.labels.{k}` is not a proposition of the formula"),
-        ));
-    }
-    let dfa = crate::ltl::translate(&formula).map_err(|e| {
-        err_at(
-            text,
-            f.span(),
-            format!(
-                "`spec.formula`: {e}. Supported: conjunctions of syntactically safe parts (G, R, W, X), co-safe parts (F, U, M, X), recurrence parts G F ψ (ψ co-safe) and persistence parts F G φ (φ Boolean); automata from other translators (HOA files) are not yet"
-            ),
-        )
-    })?;
-    Ok(Some(LtlSpec {
-        formula: f.get_ref().clone(),
-        automaton: None,
-        dfa,
-        labels,
-    }))
-}
-
-fn region(
-    text: &str,
-    key: &str,
-    entries: &[Spanned<SetEntry>],
-    n: usize,
-) -> Result<Region, ConfigError> {
-    let mut shapes = Vec::new();
-    for e in entries {
-        let at = |m: String| err_at(text, e.span(), format!("`{key}`: {m}"));
-        let s = e.get_ref();
-        match (&s.lo, &s.hi, &s.h, &s.rhs) {
-            (Some(lo), Some(hi), None, None) => {
-                if lo.len() != n || hi.len() != n {
-                    return Err(at(format!(
-                        "a box needs {n} coordinates (the state dimension), got lo {} and hi {}",
-                        lo.len(),
-                        hi.len()
-                    )));
-                }
-                let b = Aabb::new(lo.clone(), hi.clone());
-                b.validate().map_err(at)?;
-                shapes.push(Shape::Box(b));
-            }
-            (None, None, Some(h), Some(rhs)) => {
-                if h.len() != rhs.len() || h.is_empty() {
-                    return Err(at(format!(
-                        "`h` has {} rows but `rhs` has {} entries",
-                        h.len(),
-                        rhs.len()
-                    )));
-                }
-                if let Some(r) = h.iter().find(|r| r.len() != n) {
-                    return Err(at(format!(
-                        "a row of `h` has {} entries, the state dimension is {n}",
-                        r.len()
-                    )));
-                }
-                if h.iter().flatten().chain(rhs).any(|v| !v.is_finite()) {
-                    return Err(at("half-space data must be finite".into()));
-                }
-                shapes.push(Shape::Polytope(Polytope {
-                    h_mat: h.clone(),
-                    h_vec: rhs.clone(),
-                    strict: s.strict,
-                }));
-            }
-            _ => {
-                return Err(at(
-                    "each entry is either a box (`lo` and `hi`) or half-spaces (`h` and `rhs`)"
-                        .into(),
-                ))
-            }
-        }
-    }
-    Ok(Region { shapes })
-}
-
-/// `region` widened by `margin` in the infinity norm: boxes grow by `margin` per side, half-spaces
-/// `h x <= rhs` move out by `margin · Σ_j |h_j|`.
-fn widened(mut region: Region, margin: f64) -> Result<Region, ConfigError> {
-    if !(margin.is_finite() && margin >= 0.0) {
-        return Err(ConfigError {
-            line: None,
-            message: format!("`spec.avoid_margin` must be finite and >= 0, got {margin}"),
-        });
-    }
-    if margin == 0.0 {
-        return Ok(region);
-    }
-    for s in &mut region.shapes {
-        match s {
-            Shape::Box(b) => {
-                b.lo.iter_mut().for_each(|v| *v -= margin);
-                b.hi.iter_mut().for_each(|v| *v += margin);
-            }
-            Shape::Polytope(p) => {
-                for (row, rhs) in p.h_mat.iter().zip(p.h_vec.iter_mut()) {
-                    *rhs += margin * row.iter().map(|v| v.abs()).sum::<f64>();
-                }
-            }
-        }
-    }
-    Ok(region)
 }
 
 /// `[state]` and `[input]` `names` and `units`: one per coordinate, not empty, and nothing that
@@ -1236,71 +892,23 @@ fn refinement(config: &Config, state_grid: &Grid) -> Result<(), ConfigError> {
 }
 
 /// `[spec]`: the sets of its kind, the initial state, the LTL formula or automaton.
-fn spec(
-    text: &str,
-    config: &Config,
-    n: usize,
-    read: &dyn Fn(&str) -> Result<String, String>,
-) -> Result<Spec, ConfigError> {
-    let sp = &config.spec;
-    let initial = match &sp.initial {
-        Some(x) => {
-            finite(text, "spec.initial", x)?;
-            if x.get_ref().len() != n {
-                return Err(err_at(
-                    text,
-                    x.span(),
-                    format!(
-                        "`spec.initial` has {} entries, the state dimension is {n}",
-                        x.get_ref().len()
-                    ),
-                ));
-            }
-            Some(x.get_ref().clone())
-        }
-        None => None,
+/// `[spec] initial`: finite, one entry per state coordinate.
+fn initial(text: &str, config: &Config, n: usize) -> Result<Option<Vec<f64>>, ConfigError> {
+    let Some(x) = &config.spec.initial else {
+        return Ok(None);
     };
-    let spec = Spec {
-        kind: sp.kind,
-        initial,
-        target: region(text, "spec.target", &sp.target, n)?,
-        avoid: widened(region(text, "spec.avoid", &sp.avoid, n)?, sp.avoid_margin)?,
-        safe: region(text, "spec.safe", &sp.safe, n)?,
-        targets: sp
-            .targets
-            .iter()
-            .map(|t| region(text, "spec.targets", t, n))
-            .collect::<Result<_, _>>()?,
-        ltl: ltl_spec(text, sp, n, read)?,
-    };
-    let need = |ok: bool, msg: &str| {
-        if ok {
-            Ok(())
-        } else {
-            Err(ConfigError {
-                line: None,
-                message: msg.to_string(),
-            })
-        }
-    };
-    match spec.kind {
-        SpecKind::Safety => need(!spec.safe.is_empty(), "a safety spec needs `spec.safe`")?,
-        SpecKind::ReachAvoid | SpecKind::ReachAndStay => {
-            need(!spec.target.is_empty(), "this spec needs `spec.target`")?
-        }
-        SpecKind::Recurrence => need(
-            !spec.targets.is_empty(),
-            "a recurrence spec needs `spec.targets`",
-        )?,
-        SpecKind::Ltl => need(
-            spec.target.is_empty()
-                && spec.safe.is_empty()
-                && spec.avoid.is_empty()
-                && spec.targets.is_empty(),
-            "an ltl spec names its sets in `spec.labels` (and the formula), not in target, avoid, safe or targets",
-        )?,
+    finite(text, "spec.initial", x)?;
+    if x.get_ref().len() != n {
+        return Err(err_at(
+            text,
+            x.span(),
+            format!(
+                "`spec.initial` has {} entries, the state dimension is {n}",
+                x.get_ref().len()
+            ),
+        ));
     }
-    Ok(spec)
+    Ok(Some(x.get_ref().clone()))
 }
 
 impl Resolved {
@@ -1341,7 +949,8 @@ impl Resolved {
         lipschitz(text, &config, &input_grid)?;
         cover(text, &config)?;
         refinement(&config, &state_grid)?;
-        let spec = spec(text, &config, n, read)?;
+        let initial = initial(text, &config, n)?;
+        let spec = Spec::resolve(text, &config.spec, n, read)?;
         Ok(Resolved {
             text: text.to_string(),
             config,
@@ -1349,6 +958,7 @@ impl Resolved {
             input_grid,
             w_bar,
             spec,
+            initial,
             theta_max,
         })
     }
@@ -1407,6 +1017,107 @@ kind = "reach-and-stay"
 initial = [0.7, 5.4]
 target = [{ lo = [1.1, 5.4], hi = [1.6, 5.9] }]
 "#;
+
+    /// `[spec]` with the objective `kind` and the sets `sets` (TOML lines) on BASE's grid.
+    fn with_spec(kind: &str, sets: &str) -> String {
+        let at = BASE.find("[spec]").unwrap();
+        format!("{}[spec]\nkind = \"{kind}\"\n{sets}\n", &BASE[..at])
+    }
+
+    const BOX: &str = "{ lo = [1.1, 5.4], hi = [1.6, 5.9] }";
+
+    #[test]
+    fn every_objective_refuses_a_set_it_does_not_use_at_its_line() {
+        let cases = [
+            (
+                "safety",
+                format!("safe = [{BOX}]\ntarget = [{BOX}]"),
+                "spec.target",
+                16,
+            ),
+            (
+                "reach-avoid",
+                format!("target = [{BOX}]\nsafe = [{BOX}]"),
+                "spec.safe",
+                16,
+            ),
+            (
+                "reach-and-stay",
+                format!("target = [{BOX}]\ntargets = [[{BOX}]]"),
+                "spec.targets",
+                16,
+            ),
+            (
+                "recurrence",
+                format!("targets = [[{BOX}]]\ntarget = [{BOX}]"),
+                "spec.target",
+                16,
+            ),
+            (
+                "ltl",
+                format!("formula = \"F a\"\nlabels.a = [{BOX}]\navoid = [{BOX}]"),
+                "spec.avoid",
+                17,
+            ),
+        ];
+        for (kind, sets, key, line) in cases {
+            let text = with_spec(kind, &sets);
+            let e = Resolved::parse(&text).unwrap_err();
+            assert!(
+                e.message
+                    .contains(&format!("`{key}` is not used by this objective")),
+                "{kind}: {e}"
+            );
+            assert_eq!(e.line, Some(line), "{kind}: {e}\n{text}");
+        }
+        // and each accepts its own sets
+        for (kind, sets) in [
+            ("safety", format!("safe = [{BOX}]\navoid = [{BOX}]")),
+            ("reach-avoid", format!("target = [{BOX}]\navoid = [{BOX}]")),
+            ("reach-and-stay", format!("target = [{BOX}]")),
+            (
+                "recurrence",
+                format!("targets = [[{BOX}], [{BOX}]]\navoid = [{BOX}]"),
+            ),
+            ("ltl", format!("formula = \"F a\"\nlabels.a = [{BOX}]")),
+        ] {
+            let r = Resolved::parse(&with_spec(kind, &sets)).unwrap();
+            assert_eq!(r.spec.kind(), r.config.spec.kind, "{kind}");
+        }
+    }
+
+    #[test]
+    fn every_objective_needs_its_sets() {
+        for (kind, sets, says) in [
+            ("safety", "", "a safety spec needs `spec.safe`"),
+            ("reach-avoid", "", "a reach-avoid spec needs `spec.target`"),
+            (
+                "reach-and-stay",
+                "",
+                "a reach-and-stay spec needs `spec.target`",
+            ),
+            ("recurrence", "", "a recurrence spec needs `spec.targets`"),
+            ("recurrence", "targets = [[]]", "`spec.targets[0]` is empty"),
+            ("ltl", "", "an ltl spec needs `spec.formula`"),
+        ] {
+            let e = Resolved::parse(&with_spec(kind, sets)).unwrap_err();
+            assert!(e.message.contains(says), "{kind}: {e}");
+        }
+        // a set of the wrong dimension, at its line, in each objective's own sets
+        let bad = "{ lo = [1.1], hi = [1.6] }";
+        for (kind, sets) in [
+            ("safety", format!("safe = [{bad}]")),
+            ("reach-avoid", format!("target = [{BOX}]\navoid = [{bad}]")),
+            ("recurrence", format!("targets = [[{BOX}], [{bad}]]")),
+        ] {
+            let e = Resolved::parse(&with_spec(kind, &sets)).unwrap_err();
+            assert!(
+                e.message.contains("a box needs 2 coordinates"),
+                "{kind}: {e}"
+            );
+            assert!(e.line.is_some(), "{kind}: {e}");
+        }
+    }
 
     #[test]
     fn parses_the_dcdc_example() {

@@ -10,7 +10,6 @@
 //! (docs/benchmarks.md, "The LTL product game", for the figures on the vehicle).
 
 use anyhow::{bail, Context, Result};
-use ddabs_common::config::SpecKind;
 use ddabs_common::{product, synthesis};
 use std::time::Instant;
 
@@ -31,14 +30,9 @@ fn main() -> Result<()> {
     let dir = std::path::Path::new(&pos[0]);
     let config = std::path::Path::new(&pos[1]);
     let r = parse(config)?;
-    if r.spec.kind != SpecKind::Ltl {
+    let Some(ltl) = r.spec.ltl() else {
         bail!("{}: not an LTL specification", config.display());
-    }
-    let ltl = r
-        .spec
-        .ltl
-        .as_ref()
-        .expect("an LTL spec is translated when parsed");
+    };
     let t = Instant::now();
     let f = ddabs_coordinator::pipeline::output::read_abstraction(&dir.join("abstraction.bin"))?;
     let read = t.elapsed().as_secs_f64();
@@ -93,7 +87,7 @@ fn main() -> Result<()> {
         }
         println!(
             "{other} ({:?}): winning cells {won}, best of {repeats}: synthesis step {tb:.2} s",
-            o.spec.kind
+            o.spec.kind()
         );
     }
     println!(

@@ -51,7 +51,7 @@ pub struct Level {
 
 /// Whether the initial state's cell wins on `level`.
 pub fn initial_wins(r: &Resolved, level: &Level) -> Option<bool> {
-    r.spec.initial.as_ref().map(|x0| {
+    r.initial.as_ref().map(|x0| {
         level
             .grid
             .cell_of(x0)
@@ -68,7 +68,6 @@ pub fn won(r: &Resolved, level: &Level) -> bool {
         return false;
     }
     let in_target = r
-        .spec
         .initial
         .as_ref()
         .and_then(|x0| level.grid.cell_of(x0))

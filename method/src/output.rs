@@ -437,7 +437,7 @@ pub fn export(
             }
         }
         ExportWhat::Labels => {
-            let ltl = match spec.and_then(|r| r.spec.ltl.as_ref()) {
+            let ltl = match spec.and_then(|r| r.spec.ltl()) {
                 Some(l) => l,
                 None => anyhow::bail!(
                     "`labels` exports the propositions of an LTL specification; this run has none"

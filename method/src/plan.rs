@@ -317,21 +317,22 @@ pub fn target_widths(
     spec: &ddabs_common::config::Spec,
     grid: &ddabs_common::grid::Grid,
 ) -> Option<Vec<f64>> {
-    use ddabs_common::config::SpecKind;
+    use ddabs_common::config::Spec;
     use ddabs_common::sets::Shape;
     // every kind named: a new game kind must say here whether it has a target
-    let has_target = match spec.kind {
-        SpecKind::ReachAvoid | SpecKind::ReachAndStay => true,
-        SpecKind::Safety | SpecKind::Recurrence | SpecKind::Ltl => false,
+    let target = match spec {
+        Spec::ReachAvoid(s) => &s.target,
+        Spec::ReachAndStay(s) => &s.target,
+        Spec::Safety(_) | Spec::Recurrence(_) | Spec::Ltl(_) => return None,
     };
-    if !has_target || spec.target.is_empty() {
+    if target.is_empty() {
         return None;
     }
     let ext = grid.extent();
     let n = grid.dim();
     let mut lo = vec![f64::INFINITY; n];
     let mut hi = vec![f64::NEG_INFINITY; n];
-    for shape in &spec.target.shapes {
+    for shape in &target.shapes {
         let (slo, shi) = match shape {
             Shape::Box(b) => (b.lo.clone(), b.hi.clone()),
             Shape::Polytope(_) => (ext.lo.clone(), ext.hi.clone()),
@@ -355,16 +356,7 @@ pub fn target_widths(
 /// game, the safe set of a safety game) holds no cell of `grid`: no bias, epsilon or sample count
 /// can change that, only the set or the grid.
 fn empty_goal(r: &Resolved, grid: &ddabs_common::grid::Grid) -> Option<(String, Vec<String>)> {
-    use ddabs_common::config::SpecKind;
-    let (what, key) = match r.spec.kind {
-        SpecKind::ReachAvoid | SpecKind::ReachAndStay => ("target", "spec.target"),
-        SpecKind::Safety => ("safe set", "spec.safe"),
-        SpecKind::Recurrence | SpecKind::Ltl => return None,
-    };
-    let set = match r.spec.kind {
-        SpecKind::Safety => &r.spec.safe,
-        _ => &r.spec.target,
-    };
+    let ddabs_common::spec::Goal { set, what, key } = r.spec.goal()?;
     // counted per coordinate, not cell by cell: the plan runs before the grid's size is checked
     if set.cells_inside_boxes(grid) != Some(0) {
         return None;
@@ -2048,7 +2040,7 @@ fn grid_warnings(r: &Resolved) -> Vec<String> {
             r.state_grid.extent().hi
         ));
     }
-    if let Some(x0) = &r.spec.initial {
+    if let Some(x0) = &r.initial {
         if r.state_grid.cell_of(x0).is_none() {
             warnings.push(format!(
                 "the initial state {x0:?} lies outside the state space X ({:?} .. {:?}): no controller can promise \

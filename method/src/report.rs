@@ -161,7 +161,7 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
         winning_level,
         refinement_verdict: hopeless,
     } = facts;
-    let spec = &r.spec;
+    let initial = &r.initial;
     let (n, n_u) = (r.n(), r.input_grid.len());
     let Level {
         grid: final_grid,
@@ -183,8 +183,7 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
     let winning_outside = (0..n_x)
         .filter(|&c| game.winning[c] && !target_set[c])
         .count();
-    let initial_state_winning = spec
-        .initial
+    let initial_state_winning = initial
         .as_ref()
         .map(|x0| grid.cell_of(x0).map(|c| game.winning[c]).unwrap_or(false));
     let mut pair_status: BTreeMap<String, usize> = BTreeMap::new();
@@ -193,7 +192,7 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
     }
     let valid_pairs = abs.valid_pairs();
     let outcome = Outcome {
-        spec,
+        initial,
         grid,
         target_set: &target_set,
         winning_cells,
@@ -218,7 +217,7 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
     }
     let summary = Summary {
         plan: plan.clone(),
-        spec: spec.kind,
+        spec: r.spec.kind(),
         winning_cells,
         winning_cells_outside_target: winning_outside,
         initial_state_winning,
@@ -263,7 +262,7 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
 
 /// What the game gave, for the result in words.
 struct Outcome<'a> {
-    spec: &'a ddabs_common::config::Spec,
+    initial: &'a Option<Vec<f64>>,
     grid: &'a ddabs_common::grid::Grid,
     target_set: &'a [bool],
     winning_cells: usize,
@@ -274,15 +273,13 @@ struct Outcome<'a> {
 impl Outcome<'_> {
     /// The result in words (`summary.json` `result`), "No controller" said as an honest result.
     fn words(&self) -> String {
-        let (spec, grid) = (self.spec, self.grid);
+        let (initial, grid) = (self.initial, self.grid);
         let winning_outside = self.winning_outside;
-        let initial_in_target = spec
-            .initial
+        let initial_in_target = initial
             .as_ref()
             .and_then(|x0| grid.cell_of(x0))
             .is_some_and(|c| self.target_set[c]);
-        let initial_outside = spec
-            .initial
+        let initial_outside = initial
             .as_ref()
             .is_some_and(|x0| grid.cell_of(x0).is_none());
         match (self.winning_cells, self.initial_state_winning) {
@@ -304,7 +301,7 @@ impl Outcome<'_> {
             (w, Some(false)) if initial_outside => format!(
                 "A controller wins from {w} cells, but the initial state {:?} lies outside the state space X (no cell of \
                  the grid holds it): no guarantee from there.",
-                spec.initial.as_deref().unwrap_or_default()
+                initial.as_deref().unwrap_or_default()
             ),
             (w, Some(false)) => format!(
                 "A controller wins from {w} cells, but not from the initial state's cell: no guarantee from there."
@@ -349,7 +346,7 @@ pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
     let summary = serde_json::to_string_pretty(&out.summary)? + "\n";
     output::write_atomic(&dir.join("summary.json"), summary.as_bytes())?;
     // a HOA automaton next to the copy, where its relative path finds it again
-    if let Some((file, hoa)) = r.spec.ltl.as_ref().and_then(|l| l.automaton.as_ref()) {
+    if let Some((file, hoa)) = r.spec.ltl().and_then(|l| l.automaton.as_ref()) {
         let rel = Path::new(file);
         if rel.is_relative()
             && rel
@@ -365,8 +362,8 @@ pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
     }
     let scs_path = dir.join("controller.scs");
     let json_path = dir.join("controller.json");
-    let recurrence_memory = out.game.controller.allowed.len() > 1 && r.spec.ltl.is_none();
-    match &r.spec.ltl {
+    let recurrence_memory = out.game.controller.allowed.len() > 1 && r.spec.ltl().is_none();
+    match r.spec.ltl() {
         None if recurrence_memory => {
             let json = output::controller_json_recurrence(&out.grid, &r.input_grid, &out.game);
             output::write_atomic(&json_path, json.as_bytes())?;
@@ -396,8 +393,7 @@ pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
     }
     if !recurrence_memory
         && r.spec
-            .ltl
-            .as_ref()
+            .ltl()
             .is_none_or(|l| !output::ltl_needs_memory(l, &out.game))
     {
         let scs = output::controller_scs(&out.grid, &r.input_grid, &out.game, &out.met_cells);

@@ -206,10 +206,24 @@ fn module_graph(dir: &Path, prefix: &str) -> BTreeMap<String, BTreeSet<String>> 
     let mut graph = BTreeMap::new();
     for (name, path) in &files {
         let code = without_comments(&std::fs::read_to_string(path).unwrap());
+        // a folder module's other files belong to it: what they name from the crate counts
+        // (their `super::` is the folder module itself)
+        let mut nested = String::new();
+        if path.ends_with("mod.rs") {
+            for f in rust_files(path.parent().unwrap()) {
+                if f != *path {
+                    nested += &without_comments(&std::fs::read_to_string(&f).unwrap());
+                }
+            }
+        }
         let mut uses = BTreeSet::new();
-        for lead in [format!("crate::{prefix}"), "super::".to_string()] {
-            for (at, _) in code.match_indices(&lead) {
-                let rest = &code[at + lead.len()..];
+        for (lead, text) in [
+            (format!("crate::{prefix}"), &code),
+            ("super::".to_string(), &code),
+            (format!("crate::{prefix}"), &nested),
+        ] {
+            for (at, _) in text.match_indices(&lead) {
+                let rest = &text[at + lead.len()..];
                 let m: String = rest
                     .chars()
                     .take_while(|c| c.is_alphanumeric() || *c == '_')
@@ -275,6 +289,9 @@ fn no_two_modules_of_the_pipeline_or_of_common_import_each_other() {
     // the graph finder sees what it must: the bounds stage uses the executor
     let g = module_graph(&root().join("method/src"), "");
     assert!(g["bounds"].contains("executor") && g["report"].contains("level"));
+    // and a folder module's files: the objectives (common/src/spec/*.rs) use the games
+    let g = module_graph(&root().join("common/src"), "");
+    assert!(g["spec"].contains("games") && g["config"].contains("spec"));
 }
 
 #[test]

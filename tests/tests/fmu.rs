@@ -81,11 +81,10 @@ fn a_reach_avoid_run_on_the_statespace_fmu_holds_against_the_exact_map() {
     println!("{checked} posts hold; the widest is {widest:.3}x the exact radius");
     assert!(out.game.winning_cells() > 0, "{}", out.summary.result);
     // the closed loop through the oracle from the initial state meets the specification
-    let spec = &r.spec;
-    let init = spec
-        .initial
-        .clone()
-        .expect("the example has an initial state");
+    let ddabs_common::config::Spec::ReachAvoid(spec) = &r.spec else {
+        panic!("the example is a reach-avoid specification")
+    };
+    let init = r.initial.clone().expect("the example has an initial state");
     let mut x = DVector::from_column_slice(&init);
     let mut reached = None;
     for k in 0..500 {

@@ -51,7 +51,7 @@ fn examples_dir() -> std::path::PathBuf {
 fn wins_on(built_in: &ddabs_coordinator::pipeline::report::RunOutput, text: &str) -> Vec<bool> {
     let r = ddabs_coordinator::pipeline::model::parse_in(text, &examples_dir())
         .unwrap_or_else(|e| panic!("{e}\n{text}"));
-    assert!(r.spec.ltl.is_some());
+    assert!(r.spec.ltl().is_some());
     ddabs_common::synthesis::solve_game(&r, &built_in.grid, &built_in.abstraction)
         .game
         .winning
@@ -275,7 +275,7 @@ fn a_patrol_in_ltl_wins_the_cells_of_the_built_in_recurrence_game() {
 #[test]
 fn the_vehicle_visits_a_then_b_then_the_target_and_never_an_obstacle() {
     let (r, out) = run_where_the_initial_state_wins(&example("vehicle-ltl.toml"));
-    let ltl = r.spec.ltl.as_ref().unwrap();
+    let ltl = r.spec.ltl().unwrap();
     let (model, _, _) = ddabs_coordinator::pipeline::model::model_for(&r).unwrap();
     let sim = model.unwrap().sim;
     let w = vec![0.0; sim.info().dist_dim];

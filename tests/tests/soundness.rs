@@ -825,9 +825,12 @@ fn the_face_tolerance_changes_no_example() {
                     .map(|c| set.contains_box(&grid.cell_box(c)))
                     .collect()
             };
-            let sets = [&r.spec.target, &r.spec.safe]
-                .into_iter()
-                .chain(&r.spec.targets);
+            // the goal (target or safe set) and the recurrence targets: the sets classified
+            // by lying inside a cell
+            let mut sets: Vec<&Region> = r.spec.goal().map(|g| g.set).into_iter().collect();
+            if let ddabs_common::config::Spec::Recurrence(rc) = &r.spec {
+                sets.extend(&rc.targets);
+            }
             for set in sets {
                 if path.ends_with("statespace-fmu.toml") && !set.is_empty() {
                     // its target [-0.3, 0.3]² lies on grid lines on purpose (from -2, eta 0.05,

@@ -8,7 +8,7 @@
 use super::tree::Class;
 use crate::pipeline::output::fmt_g17;
 use anyhow::{bail, ensure, Context, Result};
-use ddabs_common::config::{Resolved, SpecKind};
+use ddabs_common::config::Resolved;
 use ddabs_common::grid::{Grid, GridConvention};
 use ddabs_common::sets::Region;
 use std::collections::HashMap;
@@ -510,8 +510,8 @@ fn load_run(dir: &Path) -> Result<Source> {
         let file_grid = scots_grid(&scs.state)?;
         let (grid, input) = pick_grids(grids, &r, &file_grid)
             .with_context(|| format!("the grid of {}", scs_path.display()))?;
-        let met = if r.spec.kind == SpecKind::ReachAvoid {
-            ddabs_common::synthesis::Classified::new(&r, &grid).target
+        let met = if r.spec.kind().met_in_target() {
+            r.spec.classify(&grid).target
         } else {
             Vec::new()
         };
@@ -603,7 +603,7 @@ fn from_json(
     let kind = v.spec.kind.as_str();
     let (modes, memory) = match kind {
         "ltl" => {
-            let ltl = r.spec.ltl.as_ref().context(
+            let ltl = r.spec.ltl().context(
                 "controller.json is an LTL controller, the configuration has no LTL specification",
             )?;
             let d = &ltl.dfa;
@@ -788,9 +788,9 @@ fn certificate(dir: &Path, r: &Resolved, s: &serde_json::Value) -> Result<Certif
 
 /// The specification in words.
 fn spec_words(r: &Resolved) -> String {
-    match &r.spec.ltl {
+    match r.spec.ltl() {
         Some(l) => format!("LTL {}", l.formula),
-        None => format!("{:?}", r.spec.kind).to_lowercase(),
+        None => format!("{:?}", r.spec.kind()).to_lowercase(),
     }
 }
 

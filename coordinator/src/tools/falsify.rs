@@ -173,8 +173,8 @@ fn closed_loops(
     seed: u64,
 ) -> Result<Report> {
     let g = &f.state_grid;
-    let kind = r.spec.kind;
-    let mut rep = Report::empty(kind, objective_words(r, steps));
+    let kind = r.spec.kind();
+    let mut rep = Report::empty(kind, r.spec.objective(steps));
     // reach-avoid trials start outside the target (inside it the specification already holds)
     let start_cells: Vec<usize> = (0..g.len())
         .filter(|&c| f.game.winning[c] && !f.target[c])
@@ -187,7 +187,7 @@ fn closed_loops(
         });
         return Ok(rep);
     }
-    let ltl = r.spec.ltl.as_ref();
+    let ltl = r.spec.ltl();
     let loops = Loops {
         f,
         sim,
@@ -195,7 +195,7 @@ fn closed_loops(
         steps,
         seed,
         kind,
-        target: ddabs_common::synthesis::Classified::new(r, g).target_set(),
+        target: r.spec.classify(g).target_set(),
         start_cells,
         ltl,
         done: ltl.map(|l| l.dfa.accepts_all()).unwrap_or_default(),
@@ -214,29 +214,11 @@ fn closed_loops(
         rep.in_target_at_end += (tr.completed && tr.in_target_at_end) as u64;
         // an LTL loop that met the specification at an accepting state has nothing left to
         // follow: it counts as having followed the controller
-        rep.stayed_safe += (matches!(
-            kind,
-            SpecKind::Safety | SpecKind::Ltl | SpecKind::Recurrence
-        ) && (tr.completed || tr.met_at_accepting)) as u64;
+        rep.stayed_safe +=
+            (kind.followed_is_kept() && (tr.completed || tr.met_at_accepting)) as u64;
         rep.violations.extend(tr.violations);
     }
     Ok(rep)
-}
-
-/// What the closed loop must do, in words.
-fn objective_words(r: &Resolved, steps: u64) -> String {
-    match r.spec.kind {
-        SpecKind::Safety => format!("stay in the safe set for {steps} steps"),
-        SpecKind::ReachAvoid => "reach the target without meeting an obstacle".to_string(),
-        SpecKind::ReachAndStay => {
-            format!("reach the target and stay in it, horizon {steps} steps")
-        }
-        SpecKind::Recurrence => "visit every target again and again".to_string(),
-        SpecKind::Ltl => format!(
-            "the LTL formula {:?}",
-            r.spec.ltl.as_ref().map_or("", |l| l.formula.as_str())
-        ),
-    }
 }
 
 impl Report {
@@ -353,9 +335,9 @@ impl Loops<'_> {
                     tr.met_at_accepting = true;
                     return tr;
                 }
-            } else if target[c] && kind != SpecKind::Recurrence {
+            } else if target[c] && kind.reaches() {
                 tr.reached = true;
-                if kind == SpecKind::ReachAvoid {
+                if kind.met_in_target() {
                     return tr;
                 }
             }

@@ -181,7 +181,7 @@ pub fn plot(
         bail!(
             "--mode {mode}: the controller has {modes} mode{}{}",
             if modes == 1 { "" } else { "s" },
-            if r.spec.ltl.is_some() {
+            if r.spec.ltl().is_some() {
                 " (one per automaton state)"
             } else {
                 ""
@@ -328,7 +328,7 @@ impl Picture<'_> {
         let fills = self.fills();
         let outlines = self.outlines();
         let winning = (0..g.len()).filter(|&c| self.winning(c)).count();
-        let what = match (r.spec.ltl.as_ref(), f.game.controller.allowed.len()) {
+        let what = match (r.spec.ltl(), f.game.controller.allowed.len()) {
             (Some(_), _) => format!("the domain of automaton state {}", self.mode),
             (None, m) if m > 1 => format!("the domain of mode {}", self.mode),
             _ => "winning".to_string(),
@@ -518,39 +518,32 @@ impl Picture<'_> {
 
     /// The specification's sets as outlines, with their names for the legend.
     fn outlines(&self) -> Vec<Outline> {
-        use ddabs_common::config::SpecKind;
+        use ddabs_common::config::Spec;
         let spec = &self.r.spec;
         let mut out = Vec::new();
-        if let Some(l) = &spec.ltl {
-            for (i, (name, set)) in l.dfa.props.iter().zip(&l.labels).enumerate() {
-                out.push(self.outline(
-                    set,
-                    format!("proposition {name}"),
-                    PALETTE[i % PALETTE.len()],
-                ));
-            }
-        } else {
-            match spec.kind {
-                SpecKind::Safety => out.push(self.outline(&spec.safe, "safe set".into(), GOAL)),
-                SpecKind::Recurrence if spec.targets.len() > 1 => {
-                    for (i, t) in spec.targets.iter().enumerate() {
-                        out.push(self.outline(
-                            t,
-                            format!("target {i}"),
-                            PALETTE[i % PALETTE.len()],
-                        ));
-                    }
+        let palette = |i: usize| PALETTE[i % PALETTE.len()];
+        match spec {
+            Spec::Ltl(l) => {
+                for (i, (name, set)) in l.dfa.props.iter().zip(&l.labels).enumerate() {
+                    out.push(self.outline(set, format!("proposition {name}"), palette(i)));
                 }
-                SpecKind::Recurrence => {
-                    if let Some(t) = spec.targets.first() {
-                        out.push(self.outline(t, "target".into(), GOAL));
-                    }
+            }
+            Spec::Safety(s) => out.push(self.outline(&s.safe, "safe set".into(), GOAL)),
+            Spec::Recurrence(s) if s.targets.len() > 1 => {
+                for (i, t) in s.targets.iter().enumerate() {
+                    out.push(self.outline(t, format!("target {i}"), palette(i)));
                 }
-                _ => out.push(self.outline(&spec.target, "target".into(), GOAL)),
             }
-            if !spec.avoid.is_empty() {
-                out.push(self.outline(&spec.avoid, "obstacles".into(), OBSTACLE));
+            Spec::Recurrence(s) => {
+                if let Some(t) = s.targets.first() {
+                    out.push(self.outline(t, "target".into(), GOAL));
+                }
             }
+            Spec::ReachAvoid(s) => out.push(self.outline(&s.target, "target".into(), GOAL)),
+            Spec::ReachAndStay(s) => out.push(self.outline(&s.target, "target".into(), GOAL)),
+        }
+        if let Some(a) = spec.avoid().filter(|a| !a.is_empty()) {
+            out.push(self.outline(a, "obstacles".into(), OBSTACLE));
         }
         out.retain(|o| !o.boxes.is_empty() || !o.edges.is_empty());
         out
@@ -684,7 +677,7 @@ impl Picture<'_> {
 /// The specification in a few words, for the caption.
 fn spec_words(r: &Resolved) -> String {
     use ddabs_common::config::SpecKind;
-    match r.spec.kind {
+    match r.spec.kind() {
         SpecKind::Safety => "safety".into(),
         SpecKind::ReachAvoid => "reach-avoid".into(),
         SpecKind::ReachAndStay => "reach-and-stay".into(),

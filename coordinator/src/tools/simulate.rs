@@ -9,8 +9,9 @@
 
 use crate::pipeline::output::read_abstraction;
 use anyhow::{bail, Context, Result};
-use ddabs_common::config::SpecKind;
 use ddabs_common::rng::{self, Stream};
+use ddabs_common::spec::ClosedLoop as Run;
+pub use ddabs_common::spec::LtlTrace;
 use serde::Serialize;
 use std::io::Write;
 use std::path::Path;
@@ -52,23 +53,6 @@ pub struct Outcome {
     /// accept-all automaton state reached) or broken (the rejecting one).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub ltl: Option<LtlTrace>,
-}
-
-/// What an LTL specification's automaton did along a closed loop.
-#[derive(Clone, Debug, Default, serde::Serialize)]
-pub struct LtlTrace {
-    /// Transitions of priority 1 (may occur only finitely often).
-    pub bad: u64,
-    /// Transitions of priority 2 (must occur infinitely often).
-    pub good: u64,
-    /// The step of the last good transition.
-    pub last_good_at: Option<u64>,
-    /// The step at which the specification was met for good.
-    pub met_at: Option<u64>,
-    /// The step at which it was broken for good.
-    pub broken_at: Option<u64>,
-    /// The automaton's state at the end.
-    pub state: usize,
 }
 
 /// Among the inputs `listed` for cell `c`, the one whose post's worst value (steps to the target)
@@ -148,7 +132,7 @@ pub fn simulate(
     let g = &f.state_grid;
     let n = g.dim();
     check_args(x0, hold_input, &f)?;
-    let ltl = r.spec.ltl.as_ref();
+    let ltl = r.spec.ltl();
     // a recurrence game with several targets: one mode per target, advanced where the
     // controller says (controller.json)
     let modes = f.game.controller.allowed.len();
@@ -161,10 +145,7 @@ pub fn simulate(
     let done = ltl.map(|l| l.dfa.accepts_all()).unwrap_or_default();
     let mut q = 0usize;
     let spec = &r.spec;
-    let target_set = match spec.kind {
-        SpecKind::Safety => &spec.safe,
-        _ => &spec.target,
-    };
+    let goal = spec.goal().map(|g| g.set);
     let mut w_file = std::io::BufWriter::new(
         std::fs::File::create(out).with_context(|| format!("creating {}", out.display()))?,
     );
@@ -181,9 +162,11 @@ pub fn simulate(
         let q_next = ltl.map(|l| l.dfa.step(q, sigma));
         let in_t = match (ltl, q_next) {
             (Some(_), Some(t)) => done[t],
-            _ => target_set.contains(&x),
+            _ => goal.is_some_and(|t| t.contains(&x)),
         };
-        let in_a = !spec.avoid.is_empty() && spec.avoid.contains(&x);
+        let in_a = spec
+            .avoid()
+            .is_some_and(|a| !a.is_empty() && a.contains(&x));
         let winning = match ltl {
             // a winning product state has inputs in its mode (or has met the specification)
             Some(_) => cell.is_some_and(|c| in_t || !f.game.controller.inputs(q, c).is_empty()),
@@ -235,7 +218,7 @@ pub fn simulate(
             break;
         }
         let Some(u) = u else {
-            if !(in_t && spec.kind == SpecKind::ReachAvoid) {
+            if !(in_t && spec.kind().met_in_target()) {
                 stuck = Some(s);
             }
             break; // reach-avoid met (no input needed), or no controller here
@@ -262,10 +245,29 @@ pub fn simulate(
         x = y;
     }
     w_file.flush()?;
-    (o.met, o.verdict) = verdict(spec.kind, &o, info.tau);
-    if spec.kind == SpecKind::Recurrence {
-        (o.met, o.verdict) = recurrence_verdict(&rounds, modes, &o, stuck);
-    }
+    judge(&r.spec, &mut o, (&rounds, modes), stuck);
+    Ok(o)
+}
+
+/// The objective's verdict on the closed loop `o` (with the recurrence rounds and modes), and
+/// a loop whose controller had no input at step `stuck` fails whatever the objective says.
+fn judge(
+    spec: &ddabs_common::config::Spec,
+    o: &mut Outcome,
+    (rounds, modes): (&[u64], usize),
+    stuck: Option<u64>,
+) {
+    let run = Run {
+        steps: o.steps,
+        reached_at: o.reached_at,
+        avoided_failed_at: o.avoided_failed_at,
+        left_winning_at: o.left_winning_at,
+        ends_in_target: o.ends_in_target,
+        ltl: o.ltl.as_ref(),
+        rounds,
+        modes,
+    };
+    (o.met, o.verdict) = spec.judge(&run, o.tau);
     if let Some(s) = stuck {
         o.met = false;
         o.verdict = format!(
@@ -273,7 +275,6 @@ pub fn simulate(
             o.verdict
         );
     }
-    Ok(o)
 }
 
 /// The input of a step: the controller's for `cell` in `mode` (the first listed for LTL, the
@@ -454,83 +455,6 @@ fn trace_ltl(
     }
     tr.state = t;
     tr.met_at.is_some() || tr.broken_at.is_some()
-}
-
-/// A recurrence objective over a finite horizon: met when the closed loop stayed winning and
-/// went through every target recently enough (the last round in the second half of the steps),
-/// with the rounds in words.
-fn recurrence_verdict(
-    rounds: &[u64],
-    modes: usize,
-    o: &Outcome,
-    stuck: Option<u64>,
-) -> (bool, String) {
-    let recent = rounds.last().is_some_and(|&r| r * 2 >= o.steps);
-    let met = stuck.is_none() && o.left_winning_at.is_none() && (recent || modes == 1);
-    let verdict = format!(
-        "{} rounds through all {} targets in {} steps (the last at step {}){}",
-        rounds.len(),
-        modes,
-        o.steps,
-        rounds.last().map_or("none".to_string(), |r| r.to_string()),
-        if modes == 1 {
-            "; one target: the mode never changes"
-        } else {
-            ""
-        }
-    );
-    (met, verdict)
-}
-
-/// Whether a closed loop met the specification of kind `kind`, and the verdict in words.
-fn verdict(kind: SpecKind, o: &Outcome, tau: f64) -> (bool, String) {
-    let t = |s: u64| s as f64 * tau;
-    match kind {
-        SpecKind::ReachAvoid => match (o.reached_at, o.avoided_failed_at) {
-            (Some(k), None) => (true, format!("reached the target at step {k} (t = {}), never entered the avoid set", t(k))),
-            (Some(k), Some(a)) if a > k => (true, format!("reached the target at step {k} (t = {}); entered the avoid set later, at step {a}, after the specification was met", t(k))),
-            (_, Some(a)) => (false, format!("entered the avoid set at step {a} (t = {})", t(a))),
-            (None, None) => (false, format!("did not reach the target in {} steps", o.steps)),
-        },
-        SpecKind::ReachAndStay => match (o.reached_at, o.avoided_failed_at, o.ends_in_target) {
-            (_, Some(a), _) => (false, format!("entered the avoid set at step {a}")),
-            (Some(k), None, true) => (true, format!("reached the target at step {k} (t = {}) and is in it at the end", t(k))),
-            (Some(k), None, false) => (false, format!("reached the target at step {k} but is outside it at the end")),
-            (None, None, _) => (false, format!("did not reach the target in {} steps", o.steps)),
-        },
-        SpecKind::Safety => match o.left_winning_at {
-            None if o.avoided_failed_at.is_none() => (true, format!("stayed safe for {} steps", o.steps)),
-            _ => (false, "left the safe set".to_string()),
-        },
-        SpecKind::Recurrence => (false, "not checked for recurrence".into()),
-        SpecKind::Ltl => {
-            let Some(tr) = &o.ltl else {
-                return (false, "no automaton".into());
-            };
-            if let Some(k) = tr.broken_at {
-                (false, format!("broke the specification at step {k} (t = {})", t(k)))
-            } else if let Some(k) = tr.met_at {
-                (true, format!("met the specification at step {k} (t = {}): every continuation satisfies it", t(k)))
-            } else if o.left_winning_at.is_some() {
-                (false, "left the controller's winning domain".to_string())
-            } else {
-                // an ω-objective over a finite horizon: what the automaton saw
-                let late_bad = false;
-                let recent = tr.last_good_at.is_some_and(|g| g * 2 >= o.steps);
-                let met = !late_bad && (recent || tr.good == 0 && tr.bad == 0);
-                (
-                    met,
-                    format!(
-                        "followed the controller for {} steps: {} good automaton transitions (priority 2; the last at step {}), {} bad ones (priority 1); an ω-objective is judged here by a good transition in the second half of the horizon",
-                        o.steps,
-                        tr.good,
-                        tr.last_good_at.map_or("none".to_string(), |g| g.to_string()),
-                        tr.bad
-                    ),
-                )
-            }
-        }
-    }
 }
 
 /// The disturbance at step `s` of a closed loop: zero, the bound w̄, or uniform in W from `seed`.
