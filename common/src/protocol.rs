@@ -55,6 +55,19 @@ pub mod revision {
 /// Largest payload accepted (bytes).
 pub const MAX_MESSAGE: usize = 64 << 20;
 
+/// The most points one `Keyed` request may ask for, `extra` points included (and its reply must
+/// also fit in [`MAX_MESSAGE`], which binds first for n ≥ 1: see [`successors_bytes`]).
+pub const MAX_POINTS: u64 = 1 << 24;
+
+/// The size of a `SimReply::Successors` payload of `points` successors of dimension `n`: the
+/// version (4), the variant (4), the length (8) and 8 bytes per value.
+pub fn successors_bytes(points: u64, n: u64) -> u64 {
+    points
+        .saturating_mul(n)
+        .saturating_mul(8)
+        .saturating_add(16)
+}
+
 /// Protocol errors.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum ProtocolError {
@@ -723,19 +736,48 @@ impl Validate for SimRequest {
             } => {
                 check_setup(*tau, options)?;
                 let mut total = 0u64;
+                let dim = blocks.first().map_or(0, |b| b.lo.len());
                 for b in blocks {
                     let d = b.lo.len();
                     if d < *n as usize || b.hi.len() != d || b.extra.len() % d.max(1) != 0 {
                         return Err("keyed block of inconsistent dimensions".into());
                     }
+                    if d != dim {
+                        return Err(format!(
+                            "keyed blocks of different sample dimensions ({dim} and {d}) in one request"
+                        ));
+                    }
                     finite("lo", &b.lo)?;
                     finite("hi", &b.hi)?;
                     finite("u", &b.u)?;
                     finite("extra", &b.extra)?;
-                    total = total.saturating_add(b.count);
+                    if let Some(k) = (0..d).find(|&k| b.lo[k] > b.hi[k]) {
+                        return Err(format!(
+                            "keyed block with lo[{k}] = {} above hi[{k}] = {}",
+                            b.lo[k], b.hi[k]
+                        ));
+                    }
+                    if b.start.checked_add(b.count).is_none() {
+                        return Err(format!(
+                            "keyed block with start {} + count {} beyond u64",
+                            b.start, b.count
+                        ));
+                    }
+                    total = total
+                        .saturating_add(b.count)
+                        .saturating_add((b.extra.len() / d.max(1)) as u64);
                 }
-                if total > 1 << 24 {
-                    return Err(format!("{total} samples in one request"));
+                if total > MAX_POINTS {
+                    return Err(format!(
+                        "{total} points in one request, more than {MAX_POINTS} (extra points count)"
+                    ));
+                }
+                let reply = successors_bytes(total, *n as u64);
+                if reply > MAX_MESSAGE as u64 {
+                    return Err(format!(
+                        "{total} successors of dimension {n} make a {reply}-byte reply, above the \
+                         {MAX_MESSAGE}-byte message limit"
+                    ));
                 }
                 Ok(())
             }
@@ -1061,6 +1103,69 @@ mod tests {
         );
         let bad = encode(&SimRequest::Info(SimInfo { tau: -1.0, ..want }));
         assert!(decode::<SimRequest>(&bad, "simulator", "worker").is_err());
+    }
+
+    /// A keyed request of `blocks` for n = 2 under τ = 0.5.
+    fn keyed(blocks: Vec<KeyedBlock>) -> SimRequest {
+        SimRequest::Keyed {
+            tau: 0.5,
+            options: "{}".into(),
+            seed: 1,
+            n: 2,
+            blocks,
+        }
+    }
+
+    fn block(d: usize, count: u64) -> KeyedBlock {
+        KeyedBlock {
+            stream: 1,
+            cell: 0,
+            input: 0,
+            start: 0,
+            count,
+            lo: vec![0.0; d],
+            hi: vec![1.0; d],
+            u: vec![0.5],
+            extra: Vec::new(),
+        }
+    }
+
+    /// The silent points of a `Keyed` request, decided (docs/protocol.md, "Simulator rules"):
+    /// each refused with a reason, and the limits on points and reply size where they bind.
+    #[test]
+    fn keyed_requests_are_refused_where_the_document_says() {
+        let refused = |r: SimRequest, says: &str| {
+            let e = r.validate().unwrap_err();
+            assert!(e.contains(says), "{e}");
+        };
+        assert!(keyed(vec![block(2, 3), block(2, 4)]).validate().is_ok());
+        let mut b = block(3, 2);
+        b.lo[2] = 0.25;
+        b.hi[2] = -0.25;
+        refused(keyed(vec![b]), "lo[2] = 0.25 above hi[2] = -0.25");
+        refused(
+            keyed(vec![block(2, 1), block(3, 1)]),
+            "different sample dimensions (2 and 3)",
+        );
+        let mut b = block(2, 2);
+        b.start = u64::MAX;
+        refused(keyed(vec![b]), "beyond u64");
+        let mut b = block(2, 1);
+        b.extra = vec![f64::NAN, 0.0];
+        refused(keyed(vec![b]), "extra");
+        // the point limit counts extra points: 2^24 - 1 generated and 2 explicit
+        let mut b = block(2, MAX_POINTS - 1);
+        b.extra = vec![0.0; 4];
+        refused(keyed(vec![b]), "more than 16777216 (extra points count)");
+        // for n = 2 the reply limit binds first: 2^22 successors are 64 MiB of values + 16
+        refused(keyed(vec![block(2, 1 << 22)]), "67108880-byte reply");
+        let most = (MAX_MESSAGE as u64 - 16) / 16;
+        assert!(keyed(vec![block(2, most)]).validate().is_ok());
+        refused(
+            keyed(vec![block(2, most + 1)]),
+            "above the 67108864-byte message limit",
+        );
+        assert_eq!(successors_bytes(most, 2), MAX_MESSAGE as u64);
     }
 
     #[test]

@@ -976,6 +976,30 @@ fn a_simulator_of_an_old_protocol_version_is_named() {
         "{e}"
     );
     assert!(!out.join("summary.json").exists());
+    // ddabs plan through such a simulator names itself, not another command
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let mut sim = spawn_logging(
+        &[
+            "sim",
+            "dcdc",
+            "--listen",
+            &ep,
+            "--threads",
+            "1",
+            "--fault",
+            "old-version",
+        ],
+        "info",
+    );
+    wait_for_log(&mut sim, "simulator serving", Duration::from_secs(60));
+    let plan = ddabs_output(&["plan", &example("dcdc-quick.toml"), "--connect", &ep]);
+    assert_eq!(plan.0, Some(1), "{}", plan.2);
+    assert!(
+        plan.2.contains("this ddabs plan speaks version")
+            && plan.2.contains("upgrade the simulator"),
+        "{}",
+        plan.2
+    );
 }
 
 #[test]
@@ -1333,6 +1357,61 @@ fn sim_check_passes_the_built_in_and_the_python_simulators_and_finds_a_short_rep
         "5000",
     ]);
     assert!(stdout.contains("Keyed without disturbance"), "{stdout}");
+    drop(_py);
+    // the same simulator breaking one rule of the document at a time (the package's test hook):
+    // sim-check fails on the check of that rule, and names the rule's section
+    for (fault, fails) in [
+        (
+            "ignore-tau",
+            "FAIL Points with another tau, which it does not serve, is refused",
+        ),
+        (
+            "lo-above-hi",
+            "FAIL refuses a keyed block whose lo is above its hi",
+        ),
+        ("trailing", "FAIL refuses a request with a trailing byte"),
+        (
+            "wildcard",
+            "FAIL answers a query under a wildcard key with an error reply",
+        ),
+    ] {
+        let py = Command::new(common::python())
+            .arg(python_dir().join("examples").join("pendulum_sim.py"))
+            .args(["--connect", &ep])
+            .env("DDABS_SIM_FAULT", fault)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("running python");
+        let _py = Proc(py, tmp(&format!("simcheck-py-{fault}")).join("python"));
+        let o = sim_check(&[
+            "--connect",
+            &ep,
+            "--model",
+            "pendulum",
+            "--tau",
+            "0.1",
+            "--large",
+            "500",
+        ]);
+        let stdout = String::from_utf8_lossy(&o.stdout);
+        assert_eq!(o.status.code(), Some(3), "{fault}: {stdout}");
+        assert!(stdout.contains(fails), "{fault}: {stdout}");
+        let failed: Vec<&str> = stdout.lines().filter(|l| l.contains("FAIL")).collect();
+        assert!(
+            failed.iter().all(|l| l.contains("[docs/protocol.md, ")),
+            "{fault}: {stdout}"
+        );
+        // only the broken rule's checks fail
+        let rule = |l: &str| {
+            l.rsplit("[docs/protocol.md, ")
+                .next()
+                .unwrap_or("")
+                .to_string()
+        };
+        let rules: std::collections::BTreeSet<String> = failed.iter().map(|l| rule(l)).collect();
+        assert_eq!(rules.len(), 1, "{fault}: {stdout}");
+    }
     // a model nobody serves: an error (exit 1) naming it, after the wait
     let o = sim_check(&[
         "--connect",

@@ -270,7 +270,18 @@ pub async fn serve_with_fault(
                         _ => {}
                     }
                     let payload = protocol::encode_sim_reply(&reply, version);
-                    if let Err(e) = query.reply(query.key_expr().clone(), payload).await {
+                    // a reply goes on the query's key, which a worker's query names in full; a
+                    // query with a wildcard is no worker's and gets an error reply, which needs
+                    // no key (docs/protocol.md, "Simulator rules")
+                    let sent = if query.key_expr().as_str().contains('*') {
+                        query.reply_err(protocol::encode_sim_reply(
+                            &SimReply::Error("a query's key must name one run and one simulator, without wildcards".into()),
+                            version,
+                        )).await
+                    } else {
+                        query.reply(query.key_expr().clone(), payload).await
+                    };
+                    if let Err(e) = sent {
                         tracing::warn!("reply failed: {e}");
                     }
                 });

@@ -6,7 +6,9 @@
 
 use ddabs_common::cover::CoverGrid;
 use ddabs_common::grid::{Grid, GridConvention};
-use ddabs_common::growth::{GrowthBound, GrowthParams, MRefutation, Objective, PairStatus, RadiusMode};
+use ddabs_common::growth::{
+    GrowthBound, GrowthParams, MRefutation, Objective, PairStatus, RadiusMode,
+};
 use ddabs_common::lp::LpMethod;
 use ddabs_common::protocol::{
     self, FileEntry, FileReply, FileRequest, LipschitzSpec, ParamsRequest, RecordSpec, ResultAck,
@@ -19,7 +21,10 @@ use serde::{de::DeserializeOwned, Serialize};
 use std::path::{Path, PathBuf};
 
 fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
 }
 
 fn info() -> SimInfo {
@@ -92,7 +97,14 @@ where
 fn vectors() -> Vec<(String, Vec<u8>)> {
     let mut v = Vec::new();
     let lease = [0xa5u8; 16];
-    vector("WorkRequest", WorkRequest { worker: "w1".into(), in_flight: 2 }, &mut v);
+    vector(
+        "WorkRequest",
+        WorkRequest {
+            worker: "w1".into(),
+            in_flight: 2,
+        },
+        &mut v,
+    );
     let task = Task {
         id: 9,
         revision: 0,
@@ -100,14 +112,28 @@ fn vectors() -> Vec<(String, Vec<u8>)> {
         lease,
         avoid_sims: vec!["s2".into()],
         banned_sims: vec![],
-        kind: TaskKind::Bounds { pairs: vec![(1, 0)] },
+        kind: TaskKind::Bounds {
+            pairs: vec![(1, 0)],
+        },
     };
-    vector("WorkReply::Task/Bounds", WorkReply::Task(task.clone()), &mut v);
+    vector(
+        "WorkReply::Task/Bounds",
+        WorkReply::Task(task.clone()),
+        &mut v,
+    );
     let lipschitz = Task {
-        kind: TaskKind::Lipschitz { input: 0, from: 0, to: 2 },
+        kind: TaskKind::Lipschitz {
+            input: 0,
+            from: 0,
+            to: 2,
+        },
         ..task
     };
-    vector("WorkReply::Task/Lipschitz", WorkReply::Task(lipschitz), &mut v);
+    vector(
+        "WorkReply::Task/Lipschitz",
+        WorkReply::Task(lipschitz),
+        &mut v,
+    );
     vector("WorkReply::Wait", WorkReply::Wait(250), &mut v);
     vector("WorkReply::Done", WorkReply::Done, &mut v);
     vector("ParamsRequest", ParamsRequest { revision: 1 }, &mut v);
@@ -181,8 +207,16 @@ fn vectors() -> Vec<(String, Vec<u8>)> {
         &mut v,
     );
     vector("ResultAck::Accepted", ResultAck::Accepted, &mut v);
-    vector("ResultAck::Ignored", ResultAck::Ignored("stale".into()), &mut v);
-    vector("ResultAck::Rejected", ResultAck::Rejected("lease".into()), &mut v);
+    vector(
+        "ResultAck::Ignored",
+        ResultAck::Ignored("stale".into()),
+        &mut v,
+    );
+    vector(
+        "ResultAck::Rejected",
+        ResultAck::Rejected("lease".into()),
+        &mut v,
+    );
     vector("SimRequest::Info", SimRequest::Info(info()), &mut v);
     vector(
         "SimRequest::Points",
@@ -217,9 +251,17 @@ fn vectors() -> Vec<(String, Vec<u8>)> {
         &mut v,
     );
     vector("SimReply::Info", SimReply::Info(info()), &mut v);
-    vector("SimReply::Successors", SimReply::Successors(vec![1.5, 4.75]), &mut v);
+    vector(
+        "SimReply::Successors",
+        SimReply::Successors(vec![1.5, 4.75]),
+        &mut v,
+    );
     vector("SimReply::Error", SimReply::Error("tau".into()), &mut v);
-    vector("FileRequest::List", FileRequest::List { close: true }, &mut v);
+    vector(
+        "FileRequest::List",
+        FileRequest::List { close: true },
+        &mut v,
+    );
     vector(
         "FileRequest::Chunk",
         FileRequest::Chunk {
@@ -241,7 +283,11 @@ fn vectors() -> Vec<(String, Vec<u8>)> {
         },
         &mut v,
     );
-    vector("FileReply::Chunk", FileReply::Chunk(vec![1, 2, 3, 4]), &mut v);
+    vector(
+        "FileReply::Chunk",
+        FileReply::Chunk(vec![1, 2, 3, 4]),
+        &mut v,
+    );
     vector("FileReply::Error", FileReply::Error("name".into()), &mut v);
     v
 }
@@ -290,12 +336,19 @@ fn every_message_kind_has_a_vector_that_encodes_and_decodes_both_ways() {
         "the file names other vectors (DDABS_RECORD_VECTORS=1 rewrites it)"
     );
     for ((name, want), (_, got)) in ours.iter().zip(&theirs) {
-        assert_eq!(hex(got), hex(want), "vector {name} differs from the code's encoding");
+        assert_eq!(
+            hex(got),
+            hex(want),
+            "vector {name} differs from the code's encoding"
+        );
     }
     // and every vector line stands in the document too
     let doc = std::fs::read_to_string(root().join("docs/protocol.md")).unwrap();
     for line in text.lines().filter(|l| !l.starts_with('#')) {
-        assert!(doc.contains(line), "docs/protocol.md lacks the vector line {line}");
+        assert!(
+            doc.contains(line),
+            "docs/protocol.md lacks the vector line {line}"
+        );
     }
 }
 

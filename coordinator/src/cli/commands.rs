@@ -183,10 +183,11 @@ fn sim_check(a: SimCheckArgs) -> Result<()> {
             );
             for c in &r.checks {
                 println!(
-                    "  {} {}: {}",
+                    "  {} {}: {} [docs/protocol.md, {}]",
                     if c.ok { "ok  " } else { "FAIL" },
                     c.check,
-                    c.detail
+                    c.detail,
+                    c.rule
                 );
             }
         }
@@ -240,6 +241,7 @@ fn plan(a: PlanArgs) -> Result<()> {
             system.info.clone(),
             ddabs_common::protocol::canonical_options(&r.config.system.options),
             std::time::Duration::from_secs(opts.connect_timeout.map_or(30, |t| t.as_secs())),
+            "ddabs plan",
         )?;
         let exec = pipeline::executor::InProcess::new(std::sync::Arc::new(sim), threads, None)?;
         pool.install(|| ddabs_coordinator::pipeline::run::plan_with(&r, seed, system, exec))?

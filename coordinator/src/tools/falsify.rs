@@ -119,6 +119,7 @@ pub fn falsify(
             info,
             ddabs_common::protocol::canonical_options(&r.config.system.options),
             std::time::Duration::from_secs(opts.connect_timeout.map_or(30, |t| t.as_secs())),
+            "ddabs falsify",
         )?),
         (None, Some(m)) => m.sim,
         (None, None) => bail!(

@@ -1,13 +1,18 @@
-//! `ddabs sim-check`: takes every simulator of a model on the bus through each request kind of
-//! docs/protocol.md and says what is wrong. It changes nothing and writes nothing.
+//! `ddabs sim-check`: takes every simulator of a model on the bus through each rule docs/protocol.md
+//! gives a simulator and says what is wrong, naming the section of the rule each check proves. It
+//! changes nothing and writes nothing.
 //!
 //! The checks, per simulator: its liveliness token (version, threads); the `Info` handshake (what it
-//! serves, and a refusal of another model); `Points` (length, the same bits when asked twice, an
+//! serves, a refusal of another model, and another τ or other options, which `Points` and `Keyed`
+//! must then serve or refuse as `Info` said); `Points` (length, the same bits when asked twice, an
 //! empty and a large batch, the zero disturbance of a run without `[disturbance]`); `Keyed` with
 //! and without disturbance, whose successors must equal those of the points the sample generator
 //! gives (so a wrong generator is found); requests that must be refused (wrong dimensions, a
-//! disturbance of another dimension, another protocol version, bytes that are no message), and that
-//! the simulator still answers after them.
+//! disturbance of another dimension, lo above hi, start + count beyond u64, non-finite numbers, a
+//! reply past the message limit, blocks of two sample dimensions, another protocol version, bytes
+//! that are no message, an unknown variant, trailing bytes, a truncated message, a payload shorter
+//! than the version prefix), a query under a wildcard key, and that the simulator still answers
+//! after them.
 
 use anyhow::{bail, Context, Result};
 use ddabs_common::protocol::{self, keys, KeyedBlock, SimInfo, SimReply, SimRequest};
@@ -36,6 +41,8 @@ pub struct Setup {
 pub struct Check {
     /// What was checked.
     pub check: String,
+    /// The rule it proves: the section of docs/protocol.md that states it.
+    pub rule: String,
     /// Whether it passed.
     pub ok: bool,
     /// What was seen (what is wrong, when it failed).
@@ -128,8 +135,15 @@ pub fn sim_check(opts: &ddabs_bus::BusOptions, setup: &Setup) -> Result<Vec<Repo
                 .map_err(|e| e.to_string())?
                 .ok_or_else(|| format!("no answer within {} s", QUERY.as_secs()))
             };
+            // the same simulator under a key with a wildcard: no worker's query
+            let wild = format!("{}/*/sim/{}/{id}", keys::ROOT, setup.model);
+            let ask_wild = |bytes: Vec<u8>| -> Result<Vec<u8>, String> {
+                rt.block_on(ddabs_bus::query(&session, &wild, bytes, QUERY))
+                    .map_err(|e| e.to_string())?
+                    .ok_or_else(|| format!("no answer within {} s", QUERY.as_secs()))
+            };
             Report {
-                checks: check_one(setup, &rest, &ask),
+                checks: check_one(setup, &rest, &ask, &ask_wild),
                 sim: id,
             }
         })
@@ -137,11 +151,46 @@ pub fn sim_check(opts: &ddabs_bus::BusOptions, setup: &Setup) -> Result<Vec<Repo
 }
 
 /// A check's result as a [`Check`].
+/// The sections of docs/protocol.md the checks prove.
+const TOKEN: &str = "Key expressions (the liveliness token)";
+const SETUP: &str = "Simulator setup (the `Info` handshake)";
+const REQUESTS: &str = "Simulator rules (`Points`, `Keyed`)";
+const DIMENSIONS: &str = "Simulator rules (Dimensions)";
+const REFUSED: &str = "Simulator rules (Refused requests)";
+const MALFORMED: &str = "Encoding; Simulator rules (Another version, or no message)";
+const REPLY: &str = "Simulator rules (The reply)";
+
+/// The rule a check proves, from its name.
+fn rule_of(name: &str) -> &'static str {
+    if name.starts_with("liveliness") {
+        TOKEN
+    } else if name.starts_with("Info") {
+        SETUP
+    } else if name.starts_with("Points") || name.starts_with("Keyed") {
+        REQUESTS
+    } else if name.contains("dimension") || name.contains("multiple of n") {
+        DIMENSIONS
+    } else if name.contains("version") || name.contains("no message") {
+        MALFORMED
+    } else {
+        REPLY
+    }
+}
+
 fn check(name: impl Into<String>, r: Result<String, String>) -> Check {
+    let name = name.into();
+    checked(rule_of(&name), name, r)
+}
+
+/// A check of the rule `rule`.
+fn checked(rule: &str, name: impl Into<String>, r: Result<String, String>) -> Check {
+    // a peer's text is shown without its control characters (an error reply's raw bytes)
+    let clean = |t: String| t.chars().filter(|c| !c.is_control()).collect::<String>();
     Check {
+        rule: rule.to_string(),
         check: name.into(),
         ok: r.is_ok(),
-        detail: r.unwrap_or_else(|e| e),
+        detail: clean(r.unwrap_or_else(|e| e)),
     }
 }
 
@@ -152,6 +201,7 @@ fn check_one(
     setup: &Setup,
     token: &[String],
     ask: &dyn Fn(Vec<u8>) -> Result<Vec<u8>, String>,
+    ask_wild: &dyn Fn(Vec<u8>) -> Result<Vec<u8>, String>,
 ) -> Vec<Check> {
     let mut out = vec![check("liveliness token", check_token(token))];
     if !out[0].ok {
@@ -185,10 +235,19 @@ fn check_one(
         out.push(check_keyed(&p, p.nw));
     }
     out.extend(check_refusals(&p));
+    out.extend(check_setup_refusals(&p, Other::Tau));
+    out.extend(check_setup_refusals(&p, Other::Options));
+    out.extend(check_silent_points(&p));
     out.push(check_version(&p, protocol::PROTOCOL_VERSION + 1));
     out.push(check(
-        "refuses bytes that are no message",
+        "refuses bytes that are no message (no ddabs version prefix)",
         check_garbage(ask),
+    ));
+    out.extend(check_malformed(&p));
+    out.push(checked(
+        REPLY,
+        "answers a query under a wildcard key with an error reply",
+        check_wildcard(&p, ask_wild),
     ));
     out.push(check(
         "still answers after the refusals",
@@ -311,6 +370,28 @@ impl Probe<'_> {
     }
 
     /// The successors of `req`, which must be `k` points of dimension n.
+    /// A keyed request of one block of `count` generated points (no extra), with disturbance.
+    fn keyed_request(&self, count: u64) -> SimRequest {
+        let d = self.n + self.nw;
+        SimRequest::Keyed {
+            tau: self.setup.tau,
+            options: self.setup.options.clone(),
+            seed: 42,
+            n: self.n as u32,
+            blocks: vec![KeyedBlock {
+                stream: 1,
+                cell: 3,
+                input: 0,
+                start: 0,
+                count,
+                lo: vec![-1.0; d],
+                hi: vec![1.0; d],
+                u: vec![0.0; self.m],
+                extra: Vec::new(),
+            }],
+        }
+    }
+
     fn successors(&self, req: &SimRequest, k: usize) -> Result<Vec<f64>, String> {
         let n = self.n;
         match reply(self.ask, req)? {
@@ -507,6 +588,218 @@ fn check_garbage(ask: &dyn Fn(Vec<u8>) -> Result<Vec<u8>, String>) -> Result<Str
 }
 
 /// Sends `req` and decodes the reply (of this protocol version).
+/// Which part of the setup a check asks another value of.
+#[derive(Clone, Copy)]
+enum Other {
+    Tau,
+    Options,
+}
+
+/// Another τ (twice the setup's) or options no model has: `Info` with it must be answered with
+/// it (the simulator serves it) or refused (an `Info` of what it serves instead, or `Error`);
+/// `Points` and `Keyed` with it must then be served, or refused, alike. A simulator that serves
+/// two τ must simulate with the one asked (its successors differ).
+fn check_setup_refusals(p: &Probe, other: Other) -> Vec<Check> {
+    let setup = p.setup;
+    let (tau, options, what) = match other {
+        Other::Tau => (setup.tau * 2.0, setup.options.clone(), "another tau"),
+        Other::Options => (
+            setup.tau,
+            "{ ddabs-sim-check-unknown = 1 }".to_string(),
+            "other options",
+        ),
+    };
+    let asked = SimInfo {
+        tau,
+        options: options.clone(),
+        ..wanted(setup)
+    };
+    let serves = match reply(p.ask, &SimRequest::Info(asked)) {
+        Ok(SimReply::Info(s)) => Ok(s.tau.to_bits() == tau.to_bits() && s.options == options),
+        Ok(SimReply::Error(_)) => Ok(false),
+        Ok(SimReply::Successors(_)) => Err("answered Info with successors".to_string()),
+        Err(e) if e.contains("error reply") => Ok(false),
+        Err(e) => Err(e),
+    };
+    let mut out = vec![checked(
+        SETUP,
+        format!("Info with {what}"),
+        serves.clone().map(|s| {
+            if s {
+                format!("serves it (tau = {tau}, options {options})")
+            } else {
+                format!("does not serve it (tau = {tau}, options {options})")
+            }
+        }),
+    )];
+    let Ok(serves) = serves else {
+        return out;
+    };
+    let k = 3;
+    let (points, keyed) = (p.points(k, true), p.keyed_request(k as u64));
+    let with = |r: SimRequest| match r {
+        SimRequest::Points { xs, us, ws, .. } => SimRequest::Points {
+            tau,
+            options: options.clone(),
+            xs,
+            us,
+            ws,
+        },
+        SimRequest::Keyed {
+            seed, n, blocks, ..
+        } => SimRequest::Keyed {
+            tau,
+            options: options.clone(),
+            seed,
+            n,
+            blocks,
+        },
+        other => other,
+    };
+    for (kind, req) in [("Points", points), ("Keyed", keyed)] {
+        let asked = with(req.clone());
+        let r = if serves {
+            p.successors(&asked, k).and_then(|a| match other {
+                Other::Tau => {
+                    let b = p.successors(&req, k)?;
+                    if bits(&a) != bits(&b) {
+                        Ok("served, with the tau asked".to_string())
+                    } else {
+                        Err(format!("the successors under tau = {tau} equal those under tau = {}: a simulator that ignores the request's tau must serve one tau only (and say so in Info)", setup.tau))
+                    }
+                }
+                Other::Options => Ok("served".to_string()),
+            })
+        } else {
+            refused(p.ask, &asked)
+        };
+        let name = if serves {
+            format!("{kind} with {what}, which it serves")
+        } else {
+            format!("{kind} with {what}, which it does not serve, is refused")
+        };
+        out.push(checked(SETUP, name, r));
+    }
+    out
+}
+
+/// The requests docs/protocol.md ("Refused requests") decides must be refused.
+fn check_silent_points(p: &Probe) -> Vec<Check> {
+    let block = |f: &dyn Fn(&mut KeyedBlock)| {
+        let mut r = p.keyed_request(2);
+        if let SimRequest::Keyed { blocks, .. } = &mut r {
+            f(&mut blocks[0]);
+        }
+        r
+    };
+    let mut out = vec![
+        (
+            "a keyed block whose lo is above its hi",
+            block(&|b| {
+                b.lo[0] = 0.5;
+                b.hi[0] = -0.5;
+            }),
+        ),
+        (
+            "a keyed block whose start + count is beyond u64",
+            block(&|b| b.start = u64::MAX),
+        ),
+        (
+            "a keyed block with a non-finite bound",
+            block(&|b| b.hi[0] = f64::INFINITY),
+        ),
+        ("Points with a non-finite state", {
+            let mut r = p.points(2, true);
+            if let SimRequest::Points { xs, .. } = &mut r {
+                xs[0] = f64::NAN;
+            }
+            r
+        }),
+        (
+            "a keyed request whose reply would pass the message limit",
+            block(&|b| {
+                b.count = (protocol::MAX_MESSAGE as u64 - 16) / (8 * p.n as u64) + 1;
+                b.extra.clear();
+            }),
+        ),
+    ];
+    // blocks of two sample dimensions in one request: n + n_w and n (a simulator with n_w = 0
+    // sees n and n + 1, which is also wrong)
+    let mut mixed = p.keyed_request(2);
+    if let SimRequest::Keyed { blocks, .. } = &mut mixed {
+        let mut other = blocks[0].clone();
+        let d = if p.nw > 0 { p.n } else { p.n + 1 };
+        other.lo.truncate(p.n);
+        other.lo.resize(d, -1.0);
+        other.hi.truncate(p.n);
+        other.hi.resize(d, 1.0);
+        other.extra.clear();
+        blocks.push(other);
+    }
+    out.push((
+        "keyed blocks of two sample dimensions in one request",
+        mixed,
+    ));
+    out.into_iter()
+        .map(|(what, req)| checked(REFUSED, format!("refuses {what}"), refused(p.ask, &req)))
+        .collect()
+}
+
+/// Payloads of the right version that are no message: an unknown variant, trailing bytes, a
+/// truncated message, and a payload shorter than the version prefix.
+fn check_malformed(p: &Probe) -> Vec<Check> {
+    let good = protocol::encode(&p.points(2, true));
+    let mut unknown = protocol::PROTOCOL_VERSION.to_le_bytes().to_vec();
+    unknown.extend(9u32.to_le_bytes());
+    let mut trailing = good.clone();
+    trailing.push(0);
+    let truncated = good[..good.len() - 4].to_vec();
+    [
+        ("an unknown request variant (9)", unknown),
+        ("a request with a trailing byte", trailing),
+        ("a truncated request", truncated),
+        ("a payload shorter than the version prefix", vec![4, 0]),
+    ]
+    .into_iter()
+    .map(|(what, bytes)| {
+        checked(
+            MALFORMED,
+            format!("refuses {what}"),
+            refused_bytes(p.ask, bytes, "a malformed message"),
+        )
+    })
+    .collect()
+}
+
+/// A query whose key holds a wildcard gets an error reply, or an `Error` message.
+fn check_wildcard(
+    p: &Probe,
+    ask_wild: &dyn Fn(Vec<u8>) -> Result<Vec<u8>, String>,
+) -> Result<String, String> {
+    refused_bytes(
+        ask_wild,
+        protocol::encode(&p.points(1, true)),
+        "a query under a wildcard key",
+    )
+}
+
+/// `bytes` must be refused: an error reply, or `Error` in our version.
+fn refused_bytes(
+    ask: &dyn Fn(Vec<u8>) -> Result<Vec<u8>, String>,
+    bytes: Vec<u8>,
+    what: &str,
+) -> Result<String, String> {
+    match ask(bytes) {
+        Err(e) if e.contains("error reply") => Ok(format!("an error reply: {e}")),
+        Err(e) => Err(e),
+        Ok(b) => match protocol::decode::<SimReply>(&b, "sim-check", "simulator") {
+            Ok(SimReply::Error(e)) => Ok(format!("refused: {e}")),
+            Ok(_) => Err(format!("answered {what} as if it were a request")),
+            Err(e) => Err(format!("answered with {e}")),
+        },
+    }
+}
+
 fn reply(
     ask: &dyn Fn(Vec<u8>) -> Result<Vec<u8>, String>,
     req: &SimRequest,

@@ -370,6 +370,7 @@ fn simulator_of(
             info.clone(),
             ddabs_common::protocol::canonical_options(&r.config.system.options),
             std::time::Duration::from_secs(30),
+            "ddabs simulate",
         )?),
         (None, Some(m)) => m.sim,
         (None, None) => bail!(
@@ -484,6 +485,8 @@ pub struct BusSimulator {
     id: String,
     info: ddabs_sim_adapters::SystemInfo,
     options: String,
+    /// Who asks, for messages (`ddabs simulate`, `ddabs plan`, `ddabs falsify`).
+    us: &'static str,
 }
 
 impl BusSimulator {
@@ -494,6 +497,7 @@ impl BusSimulator {
         info: ddabs_sim_adapters::SystemInfo,
         options: String,
         wait: std::time::Duration,
+        us: &'static str,
     ) -> Result<BusSimulator> {
         use ddabs_common::protocol::keys;
         let rt = crate::bus::embedded::runtime()?;
@@ -502,6 +506,8 @@ impl BusSimulator {
             .context("joining the bus")?;
         let prefix = format!("{}/live/sim/{model}", keys::ROOT);
         let start = std::time::Instant::now();
+        let version = ddabs_common::protocol::PROTOCOL_VERSION.to_string();
+        let mut others: Vec<(String, String)> = Vec::new();
         let id = loop {
             let found = rt.block_on(async {
                 let mut ids = Vec::new();
@@ -515,10 +521,10 @@ impl BusSimulator {
                         if let Ok(s) = r.result() {
                             let rest = s.key_expr().as_str().strip_prefix(&prefix).unwrap_or("");
                             let ch: Vec<&str> = rest.trim_start_matches('/').split('/').collect();
-                            if (ch.len() == 2 || ch.len() == 3)
-                                && ch[1] == ddabs_common::protocol::PROTOCOL_VERSION.to_string()
-                            {
+                            if (ch.len() == 2 || ch.len() == 3) && ch[1] == version {
                                 ids.push(ch[0].to_string());
+                            } else if ch.len() == 2 || ch.len() == 3 {
+                                others.push((ch[0].to_string(), ch[1].to_string()));
                             }
                         }
                     }
@@ -530,10 +536,18 @@ impl BusSimulator {
                 break id;
             }
             if start.elapsed() > wait {
-                bail!(
-                    "no simulator of model `{model}` speaking protocol version {} is on the bus",
-                    ddabs_common::protocol::PROTOCOL_VERSION
-                );
+                others.sort();
+                others.dedup();
+                if let Some((id, theirs)) = others.first() {
+                    let older = theirs
+                        .parse::<u32>()
+                        .is_ok_and(|v| v < ddabs_common::protocol::PROTOCOL_VERSION);
+                    bail!(
+                        "simulator {id} of model `{model}` speaks protocol version {theirs}, this {us} speaks version {version}; upgrade the {}",
+                        if older { "simulator" } else { us }
+                    );
+                }
+                bail!("no simulator of model `{model}` speaking protocol version {version} is on the bus");
             }
             std::thread::sleep(std::time::Duration::from_millis(200));
         };
@@ -544,6 +558,7 @@ impl BusSimulator {
             id,
             info,
             options,
+            us,
         };
         sim.handshake()?;
         Ok(sim)
@@ -570,7 +585,7 @@ impl BusSimulator {
             ))
             .with_context(|| format!("simulator {}", self.id))?
             .ok_or_else(|| anyhow::anyhow!("simulator {} did not answer", self.id))?;
-        match protocol::decode::<SimReply>(&reply, "ddabs simulate", "simulator")? {
+        match protocol::decode::<SimReply>(&reply, self.us, "simulator")? {
             SimReply::Info(served) => match want.mismatch(&served) {
                 None => Ok(()),
                 Some(d) => bail!("simulator {} serves {d}", self.id),
@@ -624,7 +639,7 @@ impl ddabs_sim_adapters::Simulator for BusSimulator {
             ))
             .map_err(|e| SimError::Config(format!("simulator {}: {e}", self.id)))?
             .ok_or_else(|| SimError::Config(format!("simulator {} did not answer", self.id)))?;
-        match protocol::decode::<SimReply>(&reply, "ddabs simulate", "simulator") {
+        match protocol::decode::<SimReply>(&reply, self.us, "simulator") {
             Ok(SimReply::Successors(v)) if v.len() == out.len() => {
                 out.copy_from_slice(&v);
                 Ok(())

@@ -29,6 +29,14 @@ __all__ = ["serve", "Server", "PROTOCOL_VERSION", "protocol"]
 
 #: The most points one request may ask for (keyed counts and extra points together).
 MAX_POINTS = 1 << 24
+MAX_MESSAGE = 64 << 20
+
+#: Test hook: `DDABS_SIM_FAULT` makes the server break one rule of docs/protocol.md on purpose, so
+#: that the tests can show `ddabs sim-check` finds it: `ignore-tau` (serves a request's other τ or
+#: options although `Info` says it serves only its own), `lo-above-hi` (simulates a keyed block
+#: whose lo is above its hi), `trailing` (reads a request with bytes after it), `wildcard` (answers
+#: a query under a wildcard key).
+FAULTS = ("ignore-tau", "lo-above-hi", "trailing", "wildcard")
 
 
 class Server:
@@ -47,13 +55,16 @@ class Server:
         self.n, self.m, self.nw = int(state_dim), int(input_dim), int(dist_dim)
         self.tau = float(tau)
         self.options = options
+        self.fault = os.environ.get("DDABS_SIM_FAULT", "")
+        if self.fault and self.fault not in FAULTS:
+            raise ValueError("DDABS_SIM_FAULT=%r: one of %s" % (self.fault, ", ".join(FAULTS)))
 
     def _error(self, msg):
         return protocol.encode_error(msg)
 
     def answer(self, payload):
         try:
-            req = protocol.decode_request(payload)
+            req = protocol.decode_request(payload, strict=self.fault != "trailing")
         except (ValueError, OverflowError) as e:
             return self._error(str(e))
         if req[0] == "info":
@@ -63,7 +74,7 @@ class Server:
             # what this simulator serves; the worker compares it with what it asked
             return protocol.encode_info(self.model, self.n, self.m, self.nw, self.tau, self.options)
         tau, options = req[1], req[2]
-        if tau != self.tau or options != self.options:
+        if (tau != self.tau or options != self.options) and self.fault != "ignore-tau":
             return self._error(
                 "this simulator of `%s` serves tau = %r with options %s only; the run asks for tau = %r, options %s"
                 % (self.model, self.tau, self.options, tau, options))
@@ -100,9 +111,18 @@ class Server:
             # d = n + n_w, or n for a run without [disturbance] (w = 0)
             if d not in (n, n + nw) or len(b["hi"]) != d or len(b["u"]) != m or len(b["extra"]) % d:
                 raise _Refused("keyed block of the wrong dimensions for this simulator (%s)" % self._dims())
+            if d != len(blocks[0]["lo"]):
+                raise _Refused("keyed blocks of different sample dimensions in one request")
+            if np.any(b["lo"] > b["hi"]) and self.fault != "lo-above-hi":
+                raise _Refused("keyed block with lo above hi")
+            if b["start"] + b["count"] > 2 ** 64 - 1:
+                raise _Refused("keyed block with start + count beyond u64")
             total += b["count"] + len(b["extra"]) // d
             if total > MAX_POINTS:
                 raise _Refused("more than %d points in one request" % MAX_POINTS)
+        if 16 + 8 * total * n > MAX_MESSAGE:
+            raise _Refused("%d successors of dimension %d make a reply above the %d-byte message limit"
+                           % (total, n, MAX_MESSAGE))
         xs, us, ws = [], [], []
         for b in blocks:
             d = len(b["lo"])
@@ -172,6 +192,10 @@ def serve(step, *, model, state_dim, input_dim=0, dist_dim=0, tau, connect=None,
 
     def on_query(query):
         payload = query.payload.to_bytes() if query.payload is not None else b""
+        if "*" in str(query.key_expr) and server.fault != "wildcard":
+            # no worker's query: a reply needs a key without wildcards (docs/protocol.md)
+            query.reply_err(protocol.encode_error("a query's key must name one run and one simulator, without wildcards"))
+            return
         query.reply(query.key_expr, server.answer(payload))
 
     queryable = session.declare_queryable("ddabs/*/sim/%s/%s" % (model, sim_id), on_query)

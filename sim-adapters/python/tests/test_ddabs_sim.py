@@ -118,6 +118,14 @@ class Answers(unittest.TestCase):
             (keyed(1, 1, [dict(stream=0, cell=0, input=0, start=0, count=1, lo=[0.0, 0.0, 0.0], hi=[1.0, 1.0, 1.0], u=[0.0], extra=[])]), "keyed block of the wrong dimensions"),
             (keyed(1, 1, [dict(stream=0, cell=0, input=0, start=0, count=1 << 40, lo=[0.0], hi=[1.0], u=[0.0], extra=[])]), "more than 16777216 points"),
             (struct.pack("<II", V, 9), "unknown request variant 9"),
+            # the silent points docs/protocol.md decides
+            (keyed(1, 1, [dict(stream=0, cell=0, input=0, start=0, count=1, lo=[1.0, 0.0], hi=[0.5, 0.1], u=[0.0], extra=[])]), "lo above hi"),
+            (keyed(1, 1, [dict(stream=0, cell=0, input=0, start=0, count=1, lo=[0.0, 0.0], hi=[1.0, 0.1], u=[0.0], extra=[]),
+                          dict(stream=0, cell=0, input=0, start=0, count=1, lo=[0.0], hi=[1.0], u=[0.0], extra=[])]), "different sample dimensions"),
+            (keyed(1, 1, [dict(stream=0, cell=0, input=0, start=(1 << 64) - 1, count=1, lo=[0.0], hi=[1.0], u=[0.0], extra=[])]), "beyond u64"),
+            (keyed(1, 1, [dict(stream=0, cell=0, input=0, start=0, count=(1 << 23), lo=[0.0], hi=[1.0], u=[0.0], extra=[])]), "above the 67108864-byte message limit"),
+            (points([float("nan")], [0.0], [0.0]), "non-finite"),
+            (keyed(1, 1, [dict(stream=0, cell=0, input=0, start=0, count=1, lo=[0.0], hi=[float("inf")], u=[0.0], extra=[])]), "non-finite"),
         ]
         for payload, want in cases:
             kind, msg = reply(self.srv.answer(payload))
