@@ -307,6 +307,34 @@ fn the_map_is_checked_against_the_fmu() {
     );
 }
 
+/// FMI 2 states are set before initialisation ends: only continuous Reals with initial exact or
+/// approx may be (docs/fmu.md, "The map"); VanDerPol's x0 and x1 are, der(x0) (calculated) and the
+/// parameter mu (fixed) are not.
+#[test]
+fn an_fmi2_state_must_be_a_continuous_real_with_initial_exact_or_approx() {
+    let path = fmu("VanDerPol", Version::V2);
+    let map = |set: &str| format!("model = \"vanderpol\"\n[state]\nset = {set}\n");
+    if let Err(e) = open(&path, &map("[\"x0\", \"x1\"]")) {
+        panic!("{e}");
+    }
+    for (set, says) in [
+        (
+            "[\"der(x0)\", \"x1\"]",
+            "\"der(x0)\" has variability continuous and initial calculated",
+        ),
+        (
+            "[\"x0\", \"mu\"]",
+            "\"mu\" has variability fixed and initial exact",
+        ),
+    ] {
+        let msg = open(&path, &map(set)).err().expect("refused").to_string();
+        assert!(
+            msg.contains(says) && msg.contains("initial = \"exact\" or \"approx\""),
+            "{msg}"
+        );
+    }
+}
+
 #[test]
 fn model_exchange_with_events_is_refused_and_co_simulation_serves() {
     let path = fmu("BouncingBall", Version::V3);

@@ -67,6 +67,8 @@ pub struct Variable {
     pub variability: String,
     /// The `start` attribute as written (space-separated for FMI 3 arrays).
     pub start: Option<String>,
+    /// The `initial` attribute (`exact`, `approx`, `calculated`), when written.
+    pub initial: Option<String>,
     /// FMI 3 array dimensions (empty: a scalar).
     pub dims: Vec<Dim>,
     /// The index (in [`Description::variables`]) of the state this variable is the derivative of.
@@ -165,6 +167,7 @@ fn variables_v2(
                 })
                 .to_string(),
             start: t.attribute("start").map(str::to_string),
+            initial: sv.attribute("initial").map(str::to_string),
             dims: Vec::new(),
             derivative_of: None,
         });
@@ -274,6 +277,7 @@ fn variables_v3(
                 })
                 .to_string(),
             start: v.attribute("start").map(str::to_string),
+            initial: v.attribute("initial").map(str::to_string),
             dims,
             derivative_of: None,
         });

@@ -67,14 +67,27 @@ impl LogSink {
     }
 }
 
-/// FMI 2's logger is variadic (`..., fmi2String message, ...)`); Rust cannot define a variadic
-/// function, so this takes the fixed arguments only and shows `message` as given (the Reference
-/// FMUs format their messages before they call it; a printf argument of another FMU stays as
-/// its `%` placeholder). On the C calling conventions of x86_64 and aarch64 Linux the fixed
-/// arguments of a variadic call arrive where a non-variadic function reads them.
-unsafe extern "C" fn log2(
+extern "C" {
+    /// FMI 2's variadic logger (src/fmu/logger2.c): formats `message` with its printf arguments
+    /// and passes the text to [`ddabs_fmi2_log_formatted`].
+    fn ddabs_fmi2_logger(
+        env: *mut c_void,
+        instance: *const c_char,
+        status: Status,
+        category: *const c_char,
+        message: *const c_char,
+        ...
+    );
+}
+
+/// Where the C logger hands a formatted FMI 2 message: the instance's [`LogSink`].
+///
+/// # Safety
+/// `env` is null or the `LogSink` the instance was created with; the strings are NUL-terminated
+/// (or null) and valid for the call.
+#[no_mangle]
+pub unsafe extern "C" fn ddabs_fmi2_log_formatted(
     env: *mut c_void,
-    _instance: *const c_char,
     status: Status,
     category: *const c_char,
     message: *const c_char,
@@ -129,19 +142,7 @@ pub struct Callbacks2 {
 impl Callbacks2 {
     /// The callbacks of one instance, logging into `sink`.
     pub fn new(sink: *const LogSink) -> Callbacks2 {
-        // SAFETY: see log2: the fixed arguments of the variadic call are read as they arrive
-        let logger: Logger2 = unsafe {
-            std::mem::transmute::<
-                unsafe extern "C" fn(
-                    *mut c_void,
-                    *const c_char,
-                    Status,
-                    *const c_char,
-                    *const c_char,
-                ),
-                Logger2,
-            >(log2)
-        };
+        let logger: Logger2 = ddabs_fmi2_logger;
         Callbacks2 {
             logger,
             allocate_memory: alloc2,
@@ -267,5 +268,47 @@ api! {
         set_time: b"fmi3SetTime\0" => fn(Ptr, f64) -> Status;
         set_continuous_states: b"fmi3SetContinuousStates\0" => fn(Ptr, *const f64, usize) -> Status;
         get_continuous_state_derivatives: b"fmi3GetContinuousStateDerivatives\0" => fn(Ptr, *mut f64, usize) -> Status;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An FMI 2 log message with printf arguments reaches the sink formatted, as an FMU calls the
+    /// logger (through the callbacks' function pointer, with variadic arguments).
+    #[test]
+    fn fmi2_log_messages_are_shown_with_their_arguments() {
+        let sink = LogSink::default();
+        let cb = Callbacks2::new(&sink);
+        // SAFETY: the callbacks' logger with NUL-terminated strings and arguments of the types
+        // the format names
+        unsafe {
+            (cb.logger)(
+                cb.component_environment,
+                c"inst".as_ptr(),
+                1,
+                c"logStatusWarning".as_ptr(),
+                c"h = %g at t = %.3f, %d steps, %s".as_ptr(),
+                0.125f64,
+                2.5f64,
+                7 as c_int,
+                c"rejected".as_ptr(),
+            );
+            (cb.logger)(
+                cb.component_environment,
+                c"inst".as_ptr(),
+                0,
+                c"logAll".as_ptr(),
+                std::ptr::null(),
+            );
+        }
+        assert_eq!(
+            sink.take(),
+            [
+                "[Warning logStatusWarning] h = 0.125 at t = 2.500, 7 steps, rejected",
+                "[OK logAll] "
+            ]
+        );
     }
 }

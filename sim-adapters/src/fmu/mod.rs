@@ -815,6 +815,34 @@ impl MapCheck<'_> {
         Ok(g)
     }
 
+    /// FMI 2 sets the state before initialisation ends, which the standard allows only for a
+    /// continuous Real whose `initial` is `exact` or `approx` (a start value with no `initial`
+    /// counts as one); a `calculated` one the FMU computes itself and would ignore what is set.
+    fn settable_states(&self, names: &[String]) -> Result<(), FmuError> {
+        for n in names {
+            let x = self.var(n)?;
+            let initial_ok = match x.initial.as_deref() {
+                Some("exact" | "approx") => true,
+                Some(_) => false,
+                None => x.start.is_some(),
+            };
+            if x.variability != "continuous" || !initial_ok {
+                return Err(self.err(format!(
+                    "[state] set: variable {n:?} has variability {} and initial {}; an FMI 2 state \
+                     is set before initialisation ends, which the standard allows only for a \
+                     continuous Real with initial = \"exact\" or \"approx\" (docs/fmu.md)",
+                    x.variability,
+                    x.initial.as_deref().unwrap_or(if x.start.is_some() {
+                        "(not given, with a start value)"
+                    } else {
+                        "(not given, no start value: calculated)"
+                    })
+                )));
+            }
+        }
+        Ok(())
+    }
+
     /// Inputs and disturbances are input variables or parameters.
     fn io_causality(&self, g: &[String], what: &str) -> Result<(), FmuError> {
         for n in g {
@@ -841,6 +869,9 @@ impl MapCheck<'_> {
             return Err(self.err("[state] set names no variable".into()));
         }
         let state_set = self.group(&map.state.set, "[state] set", true, structural, &mut used)?;
+        if self.d.version == Version::V2 {
+            self.settable_states(&map.state.set)?;
+        }
         let state_read = self.group(
             map.state.read.as_ref().unwrap_or(&map.state.set),
             "[state] read",
