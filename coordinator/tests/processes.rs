@@ -3093,3 +3093,254 @@ fn a_distributed_runs_recording_is_gathered_in_one_place_and_replays_identically
     assert_eq!(g.0, Some(1), "{}\n{}", g.1, g.2);
     assert!(g.2.contains("no answer") && g.2.contains(&run), "{}", g.2);
 }
+
+// ---------------------------------------------------------------------------------------------
+// A worker from the document alone: an independent decoder of the task and result stream
+
+/// An f64 as the decoder prints it: its bits.
+fn f(x: f64) -> serde_json::Value {
+    x.to_bits().into()
+}
+
+fn fs(v: &[f64]) -> serde_json::Value {
+    v.iter().map(|&x| f(x)).collect()
+}
+
+/// What docs/protocol.md says a RunParams holds, as the independent decoder prints it.
+fn run_params_json(p: &ddabs_common::protocol::RunParams) -> serde_json::Value {
+    use serde_json::json;
+    let s = &p.sampling;
+    let g = &s.grid;
+    let growth: Vec<_> = s
+        .growth
+        .iter()
+        .map(|gp| {
+            json!({
+                "form": format!("{:?}", gp.form), "objective": format!("{:?}", gp.objective),
+                "radius_mode": format!("{:?}", gp.radius_mode), "gamma": f(gp.gamma),
+                "lipschitz": f(gp.lipschitz), "theta_max": fs(&gp.theta_max),
+                "cell_radius": fs(&gp.cell_radius), "weight_radius": fs(&gp.weight_radius),
+                "cover": gp.cover.as_ref().map(|c| json!({
+                    "shrink": fs(&c.shrink), "padding": fs(&c.padding), "m": fs(&c.m)})),
+            })
+        })
+        .collect();
+    json!({
+        "run": p.run, "revision": p.revision, "model": p.model,
+        "sampling": {
+            "seed": s.seed,
+            "grid": {"convention": format!("{:?}", g.convention), "lb": fs(&g.lb), "ub": fs(&g.ub),
+                     "eta": fs(&g.eta), "first": fs(&g.first), "n": g.n, "nn": g.nn},
+            "inputs": s.inputs.iter().map(|u| fs(u)).collect::<Vec<_>>(), "w_bar": fs(&s.w_bar),
+            "samples": s.samples, "growth": growth,
+            "cover": s.cover.as_ref().map(|c| json!({"counts": c.counts, "half_spacing": fs(&c.half_spacing)})),
+            "pairwise": s.pairwise,
+        },
+        "lipschitz": {"lo": fs(&p.lipschitz.lo), "hi": fs(&p.lipschitz.hi), "batches": p.lipschitz.batches,
+                      "pairs_per_batch": p.lipschitz.pairs_per_batch, "delta": f(p.lipschitz.delta),
+                      "coordinate": p.lipschitz.coordinate},
+        "record": p.record.as_ref().map(|r| json!({"dir": r.dir, "samples": r.samples, "zstd": r.zstd})),
+        "tau": f(p.tau), "options": p.options,
+    })
+}
+
+fn hex16(b: &[u8; 16]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+fn task_json(t: &ddabs_common::protocol::Task) -> serde_json::Value {
+    use ddabs_common::protocol::TaskKind;
+    use serde_json::json;
+    let kind = match &t.kind {
+        TaskKind::Bounds { pairs } => {
+            json!({"Bounds": {"pairs": pairs.iter().map(|&(c, u)| json!([c, u])).collect::<Vec<_>>()}})
+        }
+        TaskKind::Lipschitz { input, from, to } => {
+            json!({"Lipschitz": {"input": input, "from": from, "to": to}})
+        }
+    };
+    json!({"Task": {"id": t.id, "revision": t.revision, "lease_ms": t.lease_ms, "lease": hex16(&t.lease),
+                    "avoid_sims": t.avoid_sims, "banned_sims": t.banned_sims, "kind": kind}})
+}
+
+fn result_json(r: &ddabs_common::protocol::TaskResult) -> serde_json::Value {
+    use ddabs_common::protocol::ResultBody;
+    use serde_json::json;
+    let body = match &r.body {
+        ResultBody::Bounds(v) => json!({"Bounds": v.iter().map(|p| {
+            let b = &p.bound;
+            json!({"cell": p.cell, "input": p.input, "bound": {
+                "status": format!("{:?}", b.status), "center": fs(&b.center), "radius": fs(&b.radius),
+                "theta1": fs(&b.theta1), "theta2": fs(&b.theta2), "max_slope": f(b.max_slope),
+                "method": format!("{:?}", b.method), "detail": b.detail,
+                "m_refuted": b.m_refuted.as_ref().map(|m| json!({"k": m.k, "j": m.j, "slope": f(m.slope),
+                    "m": f(m.m), "points": [fs(&m.points[0]), fs(&m.points[1])]})),
+            }})
+        }).collect::<Vec<_>>()}),
+        ResultBody::Lipschitz(v) => json!({"Lipschitz": fs(v)}),
+        ResultBody::Failed { message, fatal } => {
+            json!({"Failed": {"message": message, "fatal": fatal}})
+        }
+    };
+    json!({"task": r.task, "lease": hex16(&r.lease), "revision": r.revision, "worker": r.worker,
+           "simulations": r.simulations, "sims": r.sims, "body": body})
+}
+
+/// A worker in another language needs only docs/protocol.md: the tasks and results of two real
+/// runs (a scenario and a covering one: every part of RunParams, both task kinds, every result
+/// body), encoded by the Rust types, are decoded by `common/wire_decoder.py` — written from the
+/// document, sharing no code with ddabs — to exactly the values they hold, every f64 bit for bit.
+#[test]
+fn an_independent_decoder_written_from_the_document_reads_tasks_and_results() {
+    use ddabs_common::protocol::{
+        self, LipschitzSpec, RecordSpec, ResultBody, RunParams, Task, TaskKind, TaskResult,
+        WorkReply,
+    };
+    let d = tmp("wire");
+    let mut stream = Vec::new();
+    let mut expected = Vec::new();
+    let mut record = |kind: u8, bytes: Vec<u8>, want: serde_json::Value| {
+        stream.extend((bytes.len() as u32).to_le_bytes());
+        stream.push(kind);
+        stream.extend(bytes);
+        expected.push(want);
+    };
+    for (i, cfg) in ["dcdc-quick.toml", "power3a3m-cover-quick.toml"]
+        .iter()
+        .enumerate()
+    {
+        let text = std::fs::read_to_string(example(cfg)).unwrap();
+        let r = ddabs_common::config::Resolved::parse(&text).unwrap();
+        let prep =
+            ddabs_coordinator::pipeline::run::plan_in_process(&r, r.config.seed, Some(1)).unwrap();
+        let sim = prep.model.expect("a built-in model").sim;
+        let (lo, hi) = prep.params.sample_box(0);
+        let params = RunParams {
+            run: format!("wire-{i}"),
+            revision: 0,
+            model: r.config.system.simulator.clone(),
+            sampling: prep.params,
+            lipschitz: LipschitzSpec {
+                lo,
+                hi,
+                batches: 4,
+                pairs_per_batch: 3,
+                delta: 0.01,
+                coordinate: i == 1,
+            },
+            record: (i == 0).then(|| RecordSpec {
+                dir: "wire-0".into(),
+                samples: true,
+                zstd: false,
+            }),
+            tau: r.config.system.tau.unwrap_or(0.5),
+            options: protocol::canonical_options(&r.config.system.options),
+        };
+        record(0, protocol::encode(&params), run_params_json(&params));
+        let n_u = params.sampling.inputs.len() as u32;
+        let kinds = [
+            TaskKind::Bounds {
+                pairs: vec![(0, 0), (1, n_u - 1), (7, 0)],
+            },
+            TaskKind::Lipschitz {
+                input: 0,
+                from: 0,
+                to: 2,
+            },
+        ];
+        for (k, kind) in kinds.into_iter().enumerate() {
+            let task = Task {
+                id: 10 * i as u64 + k as u64,
+                revision: 0,
+                lease_ms: 30_000,
+                lease: [k as u8 + 0x3c; 16],
+                avoid_sims: vec!["sim-a".into()],
+                banned_sims: vec![],
+                kind,
+            };
+            record(
+                1,
+                protocol::encode(&WorkReply::Task(task.clone())),
+                task_json(&task),
+            );
+            let body = match ddabs_method::work::run_task(&params, &task.kind, sim.as_ref(), false)
+            {
+                Ok(done) => done.body,
+                Err(e) => ResultBody::Failed {
+                    message: e.to_string(),
+                    fatal: false,
+                },
+            };
+            let result = TaskResult {
+                task: task.id,
+                lease: task.lease,
+                revision: 0,
+                worker: "w-wire".into(),
+                simulations: 9,
+                sims: vec!["in-process:w-wire".into()],
+                body,
+            };
+            record(2, protocol::encode(&result), result_json(&result));
+        }
+    }
+    let failed = TaskResult {
+        task: 99,
+        lease: [7; 16],
+        revision: 1,
+        worker: "w-wire".into(),
+        simulations: 0,
+        sims: vec![],
+        body: ResultBody::Failed {
+            message: "no simulator of model `dcdc` answered".into(),
+            fatal: true,
+        },
+    };
+    record(2, protocol::encode(&failed), result_json(&failed));
+    record(
+        1,
+        protocol::encode(&WorkReply::Wait(250)),
+        serde_json::json!({"Wait": 250}),
+    );
+    record(
+        1,
+        protocol::encode(&WorkReply::Done),
+        serde_json::json!("Done"),
+    );
+    let path = d.join("stream.bin");
+    std::fs::write(&path, &stream).unwrap();
+    let decoder = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/common/wire_decoder.py");
+    let o = Command::new(common::python())
+        .arg(&decoder)
+        .arg(&path)
+        .output()
+        .expect("running python");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let got: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(got.len(), expected.len());
+    for (i, (g, w)) in got.iter().zip(&expected).enumerate() {
+        assert_eq!(g, w, "record {i}");
+    }
+    // both kinds of result body were exercised, and a covering run's terms
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        text.contains("\"Lipschitz\": [") && text.contains("\"shrink\""),
+        "{text}"
+    );
+    // the decoder is strict: a trailing byte is an error
+    let mut bad = stream[..0].to_vec();
+    let one = protocol::encode(&WorkReply::Done);
+    bad.extend((one.len() as u32 + 1).to_le_bytes());
+    bad.push(1);
+    bad.extend(one);
+    bad.push(0);
+    std::fs::write(&path, &bad).unwrap();
+    let o = Command::new(common::python())
+        .arg(&decoder)
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("1 trailing bytes"));
+}
