@@ -1369,6 +1369,11 @@ fn sim_check_passes_the_built_in_and_the_python_simulators_and_finds_a_short_rep
             "lo-above-hi",
             "FAIL refuses a keyed block whose lo is above its hi",
         ),
+        (
+            "mixed",
+            "FAIL refuses keyed blocks of two sample dimensions in one request",
+        ),
+        ("non-finite", "FAIL refuses Points with a non-finite state"),
         ("trailing", "FAIL refuses a request with a trailing byte"),
         (
             "wildcard",

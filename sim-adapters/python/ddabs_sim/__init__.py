@@ -34,9 +34,11 @@ MAX_MESSAGE = 64 << 20
 #: Test hook: `DDABS_SIM_FAULT` makes the server break one rule of docs/protocol.md on purpose, so
 #: that the tests can show `ddabs sim-check` finds it: `ignore-tau` (serves a request's other τ or
 #: options although `Info` says it serves only its own), `lo-above-hi` (simulates a keyed block
-#: whose lo is above its hi), `trailing` (reads a request with bytes after it), `wildcard` (answers
-#: a query under a wildcard key).
-FAULTS = ("ignore-tau", "lo-above-hi", "trailing", "wildcard")
+#: whose lo is above its hi), `mixed` (blocks of two sample dimensions in one request),
+#: `non-finite` (a request with NaN or infinity),
+#: `trailing` (reads a request with bytes after it), `wildcard` (answers a query under a wildcard
+#: key).
+FAULTS = ("ignore-tau", "lo-above-hi", "mixed", "non-finite", "trailing", "wildcard")
 
 
 class Server:
@@ -64,7 +66,8 @@ class Server:
 
     def answer(self, payload):
         try:
-            req = protocol.decode_request(payload, strict=self.fault != "trailing")
+            req = protocol.decode_request(payload, strict=self.fault != "trailing",
+                                          finite=self.fault != "non-finite")
         except (ValueError, OverflowError) as e:
             return self._error(str(e))
         if req[0] == "info":
@@ -84,6 +87,8 @@ class Server:
             return self._keyed(*req[3:])
         except _Refused as e:
             return self._error(str(e))
+        except Exception as e:  # never left unanswered, never fatal to the server
+            return self._error("the simulator failed on this request: %s: %s" % (type(e).__name__, e))
 
     def _dims(self):
         return "n = %d, m = %d, n_w = %d" % (self.n, self.m, self.nw)
@@ -111,7 +116,7 @@ class Server:
             # d = n + n_w, or n for a run without [disturbance] (w = 0)
             if d not in (n, n + nw) or len(b["hi"]) != d or len(b["u"]) != m or len(b["extra"]) % d:
                 raise _Refused("keyed block of the wrong dimensions for this simulator (%s)" % self._dims())
-            if d != len(blocks[0]["lo"]):
+            if d != len(blocks[0]["lo"]) and self.fault != "mixed":
                 raise _Refused("keyed blocks of different sample dimensions in one request")
             if np.any(b["lo"] > b["hi"]) and self.fault != "lo-above-hi":
                 raise _Refused("keyed block with lo above hi")

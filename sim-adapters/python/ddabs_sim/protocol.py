@@ -107,7 +107,7 @@ def string(s):
     return struct.pack("<Q", len(b)) + b
 
 
-def decode_request(payload, strict=True):
+def decode_request(payload, strict=True, finite=True):
     """SimRequest: ("info", setup) | ("points", tau, options, xs, us, ws)
     | ("keyed", tau, options, seed, n, blocks); setup is a dict of the SimInfo fields, vectors
     are float64 numpy arrays. Raises ValueError on anything malformed (never reads past the end,
@@ -146,7 +146,7 @@ def decode_request(payload, strict=True):
         raise ValueError("unknown request variant %d" % tag)
     if r.pos != len(r.data) and strict:
         raise ValueError("trailing bytes")
-    if tag in (1, 2):
+    if tag in (1, 2) and finite:
         arrays = out[3:] if tag == 1 else [a for b in out[5] for a in (b["lo"], b["hi"], b["u"], b["extra"])]
         if not np.isfinite(out[1]) or any(not np.all(np.isfinite(a)) for a in arrays):
             raise ValueError("a request with a non-finite number")
