@@ -113,8 +113,11 @@ impl SampleBlock {
         let u16_at = |o: usize| u16::from_le_bytes(d[o..o + 2].try_into().expect("2 bytes"));
         let count = u32_at(32);
         let n = u16_at(36);
-        let values = (count as usize + 1) * n as usize;
-        if d.len() != SAMPLE_HEADER + 8 * values {
+        let bytes = (count as usize + 1)
+            .checked_mul(n as usize)
+            .and_then(|v| v.checked_mul(8))
+            .and_then(|v| v.checked_add(SAMPLE_HEADER));
+        if bytes != Some(d.len()) {
             return Err(format!(
                 "sample block of {} bytes for {count} samples of dimension {n}",
                 d.len()
@@ -194,8 +197,13 @@ impl LipschitzBlock {
             0 => 2,
             p => p,
         };
-        let values = points_per_pair as usize * pairs as usize * n as usize;
-        if d.len() != LIP_HEADER + 8 * values {
+        // lengths from the file: a product that passes usize is a wrong length, not a panic
+        let bytes = (points_per_pair as usize)
+            .checked_mul(pairs as usize)
+            .and_then(|v| v.checked_mul(n as usize))
+            .and_then(|v| v.checked_mul(8))
+            .and_then(|v| v.checked_add(LIP_HEADER));
+        if bytes != Some(d.len()) {
             return Err(format!(
                 "Lipschitz block of {} bytes for {pairs} pairs of dimension {n}",
                 d.len()
@@ -862,14 +870,21 @@ pub fn first_damage(buf: &[u8]) -> Option<(u64, String)> {
 fn chunk_damage(c: &[u8]) -> Option<String> {
     // message_start_time u64, message_end_time u64, uncompressed_size u64, uncompressed_crc u32,
     // compression (u32 length + bytes), records (u64 length + bytes)
-    let rd = |o: usize, n: usize| c.get(o..o + n);
-    let size = u64::from_le_bytes(rd(16, 8)?.try_into().ok()?) as usize;
-    let crc = u32::from_le_bytes(rd(24, 4)?.try_into().ok()?);
-    let clen = u32::from_le_bytes(rd(28, 4)?.try_into().ok()?) as usize;
-    let comp = std::str::from_utf8(rd(32, clen)?).ok()?;
-    let o = 32 + clen;
-    let rlen = u64::from_le_bytes(rd(o, 8)?.try_into().ok()?) as usize;
-    let data = rd(o + 8, rlen)?;
+    // every length comes from the file: checked, never trusted to add up (a file cut while its
+    // chunk was written holds any bytes there)
+    let rd = |o: usize, n: usize| c.get(o..o.checked_add(n)?);
+    let header = || -> Option<(usize, u32, &str, &[u8])> {
+        let size = u64::from_le_bytes(rd(16, 8)?.try_into().ok()?) as usize;
+        let crc = u32::from_le_bytes(rd(24, 4)?.try_into().ok()?);
+        let clen = u32::from_le_bytes(rd(28, 4)?.try_into().ok()?) as usize;
+        let comp = std::str::from_utf8(rd(32, clen)?).ok()?;
+        let o = 32 + clen;
+        let rlen = usize::try_from(u64::from_le_bytes(rd(o, 8)?.try_into().ok()?)).ok()?;
+        Some((size, crc, comp, rd(o + 8, rlen)?))
+    };
+    let Some((size, crc, comp, data)) = header() else {
+        return Some("a chunk's header does not fit its record (the file is damaged)".into());
+    };
     let plain: std::borrow::Cow<[u8]> = match comp {
         "" => data.into(),
         "zstd" => match zstd::decode_all(data) {
@@ -908,6 +923,35 @@ pub fn files(dir: &Path) -> Result<Vec<PathBuf>, RecordingError> {
 mod tests {
     use super::*;
 
+    /// A chunk whose inner lengths are garbage (a file cut while the chunk was written) is
+    /// damage found, not a panic: every length that would pass the chunk's record, up to
+    /// u64::MAX, and a good chunk is no damage.
+    #[test]
+    fn a_chunk_with_garbage_lengths_is_damage_not_a_panic() {
+        let chunk = |rlen: u64, records: &[u8]| {
+            let mut c = Vec::new();
+            c.extend(0u64.to_le_bytes()); // message_start_time
+            c.extend(0u64.to_le_bytes()); // message_end_time
+            c.extend((records.len() as u64).to_le_bytes()); // uncompressed_size
+            c.extend(0u32.to_le_bytes()); // uncompressed_crc (0: not checked)
+            c.extend(0u32.to_le_bytes()); // compression "" (none)
+            c.extend(rlen.to_le_bytes());
+            c.extend(records);
+            let mut file = mcap::MAGIC.to_vec();
+            file.push(0x06);
+            file.extend((c.len() as u64).to_le_bytes());
+            file.extend(c);
+            file.extend(mcap::MAGIC);
+            file
+        };
+        assert_eq!(first_damage(&chunk(3, &[1, 2, 3])), None);
+        for rlen in [4, 1 << 40, u64::MAX - 7, u64::MAX] {
+            let (at, why) = first_damage(&chunk(rlen, &[1, 2, 3])).expect("damage");
+            assert_eq!(at, 8, "{rlen}");
+            assert!(why.contains("does not fit its record"), "{rlen}: {why}");
+        }
+    }
+
     #[test]
     fn blocks_round_trip_and_reject_bad_lengths() {
         let b = SampleBlock {
@@ -936,6 +980,12 @@ mod tests {
             successors: vec![1.0, 2.0, 3.0, 4.0],
         };
         assert_eq!(LipschitzBlock::decode(&l.encode()).unwrap(), l);
+        // lengths whose product passes usize are a wrong length, not a panic
+        let mut e = l.encode();
+        e[16..20].copy_from_slice(&u32::MAX.to_le_bytes()); // pairs
+        e[20..22].copy_from_slice(&u16::MAX.to_le_bytes()); // n
+        e[22..24].copy_from_slice(&u16::MAX.to_le_bytes()); // points per pair
+        assert!(LipschitzBlock::decode(&e).is_err());
     }
 
     /// Three tasks of one sample block each, written with `compression`.
