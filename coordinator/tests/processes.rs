@@ -978,20 +978,7 @@ fn a_simulator_of_an_old_protocol_version_is_named() {
     assert!(!out.join("summary.json").exists());
     // ddabs plan through such a simulator names itself, not another command
     let ep = format!("tcp/127.0.0.1:{}", free_port());
-    let mut sim = spawn_logging(
-        &[
-            "sim",
-            "dcdc",
-            "--listen",
-            &ep,
-            "--threads",
-            "1",
-            "--fault",
-            "old-version",
-        ],
-        "info",
-    );
-    wait_for_log(&mut sim, "simulator serving", Duration::from_secs(60));
+    let _sim = faulty_dcdc_sim(&ep, "old-version");
     let plan = ddabs_output(&["plan", &example("dcdc-quick.toml"), "--connect", &ep]);
     assert_eq!(plan.0, Some(1), "{}", plan.2);
     assert!(
@@ -1278,6 +1265,25 @@ fn the_python_simulator_serves_a_run_to_completion() {
         .sum::<u64>();
     assert_eq!(pairs, 300);
     assert!(s["valid_pairs"].as_u64().unwrap() > 0);
+}
+
+/// `ddabs sim dcdc --fault FAULT` listening on `ep`, once it serves.
+fn faulty_dcdc_sim(ep: &str, fault: &str) -> Proc {
+    let mut sim = spawn_logging(
+        &[
+            "sim",
+            "dcdc",
+            "--listen",
+            ep,
+            "--threads",
+            "1",
+            "--fault",
+            fault,
+        ],
+        "info",
+    );
+    wait_for_log(&mut sim, "simulator serving", Duration::from_secs(60));
+    sim
 }
 
 /// Runs `ddabs sim-check ARGS` to completion.
@@ -2891,20 +2897,7 @@ fn falsify_counts_non_finite_fresh_successors_as_violations() {
     let out_s = out.display().to_string();
     in_process_run(&example("dcdc-quick.toml"), &out);
     let ep = format!("tcp/127.0.0.1:{}", free_port());
-    let mut sim = spawn_logging(
-        &[
-            "sim",
-            "dcdc",
-            "--listen",
-            &ep,
-            "--threads",
-            "1",
-            "--fault",
-            "all-nan",
-        ],
-        "info",
-    );
-    wait_for_log(&mut sim, "simulator serving", Duration::from_secs(60));
+    let _sim = faulty_dcdc_sim(&ep, "all-nan");
     let args = [
         "falsify",
         &out_s,

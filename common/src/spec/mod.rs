@@ -154,6 +154,17 @@ pub struct Goal<'a> {
     pub key: &'static str,
 }
 
+impl Goal<'_> {
+    /// A reach objective's goal: its target.
+    fn target(set: &Region) -> Goal<'_> {
+        Goal {
+            set,
+            what: "target",
+            key: "spec.target",
+        }
+    }
+}
+
 /// The specification's sets classified soundly on a grid (avoid members widened to every cell
 /// they may meet; target and safe cells only where they lie wholly inside, minus avoid cells).
 pub struct Classified {
@@ -431,6 +442,16 @@ impl Sets<'_> {
     /// The avoid set, widened by `avoid_margin`.
     fn avoid(&self) -> Result<Region, ConfigError> {
         widened(self.region("avoid")?, self.sp.avoid_margin)
+    }
+
+    /// A reach objective's sets (`what` names it): `spec.target` (needed) and `spec.avoid`; a
+    /// safe set or targets are refused.
+    fn target_and_avoid(&self, what: &str) -> Result<(Region, Region), ConfigError> {
+        self.unused(
+            &["safe", "targets"],
+            &format!("{what} has `spec.target` and `spec.avoid`"),
+        )?;
+        Ok((self.needed("target", what)?, self.avoid()?))
     }
 
     /// Set `key`, which the objective needs: refused when not given.

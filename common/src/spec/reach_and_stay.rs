@@ -20,22 +20,12 @@ pub struct ReachAndStay {
 impl ReachAndStay {
     /// `spec.target` (needed) and `spec.avoid`; a safe set or targets are refused.
     pub(super) fn resolve(sets: &Sets) -> Result<Self, ConfigError> {
-        sets.unused(
-            &["safe", "targets"],
-            "a reach-and-stay spec has `spec.target` and `spec.avoid`",
-        )?;
-        Ok(ReachAndStay {
-            target: sets.needed("target", "a reach-and-stay spec")?,
-            avoid: sets.avoid()?,
-        })
+        let (target, avoid) = sets.target_and_avoid("a reach-and-stay spec")?;
+        Ok(ReachAndStay { target, avoid })
     }
 
     pub(super) fn goal(&self) -> Goal<'_> {
-        Goal {
-            set: &self.target,
-            what: "target",
-            key: "spec.target",
-        }
+        Goal::target(&self.target)
     }
 
     pub(super) fn solve(

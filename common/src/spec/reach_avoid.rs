@@ -20,22 +20,12 @@ pub struct ReachAvoid {
 impl ReachAvoid {
     /// `spec.target` (needed) and `spec.avoid`; a safe set or targets are refused.
     pub(super) fn resolve(sets: &Sets) -> Result<Self, ConfigError> {
-        sets.unused(
-            &["safe", "targets"],
-            "a reach-avoid spec has `spec.target` and `spec.avoid`",
-        )?;
-        Ok(ReachAvoid {
-            target: sets.needed("target", "a reach-avoid spec")?,
-            avoid: sets.avoid()?,
-        })
+        let (target, avoid) = sets.target_and_avoid("a reach-avoid spec")?;
+        Ok(ReachAvoid { target, avoid })
     }
 
     pub(super) fn goal(&self) -> Goal<'_> {
-        Goal {
-            set: &self.target,
-            what: "target",
-            key: "spec.target",
-        }
+        Goal::target(&self.target)
     }
 
     pub(super) fn solve(
