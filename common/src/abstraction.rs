@@ -1,12 +1,43 @@
-//! The finite abstraction: per (cell, input) a status and the post as a box of cell indices
-//! (two corners), never explicit transition lists.
+//! The finite abstraction: per (cell, input) a status and the post as a box of cell indices,
+//! never explicit transition lists.
+//!
+//! Stored compactly (issue 28): a pair's status takes four bits, its post box two bytes a
+//! dimension — the lower corner as an offset from the pair's own cell (`i8`, in cells) and the
+//! box's extent (`u8`, cells minus one). A post that does not fit (an offset beyond ±127 cells or
+//! an extent above 254 cells in some dimension) is kept whole in a side table, so every post is
+//! represented exactly. A 3-D run holds 6.5 bytes a pair, a 4-D run 8.5, against 25 and 33 with
+//! two `u32` corners. The file form (`abstraction.bin` version 1's `Abstraction`: statuses, then
+//! every lower corner, then every upper corner, as `u32`) is unchanged: [`Abstraction`]'s
+//! `Serialize` writes it from the compact form and its `Deserialize` reads it back, checking
+//! every size and box.
 
 use crate::grid::{Grid, GridConvention};
 use crate::growth::PairStatus;
-use serde::{Deserialize, Serialize};
+use rayon::prelude::*;
+use serde::ser::{SerializeSeq, SerializeStruct};
+use serde::{Deserialize, Serialize, Serializer};
+use std::collections::BTreeMap;
+
+/// The extent byte of dimension 0 that says "this post is in the side table".
+const WIDE: u8 = u8::MAX;
+
+/// Statuses in the order of their four-bit codes.
+const STATUSES: [PairStatus; 6] = [
+    PairStatus::Valid,
+    PairStatus::OutOfDomain,
+    PairStatus::LpFailed,
+    PairStatus::ThetaBound,
+    PairStatus::NonFinite,
+    PairStatus::NotSampled,
+];
+
+fn code(s: PairStatus) -> u8 {
+    s as u8
+}
 
 /// The abstraction of a run. Pair `p = cell * n_u + input`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(try_from = "AbstractionV1")]
 pub struct Abstraction {
     /// State dimension.
     pub dim: usize,
@@ -16,71 +47,258 @@ pub struct Abstraction {
     pub n_u: usize,
     /// Cells per dimension.
     pub n: Vec<u32>,
-    /// Status per pair.
-    pub status: Vec<PairStatus>,
-    /// Lower corner (cell indices) of each pair's post, `dim` entries per pair.
-    pub post_lo: Vec<u32>,
-    /// Upper corner (inclusive).
-    pub post_hi: Vec<u32>,
+    /// Four bits a pair, pair `2i` in the low half of byte `i`.
+    status: Vec<u8>,
+    /// `2 dim` bytes a pair: per dimension the lower corner's offset from the cell (`i8`) and the
+    /// extent (`u8`); unused for a pair that is not valid.
+    posts: Vec<u8>,
+    /// Posts too far or too large for the bytes: `lo` then `hi`, `2 dim` entries.
+    wide: BTreeMap<usize, Box<[u32]>>,
 }
+
+/// Cells of `grid` per chunk of a parallel fill (even, so that a chunk's statuses start on a byte).
+const FILL_CELLS: usize = 1024;
 
 impl Abstraction {
     /// An abstraction with every pair out of domain (to be filled).
     pub fn new(grid: &Grid, n_u: usize) -> Abstraction {
         let n_x = grid.len();
         let dim = grid.dim();
+        let np = n_x * n_u;
+        let ood = code(PairStatus::OutOfDomain);
         Abstraction {
             dim,
             n_x,
             n_u,
             n: grid.n.clone(),
-            status: vec![PairStatus::OutOfDomain; n_x * n_u],
-            post_lo: vec![0; n_x * n_u * dim],
-            post_hi: vec![0; n_x * n_u * dim],
+            status: vec![ood | ood << 4; np.div_ceil(2)],
+            posts: vec![0; np * 2 * dim],
+            wide: BTreeMap::new(),
         }
+    }
+
+    /// Bytes the abstraction holds per pair (its arrays, not counting the side table).
+    pub const fn bytes_per_pair(dim: usize) -> f64 {
+        0.5 + 2.0 * dim as f64
+    }
+
+    /// Number of pairs.
+    pub fn pairs(&self) -> usize {
+        self.n_x * self.n_u
+    }
+
+    /// Status of pair p.
+    #[inline]
+    pub fn status(&self, p: usize) -> PairStatus {
+        STATUSES[((self.status[p / 2] >> (4 * (p % 2))) & 0xF) as usize]
+    }
+
+    /// Every pair's status, in pair order.
+    pub fn statuses(&self) -> impl Iterator<Item = PairStatus> + '_ {
+        (0..self.pairs()).map(|p| self.status(p))
     }
 
     /// Whether pair p has a valid post.
     #[inline]
     pub fn valid(&self, p: usize) -> bool {
-        self.status[p] == PairStatus::Valid
+        self.status(p) == PairStatus::Valid
     }
 
-    /// Post corners of pair p.
+    /// The cell coordinates of pair p's cell.
     #[inline]
-    pub fn post(&self, p: usize) -> (&[u32], &[u32]) {
+    fn cell_coords(&self, p: usize, ci: &mut [u32]) {
+        let mut rest = p / self.n_u;
+        for (c, &nk) in ci.iter_mut().zip(&self.n) {
+            *c = (rest % nk as usize) as u32;
+            rest /= nk as usize;
+        }
+    }
+
+    /// Writes the post corners of pair p (a valid pair) into `lo` and `hi` (`dim` entries each).
+    pub fn post_into(&self, p: usize, lo: &mut [u32], hi: &mut [u32]) {
         let d = self.dim;
-        (
-            &self.post_lo[p * d..(p + 1) * d],
-            &self.post_hi[p * d..(p + 1) * d],
-        )
+        let b = &self.posts[p * 2 * d..(p + 1) * 2 * d];
+        if d > 0 && b[1] == WIDE {
+            let w = &self.wide[&p];
+            lo.copy_from_slice(&w[..d]);
+            hi.copy_from_slice(&w[d..]);
+            return;
+        }
+        self.cell_coords(p, lo);
+        for k in 0..d {
+            let l = (lo[k] as i64 + b[2 * k] as i8 as i64) as u32;
+            lo[k] = l;
+            hi[k] = l + b[2 * k + 1] as u32;
+        }
+    }
+
+    /// Calls `f(p, lo, hi)` for every valid pair of the cells `cells`, in pair order, with its
+    /// post's corners (the cells' coordinates are stepped, not divided out pair by pair).
+    pub fn for_each_valid_post(
+        &self,
+        cells: std::ops::Range<usize>,
+        mut f: impl FnMut(usize, &[u32], &[u32]),
+    ) {
+        let d = self.dim;
+        let (mut ci, mut lo, mut hi) = (vec![0u32; d], vec![0u32; d], vec![0u32; d]);
+        if cells.is_empty() {
+            return;
+        }
+        self.cell_coords(cells.start * self.n_u, &mut ci);
+        for c in cells {
+            for p in c * self.n_u..(c + 1) * self.n_u {
+                if !self.valid(p) {
+                    continue;
+                }
+                let b = &self.posts[p * 2 * d..(p + 1) * 2 * d];
+                if b[1] == WIDE {
+                    self.post_into(p, &mut lo, &mut hi);
+                } else {
+                    for k in 0..d {
+                        lo[k] = (ci[k] as i64 + b[2 * k] as i8 as i64) as u32;
+                        hi[k] = lo[k] + b[2 * k + 1] as u32;
+                    }
+                }
+                f(p, &lo, &hi);
+            }
+            for k in 0..d {
+                ci[k] += 1;
+                if ci[k] < self.n[k] {
+                    break;
+                }
+                ci[k] = 0;
+            }
+        }
+    }
+
+    /// Post corners of pair p (allocating; [`Abstraction::post_into`] in loops).
+    pub fn post(&self, p: usize) -> (Vec<u32>, Vec<u32>) {
+        let (mut lo, mut hi) = (vec![0; self.dim], vec![0; self.dim]);
+        self.post_into(p, &mut lo, &mut hi);
+        (lo, hi)
+    }
+
+    /// Extent of pair p's post in dimension k, in cells minus one.
+    #[inline]
+    pub fn extent(&self, p: usize, k: usize) -> u32 {
+        let d = self.dim;
+        let b = &self.posts[p * 2 * d..(p + 1) * 2 * d];
+        if b[1] == WIDE {
+            let w = &self.wide[&p];
+            w[d + k] - w[k]
+        } else {
+            b[2 * k + 1] as u32
+        }
     }
 
     /// Number of cells in the post of pair p.
     pub fn post_volume(&self, p: usize) -> u64 {
-        let (lo, hi) = self.post(p);
-        lo.iter().zip(hi).map(|(l, h)| (h - l + 1) as u64).product()
+        (0..self.dim)
+            .map(|k| self.extent(p, k) as u64 + 1)
+            .product()
     }
 
-    /// Sets pair p.
+    /// Encodes a status and post of pair p into its four bits and bytes; returns the post when it
+    /// belongs in the side table.
+    fn encode(
+        &self,
+        p: usize,
+        lo: &[u32],
+        hi: &[u32],
+        bytes: &mut [u8],
+        ci: &mut [u32],
+    ) -> Option<Box<[u32]>> {
+        self.cell_coords(p, ci);
+        let d = self.dim;
+        let fits = (0..d).all(|k| {
+            let off = lo[k] as i64 - ci[k] as i64;
+            (-127..=127).contains(&off) && hi[k] - lo[k] < WIDE as u32
+        });
+        if !fits {
+            bytes.fill(0);
+            bytes[1] = WIDE;
+            return Some(lo.iter().chain(hi).copied().collect());
+        }
+        for k in 0..d {
+            bytes[2 * k] = (lo[k] as i64 - ci[k] as i64) as i8 as u8;
+            bytes[2 * k + 1] = (hi[k] - lo[k]) as u8;
+        }
+        None
+    }
+
+    fn set_status(status: &mut [u8], p: usize, s: PairStatus) {
+        let shift = 4 * (p % 2);
+        let b = &mut status[p / 2];
+        *b = (*b & !(0xF << shift)) | (code(s) << shift);
+    }
+
+    /// Sets pair p: `status`, and for a valid pair its post `[lo, hi]` (cell indices, inclusive;
+    /// ignored for any other status).
     pub fn set(&mut self, p: usize, status: PairStatus, lo: &[u32], hi: &[u32]) {
         let d = self.dim;
-        self.status[p] = status;
-        self.post_lo[p * d..(p + 1) * d].copy_from_slice(lo);
-        self.post_hi[p * d..(p + 1) * d].copy_from_slice(hi);
+        Abstraction::set_status(&mut self.status, p, status);
+        self.wide.remove(&p);
+        let mut bytes = vec![0u8; 2 * d];
+        if status == PairStatus::Valid {
+            let mut ci = vec![0u32; d];
+            if let Some(w) = self.encode(p, lo, hi, &mut bytes, &mut ci) {
+                self.wide.insert(p, w);
+            }
+        }
+        self.posts[p * 2 * d..(p + 1) * 2 * d].copy_from_slice(&bytes);
+    }
+
+    /// Sets every pair, in parallel on the current rayon pool: `f(p, lo, hi)` gives pair p's
+    /// status and, when valid, writes its post into `lo` and `hi`. The result does not depend on
+    /// the pool's size.
+    pub fn fill(&mut self, f: impl Fn(usize, &mut [u32], &mut [u32]) -> PairStatus + Sync) {
+        let d = self.dim;
+        let n_u = self.n_u;
+        let chunk = FILL_CELLS * n_u;
+        let mut status = std::mem::take(&mut self.status);
+        let mut posts = std::mem::take(&mut self.posts);
+        let this = &*self;
+        let wide: Vec<Vec<(usize, Box<[u32]>)>> = status
+            .par_chunks_mut(chunk / 2)
+            .zip(posts.par_chunks_mut((chunk * 2 * d).max(1)))
+            .enumerate()
+            .map(|(i, (st, po))| {
+                let (mut lo, mut hi, mut ci) = (vec![0u32; d], vec![0u32; d], vec![0u32; d]);
+                let mut wide = Vec::new();
+                let first = i * chunk;
+                let last = (first + chunk).min(this.pairs());
+                for p in first..last {
+                    let s = f(p, &mut lo, &mut hi);
+                    Abstraction::set_status(st, p - first, s);
+                    let bytes = &mut po[(p - first) * 2 * d..(p - first + 1) * 2 * d];
+                    bytes.fill(0);
+                    if s == PairStatus::Valid {
+                        if let Some(w) = this.encode(p, &lo, &hi, bytes, &mut ci) {
+                            wide.push((p, w));
+                        }
+                    }
+                }
+                wide
+            })
+            .collect();
+        self.status = status;
+        self.posts = posts;
+        self.wide = wide.into_iter().flatten().collect();
+    }
+
+    /// Posts kept whole in the side table (too far from their cell or too large for the bytes).
+    pub fn wide_posts(&self) -> usize {
+        self.wide.len()
     }
 
     /// Number of valid pairs.
     pub fn valid_pairs(&self) -> usize {
-        self.status
-            .iter()
-            .filter(|s| **s == PairStatus::Valid)
-            .count()
+        (0..self.pairs()).filter(|&p| self.valid(p)).count()
     }
 
     /// Number of explicit transitions the posts stand for (sum of post volumes of valid pairs).
     pub fn transitions(&self) -> u64 {
-        (0..self.status.len())
+        (0..self.pairs())
             .filter(|&p| self.valid(p))
             .map(|p| self.post_volume(p))
             .sum()
@@ -88,9 +306,19 @@ impl Abstraction {
 
     /// Calls `f(cell)` for every cell of the post of pair p.
     pub fn for_each_post_cell(&self, p: usize, strides: &[u64], mut f: impl FnMut(usize)) {
-        let (lo, hi) = self.post(p);
         let d = self.dim;
-        let mut idx: Vec<u32> = lo.to_vec();
+        let mut inline = [0u32; 24];
+        let mut heap;
+        let buf: &mut [u32] = if d <= 8 {
+            &mut inline[..3 * d]
+        } else {
+            heap = vec![0u32; 3 * d];
+            &mut heap
+        };
+        let (lo, rest) = buf.split_at_mut(d);
+        let (hi, idx) = rest.split_at_mut(d);
+        self.post_into(p, lo, hi);
+        idx.copy_from_slice(lo);
         loop {
             let id: u64 = idx.iter().zip(strides).map(|(&i, &s)| i as u64 * s).sum();
             f(id as usize);
@@ -107,6 +335,117 @@ impl Abstraction {
                 k += 1;
             }
         }
+    }
+}
+
+/// A sequence of `len` items made on the fly (the file form's long arrays).
+struct Seq<F>(usize, F);
+
+impl<T: Serialize, F: Fn(usize) -> T> Serialize for Seq<F> {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let mut seq = s.serialize_seq(Some(self.0))?;
+        for i in 0..self.0 {
+            seq.serialize_element(&(self.1)(i))?;
+        }
+        seq.end()
+    }
+}
+
+/// Every pair's lower (or upper) corner in pair order, zeros for a pair that is not valid.
+struct Corners<'a>(&'a Abstraction, bool);
+
+impl Serialize for Corners<'_> {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let a = self.0;
+        let d = a.dim;
+        let mut seq = s.serialize_seq(Some(a.pairs() * d))?;
+        let (mut lo, mut hi) = (vec![0u32; d], vec![0u32; d]);
+        for p in 0..a.pairs() {
+            if a.valid(p) {
+                a.post_into(p, &mut lo, &mut hi);
+            } else {
+                lo.fill(0);
+                hi.fill(0);
+            }
+            for v in if self.1 { &hi } else { &lo } {
+                seq.serialize_element(v)?;
+            }
+        }
+        seq.end()
+    }
+}
+
+impl Serialize for Abstraction {
+    /// The file form: `dim`, `n_x`, `n_u`, `n`, a status per pair, every pair's lower corner,
+    /// every pair's upper corner (zeros for a pair that is not valid).
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let mut st = s.serialize_struct("Abstraction", 7)?;
+        st.serialize_field("dim", &self.dim)?;
+        st.serialize_field("n_x", &self.n_x)?;
+        st.serialize_field("n_u", &self.n_u)?;
+        st.serialize_field("n", &self.n)?;
+        st.serialize_field("status", &Seq(self.pairs(), |p| self.status(p)))?;
+        st.serialize_field("post_lo", &Corners(self, false))?;
+        st.serialize_field("post_hi", &Corners(self, true))?;
+        st.end()
+    }
+}
+
+/// The file form of [`Abstraction`] as read.
+#[derive(Deserialize)]
+struct AbstractionV1 {
+    dim: usize,
+    n_x: usize,
+    n_u: usize,
+    n: Vec<u32>,
+    status: Vec<PairStatus>,
+    post_lo: Vec<u32>,
+    post_hi: Vec<u32>,
+}
+
+impl TryFrom<AbstractionV1> for Abstraction {
+    type Error = String;
+
+    fn try_from(v: AbstractionV1) -> Result<Abstraction, String> {
+        let cells =
+            v.n.iter()
+                .try_fold(1usize, |a, &c| a.checked_mul(c as usize));
+        let pairs = v.n_x.checked_mul(v.n_u);
+        let corners = pairs.and_then(|p| p.checked_mul(v.dim));
+        if v.n.len() != v.dim
+            || cells != Some(v.n_x)
+            || pairs != Some(v.status.len())
+            || corners != Some(v.post_lo.len())
+            || corners != Some(v.post_hi.len())
+        {
+            return Err("the abstraction's sizes do not agree".into());
+        }
+        let d = v.dim;
+        let ood = code(PairStatus::OutOfDomain);
+        let mut a = Abstraction {
+            dim: d,
+            n_x: v.n_x,
+            n_u: v.n_u,
+            n: v.n,
+            status: vec![ood | ood << 4; v.status.len().div_ceil(2)],
+            posts: vec![0; v.status.len() * 2 * d],
+            wide: BTreeMap::new(),
+        };
+        if let Some(p) = (0..v.status.len()).find(|&p| {
+            let (lo, hi) = (
+                &v.post_lo[p * d..(p + 1) * d],
+                &v.post_hi[p * d..(p + 1) * d],
+            );
+            v.status[p] == PairStatus::Valid && !(0..d).all(|k| lo[k] <= hi[k] && hi[k] < a.n[k])
+        }) {
+            return Err(format!("pair {p}'s post lies outside the grid"));
+        }
+        a.fill(|p, lo, hi| {
+            lo.copy_from_slice(&v.post_lo[p * d..(p + 1) * d]);
+            hi.copy_from_slice(&v.post_hi[p * d..(p + 1) * d]);
+            v.status[p]
+        });
+        Ok(a)
     }
 }
 
@@ -179,5 +518,136 @@ mod tests {
         assert_eq!(cells, vec![54, 55, 56]);
         assert_eq!(a.valid_pairs(), 1);
         assert_eq!(a.transitions(), 3);
+    }
+
+    /// The layout `abstraction.bin` version 1 wrote (two `u32` corners a pair), as an oracle.
+    #[derive(Serialize)]
+    struct PlainV1 {
+        dim: usize,
+        n_x: usize,
+        n_u: usize,
+        n: Vec<u32>,
+        status: Vec<PairStatus>,
+        post_lo: Vec<u32>,
+        post_hi: Vec<u32>,
+    }
+
+    fn cfg() -> impl bincode::config::Config {
+        bincode::config::standard()
+            .with_little_endian()
+            .with_fixed_int_encoding()
+    }
+
+    /// Every post is kept exactly, near ones in bytes and far or large ones in the side table;
+    /// the file form is byte for byte the plain one and reads back to the same abstraction.
+    #[test]
+    fn compact_posts_are_exact_and_the_file_form_is_version_1() {
+        let g = Grid::new(
+            GridConvention::Tile,
+            &[0.0, 0.0, 0.0],
+            &[400.0, 3.0, 2.0],
+            &[1.0, 1.0, 1.0],
+        )
+        .unwrap();
+        let n_u = 3;
+        let np = g.len() * n_u;
+        let mut s = 7u64;
+        let mut next = |m: u32| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 33) % m as u64) as u32
+        };
+        let mut plain = PlainV1 {
+            dim: 3,
+            n_x: g.len(),
+            n_u,
+            n: g.n.clone(),
+            status: vec![],
+            post_lo: vec![0; np * 3],
+            post_hi: vec![0; np * 3],
+        };
+        for p in 0..np {
+            let st = STATUSES[next(12).min(5) as usize * (next(2) as usize)];
+            plain.status.push(st);
+            if st == PairStatus::Valid {
+                for k in 0..3 {
+                    let lo = next(g.n[k]);
+                    plain.post_lo[p * 3 + k] = lo;
+                    plain.post_hi[p * 3 + k] = lo + next(g.n[k] - lo);
+                }
+            }
+        }
+        let mut a = Abstraction::new(&g, n_u);
+        for p in 0..np {
+            let (lo, hi) = (
+                &plain.post_lo[p * 3..p * 3 + 3],
+                &plain.post_hi[p * 3..p * 3 + 3],
+            );
+            a.set(p, plain.status[p], lo, hi);
+        }
+        assert!(a.wide_posts() > 0, "some posts are far from their cell");
+        assert!(a.wide_posts() < a.valid_pairs(), "and some are near");
+        // a filled abstraction is the same, whatever the pool
+        let mut b = Abstraction::new(&g, n_u);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            b.fill(|p, lo, hi| {
+                lo.copy_from_slice(&plain.post_lo[p * 3..p * 3 + 3]);
+                hi.copy_from_slice(&plain.post_hi[p * 3..p * 3 + 3]);
+                plain.status[p]
+            })
+        });
+        assert_eq!(a, b);
+        for p in 0..np {
+            assert_eq!(a.status(p), plain.status[p]);
+            if a.valid(p) {
+                let (lo, hi) = a.post(p);
+                assert_eq!(lo, &plain.post_lo[p * 3..p * 3 + 3], "pair {p}");
+                assert_eq!(hi, &plain.post_hi[p * 3..p * 3 + 3], "pair {p}");
+                let vol: u64 = (0..3).map(|k| (hi[k] - lo[k] + 1) as u64).product();
+                assert_eq!(a.post_volume(p), vol);
+            }
+        }
+        let bytes = bincode::serde::encode_to_vec(&a, cfg()).unwrap();
+        assert_eq!(bytes, bincode::serde::encode_to_vec(&plain, cfg()).unwrap());
+        let (back, _): (Abstraction, usize) =
+            bincode::serde::decode_from_slice(&bytes, cfg()).unwrap();
+        assert_eq!(back, a);
+    }
+
+    /// A file whose sizes disagree or whose post leaves the grid is refused, not trusted.
+    #[test]
+    fn a_damaged_file_form_is_refused() {
+        let good = || PlainV1 {
+            dim: 1,
+            n_x: 4,
+            n_u: 1,
+            n: vec![4],
+            status: vec![PairStatus::Valid; 4],
+            post_lo: vec![0, 1, 2, 3],
+            post_hi: vec![1, 2, 3, 3],
+        };
+        let read = |v: &PlainV1| {
+            let bytes = bincode::serde::encode_to_vec(v, cfg()).unwrap();
+            bincode::serde::decode_from_slice::<Abstraction, _>(&bytes, cfg()).map(|r| r.0)
+        };
+        assert_eq!(read(&good()).unwrap().post(1), (vec![1], vec![2]));
+        let mut v = good();
+        v.post_hi[3] = 4;
+        assert!(read(&v).is_err(), "a post beyond the grid");
+        let mut v = good();
+        v.post_lo[2] = 3;
+        v.post_hi[2] = 2;
+        assert!(read(&v).is_err(), "lo above hi");
+        let mut v = good();
+        v.n_x = 5;
+        assert!(read(&v).is_err(), "cells and n disagree");
+        let mut v = good();
+        v.status.pop();
+        assert!(read(&v).is_err(), "a status short");
     }
 }

@@ -1,9 +1,9 @@
 //! Games on the abstraction (SCOTS's fixed points), working on the post boxes directly.
 //!
 //! Memory stays `O(n_x n_u)`: instead of explicit predecessor lists, pairs are bucketed by the
-//! lower corner of their post box ([`ReverseIndex`]); the pairs whose post contains a cell `c` are
-//! found among the buckets of the window `[c - E + 1, c]`, E the largest post extent. Box
-//! containment in a set uses summed-area tables ([`PrefixCount`]).
+//! lower corner of their post box ([`ReverseIndex`], four bytes a pair); the pairs whose post
+//! contains a cell `c` are found among the buckets of the window `[c - E + 1, c]`, E the largest
+//! post extent. Box containment in a set uses summed-area tables ([`PrefixCount`]).
 //!
 //! `pre(Z)` = pairs whose post is valid (non-empty, inside X) and inside Z. With an avoid set A every
 //! pre is taken minus A.
@@ -15,13 +15,34 @@
 //! - recurrence (visit every `T_i` infinitely often, avoiding A):
 //!   `nu Z. ∩_i mu Y. [(T_i ∩ pre(Z)) ∪ pre(Y)] \ A`, with a controller that remembers which target
 //!   is next.
+//!
+//! Every fixed point runs on the current rayon pool: the attractors are computed layer by layer
+//! (all cells of value k, in parallel, decrement the counters of their predecessors with atomic
+//! operations; a cell whose counter reaches zero gets value k + 1), the greatest fixed points
+//! remove cells frontier by frontier. A layer's set, and so every value and every controller, is
+//! the one the sequential worklist gives, whatever the order the threads take (tested against
+//! brute force, and across pool sizes).
 
 use crate::abstraction::Abstraction;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering::Relaxed};
 
 /// Value of a cell that does not win.
 pub const INF: u32 = u32::MAX;
+
+/// Cells or pairs per parallel task of the per-item loops.
+const GRAIN: usize = 4096;
+
+/// Cells per parallel task of the loops over the pairs of a range of cells.
+const CELLS: usize = 256;
+
+/// `v` seen as atomics, for the parallel fill of a plain array.
+pub(crate) fn atomic_u32(v: &mut [u32]) -> &[AtomicU32] {
+    // SAFETY: AtomicU32 has the size, alignment and bit validity of u32, and the exclusive borrow
+    // of `v` keeps any other access out for the lifetime of the result.
+    unsafe { &*(v as *mut [u32] as *const [AtomicU32]) }
+}
 
 /// Pairs bucketed by the lower corner of their post.
 pub struct ReverseIndex {
@@ -33,42 +54,73 @@ pub struct ReverseIndex {
 }
 
 impl ReverseIndex {
-    /// Builds the index over the valid pairs for which `keep(pair)` holds.
-    pub fn new(abs: &Abstraction, keep: impl Fn(usize) -> bool) -> ReverseIndex {
+    /// Builds the index over the valid pairs for which `keep(pair)` holds. Within a bucket the
+    /// pairs are in increasing order.
+    ///
+    /// # Panics
+    /// When the abstraction has more than `u32::MAX` pairs (the plan refuses such a run first).
+    pub fn new(abs: &Abstraction, keep: impl Fn(usize) -> bool + Sync) -> ReverseIndex {
         let d = abs.dim;
         let strides = strides(&abs.n);
-        let mut count = vec![0u64; abs.n_x + 1];
-        let mut extent = vec![1u32; d];
-        let np = abs.n_x * abs.n_u;
-        let corner = |p: usize| -> usize {
-            let (lo, _) = abs.post(p);
+        let np = abs.pairs();
+        assert!(np <= u32::MAX as usize, "{np} pairs do not fit the index");
+        let count: Vec<AtomicU64> = (0..abs.n_x + 1).map(|_| AtomicU64::new(0)).collect();
+        let corner = |lo: &[u32]| -> usize {
             lo.iter()
                 .zip(&strides)
                 .map(|(&i, &s)| i as u64 * s)
                 .sum::<u64>() as usize
         };
-        for p in 0..np {
-            if abs.valid(p) && keep(p) {
-                count[corner(p) + 1] += 1;
-                let (lo, hi) = abs.post(p);
-                for k in 0..d {
-                    extent[k] = extent[k].max(hi[k] - lo[k] + 1);
-                }
-            }
-        }
+        let chunks = abs.n_x.div_ceil(CELLS);
+        let cells = |i: usize| i * CELLS..((i + 1) * CELLS).min(abs.n_x);
+        let extent = (0..chunks)
+            .into_par_iter()
+            .map(|i| {
+                let mut ext = vec![1u32; d];
+                abs.for_each_valid_post(cells(i), |p, lo, hi| {
+                    if keep(p) {
+                        count[corner(lo) + 1].fetch_add(1, Relaxed);
+                        for k in 0..d {
+                            ext[k] = ext[k].max(hi[k] - lo[k] + 1);
+                        }
+                    }
+                });
+                ext
+            })
+            .reduce(
+                || vec![1u32; d],
+                |a, b| a.iter().zip(&b).map(|(x, y)| *x.max(y)).collect(),
+            );
+        let mut start: Vec<u64> = count.into_iter().map(AtomicU64::into_inner).collect();
         for c in 0..abs.n_x {
-            count[c + 1] += count[c];
+            start[c + 1] += start[c];
         }
-        let start = count.clone();
-        let mut fill = count;
+        let fill: Vec<AtomicU64> = start.iter().map(|&s| AtomicU64::new(s)).collect();
         let mut pairs = vec![0u32; start[abs.n_x] as usize];
-        for p in 0..np {
-            if abs.valid(p) && keep(p) {
-                let c = corner(p);
-                pairs[fill[c] as usize] = p as u32;
-                fill[c] += 1;
-            }
+        {
+            let slots = atomic_u32(&mut pairs);
+            (0..chunks).into_par_iter().for_each(|i| {
+                abs.for_each_valid_post(cells(i), |p, lo, _| {
+                    if keep(p) {
+                        let c = corner(lo);
+                        slots[fill[c].fetch_add(1, Relaxed) as usize].store(p as u32, Relaxed);
+                    }
+                });
+            });
         }
+        // the threads filled each bucket in some order: sorted, the index is the same every time
+        let mut buckets: Vec<&mut [u32]> = Vec::with_capacity(abs.n_x);
+        let mut rest = pairs.as_mut_slice();
+        for c in 0..abs.n_x {
+            let (b, r) = rest.split_at_mut((start[c + 1] - start[c]) as usize);
+            buckets.push(b);
+            rest = r;
+        }
+        buckets
+            .par_iter_mut()
+            .with_min_len(GRAIN)
+            .for_each(|b| b.sort_unstable());
+        drop(buckets);
         ReverseIndex {
             start,
             pairs,
@@ -81,15 +133,13 @@ impl ReverseIndex {
     /// Calls `f(pair)` for every indexed pair whose post contains cell `c`.
     pub fn for_each_containing(&self, abs: &Abstraction, c: usize, mut f: impl FnMut(usize)) {
         let d = self.n.len();
-        let mut ci = vec![0u32; d];
+        let (mut ci, mut wlo) = (vec![0u32; d], vec![0u32; d]);
         let mut rest = c;
         for k in 0..d {
             ci[k] = (rest % self.n[k] as usize) as u32;
             rest /= self.n[k] as usize;
+            wlo[k] = ci[k].saturating_sub(self.extent[k] - 1);
         }
-        let wlo: Vec<u32> = (0..d)
-            .map(|k| ci[k].saturating_sub(self.extent[k] - 1))
-            .collect();
         let mut idx = wlo.clone();
         loop {
             let id: u64 = idx
@@ -102,8 +152,8 @@ impl ReverseIndex {
                 self.start[id as usize + 1] as usize,
             );
             for &p in &self.pairs[s..e] {
-                let (_, hi) = abs.post(p as usize);
-                if hi.iter().zip(&ci).all(|(h, c)| h >= c) {
+                // the bucket is the post's lower corner: its upper corner is idx + extent
+                if (0..d).all(|k| idx[k] + abs.extent(p as usize, k) >= ci[k]) {
                     f(p as usize);
                 }
             }
@@ -236,22 +286,26 @@ impl Controller {
     /// The controller of a product game: one mode per automaton state, `allowed[(c * modes + q)
     /// * n_u + u]`; the mode is the automaton's state, updated by the labels (no `advance`).
     pub fn from_product(n_x: usize, n_u: usize, modes: usize, allowed: &[bool]) -> Controller {
-        let mut ctl = Controller::new(n_x, n_u, modes);
-        ctl.advance = Vec::new();
-        for c in 0..n_x {
-            for q in 0..modes {
-                for u in 0..n_u {
-                    if allowed[(c * modes + q) * n_u + u] {
-                        ctl.allow(q, c * n_u + u);
-                    }
-                }
-            }
+        Controller {
+            n_u,
+            allowed: (0..modes)
+                .map(|q| {
+                    bitset_from_fn(n_x * n_u, 0, |p, _, _| {
+                        allowed[((p / n_u) * modes + q) * n_u + p % n_u]
+                    })
+                })
+                .collect(),
+            advance: Vec::new(),
         }
-        ctl
     }
 
-    fn allow(&mut self, mode: usize, p: usize) {
-        self.allowed[mode][p / 64] |= 1 << (p % 64);
+    /// A controller of one mode with the allowed pairs `allowed` (a bitset over pairs).
+    fn single(n_u: usize, allowed: Vec<u64>) -> Controller {
+        Controller {
+            n_u,
+            allowed: vec![allowed],
+            advance: Vec::new(),
+        }
     }
 
     /// Whether input `u` is allowed in `cell` in `mode`.
@@ -287,20 +341,100 @@ impl GameResult {
     }
 }
 
+/// A bitset whose bits the threads set and clear concurrently.
+pub(crate) struct AtomicBits(Vec<AtomicU64>);
+
+impl AtomicBits {
+    /// `n` bits, all clear.
+    pub(crate) fn new(n: usize) -> AtomicBits {
+        AtomicBits((0..n.div_ceil(64)).map(|_| AtomicU64::new(0)).collect())
+    }
+
+    pub(crate) fn from_fn(
+        n: usize,
+        d: usize,
+        f: impl Fn(usize, &mut [u32], &mut [u32]) -> bool + Sync,
+    ) -> AtomicBits {
+        AtomicBits(
+            bitset_from_fn(n, d, f)
+                .into_iter()
+                .map(AtomicU64::new)
+                .collect(),
+        )
+    }
+
+    pub(crate) fn get(&self, i: usize) -> bool {
+        self.0[i / 64].load(Relaxed) & (1 << (i % 64)) != 0
+    }
+
+    pub(crate) fn set(&self, i: usize) {
+        self.0[i / 64].fetch_or(1 << (i % 64), Relaxed);
+    }
+
+    pub(crate) fn into_bits(self) -> Vec<u64> {
+        self.0.into_iter().map(AtomicU64::into_inner).collect()
+    }
+
+    /// Clears bit i; whether it was set (exactly one caller sees `true`).
+    pub(crate) fn take(&self, i: usize) -> bool {
+        let m = 1u64 << (i % 64);
+        self.0[i / 64].fetch_and(!m, Relaxed) & m != 0
+    }
+}
+
+/// The bitset of `n` bits with bit i = `f(i, lo, hi)`, each word computed on the rayon pool
+/// (`lo` and `hi`: scratch corners of `d` entries for `f`).
+fn bitset_from_fn(
+    n: usize,
+    d: usize,
+    f: impl Fn(usize, &mut [u32], &mut [u32]) -> bool + Sync,
+) -> Vec<u64> {
+    (0..n.div_ceil(64))
+        .into_par_iter()
+        .with_min_len(GRAIN / 64)
+        .map(|w| {
+            let (mut lo, mut hi) = (vec![0u32; d], vec![0u32; d]);
+            (w * 64..(w * 64 + 64).min(n))
+                .filter(|&i| f(i, &mut lo, &mut hi))
+                .fold(0u64, |acc, i| acc | 1 << (i % 64))
+        })
+        .collect()
+}
+
+/// `f(i)` for `i` in `0..n` on the rayon pool, in order.
+fn par_map<T: Send>(n: usize, f: impl Fn(usize) -> T + Sync + Send) -> Vec<T> {
+    (0..n).into_par_iter().with_min_len(GRAIN).map(f).collect()
+}
+
+/// Whether valid pair p's post lies inside the set `pc` counts.
+fn post_inside(
+    abs: &Abstraction,
+    pc: &PrefixCount,
+    p: usize,
+    lo: &mut [u32],
+    hi: &mut [u32],
+) -> bool {
+    abs.post_into(p, lo, hi);
+    pc.count(lo, hi) == abs.post_volume(p)
+}
+
 /// Cells with some valid pair whose post lies inside `z` (and the cell itself not in `avoid`).
 pub fn pre_cells(abs: &Abstraction, z: &[bool], avoid: &[bool]) -> Vec<bool> {
     let pc = PrefixCount::new(&abs.n, z);
+    let d = abs.dim;
     (0..abs.n_x)
-        .map(|c| {
-            !avoid[c]
-                && (0..abs.n_u).any(|u| {
-                    let p = c * abs.n_u + u;
-                    abs.valid(p) && {
-                        let (lo, hi) = abs.post(p);
-                        pc.count(lo, hi) == abs.post_volume(p)
-                    }
-                })
-        })
+        .into_par_iter()
+        .with_min_len(GRAIN)
+        .map_init(
+            || (vec![0u32; d], vec![0u32; d]),
+            |(lo, hi), c| {
+                !avoid[c]
+                    && (0..abs.n_u).any(|u| {
+                        let p = c * abs.n_u + u;
+                        abs.valid(p) && post_inside(abs, &pc, p, lo, hi)
+                    })
+            },
+        )
         .collect()
 }
 
@@ -308,135 +442,250 @@ pub fn pre_cells(abs: &Abstraction, z: &[bool], avoid: &[bool]) -> Vec<bool> {
 /// (SCOTS's algorithm). Value = steps to the target (0 on the target); controller lists, for
 /// every winning non-target cell, the inputs whose worst successor value is smaller.
 pub fn reach_avoid(abs: &Abstraction, target: &[bool], avoid: &[bool]) -> GameResult {
-    let (value, done_at) = reach_values(abs, target, avoid);
-    let mut ctl = Controller::new(abs.n_x, abs.n_u, 1);
-    for c in 0..abs.n_x {
-        let v = value[c];
-        if v == INF || v == 0 {
-            continue;
-        }
-        for u in 0..abs.n_u {
-            let p = c * abs.n_u + u;
-            if done_at[p] != INF && done_at[p] < v {
-                ctl.allow(0, p);
-            }
-        }
-    }
+    let (value, allowed) = reach_values(abs, target, avoid);
     GameResult {
         winning: value.iter().map(|&v| v != INF).collect(),
         value,
-        controller: ctl,
+        controller: Controller::single(abs.n_u, allowed),
     }
 }
 
-/// Reach values and, per pair, the largest successor value (INF when some successor loses).
-fn reach_values(abs: &Abstraction, target: &[bool], avoid: &[bool]) -> (Vec<u32>, Vec<u32>) {
+/// Reach values: 0 on the target cells outside `avoid`, k + 1 on a cell outside `avoid` with a
+/// pair whose post's worst value is k (and none smaller), `INF` elsewhere; and the pairs of the
+/// cells of value k + 1 whose post's worst value is k (a bitset: the inputs that lower the value).
+///
+/// Layer by layer: the cells of value k, on the pool, decrement the counter of every indexed pair
+/// whose post contains them; the pair that reaches zero has a post of worst value k, and its cell,
+/// if still without value, gets k + 1. Which thread claims a cell changes nothing: the value is
+/// k + 1 whoever does, and a pair lowers the value exactly when its cell's value is k + 1 once
+/// its counter reaches zero in layer k (a cell of a smaller value was won by an earlier layer).
+fn reach_values(abs: &Abstraction, target: &[bool], avoid: &[bool]) -> (Vec<u32>, Vec<u64>) {
     let n_u = abs.n_u;
     let keep = |p: usize| !avoid[p / n_u];
     let rev = ReverseIndex::new(abs, keep);
-    let np = abs.n_x * n_u;
-    let mut count: Vec<u32> = (0..np)
-        .map(|p| {
-            if abs.valid(p) && keep(p) {
-                abs.post_volume(p) as u32
-            } else {
-                u32::MAX
-            }
-        })
-        .collect();
-    let mut done_at = vec![INF; np];
-    let mut value = vec![INF; abs.n_x];
-    let mut queue = VecDeque::new();
-    for c in 0..abs.n_x {
-        if target[c] && !avoid[c] {
-            value[c] = 0;
-            queue.push_back(c);
+    let mut count = par_map(abs.pairs(), |p| {
+        if abs.valid(p) && keep(p) {
+            abs.post_volume(p).min(u32::MAX as u64 - 1) as u32
+        } else {
+            u32::MAX
         }
+    });
+    let lowers = AtomicBits::new(abs.pairs());
+    let mut value: Vec<u32> = (0..abs.n_x)
+        .map(|c| if target[c] && !avoid[c] { 0 } else { INF })
+        .collect();
+    let preds = CellPreds { abs, rev: &rev };
+    attract(
+        &preds,
+        atomic_u32(&mut count),
+        &mut value,
+        &[],
+        |p| p / n_u,
+        &lowers,
+    );
+    (value, lowers.into_bits())
+}
+
+/// The predecessors of the states of a game: for a state, the counters its winning decrements
+/// (pairs, or product pairs), each once per post cell it is in.
+pub(crate) trait Preds: Sync {
+    /// Calls `f(i)` for every counter `i` that state `s` counts in.
+    fn for_each_pred(&self, s: usize, f: impl FnMut(usize));
+}
+
+/// The built-in games' predecessors: the pairs whose post holds a cell.
+struct CellPreds<'a> {
+    abs: &'a Abstraction,
+    rev: &'a ReverseIndex,
+}
+
+impl Preds for CellPreds<'_> {
+    fn for_each_pred(&self, s: usize, f: impl FnMut(usize)) {
+        self.rev.for_each_containing(self.abs, s, f);
     }
-    while let Some(c) = queue.pop_front() {
-        let vc = value[c];
-        rev.for_each_containing(abs, c, |p| {
-            if count[p] == u32::MAX || count[p] == 0 {
-                return;
-            }
-            count[p] -= 1;
-            if count[p] == 0 {
-                done_at[p] = vc;
-                let s = p / n_u;
-                if value[s] == INF && !avoid[s] {
-                    value[s] = vc + 1;
-                    queue.push_back(s);
-                }
-            }
-        });
+}
+
+/// A counter the threads decrement; `u32::MAX` / `u64::MAX` stands for "not counted", and a
+/// counter at zero (completed before any move: its state is seeded) is left alone. A counted
+/// counter starts at the number of decrements it can get, so it never goes below zero.
+pub(crate) trait Counter: Sync {
+    /// Decrements a counted counter; whether it reached zero (exactly one caller sees `true`).
+    fn completes(&self) -> bool;
+}
+
+impl Counter for AtomicU32 {
+    fn completes(&self) -> bool {
+        let c = self.load(Relaxed);
+        c != u32::MAX && c != 0 && self.fetch_sub(1, Relaxed) == 1
     }
-    (value, done_at)
+}
+
+impl Counter for AtomicU64 {
+    fn completes(&self) -> bool {
+        let c = self.load(Relaxed);
+        c != u64::MAX && c != 0 && self.fetch_sub(1, Relaxed) == 1
+    }
+}
+
+/// The attractor of the states of value 0 in `value` (`INF` elsewhere; the states in `seeds1`
+/// already hold value 1: their counters completed before any move), layer by layer on the rayon
+/// pool: every state of value k decrements the counters of its predecessors, a counter that
+/// reaches zero is the counter `i` of state `state_of(i)`, which gets value k + 1 if it has none
+/// yet, and `lowers` gets bit `i` when its state's value is then k + 1 (the counter's last
+/// successor is one below the state: the move lowers the value).
+///
+/// A counter that would be decremented below zero is not counted (`u32::MAX`) or already at zero
+/// when its state is seeded. The values are those of a breadth-first search by layers, the same
+/// whatever the order the threads take, and so are the bits of `lowers`.
+pub(crate) fn attract<C: Counter>(
+    preds: &impl Preds,
+    count: &[C],
+    value: &mut [u32],
+    seeds1: &[u32],
+    state_of: impl Fn(usize) -> usize + Sync,
+    lowers: &AtomicBits,
+) {
+    let mut frontier: Vec<u32> = (0..value.len())
+        .filter(|&s| value[s] == 0)
+        .map(|s| s as u32)
+        .collect();
+    let value = atomic_u32(value);
+    let mut k = 0u32;
+    // layer 0 may be empty and layer 1 not (the seeds)
+    while !frontier.is_empty() || (k == 0 && !seeds1.is_empty()) {
+        let mut next: Vec<u32> = frontier
+            .par_iter()
+            .fold(Vec::new, |mut won, &s2| {
+                preds.for_each_pred(s2 as usize, |i| {
+                    if !count[i].completes() {
+                        return;
+                    }
+                    let t = state_of(i);
+                    match value[t].compare_exchange(INF, k + 1, Relaxed, Relaxed) {
+                        Ok(_) => {
+                            won.push(t as u32);
+                            lowers.set(i);
+                        }
+                        Err(v) if v == k + 1 => lowers.set(i),
+                        Err(_) => {}
+                    }
+                });
+                won
+            })
+            .flatten_iter()
+            .collect();
+        if k == 0 {
+            next.extend_from_slice(seeds1);
+        }
+        next.par_sort_unstable();
+        frontier = next;
+        k += 1;
+    }
 }
 
 /// Largest safe region inside `safe` where the cells in `keep_always` never drop out:
-/// `nu Y. (safe ∩ pre(Y)) ∪ keep_always`. Returns the region and, per pair, whether its post lies
-/// inside it (valid pairs only).
+/// `nu Y. (safe ∩ pre(Y)) ∪ keep_always`. Returns the region and, per pair as a bitset, whether
+/// its post lies inside it (valid pairs outside `avoid` only).
+///
+/// Frontier by frontier: each removed cell, on the pool, clears the bit of every pair whose post
+/// contains it; the cell whose last such pair is cleared leaves the region too. The greatest
+/// fixed point is unique, so the order the threads take does not show.
 fn nu_safe(
     abs: &Abstraction,
     safe: &[bool],
     keep_always: &[bool],
     avoid: &[bool],
-) -> (Vec<bool>, Vec<bool>) {
+) -> (Vec<bool>, Vec<u64>) {
     let n_u = abs.n_u;
-    let np = abs.n_x * n_u;
-    let mut in_y: Vec<bool> = (0..abs.n_x)
+    let d = abs.dim;
+    let in_y0: Vec<bool> = (0..abs.n_x)
         .map(|c| !avoid[c] && (safe[c] || keep_always[c]))
         .collect();
-    let pc = PrefixCount::new(&abs.n, &in_y);
-    let mut inside: Vec<bool> = (0..np)
-        .map(|p| {
-            abs.valid(p) && !avoid[p / n_u] && {
-                let (lo, hi) = abs.post(p);
-                pc.count(lo, hi) == abs.post_volume(p)
-            }
-        })
+    let pc = PrefixCount::new(&abs.n, &in_y0);
+    let inside = AtomicBits::from_fn(abs.pairs(), d, |p, lo, hi| {
+        abs.valid(p) && !avoid[p / n_u] && post_inside(abs, &pc, p, lo, hi)
+    });
+    let mut alive = par_map(abs.n_x, |c| {
+        (0..n_u).filter(|&u| inside.get(c * n_u + u)).count() as u32
+    });
+    let alive = atomic_u32(&mut alive);
+    let in_y: Vec<AtomicBool> = in_y0.iter().map(|&b| AtomicBool::new(b)).collect();
+    let frontier: Vec<u32> = (0..abs.n_x)
+        .filter(|&c| in_y0[c] && !keep_always[c] && alive[c].load(Relaxed) == 0)
+        .map(|c| c as u32)
         .collect();
-    let mut alive: Vec<u32> = (0..abs.n_x)
-        .map(|c| (0..n_u).filter(|&u| inside[c * n_u + u]).count() as u32)
-        .collect();
-    let mut queue = VecDeque::new();
-    for c in 0..abs.n_x {
-        if in_y[c] && !keep_always[c] && alive[c] == 0 {
-            in_y[c] = false;
-            queue.push_back(c);
-        }
+    for &c in &frontier {
+        in_y[c as usize].store(false, Relaxed);
     }
     let rev = ReverseIndex::new(abs, |p| !avoid[p / n_u]);
-    while let Some(c) = queue.pop_front() {
-        rev.for_each_containing(abs, c, |p| {
-            if inside[p] {
-                inside[p] = false;
-                let s = p / n_u;
-                alive[s] -= 1;
-                if alive[s] == 0 && in_y[s] && !keep_always[s] {
-                    in_y[s] = false;
-                    queue.push_back(s);
-                }
-            }
-        });
+    let preds = CellPreds { abs, rev: &rev };
+    let state_of = |p: usize| p / n_u;
+    remove(
+        &preds,
+        frontier,
+        &inside,
+        alive,
+        &in_y,
+        state_of,
+        state_of,
+        |s| !keep_always[s],
+    );
+    let in_y = in_y.into_iter().map(AtomicBool::into_inner).collect();
+    (in_y, inside.into_bits())
+}
+
+/// The greatest fixed point's removals, frontier by frontier on the rayon pool: every removed
+/// state (starting with `frontier`, already out of `in_z`) clears the bit in `inside` of each of
+/// its predecessors' counters; the counter `i` whose bit it clears takes one off
+/// `alive[alive_of(i)]`, and when that reaches zero the state `state_of(i)` leaves `in_z` unless
+/// `may_leave` says it stays. The fixed point is unique, so the order the threads take does not
+/// show in `in_z` or `inside`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn remove(
+    preds: &impl Preds,
+    mut frontier: Vec<u32>,
+    inside: &AtomicBits,
+    alive: &[AtomicU32],
+    in_z: &[AtomicBool],
+    alive_of: impl Fn(usize) -> usize + Sync,
+    state_of: impl Fn(usize) -> usize + Sync,
+    may_leave: impl Fn(usize) -> bool + Sync,
+) {
+    while !frontier.is_empty() {
+        let mut next: Vec<u32> = frontier
+            .par_iter()
+            .fold(Vec::new, |mut out, &s2| {
+                preds.for_each_pred(s2 as usize, |i| {
+                    if inside.take(i) && alive[alive_of(i)].fetch_sub(1, Relaxed) == 1 {
+                        let t = state_of(i);
+                        if may_leave(t) && in_z[t].swap(false, Relaxed) {
+                            out.push(t as u32);
+                        }
+                    }
+                });
+                out
+            })
+            .flatten_iter()
+            .collect();
+        next.par_sort_unstable();
+        frontier = next;
     }
-    (in_y, inside)
+}
+
+fn bit(bits: &[u64], i: usize) -> bool {
+    bits[i / 64] & (1 << (i % 64)) != 0
 }
 
 /// Safety `nu Z. S ∩ pre(Z)`; the controller allows every input that keeps the state in Z.
 pub fn safety(abs: &Abstraction, safe: &[bool]) -> GameResult {
     let none = vec![false; abs.n_x];
     let (win, inside) = nu_safe(abs, safe, &none, &none);
-    let mut ctl = Controller::new(abs.n_x, abs.n_u, 1);
-    for (p, &ok) in inside.iter().enumerate() {
-        if ok && win[p / abs.n_u] {
-            ctl.allow(0, p);
-        }
-    }
+    let n_u = abs.n_u;
+    let allowed = bitset_from_fn(abs.pairs(), 0, |p, _, _| bit(&inside, p) && win[p / n_u]);
     GameResult {
         winning: win,
         value: Vec::new(),
-        controller: ctl,
+        controller: Controller::single(n_u, allowed),
     }
 }
 
@@ -466,28 +715,19 @@ pub fn reach_and_stay(abs: &Abstraction, stay: &[bool], avoid: &[bool]) -> GameR
     }
     // controller: worst rank over each post
     let st = strides(&abs.n);
-    let mut ctl = Controller::new(n_x, n_u, 1);
-    for c in 0..n_x {
-        let r = rank[c];
-        if r == INF {
-            continue;
+    let allowed = bitset_from_fn(abs.pairs(), 0, |p, _, _| {
+        let (c, r) = (p / n_u, rank[p / n_u]);
+        if r == INF || !abs.valid(p) {
+            return false;
         }
-        for u in 0..n_u {
-            let p = c * n_u + u;
-            if !abs.valid(p) {
-                continue;
-            }
-            let mut worst = 0u32;
-            abs.for_each_post_cell(p, &st, |s| worst = worst.max(rank[s]));
-            if worst < r || (stay[c] && worst <= r) {
-                ctl.allow(0, p);
-            }
-        }
-    }
+        let mut worst = 0u32;
+        abs.for_each_post_cell(p, &st, |s| worst = worst.max(rank[s]));
+        worst < r || (stay[c] && worst <= r)
+    });
     GameResult {
         winning: z,
         value: rank,
-        controller: ctl,
+        controller: Controller::single(n_u, allowed),
     }
 }
 
@@ -500,18 +740,18 @@ pub fn recurrence(abs: &Abstraction, targets: &[Vec<bool>], avoid: &[bool]) -> G
     let n_u = abs.n_u;
     let m = targets.len().max(1);
     let mut z: Vec<bool> = (0..n_x).map(|c| !avoid[c]).collect();
-    let mut reach: Vec<(Vec<bool>, Vec<u32>, Vec<u32>)> = Vec::new();
+    let mut reach: Vec<(Vec<bool>, Vec<u32>, Vec<u64>)> = Vec::new();
     loop {
         let pz = pre_cells(abs, &z, avoid);
         reach.clear();
         let mut next = z.clone();
         for t in targets {
             let b: Vec<bool> = (0..n_x).map(|c| t[c] && pz[c]).collect();
-            let (value, done_at) = reach_values(abs, &b, avoid);
+            let (value, lowers) = reach_values(abs, &b, avoid);
             for c in 0..n_x {
                 next[c] = next[c] && value[c] != INF;
             }
-            reach.push((b, value, done_at));
+            reach.push((b, value, lowers));
         }
         if next == z {
             break;
@@ -519,26 +759,21 @@ pub fn recurrence(abs: &Abstraction, targets: &[Vec<bool>], avoid: &[bool]) -> G
         z = next;
     }
     let pc = PrefixCount::new(&abs.n, &z);
+    let d = abs.dim;
     let mut ctl = Controller::new(n_x, n_u, m);
-    for (i, (b, value, done_at)) in reach.iter().enumerate() {
+    for (i, (b, value, lowers)) in reach.iter().enumerate() {
+        ctl.allowed[i] = bitset_from_fn(abs.pairs(), d, |p, lo, hi| {
+            let c = p / n_u;
+            if value[c] == INF || !abs.valid(p) {
+                return false;
+            }
+            if b[c] {
+                post_inside(abs, &pc, p, lo, hi)
+            } else {
+                bit(lowers, p)
+            }
+        });
         for c in 0..n_x {
-            if value[c] == INF {
-                continue;
-            }
-            for u in 0..n_u {
-                let p = c * n_u + u;
-                if !abs.valid(p) {
-                    continue;
-                }
-                if b[c] {
-                    let (lo, hi) = abs.post(p);
-                    if pc.count(lo, hi) == abs.post_volume(p) {
-                        ctl.allow(i, p);
-                    }
-                } else if done_at[p] != INF && done_at[p] < value[c] {
-                    ctl.allow(i, p);
-                }
-            }
             if b[c] {
                 ctl.advance[i][c] = true;
             }
@@ -735,6 +970,38 @@ pub(crate) mod tests {
         }
     }
 
+    /// Every game gives the same values and controllers on pools of 1, 2 and 5 threads (the
+    /// threads race for the cells of a layer; the result must not show it).
+    #[test]
+    fn games_do_not_depend_on_the_pool() {
+        for seed in 0..6u64 {
+            let a = random_abs(seed, 60, 50, 4);
+            let n = a.n_x;
+            let t = random_set(seed + 100, n, 3);
+            let av = random_set(seed + 200, n, 8);
+            let s = random_set(seed + 300, n, 80);
+            let t2 = random_set(seed + 400, n, 3);
+            let solve = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                pool.install(|| {
+                    vec![
+                        reach_avoid(&a, &t, &av),
+                        safety(&a, &s),
+                        reach_and_stay(&a, &s, &av),
+                        recurrence(&a, &[t.clone(), t2.clone()], &av),
+                    ]
+                })
+            };
+            let one = solve(1);
+            assert!(one[0].winning_cells() > t.iter().filter(|&&x| x).count());
+            assert_eq!(solve(2), one, "seed {seed}, 2 threads");
+            assert_eq!(solve(5), one, "seed {seed}, 5 threads");
+        }
+    }
+
     /// Every controlled step stays winning; reach steps lower the value.
     fn check_controllers(
         a: &Abstraction,
@@ -747,9 +1014,11 @@ pub(crate) mod tests {
         for c in 0..a.n_x {
             for u in 0..a.n_u {
                 let p = c * a.n_u + u;
-                if r.controller.is_allowed(0, c, u) {
-                    assert!(posts(a, p).iter().all(|&q| r.value[q] < r.value[c]));
-                }
+                // exactly the inputs whose worst successor value is smaller
+                let v = r.value[c];
+                let lowers =
+                    a.valid(p) && v != INF && v != 0 && posts(a, p).iter().all(|&q| r.value[q] < v);
+                assert_eq!(r.controller.is_allowed(0, c, u), lowers, "pair {p}");
                 if sg.controller.is_allowed(0, c, u) {
                     assert!(posts(a, p).iter().all(|&q| sg.winning[q]));
                 }

@@ -4,8 +4,8 @@
 //! specification's kind is solved on the abstraction ([`crate::games`]).
 //!
 //! Takes a grid, per-pair statuses and [`Bounds`], and a resolved configuration; gives a
-//! [`Solved`] game. Everything here is deterministic and single-threaded, so the same bounds give
-//! the same bytes.
+//! [`Solved`] game. Everything here is deterministic: the same bounds give the same bytes, whatever the
+//! size of the rayon pool the abstraction is built and the games are solved on.
 
 use crate::abstraction::{post_cells, Abstraction};
 use crate::config::Resolved;
@@ -29,30 +29,22 @@ pub fn build_abstraction(
     bounds: &Bounds,
 ) -> Abstraction {
     let n = grid.dim();
-    let n_x = grid.len();
     let mut abs = Abstraction::new(grid, n_u);
-    let mut lo = vec![0u32; n];
-    let mut hi = vec![0u32; n];
-    for p in 0..n_x * n_u {
-        let st = if status[p] != PairStatus::Valid {
+    abs.fill(|p, lo, hi| {
+        if status[p] != PairStatus::Valid {
             status[p]
         } else if post_cells(
             grid,
             &bounds.center[p * n..(p + 1) * n],
             &bounds.radius[p * n..(p + 1) * n],
-            &mut lo,
-            &mut hi,
+            lo,
+            hi,
         ) {
             PairStatus::Valid
         } else {
             PairStatus::OutOfDomain
-        };
-        if st == PairStatus::Valid {
-            abs.set(p, st, &lo, &hi);
-        } else {
-            abs.status[p] = st;
         }
-    }
+    });
     abs
 }
 

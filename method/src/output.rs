@@ -394,7 +394,7 @@ pub fn export(
                     let mut r = vec![
                         c.to_string(),
                         u.to_string(),
-                        f.abstraction.status[p].name().to_string(),
+                        f.abstraction.status(p).name().to_string(),
                     ];
                     r.extend(x.iter().map(|v| num(*v)));
                     r.extend(f.input_grid.center_vec(u).iter().map(|v| num(*v)));

@@ -187,7 +187,7 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
         .as_ref()
         .map(|x0| grid.cell_of(x0).map(|c| game.winning[c]).unwrap_or(false));
     let mut pair_status: BTreeMap<String, usize> = BTreeMap::new();
-    for s in &abs.status {
+    for s in abs.statuses() {
         *pair_status.entry(s.name().to_string()).or_default() += 1;
     }
     let valid_pairs = abs.valid_pairs();
@@ -228,9 +228,8 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
         lipschitz_raised_by_samples: raised,
         simulations_done: simulations,
         non_finite_pairs: abs
-            .status
-            .iter()
-            .filter(|s| **s == PairStatus::NonFinite)
+            .statuses()
+            .filter(|s| *s == PairStatus::NonFinite)
             .count(),
         non_finite_detail: nonfinite_detail,
         workers,

@@ -1,7 +1,7 @@
 //! The house's rules (ARCHITECTURE.md) as tests, so that breaking one fails the suite:
 //!
 //! 1. the crate graph, from `cargo metadata`: the method and simulator crates reach no Zenoh, no
-//!    MCAP and no scheduler; `common` depends on math, serde and parsing only;
+//!    MCAP and no scheduler; `common` depends on math, serde, parsing and rayon only;
 //! 2. no two modules of the pipeline (`ddabs-method`, the coordinator's `pipeline/`), and no two
 //!    modules of `common`, import each other, directly or round a circle;
 //! 3. no file system access in `common` or in the plan;
@@ -122,6 +122,10 @@ const COMMON_DEPS: &[(&str, &str)] = &[
     ),
     ("toml", "parsing a configuration's text (no file is read)"),
     ("thiserror", "typed errors"),
+    (
+        "rayon",
+        "data parallelism on the caller's pool: the abstraction's build and the games",
+    ),
 ];
 
 #[test]

@@ -6,7 +6,6 @@
 //! must meet the specification.
 
 use ddabs_common::config::Resolved;
-use ddabs_common::growth::PairStatus;
 use ddabs_coordinator::pipeline::executor::InProcess;
 use ddabs_coordinator::pipeline::run::run_with;
 use ddabs_sim_adapters::fmu::{build, desc::Version, Fmu, FmuSimulator};
@@ -54,7 +53,7 @@ fn a_reach_avoid_run_on_the_statespace_fmu_holds_against_the_exact_map() {
         let rc = DVector::from_fn(2, |d, _| 0.5 * (cell.hi[d] - cell.lo[d]));
         for u in 0..n_u {
             let pair = c * n_u + u;
-            if out.abstraction.status[pair] != PairStatus::Valid {
+            if !out.abstraction.valid(pair) {
                 continue;
             }
             let uv = r.input_grid.center_vec(u)[0];

@@ -702,7 +702,7 @@ fn refined_posts_contain_hulls(
     for c in 0..grid.len() {
         for u in 0..n_u {
             let p = c * n_u + u;
-            if out.abstraction.status[p] != ddabs_common::growth::PairStatus::Valid {
+            if !out.abstraction.valid(p) {
                 continue;
             }
             let centre = grid.center_vec(c);
@@ -756,7 +756,7 @@ fn refinement_reusing_the_pairwise_bound_contains_exact_hulls() {
     let n = out.grid.dim();
     let mut above = 0;
     for p in 0..out.grid.len() * out.plan.n_u {
-        if out.abstraction.status[p] != ddabs_common::growth::PairStatus::Valid {
+        if !out.abstraction.valid(p) {
             continue;
         }
         let floor = &out.plan.diagnostics[p % out.plan.n_u].min_post_radius_per_coordinate;
@@ -903,7 +903,7 @@ safe = [{ lo = [-3.0, -4.0], hi = [3.0, 4.0] }]
     let (n, k_pts) = (2, 11);
     let mut checked = 0;
     for c in 0..grid.len() {
-        if out.abstraction.status[c] != ddabs_common::growth::PairStatus::Valid {
+        if !out.abstraction.valid(c) {
             continue;
         }
         let b = grid.cell_box(c);

@@ -10,9 +10,10 @@
 //! worklists over the reverse index of the posts, as the built-in games.
 
 use crate::abstraction::Abstraction;
-use crate::games::{ReverseIndex, INF};
+use crate::games::{self, AtomicBits, ReverseIndex, INF};
 use crate::ltl::{Dfa, Fragment};
-use std::collections::VecDeque;
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering::Relaxed};
 
 mod parity;
 
@@ -129,6 +130,29 @@ fn strides(n: &[u32]) -> Vec<u64> {
     s
 }
 
+/// The product games' predecessors: for a product state (c2, q2), the product pairs
+/// ((c, q), u) whose post holds c2 and whose automaton state q moves to q2 under c's labels.
+struct ProductPreds<'a> {
+    abs: &'a Abstraction,
+    rev: &'a ReverseIndex,
+    labels: &'a Labels,
+    pred: &'a [Vec<Vec<u32>>],
+    nq: usize,
+}
+
+impl games::Preds for ProductPreds<'_> {
+    fn for_each_pred(&self, s2: usize, mut f: impl FnMut(usize)) {
+        let (nq, n_u) = (self.nq, self.abs.n_u);
+        let (c2, q2) = (s2 / nq, s2 % nq);
+        self.rev.for_each_containing(self.abs, c2, |p| {
+            let (c, u) = (p / n_u, p % n_u);
+            for &q in &self.pred[self.labels.cell[c] as usize][q2] {
+                f((c * nq + q as usize) * n_u + u);
+            }
+        });
+    }
+}
+
 fn reach(abs: &Abstraction, dfa: &Dfa, labels: &Labels) -> ProductResult {
     let (nq, n_u) = (dfa.states, abs.n_u);
     let mv = moves(dfa, labels);
@@ -139,54 +163,41 @@ fn reach(abs: &Abstraction, dfa: &Dfa, labels: &Labels) -> ProductResult {
     };
     let rev = ReverseIndex::new(abs, |_| true);
     // per product pair, the successor product states not yet winning
-    let mut count: Vec<u64> = vec![u64::MAX; abs.n_x * nq * n_u];
-    let mut value = vec![INF; abs.n_x * nq];
-    let mut done_at = vec![INF; abs.n_x * nq * n_u];
-    let mut queue = VecDeque::new();
-    for c in 0..abs.n_x {
-        for q in 0..nq {
-            let k = succ(c, q).len() as u64;
-            if k == 0 {
-                value[c * nq + q] = 0;
-                queue.push_back(c * nq + q);
-                continue;
-            }
-            for u in 0..n_u {
-                let p = c * n_u + u;
-                if abs.valid(p) {
-                    count[(c * nq + q) * n_u + u] = k * abs.post_volume(p);
-                }
-            }
-        }
-    }
-    while let Some(s) = queue.pop_front() {
-        let (c2, q2) = (s / nq, s % nq);
-        let v = value[s];
-        rev.for_each_containing(abs, c2, |p| {
-            let (c, u) = (p / n_u, p % n_u);
-            for &q in &mv.pred[labels.cell[c] as usize][q2] {
-                let i = (c * nq + q as usize) * n_u + u;
-                if count[i] == u64::MAX || count[i] == 0 {
-                    continue;
-                }
-                count[i] -= 1;
-                if count[i] == 0 {
-                    done_at[i] = v;
-                    let t = c * nq + q as usize;
-                    if value[t] == INF {
-                        value[t] = v + 1;
-                        queue.push_back(t);
-                    }
-                }
-            }
-        });
-    }
-    let allowed = (0..abs.n_x * nq * n_u)
+    let n = abs.n_x * nq;
+    let count: Vec<AtomicU64> = (0..n * n_u)
+        .into_par_iter()
+        .with_min_len(4096)
         .map(|i| {
-            let v = value[i / n_u];
-            v != INF && v != 0 && done_at[i] < v
+            let (s, u) = (i / n_u, i % n_u);
+            let (c, q) = (s / nq, s % nq);
+            let k = succ(c, q).len() as u64;
+            let p = c * n_u + u;
+            AtomicU64::new(if k > 0 && abs.valid(p) {
+                k * abs.post_volume(p)
+            } else {
+                u64::MAX
+            })
         })
         .collect();
+    let mut value: Vec<u32> = (0..n)
+        .map(|s| {
+            if succ(s / nq, s % nq).is_empty() {
+                0
+            } else {
+                INF
+            }
+        })
+        .collect();
+    let lowers = AtomicBits::new(n * n_u);
+    let preds = ProductPreds {
+        abs,
+        rev: &rev,
+        labels,
+        pred: &mv.pred,
+        nq,
+    };
+    games::attract(&preds, &count, &mut value, &[], |i| i / n_u, &lowers);
+    let allowed = (0..n * n_u).map(|i| lowers.get(i)).collect();
     ProductResult {
         states: nq,
         winning: value.iter().map(|&v| v != INF).collect(),
@@ -199,50 +210,42 @@ fn safe(abs: &Abstraction, dfa: &Dfa, labels: &Labels) -> ProductResult {
     let (nq, n_u) = (dfa.states, abs.n_u);
     let mv = moves(dfa, labels);
     let rev = ReverseIndex::new(abs, |_| true);
-    let mut in_z = vec![true; abs.n_x * nq];
-    let mut inside = vec![false; abs.n_x * nq * n_u];
-    let mut alive = vec![0u32; abs.n_x * nq];
-    let mut queue = VecDeque::new();
-    for c in 0..abs.n_x {
-        for q in 0..nq {
-            let s = c * nq + q;
-            if mv.next[labels.cell[c] as usize * nq + q].is_none() {
-                in_z[s] = false;
-                queue.push_back(s);
-                continue;
-            }
-            for u in 0..n_u {
-                if abs.valid(c * n_u + u) {
-                    inside[s * n_u + u] = true;
-                    alive[s] += 1;
-                }
-            }
-            if alive[s] == 0 {
-                in_z[s] = false;
-                queue.push_back(s);
-            }
-        }
-    }
-    while let Some(s) = queue.pop_front() {
-        let (c2, q2) = (s / nq, s % nq);
-        rev.for_each_containing(abs, c2, |p| {
-            let (c, u) = (p / n_u, p % n_u);
-            for &q in &mv.pred[labels.cell[c] as usize][q2] {
-                let t = c * nq + q as usize;
-                let i = t * n_u + u;
-                if inside[i] {
-                    inside[i] = false;
-                    alive[t] -= 1;
-                    if alive[t] == 0 && in_z[t] {
-                        in_z[t] = false;
-                        queue.push_back(t);
-                    }
-                }
-            }
-        });
-    }
-    let allowed = (0..abs.n_x * nq * n_u)
-        .map(|i| in_z[i / n_u] && inside[i])
+    let n = abs.n_x * nq;
+    let lost_at_once = |s: usize| mv.next[labels.cell[s / nq] as usize * nq + s % nq].is_none();
+    let inside = AtomicBits::from_fn(n * n_u, 0, |i, _, _| {
+        !lost_at_once(i / n_u) && abs.valid((i / n_u / nq) * n_u + i % n_u)
+    });
+    let alive: Vec<AtomicU32> = (0..n)
+        .map(|s| AtomicU32::new((0..n_u).filter(|&u| inside.get(s * n_u + u)).count() as u32))
+        .collect();
+    let in_z: Vec<AtomicBool> = (0..n)
+        .map(|s| AtomicBool::new(alive[s].load(Relaxed) > 0))
+        .collect();
+    let frontier: Vec<u32> = (0..n)
+        .filter(|&s| alive[s].load(Relaxed) == 0)
+        .map(|s| s as u32)
+        .collect();
+    let preds = ProductPreds {
+        abs,
+        rev: &rev,
+        labels,
+        pred: &mv.pred,
+        nq,
+    };
+    let state_of = |i: usize| i / n_u;
+    games::remove(
+        &preds,
+        frontier,
+        &inside,
+        &alive,
+        &in_z,
+        state_of,
+        state_of,
+        |_| true,
+    );
+    let in_z: Vec<bool> = in_z.into_iter().map(AtomicBool::into_inner).collect();
+    let allowed = (0..n * n_u)
+        .map(|i| in_z[i / n_u] && inside.get(i))
         .collect();
     ProductResult {
         states: nq,

@@ -21,9 +21,10 @@
 use super::Labels;
 use super::{strides, transitions, ProductResult};
 use crate::abstraction::Abstraction;
-use crate::games::{ReverseIndex, INF};
+use crate::games::{AtomicBits, ReverseIndex, INF};
 use crate::ltl::Dfa;
-use std::collections::VecDeque;
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, AtomicU64};
 
 /// What the solver of one component sees of the game.
 struct Game<'a> {
@@ -139,90 +140,104 @@ struct Pred {
     m: usize,
 }
 
+/// The predecessors of a component's product states, as [`crate::games::attract`] and
+/// [`crate::games::remove`] walk them ([`Game::for_each_pred`]).
+struct CompPreds<'a> {
+    g: &'a Game<'a>,
+    pred: &'a Pred,
+}
+
+impl crate::games::Preds for CompPreds<'_> {
+    fn for_each_pred(&self, s2: usize, f: impl FnMut(usize)) {
+        let nq = self.g.nq;
+        self.g.for_each_pred(self.pred, s2 / nq, s2 % nq, f);
+    }
+}
+
 /// The attractor of one component: the states that can force, through internal moves that
 /// `counted` selects (each must land in the attractor, at a lower rank), a move set whose other
 /// moves all satisfy `fixed`. Returns the ranks of the product states (INF outside the
-/// attractor; 0 for met states) and, per pair of the component (indexed by [`local`]), the rank
-/// of the state that completed it (INF if it never completed).
+/// attractor; 0 for met states; by layers, on the rayon pool: [`crate::games::attract`]) and,
+/// per pair of the component (indexed by [`local`]), whether it lowers its state's rank (its
+/// state has a rank, and the pair's worst move lands one below it).
 fn attractor(
     g: &Game,
     states: &[usize],
-    counted: &dyn Fn(u8) -> bool,
-    fixed: &dyn Fn(usize, u8, bool) -> bool,
-) -> (Vec<u32>, Vec<u32>) {
+    counted: &(dyn Fn(u8) -> bool + Sync),
+    fixed: &(dyn Fn(usize, u8, bool) -> bool + Sync),
+) -> (Vec<u32>, AtomicBits) {
     let (nq, n_u, n) = (g.nq, g.n_u, g.known.len());
+    let m = states.len();
     let pred = g.pred(states, counted);
-    let at = local(nq, states);
     let mut value = vec![INF; n];
     // per pair of the component: its counted moves not yet in the attractor
-    let mut count = vec![u64::MAX; g.abs.n_x * states.len() * n_u];
-    let state_of = product_state(nq, n_u, states);
-    let mut done_at = vec![INF; count.len()];
-    let mut queue = VecDeque::new();
-    for c in 0..g.abs.n_x {
-        for &q in states {
-            let s = c * nq + q;
-            if g.met[s] {
-                value[s] = 0;
-                queue.push_back(s);
-                continue;
-            }
-            let t = g.moves(c, q);
-            let k3 = t
-                .iter()
-                .filter(|&&(q2, pr)| g.comp[q2 as usize] == g.comp[q] && counted(pr))
-                .count() as u64;
-            // when every move is counted, a valid pair needs no look at its post
-            let all_counted = k3 == t.len() as u64;
-            // the fast path of one automaton state counts a post cell once
-            let per_cell = if states.len() == 1 { k3.min(1) } else { k3 };
-            let mut best = false;
-            for u in 0..n_u {
-                let ok = |s2: usize, pr: u8, internal: bool| {
-                    (internal && counted(pr)) || fixed(s2, pr, internal)
-                };
-                let usable = if all_counted {
-                    g.abs.valid(c * n_u + u)
-                } else {
-                    g.pair_ok(c, q, u, &ok)
-                };
-                if !usable {
+    let mut count = vec![u64::MAX; g.abs.n_x * m * n_u];
+    let lowers = AtomicBits::new(count.len());
+    value
+        .par_chunks_mut(nq)
+        .zip(count.par_chunks_mut(m * n_u))
+        .enumerate()
+        .with_min_len(64)
+        .for_each(|(c, (value, count))| {
+            for (j, &q) in states.iter().enumerate() {
+                let s = c * nq + q;
+                if g.met[s] {
+                    value[q] = 0;
                     continue;
                 }
-                let k = per_cell * g.abs.post_volume(c * n_u + u);
-                let i = at(c, q) * n_u + u;
-                count[i] = k;
-                if k == 0 {
-                    done_at[i] = 0;
-                    best = true;
-                }
-            }
-            if best {
-                value[s] = 1;
-                queue.push_back(s);
-            }
-        }
-    }
-    while let Some(s2) = queue.pop_front() {
-        let (c2, q2) = (s2 / nq, s2 % nq);
-        let v = value[s2];
-
-        g.for_each_pred(&pred, c2, q2, |i| {
-            if count[i] == u64::MAX || count[i] == 0 {
-                return;
-            }
-            count[i] -= 1;
-            if count[i] == 0 {
-                done_at[i] = v;
-                let t = state_of(i);
-                if value[t] == INF {
-                    value[t] = v + 1;
-                    queue.push_back(t);
+                let t = g.moves(c, q);
+                let k3 = t
+                    .iter()
+                    .filter(|&&(q2, pr)| g.comp[q2 as usize] == g.comp[q] && counted(pr))
+                    .count() as u64;
+                // when every move is counted, a valid pair needs no look at its post
+                let all_counted = k3 == t.len() as u64;
+                // the fast path of one automaton state counts a post cell once
+                let per_cell = if m == 1 { k3.min(1) } else { k3 };
+                for u in 0..n_u {
+                    let ok = |s2: usize, pr: u8, internal: bool| {
+                        (internal && counted(pr)) || fixed(s2, pr, internal)
+                    };
+                    let usable = if all_counted {
+                        g.abs.valid(c * n_u + u)
+                    } else {
+                        g.pair_ok(c, q, u, &ok)
+                    };
+                    if !usable {
+                        continue;
+                    }
+                    let k = per_cell * g.abs.post_volume(c * n_u + u);
+                    count[j * n_u + u] = k;
+                    if k == 0 {
+                        // complete before any move: the state is won in one step
+                        lowers.set((c * m + j) * n_u + u);
+                        value[q] = 1;
+                    }
                 }
             }
         });
-    }
-    (value, done_at)
+    let seeds1: Vec<u32> = (0..n)
+        .filter(|&s| value[s] == 1)
+        .map(|s| s as u32)
+        .collect();
+    let preds = CompPreds { g, pred: &pred };
+    let state_of = product_state(nq, n_u, states);
+    crate::games::attract(
+        &preds,
+        atomic_u64(&mut count),
+        &mut value,
+        &seeds1,
+        state_of,
+        &lowers,
+    );
+    (value, lowers)
+}
+
+/// `v` seen as atomics, for the threads' counters.
+fn atomic_u64(v: &mut [u64]) -> &[AtomicU64] {
+    // SAFETY: AtomicU64 has the size, alignment and bit validity of u64 on the targets ddabs
+    // builds for (64-bit), and the exclusive borrow keeps any other access out.
+    unsafe { &*(v as *mut [u64] as *const [AtomicU64]) }
 }
 
 /// The product state of the component's pair i ([`local`] × inputs + u).
@@ -331,7 +346,7 @@ fn solve_component(g: &Game, states: &[usize], done: &[bool], allowed: &mut [boo
         if !exits_win && !(0..n_x).any(|c| states.iter().any(|&q| g.met[c * nq + q])) {
             return win;
         }
-        let (value, done_at) = attractor(g, states, &|_| true, &|s2, _, _| g.exit_wins(s2));
+        let (value, lowers) = attractor(g, states, &|_| true, &|s2, _, _| g.exit_wins(s2));
         let at = local(nq, states);
         for c in 0..n_x {
             for &q in states {
@@ -339,7 +354,7 @@ fn solve_component(g: &Game, states: &[usize], done: &[bool], allowed: &mut [boo
                 win[s] = value[s] != INF;
                 if value[s] != INF && value[s] != 0 {
                     for u in 0..n_u {
-                        allowed[s * n_u + u] = done_at[at(c, q) * n_u + u] < value[s];
+                        allowed[s * n_u + u] = lowers.get(at(c, q) * n_u + u);
                     }
                 }
             }
@@ -356,56 +371,69 @@ fn solve_component(g: &Game, states: &[usize], done: &[bool], allowed: &mut [boo
 /// state, for ever.
 fn safety(g: &Game, states: &[usize], win: &mut [bool], allowed: &mut [bool]) {
     let (nq, n_u, n_x) = (g.nq, g.n_u, g.abs.n_x);
+    let m = states.len();
     let pred = g.pred(states, |_| true);
     let at = local(nq, states);
-    // per pair: 0 outside, 1 inside with moves into the component, 2 inside with exits only
-    // (never taken out: the fast path of one automaton state reaches such pairs too)
-    let mut inside = vec![0u8; n_x * states.len() * n_u];
-    let state_of = product_state(nq, n_u, states);
-    let mut alive = vec![0u32; n_x * states.len()];
-    let mut queue = VecDeque::new();
-    for c in 0..n_x {
-        for &q in states {
-            let s = c * nq + q;
-            win[s] = true;
-            if g.met[s] {
-                continue;
-            }
-            let j = at(c, q);
-            let internal = |&&(q2, _): &&(u32, u8)| g.comp[q2 as usize] == g.comp[q];
-            let all_internal = g.moves(c, q).iter().all(|m| internal(&m));
-            let has_internal = g.moves(c, q).iter().any(|m| internal(&m));
-            for u in 0..n_u {
-                let usable = if all_internal {
-                    g.abs.valid(c * n_u + u)
-                } else {
-                    g.pair_ok(c, q, u, &|s2, _, internal| internal || g.exit_wins(s2))
-                };
-                if usable {
-                    inside[j * n_u + u] = if has_internal { 1 } else { 2 };
-                    alive[j] += 1;
+    // per pair: inside with moves into the component (taken out when one lands outside), or
+    // inside with exits only (never taken out: the fast path of one automaton state reaches
+    // such pairs too)
+    let inside = AtomicBits::new(n_x * m * n_u);
+    let exits_only = AtomicBits::new(n_x * m * n_u);
+    let mut alive = vec![0u32; n_x * m];
+    win.par_chunks_mut(nq)
+        .zip(alive.par_chunks_mut(m))
+        .enumerate()
+        .with_min_len(64)
+        .for_each(|(c, (win, alive))| {
+            for (j, &q) in states.iter().enumerate() {
+                let s = c * nq + q;
+                win[q] = true;
+                if g.met[s] {
+                    continue;
                 }
-            }
-            if alive[j] == 0 {
-                win[s] = false;
-                queue.push_back(s);
-            }
-        }
-    }
-    while let Some(s2) = queue.pop_front() {
-        let (c2, q2) = (s2 / nq, s2 % nq);
-        g.for_each_pred(&pred, c2, q2, |i| {
-            if inside[i] == 1 {
-                inside[i] = 0;
-                let j = i / n_u;
-                alive[j] -= 1;
-                let t = state_of(i);
-                if alive[j] == 0 && win[t] && !g.met[t] {
-                    win[t] = false;
-                    queue.push_back(t);
+                let internal = |&&(q2, _): &&(u32, u8)| g.comp[q2 as usize] == g.comp[q];
+                let all_internal = g.moves(c, q).iter().all(|m| internal(&m));
+                let has_internal = g.moves(c, q).iter().any(|m| internal(&m));
+                for u in 0..n_u {
+                    let usable = if all_internal {
+                        g.abs.valid(c * n_u + u)
+                    } else {
+                        g.pair_ok(c, q, u, &|s2, _, internal| internal || g.exit_wins(s2))
+                    };
+                    if usable {
+                        let i = (c * m + j) * n_u + u;
+                        if has_internal {
+                            inside.set(i);
+                        } else {
+                            exits_only.set(i);
+                        }
+                        alive[j] += 1;
+                    }
+                }
+                if alive[j] == 0 {
+                    win[q] = false;
                 }
             }
         });
+    let frontier: Vec<u32> = (0..n_x)
+        .flat_map(|c| states.iter().map(move |&q| c * nq + q))
+        .filter(|&s| !win[s] && !g.met[s])
+        .map(|s| s as u32)
+        .collect();
+    let in_z: Vec<AtomicBool> = win.iter().map(|&w| AtomicBool::new(w)).collect();
+    let preds = CompPreds { g, pred: &pred };
+    crate::games::remove(
+        &preds,
+        frontier,
+        &inside,
+        crate::games::atomic_u32(&mut alive),
+        &in_z,
+        |i| i / n_u,
+        product_state(nq, n_u, states),
+        |t| !g.met[t],
+    );
+    for (w, z) in win.iter_mut().zip(in_z) {
+        *w = z.into_inner();
     }
     for c in 0..n_x {
         for &q in states {
@@ -413,7 +441,8 @@ fn safety(g: &Game, states: &[usize], win: &mut [bool], allowed: &mut [bool]) {
             if win[s] && !g.met[s] {
                 let j = at(c, q);
                 for u in 0..n_u {
-                    allowed[s * n_u + u] = inside[j * n_u + u] != 0;
+                    let i = j * n_u + u;
+                    allowed[s * n_u + u] = inside.get(i) || exits_only.get(i);
                 }
             }
         }
@@ -466,34 +495,42 @@ fn nested(g: &Game, states: &[usize], win: &mut [bool], allowed: &mut [bool]) {
                 break;
             }
         }
-        // x2 is this round's set; the states it adds get the strategy of this round
-        let mut grew = false;
-        for c in 0..n_x {
-            for &q in states {
-                let s = c * nq + q;
-                if !x2[s] || first[s] {
-                    continue;
-                }
-                grew = true;
-                first[s] = true;
-                if g.met[s] {
-                    continue;
-                }
-                let ok = |s2: usize, pr: u8, internal: bool| {
-                    if !internal {
-                        return g.exit_wins(s2);
+        // x2 is this round's set; the states it adds get the strategy of this round (cell by
+        // cell on the pool: a cell's states and pairs are its own slices)
+        let grew = first
+            .par_chunks_mut(nq)
+            .zip(allowed.par_chunks_mut(nq * n_u))
+            .enumerate()
+            .with_min_len(64)
+            .map(|(c, (first, allowed))| {
+                let mut grew = false;
+                for &q in states {
+                    let s = c * nq + q;
+                    if !x2[s] || first[q] {
+                        continue;
                     }
-                    match pr {
-                        1 => x1[s2],
-                        2 => x2[s2],
-                        _ => rank3[s2] < rank3[s],
+                    grew = true;
+                    first[q] = true;
+                    if g.met[s] {
+                        continue;
                     }
-                };
-                for u in 0..n_u {
-                    allowed[s * n_u + u] = g.pair_ok(c, q, u, &ok);
+                    let ok = |s2: usize, pr: u8, internal: bool| {
+                        if !internal {
+                            return g.exit_wins(s2);
+                        }
+                        match pr {
+                            1 => x1[s2],
+                            2 => x2[s2],
+                            _ => rank3[s2] < rank3[s],
+                        }
+                    };
+                    for u in 0..n_u {
+                        allowed[q * n_u + u] = g.pair_ok(c, q, u, &ok);
+                    }
                 }
-            }
-        }
+                grew
+            })
+            .reduce(|| false, |a, b| a || b);
         if !grew {
             break;
         }

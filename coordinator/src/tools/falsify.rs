@@ -11,7 +11,7 @@
 use crate::pipeline::output::AbstractionFile;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::{Resolved, SpecKind};
-use ddabs_common::growth::{PairStatus, RadiusMode};
+use ddabs_common::growth::RadiusMode;
 use ddabs_common::rng::{self, Stream};
 use ddabs_sim_adapters::Simulator;
 use rayon::prelude::*;
@@ -456,8 +456,8 @@ fn fresh_check(
     let g = &f.state_grid;
     let n = g.dim();
     let n_u = f.abstraction.n_u;
-    let pairs: Vec<usize> = (0..f.abstraction.status.len())
-        .filter(|&p| f.abstraction.status[p] == PairStatus::Valid)
+    let pairs: Vec<usize> = (0..f.abstraction.pairs())
+        .filter(|&p| f.abstraction.valid(p))
         .collect();
     // at most 2,000 pairs, spread evenly
     let step = pairs.len().div_ceil(2000).max(1);
