@@ -5,6 +5,7 @@ use crate::estimate::Estimate;
 use crate::host::Host;
 use crate::model::System;
 use anyhow::{bail, Context, Result};
+use ddabs_common::abstraction::Abstraction;
 use ddabs_common::config::{BiasMode, GrowthBoundKind, Guarantee, Resolved};
 use ddabs_common::cover::{choose_grid, grid_weights, padding, CoverGrid};
 use ddabs_common::growth::{CoverTerms, GrowthParams, Objective, RadiusMode};
@@ -113,6 +114,8 @@ pub struct Plan {
     pub lipschitz_simulations: u64,
     /// Expected size in bytes of a full recording of the run's samples.
     pub recording_bytes: u64,
+    /// The coordinator's peak memory.
+    pub memory: MemoryEstimate,
     /// The confidence statement in words.
     pub confidence: String,
     /// Warnings a user must read.
@@ -627,34 +630,79 @@ fn no_controller_reason(d: &Diagnosis, diags: &[InputDiagnostic], dominant: &[St
     }
 }
 
-/// The memory a run's per-pair arrays need (post boxes, bounds, statuses, of the finest level)
-/// against the machine's, before anything is allocated.
-fn check_memory(
-    r: &Resolved,
-    host: &Host,
-    level_grids: &[ddabs_common::grid::Grid],
-    n_u: usize,
-) -> Result<()> {
-    let n = r.n() as f64;
-    let cells = level_grids
-        .iter()
-        .map(|g| g.len() as f64)
-        .fold(0.0, f64::max);
-    // centre and radius (2n f64), post box corners (2n u32), status and LP method, the game's
-    // per-cell arrays
-    let need = cells * n_u as f64 * (24.0 * n + 2.0) + cells * 16.0;
-    let total = host.memory_bytes;
-    if let Some(total) = total {
-        if need > total {
-            bail!(
-                "{} cells x {n_u} inputs{} need about {:.1} GB for the abstraction alone, and this machine has {:.1} \
-                 GB: choose a larger `state.eta` (or `input.eta`), or fewer refinement levels",
-                cells,
-                if level_grids.len() > 1 { " (the finest level)" } else { "" },
-                need / 1e9,
-                total / 1e9
-            );
-        }
+/// The coordinator's peak memory for a run, from the figures measured on this machine kind
+/// (docs/benchmarks.md, "The coordinator's memory"): while sampling, per pair the growth bound
+/// (centre and radius, `16 n` bytes), the pair lists of the run and of its tasks (16), the status
+/// and LP method (2) and about 20 more of results in flight and allocator slack; while solving,
+/// the bounds, the statuses, the abstraction ([`Abstraction::bytes_per_pair`]), the reverse index
+/// and the counters (8), and per product pair of an LTL game about 32.5 bytes (its counters,
+/// strategy and sets). Measured: 86 bytes a pair for `vehicle-cover.toml` (n = 3), 226 for
+/// `vehicle-ltl.toml` (5 automaton states).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct MemoryEstimate {
+    /// Pairs of the largest level.
+    pub pairs: u64,
+    /// Bytes a pair while sampling.
+    pub sampling_bytes_per_pair: f64,
+    /// Bytes a pair while the game is solved.
+    pub synthesis_bytes_per_pair: f64,
+    /// The peak: the larger phase, plus the process's fixed part.
+    pub peak_bytes: f64,
+}
+
+/// The process's memory besides the per-pair arrays (Zenoh, the runtimes, the worker's threads).
+const FIXED_BYTES: f64 = 150e6;
+
+/// The coordinator's peak memory for `pairs` pairs of dimension `n` (`product_states`: the
+/// automaton's states of an LTL game, 0 for the built-in games); see [`MemoryEstimate`].
+pub fn memory_estimate(n: usize, pairs: u64, product_states: usize) -> MemoryEstimate {
+    let n = n as f64;
+    let sampling = 16.0 * n + 38.0;
+    let synthesis = 16.0 * n
+        + 2.0
+        + Abstraction::bytes_per_pair(n as usize)
+        + 8.0
+        + 32.5 * product_states as f64;
+    MemoryEstimate {
+        pairs,
+        sampling_bytes_per_pair: sampling,
+        synthesis_bytes_per_pair: synthesis,
+        peak_bytes: FIXED_BYTES + pairs as f64 * sampling.max(synthesis),
+    }
+}
+
+/// Refuses a run whose coordinator cannot hold its largest level in this machine's memory, with
+/// the numbers.
+fn check_memory(r: &Resolved, host: &Host, est: &MemoryEstimate, levels: usize) -> Result<()> {
+    if est.pairs > u32::MAX as u64 {
+        bail!(
+            "{} pairs are more than the {} a run may have (the game's reverse index holds a pair \
+             in 32 bits): choose a larger `state.eta` (or `input.eta`)",
+            est.pairs,
+            u32::MAX
+        );
+    }
+    let Some(total) = host.memory_bytes else {
+        return Ok(());
+    };
+    if est.peak_bytes > total {
+        let cells = r.state_grid.len();
+        bail!(
+            "{} pairs{} need about {:.1} GB at the coordinator's peak ({:.0} bytes a pair while \
+             sampling, {:.0} while solving the game), and this machine has {:.1} GB: choose a larger \
+             `state.eta` (or `input.eta`){}",
+            est.pairs,
+            if levels > 1 {
+                " (the finest level)".to_string()
+            } else {
+                format!(" ({cells} cells)")
+            },
+            est.peak_bytes / 1e9,
+            est.sampling_bytes_per_pair,
+            est.synthesis_bytes_per_pair,
+            total / 1e9,
+            if levels > 1 { ", or fewer refinement levels" } else { "" }
+        );
     }
     Ok(())
 }
@@ -767,7 +815,10 @@ pub fn plan(
     let finest = level_grids.last().unwrap_or(&r.state_grid);
     let (diagnostics, verdict) = diagnosed(&floors, finest, &sp, refining, &mut warnings);
     let samples_per_pair = samples_per_pair(g, cover_plan.as_ref(), &sp, pairwise);
-    check_memory(r, host, &level_grids, n_u)?;
+    let max_cells = level_grids.iter().map(|g| g.len()).max().unwrap_or(n_x);
+    let product_states = r.spec.ltl().map_or(0, |l| l.dfa.states);
+    let memory = memory_estimate(n, (max_cells * n_u) as u64, product_states);
+    check_memory(r, host, &memory, level_grids.len())?;
     check_samples(r, samples_per_pair, w_bar.len())?;
     let pairs = (n_x * n_u) as u64;
     let simulations = simulations(&level_grids, n_u, samples_per_pair, pairwise) + lip_sims;
@@ -820,6 +871,7 @@ pub fn plan(
         simulations,
         lipschitz_simulations: lip_sims,
         recording_bytes,
+        memory,
         confidence: String::new(),
         warnings,
         diagnostics,
@@ -1554,6 +1606,17 @@ impl Plan {
                 self.recording_bytes
             ),
         );
+        line(
+            "coordinator memory",
+            format!(
+                "about {} at its peak ({} pairs: {:.0} bytes a pair while sampling, {:.0} while \
+                 solving the game)",
+                human_bytes(self.memory.peak_bytes),
+                self.memory.pairs,
+                self.memory.sampling_bytes_per_pair,
+                self.memory.synthesis_bytes_per_pair
+            ),
+        );
         self.render_verdict(&mut line);
         s.push_str(&format!("\n{}\n", self.confidence));
         for w in &self.warnings {
@@ -2076,5 +2139,69 @@ fn fit_words(f: &ddabs_common::lipschitz::WeibullFit) -> String {
             "all {} batch maxima are equal (the map's slope is reached everywhere): L is their value, {:.6}",
             f.samples, f.max_observed
         ),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const DCDC: &str = r#"
+[system]
+simulator = "dcdc"
+[state]
+lb = [1.15, 5.45]
+ub = [1.55, 5.85]
+eta = [0.01, 0.01]
+[input]
+lb = [1]
+ub = [2]
+eta = [1]
+[lipschitz]
+batches = 100
+[spec]
+kind = "safety"
+safe = [{ lo = [1.15, 5.45], hi = [1.55, 5.85] }]
+"#;
+
+    fn planned(r: &Resolved, memory: Option<f64>) -> Result<Prepared> {
+        let system = crate::model::system(r).unwrap();
+        let mut exec =
+            crate::executor::InProcess::new(system.simulator().unwrap(), None, None).unwrap();
+        let est = crate::estimate::estimate(r, 3, &system.w_bar, &mut exec).unwrap();
+        let host = Host {
+            memory_bytes: memory,
+        };
+        plan(r, 3, &est, system, &host)
+    }
+
+    /// The plan states the coordinator's peak and refuses a run that does not fit, with the
+    /// numbers, exactly where the estimate passes the machine's memory.
+    #[test]
+    fn a_run_the_coordinator_cannot_hold_is_refused_with_the_numbers() {
+        let r = Resolved::parse(DCDC).unwrap();
+        let pairs = (r.state_grid.len() * 2) as u64;
+        let est = memory_estimate(2, pairs, 0);
+        assert_eq!(est.sampling_bytes_per_pair, 70.0);
+        assert_eq!(est.synthesis_bytes_per_pair, 32.0 + 2.0 + 4.5 + 8.0);
+        assert_eq!(est.peak_bytes, FIXED_BYTES + pairs as f64 * 70.0);
+        let prep = planned(&r, Some(est.peak_bytes + 1.0)).unwrap();
+        assert_eq!(prep.plan.memory, est);
+        assert!(prep.plan.render().contains("coordinator memory"));
+        let err = planned(&r, Some(est.peak_bytes - 1.0))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            err.contains(&format!("{pairs} pairs"))
+                && err.contains("GB at the coordinator's peak")
+                && err.contains("70 bytes a pair while sampling"),
+            "{err}"
+        );
+        // an LTL game's product adds per automaton state
+        assert_eq!(
+            memory_estimate(3, 1, 5).synthesis_bytes_per_pair,
+            48.0 + 2.0 + 6.5 + 8.0 + 162.5
+        );
     }
 }
