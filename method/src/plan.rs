@@ -671,9 +671,18 @@ pub fn memory_estimate(n: usize, pairs: u64, product_states: usize) -> MemoryEst
     }
 }
 
-/// Refuses a run whose coordinator cannot hold its largest level in this machine's memory, with
-/// the numbers.
-fn check_memory(r: &Resolved, host: &Host, est: &MemoryEstimate, levels: usize) -> Result<()> {
+/// The coordinator's peak memory for the largest of `level_grids`; refuses a run that this
+/// machine's memory cannot hold, with the numbers.
+fn check_memory(
+    r: &Resolved,
+    host: &Host,
+    level_grids: &[ddabs_common::grid::Grid],
+    n_u: usize,
+) -> Result<MemoryEstimate> {
+    let max_cells = level_grids.iter().map(|g| g.len()).max().unwrap_or(0);
+    let product_states = r.spec.ltl().map_or(0, |l| l.dfa.states);
+    let est = memory_estimate(r.n(), (max_cells * n_u) as u64, product_states);
+    let levels = level_grids.len();
     if est.pairs > u32::MAX as u64 {
         bail!(
             "{} pairs are more than the {} a run may have (the game's reverse index holds a pair \
@@ -683,7 +692,7 @@ fn check_memory(r: &Resolved, host: &Host, est: &MemoryEstimate, levels: usize) 
         );
     }
     let Some(total) = host.memory_bytes else {
-        return Ok(());
+        return Ok(est);
     };
     if est.peak_bytes > total {
         let cells = r.state_grid.len();
@@ -704,7 +713,7 @@ fn check_memory(r: &Resolved, host: &Host, est: &MemoryEstimate, levels: usize) 
             if levels > 1 { ", or fewer refinement levels" } else { "" }
         );
     }
-    Ok(())
+    Ok(est)
 }
 
 /// Refuses more samples per pair than [`MAX_SAMPLES_PER_PAIR`], naming the keys that ask for them.
@@ -789,7 +798,6 @@ pub fn plan(
         lip_sims,
         cover_plan,
     } = constants(r, est, &inputs, &w_bar)?;
-    let lipschitz_seconds = est.seconds;
     let (biases, gamma_inverse) = biases(r, pairwise, &lipschitz, &w_bar, &mut warnings);
     let growth = growth_params(
         r,
@@ -815,10 +823,7 @@ pub fn plan(
     let finest = level_grids.last().unwrap_or(&r.state_grid);
     let (diagnostics, verdict) = diagnosed(&floors, finest, &sp, refining, &mut warnings);
     let samples_per_pair = samples_per_pair(g, cover_plan.as_ref(), &sp, pairwise);
-    let max_cells = level_grids.iter().map(|g| g.len()).max().unwrap_or(n_x);
-    let product_states = r.spec.ltl().map_or(0, |l| l.dfa.states);
-    let memory = memory_estimate(n, (max_cells * n_u) as u64, product_states);
-    check_memory(r, host, &memory, level_grids.len())?;
+    let memory = check_memory(r, host, &level_grids, n_u)?;
     check_samples(r, samples_per_pair, w_bar.len())?;
     let pairs = (n_x * n_u) as u64;
     let simulations = simulations(&level_grids, n_u, samples_per_pair, pairwise) + lip_sims;
@@ -895,7 +900,7 @@ pub fn plan(
         plan,
         params,
         model,
-        lipschitz_seconds,
+        lipschitz_seconds: est.seconds,
     })
 }
 
