@@ -1,12 +1,15 @@
 //! The finite abstraction: per (cell, input) a status and the post as a box of cell indices,
 //! never explicit transition lists.
 //!
-//! Stored compactly (issue 28): a pair's status takes four bits, its post box two bytes a
-//! dimension — the lower corner as an offset from the pair's own cell (`i8`, in cells) and the
-//! box's extent (`u8`, cells minus one). A post that does not fit (an offset beyond ±127 cells or
-//! an extent above 254 cells in some dimension) is kept whole in a side table, so every post is
-//! represented exactly. A 3-D run holds 6.5 bytes a pair, a 4-D run 8.5, against 25 and 33 with
-//! two `u32` corners. The file form (`abstraction.bin` version 1's `Abstraction`: statuses, then
+//! Stored compactly (issue 28): a pair's status takes four bits, its post box two fields a
+//! dimension — the lower corner as an offset from the pair's own cell (in cells) and the box's
+//! extent (cells minus one), a byte each (`i8`, `u8`). A post that does not fit (an offset beyond
+//! ±127 cells or an extent above 254 cells in some dimension) is kept whole in a side table, so
+//! every post is represented exactly. When more than one post in 64 would go to the side table (a
+//! fine grid whose posts travel far, as SCOTS's DC-DC example with a third of its posts more than
+//! 127 cells away), every field takes two bytes instead (`i16`, `u16`). A 3-D run holds 6.5 bytes
+//! a pair, a 4-D run 8.5 (12.5 and 16.5 with two-byte fields), against 25 and 33 with two `u32`
+//! corners. The file form (`abstraction.bin` version 1's `Abstraction`: statuses, then
 //! every lower corner, then every upper corner, as `u32`) is unchanged: [`Abstraction`]'s
 //! `Serialize` writes it from the compact form and its `Deserialize` reads it back, checking
 //! every size and box.
@@ -18,8 +21,26 @@ use serde::ser::{SerializeSeq, SerializeStruct};
 use serde::{Deserialize, Serialize, Serializer};
 use std::collections::BTreeMap;
 
-/// The extent byte of dimension 0 that says "this post is in the side table".
-const WIDE: u8 = u8::MAX;
+/// The largest value of an extent field of `fw` bytes, which in dimension 0 says "this post is
+/// in the side table".
+#[inline]
+fn wide_mark(fw: usize) -> u32 {
+    if fw == 1 {
+        u8::MAX as u32
+    } else {
+        u16::MAX as u32
+    }
+}
+
+/// The largest offset a field of `fw` bytes holds (either sign).
+#[inline]
+fn max_offset(fw: usize) -> i64 {
+    if fw == 1 {
+        i8::MAX as i64
+    } else {
+        i16::MAX as i64
+    }
+}
 
 /// Statuses in the order of their four-bit codes.
 const STATUSES: [PairStatus; 6] = [
@@ -36,7 +57,7 @@ fn code(s: PairStatus) -> u8 {
 }
 
 /// The abstraction of a run. Pair `p = cell * n_u + input`.
-#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[derive(Clone, Debug, Deserialize)]
 #[serde(try_from = "AbstractionV1")]
 pub struct Abstraction {
     /// State dimension.
@@ -49,11 +70,39 @@ pub struct Abstraction {
     pub n: Vec<u32>,
     /// Four bits a pair, pair `2i` in the low half of byte `i`.
     status: Vec<u8>,
-    /// `2 dim` bytes a pair: per dimension the lower corner's offset from the cell (`i8`) and the
-    /// extent (`u8`); unused for a pair that is not valid.
+    /// `2 dim fw` bytes a pair: per dimension the lower corner's offset from the cell (`i8` or
+    /// `i16`) and the extent (`u8` or `u16`); unused for a pair that is not valid.
     posts: Vec<u8>,
+    /// Bytes a field: 1, or 2 when one-byte fields sent too many posts to the side table.
+    fw: usize,
     /// Posts too far or too large for the bytes: `lo` then `hi`, `2 dim` entries.
     wide: BTreeMap<usize, Box<[u32]>>,
+}
+
+/// Two abstractions are equal when they have the same grid, inputs, statuses and posts, however
+/// each stores them (one- or two-byte fields, what is in the side table).
+impl PartialEq for Abstraction {
+    fn eq(&self, other: &Abstraction) -> bool {
+        if (self.dim, self.n_x, self.n_u, &self.n) != (other.dim, other.n_x, other.n_u, &other.n) {
+            return false;
+        }
+        let d = self.dim;
+        let (mut a, mut b) = (vec![0u32; 2 * d], vec![0u32; 2 * d]);
+        (0..self.pairs()).all(|p| {
+            let s = self.status(p);
+            if s != other.status(p) {
+                return false;
+            }
+            if s != PairStatus::Valid {
+                return true;
+            }
+            let (alo, ahi) = a.split_at_mut(d);
+            self.post_into(p, alo, ahi);
+            let (blo, bhi) = b.split_at_mut(d);
+            other.post_into(p, blo, bhi);
+            a == b
+        })
+    }
 }
 
 /// Cells of `grid` per chunk of a parallel fill (even, so that a chunk's statuses start on a byte).
@@ -73,11 +122,52 @@ impl Abstraction {
             n: grid.n.clone(),
             status: vec![ood | ood << 4; np.div_ceil(2)],
             posts: vec![0; np * 2 * dim],
+            fw: 1,
             wide: BTreeMap::new(),
         }
     }
 
-    /// Bytes the abstraction holds per pair (its arrays, not counting the side table).
+    /// Bytes of one pair's post fields.
+    #[inline]
+    fn stride(&self) -> usize {
+        2 * self.dim * self.fw
+    }
+
+    /// Pair p's post fields.
+    #[inline]
+    fn bytes(&self, p: usize) -> &[u8] {
+        let st = self.stride();
+        &self.posts[p * st..(p + 1) * st]
+    }
+
+    /// Field `i` of a pair's bytes `b` (an offset at `2k`, an extent at `2k + 1`), as unsigned.
+    #[inline]
+    fn field(&self, b: &[u8], i: usize) -> u32 {
+        if self.fw == 1 {
+            b[i] as u32
+        } else {
+            u16::from_le_bytes([b[2 * i], b[2 * i + 1]]) as u32
+        }
+    }
+
+    /// The offset of dimension k in a pair's bytes `b`.
+    #[inline]
+    fn offset(&self, b: &[u8], k: usize) -> i64 {
+        if self.fw == 1 {
+            b[2 * k] as i8 as i64
+        } else {
+            i16::from_le_bytes([b[4 * k], b[4 * k + 1]]) as i64
+        }
+    }
+
+    /// Whether a pair's bytes `b` say its post is in the side table.
+    #[inline]
+    fn is_wide(&self, b: &[u8]) -> bool {
+        self.dim > 0 && self.field(b, 1) == wide_mark(self.fw)
+    }
+
+    /// Bytes the abstraction holds per pair with one-byte fields (its arrays, not counting the
+    /// side table; two-byte fields take `0.5 + 4 dim`).
     pub const fn bytes_per_pair(dim: usize) -> f64 {
         0.5 + 2.0 * dim as f64
     }
@@ -96,6 +186,22 @@ impl Abstraction {
     /// Every pair's status, in pair order.
     pub fn statuses(&self) -> impl Iterator<Item = PairStatus> + '_ {
         (0..self.pairs()).map(|p| self.status(p))
+    }
+
+    /// How many pairs have each status, indexed by the status's number ([`PairStatus::ALL`]).
+    pub fn status_counts(&self) -> [usize; 6] {
+        use rayon::prelude::*;
+        (0..self.pairs())
+            .into_par_iter()
+            .with_min_len(1 << 14)
+            .fold(
+                || [0usize; 6],
+                |mut c, p| {
+                    c[self.status(p) as usize] += 1;
+                    c
+                },
+            )
+            .reduce(|| [0; 6], |a, b| std::array::from_fn(|i| a[i] + b[i]))
     }
 
     /// Whether pair p has a valid post.
@@ -117,8 +223,8 @@ impl Abstraction {
     /// Writes the post corners of pair p (a valid pair) into `lo` and `hi` (`dim` entries each).
     pub fn post_into(&self, p: usize, lo: &mut [u32], hi: &mut [u32]) {
         let d = self.dim;
-        let b = &self.posts[p * 2 * d..(p + 1) * 2 * d];
-        if d > 0 && b[1] == WIDE {
+        let b = self.bytes(p);
+        if self.is_wide(b) {
             let w = &self.wide[&p];
             lo.copy_from_slice(&w[..d]);
             hi.copy_from_slice(&w[d..]);
@@ -126,9 +232,9 @@ impl Abstraction {
         }
         self.cell_coords(p, lo);
         for k in 0..d {
-            let l = (lo[k] as i64 + b[2 * k] as i8 as i64) as u32;
+            let l = (lo[k] as i64 + self.offset(b, k)) as u32;
             lo[k] = l;
-            hi[k] = l + b[2 * k + 1] as u32;
+            hi[k] = l + self.field(b, 2 * k + 1);
         }
     }
 
@@ -150,13 +256,13 @@ impl Abstraction {
                 if !self.valid(p) {
                     continue;
                 }
-                let b = &self.posts[p * 2 * d..(p + 1) * 2 * d];
-                if b[1] == WIDE {
+                let b = self.bytes(p);
+                if self.is_wide(b) {
                     self.post_into(p, &mut lo, &mut hi);
                 } else {
                     for k in 0..d {
-                        lo[k] = (ci[k] as i64 + b[2 * k] as i8 as i64) as u32;
-                        hi[k] = lo[k] + b[2 * k + 1] as u32;
+                        lo[k] = (ci[k] as i64 + self.offset(b, k)) as u32;
+                        hi[k] = lo[k] + self.field(b, 2 * k + 1);
                     }
                 }
                 f(p, &lo, &hi);
@@ -181,13 +287,12 @@ impl Abstraction {
     /// Extent of pair p's post in dimension k, in cells minus one.
     #[inline]
     pub fn extent(&self, p: usize, k: usize) -> u32 {
-        let d = self.dim;
-        let b = &self.posts[p * 2 * d..(p + 1) * 2 * d];
-        if b[1] == WIDE {
+        let b = self.bytes(p);
+        if self.is_wide(b) {
             let w = &self.wide[&p];
-            w[d + k] - w[k]
+            w[self.dim + k] - w[k]
         } else {
-            b[2 * k + 1] as u32
+            self.field(b, 2 * k + 1)
         }
     }
 
@@ -209,19 +314,28 @@ impl Abstraction {
         ci: &mut [u32],
     ) -> Option<Box<[u32]>> {
         self.cell_coords(p, ci);
-        let d = self.dim;
+        let (d, fw) = (self.dim, self.fw);
+        let m = max_offset(fw);
         let fits = (0..d).all(|k| {
             let off = lo[k] as i64 - ci[k] as i64;
-            (-127..=127).contains(&off) && hi[k] - lo[k] < WIDE as u32
+            (-m..=m).contains(&off) && hi[k] - lo[k] < wide_mark(fw)
         });
+        let put = |bytes: &mut [u8], i: usize, v: u32| {
+            if fw == 1 {
+                bytes[i] = v as u8;
+            } else {
+                bytes[2 * i..2 * i + 2].copy_from_slice(&(v as u16).to_le_bytes());
+            }
+        };
         if !fits {
             bytes.fill(0);
-            bytes[1] = WIDE;
+            put(bytes, 1, wide_mark(fw));
             return Some(lo.iter().chain(hi).copied().collect());
         }
         for k in 0..d {
-            bytes[2 * k] = (lo[k] as i64 - ci[k] as i64) as i8 as u8;
-            bytes[2 * k + 1] = (hi[k] - lo[k]) as u8;
+            // two's complement in the field's width: `as u32` then truncation keeps the low bytes
+            put(bytes, 2 * k, (lo[k] as i64 - ci[k] as i64) as u32);
+            put(bytes, 2 * k + 1, hi[k] - lo[k]);
         }
         None
     }
@@ -235,32 +349,106 @@ impl Abstraction {
     /// Sets pair p: `status`, and for a valid pair its post `[lo, hi]` (cell indices, inclusive;
     /// ignored for any other status).
     pub fn set(&mut self, p: usize, status: PairStatus, lo: &[u32], hi: &[u32]) {
-        let d = self.dim;
+        let (d, st) = (self.dim, self.stride());
         Abstraction::set_status(&mut self.status, p, status);
         self.wide.remove(&p);
-        let mut bytes = vec![0u8; 2 * d];
+        let mut bytes = vec![0u8; st];
         if status == PairStatus::Valid {
             let mut ci = vec![0u32; d];
             if let Some(w) = self.encode(p, lo, hi, &mut bytes, &mut ci) {
                 self.wide.insert(p, w);
             }
         }
-        self.posts[p * 2 * d..(p + 1) * 2 * d].copy_from_slice(&bytes);
+        self.posts[p * st..(p + 1) * st].copy_from_slice(&bytes);
     }
 
     /// Sets every pair, in parallel on the current rayon pool: `f(p, lo, hi)` gives pair p's
     /// status and, when valid, writes its post into `lo` and `hi`. The result does not depend on
     /// the pool's size.
+    ///
+    /// Two-byte fields are chosen when more than one pair in 64 would have its post in the side
+    /// table with one-byte fields: judged first on every 61st pair (so `f` may be called twice
+    /// for a pair and must give the same answer), and if the whole fill still sends too many
+    /// there, by encoding every post again ([`Abstraction::widen`]).
     pub fn fill(&mut self, f: impl Fn(usize, &mut [u32], &mut [u32]) -> PairStatus + Sync) {
+        if self.fw == 1 && self.far_in_sample(&f) {
+            self.fw = 2;
+            self.posts = vec![0; self.pairs() * self.stride()];
+        }
+        self.fill_with(f);
+        if self.fw == 1 && self.wide.len() > self.pairs() / 64 {
+            self.widen();
+        }
+    }
+
+    /// Whether more than one in 64 of every 61st pair has a post that one-byte fields don't hold.
+    fn far_in_sample(
+        &self,
+        f: &(impl Fn(usize, &mut [u32], &mut [u32]) -> PairStatus + Sync),
+    ) -> bool {
+        const EVERY: usize = 61;
+        let d = self.dim;
+        let sampled = self.pairs().div_ceil(EVERY);
+        let far = (0..sampled)
+            .into_par_iter()
+            .with_min_len(1024)
+            .map_init(
+                || {
+                    (
+                        vec![0u32; d],
+                        vec![0u32; d],
+                        vec![0u32; d],
+                        vec![0u8; self.stride()],
+                    )
+                },
+                |(lo, hi, ci, bytes), i| {
+                    let p = i * EVERY;
+                    f(p, lo, hi) == PairStatus::Valid && self.encode(p, lo, hi, bytes, ci).is_some()
+                },
+            )
+            .filter(|&far| far)
+            .count();
+        far > sampled / 64
+    }
+
+    /// Every post again with two-byte fields: the same posts (decoded and encoded anew), most
+    /// of the side table's back in the fields.
+    fn widen(&mut self) {
+        let old = std::mem::replace(
+            self,
+            Abstraction {
+                dim: self.dim,
+                n_x: self.n_x,
+                n_u: self.n_u,
+                n: self.n.clone(),
+                status: Vec::new(),
+                posts: vec![0; self.pairs() * 4 * self.dim],
+                fw: 2,
+                wide: BTreeMap::new(),
+            },
+        );
+        self.fill_with(|p, lo, hi| {
+            let s = old.status(p);
+            if s == PairStatus::Valid {
+                old.post_into(p, lo, hi);
+            }
+            s
+        });
+    }
+
+    fn fill_with(&mut self, f: impl Fn(usize, &mut [u32], &mut [u32]) -> PairStatus + Sync) {
         let d = self.dim;
         let n_u = self.n_u;
+        let stride = self.stride();
         let chunk = FILL_CELLS * n_u;
+        let ood = code(PairStatus::OutOfDomain);
+        self.status.resize(self.pairs().div_ceil(2), ood | ood << 4);
         let mut status = std::mem::take(&mut self.status);
         let mut posts = std::mem::take(&mut self.posts);
         let this = &*self;
         let wide: Vec<Vec<(usize, Box<[u32]>)>> = status
             .par_chunks_mut(chunk / 2)
-            .zip(posts.par_chunks_mut((chunk * 2 * d).max(1)))
+            .zip(posts.par_chunks_mut((chunk * stride).max(1)))
             .enumerate()
             .map(|(i, (st, po))| {
                 let (mut lo, mut hi, mut ci) = (vec![0u32; d], vec![0u32; d], vec![0u32; d]);
@@ -270,7 +458,7 @@ impl Abstraction {
                 for p in first..last {
                     let s = f(p, &mut lo, &mut hi);
                     Abstraction::set_status(st, p - first, s);
-                    let bytes = &mut po[(p - first) * 2 * d..(p - first + 1) * 2 * d];
+                    let bytes = &mut po[(p - first) * stride..(p - first + 1) * stride];
                     bytes.fill(0);
                     if s == PairStatus::Valid {
                         if let Some(w) = this.encode(p, &lo, &hi, bytes, &mut ci) {
@@ -293,12 +481,20 @@ impl Abstraction {
 
     /// Number of valid pairs.
     pub fn valid_pairs(&self) -> usize {
-        (0..self.pairs()).filter(|&p| self.valid(p)).count()
+        use rayon::prelude::*;
+        (0..self.pairs())
+            .into_par_iter()
+            .with_min_len(1 << 14)
+            .filter(|&p| self.valid(p))
+            .count()
     }
 
     /// Number of explicit transitions the posts stand for (sum of post volumes of valid pairs).
     pub fn transitions(&self) -> u64 {
+        use rayon::prelude::*;
         (0..self.pairs())
+            .into_par_iter()
+            .with_min_len(1 << 14)
             .filter(|&p| self.valid(p))
             .map(|p| self.post_volume(p))
             .sum()
@@ -429,6 +625,7 @@ impl TryFrom<AbstractionV1> for Abstraction {
             n: v.n,
             status: vec![ood | ood << 4; v.status.len().div_ceil(2)],
             posts: vec![0; v.status.len() * 2 * d],
+            fw: 1,
             wide: BTreeMap::new(),
         };
         if let Some(p) = (0..v.status.len()).find(|&p| {
@@ -460,31 +657,36 @@ pub fn post_cells(
     lo: &mut [u32],
     hi: &mut [u32],
 ) -> bool {
-    let d = grid.dim();
-    let mut plo = vec![0.0; d];
-    let mut phi = vec![0.0; d];
-    for k in 0..d {
-        plo[k] = center[k] - radius[k];
-        phi[k] = center[k] + radius[k];
-        if !(plo[k].is_finite() && phi[k].is_finite()) {
+    for k in 0..grid.dim() {
+        let plo = center[k] - radius[k];
+        let phi = center[k] + radius[k];
+        if !(plo.is_finite() && phi.is_finite()) {
             return false;
         }
         match grid.convention {
             GridConvention::Tile => {
-                if plo[k] < grid.lb[k] || phi[k] > grid.ub[k] {
+                if plo < grid.lb[k] || phi > grid.ub[k] {
                     return false;
                 }
             }
             GridConvention::Scots => {
                 let first = grid.first[k] - 0.5 * grid.eta[k];
                 let last = grid.first[k] + (grid.n[k] as f64 - 0.5) * grid.eta[k];
-                if plo[k] <= first || phi[k] >= last {
+                if plo <= first || phi >= last {
                     return false;
                 }
             }
         }
     }
-    grid.cells_meeting(&plo, &phi, lo, hi)
+    // only once every dimension is inside: a post outside in dimension 1 is out of domain even
+    // when it meets no cell in dimension 0
+    for k in 0..grid.dim() {
+        match grid.cells_meeting_dim(k, center[k] - radius[k], center[k] + radius[k]) {
+            Some((l, h)) => (lo[k], hi[k]) = (l, h),
+            None => return false,
+        }
+    }
+    true
 }
 
 #[cfg(test)]
@@ -538,10 +740,18 @@ mod tests {
             .with_fixed_int_encoding()
     }
 
-    /// Every post is kept exactly, near ones in bytes and far or large ones in the side table;
-    /// the file form is byte for byte the plain one and reads back to the same abstraction.
+    /// Every post is kept exactly, near ones in bytes and far or large ones in the side table,
+    /// with one-byte fields when few posts are far and two-byte fields when many are; the file
+    /// form is byte for byte the plain one and reads back to the same abstraction.
     #[test]
     fn compact_posts_are_exact_and_the_file_form_is_version_1() {
+        // one post in 400 far from its cell (one-byte fields), then one in 2 (two-byte fields)
+        for (far_in, fw) in [(400u32, 1usize), (2, 2)] {
+            compact_posts_round_trip(far_in, fw);
+        }
+    }
+
+    fn compact_posts_round_trip(far_in: u32, fw: usize) {
         let g = Grid::new(
             GridConvention::Tile,
             &[0.0, 0.0, 0.0],
@@ -567,14 +777,24 @@ mod tests {
             post_lo: vec![0; np * 3],
             post_hi: vec![0; np * 3],
         };
+        let mut ci = [0u32; 3];
         for p in 0..np {
             let st = STATUSES[next(12).min(5) as usize * (next(2) as usize)];
             plain.status.push(st);
             if st == PairStatus::Valid {
+                let far = next(far_in) == 0;
+                let mut rest = p / n_u;
                 for k in 0..3 {
-                    let lo = next(g.n[k]);
+                    ci[k] = (rest % g.n[k] as usize) as u32;
+                    rest /= g.n[k] as usize;
+                    let lo = if far {
+                        next(g.n[k])
+                    } else {
+                        (ci[k] + next(7)).saturating_sub(3).min(g.n[k] - 1)
+                    };
+                    let room = g.n[k] - lo;
                     plain.post_lo[p * 3 + k] = lo;
-                    plain.post_hi[p * 3 + k] = lo + next(g.n[k] - lo);
+                    plain.post_hi[p * 3 + k] = lo + next(if far { room } else { room.min(4) });
                 }
             }
         }
@@ -601,22 +821,36 @@ mod tests {
                 plain.status[p]
             })
         });
-        assert_eq!(a, b);
-        for p in 0..np {
-            assert_eq!(a.status(p), plain.status[p]);
-            if a.valid(p) {
-                let (lo, hi) = a.post(p);
-                assert_eq!(lo, &plain.post_lo[p * 3..p * 3 + 3], "pair {p}");
-                assert_eq!(hi, &plain.post_hi[p * 3..p * 3 + 3], "pair {p}");
-                let vol: u64 = (0..3).map(|k| (hi[k] - lo[k] + 1) as u64).product();
-                assert_eq!(a.post_volume(p), vol);
-            }
+        assert_eq!(b.fw, fw, "one far post in {far_in}");
+        if fw == 2 {
+            assert_eq!(b.wide_posts(), 0, "two-byte fields hold every post here");
         }
-        let bytes = bincode::serde::encode_to_vec(&a, cfg()).unwrap();
-        assert_eq!(bytes, bincode::serde::encode_to_vec(&plain, cfg()).unwrap());
-        let (back, _): (Abstraction, usize) =
-            bincode::serde::decode_from_slice(&bytes, cfg()).unwrap();
-        assert_eq!(back, a);
+        assert_eq!(a, b);
+        for x in [&a, &b] {
+            for p in 0..np {
+                assert_eq!(x.status(p), plain.status[p]);
+                if x.valid(p) {
+                    let (lo, hi) = x.post(p);
+                    assert_eq!(lo, &plain.post_lo[p * 3..p * 3 + 3], "pair {p}");
+                    assert_eq!(hi, &plain.post_hi[p * 3..p * 3 + 3], "pair {p}");
+                    let vol: u64 = (0..3).map(|k| (hi[k] - lo[k] + 1) as u64).product();
+                    assert_eq!(x.post_volume(p), vol);
+                }
+            }
+            let mut seen = 0;
+            x.for_each_valid_post(0..x.n_x, |p, lo, hi| {
+                assert_eq!((lo.to_vec(), hi.to_vec()), x.post(p));
+                seen += 1;
+            });
+            assert_eq!(seen, x.valid_pairs());
+        }
+        for x in [&a, &b] {
+            let bytes = bincode::serde::encode_to_vec(x, cfg()).unwrap();
+            assert_eq!(bytes, bincode::serde::encode_to_vec(&plain, cfg()).unwrap());
+            let (back, _): (Abstraction, usize) =
+                bincode::serde::decode_from_slice(&bytes, cfg()).unwrap();
+            assert_eq!(&back, x);
+        }
     }
 
     /// A file whose sizes disagree or whose post leaves the grid is refused, not trusted.

@@ -553,34 +553,61 @@ pub(crate) fn attract<C: Counter>(
     let mut k = 0u32;
     // layer 0 may be empty and layer 1 not (the seeds)
     while !frontier.is_empty() || (k == 0 && !seeds1.is_empty()) {
-        let mut next: Vec<u32> = frontier
-            .par_iter()
-            .fold(Vec::new, |mut won, &s2| {
-                preds.for_each_pred(s2 as usize, |i| {
-                    if !count[i].completes() {
-                        return;
+        let mut next = expand(&frontier, |won, s2| {
+            preds.for_each_pred(s2 as usize, |i| {
+                if !count[i].completes() {
+                    return;
+                }
+                let t = state_of(i);
+                match value[t].compare_exchange(INF, k + 1, Relaxed, Relaxed) {
+                    Ok(_) => {
+                        won.push(t as u32);
+                        lowers.set(i);
                     }
-                    let t = state_of(i);
-                    match value[t].compare_exchange(INF, k + 1, Relaxed, Relaxed) {
-                        Ok(_) => {
-                            won.push(t as u32);
-                            lowers.set(i);
-                        }
-                        Err(v) if v == k + 1 => lowers.set(i),
-                        Err(_) => {}
-                    }
-                });
-                won
-            })
-            .flatten_iter()
-            .collect();
+                    Err(v) if v == k + 1 => lowers.set(i),
+                    Err(_) => {}
+                }
+            });
+        });
         if k == 0 {
             next.extend_from_slice(seeds1);
+            next.sort_unstable();
         }
-        next.par_sort_unstable();
         frontier = next;
         k += 1;
     }
+}
+
+/// A frontier below this many states is expanded on the calling thread: a dispatch to the pool
+/// costs more than it saves there (DC-DC's safety game removes hundreds of thin frontiers).
+const INLINE: usize = 512;
+
+/// The next frontier, sorted: `step(out, s)` for every state `s` of `frontier`, on the pool when
+/// the frontier is large and inline when it is small. The states `step` pushes are claimed
+/// atomically (each once), so the sorted result does not depend on which thread pushed what.
+fn expand(frontier: &[u32], step: impl Fn(&mut Vec<u32>, u32) + Sync) -> Vec<u32> {
+    let mut next: Vec<u32> = if frontier.len() < INLINE {
+        let mut out = Vec::new();
+        for &s in frontier {
+            step(&mut out, s);
+        }
+        out
+    } else {
+        frontier
+            .par_iter()
+            .fold(Vec::new, |mut out, &s| {
+                step(&mut out, s);
+                out
+            })
+            .flatten_iter()
+            .collect()
+    };
+    if next.len() < INLINE {
+        next.sort_unstable();
+    } else {
+        next.par_sort_unstable();
+    }
+    next
 }
 
 /// Largest safe region inside `safe` where the cells in `keep_always` never drop out:
@@ -652,23 +679,16 @@ pub(crate) fn remove(
     may_leave: impl Fn(usize) -> bool + Sync,
 ) {
     while !frontier.is_empty() {
-        let mut next: Vec<u32> = frontier
-            .par_iter()
-            .fold(Vec::new, |mut out, &s2| {
-                preds.for_each_pred(s2 as usize, |i| {
-                    if inside.take(i) && alive[alive_of(i)].fetch_sub(1, Relaxed) == 1 {
-                        let t = state_of(i);
-                        if may_leave(t) && in_z[t].swap(false, Relaxed) {
-                            out.push(t as u32);
-                        }
+        frontier = expand(&frontier, |out, s2| {
+            preds.for_each_pred(s2 as usize, |i| {
+                if inside.take(i) && alive[alive_of(i)].fetch_sub(1, Relaxed) == 1 {
+                    let t = state_of(i);
+                    if may_leave(t) && in_z[t].swap(false, Relaxed) {
+                        out.push(t as u32);
                     }
-                });
-                out
-            })
-            .flatten_iter()
-            .collect();
-        next.par_sort_unstable();
-        frontier = next;
+                }
+            });
+        });
     }
 }
 

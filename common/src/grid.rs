@@ -463,19 +463,28 @@ impl Grid {
         out_hi: &mut [u32],
     ) -> bool {
         for k in 0..self.dim() {
-            let e0 = self.edge0(k);
-            let tl = (lo[k] - e0) / self.eta[k];
-            let th = (hi[k] - e0) / self.eta[k];
-            // first cell whose upper face >= lo: index ceil(tl) - 1
-            let il = (tl.ceil() - 1.0).max(0.0);
-            let ih = th.floor().min(self.n[k] as f64 - 1.0);
-            if il > ih || il.is_nan() || ih.is_nan() || th < 0.0 || tl > self.n[k] as f64 {
-                return false;
+            match self.cells_meeting_dim(k, lo[k], hi[k]) {
+                Some((l, h)) => (out_lo[k], out_hi[k]) = (l, h),
+                None => return false,
             }
-            out_lo[k] = il as u32;
-            out_hi[k] = ih as u32;
         }
         true
+    }
+
+    /// [`Grid::cells_meeting`] in dimension `k` alone: the index range of the cells that meet
+    /// `[lo, hi]`, `None` when none does.
+    #[inline]
+    pub fn cells_meeting_dim(&self, k: usize, lo: f64, hi: f64) -> Option<(u32, u32)> {
+        let e0 = self.edge0(k);
+        let tl = (lo - e0) / self.eta[k];
+        let th = (hi - e0) / self.eta[k];
+        // first cell whose upper face >= lo: index ceil(tl) - 1
+        let il = (tl.ceil() - 1.0).max(0.0);
+        let ih = th.floor().min(self.n[k] as f64 - 1.0);
+        if il > ih || il.is_nan() || ih.is_nan() || th < 0.0 || tl > self.n[k] as f64 {
+            return None;
+        }
+        Some((il as u32, ih as u32))
     }
 }
 

@@ -53,6 +53,16 @@ pub enum PairStatus {
 }
 
 impl PairStatus {
+    /// Every status, in the order of their numbers.
+    pub const ALL: [PairStatus; 6] = [
+        PairStatus::Valid,
+        PairStatus::OutOfDomain,
+        PairStatus::LpFailed,
+        PairStatus::ThetaBound,
+        PairStatus::NonFinite,
+        PairStatus::NotSampled,
+    ];
+
     /// Lower-case name, as used in exports.
     pub fn name(self) -> &'static str {
         match self {

@@ -127,8 +127,11 @@ impl Region {
     /// face computes as 0.30000000000000027). Polytopes are compared exactly. Never used for
     /// avoid sets, which [`Region::cells_meeting`] compares exactly.
     pub fn cells_inside(&self, grid: &Grid) -> Vec<bool> {
+        use rayon::prelude::*;
         let tol = grid.face_tolerance();
         (0..grid.len())
+            .into_par_iter()
+            .with_min_len(1 << 12)
             .map(|c| self.contains_box_within(&grid.cell_box(c), &tol))
             .collect()
     }
@@ -173,7 +176,10 @@ impl Region {
 
     /// Cells that may meet the region (obstacles).
     pub fn cells_meeting(&self, grid: &Grid) -> Vec<bool> {
+        use rayon::prelude::*;
         (0..grid.len())
+            .into_par_iter()
+            .with_min_len(1 << 12)
             .map(|c| self.may_meet_box(&grid.cell_box(c)))
             .collect()
     }

@@ -137,15 +137,19 @@ pub fn bound(
     let (plan, params, raised, sims) = raise_estimated_l(r, plan, params, exec, &mut pairs)?;
     simulations += sims;
     let plan = state_radius_scale(r.config.growth.radius_scale, plan, &mut pairs.bounds);
-    let mut methods: BTreeMap<String, usize> = BTreeMap::new();
+    let mut counts = [0usize; 3];
     for m in &pairs.method {
-        let name = match m {
-            LpMethod::ClosedForm => "closed-form",
-            LpMethod::Simplex => "simplex",
-            LpMethod::Clarabel => "clarabel",
-        };
-        *methods.entry(name.to_string()).or_default() += 1;
+        counts[*m as usize] += 1;
     }
+    let methods: BTreeMap<String, usize> = [
+        (LpMethod::ClosedForm, "closed-form"),
+        (LpMethod::Simplex, "simplex"),
+        (LpMethod::Clarabel, "clarabel"),
+    ]
+    .into_iter()
+    .filter(|&(m, _)| counts[m as usize] > 0)
+    .map(|(m, name)| (name.to_string(), counts[m as usize]))
+    .collect();
     Ok(Bounded {
         plan,
         params,
@@ -257,32 +261,38 @@ fn baseline_bounds(
     let kind = plan.growth_bound;
     let radius0 = grid.radius();
     let pool = ddabs_sim::thread_pool(threads).context("building the thread pool")?;
-    let results: Vec<(Vec<f64>, Vec<f64>)> = pool.install(|| {
-        (0..pairs.status.len())
-            .into_par_iter()
-            .map(|p| {
-                let (c, u) = (p / n_u, p % n_u);
-                let post = BaselinePost {
-                    kind,
-                    model: m,
-                    r: &radius0,
-                    w_bar: &params.w_bar,
-                    eta: &grid.eta,
-                    l: plan.lipschitz[u],
-                };
-                post.of(&grid.center_vec(c), &params.inputs[u])
-            })
-            .collect()
+    let post = |u: usize| BaselinePost {
+        kind,
+        model: m,
+        r: &radius0,
+        w_bar: &params.w_bar,
+        eta: &grid.eta,
+        l: plan.lipschitz[u],
+    };
+    // every pair's post straight into its place: no per-pair allocation (SCOTS's example has
+    // 1.28 M pairs, where allocations cost more than the model)
+    pool.install(|| {
+        pairs
+            .status
+            .par_iter_mut()
+            .zip(pairs.bounds.center.par_chunks_mut(n))
+            .zip(pairs.bounds.radius.par_chunks_mut(n))
+            .enumerate()
+            .with_min_len(1024)
+            .for_each_init(
+                || vec![0.0; n],
+                |x, (p, ((status, c), rad))| {
+                    let (cell, u) = (p / n_u, p % n_u);
+                    grid.center(cell, x);
+                    post(u).post_into(x, &params.inputs[u], c, rad);
+                    *status = if c.iter().chain(rad.iter()).all(|v| v.is_finite()) {
+                        PairStatus::Valid
+                    } else {
+                        PairStatus::NonFinite
+                    };
+                },
+            )
     });
-    for (p, (c, rad)) in results.into_iter().enumerate() {
-        pairs.status[p] = if c.iter().chain(&rad).all(|v| v.is_finite()) {
-            PairStatus::Valid
-        } else {
-            PairStatus::NonFinite
-        };
-        pairs.bounds.center[p * n..(p + 1) * n].copy_from_slice(&c);
-        pairs.bounds.radius[p * n..(p + 1) * n].copy_from_slice(&rad);
-    }
     Ok(if kind == GrowthBoundKind::Exact {
         0
     } else {
@@ -610,33 +620,59 @@ pub struct BaselinePost<'a> {
 impl BaselinePost<'_> {
     /// The post `(centre, radius)` of the cell centred at `x` under input `u`.
     pub fn of(&self, x: &[f64], u: &[f64]) -> (Vec<f64>, Vec<f64>) {
-        let (m, r, w_bar) = (self.model, self.r, self.w_bar);
         let n = x.len();
+        let (mut c, mut rad) = (vec![0.0; n], vec![0.0; n]);
+        self.post_into(x, u, &mut c, &mut rad);
+        (c, rad)
+    }
+
+    /// [`BaselinePost::of`] into `c` and `rad` (the state's dimension each), allocating only for
+    /// the exact hull.
+    pub fn post_into(&self, x: &[f64], u: &[f64], c: &mut [f64], rad: &mut [f64]) {
+        let (m, r, w_bar) = (self.model, self.r, self.w_bar);
         if self.kind == GrowthBoundKind::Exact {
             let lin = m.linear.as_ref().expect("checked by the plan");
-            return lin.exact_hull(x, r, u, w_bar);
+            let (hc, hr) = lin.exact_hull(x, r, u, w_bar);
+            c.copy_from_slice(&hc);
+            rad.copy_from_slice(&hr);
+            return;
         }
-        let mut xs = vec![0.0; n];
-        m.sim.step(x, u, &vec![0.0; w_bar.len()], &mut xs);
-        let rad = match self.kind {
+        // the undisturbed successor: w = 0 in every disturbance coordinate
+        const ON_STACK: usize = 16;
+        let zeros;
+        let zero: &[f64] = if w_bar.len() <= ON_STACK {
+            &[0.0; ON_STACK][..w_bar.len()]
+        } else {
+            zeros = vec![0.0; w_bar.len()];
+            &zeros
+        };
+        m.sim.step(x, u, zero, c);
+        match self.kind {
             GrowthBoundKind::Model => {
-                let z: Vec<f64> = self.eta.iter().map(|e| e * 1e-10).collect();
-                let r0: Vec<f64> = r.iter().zip(&z).map(|(a, b)| a + b).collect();
+                // SCOTS's padding: eta·1e-10 on the radius before and after the growth bound
+                let (mut stack, mut heap) = ([0.0; ON_STACK], Vec::new());
+                let r0: &mut [f64] = if r.len() <= ON_STACK {
+                    &mut stack[..r.len()]
+                } else {
+                    heap.resize(r.len(), 0.0);
+                    &mut heap
+                };
+                for (k, r0k) in r0.iter_mut().enumerate() {
+                    *r0k = r[k] + self.eta[k] * 1e-10;
+                }
                 m.model_based
                     .as_ref()
                     .expect("checked by the plan: a model-based bound needs one")
-                    .growth_bound(&r0, u, w_bar)
-                    .iter()
-                    .zip(&z)
-                    .map(|(a, b)| a + b)
-                    .collect()
+                    .growth_bound_into(r0, u, w_bar, rad);
+                for (k, v) in rad.iter_mut().enumerate() {
+                    *v += self.eta[k] * 1e-10;
+                }
             }
             _ => {
                 let spread = r.iter().chain(w_bar).cloned().fold(0.0, f64::max);
-                vec![self.l * spread; n]
+                rad.fill(self.l * spread);
             }
-        };
-        (xs, rad)
+        }
     }
 }
 

@@ -96,19 +96,38 @@ pub fn controller_scs(state: &Grid, input: &Grid, game: &GameResult, target: &[b
         s,
         "#TYPE:WINNINGDOMAIN\n#SCOTS:i (state) j_0 ... j_n (valid inputs)\n#MATRIX:DATA\n#BEGIN:{n_x} {n_u}"
     );
-    for c in 0..n_x {
-        if !game.winning[c] || target[c] {
-            continue;
-        }
-        let ins = game.controller.inputs(0, c);
-        if ins.is_empty() {
-            continue;
-        }
-        let _ = write!(s, "{c} ");
-        for u in ins {
-            let _ = write!(s, "{u} ");
-        }
-        s.push('\n');
+    // the rows in chunks of cells on the pool, joined in order (SCOTS's DC-DC has 593,089 rows)
+    use rayon::prelude::*;
+    const CHUNK: usize = 1 << 14;
+    let rows: Vec<String> = (0..n_x.div_ceil(CHUNK))
+        .into_par_iter()
+        .map(|i| {
+            let mut out = String::new();
+            let mut num = itoa::Buffer::new();
+            for c in i * CHUNK..((i + 1) * CHUNK).min(n_x) {
+                if !game.winning[c] || target[c] {
+                    continue;
+                }
+                let mut first = true;
+                for u in (0..n_u).filter(|&u| game.controller.is_allowed(0, c, u)) {
+                    if first {
+                        out.push_str(num.format(c));
+                        out.push(' ');
+                        first = false;
+                    }
+                    out.push_str(num.format(u));
+                    out.push(' ');
+                }
+                if !first {
+                    out.push('\n');
+                }
+            }
+            out
+        })
+        .collect();
+    s.reserve(rows.iter().map(String::len).sum::<usize>() + 8);
+    for r in rows {
+        s.push_str(&r);
     }
     s.push_str("#END\n");
     s
@@ -298,14 +317,106 @@ pub fn write_abstraction(path: &Path, file: &AbstractionRef) -> Result<()> {
     let mut w = std::io::BufWriter::with_capacity(1 << 22, f);
     w.write_all(ABSTRACTION_MAGIC)
         .and_then(|_| w.write_all(&ABSTRACTION_VERSION.to_le_bytes()))
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    bincode::serde::encode_into_std_write(file, &mut w, bin_cfg())
+        .map_err(anyhow::Error::from)
+        .and_then(|_| encode_abstraction(&mut w, file, 1 << 14, 64))
         .with_context(|| format!("writing {}", tmp.display()))?;
     w.into_inner()
         .map_err(|e| e.into_error())
         .with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path)
         .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    Ok(())
+}
+
+/// `file` in bincode, as `bincode::serde` encodes [`AbstractionRef`], with the arrays that have
+/// an entry per pair (statuses, post corners, centres and radii) encoded on the pool in batches:
+/// bincode puts a struct's fields one after the other with nothing between them, and a sequence
+/// as its length (`u64`) then its elements, so each part can be encoded on its own. The serde
+/// encoding is the test's oracle.
+fn encode_abstraction(
+    w: &mut impl std::io::Write,
+    file: &AbstractionRef,
+    chunk: usize,
+    batch: usize,
+) -> Result<()> {
+    use ddabs_common::growth::PairStatus;
+    fn put<T: Serialize + ?Sized>(w: &mut impl std::io::Write, v: &T) -> Result<()> {
+        bincode::serde::encode_into_std_write(v, w, bin_cfg())?;
+        Ok(())
+    }
+    let a = file.abstraction;
+    let (d, pairs) = (a.dim, a.pairs());
+    put(w, file.state_grid)?;
+    put(w, file.input_grid)?;
+    put(w, &a.dim)?;
+    put(w, &a.n_x)?;
+    put(w, &a.n_u)?;
+    put(w, &a.n)?;
+    let status: Vec<Vec<u8>> = PairStatus::ALL
+        .iter()
+        .map(|s| bincode::serde::encode_to_vec(s, bin_cfg()))
+        .collect::<Result<_, _>>()?;
+    put(w, &pairs)?;
+    in_batches(w, pairs, chunk, batch, |p, out| {
+        out.extend_from_slice(&status[a.status(p) as usize])
+    })?;
+    for upper in [false, true] {
+        put(w, &(pairs * d))?;
+        in_batches(w, pairs, chunk, batch, |p, out| {
+            let mut stack = ([0u32; 32], [0u32; 32]);
+            let mut heap: (Vec<u32>, Vec<u32>);
+            let (lo, hi): (&mut [u32], &mut [u32]) = if d <= 32 {
+                (&mut stack.0[..d], &mut stack.1[..d])
+            } else {
+                heap = (vec![0; d], vec![0; d]);
+                (&mut heap.0, &mut heap.1)
+            };
+            if a.valid(p) {
+                a.post_into(p, lo, hi);
+            }
+            for v in if upper { &*hi } else { &*lo } {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+        })?;
+    }
+    for values in [file.center, file.radius] {
+        put(w, &values.len())?;
+        in_batches(w, values.len(), chunk, batch, |i, out| {
+            out.extend_from_slice(&values[i].to_le_bytes())
+        })?;
+    }
+    put(w, file.game)?;
+    put(w, file.target)
+}
+
+/// Writes `f(i, out)` for every `i` in `0..n`, in order, computed on the pool in chunks of
+/// `chunk` items, `batch` chunks at a time (so that memory stays one batch whatever `n` is).
+fn in_batches(
+    w: &mut impl std::io::Write,
+    n: usize,
+    chunk: usize,
+    batch: usize,
+    f: impl Fn(usize, &mut Vec<u8>) + Sync,
+) -> Result<()> {
+    use rayon::prelude::*;
+    for start in (0..n).step_by(batch * chunk) {
+        let end = (start + batch * chunk).min(n);
+        let parts: Vec<Vec<u8>> = (start..end)
+            .step_by(chunk)
+            .collect::<Vec<_>>()
+            .into_par_iter()
+            .map(|c| {
+                let mut out = Vec::new();
+                for i in c..(c + chunk).min(end) {
+                    f(i, &mut out);
+                }
+                out
+            })
+            .collect();
+        for part in parts {
+            w.write_all(&part)?;
+        }
+    }
     Ok(())
 }
 
@@ -518,6 +629,68 @@ pub fn export(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use ddabs_common::growth::PairStatus;
+
+    /// The batched encoder of `abstraction.bin` gives the bytes of the serde encoding (its
+    /// oracle), for posts near and far (the side table), pairs that are not valid, non-finite
+    /// bounds, and pair counts that are not a multiple of the chunk or of the batch.
+    #[test]
+    fn the_batched_abstraction_encoder_matches_serde() {
+        use ddabs_common::grid::{Grid, GridConvention};
+        // 300 cells a row: posts more than 127 cells from their cell go to the side table
+        for (nx, ny, n_u) in [(9u32, 7u32, 3usize), (1, 1, 1), (40, 3, 2), (300, 2, 1)] {
+            let g = Grid::new(
+                GridConvention::Tile,
+                &[0.0, 0.0],
+                &[nx as f64, ny as f64],
+                &[1.0, 1.0],
+            )
+            .unwrap();
+            let mut abs = Abstraction::new(&g, n_u);
+            let (mut center, mut radius) = (Vec::new(), Vec::new());
+            for p in 0..abs.pairs() {
+                let r = ddabs_common::rng::mix(p as u64 + 1000 * nx as u64);
+                let status = PairStatus::ALL[(r % 6) as usize];
+                let lo = [(r >> 8) as u32 % nx, (r >> 16) as u32 % ny];
+                let hi = [
+                    (lo[0] + (r >> 24) as u32 % 3).min(nx - 1),
+                    (lo[1] + (r >> 32) as u32 % 3).min(ny - 1),
+                ];
+                abs.set(p, status, &lo, &hi);
+                for k in 0..2 {
+                    center.push(if r.is_multiple_of(11) {
+                        f64::NAN
+                    } else {
+                        r as f64 / 7.0 + k as f64
+                    });
+                    radius.push((r >> 40) as f64 * 1e-3);
+                }
+            }
+            let safe: Vec<bool> = (0..abs.n_x).map(|c| c % 3 != 0).collect();
+            let game = ddabs_common::games::safety(&abs, &safe);
+            let file = AbstractionRef {
+                state_grid: &g,
+                input_grid: &g,
+                abstraction: &abs,
+                center: &center,
+                radius: &radius,
+                game: &game,
+                target: &safe,
+            };
+            if nx == 300 {
+                assert!(abs.wide_posts() > 0, "the test must reach the side table");
+            }
+            let oracle = bincode::serde::encode_to_vec(&file, bin_cfg()).unwrap();
+            for (chunk, batch) in [(1, 1), (7, 3), (1 << 14, 64)] {
+                let mut got = Vec::new();
+                encode_abstraction(&mut got, &file, chunk, batch).unwrap();
+                assert!(
+                    got == oracle,
+                    "{nx}x{ny}, {n_u} inputs, chunk {chunk}, batch {batch}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn g17_matches_c() {

@@ -65,12 +65,15 @@ pub fn spinner(phase: &str) -> Option<ProgressBar> {
     Some(pb)
 }
 
-/// Runs `f` under a spinner for `phase`, cleared when `f` returns.
+/// Runs `f` under a spinner for `phase`, cleared when `f` returns; logs its time at debug level
+/// (`RUST_LOG=ddabs_method=debug`).
 pub fn phase<T>(phase: &str, f: impl FnOnce() -> T) -> T {
     let pb = spinner(phase);
+    let t = std::time::Instant::now();
     let out = f();
     if let Some(pb) = pb {
         pb.finish_and_clear();
     }
+    tracing::debug!(phase, seconds = t.elapsed().as_secs_f64(), "phase done");
     out
 }

@@ -186,11 +186,13 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
     let initial_state_winning = initial
         .as_ref()
         .map(|x0| grid.cell_of(x0).map(|c| game.winning[c]).unwrap_or(false));
-    let mut pair_status: BTreeMap<String, usize> = BTreeMap::new();
-    for s in abs.statuses() {
-        *pair_status.entry(s.name().to_string()).or_default() += 1;
-    }
-    let valid_pairs = abs.valid_pairs();
+    let counts = abs.status_counts();
+    let pair_status: BTreeMap<String, usize> = PairStatus::ALL
+        .iter()
+        .filter(|&&s| counts[s as usize] > 0)
+        .map(|&s| (s.name().to_string(), counts[s as usize]))
+        .collect();
+    let valid_pairs = counts[PairStatus::Valid as usize];
     let outcome = Outcome {
         initial,
         grid,
@@ -227,10 +229,7 @@ pub fn report(r: &Resolved, plan: Plan, level: Level, facts: Facts) -> RunOutput
         max_observed_slope: max_slope,
         lipschitz_raised_by_samples: raised,
         simulations_done: simulations,
-        non_finite_pairs: abs
-            .statuses()
-            .filter(|s| *s == PairStatus::NonFinite)
-            .count(),
+        non_finite_pairs: counts[PairStatus::NonFinite as usize],
         non_finite_detail: nonfinite_detail,
         workers,
         simulators,
@@ -320,13 +319,11 @@ fn post_cells_median(abs: &Abstraction, n: usize, n_x: usize, n_u: usize) -> Vec
                     let mut w: Vec<u32> = (0..n_x)
                         .map(|c| c * n_u + u)
                         .filter(|&p| abs.valid(p))
-                        .map(|p| {
-                            let (lo, hi) = abs.post(p);
-                            hi[k] - lo[k] + 1
-                        })
+                        .map(|p| abs.extent(p, k) + 1)
                         .collect();
-                    w.sort_unstable();
-                    w.get(w.len() / 2).copied()
+                    // the element a sort would put at len/2, without the sort
+                    let mid = w.len() / 2;
+                    (mid < w.len()).then(|| *w.select_nth_unstable(mid).1)
                 })
                 .collect::<Option<Vec<u32>>>()
                 .unwrap_or_default()
@@ -340,6 +337,30 @@ fn post_cells_median(abs: &Abstraction, n: usize, n_x: usize, n_u: usize) -> Vec
 /// Each file is written to a temporary name and renamed, so a reader never sees half a file.
 pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    // the abstraction (the largest file by far) on a thread of its own, beside the others
+    std::thread::scope(|scope| {
+        let abstraction = scope.spawn(|| {
+            let file = output::AbstractionRef {
+                state_grid: &out.grid,
+                input_grid: &r.input_grid,
+                abstraction: &out.abstraction,
+                center: &out.bounds.center,
+                radius: &out.bounds.radius,
+                game: &out.game,
+                target: &out.met_cells,
+            };
+            output::write_abstraction(&dir.join("abstraction.bin"), &file)
+        });
+        let rest = write_small_outputs(r, out, dir);
+        let abstraction = abstraction
+            .join()
+            .unwrap_or_else(|_| Err(anyhow::anyhow!("writing abstraction.bin panicked")));
+        rest.and(abstraction)
+    })
+}
+
+/// [`write_outputs`]' files but `abstraction.bin`.
+fn write_small_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
     // the configuration as run, so that `ddabs falsify` can rebuild the simulator
     output::write_atomic(&dir.join("config.toml"), r.text.as_bytes())?;
     let summary = serde_json::to_string_pretty(&out.summary)? + "\n";
@@ -398,15 +419,5 @@ pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
         let scs = output::controller_scs(&out.grid, &r.input_grid, &out.game, &out.met_cells);
         output::write_atomic(&scs_path, scs.as_bytes())?;
     }
-    let file = output::AbstractionRef {
-        state_grid: &out.grid,
-        input_grid: &r.input_grid,
-        abstraction: &out.abstraction,
-        center: &out.bounds.center,
-        radius: &out.bounds.radius,
-        game: &out.game,
-        target: &out.met_cells,
-    };
-    output::write_abstraction(&dir.join("abstraction.bin"), &file)?;
     Ok(())
 }

@@ -122,8 +122,15 @@ pub trait Simulator: Send + Sync {
 /// SCOTS's model-based growth bound: the post radius after τ from radius `r` under input `u`
 /// with disturbance bound `w_bar`, from the model's Jacobian bound L(u).
 pub trait ModelBased {
+    /// Radius after one step, into `out` (the state's dimension).
+    fn growth_bound_into(&self, r: &[f64], u: &[f64], w_bar: &[f64], out: &mut [f64]);
+
     /// Radius after one step.
-    fn growth_bound(&self, r: &[f64], u: &[f64], w_bar: &[f64]) -> Vec<f64>;
+    fn growth_bound(&self, r: &[f64], u: &[f64], w_bar: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; r.len()];
+        self.growth_bound_into(r, u, w_bar, &mut out);
+        out
+    }
 }
 
 /// An affine discrete-time map `x' = Phi x + c(u) + G w` (exact for linear ODEs).
@@ -342,17 +349,18 @@ pub fn jacobian_bound(a: &DMatrix<f64>) -> DMatrix<f64> {
 
 impl ModelBased for Dcdc {
     /// SCOTS's dcdc: `ṙ = L(u) r + w̄` integrated with the same RK4 as the state.
-    fn growth_bound(&self, r: &[f64], u: &[f64], w_bar: &[f64]) -> Vec<f64> {
-        let l = jacobian_bound(&self.a[Self::mode(u)]);
-        let wb: Vec<f64> = (0..2)
-            .map(|i| w_bar.get(i).copied().unwrap_or(0.0))
-            .collect();
-        let mut out = arr::<2>(r);
-        rk4(&mut out, self.tau, self.steps, |s, d| {
-            d[0] = l[(0, 0)] * s[0] + l[(0, 1)] * s[1] + wb[0];
-            d[1] = l[(1, 0)] * s[0] + l[(1, 1)] * s[1] + wb[1];
+    fn growth_bound_into(&self, r: &[f64], u: &[f64], w_bar: &[f64], out: &mut [f64]) {
+        // jacobian_bound's entries, without its allocation (this runs once a pair)
+        let a = &self.a[Self::mode(u)];
+        let (l00, l01, l10, l11) = (a[(0, 0)], a[(0, 1)].abs(), a[(1, 0)].abs(), a[(1, 1)]);
+        let wb = |i: usize| w_bar.get(i).copied().unwrap_or(0.0);
+        let (wb0, wb1) = (wb(0), wb(1));
+        let mut s2 = arr::<2>(r);
+        rk4(&mut s2, self.tau, self.steps, |s, d| {
+            d[0] = l00 * s[0] + l01 * s[1] + wb0;
+            d[1] = l10 * s[0] + l11 * s[1] + wb1;
         });
-        out.to_vec()
+        out.copy_from_slice(&s2);
     }
 }
 
@@ -433,14 +441,14 @@ impl Simulator for VanDerPol {
 impl ModelBased for Vehicle {
     /// SCOTS's closed form: `r₀ += c r₂ τ`, `r₁ += c r₂ τ`, `c = |u₀| √(tan²(u₁)/4 + 1)`; plus
     /// `w̄ τ` for the additive disturbance.
-    fn growth_bound(&self, r: &[f64], u: &[f64], w_bar: &[f64]) -> Vec<f64> {
+    fn growth_bound_into(&self, r: &[f64], u: &[f64], w_bar: &[f64], out: &mut [f64]) {
         let c = u[0].abs() * ((u[1].tan().powi(2)) / 4.0 + 1.0).sqrt();
         let wb = |i: usize| w_bar.get(i).copied().unwrap_or(0.0) * self.tau;
-        vec![
+        out.copy_from_slice(&[
             r[0] + c * r[2] * self.tau + wb(0),
             r[1] + c * r[2] * self.tau + wb(1),
             r[2] + wb(2),
-        ]
+        ]);
     }
 }
 
@@ -564,13 +572,13 @@ impl Linear for Power3a3m {
 
 impl ModelBased for Power3a3m {
     /// `ṙ = L r + |E| w̄` solved exactly: `r' = e^{Lτ} r + ∫e^{Ls}ds |E| w̄`.
-    fn growth_bound(&self, r: &[f64], _u: &[f64], w_bar: &[f64]) -> Vec<f64> {
+    fn growth_bound_into(&self, r: &[f64], _u: &[f64], w_bar: &[f64], out: &mut [f64]) {
         let l = jacobian_bound(&self.a);
         let (el, il) = exp_and_integral(&l, self.tau);
         let wb = DVector::from_iterator(2, (0..2).map(|i| w_bar.get(i).copied().unwrap_or(0.0)));
         let ew = self.e.abs() * wb;
-        let out = el * DVector::from_column_slice(r) + il * ew;
-        out.as_slice().to_vec()
+        let r2 = el * DVector::from_column_slice(r) + il * ew;
+        out.copy_from_slice(r2.as_slice());
     }
 }
 

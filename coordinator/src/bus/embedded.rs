@@ -239,6 +239,10 @@ fn recorded_tasks(dir: &std::path::Path) -> Result<ResumeFilter> {
     Ok(f)
 }
 
+/// How long a run whose workers may be other processes' waits, when it is over, for the workers
+/// that are asking right now to hear "done".
+const FINISH_GRACE: Duration = Duration::from_millis(100);
+
 /// A tokio runtime for the bus roles, shut down with a time limit when dropped: a session that
 /// is still opening blocks one of its threads (Zenoh retries inside), and a plain drop would wait
 /// for it for ever, after `--connect-timeout` gave up too.
@@ -531,7 +535,13 @@ pub fn run_on_bus(
     }
     let BusExecutor { coord, .. } = exec;
     let session = coord.session();
-    rt.block_on(coord.finish());
+    // workers of other processes that are asking right now get 100 ms to hear "done"; a run
+    // whose every worker is this process's own stops them itself (`stop_tx`)
+    rt.block_on(coord.finish(if trusted {
+        Duration::ZERO
+    } else {
+        FINISH_GRACE
+    }));
     let _ = stop_tx.send(true);
     rt.block_on(async {
         for h in handles {

@@ -995,12 +995,15 @@ impl BusCoordinator {
         self.session.clone()
     }
 
-    /// Tells workers the run is over and withdraws from the bus.
-    pub async fn finish(self) {
+    /// Tells workers the run is over and withdraws from the bus, after `grace` in which workers
+    /// that are asking hear "done".
+    pub async fn finish(self, grace: Duration) {
         lock(&self.state).finished = true;
         lock(&self.state).log.finish();
         // let workers that are asking right now hear "done"
-        tokio::time::sleep(Duration::from_millis(100)).await;
+        if !grace.is_zero() {
+            tokio::time::sleep(grace).await;
+        }
         for t in self.tasks {
             t.abort();
         }
