@@ -24,14 +24,26 @@ for ex in dcdc vehicle; do
     "$S/examples/$ex/$ex.cc" -o "$W/scots-$ex/$ex"
 done
 # one run: "<wall s> <peak kB>"
-timed() { /usr/bin/time -f "%e %M" -o "$W/time" "$@" > "$W/last.log" 2>&1 || true; cat "$W/time"; }
+timed() { /usr/bin/time -q -f "%e %M" -o "$W/time" "$@" > "$W/last.log" 2>&1 || true; tail -1 "$W/time"; }
 for ex in dcdc vehicle; do
   for i in $(seq "$RUNS"); do
-    echo "scots $ex $(cd "$W/scots-$ex" && timed "./$ex")"
+    echo "scots $ex $(cd "$W/scots-$ex" && timed "./$ex")" | tee -a "$W/runs"
     rm -rf "$W/ddabs-$ex"
-    echo "ddabs $ex $(timed "$B" run "$here/examples/$ex-scots-model.toml" --record none --out "$W/ddabs-$ex")"
+    echo "ddabs $ex $(timed "$B" run "$here/examples/$ex-scots-model.toml" --record none --out "$W/ddabs-$ex")" | tee -a "$W/runs"
   done
 done
+# per tool and example: the median and the best wall time, the median peak memory
+python3 - "$W/runs" <<'PY'
+import statistics, sys
+runs = {}
+for line in open(sys.argv[1]):
+    tool, ex, wall, kb = line.split()
+    runs.setdefault((ex, tool), []).append((float(wall), int(kb)))
+for (ex, tool), r in sorted(runs.items()):
+    w = [x[0] for x in r]
+    print(f"{ex} {tool}: median {statistics.median(w):.2f} s, best {min(w):.2f} s, "
+          f"{statistics.median(x[1] for x in r) / 1024:.0f} MB, {len(r)} runs")
+PY
 cells() { sed -n '/^#BEGIN/,/^#END/p' "$1" | sed '1d;$d' | awk '{print $1}'; }
 if cmp -s "$W/scots-dcdc/controller.scs" "$W/ddabs-dcdc/controller.scs"; then
   echo "dcdc controller.scs: byte-identical"

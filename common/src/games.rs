@@ -130,6 +130,14 @@ impl ReverseIndex {
         }
     }
 
+    /// About how many pairs [`ReverseIndex::for_each_containing`] looks at for one cell: the cells
+    /// of its window (the largest post's extent in each dimension) times the inputs.
+    pub(crate) fn work(&self, n_u: usize) -> usize {
+        self.extent
+            .iter()
+            .fold(n_u, |w, &e| w.saturating_mul(e as usize))
+    }
+
     /// Calls `f(pair)` for every indexed pair whose post contains cell `c`.
     pub fn for_each_containing(&self, abs: &Abstraction, c: usize, mut f: impl FnMut(usize)) {
         let d = self.n.len();
@@ -491,6 +499,10 @@ fn reach_values(abs: &Abstraction, target: &[bool], avoid: &[bool]) -> (Vec<u32>
 pub(crate) trait Preds: Sync {
     /// Calls `f(i)` for every counter `i` that state `s` counts in.
     fn for_each_pred(&self, s: usize, f: impl FnMut(usize));
+
+    /// About how many pairs [`Preds::for_each_pred`] looks at for one state (what decides
+    /// whether a frontier is worth the pool).
+    fn work(&self) -> usize;
 }
 
 /// The built-in games' predecessors: the pairs whose post holds a cell.
@@ -502,6 +514,10 @@ struct CellPreds<'a> {
 impl Preds for CellPreds<'_> {
     fn for_each_pred(&self, s: usize, f: impl FnMut(usize)) {
         self.rev.for_each_containing(self.abs, s, f);
+    }
+
+    fn work(&self) -> usize {
+        self.rev.work(self.abs.n_u)
     }
 }
 
@@ -553,7 +569,7 @@ pub(crate) fn attract<C: Counter>(
     let mut k = 0u32;
     // layer 0 may be empty and layer 1 not (the seeds)
     while !frontier.is_empty() || (k == 0 && !seeds1.is_empty()) {
-        let mut next = expand(&frontier, |won, s2| {
+        let mut next = expand(&frontier, preds.work(), |won, s2| {
             preds.for_each_pred(s2 as usize, |i| {
                 if !count[i].completes() {
                     return;
@@ -578,15 +594,21 @@ pub(crate) fn attract<C: Counter>(
     }
 }
 
-/// A frontier below this many states is expanded on the calling thread: a dispatch to the pool
-/// costs more than it saves there (DC-DC's safety game removes hundreds of thin frontiers).
-const INLINE: usize = 512;
+/// A frontier whose states look at fewer pairs than this in all is expanded on the calling
+/// thread: a dispatch to the pool costs more than it saves there (DC-DC's safety game removes
+/// hundreds of thin frontiers), while the vehicle's reach game has frontiers of a few hundred
+/// states that each look at thousands of pairs.
+const INLINE_WORK: usize = 1 << 14;
+
+/// Below this many states a frontier is sorted on the calling thread.
+const INLINE_SORT: usize = 4096;
 
 /// The next frontier, sorted: `step(out, s)` for every state `s` of `frontier`, on the pool when
-/// the frontier is large and inline when it is small. The states `step` pushes are claimed
-/// atomically (each once), so the sorted result does not depend on which thread pushed what.
-fn expand(frontier: &[u32], step: impl Fn(&mut Vec<u32>, u32) + Sync) -> Vec<u32> {
-    let mut next: Vec<u32> = if frontier.len() < INLINE {
+/// the frontier's work (`work` pairs a state) is large and inline when it is small. The states
+/// `step` pushes are claimed atomically (each once), so the sorted result does not depend on
+/// which thread pushed what.
+fn expand(frontier: &[u32], work: usize, step: impl Fn(&mut Vec<u32>, u32) + Sync) -> Vec<u32> {
+    let mut next: Vec<u32> = if frontier.len().saturating_mul(work) < INLINE_WORK {
         let mut out = Vec::new();
         for &s in frontier {
             step(&mut out, s);
@@ -602,7 +624,7 @@ fn expand(frontier: &[u32], step: impl Fn(&mut Vec<u32>, u32) + Sync) -> Vec<u32
             .flatten_iter()
             .collect()
     };
-    if next.len() < INLINE {
+    if next.len() < INLINE_SORT {
         next.sort_unstable();
     } else {
         next.par_sort_unstable();
@@ -679,7 +701,7 @@ pub(crate) fn remove(
     may_leave: impl Fn(usize) -> bool + Sync,
 ) {
     while !frontier.is_empty() {
-        frontier = expand(&frontier, |out, s2| {
+        frontier = expand(&frontier, preds.work(), |out, s2| {
             preds.for_each_pred(s2 as usize, |i| {
                 if inside.take(i) && alive[alive_of(i)].fetch_sub(1, Relaxed) == 1 {
                     let t = state_of(i);

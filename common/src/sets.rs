@@ -127,13 +127,12 @@ impl Region {
     /// face computes as 0.30000000000000027). Polytopes are compared exactly. Never used for
     /// avoid sets, which [`Region::cells_meeting`] compares exactly.
     pub fn cells_inside(&self, grid: &Grid) -> Vec<bool> {
-        use rayon::prelude::*;
         let tol = grid.face_tolerance();
-        (0..grid.len())
-            .into_par_iter()
-            .with_min_len(1 << 12)
-            .map(|c| self.contains_box_within(&grid.cell_box(c), &tol))
-            .collect()
+        self.cells_by_shape(
+            grid,
+            |r, k, lo, hi| lo >= r.lo[k] - tol[k] && hi <= r.hi[k] + tol[k],
+            |p, b| p.contains_box(b),
+        )
     }
 
     /// How many cells of `grid` lie wholly inside some box member (as [`Region::cells_inside`]
@@ -176,11 +175,69 @@ impl Region {
 
     /// Cells that may meet the region (obstacles).
     pub fn cells_meeting(&self, grid: &Grid) -> Vec<bool> {
+        self.cells_by_shape(
+            grid,
+            |r, k, lo, hi| lo <= r.hi[k] && r.lo[k] <= hi,
+            |p, b| p.may_meet_box(b),
+        )
+    }
+
+    /// The cells of `grid` for which some member says yes: a box member through `in_box(box, k,
+    /// lo, hi)` on the cell's interval `[lo, hi]` in each dimension k (its test is a conjunction
+    /// over the dimensions, so it is made once per index of each dimension, with the very faces
+    /// [`Grid::cell_box`] gives), a polytope member through `in_poly` on the cell's box.
+    fn cells_by_shape(
+        &self,
+        grid: &Grid,
+        in_box: impl Fn(&Aabb, usize, f64, f64) -> bool,
+        in_poly: impl Fn(&Polytope, &Aabb) -> bool + Sync,
+    ) -> Vec<bool> {
         use rayon::prelude::*;
+        let d = grid.dim();
+        let masks: Vec<Vec<Vec<bool>>> = self
+            .shapes
+            .iter()
+            .filter_map(|s| match s {
+                Shape::Box(r) => Some(
+                    (0..d)
+                        .map(|k| {
+                            (0..grid.n[k])
+                                .map(|i| {
+                                    let (lo, hi) = grid.cell_interval(k, i);
+                                    in_box(r, k, lo, hi)
+                                })
+                                .collect()
+                        })
+                        .collect(),
+                ),
+                Shape::Polytope(_) => None,
+            })
+            .collect();
+        let polys: Vec<&Polytope> = self
+            .shapes
+            .iter()
+            .filter_map(|s| match s {
+                Shape::Polytope(p) => Some(p),
+                Shape::Box(_) => None,
+            })
+            .collect();
         (0..grid.len())
             .into_par_iter()
             .with_min_len(1 << 12)
-            .map(|c| self.may_meet_box(&grid.cell_box(c)))
+            .map(|c| {
+                masks.iter().any(|m| {
+                    let mut rest = c;
+                    (0..d).all(|k| {
+                        let nk = grid.n[k] as usize;
+                        let i = rest % nk;
+                        rest /= nk;
+                        m[k][i]
+                    })
+                }) || (!polys.is_empty() && {
+                    let b = grid.cell_box(c);
+                    polys.iter().any(|p| in_poly(p, &b))
+                })
+            })
             .collect()
     }
 }
@@ -189,6 +246,43 @@ impl Region {
 mod tests {
     use super::*;
     use crate::grid::GridConvention;
+
+    /// The cells inside and meeting a union of boxes (faces on grid lines, between them, beyond
+    /// the grid) and a polytope are those the per-cell box tests give, cell by cell, on both
+    /// conventions and in three dimensions.
+    #[test]
+    fn cells_by_dimension_are_the_cells_one_by_one() {
+        let region = Region {
+            shapes: vec![
+                Shape::Box(Aabb::new(vec![-0.3, -1.0, 0.1], vec![0.3, 0.55, 0.9])),
+                Shape::Box(Aabb::new(vec![0.71, -5.0, -5.0], vec![9.0, -0.2, 0.37])),
+                Shape::Polytope(Polytope {
+                    h_mat: vec![vec![1.0, 1.0, 0.0], vec![-1.0, 0.0, 0.0]],
+                    h_vec: vec![0.4, 0.8],
+                    strict: false,
+                }),
+            ],
+        };
+        for conv in [GridConvention::Tile, GridConvention::Scots] {
+            let g = Grid::new(
+                conv,
+                &[-1.0, -1.0, 0.0],
+                &[1.0, 1.0, 1.0],
+                &[0.05, 0.1, 0.25],
+            )
+            .unwrap();
+            let tol = g.face_tolerance();
+            let inside: Vec<bool> = (0..g.len())
+                .map(|c| region.contains_box_within(&g.cell_box(c), &tol))
+                .collect();
+            let meeting: Vec<bool> = (0..g.len())
+                .map(|c| region.may_meet_box(&g.cell_box(c)))
+                .collect();
+            assert!(inside.iter().any(|&b| b) && meeting.iter().any(|&b| !b));
+            assert_eq!(region.cells_inside(&g), inside, "{conv:?}");
+            assert_eq!(region.cells_meeting(&g), meeting, "{conv:?}");
+        }
+    }
 
     /// The count per coordinate against the cells visited one by one, on boxes whose faces lie
     /// on grid lines (rounding included), between them and outside the grid, for both

@@ -646,7 +646,6 @@ impl BaselinePost<'_> {
             zeros = vec![0.0; w_bar.len()];
             &zeros
         };
-        m.sim.step(x, u, zero, c);
         match self.kind {
             GrowthBoundKind::Model => {
                 // SCOTS's padding: eta·1e-10 on the radius before and after the growth bound
@@ -660,15 +659,20 @@ impl BaselinePost<'_> {
                 for (k, r0k) in r0.iter_mut().enumerate() {
                     *r0k = r[k] + self.eta[k] * 1e-10;
                 }
-                m.model_based
+                let mb = m
+                    .model_based
                     .as_ref()
-                    .expect("checked by the plan: a model-based bound needs one")
-                    .growth_bound_into(r0, u, w_bar, rad);
+                    .expect("checked by the plan: a model-based bound needs one");
+                if !mb.successor_and_growth(x, u, r0, w_bar, c, rad) {
+                    m.sim.step(x, u, zero, c);
+                    mb.growth_bound_into(r0, u, w_bar, rad);
+                }
                 for (k, v) in rad.iter_mut().enumerate() {
                     *v += self.eta[k] * 1e-10;
                 }
             }
             _ => {
+                m.sim.step(x, u, zero, c);
                 let spread = r.iter().chain(w_bar).cloned().fold(0.0, f64::max);
                 rad.fill(self.l * spread);
             }

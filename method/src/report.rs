@@ -312,18 +312,56 @@ impl Outcome<'_> {
 /// Per input and coordinate, the median width of the valid posts in cells (`summary.json`
 /// `post_cells_median`; empty for an input without a valid post).
 fn post_cells_median(abs: &Abstraction, n: usize, n_x: usize, n_u: usize) -> Vec<Vec<u32>> {
+    use rayon::prelude::*;
+    // per input and dimension, how many valid posts have each extent: one pass over the pairs in
+    // their order, on the pool, whatever the number of inputs
+    let add = |mut a: Vec<Vec<u64>>, b: Vec<Vec<u64>>| {
+        for (x, y) in a.iter_mut().zip(b) {
+            if x.len() < y.len() {
+                x.resize(y.len(), 0);
+            }
+            for (xe, ye) in x.iter_mut().zip(y) {
+                *xe += ye;
+            }
+        }
+        a
+    };
+    let hist = (0..n_x)
+        .into_par_iter()
+        .with_min_len(1 << 12)
+        .fold(
+            || vec![Vec::<u64>::new(); n_u * n],
+            |mut h, c| {
+                for u in 0..n_u {
+                    let p = c * n_u + u;
+                    if abs.valid(p) {
+                        for k in 0..n {
+                            let (e, v) = (abs.extent(p, k) as usize, &mut h[u * n + k]);
+                            if v.len() <= e {
+                                v.resize(e + 1, 0);
+                            }
+                            v[e] += 1;
+                        }
+                    }
+                }
+                h
+            },
+        )
+        .reduce(|| vec![Vec::new(); n_u * n], add);
     (0..n_u)
         .map(|u| {
             (0..n)
                 .map(|k| {
-                    let mut w: Vec<u32> = (0..n_x)
-                        .map(|c| c * n_u + u)
-                        .filter(|&p| abs.valid(p))
-                        .map(|p| abs.extent(p, k) + 1)
-                        .collect();
-                    // the element a sort would put at len/2, without the sort
-                    let mid = w.len() / 2;
-                    (mid < w.len()).then(|| *w.select_nth_unstable(mid).1)
+                    // the element a sort of the post widths would put at len / 2
+                    let h = &hist[u * n + k];
+                    let len: u64 = h.iter().sum();
+                    let mut seen = 0;
+                    h.iter()
+                        .position(|&c| {
+                            seen += c;
+                            seen > len / 2
+                        })
+                        .map(|e| e as u32 + 1)
                 })
                 .collect::<Option<Vec<u32>>>()
                 .unwrap_or_default()
@@ -420,4 +458,59 @@ fn write_small_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> 
         output::write_atomic(&scs_path, scs.as_bytes())?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ddabs_common::grid::{Grid, GridConvention};
+
+    /// The medians from the extents' counts are those of sorting every valid post's width (the
+    /// oracle), input by input and coordinate by coordinate, with an input that has no valid post.
+    #[test]
+    fn post_medians_are_those_of_a_sort() {
+        let g = Grid::new(GridConvention::Tile, &[0.0, 0.0], &[60.0, 9.0], &[1.0, 1.0]).unwrap();
+        let n_u = 4;
+        let mut abs = Abstraction::new(&g, n_u);
+        for p in 0..abs.pairs() {
+            let r = ddabs_common::rng::mix(p as u64);
+            let valid = p % n_u != 3 && r % 5 != 0;
+            let lo = [(r >> 8) as u32 % 30, (r >> 16) as u32 % 5];
+            let hi = [lo[0] + (r >> 24) as u32 % 29, lo[1] + (r >> 32) as u32 % 4];
+            let st = if valid {
+                PairStatus::Valid
+            } else {
+                PairStatus::OutOfDomain
+            };
+            abs.set(p, st, &lo, &hi);
+        }
+        let oracle: Vec<Vec<u32>> = (0..n_u)
+            .map(|u| {
+                (0..2)
+                    .map(|k| {
+                        let mut w: Vec<u32> = (0..abs.n_x)
+                            .map(|c| c * n_u + u)
+                            .filter(|&p| abs.valid(p))
+                            .map(|p| {
+                                let (lo, hi) = abs.post(p);
+                                hi[k] - lo[k] + 1
+                            })
+                            .collect();
+                        w.sort_unstable();
+                        w.get(w.len() / 2).copied()
+                    })
+                    .collect::<Option<Vec<u32>>>()
+                    .unwrap_or_default()
+            })
+            .collect();
+        assert!(oracle[3].is_empty() && !oracle[0].is_empty());
+        assert_eq!(post_cells_median(&abs, 2, abs.n_x, n_u), oracle);
+        // widths 1, 1, 2, 2: a sort puts 2 at index 2 (the lower middle would be 1)
+        let g = Grid::new(GridConvention::Tile, &[0.0], &[4.0], &[1.0]).unwrap();
+        let mut abs = Abstraction::new(&g, 1);
+        for (p, w) in [1u32, 2, 1, 2].into_iter().enumerate() {
+            abs.set(p, PairStatus::Valid, &[0], &[w - 1]);
+        }
+        assert_eq!(post_cells_median(&abs, 1, 4, 1), vec![vec![2]]);
+    }
 }

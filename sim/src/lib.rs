@@ -131,6 +131,22 @@ pub trait ModelBased {
         self.growth_bound_into(r, u, w_bar, &mut out);
         out
     }
+
+    /// For a model that is its own simulator: the undisturbed successor of `x` under `u` into `c`
+    /// (what its [`Simulator::step`] gives with w = 0) and the growth bound of `r` into `rad`,
+    /// computed together (the two integrations are independent, so one loop lets the processor
+    /// overlap them), bit for bit what the two calls give. `false`: not provided, make the calls.
+    fn successor_and_growth(
+        &self,
+        _x: &[f64],
+        _u: &[f64],
+        _r: &[f64],
+        _w_bar: &[f64],
+        _c: &mut [f64],
+        _rad: &mut [f64],
+    ) -> bool {
+        false
+    }
 }
 
 /// An affine discrete-time map `x' = Phi x + c(u) + G w` (exact for linear ODEs).
@@ -361,6 +377,37 @@ impl ModelBased for Dcdc {
             d[1] = l10 * s[0] + l11 * s[1] + wb1;
         });
         out.copy_from_slice(&s2);
+    }
+
+    /// The state and the radius as one 4-D RK4: every component's arithmetic is that of its own
+    /// integration (RK4 works coordinate by coordinate, and neither part's derivative reads the
+    /// other's), so the results are bit for bit those of `step` and `growth_bound_into`.
+    fn successor_and_growth(
+        &self,
+        x: &[f64],
+        u: &[f64],
+        r: &[f64],
+        w_bar: &[f64],
+        c: &mut [f64],
+        rad: &mut [f64],
+    ) -> bool {
+        let a = &self.a[Self::mode(u)];
+        let (a00, a01, a10, a11) = (a[(0, 0)], a[(0, 1)], a[(1, 0)], a[(1, 1)]);
+        let (l00, l01, l10, l11) = (a00, a01.abs(), a10.abs(), a11);
+        // w = 0 in the state's drift, as `step` with a zero disturbance adds it
+        let (b0, b1) = (self.b[0] + 0.0, self.b[1] + 0.0);
+        let wb = |i: usize| w_bar.get(i).copied().unwrap_or(0.0);
+        let (wb0, wb1) = (wb(0), wb(1));
+        let mut s4 = [x[0], x[1], r[0], r[1]];
+        rk4(&mut s4, self.tau, self.steps, |s, d| {
+            d[0] = a00 * s[0] + a01 * s[1] + b0;
+            d[1] = a10 * s[0] + a11 * s[1] + b1;
+            d[2] = l00 * s[2] + l01 * s[3] + wb0;
+            d[3] = l10 * s[2] + l11 * s[3] + wb1;
+        });
+        c.copy_from_slice(&s4[..2]);
+        rad.copy_from_slice(&s4[2..]);
+        true
     }
 }
 
@@ -921,6 +968,27 @@ mod tests {
             assert!(
                 builtin("dcdc", None, &toml::from_str(bad).unwrap()).is_err(),
                 "{bad}"
+            );
+        }
+    }
+
+    #[test]
+    fn dcdc_successor_and_growth_together_are_the_two_calls_bit_for_bit() {
+        let m = Dcdc::new(0.5, 5);
+        for i in 0..200u32 {
+            let x = [1.15 + 0.002 * i as f64, 5.45 + 0.0017 * i as f64];
+            let r = [0.00025 + 1e-9 * i as f64, 0.00025];
+            let u = [1.0 + (i % 2) as f64];
+            let w_bar = [0.0, 1e-4 * (i % 3) as f64];
+            let (mut c1, mut r1) = ([0.0; 2], [0.0; 2]);
+            assert!(m.successor_and_growth(&x, &u, &r, &w_bar, &mut c1, &mut r1));
+            let mut c2 = [0.0; 2];
+            m.step(&x, &u, &[0.0, 0.0], &mut c2);
+            let r2 = m.growth_bound(&r, &u, &w_bar);
+            assert_eq!(c1.map(f64::to_bits), c2.map(f64::to_bits), "{x:?} {u:?}");
+            assert_eq!(
+                r1.map(f64::to_bits).to_vec(),
+                r2.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
             );
         }
     }

@@ -151,6 +151,10 @@ impl games::Preds for ProductPreds<'_> {
             }
         });
     }
+
+    fn work(&self) -> usize {
+        self.rev.work(self.abs.n_u)
+    }
 }
 
 fn reach(abs: &Abstraction, dfa: &Dfa, labels: &Labels) -> ProductResult {

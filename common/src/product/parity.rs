@@ -152,6 +152,10 @@ impl crate::games::Preds for CompPreds<'_> {
         let nq = self.g.nq;
         self.g.for_each_pred(self.pred, s2 / nq, s2 % nq, f);
     }
+
+    fn work(&self) -> usize {
+        self.g.rev.work(self.g.n_u)
+    }
 }
 
 /// The attractor of one component: the states that can force, through internal moves that
