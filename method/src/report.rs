@@ -474,7 +474,7 @@ mod tests {
         let mut abs = Abstraction::new(&g, n_u);
         for p in 0..abs.pairs() {
             let r = ddabs_common::rng::mix(p as u64);
-            let valid = p % n_u != 3 && r % 5 != 0;
+            let valid = p % n_u != 3 && !r.is_multiple_of(5);
             let lo = [(r >> 8) as u32 % 30, (r >> 16) as u32 % 5];
             let hi = [lo[0] + (r >> 24) as u32 % 29, lo[1] + (r >> 32) as u32 % 4];
             let st = if valid {
