@@ -10,6 +10,8 @@
 //! - [`Power3a3m`]: the paper's three-state reduction of the three-area three-machine power system,
 //!   exact discretisation (matrix exponential) or RK4.
 //! - [`VanDerPol`]: the Van der Pol oscillator, RK4.
+//! - [`CartPole`]: a cart on a track with a pole (Barto, Sutton and Anderson 1983, Florian's
+//!   corrected equations), four states, RK4.
 //!
 //! Each model also exposes SCOTS's model-based growth bound ([`ModelBased`]), and the linear ones
 //! their exact affine discretisation ([`Linear`]) so that tests and baselines can compute exact
@@ -19,7 +21,9 @@
 #![warn(missing_docs)]
 
 /// The one way ddabs builds a thread pool: `threads` threads, or rayon's default (one per core)
-/// when `None` or 0. Every role's parallel work runs in such a pool, never in rayon's global one.
+/// when `None` or 0. The roles' sampling and solver work runs in such a pool; the coordinator's
+/// abstraction, games and output files run on the pool of the thread that calls them (in `ddabs
+/// run`, rayon's global one: every core).
 pub fn thread_pool(
     threads: Option<usize>,
 ) -> Result<rayon::ThreadPool, rayon::ThreadPoolBuildError> {
@@ -449,6 +453,72 @@ impl Simulator for Vehicle {
     }
 }
 
+/// The cart-pole (a cart on a track with a pole hinged on it), in the equations of Barto, Sutton
+/// and Anderson (1983, "Neuronlike adaptive elements that can solve difficult learning control
+/// problems", IEEE SMC-13) as corrected by Florian (2007, "Correct equations for the dynamics of
+/// the cart-pole system"), frictionless: with M = m_c + m_p,
+/// `θ̈ = (g sin θ − cos θ (F + m_p l θ̇² sin θ) / M) / (l (4/3 − m_p cos² θ / M))`,
+/// `ẍ = (F + m_p l (θ̇² sin θ − θ̈ cos θ)) / M`. The state is `(x, ẋ, θ, θ̇)` (cart position and
+/// velocity, pole angle from upright and its rate), the input the force F on the cart, and the
+/// disturbance `w` adds to each derivative. Barto's constants: g = 9.8, m_c = 1, m_p = 0.1, l = 0.5
+/// (half the pole's length, a uniform rod), τ = 0.02; RK4 in `steps` steps (default 4). With no
+/// force and no disturbance the energy `M ẋ²/2 + m_p l ẋ θ̇ cos θ + (2/3) m_p l² θ̇² + m_p g l
+/// cos θ` and the momentum `M ẋ + m_p l θ̇ cos θ` are conserved (the tests' oracle), and the
+/// momentum grows by `F τ` under a force F.
+#[derive(Clone, Debug)]
+pub struct CartPole {
+    /// Sampling time.
+    pub tau: f64,
+    /// RK4 steps per τ.
+    pub steps: usize,
+}
+
+impl CartPole {
+    /// Gravity.
+    pub const G: f64 = 9.8;
+    /// Mass of the cart.
+    pub const M_CART: f64 = 1.0;
+    /// Mass of the pole.
+    pub const M_POLE: f64 = 0.1;
+    /// Half the pole's length.
+    pub const L: f64 = 0.5;
+
+    /// `(ẋ, ẍ, θ̇, θ̈)` at state `s` under force `f`.
+    fn derivative(s: &[f64; 4], f: f64, w: &[f64; 4], d: &mut [f64; 4]) {
+        let (mp, l) = (Self::M_POLE, Self::L);
+        let m = Self::M_CART + mp;
+        let (sn, cs) = s[2].sin_cos();
+        let tmp = (f + mp * l * s[3] * s[3] * sn) / m;
+        let th_acc = (Self::G * sn - cs * tmp) / (l * (4.0 / 3.0 - mp * cs * cs / m));
+        let x_acc = tmp - mp * l * th_acc * cs / m;
+        d[0] = s[1] + w[0];
+        d[1] = x_acc + w[1];
+        d[2] = s[3] + w[2];
+        d[3] = th_acc + w[3];
+    }
+}
+
+impl Simulator for CartPole {
+    fn info(&self) -> SystemInfo {
+        SystemInfo {
+            name: "cartpole".into(),
+            state_dim: 4,
+            input_dim: 1,
+            dist_dim: 4,
+            tau: self.tau,
+        }
+    }
+
+    fn step(&self, x: &[f64], u: &[f64], w: &[f64], out: &mut [f64]) {
+        let (f, w) = (u[0], arr::<4>(w));
+        let mut s = arr::<4>(x);
+        rk4(&mut s, self.tau, self.steps, |s, d| {
+            Self::derivative(s, f, &w, d)
+        });
+        out.copy_from_slice(&s);
+    }
+}
+
 /// The Van der Pol oscillator `x₀' = x₁`, `x₁' = μ (1 − x₀²) x₁ − x₀` (μ = 1 by default, as the
 /// FMI Reference FMU `VanDerPol`), RK4 over τ (default 0.1) in `steps` steps (default 10). No
 /// input and no disturbance: a run gives it one dummy input point. It has no model-based growth
@@ -641,7 +711,7 @@ pub struct Model {
 }
 
 /// Names of the built-in models.
-pub const BUILTIN: &[&str] = &["dcdc", "vehicle", "power3a3m", "vanderpol"];
+pub const BUILTIN: &[&str] = &["dcdc", "vehicle", "power3a3m", "vanderpol", "cartpole"];
 
 /// What a built-in model is without building it: its dimensions and its default τ.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -688,6 +758,13 @@ pub const BUILTIN_TABLE: &[Builtin] = &[
         input_dim: 0,
         dist_dim: 0,
         default_tau: 0.1,
+    },
+    Builtin {
+        name: "cartpole",
+        state_dim: 4,
+        input_dim: 1,
+        dist_dim: 4,
+        default_tau: 0.02,
     },
 ];
 
@@ -811,6 +888,18 @@ fn builtin_model(name: &str, tau: Option<f64>, options: &toml::Table) -> Result<
                 tau: tau.unwrap_or(default_tau("vanderpol")),
                 steps: opt_usize(options, "steps", 10)?,
                 mu,
+            };
+            Ok(Model {
+                sim: std::sync::Arc::new(m),
+                model_based: None,
+                linear: None,
+            })
+        }
+        "cartpole" => {
+            check_options(options, name, &["steps"])?;
+            let m = CartPole {
+                tau: tau.unwrap_or(default_tau("cartpole")),
+                steps: opt_usize(options, "steps", 4)?,
             };
             Ok(Model {
                 sim: std::sync::Arc::new(m),
@@ -969,6 +1058,67 @@ mod tests {
                 builtin("dcdc", None, &toml::from_str(bad).unwrap()).is_err(),
                 "{bad}"
             );
+        }
+    }
+
+    /// The cart-pole against physics: with no force the energy and the horizontal momentum stay
+    /// what they were over 10 s (500 steps) from states up to 1.2 rad from upright and spinning
+    /// (a sign or a factor wrong in either acceleration breaks one of them), and a force F held
+    /// for τ adds F τ to the momentum; the disturbance adds to each derivative.
+    #[test]
+    fn the_cart_pole_keeps_its_energy_and_momentum() {
+        let m = CartPole {
+            tau: 0.02,
+            steps: 4,
+        };
+        let (mc, mp, l, g) = (CartPole::M_CART, CartPole::M_POLE, CartPole::L, CartPole::G);
+        let mt = mc + mp;
+        let energy = |s: &[f64]| {
+            0.5 * mt * s[1] * s[1]
+                + mp * l * s[1] * s[3] * s[2].cos()
+                + (2.0 / 3.0) * mp * l * l * s[3] * s[3]
+                + mp * g * l * s[2].cos()
+        };
+        let momentum = |s: &[f64]| mt * s[1] + mp * l * s[3] * s[2].cos();
+        for x0 in [
+            [0.0, 0.0, 0.1, 0.0],
+            [0.3, -0.5, 1.2, 2.0],
+            [-1.0, 1.5, -0.7, -3.0],
+        ] {
+            let mut s = x0;
+            for _ in 0..500 {
+                let mut next = [0.0; 4];
+                m.step(&s, &[0.0], &[0.0; 4], &mut next);
+                s = next;
+            }
+            assert!(
+                (energy(&s) - energy(&x0)).abs() < 1e-7,
+                "{x0:?}: energy {} -> {}",
+                energy(&x0),
+                energy(&s)
+            );
+            assert!(
+                (momentum(&s) - momentum(&x0)).abs() < 1e-7,
+                "{x0:?}: momentum {} -> {}",
+                momentum(&x0),
+                momentum(&s)
+            );
+            assert!(s != x0, "it moved");
+            // a force: the momentum's rate is F
+            for f in [-10.0, 3.5, 10.0] {
+                let mut next = [0.0; 4];
+                m.step(&x0, &[f], &[0.0; 4], &mut next);
+                let dp = momentum(&next) - momentum(&x0);
+                assert!(
+                    (dp - f * 0.02).abs() < 1e-9,
+                    "{x0:?}, F = {f}: momentum grew by {dp}"
+                );
+            }
+            // a disturbance on the cart's position rate alone shifts x by w τ, nothing else
+            let (mut a, mut b) = ([0.0; 4], [0.0; 4]);
+            m.step(&x0, &[1.0], &[0.0; 4], &mut a);
+            m.step(&x0, &[1.0], &[0.25, 0.0, 0.0, 0.0], &mut b);
+            assert!((b[0] - a[0] - 0.25 * 0.02).abs() < 1e-12 && b[1..] == a[1..]);
         }
     }
 
