@@ -78,8 +78,8 @@ fn default_seed() -> u64 {
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct SystemSection {
-    /// Simulator key: a built-in model (`dcdc`, `vehicle`, `power3a3m`, `vanderpol`, `cartpole`), or
-    /// the name of a model served on the bus.
+    /// Simulator key: a built-in model (`dcdc`, `vehicle`, `power3a3m`, `vanderpol`, `cartpole`,
+    /// `rooms`), or the name of a model served on the bus.
     pub simulator: String,
     /// Sampling time τ (defaults to the model's).
     pub tau: Option<f64>,

@@ -2070,11 +2070,11 @@ fn check_baseline_model(r: &Resolved, model: Option<&Model>) -> Result<()> {
                 r.config.system.simulator
             ),
             Some(m) if gb == GrowthBoundKind::Exact && m.linear.is_none() => bail!(
-                "`growth_bound = \"exact\"` needs a linear model (dcdc, power3a3m); `{}` is not linear",
+                "`growth_bound = \"exact\"` needs a linear model (dcdc, power3a3m, rooms); `{}` is not linear",
                 r.config.system.simulator
             ),
             Some(m) if gb == GrowthBoundKind::Model && m.model_based.is_none() => bail!(
-                "`growth_bound = \"model\"` needs a model-based growth bound; `{}` has none (dcdc, vehicle and power3a3m do)",
+                "`growth_bound = \"model\"` needs a model-based growth bound; `{}` has none (dcdc, vehicle, power3a3m and rooms do)",
                 r.config.system.simulator
             ),
             _ => {}

@@ -10,6 +10,7 @@
 //! - [`Power3a3m`]: the paper's three-state reduction of the three-area three-machine power system,
 //!   exact discretisation (matrix exponential) or RK4.
 //! - [`VanDerPol`]: the Van der Pol oscillator, RK4.
+//! - [`Rooms`]: four heated rooms in a ring (Fehnker and Ivančić's room-heating benchmark), linear.
 //! - [`CartPole`]: a cart on a track with a pole (Barto, Sutton and Anderson 1983, Florian's
 //!   corrected equations), four states, RK4.
 //!
@@ -519,6 +520,111 @@ impl Simulator for CartPole {
     }
 }
 
+/// Four rooms in a ring, a heater in each: the room-heating benchmark of Fehnker and Ivančić
+/// (HSCC 2004, "Benchmarks for hybrid systems verification"),
+/// `ẋᵢ = c hᵢ + b (T_out − xᵢ) + a (xᵢ₋₁ + xᵢ₊₁ − 2 xᵢ) + wᵢ` (indices modulo 4), with every room
+/// heated (the input is the four heaters' levels `hᵢ ∈ [0, 1]`, the benchmark's heaters that move
+/// between rooms left out) and the constants of CORA's model of the benchmark's rooms: a = 0.5
+/// between neighbours, b = 0.3 to the outside, c = 7 per heater; the outside temperature T_out = 4
+/// is ours. Linear: RK4 in `steps` steps (default 10) for the simulator, the exact discretisation
+/// ([`Linear`]) and SCOTS's growth bound (the system matrix is Metzler, so its bound is itself,
+/// solved exactly) for the baselines and the tests. With every heater on the rooms settle at
+/// T_out + c / b, with every heater off at T_out.
+#[derive(Clone, Debug)]
+pub struct Rooms {
+    /// Sampling time.
+    pub tau: f64,
+    /// RK4 steps per τ.
+    pub steps: usize,
+    a: DMatrix<f64>,
+    phi: DMatrix<f64>,
+    gam: DMatrix<f64>,
+}
+
+impl Rooms {
+    /// Heat exchange between neighbouring rooms.
+    pub const A: f64 = 0.5;
+    /// Heat loss to the outside.
+    pub const B: f64 = 0.3;
+    /// A heater's power at level 1.
+    pub const C: f64 = 7.0;
+    /// The outside temperature.
+    pub const T_OUT: f64 = 4.0;
+
+    /// The model with sampling time `tau` and `steps` RK4 steps.
+    pub fn new(tau: f64, steps: usize) -> Rooms {
+        let a = DMatrix::from_fn(4, 4, |i, j| {
+            if i == j {
+                -(Self::B + 2.0 * Self::A)
+            } else if (i + 1) % 4 == j || (j + 1) % 4 == i {
+                Self::A
+            } else {
+                0.0
+            }
+        });
+        let (phi, gam) = exp_and_integral(&a, tau);
+        Rooms {
+            tau,
+            steps,
+            a,
+            phi,
+            gam,
+        }
+    }
+
+    /// The system matrix A (`ẋ = A x + c h + b T_out + w`).
+    pub fn a(&self) -> &DMatrix<f64> {
+        &self.a
+    }
+
+    /// The constant part of the derivative under heater levels `h`: `c h + b T_out`.
+    fn drive(h: &[f64]) -> [f64; 4] {
+        std::array::from_fn(|i| Self::C * h[i] + Self::B * Self::T_OUT)
+    }
+}
+
+impl Simulator for Rooms {
+    fn info(&self) -> SystemInfo {
+        SystemInfo {
+            name: "rooms".into(),
+            state_dim: 4,
+            input_dim: 4,
+            dist_dim: 4,
+            tau: self.tau,
+        }
+    }
+
+    fn step(&self, x: &[f64], u: &[f64], w: &[f64], out: &mut [f64]) {
+        let k = Self::drive(u);
+        let d0: [f64; 4] = std::array::from_fn(|i| k[i] + w[i]);
+        let (a, b) = (Self::A, -(Self::B + 2.0 * Self::A));
+        let mut s = arr::<4>(x);
+        rk4(&mut s, self.tau, self.steps, |s, d| {
+            for i in 0..4 {
+                d[i] = b * s[i] + a * (s[(i + 3) % 4] + s[(i + 1) % 4]) + d0[i];
+            }
+        });
+        out.copy_from_slice(&s);
+    }
+}
+
+impl Linear for Rooms {
+    fn affine(&self, u: &[f64]) -> (DMatrix<f64>, DVector<f64>, DMatrix<f64>) {
+        let c = &self.gam * DVector::from_column_slice(&Self::drive(u));
+        (self.phi.clone(), c, self.gam.clone())
+    }
+}
+
+impl ModelBased for Rooms {
+    /// `ṙ = L r + w̄` with L the system matrix itself (Metzler), solved exactly:
+    /// `r' = e^{Lτ} r + ∫e^{Ls}ds w̄`.
+    fn growth_bound_into(&self, r: &[f64], _u: &[f64], w_bar: &[f64], out: &mut [f64]) {
+        let wb = DVector::from_iterator(4, (0..4).map(|i| w_bar.get(i).copied().unwrap_or(0.0)));
+        let r2 = &self.phi * DVector::from_column_slice(r) + &self.gam * wb;
+        out.copy_from_slice(r2.as_slice());
+    }
+}
+
 /// The Van der Pol oscillator `x₀' = x₁`, `x₁' = μ (1 − x₀²) x₁ − x₀` (μ = 1 by default, as the
 /// FMI Reference FMU `VanDerPol`), RK4 over τ (default 0.1) in `steps` steps (default 10). No
 /// input and no disturbance: a run gives it one dummy input point. It has no model-based growth
@@ -711,7 +817,14 @@ pub struct Model {
 }
 
 /// Names of the built-in models.
-pub const BUILTIN: &[&str] = &["dcdc", "vehicle", "power3a3m", "vanderpol", "cartpole"];
+pub const BUILTIN: &[&str] = &[
+    "dcdc",
+    "vehicle",
+    "power3a3m",
+    "vanderpol",
+    "cartpole",
+    "rooms",
+];
 
 /// What a built-in model is without building it: its dimensions and its default τ.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -765,6 +878,13 @@ pub const BUILTIN_TABLE: &[Builtin] = &[
         input_dim: 1,
         dist_dim: 4,
         default_tau: 0.02,
+    },
+    Builtin {
+        name: "rooms",
+        state_dim: 4,
+        input_dim: 4,
+        dist_dim: 4,
+        default_tau: 0.25,
     },
 ];
 
@@ -823,6 +943,18 @@ fn default_tau(name: &str) -> f64 {
     builtin_info(name).map_or(f64::NAN, |b| b.default_tau)
 }
 
+/// A linear built-in model: its own simulator, model-based growth bound and exact affine map.
+fn linear_model<M>(m: M) -> Model
+where
+    M: Simulator + ModelBased + Linear + Clone + Send + Sync + 'static,
+{
+    Model {
+        sim: std::sync::Arc::new(m.clone()),
+        model_based: Some(Box::new(m.clone())),
+        linear: Some(Box::new(m)),
+    }
+}
+
 fn builtin_model(name: &str, tau: Option<f64>, options: &toml::Table) -> Result<Model, SimError> {
     if let Some(t) = tau {
         if !(t.is_finite() && t > 0.0) {
@@ -836,11 +968,7 @@ fn builtin_model(name: &str, tau: Option<f64>, options: &toml::Table) -> Result<
                 tau.unwrap_or(default_tau("dcdc")),
                 opt_usize(options, "steps", 5)?,
             );
-            Ok(Model {
-                sim: std::sync::Arc::new(m.clone()),
-                model_based: Some(Box::new(m.clone())),
-                linear: Some(Box::new(m)),
-            })
+            Ok(linear_model(m))
         }
         "vehicle" => {
             check_options(options, name, &["steps"])?;
@@ -866,11 +994,7 @@ fn builtin_model(name: &str, tau: Option<f64>, options: &toml::Table) -> Result<
                 }
             };
             let m = Power3a3m::new(tau.unwrap_or(default_tau("power3a3m")), disc);
-            Ok(Model {
-                sim: std::sync::Arc::new(m.clone()),
-                model_based: Some(Box::new(m.clone())),
-                linear: Some(Box::new(m)),
-            })
+            Ok(linear_model(m))
         }
         "vanderpol" => {
             check_options(options, name, &["steps", "mu"])?;
@@ -906,6 +1030,14 @@ fn builtin_model(name: &str, tau: Option<f64>, options: &toml::Table) -> Result<
                 model_based: None,
                 linear: None,
             })
+        }
+        "rooms" => {
+            check_options(options, name, &["steps"])?;
+            let m = Rooms::new(
+                tau.unwrap_or(default_tau("rooms")),
+                opt_usize(options, "steps", 10)?,
+            );
+            Ok(linear_model(m))
         }
         other => Err(SimError::Config(format!(
             "unknown simulator `{other}` (built-in: {})",
@@ -1119,6 +1251,46 @@ mod tests {
             m.step(&x0, &[1.0], &[0.0; 4], &mut a);
             m.step(&x0, &[1.0], &[0.25, 0.0, 0.0, 0.0], &mut b);
             assert!((b[0] - a[0] - 0.25 * 0.02).abs() < 1e-12 && b[1..] == a[1..]);
+        }
+    }
+
+    /// The rooms' RK4 against their exact discretisation (the matrix exponential, an independent
+    /// integrator) and against their steady states: all heaters on settle at T_out + c/b, all off
+    /// at T_out; SCOTS's bound contains the exact hull.
+    #[test]
+    fn the_rooms_integrate_as_their_matrix_exponential() {
+        let m = Rooms::new(0.25, 10);
+        for i in 0..50u32 {
+            let x: [f64; 4] =
+                std::array::from_fn(|k| 18.0 + ((i * 7 + k as u32 * 3) % 17) as f64 * 0.25);
+            let u: [f64; 4] = std::array::from_fn(|k| ((i >> k) & 1) as f64);
+            let w: [f64; 4] = std::array::from_fn(|k| 0.01 * k as f64);
+            let mut rk = [0.0; 4];
+            m.step(&x, &u, &w, &mut rk);
+            let (phi, c, g) = m.affine(&u);
+            let exact =
+                &phi * DVector::from_column_slice(&x) + c + g * DVector::from_column_slice(&w);
+            for k in 0..4 {
+                assert!(
+                    (rk[k] - exact[k]).abs() < 1e-7,
+                    "{x:?} {u:?}: {rk:?} against {exact}"
+                );
+            }
+            let r = [0.04; 4];
+            let (_, hull) = m.exact_hull(&x, &r, &u, &[0.0; 4]);
+            let gb = m.growth_bound(&r, &u, &[0.0; 4]);
+            assert!(hull.iter().zip(&gb).all(|(h, g)| *h <= g + 1e-15));
+        }
+        for (h, settle) in [
+            (1.0, Rooms::T_OUT + Rooms::C / Rooms::B),
+            (0.0, Rooms::T_OUT),
+        ] {
+            let (x, mut next) = ([settle; 4], [0.0; 4]);
+            m.step(&x, &[h; 4], &[0.0; 4], &mut next);
+            assert!(
+                next.iter().all(|v| (v - settle).abs() < 1e-12),
+                "{h}: {next:?}"
+            );
         }
     }
 

@@ -936,3 +936,75 @@ safe = [{ lo = [-3.0, -4.0], hi = [3.0, 4.0] }]
     }
     assert!(checked > 15_000, "{checked} valid pairs checked");
 }
+
+/// The rooms' quick example, as the repository has it.
+fn rooms_quick() -> String {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../examples/rooms-cover-quick.toml"
+    );
+    std::fs::read_to_string(path).unwrap()
+}
+
+/// Four rooms under the covering guarantee (an affine map, one grid point a pair): every post
+/// contains the exact hull of its cell's reachable set, from the matrix exponential.
+#[test]
+fn rooms_cover_posts_contain_exact_hulls() {
+    let (_, params) = planned(&rooms_quick());
+    let sim = ddabs_sim_adapters::Rooms::new(0.25, 10);
+    // the simulator integrates with RK4 (10 steps), the hull with the matrix exponential: they
+    // differ by about 1e-8
+    cover_posts_contain_hulls(&sim, &sim, &params, 1e-6);
+}
+
+/// The quick rooms example's controller, in closed loop with the exact discretisation (the matrix
+/// exponential, not the simulator's RK4), from the centre of every winning cell and from the
+/// initial state: 200 steps, the first allowed input of the cell the state is in each time, and
+/// every state stays in the comfort band and in winning cells. The same loop with every heater
+/// off leaves the band: the check can fail.
+#[test]
+fn a_rooms_controller_keeps_the_exact_closed_loop_in_the_band() {
+    use nalgebra::DVector;
+    let text = rooms_quick();
+    let r = ddabs_common::config::Resolved::parse(&text).unwrap();
+    let out = ddabs_coordinator::pipeline::run::run(&r, &Default::default()).unwrap();
+    let (grid, game) = (&out.grid, &out.game);
+    let inputs: Vec<Vec<f64>> = (0..r.input_grid.len())
+        .map(|u| r.input_grid.center_vec(u))
+        .collect();
+    let m = ddabs_sim_adapters::Rooms::new(0.25, 10);
+    let step = |x: &DVector<f64>, u: &[f64]| {
+        let (phi, c, _) = m.affine(u);
+        &phi * x + c
+    };
+    let in_band = |x: &DVector<f64>| x.iter().all(|&v| (19.0..=21.0).contains(&v));
+    let mut starts: Vec<Vec<f64>> = (0..grid.len())
+        .filter(|&c| game.winning[c])
+        .map(|c| grid.center_vec(c))
+        .collect();
+    assert_eq!(
+        starts.len(),
+        256,
+        "every cell of the band wins on this grid"
+    );
+    starts.push(vec![20.0; 4]);
+    for x0 in &starts {
+        let mut x = DVector::from_column_slice(x0);
+        for k in 0..200 {
+            let c = grid.cell_of(x.as_slice()).expect("inside the grid");
+            assert!(
+                game.winning[c],
+                "from {x0:?}, step {k}: {x} is in a losing cell"
+            );
+            let u = game.controller.inputs(0, c)[0];
+            x = step(&x, &inputs[u]);
+            assert!(in_band(&x), "from {x0:?}, step {k}: {x} left the band");
+        }
+    }
+    let mut x = DVector::from_column_slice(&[20.0; 4]);
+    let left = (0..200).any(|_| {
+        x = step(&x, &[0.0; 4]);
+        !in_band(&x)
+    });
+    assert!(left, "with the heaters off the rooms cool out of the band");
+}

@@ -420,9 +420,9 @@ pub struct WorkerArgs {
     /// Stop after this many tasks (and close the recording files).
     #[arg(long, value_name = "N")]
     pub max_tasks: Option<u64>,
-    /// Run the built-in simulator MODEL (dcdc, vehicle, power3a3m, vanderpol, cartpole) inside
-    /// this worker for the runs of that model, instead of asking simulators on the bus (faster;
-    /// it serves whatever τ and options a run asks for).
+    /// Run the built-in simulator MODEL (dcdc, vehicle, power3a3m, vanderpol, cartpole, rooms)
+    /// inside this worker for the runs of that model, instead of asking simulators on the bus
+    /// (faster; it serves whatever τ and options a run asks for).
     #[arg(long, value_name = "MODEL")]
     pub in_process_sim: Option<String>,
     /// Corrupt results (tests of the audit only): offset, offset-unaudited:SHARE.
@@ -463,7 +463,8 @@ pub struct ReferenceFmuArgs {
 /// The arguments of `ddabs sim`.
 #[derive(clap::Args)]
 pub struct SimArgs {
-    /// Model: dcdc, vehicle, power3a3m, vanderpol, cartpole; or `fmu` followed by the FMU's path.
+    /// Model: dcdc, vehicle, power3a3m, vanderpol, cartpole, rooms; or `fmu` followed by the FMU's
+    /// path.
     pub model: String,
     /// With `fmu`: the FMU (a .fmu archive or its unpacked folder), FMI 2.0 or 3.0.
     pub fmu: Option<PathBuf>,
