@@ -42,15 +42,8 @@ fn max_offset(fw: usize) -> i64 {
     }
 }
 
-/// Statuses in the order of their four-bit codes.
-const STATUSES: [PairStatus; 6] = [
-    PairStatus::Valid,
-    PairStatus::OutOfDomain,
-    PairStatus::LpFailed,
-    PairStatus::ThetaBound,
-    PairStatus::NonFinite,
-    PairStatus::NotSampled,
-];
+/// Statuses in the order of their four-bit codes (their numbers).
+const STATUSES: [PairStatus; 6] = PairStatus::ALL;
 
 fn code(s: PairStatus) -> u8 {
     s as u8
