@@ -364,24 +364,66 @@ impl Abstraction {
     /// for a pair and must give the same answer), and if the whole fill still sends too many
     /// there, by encoding every post again ([`Abstraction::widen`]).
     pub fn fill(&mut self, f: impl Fn(usize, &mut [u32], &mut [u32]) -> PairStatus + Sync) {
-        if self.fw == 1 && self.far_in_sample(&f) {
-            self.fw = 2;
-            self.posts = vec![0; self.pairs() * self.stride()];
+        let all = 0..self.pairs();
+        if self.fw == 1 && self.far_in_sample(all.clone(), &f) {
+            self.set_width(2);
         }
-        self.fill_with(f);
+        self.fill_with(all, f);
+        self.widen_if_far();
+    }
+
+    /// [`Abstraction::fill`] from data that come a part at a time (growth bounds read back from
+    /// a file): `load(range)` gives the data of the pairs of `range` (consecutive ranges of about
+    /// `chunk` pairs, in order, each loaded once), and `f(data, p, lo, hi)` pair p's status and
+    /// post from them. The field width is judged on every 61st pair of the first part (the
+    /// posts encoded again at the end if the whole fill sends too many to the side table), so
+    /// the abstraction equals [`Abstraction::fill`]'s; only its storage may differ.
+    pub fn fill_chunked<T: Sync, E>(
+        &mut self,
+        chunk: usize,
+        mut load: impl FnMut(std::ops::Range<usize>) -> Result<T, E>,
+        f: impl Fn(&T, usize, &mut [u32], &mut [u32]) -> PairStatus + Sync,
+    ) -> Result<(), E> {
+        let block = FILL_CELLS * self.n_u.max(1);
+        let step = chunk.div_ceil(block).max(1) * block;
+        let np = self.pairs();
+        for start in (0..np).step_by(step) {
+            let range = start..(start + step).min(np);
+            let data = load(range.clone())?;
+            let g = |p: usize, lo: &mut [u32], hi: &mut [u32]| f(&data, p, lo, hi);
+            if start == 0 && self.fw == 1 && self.far_in_sample(range.clone(), &g) {
+                self.set_width(2);
+            }
+            self.fill_with(range, g);
+        }
+        self.widen_if_far();
+        Ok(())
+    }
+
+    /// Every field `fw` bytes wide, every post cleared (to be filled).
+    fn set_width(&mut self, fw: usize) {
+        self.fw = fw;
+        self.posts = vec![0; self.pairs() * self.stride()];
+        self.wide.clear();
+    }
+
+    /// Two-byte fields when the one-byte ones sent more than one post in 64 to the side table.
+    fn widen_if_far(&mut self) {
         if self.fw == 1 && self.wide.len() > self.pairs() / 64 {
             self.widen();
         }
     }
 
-    /// Whether more than one in 64 of every 61st pair has a post that one-byte fields don't hold.
+    /// Whether more than one in 64 of every 61st pair of `range` has a post that one-byte fields
+    /// don't hold.
     fn far_in_sample(
         &self,
+        range: std::ops::Range<usize>,
         f: &(impl Fn(usize, &mut [u32], &mut [u32]) -> PairStatus + Sync),
     ) -> bool {
         const EVERY: usize = 61;
         let d = self.dim;
-        let sampled = self.pairs().div_ceil(EVERY);
+        let sampled = range.len().div_ceil(EVERY);
         let far = (0..sampled)
             .into_par_iter()
             .with_min_len(1024)
@@ -395,7 +437,7 @@ impl Abstraction {
                     )
                 },
                 |(lo, hi, ci, bytes), i| {
-                    let p = i * EVERY;
+                    let p = range.start + i * EVERY;
                     f(p, lo, hi) == PairStatus::Valid && self.encode(p, lo, hi, bytes, ci).is_some()
                 },
             )
@@ -420,7 +462,7 @@ impl Abstraction {
                 wide: BTreeMap::new(),
             },
         );
-        self.fill_with(|p, lo, hi| {
+        self.fill_with(0..old.pairs(), |p, lo, hi| {
             let s = old.status(p);
             if s == PairStatus::Valid {
                 old.post_into(p, lo, hi);
@@ -429,29 +471,38 @@ impl Abstraction {
         });
     }
 
-    fn fill_with(&mut self, f: impl Fn(usize, &mut [u32], &mut [u32]) -> PairStatus + Sync) {
+    /// Sets the pairs of `range` (starting at a multiple of `FILL_CELLS · n_u`) with `f`, on
+    /// the pool.
+    fn fill_with(
+        &mut self,
+        range: std::ops::Range<usize>,
+        f: impl Fn(usize, &mut [u32], &mut [u32]) -> PairStatus + Sync,
+    ) {
         let d = self.dim;
         let n_u = self.n_u;
         let stride = self.stride();
         let chunk = FILL_CELLS * n_u;
+        debug_assert!(range.start.is_multiple_of(chunk.max(1)));
         let ood = code(PairStatus::OutOfDomain);
         self.status.resize(self.pairs().div_ceil(2), ood | ood << 4);
+        self.wide.retain(|p, _| !range.contains(p));
         let mut status = std::mem::take(&mut self.status);
         let mut posts = std::mem::take(&mut self.posts);
         let this = &*self;
-        let wide: Vec<Vec<(usize, Box<[u32]>)>> = status
-            .par_chunks_mut(chunk / 2)
-            .zip(posts.par_chunks_mut((chunk * stride).max(1)))
+        let (first, last) = (range.start, range.end);
+        let wide: Vec<Vec<(usize, Box<[u32]>)>> = status[first / 2..last.div_ceil(2)]
+            .par_chunks_mut((chunk / 2).max(1))
+            .zip(posts[first * stride..last * stride].par_chunks_mut((chunk * stride).max(1)))
             .enumerate()
             .map(|(i, (st, po))| {
                 let (mut lo, mut hi, mut ci) = (vec![0u32; d], vec![0u32; d], vec![0u32; d]);
                 let mut wide = Vec::new();
-                let first = i * chunk;
-                let last = (first + chunk).min(this.pairs());
-                for p in first..last {
+                let from = first + i * chunk;
+                let to = (from + chunk).min(last);
+                for p in from..to {
                     let s = f(p, &mut lo, &mut hi);
-                    Abstraction::set_status(st, p - first, s);
-                    let bytes = &mut po[(p - first) * stride..(p - first + 1) * stride];
+                    Abstraction::set_status(st, p - from, s);
+                    let bytes = &mut po[(p - from) * stride..(p - from + 1) * stride];
                     bytes.fill(0);
                     if s == PairStatus::Valid {
                         if let Some(w) = this.encode(p, &lo, &hi, bytes, &mut ci) {
@@ -464,7 +515,7 @@ impl Abstraction {
             .collect();
         self.status = status;
         self.posts = posts;
-        self.wide = wide.into_iter().flatten().collect();
+        self.wide.extend(wide.into_iter().flatten());
     }
 
     /// Posts kept whole in the side table (too far from their cell or too large for the bytes).
@@ -819,7 +870,34 @@ mod tests {
             assert_eq!(b.wide_posts(), 0, "two-byte fields hold every post here");
         }
         assert_eq!(a, b);
-        for x in [&a, &b] {
+        // filled a part at a time (growth bounds read back from a file): the same, whatever the
+        // parts' size, each part loaded once and in order
+        let mut c = Abstraction::new(&g, n_u);
+        for chunk in [1usize, 5000, np] {
+            let mut next_start = 0;
+            pool.install(|| {
+                c.fill_chunked(
+                    chunk,
+                    |r| {
+                        assert_eq!(r.start, next_start, "parts in order");
+                        next_start = r.end;
+                        Ok::<_, ()>(r)
+                    },
+                    |r, p, lo, hi| {
+                        assert!(r.contains(&p), "pair {p} from its own part {r:?}");
+                        lo.copy_from_slice(&plain.post_lo[p * 3..p * 3 + 3]);
+                        hi.copy_from_slice(&plain.post_hi[p * 3..p * 3 + 3]);
+                        plain.status[p]
+                    },
+                )
+            })
+            .unwrap();
+            assert_eq!(next_start, np, "every pair");
+            assert_eq!(c.fw, fw, "one far post in {far_in}, parts of {chunk}");
+            assert_eq!(a, c, "parts of {chunk}");
+        }
+        let c = &c;
+        for x in [&a, &b, c] {
             for p in 0..np {
                 assert_eq!(x.status(p), plain.status[p]);
                 if x.valid(p) {

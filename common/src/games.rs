@@ -26,7 +26,7 @@
 use crate::abstraction::Abstraction;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering::Relaxed};
+use std::sync::atomic::{AtomicBool, AtomicU16, AtomicU32, AtomicU64, AtomicU8, Ordering::Relaxed};
 
 /// Value of a cell that does not win.
 pub const INF: u32 = u32::MAX;
@@ -42,6 +42,20 @@ pub(crate) fn atomic_u32(v: &mut [u32]) -> &[AtomicU32] {
     // SAFETY: AtomicU32 has the size, alignment and bit validity of u32, and the exclusive borrow
     // of `v` keeps any other access out for the lifetime of the result.
     unsafe { &*(v as *mut [u32] as *const [AtomicU32]) }
+}
+
+/// `v` seen as atomics ([`atomic_u32`] for `u16`).
+fn atomic_u16(v: &mut [u16]) -> &[AtomicU16] {
+    // SAFETY: AtomicU16 has the size, alignment and bit validity of u16, and the exclusive borrow
+    // of `v` keeps any other access out for the lifetime of the result.
+    unsafe { &*(v as *mut [u16] as *const [AtomicU16]) }
+}
+
+/// `v` seen as atomics ([`atomic_u32`] for `u8`).
+fn atomic_u8(v: &mut [u8]) -> &[AtomicU8] {
+    // SAFETY: AtomicU8 has the size, alignment and bit validity of u8, and the exclusive borrow
+    // of `v` keeps any other access out for the lifetime of the result.
+    unsafe { &*(v as *mut [u8] as *const [AtomicU8]) }
 }
 
 /// Pairs bucketed by the lower corner of their post.
@@ -468,30 +482,78 @@ pub fn reach_avoid(abs: &Abstraction, target: &[bool], avoid: &[bool]) -> GameRe
 /// k + 1 whoever does, and a pair lowers the value exactly when its cell's value is k + 1 once
 /// its counter reaches zero in layer k (a cell of a smaller value was won by an earlier layer).
 fn reach_values(abs: &Abstraction, target: &[bool], avoid: &[bool]) -> (Vec<u32>, Vec<u64>) {
+    reach_values_with(abs, target, avoid, 1)
+}
+
+/// [`reach_values`] with counters of the fewest bytes, at least `narrowest` (1, 2 or 4), that
+/// count every counted post's cells (a quarter of the memory of four-byte counters, the game's
+/// largest array, on the vehicle; the values are the same whatever the width).
+fn reach_values_with(
+    abs: &Abstraction,
+    target: &[bool],
+    avoid: &[bool],
+    narrowest: usize,
+) -> (Vec<u32>, Vec<u64>) {
     let n_u = abs.n_u;
     let keep = |p: usize| !avoid[p / n_u];
     let rev = ReverseIndex::new(abs, keep);
-    let mut count = par_map(abs.pairs(), |p| {
-        if abs.valid(p) && keep(p) {
-            abs.post_volume(p).min(u32::MAX as u64 - 1) as u32
-        } else {
-            u32::MAX
-        }
-    });
+    let counted = |p: usize| abs.valid(p) && keep(p);
     let lowers = AtomicBits::new(abs.pairs());
     let mut value: Vec<u32> = (0..abs.n_x)
         .map(|c| if target[c] && !avoid[c] { 0 } else { INF })
         .collect();
     let preds = CellPreds { abs, rev: &rev };
-    attract(
-        &preds,
-        atomic_u32(&mut count),
-        &mut value,
-        &[],
-        |p| p / n_u,
-        &lowers,
-    );
+    let largest = (0..abs.pairs())
+        .into_par_iter()
+        .with_min_len(GRAIN)
+        .filter(|&p| counted(p))
+        .map(|p| abs.post_volume(p))
+        .max()
+        .unwrap_or(0);
+    let (v, l) = (&mut value, &lowers);
+    if narrowest <= 1 && largest < u8::MAX as u64 {
+        attract_counting(abs, &preds, counted, u8::MAX, |v| v as u8, atomic_u8, v, l);
+    } else if narrowest <= 2 && largest < u16::MAX as u64 {
+        attract_counting(
+            abs,
+            &preds,
+            counted,
+            u16::MAX,
+            |v| v as u16,
+            atomic_u16,
+            v,
+            l,
+        );
+    } else {
+        let of = |v: u64| v.min(u32::MAX as u64 - 1) as u32;
+        attract_counting(abs, &preds, counted, u32::MAX, of, atomic_u32, v, l);
+    }
     (value, lowers.into_bits())
+}
+
+/// [`attract`] from the states of value 0 in `value`, with a counter of type `T` per pair (seen
+/// as the atomics `A` by `view`): `of(cells of its post)` for a pair that `counted` says is
+/// counted, `none` (the type's largest value: not counted) for any other.
+#[allow(clippy::too_many_arguments)]
+fn attract_counting<T: Copy + Send + Sync, A: Counter>(
+    abs: &Abstraction,
+    preds: &impl Preds,
+    counted: impl Fn(usize) -> bool + Sync + Send,
+    none: T,
+    of: impl Fn(u64) -> T + Sync + Send,
+    view: fn(&mut [T]) -> &[A],
+    value: &mut [u32],
+    lowers: &AtomicBits,
+) {
+    let n_u = abs.n_u;
+    let mut count = par_map(abs.pairs(), |p| {
+        if counted(p) {
+            of(abs.post_volume(p))
+        } else {
+            none
+        }
+    });
+    attract(preds, view(&mut count), value, &[], |p| p / n_u, lowers);
 }
 
 /// The predecessors of the states of a game: for a state, the counters its winning decrements
@@ -527,6 +589,20 @@ impl Preds for CellPreds<'_> {
 pub(crate) trait Counter: Sync {
     /// Decrements a counted counter; whether it reached zero (exactly one caller sees `true`).
     fn completes(&self) -> bool;
+}
+
+impl Counter for AtomicU8 {
+    fn completes(&self) -> bool {
+        let c = self.load(Relaxed);
+        c != u8::MAX && c != 0 && self.fetch_sub(1, Relaxed) == 1
+    }
+}
+
+impl Counter for AtomicU16 {
+    fn completes(&self) -> bool {
+        let c = self.load(Relaxed);
+        c != u16::MAX && c != 0 && self.fetch_sub(1, Relaxed) == 1
+    }
 }
 
 impl Counter for AtomicU32 {
@@ -950,6 +1026,31 @@ pub(crate) mod tests {
                 assert_eq!(pc.count(&lo, &hi), bf);
             }
         }
+    }
+
+    /// Two- and four-byte counters (taken when a post has more cells than fewer bytes count)
+    /// give the values and lowering inputs one-byte counters give, on random abstractions.
+    #[test]
+    fn counters_of_every_width_give_the_same_game() {
+        let mut layered = 0;
+        for seed in 0..20u64 {
+            let a = random_abs(seed, 7, 6, 1 + (seed % 3) as usize);
+            let t = random_set(seed + 100, a.n_x, 15);
+            let av = random_set(seed + 200, a.n_x, 10);
+            let one = reach_values_with(&a, &t, &av, 1);
+            layered += one.0.iter().any(|&v| v > 0 && v != INF) as usize;
+            for bytes in [2, 4] {
+                assert_eq!(
+                    reach_values_with(&a, &t, &av, bytes),
+                    one,
+                    "seed {seed}, {bytes} bytes"
+                );
+            }
+        }
+        assert!(
+            layered > 10,
+            "most games have layers beyond the target: {layered}"
+        );
     }
 
     #[test]

@@ -28,24 +28,54 @@ pub fn build_abstraction(
     status: &[PairStatus],
     bounds: &Bounds,
 ) -> Abstraction {
-    let n = grid.dim();
     let mut abs = Abstraction::new(grid, n_u);
-    abs.fill(|p, lo, hi| {
-        if status[p] != PairStatus::Valid {
-            status[p]
-        } else if post_cells(
-            grid,
-            &bounds.center[p * n..(p + 1) * n],
-            &bounds.radius[p * n..(p + 1) * n],
-            lo,
-            hi,
-        ) {
-            PairStatus::Valid
-        } else {
-            PairStatus::OutOfDomain
-        }
-    });
+    abs.fill(|p, lo, hi| pair_post(grid, status[p], bounds, p, lo, hi));
     abs
+}
+
+/// [`build_abstraction`] with the growth bounds coming a part at a time (read back from a
+/// file): `load(range)` gives the centres and radii of the pairs of `range` (from its first
+/// pair on), for consecutive ranges of about `chunk` pairs. The same abstraction.
+pub fn build_abstraction_chunked<E>(
+    grid: &Grid,
+    n_u: usize,
+    status: &[PairStatus],
+    chunk: usize,
+    mut load: impl FnMut(std::ops::Range<usize>) -> Result<Bounds, E>,
+) -> Result<Abstraction, E> {
+    let mut abs = Abstraction::new(grid, n_u);
+    abs.fill_chunked(
+        chunk,
+        |r| load(r.clone()).map(|b| (r.start, b)),
+        |(first, b), p, lo, hi| pair_post(grid, status[p], b, p - first, lo, hi),
+    )?;
+    Ok(abs)
+}
+
+/// A pair's status after the domain check and, when valid, its post's cells: `status` as
+/// bounded, the bounds' entry `i`.
+fn pair_post(
+    grid: &Grid,
+    status: PairStatus,
+    bounds: &Bounds,
+    i: usize,
+    lo: &mut [u32],
+    hi: &mut [u32],
+) -> PairStatus {
+    let n = grid.dim();
+    if status != PairStatus::Valid {
+        status
+    } else if post_cells(
+        grid,
+        &bounds.center[i * n..(i + 1) * n],
+        &bounds.radius[i * n..(i + 1) * n],
+        lo,
+        hi,
+    ) {
+        PairStatus::Valid
+    } else {
+        PairStatus::OutOfDomain
+    }
 }
 
 pub use crate::spec::ltl::cell_labels;

@@ -1239,6 +1239,10 @@ fn abstraction_bin_is_streamed_in_its_documented_encoding() {
         "the streamed file differs from the documented encoding"
     );
     assert!(!out.join("abstraction.partial").exists());
+    assert!(
+        !out.join("abstraction.bounds.partial").exists(),
+        "the streamed bounds became abstraction.bin"
+    );
 }
 
 /// `winning_cells_outside_target` for every game kind, against a count from the exported winning

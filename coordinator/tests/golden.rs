@@ -76,6 +76,15 @@ fn fingerprint(dir: &Path) -> Value {
         "abstraction.bin".into(),
         sha256(&dir.join("abstraction.bin")).into(),
     );
+    // the same values in the format before version 2 (the bounds after the abstraction): what
+    // the recordings before it hashed as `abstraction.bin`, so the two compare across the change
+    use ddabs_coordinator::pipeline::output;
+    let file = output::read_abstraction(&dir.join("abstraction.bin")).expect("abstraction.bin");
+    let v1 = output::abstraction_bin_v1(&file).expect("the version 1 encoding");
+    m.insert(
+        "abstraction.bin version 1".into(),
+        format!("{:x}", Sha256::digest(&v1)).into(),
+    );
     m.insert("summary".into(), stable(&common::summary(dir)));
     Value::Object(m)
 }

@@ -7,15 +7,15 @@
 //! a new parameter revision; the returned plan is that revision (a given L or M the data refute
 //! stops the run instead).
 
-use crate::executor::Executor;
+use crate::executor::{Executor, PairList};
 use crate::plan::{CoverPlan, LipschitzSource, MRaise, Plan};
+use crate::store::BoundStore;
 use anyhow::{bail, Context, Result};
 use ddabs_common::config::{GrowthBoundKind, Resolved};
 use ddabs_common::cover::{padding, CoverGrid};
 use ddabs_common::grid::Grid;
 use ddabs_common::growth::{PairStatus, RadiusMode};
 use ddabs_common::lp::LpMethod;
-use ddabs_common::synthesis::Bounds;
 use ddabs_common::task::{PairResult, SamplingParams};
 use ddabs_sim::Model;
 use std::collections::BTreeMap;
@@ -29,8 +29,9 @@ pub struct Bounded {
     pub params: SamplingParams,
     /// Per pair: status as bounded (before the domain check).
     pub status: Vec<PairStatus>,
-    /// Per pair: the post's centre and radius.
-    pub bounds: Bounds,
+    /// Per pair: the post's centre and radius (in memory, or in the file that becomes
+    /// `abstraction.bin`).
+    pub bounds: BoundStore,
     /// Pairs per LP method.
     pub methods: BTreeMap<String, usize>,
     /// The pairwise bound's (status, θ₁, θ₂) per pair, which finer refinement levels reuse (empty
@@ -51,7 +52,7 @@ struct Pairs {
     n: usize,
     n_u: usize,
     status: Vec<PairStatus>,
-    bounds: Bounds,
+    bounds: BoundStore,
     method: Vec<LpMethod>,
     theta: Vec<(PairStatus, Vec<f64>, Vec<f64>)>,
     max_slope: Vec<f64>,
@@ -62,15 +63,12 @@ struct Pairs {
 }
 
 impl Pairs {
-    fn new(n: usize, n_x: usize, n_u: usize, pairwise: bool) -> Pairs {
+    fn new(n: usize, n_x: usize, n_u: usize, pairwise: bool, bounds: BoundStore) -> Pairs {
         Pairs {
             n,
             n_u,
             status: vec![PairStatus::Valid; n_x * n_u],
-            bounds: Bounds {
-                center: vec![0.0; n_x * n_u * n],
-                radius: vec![0.0; n_x * n_u * n],
-            },
+            bounds,
             method: vec![LpMethod::ClosedForm; n_x * n_u],
             // the pairwise bound's theta per pair, reused by finer refinement levels
             theta: if pairwise {
@@ -85,25 +83,26 @@ impl Pairs {
     }
 
     /// Stores a pair's result (`center`: also its centre; a re-solve keeps the centre).
-    fn store(&mut self, res: &PairResult, center: bool) {
-        let (n, p) = (self.n, res.cell as usize * self.n_u + res.input as usize);
+    fn store(&mut self, res: &PairResult, center: bool) -> Result<()> {
+        let p = res.cell as usize * self.n_u + res.input as usize;
         let b = &res.bound;
         self.method[p] = b.method;
         self.status[p] = b.status;
-        if center {
-            self.bounds.center[p * n..(p + 1) * n].copy_from_slice(&b.center);
-        }
-        self.bounds.radius[p * n..(p + 1) * n].copy_from_slice(&b.radius);
+        self.bounds
+            .put(p, center.then_some(&b.center[..]), &b.radius)?;
         if !self.theta.is_empty() {
             self.theta[p] = (b.status, b.theta1.clone(), b.theta2.clone());
         }
+        Ok(())
     }
 }
 
 /// Bounds every pair of the starting grid. `skip`: the plan's verdict says no controller can come
 /// out and the run was not forced, so nothing is sampled (every pair gets the status the verdict
 /// proves). `model`: the built-in model, which the sample-free baselines need. `threads`: their
-/// pool.
+/// pool. `file`: where the bounds are streamed as they arrive (the output folder's
+/// [`BOUNDS_FILE`], which becomes its `abstraction.bin`); `None` holds them in memory.
+#[allow(clippy::too_many_arguments)]
 pub fn bound(
     r: &Resolved,
     plan: Plan,
@@ -111,6 +110,7 @@ pub fn bound(
     model: Option<&Model>,
     skip: bool,
     threads: Option<usize>,
+    file: Option<&std::path::Path>,
     exec: &mut dyn Executor,
 ) -> Result<Bounded> {
     let grid = &r.state_grid;
@@ -121,11 +121,14 @@ pub fn bound(
         samples = params.samples,
         "sampling and bounding every pair"
     );
-    // memory stays bounded by the abstraction
-    let mut pairs = Pairs::new(n, n_x, n_u, params.pairwise);
+    let store = match file {
+        Some(path) => BoundStore::file(path, n, n_x * n_u)?,
+        None => BoundStore::memory(n, n_x * n_u),
+    };
+    let mut pairs = Pairs::new(n, n_x, n_u, params.pairwise, store);
     let mut simulations = plan.lipschitz_simulations;
     if skip {
-        verdict_statuses(&plan, &mut pairs);
+        verdict_statuses(&plan, &mut pairs)?;
     } else if plan.growth_bound.sample_free() {
         let m = model.context("this growth bound needs a built-in model")?;
         simulations += baseline_bounds(r, &plan, &params, m, threads, &mut pairs)?;
@@ -136,7 +139,8 @@ pub fn bound(
     simulations += sims;
     let (plan, params, raised, sims) = raise_estimated_l(r, plan, params, exec, &mut pairs)?;
     simulations += sims;
-    let plan = state_radius_scale(r.config.growth.radius_scale, plan, &mut pairs.bounds);
+    let plan = state_radius_scale(r.config.growth.radius_scale, plan, &mut pairs.bounds)?;
+    pairs.bounds.flush()?;
     let mut counts = [0usize; 3];
     for m in &pairs.method {
         counts[*m as usize] += 1;
@@ -172,7 +176,7 @@ pub fn bound_each(
     exec: &mut dyn Executor,
     params: &SamplingParams,
     revision: u32,
-    pairs: &[(u32, u32)],
+    pairs: PairList<'_>,
     on: &mut dyn FnMut(&PairResult) -> Result<()>,
 ) -> Result<u64> {
     let n = params.n();
@@ -226,12 +230,13 @@ pub fn cover_params(params: &SamplingParams, fine: &Grid) -> Result<SamplingPara
 
 /// The plan's verdict says no controller can come out: every post provably leaves the domain
 /// (out of domain), or none can lie inside the target (not sampled); no sample is needed.
-fn verdict_statuses(plan: &Plan, pairs: &mut Pairs) {
+fn verdict_statuses(plan: &Plan, pairs: &mut Pairs) -> Result<()> {
     tracing::warn!(
         "{}; nothing is sampled (--force samples anyway)",
         plan.verdict.reason
     );
     let (n, n_u) = (pairs.n, pairs.n_u);
+    let nan = vec![f64::NAN; n];
     for p in 0..pairs.status.len() {
         let u = p % n_u;
         let lam = plan.diagnostics[u].min_post_radius;
@@ -240,9 +245,9 @@ fn verdict_statuses(plan: &Plan, pairs: &mut Pairs) {
         } else {
             PairStatus::NotSampled
         };
-        pairs.bounds.center[p * n..(p + 1) * n].fill(f64::NAN);
-        pairs.bounds.radius[p * n..(p + 1) * n].fill(lam);
+        pairs.bounds.put(p, Some(&nan), &vec![lam; n])?;
     }
+    Ok(())
 }
 
 /// The sample-free baselines: model, exact and Lipschitz posts need the model (or one nominal
@@ -270,29 +275,56 @@ fn baseline_bounds(
         l: plan.lipschitz[u],
     };
     // every pair's post straight into its place: no per-pair allocation (SCOTS's example has
-    // 1.28 M pairs, where allocations cost more than the model)
-    pool.install(|| {
-        pairs
-            .status
-            .par_iter_mut()
-            .zip(pairs.bounds.center.par_chunks_mut(n))
-            .zip(pairs.bounds.radius.par_chunks_mut(n))
-            .enumerate()
-            .with_min_len(1024)
-            .for_each_init(
-                || vec![0.0; n],
-                |x, (p, ((status, c), rad))| {
-                    let (cell, u) = (p / n_u, p % n_u);
-                    grid.center(cell, x);
-                    post(u).post_into(x, &params.inputs[u], c, rad);
-                    *status = if c.iter().chain(rad.iter()).all(|v| v.is_finite()) {
-                        PairStatus::Valid
-                    } else {
-                        PairStatus::NonFinite
-                    };
-                },
-            )
-    });
+    // 1.28 M pairs, where allocations cost more than the model); a part at a time when the
+    // bounds go to a file
+    let np = pairs.status.len();
+    let in_file = pairs.bounds.in_memory().is_none();
+    let part = if in_file {
+        crate::store::PART_PAIRS
+    } else {
+        np.max(1)
+    };
+    let mut local = ddabs_common::synthesis::Bounds {
+        center: Vec::new(),
+        radius: Vec::new(),
+    };
+    for start in (0..np).step_by(part) {
+        let range = start..(start + part).min(np);
+        let (into, a) = match pairs.bounds.in_memory_mut() {
+            Some(b) => (b, range.start * n),
+            None => {
+                local.center.resize(range.len() * n, 0.0);
+                local.radius.resize(range.len() * n, 0.0);
+                (&mut local, 0)
+            }
+        };
+        let e = a + range.len() * n;
+        pool.install(|| {
+            pairs.status[range.clone()]
+                .par_iter_mut()
+                .zip(into.center[a..e].par_chunks_mut(n))
+                .zip(into.radius[a..e].par_chunks_mut(n))
+                .enumerate()
+                .with_min_len(1024)
+                .for_each_init(
+                    || vec![0.0; n],
+                    |x, (i, ((status, c), rad))| {
+                        let p = range.start + i;
+                        let (cell, u) = (p / n_u, p % n_u);
+                        grid.center(cell, x);
+                        post(u).post_into(x, &params.inputs[u], c, rad);
+                        *status = if c.iter().chain(rad.iter()).all(|v| v.is_finite()) {
+                            PairStatus::Valid
+                        } else {
+                            PairStatus::NonFinite
+                        };
+                    },
+                )
+        });
+        if in_file {
+            pairs.bounds.put_part(range.start, &local)?;
+        }
+    }
     Ok(if kind == GrowthBoundKind::Exact {
         0
     } else {
@@ -314,11 +346,12 @@ fn sampled_bounds(
     let (n, n_x, n_u) = (pairs.n, grid.len(), pairs.n_u);
     let given = plan.lipschitz_source == LipschitzSource::Given;
     let cover_mode = params.cover.is_some();
-    let all: Vec<(u32, u32)> = (0..n_x as u32)
-        .flat_map(|c| (0..n_u as u32).map(move |u| (c, u)))
-        .collect();
+    let all = PairList::All {
+        cells: n_x as u32,
+        inputs: n_u as u32,
+    };
     let revision = ddabs_common::protocol::revision::SAMPLING;
-    bound_each(exec, params, revision, &all, &mut |res: &PairResult| {
+    bound_each(exec, params, revision, all, &mut |res: &PairResult| {
         let b = &res.bound;
         let u = res.input as usize;
         if b.status == PairStatus::NonFinite && pairs.nonfinite_detail.is_none() {
@@ -358,8 +391,7 @@ fn sampled_bounds(
                 plan.lipschitz[u],
             );
         }
-        pairs.store(res, true);
-        Ok(())
+        pairs.store(res, true)
     })
     .and_then(|sims| {
         no_data_no_bound(&pairs.status, n_x, n_u, params)?;
@@ -475,13 +507,18 @@ fn raise_estimated_m(
                 again: round > 0,
             });
             let mut redo: Vec<(u32, u32)> = cells.iter().map(|&c| (c, u as u32)).collect();
-            for c in 0..n_x {
-                let p = c * n_u + u;
-                if pairs.method[p] == LpMethod::ClosedForm {
+            let method = &pairs.method;
+            pairs.bounds.update(|p, _, rad| {
+                let closed = p % n_u == u && method[p] == LpMethod::ClosedForm;
+                if closed {
                     for k in 0..n {
-                        pairs.bounds.radius[p * n + k] += pad[k] - old_pad[k];
+                        rad[k] += pad[k] - old_pad[k];
                     }
-                } else {
+                }
+                closed
+            })?;
+            for c in 0..n_x {
+                if pairs.method[c * n_u + u] != LpMethod::ClosedForm {
                     redo.push((c as u32, u as u32));
                 }
             }
@@ -489,7 +526,8 @@ fn raise_estimated_m(
             redo.dedup();
             let revision = ddabs_common::protocol::revision::after_raise(slot as u32);
             let (mut next_cells, mut next_worst) = (Vec::new(), vec![0.0f64; n * d]);
-            simulations += bound_each(exec, &params, revision, &redo, &mut |res: &PairResult| {
+            let redo = PairList::Listed(&redo);
+            simulations += bound_each(exec, &params, revision, redo, &mut |res: &PairResult| {
                 if let Some(m) = &res.bound.m_refuted {
                     let e = m.k as usize * d + m.j as usize;
                     if e >= n * d {
@@ -498,8 +536,7 @@ fn raise_estimated_m(
                     next_worst[e] = next_worst[e].max(m.slope);
                     next_cells.push(res.cell);
                 }
-                pairs.store(res, false);
-                Ok(())
+                pairs.store(res, false)
             })?;
             next_cells.sort_unstable();
             (cells, worst) = (next_cells, next_worst);
@@ -526,7 +563,7 @@ fn raise_estimated_l(
 ) -> Result<(Plan, SamplingParams, Vec<bool>, u64)> {
     let (mut plan, mut params) = (plan, params);
     let grid = &r.state_grid;
-    let (n, n_x, n_u) = (pairs.n, grid.len(), pairs.n_u);
+    let (n_x, n_u) = (grid.len(), pairs.n_u);
     let given = plan.lipschitz_source == LipschitzSource::Given;
     let cover_mode = params.cover.is_some();
     // only the scenario and pairwise bounds carry a bias that depends on L
@@ -558,13 +595,20 @@ fn raise_estimated_l(
                 1.0
             };
         let mut redo = Vec::new();
+        // lambda = max_i e_i + gamma: only gamma moves
+        let method = &pairs.method;
+        pairs.bounds.update(|p, _, rad| {
+            let closed = p % n_u == u && method[p] == LpMethod::ClosedForm;
+            if closed {
+                for v in rad.iter_mut() {
+                    *v += shift;
+                }
+            }
+            closed
+        })?;
         for c in 0..n_x {
             let p = c * n_u + u;
             if pairs.method[p] == LpMethod::ClosedForm {
-                // lambda = max_i e_i + gamma: only gamma moves
-                for v in &mut pairs.bounds.radius[p * n..(p + 1) * n] {
-                    *v += shift;
-                }
                 if params.pairwise {
                     for v in &mut pairs.theta[p].2 {
                         *v += bias.gamma - old_gamma;
@@ -576,9 +620,9 @@ fn raise_estimated_l(
         }
         if !redo.is_empty() {
             let revision = ddabs_common::protocol::revision::after_raise(u as u32);
-            simulations += bound_each(exec, &params, revision, &redo, &mut |res: &PairResult| {
-                pairs.store(res, false);
-                Ok(())
+            let redo = PairList::Listed(&redo);
+            simulations += bound_each(exec, &params, revision, redo, &mut |res: &PairResult| {
+                pairs.store(res, false)
             })?;
         }
     }
@@ -587,15 +631,22 @@ fn raise_estimated_l(
 
 /// `growth.radius_scale` (a test hook for `ddabs falsify`): every post radius scaled, and the
 /// plan's revision that says so ([`Plan::radius_scaled`]).
-fn state_radius_scale(scale: f64, plan: Plan, bounds: &mut Bounds) -> Plan {
+fn state_radius_scale(scale: f64, plan: Plan, bounds: &mut BoundStore) -> Result<Plan> {
     if scale == 1.0 {
-        return plan;
+        return Ok(plan);
     }
-    for v in &mut bounds.radius {
-        *v *= scale;
-    }
-    plan.radius_scaled(scale)
+    bounds.update(|_, _, rad| {
+        for v in rad.iter_mut() {
+            *v *= scale;
+        }
+        true
+    })?;
+    Ok(plan.radius_scaled(scale))
 }
+
+/// The file of the output folder the growth bounds are streamed to while a run goes on; it
+/// becomes `abstraction.bin` when the outputs are written (and is deleted if the run fails).
+pub const BOUNDS_FILE: &str = "abstraction.bounds.partial";
 
 /// A sample-free baseline's posts for cells of radius `r`:
 /// - `model`: SCOTS v0.2's: the radius starts at `r + eta·1e-10`, goes through the model's growth

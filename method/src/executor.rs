@@ -30,6 +30,61 @@ pub struct Estimation {
     pub params: Option<SamplingParams>,
 }
 
+/// The pairs a bounds pass asks for: every pair of a grid, cell by cell (made when needed, so
+/// that a run of 10⁸ pairs holds no list of them), or a list.
+#[derive(Clone, Copy, Debug)]
+pub enum PairList<'a> {
+    /// Every `(cell, input)` of `cells` cells and `inputs` inputs, in the order of
+    /// `cell · inputs + input`.
+    All {
+        /// Cells.
+        cells: u32,
+        /// Inputs.
+        inputs: u32,
+    },
+    /// These pairs, in this order.
+    Listed(&'a [(u32, u32)]),
+}
+
+impl PairList<'_> {
+    /// How many pairs.
+    pub fn len(&self) -> usize {
+        match self {
+            PairList::All { cells, inputs } => *cells as usize * *inputs as usize,
+            PairList::Listed(l) => l.len(),
+        }
+    }
+
+    /// Whether there is none.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Pair `i`.
+    pub fn get(&self, i: usize) -> (u32, u32) {
+        match self {
+            PairList::All { inputs, .. } => {
+                let u = *inputs as usize;
+                ((i / u) as u32, (i % u) as u32)
+            }
+            PairList::Listed(l) => l[i],
+        }
+    }
+
+    /// The pairs `range` of the list.
+    pub fn slice(&self, range: Range<usize>) -> Vec<(u32, u32)> {
+        match self {
+            PairList::Listed(l) => l[range].to_vec(),
+            _ => range.map(|i| self.get(i)).collect(),
+        }
+    }
+
+    /// Every pair, in order.
+    pub fn iter(&self) -> impl Iterator<Item = (u32, u32)> + '_ {
+        (0..self.len()).map(|i| self.get(i))
+    }
+}
+
 /// Where the sampling work is done.
 pub trait Executor {
     /// Batch maxima of Algorithm 2 for each job (one per input).
@@ -42,7 +97,7 @@ pub trait Executor {
         &mut self,
         params: &SamplingParams,
         revision: u32,
-        pairs: &[(u32, u32)],
+        pairs: PairList<'_>,
         sink: &mut dyn FnMut(PairResult) -> Result<()>,
     ) -> Result<u64>;
     /// Tasks done per worker (empty in-process).
@@ -238,7 +293,7 @@ impl Executor for InProcess {
         &mut self,
         params: &SamplingParams,
         revision: u32,
-        pairs: &[(u32, u32)],
+        pairs: PairList<'_>,
         sink: &mut dyn FnMut(PairResult) -> Result<()>,
     ) -> Result<u64> {
         let pb = crate::progress::bar(pairs.len() as u64, "sampling", "pairs");
@@ -247,7 +302,8 @@ impl Executor for InProcess {
         let sim = self.sim.as_ref();
         // a recording keeps tasks of 64 pairs; without one, larger blocks cost less
         let task_size = if self.recorder.is_some() { 64 } else { chunk };
-        for (ci, block) in pairs.chunks(chunk).enumerate() {
+        for (ci, start) in (0..pairs.len()).step_by(chunk).enumerate() {
+            let block = pairs.slice(start..(start + chunk).min(pairs.len()));
             for t in block.chunks(task_size) {
                 let keep = self.recorder.is_some();
                 let (succ, results) = self

@@ -1,11 +1,13 @@
 //! A level: a grid's bounds, its abstraction and the game solved on it — the synthesis stage of
 //! a run, and of each refinement level.
 
+use crate::store::{BoundStore, PART_PAIRS};
+use anyhow::Result;
 use ddabs_common::abstraction::Abstraction;
 use ddabs_common::config::Resolved;
 use ddabs_common::grid::Grid;
 use ddabs_common::growth::PairStatus;
-use ddabs_common::synthesis::{build_abstraction, solve_game, Bounds, Solved};
+use ddabs_common::synthesis::{build_abstraction, build_abstraction_chunked, solve_game, Solved};
 use serde::Serialize;
 
 /// One level of a refinement run, as `summary.json` lists it.
@@ -39,10 +41,11 @@ pub struct LevelSummary {
 pub struct Level {
     /// The grid.
     pub grid: Grid,
-    /// Per-pair status as bounded (before the domain check).
+    /// Per-pair status as bounded (before the domain check), which a finer level reuses; empty
+    /// when the configuration has no refinement (a byte a pair less while the game is solved).
     pub status: Vec<PairStatus>,
-    /// Growth bounds.
-    pub bounds: Bounds,
+    /// Growth bounds (in memory, or in the file that becomes `abstraction.bin`).
+    pub bounds: BoundStore,
     /// The abstraction.
     pub abs: Abstraction,
     /// The game solved on it.
@@ -78,19 +81,28 @@ pub fn won(r: &Resolved, level: &Level) -> bool {
 }
 
 /// The synthesis stage: the abstraction of `grid` from its pairs' statuses and bounds, and the
-/// game of the specification solved on it, each a phase on the terminal. Returns the level and
-/// the seconds the abstraction and the game took.
+/// game of the specification solved on it, each a phase on the terminal (bounds in a file are
+/// read back a part at a time). Returns the level and the seconds the abstraction and the game
+/// took.
 pub fn synthesize(
     r: &Resolved,
     grid: &Grid,
     n_u: usize,
     status: Vec<PairStatus>,
-    bounds: Bounds,
-) -> (Level, f64, f64) {
+    bounds: BoundStore,
+) -> Result<(Level, f64, f64)> {
     let t = std::time::Instant::now();
-    let abs = crate::progress::phase("abstraction", || {
-        build_abstraction(grid, n_u, &status, &bounds)
-    });
+    let abs = crate::progress::phase("abstraction", || match bounds.in_memory() {
+        Some(b) => Ok(build_abstraction(grid, n_u, &status, b)),
+        None => {
+            build_abstraction_chunked(grid, n_u, &status, PART_PAIRS, |range| bounds.part(range))
+        }
+    })?;
+    let status = if r.config.refinement.is_some() {
+        status
+    } else {
+        Vec::new()
+    };
     let t_abs = t.elapsed().as_secs_f64();
     let t = std::time::Instant::now();
     let solved = crate::progress::phase("game", || solve_game(r, grid, &abs));
@@ -101,5 +113,5 @@ pub fn synthesize(
         abs,
         solved,
     };
-    (level, t_abs, t.elapsed().as_secs_f64())
+    Ok((level, t_abs, t.elapsed().as_secs_f64()))
 }

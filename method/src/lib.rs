@@ -20,4 +20,5 @@ pub mod plan;
 pub mod progress;
 pub mod refine;
 pub mod report;
+pub mod store;
 pub mod work;

@@ -250,11 +250,16 @@ pub fn controller_json_recurrence(state: &Grid, input: &Grid, game: &GameResult)
 
 /// Magic of `abstraction.bin`.
 pub const ABSTRACTION_MAGIC: &[u8; 8] = b"DDABSABS";
-/// Format version of `abstraction.bin`.
-pub const ABSTRACTION_VERSION: u32 = 1;
+/// Format version of `abstraction.bin` this ddabs writes: the growth bounds first, at offsets
+/// known before any bound is in, so that a run streams them into the file as they arrive.
+pub const ABSTRACTION_VERSION: u32 = 2;
+/// The format version before (the growth bounds after the abstraction), which
+/// [`read_abstraction`] still reads.
+pub const ABSTRACTION_VERSION_1: u32 = 1;
 
 /// Everything `abstraction.bin` holds: the grids, the abstraction, the growth bounds and the
-/// synthesised controller, so that `ddabs export` and other tools need nothing else.
+/// synthesised controller, so that `ddabs export` and other tools need nothing else. Version 1
+/// is this struct in bincode; version 2 the same values with the bounds first.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct AbstractionFile {
     /// State grid.
@@ -279,8 +284,7 @@ fn bin_cfg() -> impl bincode::config::Config {
         .with_fixed_int_encoding()
 }
 
-/// [`AbstractionFile`] borrowed from a run's outputs: it encodes to the same bytes (a slice and a
-/// `Vec` are both a length and the elements), without copying gigabytes first.
+/// [`AbstractionFile`] borrowed from a run's outputs, without copying gigabytes first.
 #[derive(Serialize)]
 pub struct AbstractionRef<'a> {
     /// State grid.
@@ -299,27 +303,95 @@ pub struct AbstractionRef<'a> {
     pub target: &'a [bool],
 }
 
-/// `abstraction.bin`: magic, u32 version, then [`AbstractionFile`] in bincode 2 with little-endian
-/// fixed-width integers.
+/// What follows the growth bounds in `abstraction.bin` version 2, borrowed.
+#[derive(Serialize)]
+pub struct TailRef<'a> {
+    /// State grid.
+    pub state_grid: &'a Grid,
+    /// Input grid.
+    pub input_grid: &'a Grid,
+    /// Status and post box per pair.
+    pub abstraction: &'a Abstraction,
+    /// The game's result.
+    pub game: &'a GameResult,
+    /// Cells counted as target of a reach game.
+    pub target: &'a [bool],
+}
+
+/// What follows the growth bounds in `abstraction.bin` version 2.
+#[derive(Deserialize)]
+struct Tail {
+    state_grid: Grid,
+    input_grid: Grid,
+    abstraction: Abstraction,
+    game: GameResult,
+    target: Vec<bool>,
+}
+
+/// `abstraction.bin` version 2: magic, u32 version, u32 state dimension `n`, u64 pairs `P`, then
+/// the `P n` centres and the `P n` radii (f64, little-endian, pair by pair), then [`TailRef`] in
+/// bincode 2 with little-endian fixed-width integers.
 pub fn abstraction_bin(file: &AbstractionFile) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    write_v2(&mut out, &file_ref(file))?;
+    Ok(out)
+}
+
+/// `abstraction.bin` version 1: magic, u32 version 1, then [`AbstractionFile`] in bincode 2 with
+/// little-endian fixed-width integers (the format before the bounds came first; the golden test
+/// compares a run's outputs to earlier versions' through it).
+pub fn abstraction_bin_v1(file: &AbstractionFile) -> Result<Vec<u8>> {
     let mut out = ABSTRACTION_MAGIC.to_vec();
-    out.extend_from_slice(&ABSTRACTION_VERSION.to_le_bytes());
+    out.extend_from_slice(&ABSTRACTION_VERSION_1.to_le_bytes());
     out.extend(bincode::serde::encode_to_vec(file, bin_cfg()).context("encoding the abstraction")?);
     Ok(out)
+}
+
+fn file_ref(file: &AbstractionFile) -> AbstractionRef<'_> {
+    AbstractionRef {
+        state_grid: &file.state_grid,
+        input_grid: &file.input_grid,
+        abstraction: &file.abstraction,
+        center: &file.center,
+        radius: &file.radius,
+        game: &file.game,
+        target: &file.target,
+    }
+}
+
+/// The tail of `file`.
+pub fn tail_of<'a>(file: &AbstractionRef<'a>) -> TailRef<'a> {
+    TailRef {
+        state_grid: file.state_grid,
+        input_grid: file.input_grid,
+        abstraction: file.abstraction,
+        game: file.game,
+        target: file.target,
+    }
+}
+
+/// Version 2's bytes of `file` into `w`.
+fn write_v2(w: &mut impl std::io::Write, file: &AbstractionRef) -> Result<()> {
+    let a = file.abstraction;
+    w.write_all(ABSTRACTION_MAGIC)?;
+    w.write_all(&ABSTRACTION_VERSION.to_le_bytes())?;
+    w.write_all(&(a.dim as u32).to_le_bytes())?;
+    w.write_all(&(a.pairs() as u64).to_le_bytes())?;
+    for values in [file.center, file.radius] {
+        in_batches(w, values.len(), 1 << 14, 64, |i, out| {
+            out.extend_from_slice(&values[i].to_le_bytes())
+        })?;
+    }
+    encode_tail(w, &tail_of(file), 1 << 14, 64)
 }
 
 /// Writes `abstraction.bin` (the bytes of [`abstraction_bin`]) to `path`, streamed through a
 /// temporary file and a rename.
 pub fn write_abstraction(path: &Path, file: &AbstractionRef) -> Result<()> {
-    use std::io::Write as _;
     let tmp = path.with_extension("partial");
     let f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
     let mut w = std::io::BufWriter::with_capacity(1 << 22, f);
-    w.write_all(ABSTRACTION_MAGIC)
-        .and_then(|_| w.write_all(&ABSTRACTION_VERSION.to_le_bytes()))
-        .map_err(anyhow::Error::from)
-        .and_then(|_| encode_abstraction(&mut w, file, 1 << 14, 64))
-        .with_context(|| format!("writing {}", tmp.display()))?;
+    write_v2(&mut w, file).with_context(|| format!("writing {}", tmp.display()))?;
     w.into_inner()
         .map_err(|e| e.into_error())
         .with_context(|| format!("writing {}", tmp.display()))?;
@@ -328,20 +400,21 @@ pub fn write_abstraction(path: &Path, file: &AbstractionRef) -> Result<()> {
     Ok(())
 }
 
-/// `file` in bincode, as `bincode::serde` encodes [`AbstractionRef`], with the arrays that have
-/// an entry per pair (statuses, post corners, centres and radii) encoded on the pool in batches:
-/// bincode puts a struct's fields one after the other with nothing between them, and a sequence
-/// as its length (`u64`) then its elements, so each part can be encoded on its own. The serde
-/// encoding is the test's oracle.
-fn encode_abstraction(
-    w: &mut impl std::io::Write,
-    file: &AbstractionRef,
+/// The tail in bincode, as `bincode::serde` encodes [`TailRef`], with the arrays that have an
+/// entry per pair (statuses, post corners) encoded on the pool in batches: bincode puts a
+/// struct's fields one after the other with nothing between them, and a sequence as its length
+/// (`u64`) then its elements, so each part can be encoded on its own. The serde encoding is the
+/// test's oracle.
+pub fn encode_tail(
+    w: &mut (impl std::io::Write + ?Sized),
+    file: &TailRef,
     chunk: usize,
     batch: usize,
 ) -> Result<()> {
     use ddabs_common::growth::PairStatus;
-    fn put<T: Serialize + ?Sized>(w: &mut impl std::io::Write, v: &T) -> Result<()> {
-        bincode::serde::encode_into_std_write(v, w, bin_cfg())?;
+    fn put<T: Serialize + ?Sized>(w: &mut (impl std::io::Write + ?Sized), v: &T) -> Result<()> {
+        let bytes = bincode::serde::encode_to_vec(v, bin_cfg())?;
+        w.write_all(&bytes)?;
         Ok(())
     }
     let a = file.abstraction;
@@ -379,12 +452,6 @@ fn encode_abstraction(
             }
         })?;
     }
-    for values in [file.center, file.radius] {
-        put(w, &values.len())?;
-        in_batches(w, values.len(), chunk, batch, |i, out| {
-            out.extend_from_slice(&values[i].to_le_bytes())
-        })?;
-    }
     put(w, file.game)?;
     put(w, file.target)
 }
@@ -392,7 +459,7 @@ fn encode_abstraction(
 /// Writes `f(i, out)` for every `i` in `0..n`, in order, computed on the pool in chunks of
 /// `chunk` items, `batch` chunks at a time (so that memory stays one batch whatever `n` is).
 fn in_batches(
-    w: &mut impl std::io::Write,
+    w: &mut (impl std::io::Write + ?Sized),
     n: usize,
     chunk: usize,
     batch: usize,
@@ -420,31 +487,147 @@ fn in_batches(
     Ok(())
 }
 
-/// Reads `abstraction.bin`.
+/// Reads `abstraction.bin`, of format version 2 or 1, checking every size before it allocates.
 pub fn read_abstraction(path: &Path) -> Result<AbstractionFile> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    if bytes.len() < 12 || &bytes[..8] != ABSTRACTION_MAGIC {
-        anyhow::bail!("{} is not a ddabs abstraction file", path.display());
+    use std::io::Read as _;
+    let what = || path.display().to_string();
+    let mut f = std::fs::File::open(path).with_context(|| format!("reading {}", what()))?;
+    let len = f
+        .metadata()
+        .with_context(|| format!("reading {}", what()))?
+        .len();
+    let mut head = [0u8; 12];
+    if len < 12 || f.read_exact(&mut head).is_err() || &head[..8] != ABSTRACTION_MAGIC {
+        anyhow::bail!("{} is not a ddabs abstraction file", what());
     }
-    let v = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
-    if v != ABSTRACTION_VERSION {
-        anyhow::bail!(
-            "{}: format version {v}, this ddabs reads version {ABSTRACTION_VERSION}",
-            path.display()
-        );
-    }
-    let (f, _): (AbstractionFile, usize) =
-        bincode::serde::decode_from_slice(&bytes[12..], bin_cfg())
-            .with_context(|| format!("decoding {}", path.display()))?;
-    let pairs = f.abstraction.n_x * f.abstraction.n_u;
-    let n = f.abstraction.dim;
-    if f.center.len() != pairs * n
-        || f.radius.len() != pairs * n
-        || f.game.winning.len() != f.abstraction.n_x
+    let v = u32::from_le_bytes([head[8], head[9], head[10], head[11]]);
+    let file = match v {
+        ABSTRACTION_VERSION_1 => {
+            let mut bytes = Vec::new();
+            f.read_to_end(&mut bytes)
+                .with_context(|| format!("reading {}", what()))?;
+            let (file, _): (AbstractionFile, usize) =
+                bincode::serde::decode_from_slice(&bytes, bin_cfg())
+                    .with_context(|| format!("decoding {}", what()))?;
+            file
+        }
+        ABSTRACTION_VERSION => {
+            let mut more = [0u8; 12];
+            f.read_exact(&mut more)
+                .with_context(|| format!("{}: the header is cut short", what()))?;
+            let n = u32::from_le_bytes(more[..4].try_into().expect("four bytes")) as u64;
+            let pairs = u64::from_le_bytes(more[4..].try_into().expect("eight bytes"));
+            let values = pairs.checked_mul(n).filter(|v| {
+                v.checked_mul(16)
+                    .is_some_and(|b| b <= len.saturating_sub(24))
+            });
+            let Some(values) = values else {
+                anyhow::bail!(
+                    "{}: {pairs} pairs of dimension {n} do not fit its {len} bytes",
+                    what()
+                );
+            };
+            let mut read_f64 = |count: u64| -> Result<Vec<f64>> {
+                let mut out = Vec::with_capacity(count as usize);
+                let mut buf = vec![0u8; 1 << 20];
+                let mut left = count as usize * 8;
+                while left > 0 {
+                    let k = left.min(buf.len());
+                    f.read_exact(&mut buf[..k])
+                        .with_context(|| format!("reading {}", what()))?;
+                    out.extend(
+                        buf[..k]
+                            .chunks_exact(8)
+                            .map(|b| f64::from_le_bytes(b.try_into().expect("eight bytes"))),
+                    );
+                    left -= k;
+                }
+                Ok(out)
+            };
+            let center = read_f64(values)?;
+            let radius = read_f64(values)?;
+            let mut bytes = Vec::new();
+            f.read_to_end(&mut bytes)
+                .with_context(|| format!("reading {}", what()))?;
+            let (t, _): (Tail, usize) = bincode::serde::decode_from_slice(&bytes, bin_cfg())
+                .with_context(|| format!("decoding {}", what()))?;
+            if t.abstraction.pairs() as u64 != pairs || t.abstraction.dim as u64 != n {
+                anyhow::bail!(
+                    "{}: the header says {pairs} pairs of dimension {n}, the abstraction {} of {}",
+                    what(),
+                    t.abstraction.pairs(),
+                    t.abstraction.dim
+                );
+            }
+            AbstractionFile {
+                state_grid: t.state_grid,
+                input_grid: t.input_grid,
+                abstraction: t.abstraction,
+                center,
+                radius,
+                game: t.game,
+                target: t.target,
+            }
+        }
+        _ => anyhow::bail!(
+            "{}: format version {v}, this ddabs reads versions {ABSTRACTION_VERSION_1} and {ABSTRACTION_VERSION}",
+            what()
+        ),
+    };
+    let pairs = file.abstraction.n_x * file.abstraction.n_u;
+    let n = file.abstraction.dim;
+    if file.center.len() != pairs * n
+        || file.radius.len() != pairs * n
+        || file.game.winning.len() != file.abstraction.n_x
     {
-        anyhow::bail!("{}: inconsistent sizes", path.display());
+        anyhow::bail!("{}: inconsistent sizes", what());
     }
-    Ok(f)
+    Ok(file)
+}
+
+/// The state and input grids of the `abstraction.bin` open in `f` (read from `path`), of format
+/// version 2 or 1, without reading the rest (version 2's growth bounds are skipped).
+pub fn read_grids(f: std::fs::File, path: &Path) -> Result<(Grid, Grid)> {
+    use std::io::{Read as _, Seek as _};
+    let what = || path.display().to_string();
+    let len = f
+        .metadata()
+        .with_context(|| format!("reading {}", what()))?
+        .len();
+    let mut r = std::io::BufReader::new(f);
+    let mut head = [0u8; 12];
+    if r.read_exact(&mut head).is_err() || &head[..8] != ABSTRACTION_MAGIC {
+        anyhow::bail!("{} is not a ddabs abstraction file", what());
+    }
+    match u32::from_le_bytes([head[8], head[9], head[10], head[11]]) {
+        ABSTRACTION_VERSION_1 => {}
+        ABSTRACTION_VERSION => {
+            let mut more = [0u8; 12];
+            r.read_exact(&mut more)
+                .with_context(|| format!("{}: the header is cut short", what()))?;
+            let n = u32::from_le_bytes(more[..4].try_into().expect("four bytes")) as u64;
+            let pairs = u64::from_le_bytes(more[4..].try_into().expect("eight bytes"));
+            let skip = pairs
+                .checked_mul(n)
+                .and_then(|v| v.checked_mul(16))
+                .filter(|&b| b <= len.saturating_sub(24));
+            let Some(skip) = skip else {
+                anyhow::bail!("{}: {pairs} pairs of dimension {n} do not fit its {len} bytes", what());
+            };
+            r.seek(std::io::SeekFrom::Start(24 + skip))
+                .with_context(|| format!("reading {}", what()))?;
+        }
+        v => anyhow::bail!(
+            "{}: format version {v}, this ddabs reads versions {ABSTRACTION_VERSION_1} and {ABSTRACTION_VERSION}",
+            what()
+        ),
+    }
+    let cfg = bincode::config::standard()
+        .with_little_endian()
+        .with_fixed_int_encoding()
+        .with_limit::<{ 1 << 20 }>();
+    bincode::serde::decode_from_std_read(&mut r.take(1 << 20), cfg)
+        .with_context(|| format!("decoding the grids of {}", what()))
 }
 
 /// What `ddabs export` writes.
@@ -680,15 +863,54 @@ mod tests {
             if nx == 300 {
                 assert!(abs.wide_posts() > 0, "the test must reach the side table");
             }
-            let oracle = bincode::serde::encode_to_vec(&file, bin_cfg()).unwrap();
+            let tail = tail_of(&file);
+            let oracle = bincode::serde::encode_to_vec(&tail, bin_cfg()).unwrap();
             for (chunk, batch) in [(1, 1), (7, 3), (1 << 14, 64)] {
                 let mut got = Vec::new();
-                encode_abstraction(&mut got, &file, chunk, batch).unwrap();
+                encode_tail(&mut got, &tail, chunk, batch).unwrap();
                 assert!(
                     got == oracle,
                     "{nx}x{ny}, {n_u} inputs, chunk {chunk}, batch {batch}"
                 );
             }
+            // version 2 and version 1 both read back as the same file (NaN centres compared by
+            // their bits)
+            let owned = AbstractionFile {
+                state_grid: g.clone(),
+                input_grid: g.clone(),
+                abstraction: abs.clone(),
+                center: center.clone(),
+                radius: radius.clone(),
+                game: game.clone(),
+                target: safe.clone(),
+            };
+            let dir = std::env::temp_dir().join(format!("ddabs-abs-{}-{nx}", std::process::id()));
+            std::fs::create_dir_all(&dir).unwrap();
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            for (name, bytes) in [
+                ("v2", abstraction_bin(&owned).unwrap()),
+                ("v1", abstraction_bin_v1(&owned).unwrap()),
+            ] {
+                let path = dir.join(name);
+                std::fs::write(&path, &bytes).unwrap();
+                let back = read_abstraction(&path).unwrap();
+                let grids = read_grids(std::fs::File::open(&path).unwrap(), &path).unwrap();
+                assert_eq!(grids, (g.clone(), g.clone()), "{name}: the grids alone");
+                assert_eq!(bits(&back.center), bits(&owned.center), "{name}");
+                assert_eq!(back.radius, owned.radius, "{name}");
+                assert_eq!(back.abstraction, owned.abstraction, "{name}");
+                assert_eq!(back.game, owned.game, "{name}");
+                assert_eq!(back.target, owned.target, "{name}");
+                // cut short, or with a header that claims more pairs than the file holds
+                std::fs::write(&path, &bytes[..bytes.len() - 3]).unwrap();
+                assert!(read_abstraction(&path).is_err(), "{name} cut short");
+            }
+            let mut v2 = abstraction_bin(&owned).unwrap();
+            v2[16..24].copy_from_slice(&u64::MAX.to_le_bytes());
+            std::fs::write(dir.join("big"), &v2).unwrap();
+            let e = read_abstraction(&dir.join("big")).unwrap_err().to_string();
+            assert!(e.contains("do not fit"), "{e}");
+            std::fs::remove_dir_all(&dir).unwrap();
         }
     }
 

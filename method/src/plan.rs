@@ -631,13 +631,15 @@ fn no_controller_reason(d: &Diagnosis, diags: &[InputDiagnostic], dominant: &[St
 }
 
 /// The coordinator's peak memory for a run, from the figures measured on this machine kind
-/// (docs/benchmarks.md, "The coordinator's memory"): while sampling, per pair the growth bound
-/// (centre and radius, `16 n` bytes), the pair lists of the run and of its tasks (16), the status
-/// and LP method (2) and about 20 more of results in flight and allocator slack; while solving,
-/// the bounds, the statuses, the abstraction ([`Abstraction::bytes_per_pair`]), the reverse index
-/// and the counters (8), and per product pair of an LTL game about 32.5 bytes (its counters,
-/// strategy and sets). Measured: 86 bytes a pair for `vehicle-cover.toml` (n = 3), 226 for
-/// `vehicle-ltl.toml` (5 automaton states).
+/// (docs/benchmarks.md, "The coordinator's memory"). The starting grid's growth bounds are
+/// streamed to the output folder's `abstraction.bin` as they arrive and tasks are made from
+/// ranges of pairs, so while sampling a pair holds its status and LP method (2 bytes) and about 4
+/// more of allocator slack (results in flight are a few tasks, in the fixed part); while solving,
+/// the abstraction ([`Abstraction::bytes_per_pair`]), the game's reverse index (4), its counters
+/// (1 byte while every post has fewer than 255 cells) and bit sets (1.5 together), and per
+/// product pair of an LTL game about 32.5 bytes (its counters, strategy and sets). A refinement's
+/// finer levels hold their bounds in memory (`16 n` more, and the statuses, 1). Measured on
+/// `vehicle-cover.toml` (n = 3): 14.3 bytes a pair at the peak, in the game.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct MemoryEstimate {
     /// Pairs of the largest level.
@@ -655,14 +657,23 @@ const FIXED_BYTES: f64 = 150e6;
 
 /// The coordinator's peak memory for `pairs` pairs of dimension `n` (`product_states`: the
 /// automaton's states of an LTL game, 0 for the built-in games); see [`MemoryEstimate`].
-pub fn memory_estimate(n: usize, pairs: u64, product_states: usize) -> MemoryEstimate {
+///
+/// `bounds_in_memory`: the largest level's bounds are held in memory (a refinement's finer level).
+pub fn memory_estimate(
+    n: usize,
+    pairs: u64,
+    product_states: usize,
+    bounds_in_memory: bool,
+) -> MemoryEstimate {
     let n = n as f64;
-    let sampling = 16.0 * n + 38.0;
-    let synthesis = 16.0 * n
-        + 2.0
-        + Abstraction::bytes_per_pair(n as usize)
-        + 8.0
-        + 32.5 * product_states as f64;
+    let held = if bounds_in_memory {
+        16.0 * n + 1.0
+    } else {
+        0.0
+    };
+    let sampling = held + 2.0 + 4.0;
+    let synthesis =
+        held + Abstraction::bytes_per_pair(n as usize) + 4.0 + 1.5 + 32.5 * product_states as f64;
     MemoryEstimate {
         pairs,
         sampling_bytes_per_pair: sampling,
@@ -681,8 +692,8 @@ fn check_memory(
 ) -> Result<MemoryEstimate> {
     let max_cells = level_grids.iter().map(|g| g.len()).max().unwrap_or(0);
     let product_states = r.spec.ltl().map_or(0, |l| l.dfa.states);
-    let est = memory_estimate(r.n(), (max_cells * n_u) as u64, product_states);
     let levels = level_grids.len();
+    let est = memory_estimate(r.n(), (max_cells * n_u) as u64, product_states, levels > 1);
     if est.pairs > u32::MAX as u64 {
         bail!(
             "{} pairs are more than the {} a run may have (the game's reverse index holds a pair \
@@ -2186,10 +2197,15 @@ safe = [{ lo = [1.15, 5.45], hi = [1.55, 5.85] }]
     fn a_run_the_coordinator_cannot_hold_is_refused_with_the_numbers() {
         let r = Resolved::parse(DCDC).unwrap();
         let pairs = (r.state_grid.len() * 2) as u64;
-        let est = memory_estimate(2, pairs, 0);
-        assert_eq!(est.sampling_bytes_per_pair, 70.0);
-        assert_eq!(est.synthesis_bytes_per_pair, 32.0 + 2.0 + 4.5 + 8.0);
-        assert_eq!(est.peak_bytes, FIXED_BYTES + pairs as f64 * 70.0);
+        let est = memory_estimate(2, pairs, 0, false);
+        assert_eq!(est.sampling_bytes_per_pair, 6.0);
+        assert_eq!(est.synthesis_bytes_per_pair, 4.5 + 4.0 + 1.5);
+        assert_eq!(est.peak_bytes, FIXED_BYTES + pairs as f64 * 10.0);
+        // a finer level's bounds in memory
+        assert_eq!(
+            memory_estimate(2, pairs, 0, true).sampling_bytes_per_pair,
+            32.0 + 1.0 + 6.0
+        );
         let prep = planned(&r, Some(est.peak_bytes + 1.0)).unwrap();
         assert_eq!(prep.plan.memory, est);
         assert!(prep.plan.render().contains("coordinator memory"));
@@ -2200,13 +2216,13 @@ safe = [{ lo = [1.15, 5.45], hi = [1.55, 5.85] }]
         assert!(
             err.contains(&format!("{pairs} pairs"))
                 && err.contains("GB at the coordinator's peak")
-                && err.contains("70 bytes a pair while sampling"),
+                && err.contains("6 bytes a pair while sampling, 10 while solving"),
             "{err}"
         );
         // an LTL game's product adds per automaton state
         assert_eq!(
-            memory_estimate(3, 1, 5).synthesis_bytes_per_pair,
-            48.0 + 2.0 + 6.5 + 8.0 + 162.5
+            memory_estimate(3, 1, 5, false).synthesis_bytes_per_pair,
+            6.5 + 4.0 + 1.5 + 162.5
         );
     }
 }

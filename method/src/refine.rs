@@ -183,7 +183,9 @@ pub fn finer_levels(
             simulations: sims,
             words,
         } = fb;
-        let (level, _, _) = crate::level::synthesize(r, &fine, n_u, status, bounds);
+        let n = params.n();
+        let bounds = crate::store::BoundStore::of(bounds, n);
+        let (level, _, _) = crate::level::synthesize(r, &fine, n_u, status, bounds)?;
         simulations += sims;
         let s = summarize(
             r,
@@ -252,11 +254,12 @@ fn pairwise_level(
     let (status, bounds) = (&mut fb.status, &mut fb.bounds);
     // one nominal successor per fine pair; theta of the level-0 ancestor
     let p = nominal_params(params, fine);
-    let pairs: Vec<(u32, u32)> = (0..n_x as u32)
-        .flat_map(|c| (0..n_u as u32).map(move |u| (c, u)))
-        .collect();
+    let pairs = crate::executor::PairList::All {
+        cells: n_x as u32,
+        inputs: n_u as u32,
+    };
     let level0: Vec<usize> = (0..n_x).map(|c| ancestor(fine, coarse0, c)).collect();
-    fb.simulations = bound_each(exec, &p, revision, &pairs, &mut |res: &PairResult| {
+    fb.simulations = bound_each(exec, &p, revision, pairs, &mut |res: &PairResult| {
         let c = res.cell as usize;
         let u = res.input as usize;
         let q = c * n_u + u;
@@ -315,17 +318,19 @@ fn cover_level(
             if cur.solved.game.winning[pc] {
                 let pq = pc * n_u + u;
                 status[q] = cur.status[pq];
-                bounds.center[q * n..(q + 1) * n]
-                    .copy_from_slice(&cur.bounds.center[pq * n..(pq + 1) * n]);
-                bounds.radius[q * n..(q + 1) * n]
-                    .copy_from_slice(&cur.bounds.radius[pq * n..(pq + 1) * n]);
+                cur.bounds.get(
+                    pq,
+                    &mut bounds.center[q * n..(q + 1) * n],
+                    &mut bounds.radius[q * n..(q + 1) * n],
+                )?;
                 kept += 1;
             } else {
                 redo.push((c as u32, u as u32));
             }
         }
     }
-    fb.simulations = bound_each(exec, &p, revision, &redo, &mut |res: &PairResult| {
+    let listed = crate::executor::PairList::Listed(&redo);
+    fb.simulations = bound_each(exec, &p, revision, listed, &mut |res: &PairResult| {
         let q = res.cell as usize * n_u + res.input as usize;
         let b = &res.bound;
         if let Some(m) = &b.m_refuted {

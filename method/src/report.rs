@@ -10,12 +10,13 @@ use crate::executor::{AuditSummary, NetworkSummary, ResumeSummary};
 use crate::level::{Level, LevelSummary};
 use crate::output;
 use crate::plan::Plan;
+use crate::store::BoundStore;
 use anyhow::{Context, Result};
 use ddabs_common::abstraction::Abstraction;
 use ddabs_common::config::{Resolved, SpecKind};
 use ddabs_common::games::GameResult;
 use ddabs_common::growth::PairStatus;
-use ddabs_common::synthesis::{Bounds, Solved};
+use ddabs_common::synthesis::Solved;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -62,8 +63,8 @@ pub struct RunOutput {
     pub plan: Plan,
     /// The abstraction.
     pub abstraction: Abstraction,
-    /// Growth bounds.
-    pub bounds: Bounds,
+    /// Growth bounds (in memory, or in the file that becomes `abstraction.bin`).
+    pub bounds: BoundStore,
     /// The game's result.
     pub game: GameResult,
     /// Cells where a reach-avoid specification already holds ([`Solved::met_cells`]).
@@ -378,16 +379,32 @@ pub fn write_outputs(r: &Resolved, out: &RunOutput, dir: &Path) -> Result<()> {
     // the abstraction (the largest file by far) on a thread of its own, beside the others
     std::thread::scope(|scope| {
         let abstraction = scope.spawn(|| {
-            let file = output::AbstractionRef {
+            let path = dir.join("abstraction.bin");
+            let tail = output::TailRef {
                 state_grid: &out.grid,
                 input_grid: &r.input_grid,
                 abstraction: &out.abstraction,
-                center: &out.bounds.center,
-                radius: &out.bounds.radius,
                 game: &out.game,
                 target: &out.met_cells,
             };
-            output::write_abstraction(&dir.join("abstraction.bin"), &file)
+            match out.bounds.in_memory() {
+                Some(b) => {
+                    let file = output::AbstractionRef {
+                        state_grid: tail.state_grid,
+                        input_grid: tail.input_grid,
+                        abstraction: tail.abstraction,
+                        center: &b.center,
+                        radius: &b.radius,
+                        game: tail.game,
+                        target: tail.target,
+                    };
+                    output::write_abstraction(&path, &file)
+                }
+                // the bounds are in the file already: the rest goes after them
+                None => out
+                    .bounds
+                    .finish_file(&path, |w| output::encode_tail(w, &tail, 1 << 14, 64)),
+            }
         });
         let rest = write_small_outputs(r, out, dir);
         let abstraction = abstraction

@@ -61,8 +61,8 @@ fn a_reach_avoid_run_on_the_statespace_fmu_holds_against_the_exact_map() {
             let radius = pn.abs() * &rc;
             for d in 0..2 {
                 let (pc, pr) = (
-                    out.bounds.center[pair * 2 + d],
-                    out.bounds.radius[pair * 2 + d],
+                    out.bounds.in_memory().unwrap().center[pair * 2 + d],
+                    out.bounds.in_memory().unwrap().radius[pair * 2 + d],
                 );
                 let (lo, hi) = (center[d] - radius[d], center[d] + radius[d]);
                 assert!(

@@ -306,7 +306,10 @@ fn the_vehicle_visits_a_then_b_then_the_target_and_never_an_obstacle() {
             .unwrap();
         let p = c * n_u + u;
         for k in 0..3 {
-            let (cc, rr) = (out.bounds.center[p * 3 + k], out.bounds.radius[p * 3 + k]);
+            let (cc, rr) = (
+                out.bounds.in_memory().unwrap().center[p * 3 + k],
+                out.bounds.in_memory().unwrap().radius[p * 3 + k],
+            );
             assert!(
                 (y[k] - cc).abs() <= rr,
                 "step {s}: successor {y:?} outside the post (coordinate {k})"

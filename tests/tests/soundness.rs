@@ -713,7 +713,10 @@ fn refined_posts_contain_hulls(
                 &out.plan.w_bar,
             );
             for k in 0..n {
-                let (cc, rr) = (out.bounds.center[p * n + k], out.bounds.radius[p * n + k]);
+                let (cc, rr) = (
+                    out.bounds.in_memory().unwrap().center[p * n + k],
+                    out.bounds.in_memory().unwrap().radius[p * n + k],
+                );
                 assert!(
                     cc - rr <= ec[k] - er[k] + RK4_TOL && cc + rr >= ec[k] + er[k] - RK4_TOL,
                     "level grid {:?}, cell {c}, input {u}, coordinate {k}: post [{}, {}] misses the exact hull [{}, {}]",
@@ -762,9 +765,9 @@ fn refinement_reusing_the_pairwise_bound_contains_exact_hulls() {
         let floor = &out.plan.diagnostics[p % out.plan.n_u].min_post_radius_per_coordinate;
         for k in 0..n {
             assert!(
-                out.bounds.radius[p * n + k] >= floor[k],
+                out.bounds.in_memory().unwrap().radius[p * n + k] >= floor[k],
                 "pair {p}, coordinate {k}: post radius {} below the plan's floor {}",
-                out.bounds.radius[p * n + k],
+                out.bounds.in_memory().unwrap().radius[p * n + k],
                 floor[k]
             );
         }
@@ -921,7 +924,10 @@ safe = [{ lo = [-3.0, -4.0], hi = [3.0, 4.0] }]
         sim.simulate(&xs, &[], &[], &mut succ).unwrap();
         for i in 0..k {
             for d in 0..n {
-                let (cc, rr) = (out.bounds.center[c * n + d], out.bounds.radius[c * n + d]);
+                let (cc, rr) = (
+                    out.bounds.in_memory().unwrap().center[c * n + d],
+                    out.bounds.in_memory().unwrap().radius[c * n + d],
+                );
                 let v = succ[i * n + d];
                 assert!(
                     v >= cc - rr - 1e-12 && v <= cc + rr + 1e-12,

@@ -4,7 +4,7 @@
 
 use crate::bus::journal::{self, Entry, EntryRef, Journal, Journaled, TaskKey};
 use crate::pipeline::executor::Estimation;
-use crate::pipeline::executor::Executor;
+use crate::pipeline::executor::{Executor, PairList};
 use anyhow::{anyhow, bail, Result};
 use ddabs_bus as bus;
 use ddabs_common::protocol::LipschitzSpec;
@@ -34,11 +34,72 @@ struct Lease {
     deadline: Instant,
 }
 
+/// A phase's tasks: listed, or the bounds of every pair of a grid in tasks of `per` consecutive
+/// pairs, each made when it is needed (a run of 10⁸ pairs holds no list of its pairs).
+#[derive(Clone, Debug)]
+pub enum Tasks {
+    /// These tasks.
+    Listed(Arc<Vec<TaskKind>>),
+    /// Task `t`: the pairs `t · per ..` of `total`, pair `i` being `(i / inputs, i % inputs)`.
+    Pairs {
+        /// Inputs.
+        inputs: u32,
+        /// Pairs.
+        total: u64,
+        /// Pairs a task.
+        per: u64,
+    },
+}
+
+impl Tasks {
+    /// How many tasks.
+    pub fn len(&self) -> usize {
+        match self {
+            Tasks::Listed(t) => t.len(),
+            Tasks::Pairs { total, per, .. } => total.div_ceil(*per) as usize,
+        }
+    }
+
+    /// Whether there is none.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Task `t`.
+    pub fn get(&self, t: usize) -> std::borrow::Cow<'_, TaskKind> {
+        match self {
+            Tasks::Listed(l) => std::borrow::Cow::Borrowed(&l[t]),
+            Tasks::Pairs { inputs, total, per } => {
+                let from = t as u64 * per;
+                let to = (from + per).min(*total);
+                let u = *inputs as u64;
+                std::borrow::Cow::Owned(TaskKind::Bounds {
+                    pairs: (from..to)
+                        .map(|i| ((i / u) as u32, (i % u) as u32))
+                        .collect(),
+                })
+            }
+        }
+    }
+}
+
+impl Default for Tasks {
+    fn default() -> Tasks {
+        Tasks::Listed(Arc::new(Vec::new()))
+    }
+}
+
+impl From<Vec<TaskKind>> for Tasks {
+    fn from(v: Vec<TaskKind>) -> Tasks {
+        Tasks::Listed(Arc::new(v))
+    }
+}
+
 #[derive(Default)]
 struct Phase {
     revision: u32,
     batch_width: usize,
-    tasks: Vec<TaskKind>,
+    tasks: Tasks,
     done: Vec<bool>,
     pending: VecDeque<usize>,
     /// live leases by token (a task may have a second, backup lease: see [`hand_out`])
@@ -287,13 +348,14 @@ impl State {
         let Some(key) = p.keys.get(t) else {
             return Ok(());
         };
+        let kind = p.tasks.get(t);
         let entry = match (&res.body, res.worker.as_str()) {
             (ResultBody::Failed { .. }, _) | (_, AUDIT) => return Ok(()),
             (_, UNDO) => EntryRef::Undo { key },
             (body, worker) => EntryRef::Result {
                 key,
                 revision: p.revision,
-                kind: &p.tasks[t],
+                kind: &kind,
                 worker,
                 simulations: res.simulations,
                 body,
@@ -346,8 +408,8 @@ impl State {
                 continue;
             };
             let ok = j.revision == p.revision
-                && j.kind == p.tasks[t]
-                && fits(&p.tasks[t], &j.body, p.batch_width)
+                && j.kind == *p.tasks.get(t)
+                && fits(&p.tasks.get(t), &j.body, p.batch_width)
                 && self.resume_filter.as_ref().is_none_or(|f| f.allows(j));
             if !ok {
                 continue;
@@ -848,12 +910,12 @@ impl BusCoordinator {
         revision: u32,
         setup: &[u8; 32],
         batch_width: usize,
-        tasks: Vec<TaskKind>,
+        tasks: Tasks,
         units: impl Fn(&TaskKind) -> u64,
         mut sink: impl FnMut(usize, ResultBody) -> Result<()>,
     ) -> Result<u64> {
         let total_tasks = tasks.len();
-        let total_units: u64 = tasks.iter().map(&units).sum();
+        let total_units: u64 = (0..total_tasks).map(|t| units(&tasks.get(t))).sum();
         {
             let mut g = lock(&self.state);
             let g = &mut *g;
@@ -872,7 +934,9 @@ impl BusCoordinator {
                 first: HashMap::new(),
                 disputed: HashMap::new(),
                 by: vec![None; tasks.len()],
-                keys: tasks.iter().map(|k| journal::task_key(setup, k)).collect(),
+                keys: (0..total_tasks)
+                    .map(|t| journal::task_key(setup, &tasks.get(t)))
+                    .collect(),
                 tasks: tasks.clone(),
             });
         }
@@ -880,7 +944,7 @@ impl BusCoordinator {
         let pb = crate::progress::bar(
             total_units,
             what,
-            match tasks.first() {
+            match (total_tasks > 0).then(|| tasks.get(0)).as_deref() {
                 Some(TaskKind::Lipschitz { .. }) => "batches",
                 _ => "pairs",
             },
@@ -904,7 +968,7 @@ impl BusCoordinator {
         }
         for (idx, j) in resumed {
             done_tasks += 1;
-            done_units += units(&tasks[idx]);
+            done_units += units(&tasks.get(idx));
             simulations += j.simulations;
             sink(idx, j.body)?;
         }
@@ -918,7 +982,7 @@ impl BusCoordinator {
                     if res.worker == UNDO {
                         // a result of a worker the audit set aside: its task is done again
                         done_tasks -= 1;
-                        done_units -= units(&tasks[idx]);
+                        done_units -= units(&tasks.get(idx));
                         continue;
                     }
                     if let ResultBody::Failed { message, fatal } = &res.body {
@@ -937,7 +1001,7 @@ impl BusCoordinator {
                         continue;
                     }
                     done_tasks += 1;
-                    done_units += units(&tasks[idx]);
+                    done_units += units(&tasks.get(idx));
                     simulations += res.simulations;
                     sink(idx, res.body)?;
                     if let Some(pb) = &pb { pb.set_position(done_units); }
@@ -1132,7 +1196,7 @@ fn hand_out_as(st: &Mutex<State>, identity: &str, worker: &str, lease: Duration)
         lease: tok,
         avoid_sims,
         banned_sims: g.banned_sims.iter().cloned().collect(),
-        kind: p.tasks[t].clone(),
+        kind: p.tasks.get(t).into_owned(),
     })
 }
 
@@ -1579,7 +1643,7 @@ fn check_result(g: &State, identity: &str, res: &TaskResult) -> Result<(), Resul
     }
     // the result must fit its task
     if !matches!(res.body, ResultBody::Failed { .. })
-        && !fits(&p.tasks[t], &res.body, p.batch_width)
+        && !fits(&p.tasks.get(t), &res.body, p.batch_width)
     {
         return Err(ResultAck::Rejected(format!(
             "the result does not fit task {t}"
@@ -1714,7 +1778,7 @@ impl Executor for BusExecutor<'_> {
             0,
             &setup,
             width,
-            tasks,
+            tasks.into(),
             units,
             |i, body| {
                 let (TaskKind::Lipschitz { input, from, .. }, ResultBody::Lipschitz(m)) =
@@ -1735,15 +1799,23 @@ impl Executor for BusExecutor<'_> {
         &mut self,
         params: &SamplingParams,
         revision: u32,
-        pairs: &[(u32, u32)],
+        pairs: PairList<'_>,
         sink: &mut dyn FnMut(PairResult) -> Result<()>,
     ) -> Result<u64> {
         let setup = self.publish(revision, params);
         let per_task = task_size(self.task_pairs, params.samples);
-        let tasks: Vec<TaskKind> = pairs
-            .chunks(per_task)
-            .map(|c| TaskKind::Bounds { pairs: c.to_vec() })
-            .collect();
+        let tasks = match pairs {
+            PairList::All { cells, inputs } => Tasks::Pairs {
+                inputs,
+                total: cells as u64 * inputs as u64,
+                per: per_task.max(1) as u64,
+            },
+            PairList::Listed(l) => l
+                .chunks(per_task.max(1))
+                .map(|c| TaskKind::Bounds { pairs: c.to_vec() })
+                .collect::<Vec<_>>()
+                .into(),
+        };
         let units = |t: &TaskKind| match t {
             TaskKind::Bounds { pairs } => pairs.len() as u64,
             TaskKind::Lipschitz { from, to, .. } => (*to - *from) as u64,
@@ -1811,7 +1883,8 @@ mod tests {
                     from: i as u32,
                     to: i as u32 + 1,
                 })
-                .collect(),
+                .collect::<Vec<_>>()
+                .into(),
             done: vec![false; tasks],
             pending: (0..tasks).collect(),
             audited: vec![false; tasks],
@@ -1842,6 +1915,35 @@ mod tests {
 
     const LEASE: Duration = Duration::from_secs(60);
 
+    /// Tasks made from a range of pairs are the tasks of the listed pairs cut into the same
+    /// chunks, the last one short.
+    #[test]
+    fn tasks_from_a_range_are_the_listed_pairs_in_chunks() {
+        let (cells, inputs, per) = (37u32, 3u32, 10usize);
+        let all: Vec<(u32, u32)> = (0..cells)
+            .flat_map(|c| (0..inputs).map(move |u| (c, u)))
+            .collect();
+        let listed: Tasks = all
+            .chunks(per)
+            .map(|c| TaskKind::Bounds { pairs: c.to_vec() })
+            .collect::<Vec<_>>()
+            .into();
+        let made = Tasks::Pairs {
+            inputs,
+            total: all.len() as u64,
+            per: per as u64,
+        };
+        assert_eq!(made.len(), listed.len());
+        assert_eq!(made.len(), 12);
+        for t in 0..made.len() {
+            assert_eq!(made.get(t), listed.get(t), "task {t}");
+        }
+        let TaskKind::Bounds { pairs } = made.get(11).into_owned() else {
+            panic!("a bounds task")
+        };
+        assert_eq!(pairs, vec![(36, 2)], "111 pairs: the last task holds one");
+    }
+
     #[test]
     fn accepted_results_are_journaled_and_a_new_coordinator_takes_them_and_only_them() {
         let dir = std::env::temp_dir().join(format!("ddabs-sched-journal-{}", std::process::id()));
@@ -1861,10 +1963,8 @@ mod tests {
             let mut g = lock(&st);
             g.journal = Some(Journal::create(&dir, header).unwrap());
             let p = g.phase.as_mut().unwrap();
-            p.keys = p
-                .tasks
-                .iter()
-                .map(|k| journal::task_key(&setup, k))
+            p.keys = (0..p.tasks.len())
+                .map(|t| journal::task_key(&setup, &p.tasks.get(t)))
                 .collect();
         }
         let (tx, mut rx) = mpsc::unbounded_channel();
@@ -1901,10 +2001,8 @@ mod tests {
             g.resume = std::mem::take(&mut resume);
             g.resume_filter = Some(filter);
             let p = g.phase.as_mut().unwrap();
-            p.keys = p
-                .tasks
-                .iter()
-                .map(|k| journal::task_key(&setup, k))
+            p.keys = (0..p.tasks.len())
+                .map(|t| journal::task_key(&setup, &p.tasks.get(t)))
                 .collect();
             let taken = g.take_resumed();
             assert_eq!(taken.len(), 1);

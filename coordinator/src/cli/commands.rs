@@ -347,6 +347,9 @@ fn run(a: RunArgs) -> Result<()> {
         );
     }
     let r = load(&config)?;
+    if !in_process {
+        crate::free_eagerly(r.state_grid.len() * r.input_grid.len());
+    }
     writable(&out)?;
     if let (Some(src), RecordMode::Samples | RecordMode::Bounds) = (&samples_from, record) {
         let ours = out.join("recording");
@@ -370,6 +373,7 @@ fn run(a: RunArgs) -> Result<()> {
         force,
         journal: (!in_process).then(|| out.clone()),
         resume,
+        bounds_in: Some(out.clone()),
     };
     let res = if in_process {
         pipeline::run::run(&r, &opts)?
@@ -417,6 +421,7 @@ fn replay(a: ReplayArgs) -> Result<()> {
         seed: Some(m.seed),
         record: None,
         force,
+        bounds_in: Some(out.clone()),
         ..Default::default()
     };
     let mut exec =
@@ -721,6 +726,7 @@ fn coordinator(a: CoordinatorArgs) -> Result<()> {
         bus,
     } = a;
     let r = load(&config)?;
+    crate::free_eagerly(r.state_grid.len() * r.input_grid.len());
     writable(&out)?;
     if bus.listen.is_empty() && bus.connect.is_empty() && bus.zenoh_config.is_none() {
         anyhow::bail!("the coordinator needs --listen, --connect or --zenoh-config");
@@ -737,6 +743,7 @@ fn coordinator(a: CoordinatorArgs) -> Result<()> {
         force,
         journal: Some(out.clone()),
         resume,
+        bounds_in: Some(out.clone()),
     };
     let emb = Embedded {
         workers: 0,

@@ -439,31 +439,14 @@ fn from_table(
     })
 }
 
-/// The run's grids as `abstraction.bin` holds them (its first fields), without reading the rest.
+/// The run's grids as `abstraction.bin` holds them, without reading the rest.
 fn run_grids(dir: &Path) -> Result<Option<(Grid, Grid)>> {
-    use std::io::Read;
     let p = dir.join("abstraction.bin");
-    let f = match std::fs::File::open(&p) {
-        Ok(f) => f,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        Err(e) => return Err(e).with_context(|| format!("opening {}", p.display())),
-    };
-    let mut r = std::io::BufReader::new(f).take(1 << 20);
-    let mut head = [0u8; 12];
-    r.read_exact(&mut head)
-        .with_context(|| format!("reading {}", p.display()))?;
-    ensure!(
-        &head[..8] == crate::pipeline::output::ABSTRACTION_MAGIC,
-        "{} is not a ddabs abstraction file",
-        p.display()
-    );
-    let cfg = bincode::config::standard()
-        .with_little_endian()
-        .with_fixed_int_encoding()
-        .with_limit::<{ 1 << 20 }>();
-    let grids: (Grid, Grid) = bincode::serde::decode_from_std_read(&mut r, cfg)
-        .with_context(|| format!("decoding the grids of {}", p.display()))?;
-    Ok(Some(grids))
+    match std::fs::File::open(&p) {
+        Ok(f) => crate::pipeline::output::read_grids(f, &p).map(Some),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(e).with_context(|| format!("opening {}", p.display())),
+    }
 }
 
 /// Whether `g` is the grid a file's header describes (the same widths, cell counts and first

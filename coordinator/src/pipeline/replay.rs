@@ -4,7 +4,7 @@
 //! byte-identical outputs. Only samples of completed tasks are used, each pair once.
 
 use crate::pipeline::executor::Estimation;
-use crate::pipeline::executor::Executor;
+use crate::pipeline::executor::{Executor, PairList};
 use anyhow::{bail, Context, Result};
 use ddabs_common::protocol::revision;
 use ddabs_common::task::{PairResult, SamplingParams};
@@ -146,14 +146,14 @@ impl Executor for ReplayExecutor {
         &mut self,
         params: &SamplingParams,
         revision: u32,
-        pairs: &[(u32, u32)],
+        pairs: PairList<'_>,
         sink: &mut dyn FnMut(PairResult) -> Result<()>,
     ) -> Result<u64> {
         let n_x = params.grid.len();
         let n_u = params.inputs.len();
         let n = params.n();
         let mut wanted = vec![false; n_x * n_u];
-        for &(c, u) in pairs {
+        for (c, u) in pairs.iter() {
             wanted[c as usize * n_u + u as usize] = true;
         }
         let mut done = vec![false; n_x * n_u];

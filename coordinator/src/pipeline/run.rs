@@ -32,6 +32,10 @@ pub struct RunOptions {
     pub journal: Option<PathBuf>,
     /// Continue the run whose journal is in [`RunOptions::journal`] (its coordinator died).
     pub resume: bool,
+    /// The output folder the growth bounds are streamed to as they arrive (its
+    /// `abstraction.bounds.partial`, which becomes its `abstraction.bin` when the outputs are
+    /// written there); `None` holds them in memory.
+    pub bounds_in: Option<PathBuf>,
 }
 
 /// What `--record` keeps.
@@ -381,9 +385,21 @@ pub fn run_system(
         raised,
         simulations,
         nonfinite_detail,
-    } = bound(r, plan, params, model.as_ref(), skip, opts.threads, exec)?;
+    } = bound(
+        r,
+        plan,
+        params,
+        model.as_ref(),
+        skip,
+        opts.threads,
+        opts.bounds_in
+            .as_ref()
+            .map(|d| d.join(crate::pipeline::bounds::BOUNDS_FILE))
+            .as_deref(),
+        exec,
+    )?;
     let grid = &r.state_grid;
-    let (level0, _, t_game) = synthesize(r, grid, params.inputs.len(), status, bounds);
+    let (level0, _, t_game) = synthesize(r, grid, params.inputs.len(), status, bounds)?;
     seconds.insert("sampling".to_string(), t_s.elapsed().as_secs_f64() - t_game);
     seconds.insert("synthesis".to_string(), t_game);
     let start = refine::Start {
