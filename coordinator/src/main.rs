@@ -19,26 +19,6 @@ use std::process::ExitCode;
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-/// mimalloc's `mi_option_purge_delay` (the same number in the v2 and v3 headers it bundles).
-const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
-
-/// A run of at least this many pairs frees memory eagerly ([`free_eagerly`]).
-pub(crate) const EAGER_FREE_PAIRS: usize = 10_000_000;
-
-/// From now on memory a thread frees goes back to the system at once, not after a delay that an
-/// idle thread never reaches: a large run's sampling messages are freed on the bus's threads,
-/// which sit idle while the game runs, and held their pages through the run's peak (issue 28:
-/// 584 MB against 497 MB on the vehicle). It costs page faults (about 0.1 s on SCOTS's DC-DC
-/// example, a tenth of the system time of a cheap simulator's run), so only a run on the bus
-/// (where those threads are) of [`EAGER_FREE_PAIRS`] pairs or more asks for it. An explicit
-/// `MIMALLOC_PURGE_DELAY` in the environment wins.
-pub(crate) fn free_eagerly(pairs: usize) {
-    if pairs >= EAGER_FREE_PAIRS && std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
-        // SAFETY: sets an allocator option, which mimalloc reads atomically
-        unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, 0) };
-    }
-}
-
 fn main() -> ExitCode {
     ddabs_coordinator::progress::init_logging();
     let cli = Cli::parse();

@@ -347,9 +347,6 @@ fn run(a: RunArgs) -> Result<()> {
         );
     }
     let r = load(&config)?;
-    if !in_process {
-        crate::free_eagerly(r.state_grid.len() * r.input_grid.len());
-    }
     writable(&out)?;
     if let (Some(src), RecordMode::Samples | RecordMode::Bounds) = (&samples_from, record) {
         let ours = out.join("recording");
@@ -726,7 +723,6 @@ fn coordinator(a: CoordinatorArgs) -> Result<()> {
         bus,
     } = a;
     let r = load(&config)?;
-    crate::free_eagerly(r.state_grid.len() * r.input_grid.len());
     writable(&out)?;
     if bus.listen.is_empty() && bus.connect.is_empty() && bus.zenoh_config.is_none() {
         anyhow::bail!("the coordinator needs --listen, --connect or --zenoh-config");

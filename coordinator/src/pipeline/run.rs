@@ -349,6 +349,25 @@ fn check_disk(r: &Resolved, plan: &Plan, opts: &RunOptions, skip: bool) -> Resul
     Ok(())
 }
 
+/// Memory the sampling freed goes back to the system before the abstraction and the game are
+/// built: mimalloc (the binary's allocator) purges freed memory only some time after, and only
+/// when it is called again, which the bus's threads, idle from now on, never do. A forced
+/// collection purges what every thread freed (issue 28: the run's peak is the game's). Nothing
+/// happens under another allocator.
+fn give_back_freed_memory() {
+    /// mimalloc's `mi_option_purge_delay` (the same number in the v2 and v3 headers it bundles).
+    const PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+    // SAFETY: mi_collect has no precondition and frees nothing in use; mi_option_set sets an
+    // option mimalloc reads atomically
+    unsafe {
+        libmimalloc_sys::mi_collect(true);
+        // from here on the run frees big arrays, few and far between: at once, not later
+        if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+            libmimalloc_sys::mi_option_set(PURGE_DELAY, 0);
+        }
+    }
+}
+
 /// Runs a configuration with the given executor and returns its outputs (nothing written): the
 /// stages in order — estimate, plan, bounds, synthesis (abstraction and game), refinement (which
 /// composes the same stages on finer grids), report. The executor is the only thing that differs
@@ -399,6 +418,7 @@ pub fn run_system(
         exec,
     )?;
     let grid = &r.state_grid;
+    give_back_freed_memory();
     let (level0, _, t_game) = synthesize(r, grid, params.inputs.len(), status, bounds)?;
     seconds.insert("sampling".to_string(), t_s.elapsed().as_secs_f64() - t_game);
     seconds.insert("synthesis".to_string(), t_game);
