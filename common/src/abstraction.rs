@@ -9,7 +9,7 @@
 //! fine grid whose posts travel far, as SCOTS's DC-DC example with a third of its posts more than
 //! 127 cells away), every field takes two bytes instead (`i16`, `u16`). A 3-D run holds 6.5 bytes
 //! a pair, a 4-D run 8.5 (12.5 and 16.5 with two-byte fields), against 25 and 33 with two `u32`
-//! corners. The file form (`abstraction.bin` version 1's `Abstraction`: statuses, then
+//! corners. The file form (the `Abstraction` of `abstraction.bin` versions 1 and 2: statuses, then
 //! every lower corner, then every upper corner, as `u32`) is unchanged: [`Abstraction`]'s
 //! `Serialize` writes it from the compact form and its `Deserialize` reads it back, checking
 //! every size and box.
